@@ -15,6 +15,7 @@ from hsm_ros.checkpoint import load_checkpoint, load_training_state
 from hsm_ros.training.augment import Augmentation, augment_pair, chromatic, mask_rectangle, rigid_jitter
 from hsm_ros.training.data import render_pool
 from hsm_ros.training.loss import SCALE_WEIGHTS, multiscale_loss
+from hsm_ros.training.train import TrainConfig, learning_rate_at
 
 NONE = Augmentation(chromatic=False, y_disparity=False, masking=False, scaling=False)
 
@@ -119,12 +120,21 @@ def test_resume_continues_the_run(tiny_pool, tmp_path):
     _train(tiny_pool, tmp_path / "run", 2)
     first = load_training_state(tmp_path / "run" / "last.pt")
     assert first["step"] == 2 and len(first["history"]["loss"]) == 2
-    _train(tiny_pool, tmp_path / "run", 3)
+    _train(tiny_pool, tmp_path / "run", 3, extra=["--lr-milestones", "3", "--lr-decay", "0.5"])
     state = load_training_state(tmp_path / "run" / "last.pt")
     assert state["step"] == 3 and state["history"]["loss"][:2] == first["history"]["loss"]
     _, metadata = load_checkpoint(tmp_path / "run" / "last.pt")
     assert metadata["iterations"] == 3 and metadata["augmentations"]["chromatic"] is True
+    assert metadata["learning_rate_milestones"] == [3] and metadata["final_learning_rate"] == pytest.approx(5e-4)
     assert set(metadata["metrics"]) == {"1", "2", "3"} and (tmp_path / "run" / "curves.png").is_file()
+
+
+def test_learning_rate_steps_down_at_each_milestone(tmp_path):
+    config = TrainConfig(train_pool=tmp_path, validation_pool=tmp_path, out=tmp_path, learning_rate=1e-3,
+                         learning_rate_milestones=(100, 200), learning_rate_decay=0.5)
+    rates = [learning_rate_at(config, step) for step in (0, 99, 100, 199, 200, 10_000)]
+    assert rates == pytest.approx([1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4])
+    assert learning_rate_at(TrainConfig(train_pool=tmp_path, validation_pool=tmp_path, out=tmp_path), 10**6) == 1e-3
 
 
 def test_two_process_ddp_keeps_weights_identical(tiny_pool, tmp_path):

@@ -19,6 +19,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--crop", default="384x192", help="WxH training crop (multiples of 64; default 384x192)")
     parser.add_argument("--max-disparity", type=int, default=128)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
+    parser.add_argument("--lr-milestones", type=int, nargs="*", default=[], metavar="STEP",
+                        help="steps at which the learning rate is multiplied by --lr-decay")
+    parser.add_argument("--lr-decay", type=float, default=0.1, help="factor applied at each milestone (default 0.1)")
     parser.add_argument("--validate-every", type=int, default=500)
     parser.add_argument("--checkpoint-every", type=float, default=180.0, help="seconds between checkpoints")
     parser.add_argument("--seed", type=int, default=0)
@@ -79,9 +82,14 @@ def main(argv: list[str] | None = None) -> int:
     config = TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
                          iterations=args.iterations, batch_size=args.batch_size, crop=(crop_h, crop_w),
                          max_disparity=args.max_disparity, learning_rate=args.learning_rate,
+                         learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
                          augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
                          validate_every=args.validate_every, seed=args.seed, rank_weights_dir=args.rank_weights_dir,
                          init_weights=args.init_weights)
+    if args.lr_decay <= 0 or any(milestone < 1 for milestone in args.lr_milestones):
+        print(f"hsm_train: error: --lr-decay must be > 0 and milestones >= 1, got {args.lr_decay}, "
+              f"{args.lr_milestones}", file=sys.stderr)
+        return 2
     path = train(config)
     print(f"checkpoint: {path}")
     return 0

@@ -29,4 +29,4 @@ def multiscale_loss(predictions: list[torch.Tensor], target: torch.Tensor, *, ma
         return zero, [0.0] * len(predictions)
     terms = [F.smooth_l1_loss(prediction[mask], target[mask]) for prediction in predictions]
     loss = sum(weight * term for weight, term in zip(SCALE_WEIGHTS, terms))
-    return loss, [float(term) for term in terms]
+    return loss, [float(term.detach()) for term in terms]

@@ -40,6 +40,9 @@ class TrainConfig:
     crop: tuple[int, int] = (192, 384)
     max_disparity: int = 128
     learning_rate: float = 1e-3
+    #: Steps at which the learning rate is multiplied by ``learning_rate_decay`` (a step schedule).
+    learning_rate_milestones: tuple[int, ...] = ()
+    learning_rate_decay: float = 0.1
     augmentation: Augmentation = field(default_factory=Augmentation)
     checkpoint_every_s: float = 180.0
     validate_every: int = 500
@@ -53,6 +56,12 @@ class TrainConfig:
                      for key, value in dataclasses.asdict(self).items()}
         described["augmentation"] = self.augmentation.describe()
         return described
+
+
+def learning_rate_at(config: TrainConfig, step: int) -> float:
+    """The step schedule: the base rate times ``decay`` for every milestone at or below ``step``."""
+    passed = sum(1 for milestone in config.learning_rate_milestones if step >= milestone)
+    return config.learning_rate * config.learning_rate_decay ** passed
 
 
 def _code_version() -> str:
@@ -158,6 +167,8 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
             "augmentations": config.augmentation.describe(),
             "iterations": step, "batch_size": config.batch_size * world_size, "crop": list(config.crop),
             "max_disparity": config.max_disparity, "learning_rate": config.learning_rate,
+            "learning_rate_milestones": list(config.learning_rate_milestones),
+            "learning_rate_decay": config.learning_rate_decay, "final_learning_rate": learning_rate_at(config, step),
             "training_seconds": seconds, "metrics": history["validation"][-1][1] if history["validation"] else {},
             "code_version": _code_version(), "torch": str(torch.__version__), "machine": platform.platform(),
             "world_size": world_size,
@@ -178,6 +189,8 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
                             sampler=sampler or RandomSampler(dataset, generator=generator))
         for left, right, target in loader:
             started = time.monotonic()
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate_at(config, step)
             left, right, target = left.to(device), right.to(device), target.to(device)
             loss, _ = multiscale_loss(model(left, right, max_disparity=config.max_disparity), target,
                                       max_disparity=config.max_disparity)
