@@ -31,6 +31,10 @@ hsm_node:
     weights: ""
     # half_precision: float16 inference (CUDA only).
     half_precision: false
+    # backend: How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions,
+    #   channels-last on the CPU; same results within float32 rounding) or 'eager' (as
+    #   trained). (one of fast, eager)
+    backend: "fast"
     # approximate_sync: Pair left and right images by nearest stamp within sync_tolerance_s
     #   instead of by identical stamps.
     approximate_sync: false

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_network
-from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet
+from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
@@ -29,6 +29,9 @@ IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
 
 ChannelOrder = Literal["rgb", "bgr"]
+#: How the network is run: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
+#: folded, oneDNN 3D convolutions, channels-last on the CPU); "eager" = the network as trained.
+BACKENDS = ("fast", "eager")
 
 
 @dataclass(frozen=True)
@@ -82,7 +85,8 @@ class StereoMatcher:
     Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
     ``network``; ``device`` ("cpu", "cuda", "cuda:1", ...); ``max_disparity`` in input pixels;
     ``scale`` the input scale (0 < scale <= 1); ``entropy_threshold`` (None = keep every pixel;
-    else pixels whose entropy exceeds it become ``inf``); ``half_precision`` (CUDA only).
+    else pixels whose entropy exceeds it become ``inf``); ``half_precision`` (CUDA only); ``backend``
+    (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
     """
 
     def __init__(
@@ -95,8 +99,11 @@ class StereoMatcher:
         scale: float = 1.0,
         entropy_threshold: float | None = None,
         half_precision: bool = False,
+        backend: str = "fast",
     ) -> None:
-        self.device = _parse_device(device)
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        self.device = parse_device(device)
         if not 0 < scale <= 1:
             raise ValueError(f"scale must be in (0, 1], got {scale}")
         if entropy_threshold is not None and not entropy_threshold >= 0:
@@ -113,7 +120,10 @@ class StereoMatcher:
             network, self.metadata = load_network(weights or default_weights_path(), device=self.device)
         else:
             self.metadata = {}
-        self.network = network.to(self.device).eval()
+        network = network.to(self.device).eval()
+        self.backend = backend
+        self.network = (optimise_for_inference(network, InferenceOptions.for_device(self.device))
+                        if backend == "fast" else network)
 
     def stages(
         self,
@@ -219,7 +229,7 @@ def _to_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str) -> np.nda
     return image[:, :, ::-1] if channel_order == "bgr" else image
 
 
-def _parse_device(device: str | torch.device) -> torch.device:
+def parse_device(device: str | torch.device) -> torch.device:
     try:
         parsed = torch.device(device)
     except RuntimeError as error:

@@ -1,4 +1,5 @@
-"""``hsm_bench node``: end-to-end latency of hsm_node through DDS, beside the matcher alone."""
+"""``hsm_bench``: ``node`` (hsm_node through DDS vs the matcher alone), ``model`` (per-stage latency
+of each backend beside the published way of computing the network), ``accuracy`` (vs SGBM)."""
 
 from __future__ import annotations
 
@@ -31,6 +32,22 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--deadline-ms", type=float, nargs="+", default=[0.0],
                       help="one node run per deadline (0 = none; default 0)")
     node.add_argument("--json", type=Path, help="also write the report here")
+    model = commands.add_parser("model", help="per-stage latency and GFLOP/s of the network, per backend")
+    model.add_argument("--weights", help="checkpoint (default: the shipped weights)")
+    model.add_argument("--sizes", type=parse_size, nargs="+", default=[(640, 384)],
+                       help="input sizes WxH, multiples of 64 (default 640x384)")
+    model.add_argument("--max-disparity", type=int, default=128, help="search range in pixels (default 128)")
+    model.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
+    model.add_argument("--backend", nargs="+", default=["fast"], choices=("eager", "fast"),
+                       help="backends to time (default fast)")
+    model.add_argument("--baseline", action="store_true",
+                       help="also time the published way (loop-built volume, unfused batch norm) as the first row")
+    model.add_argument("--precision", nargs="+", default=["fp32"], choices=("fp32", "fp16"),
+                       help="fp16 = autocast, CUDA only (default fp32)")
+    model.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    model.add_argument("--repeats", type=int, default=5, help="timed runs per row (default 5)")
+    model.add_argument("--warmup", type=int, default=1, help="untimed runs first (default 1)")
+    model.add_argument("--json", type=Path, help="also write the report here")
     accuracy = commands.add_parser("accuracy", help="per-stage accuracy vs SGBM: synthetic held-out + motorcycle")
     accuracy.add_argument("--weights", help="checkpoint (default: the shipped weights)")
     accuracy.add_argument("--pool", type=Path, help="held-out rendered pairs (hsm_train's pool/validation)")
@@ -52,6 +69,34 @@ def accuracy_main(args: argparse.Namespace) -> int:
     return _emit(accuracy.format_table(report), report, args.json)
 
 
+def model_main(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..bench import model as model_benchmark
+    from ..checkpoint import CheckpointError, load_network
+    from ..matcher import parse_device, default_weights_path
+
+    try:
+        if args.threads is not None:
+            if args.threads < 1:
+                raise ValueError(f"--threads must be at least 1, got {args.threads}")
+            torch.set_num_threads(args.threads)
+        for width, height in args.sizes:
+            if width % 64 or height % 64 or min(width, height) < 128:
+                raise ValueError(f"sizes must be multiples of 64 and at least 128, got {width}x{height}")
+        device = parse_device(args.device)
+        network, _ = load_network(args.weights or default_weights_path(), device=device)
+        report = model_benchmark.run(
+            network, sizes=args.sizes, max_disparity=args.max_disparity, backends=args.backend,
+            baseline=args.baseline, device=device, precisions=args.precision, repeats=args.repeats,
+            warmup=args.warmup,
+        )
+    except (FileNotFoundError, CheckpointError, ValueError) as error:
+        print(f"hsm_bench: error: {error}", file=sys.stderr)
+        return 1
+    return _emit(model_benchmark.format_table(report), report, args.json)
+
+
 def _emit(table: str, report: dict, json_path: Path | None) -> int:
     """Print the table; write the report as JSON too when asked."""
     print(table)
@@ -65,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "accuracy":
         return accuracy_main(args)
+    if args.command == "model":
+        return model_main(args)
     from ..bench import node as node_benchmark  # imports rclpy: only when asked for
     from ..synthetic import textured_pair
 

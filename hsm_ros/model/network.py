@@ -63,6 +63,10 @@ class HSMNet(nn.Module):
                 DecoderBlock(in_channels=32, channels=32, num_blocks=5, disparity_stride=2),
             )
         )
+        #: Run the encoder in channels-last and the decoders in channels-last-3D memory layout
+        #: (same results; faster oneDNN convolutions, pooling and interpolation on the CPU).
+        #: Set by :func:`hsm_ros.model.optimise_for_inference`.
+        self.channels_last = False
 
     @torch.no_grad()
     def stages(
@@ -86,7 +90,7 @@ class HSMNet(nn.Module):
                 f"need {STAGES[0]} <= first_stage <= last_stage <= {STAGES[-1]}, got {first_stage}, {last_stage}"
             )
         size = left.shape[-2:]
-        started = _now(left.device)
+        started = device_clock(left.device)
         for stage, features in self._features(left, right, max_disparity=max_disparity, last_level=last_stage):
             if stage < first_stage:
                 continue
@@ -98,7 +102,7 @@ class HSMNet(nn.Module):
             bin_spacing = max_disparity / num_bins
             disparity = expected_disparity(probabilities, bin_spacing=bin_spacing)
             entropy = distribution_entropy(probabilities)
-            finished = _now(left.device)
+            finished = device_clock(left.device)
             yield StageOutput(
                 stage=stage,
                 scale=STAGE_SCALES[stage],
@@ -107,7 +111,7 @@ class HSMNet(nn.Module):
                 bin_spacing=bin_spacing,
                 compute_time_s=finished - started,
             )
-            started = _now(left.device)
+            started = device_clock(left.device)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> list[torch.Tensor]:
         """Training path: expected disparity ``(B, H, W)`` of all four decoders, coarsest first.
@@ -123,6 +127,11 @@ class HSMNet(nn.Module):
             predictions.append(expected_disparity(F.softmax(cost, dim=1), bin_spacing=16.0))
         return predictions
 
+    def build_volume(self, left: torch.Tensor, right: torch.Tensor, num_bins: int) -> torch.Tensor:
+        """The feature volume of one level (see :func:`difference_volume`); a seam for benchmarks."""
+        memory_format = torch.channels_last_3d if self.channels_last else torch.contiguous_format
+        return difference_volume(left, right, num_bins, memory_format=memory_format)
+
     def _features(
         self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, last_level: int
     ) -> Iterator[tuple[int, torch.Tensor]]:
@@ -130,13 +139,15 @@ class HSMNet(nn.Module):
         _check_inputs(left, right, max_disparity)
         batch = left.shape[0]
         # Both views go through the encoder as one batch, as in the published network.
-        descriptors = self.encoder(torch.cat((left, right), dim=0))
+        images = torch.cat((left, right), dim=0)
+        if self.channels_last:
+            images = images.contiguous(memory_format=torch.channels_last)
+        descriptors = self.encoder(images)
         features = None
         for level in range(last_level + 1):
             descriptor = descriptors[level]
-            volume = difference_volume(
-                descriptor[:batch], descriptor[batch:], max_disparity // DESCRIPTOR_SCALES[level]
-            )
+            num_bins = max_disparity // DESCRIPTOR_SCALES[level]
+            volume = self.build_volume(descriptor[:batch], descriptor[batch:], num_bins)
             if features is not None:
                 volume = torch.cat((self.decoders[level - 1].upsample(features), volume), dim=1)
             features = self.decoders[level].aggregate(volume)
@@ -163,7 +174,7 @@ def _check_inputs(left: torch.Tensor, right: torch.Tensor, max_disparity: int) -
             raise ValueError(f"{name} must be a multiple of {SIZE_MULTIPLE} and at least {MIN_SIZE}, got {value}")
 
 
-def _now(device: torch.device) -> float:
+def device_clock(device: torch.device) -> float:
     """Wall-clock seconds, after waiting for queued GPU work on ``device``."""
     if device.type == "cuda":
         torch.cuda.synchronize(device)

@@ -6,12 +6,19 @@ import torch
 from torch.nn import functional as F
 
 
-def difference_volume(left: torch.Tensor, right: torch.Tensor, num_bins: int) -> torch.Tensor:
+def difference_volume(
+    left: torch.Tensor,
+    right: torch.Tensor,
+    num_bins: int,
+    *,
+    memory_format: torch.memory_format = torch.contiguous_format,
+) -> torch.Tensor:
     """Build the feature volume ``|left(x) - right(x - d)|`` for ``d = 0 .. num_bins - 1``.
 
     ``left`` and ``right`` are ``(B, C, H, W)`` descriptors of one pyramid level; the result is
     ``(B, C, num_bins, H, W)``, zero where ``x < d`` (the right view has no pixel there).
-    One vectorised operation: a sliding window over the zero-padded right descriptor.
+    One vectorised operation: a sliding window over the zero-padded right descriptor. The
+    result is laid out in ``memory_format`` (``torch.channels_last_3d`` for the fast path).
     """
     if left.shape != right.shape:
         raise ValueError(f"left and right descriptors differ in shape: {tuple(left.shape)} vs {tuple(right.shape)}")
@@ -24,4 +31,4 @@ def difference_volume(left: torch.Tensor, right: torch.Tensor, num_bins: int) ->
     column = torch.arange(width, device=left.device).unsqueeze(1)
     window_index = torch.arange(num_bins, device=left.device).unsqueeze(0)
     volume.masked_fill_(column + window_index < num_bins - 1, 0.0)
-    return volume.flip(-1).permute(0, 1, 4, 2, 3).contiguous()
+    return volume.flip(-1).permute(0, 1, 4, 2, 3).contiguous(memory_format=memory_format)

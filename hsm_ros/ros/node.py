@@ -88,6 +88,7 @@ class NetworkMatcherFactory:
             scale=settings.input_scale,
             entropy_threshold=settings.entropy_threshold if settings.entropy_threshold >= 0 else None,
             half_precision=settings.half_precision,
+            backend=settings.backend,
         )
         self._networks = {key: network}  # keep only the network in use
         return matcher

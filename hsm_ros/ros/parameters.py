@@ -45,6 +45,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "weights shipped with hsm_ros. A runtime change is loaded and checked first, then used "
                   "from the next frame; a file that does not load is refused with the reason."),
     ParameterSpec("half_precision", False, "float16 inference (CUDA only)."),
+    ParameterSpec("backend", "fast", "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
+                  "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
+                  choices=("fast", "eager")),
     ParameterSpec("approximate_sync", False, "Pair left and right images by nearest stamp within "
                   "sync_tolerance_s instead of by identical stamps."),
     ParameterSpec("sync_tolerance_s", 0.005, "Largest stamp difference for approximate pairing, seconds.",
@@ -63,7 +66,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
 #: Parameters that change how the matcher is built (the node rebuilds it when one changes).
-MATCHER_PARAMETERS = ("weights", "device", "max_disparity", "input_scale", "entropy_threshold", "half_precision")
+MATCHER_PARAMETERS = ("weights", "device", "max_disparity", "input_scale", "entropy_threshold", "half_precision",
+                      "backend")
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,7 @@ class NodeSettings:
     device: str
     weights: str
     half_precision: bool
+    backend: str
     approximate_sync: bool
     sync_tolerance_s: float
     queue_size: int

@@ -1,0 +1,209 @@
+"""Per-stage latency of the network alone: each backend beside the published way of computing it.
+
+All backends run in this process, one after the other, on the same inputs (scikit-image's
+Middlebury motorcycle pair resized to each size, so the features are those of a real scene).
+A stage's **latency** is the time from the call to that stage's result (the anytime number); its
+**time** is its own share. FLOPs per stage are counted by ``torch.utils.flop_counter`` on the
+eager network (the same arithmetic for every backend), so ``GFLOP/s`` = stage FLOPs / stage time,
+printed beside the rate of a large matrix product measured in the same run: how much of what
+this machine can do each stage gets.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+from tqdm import tqdm
+
+from ..matcher import IMAGENET_MEAN, IMAGENET_STD
+from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
+from ..model.network import device_clock
+
+#: The backends ``hsm_bench model`` knows, besides the published-way baseline.
+BACKENDS = ("eager", "fast")
+
+
+class PublishedStyleHSMNet(HSMNet):
+    """The published implementation's way of computing the same network, kept as the yardstick.
+
+    The feature volume is filled by a Python loop, one slice assignment per disparity bin; batch
+    norm runs as its own pass after every convolution; the default convolution dispatch (which
+    sends small batch-1 3D convolutions to ``slow_conv3d``); float32, eager. Same weights, same
+    function as :class:`HSMNet`.
+    """
+
+    def build_volume(self, left: torch.Tensor, right: torch.Tensor, num_bins: int) -> torch.Tensor:
+        batch, channels, height, width = left.shape
+        volume = left.new_zeros(batch, channels, num_bins, height, width)
+        for disparity in range(num_bins):
+            volume[:, :, disparity, :, disparity:] = (left[..., disparity:] - right[..., : width - disparity]).abs()
+        return volume
+
+
+def build_backend(network: HSMNet, backend: str) -> HSMNet:
+    """An eval-mode network for ``backend`` ("baseline", "eager" or "fast") with ``network``'s weights."""
+    if backend == "baseline":
+        baseline = PublishedStyleHSMNet().to(next(network.parameters()).device)
+        baseline.load_state_dict(network.state_dict())
+        return baseline.eval()
+    if backend == "eager":
+        return network.eval()
+    if backend == "fast":
+        return optimise_for_inference(network, InferenceOptions.for_device(next(network.parameters()).device))
+    raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS)}")
+
+
+def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The motorcycle pair resized to ``width x height``, ImageNet-normalised ``(1, 3, H, W)`` tensors."""
+    from .accuracy import motorcycle
+
+    left, right, _ = motorcycle()
+    tensors = []
+    for image in (left, right):
+        resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        normalised = (resized / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+        tensors.append(torch.from_numpy(np.ascontiguousarray(normalised.transpose(2, 0, 1)))[None].to(device))
+    return tensors[0], tensors[1]
+
+
+def stage_flops(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> dict[int, int]:
+    """FLOPs (multiply-add = 2) of each stage alone, counted on one run of ``network``."""
+    counter = FlopCounterMode(display=False)
+    flops, counted = {}, 0
+    with counter:
+        for output in network.stages(left, right, max_disparity=max_disparity):
+            total = counter.get_total_flops()
+            flops[output.stage], counted = total - counted, total
+    return flops
+
+
+def matmul_rate(*, device: torch.device, dtype: torch.dtype = torch.float32, repeats: int = 5) -> float:
+    """GFLOP/s of a large square matrix product (2048 on the CPU, 8192 on a GPU), best of ``repeats``."""
+    size = 8192 if device.type == "cuda" else 2048
+    a = torch.randn(size, size, device=device, dtype=dtype)
+    best = float("inf")
+    for _ in range(repeats + 1):
+        started = device_clock(device)
+        a @ a
+        best = min(best, device_clock(device) - started)
+    return 2 * size**3 / best / 1e9
+
+
+def _timed_run(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int,
+               half_precision: bool) -> Iterator[tuple[int, float, torch.Tensor, int]]:
+    """Yield (stage, latency s, disparity, peak bytes) for one pass; peak memory on CUDA only."""
+    device = left.device
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+    started = device_clock(device)
+    outputs = network.stages(left, right, max_disparity=max_disparity)
+    while True:
+        with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=half_precision):
+            output = next(outputs, None)
+        if output is None:
+            return
+        latency = device_clock(device) - started
+        peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else 0
+        yield output.stage, latency, output.disparity.float(), peak
+
+
+def run(
+    network: HSMNet,
+    *,
+    sizes: list[tuple[int, int]],
+    max_disparity: int,
+    backends: list[str],
+    baseline: bool,
+    device: torch.device,
+    precisions: list[str],
+    repeats: int,
+    warmup: int,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Median per-stage latency of every (size, backend, precision), with ratios to the first row."""
+    if device.type != "cuda" and "fp16" in precisions:
+        raise ValueError(f"fp16 needs a CUDA device, got {device}")
+    if repeats < 1 or warmup < 0:
+        raise ValueError(f"need repeats >= 1 and warmup >= 0, got {repeats}, {warmup}")
+    network = network.to(device).eval()
+    variants = [("baseline", "fp32")] if baseline else []
+    variants += [(backend, precision) for backend in backends for precision in precisions]
+    report: dict[str, Any] = {
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(), "torch": str(torch.__version__),
+                    "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"},
+        "matmul_gflops": {"fp32": matmul_rate(device=device)},
+        "date": time.strftime("%Y-%m-%d"),
+        "max_disparity": max_disparity, "repeats": repeats, "warmup": warmup, "rows": [],
+    }
+    if "fp16" in precisions:
+        report["matmul_gflops"]["fp16"] = matmul_rate(device=device, dtype=torch.float16)
+    bar = tqdm(total=len(sizes) * len(variants) * (repeats + warmup), desc="hsm_bench model", unit="run",
+               disable=not progress)
+    for width, height in sizes:
+        left, right = benchmark_inputs(width, height, device=device)
+        flops = stage_flops(network, left, right, max_disparity=max_disparity)
+        reference: dict[int, torch.Tensor] = {}
+        first_latency: dict[int, float] = {}
+        for backend, precision in variants:
+            model = build_backend(network, backend)
+            latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
+            peaks: dict[int, int] = {}
+            disparities: dict[int, torch.Tensor] = {}
+            for repeat in range(warmup + repeats):
+                for stage, latency, disparity, peak in _timed_run(model, left, right, max_disparity=max_disparity,
+                                                                  half_precision=precision == "fp16"):
+                    if repeat >= warmup:
+                        latencies[stage].append(latency)
+                    peaks[stage], disparities[stage] = max(peak, peaks.get(stage, 0)), disparity
+                bar.update(1)
+            previous = 0.0
+            for stage in STAGES[1:]:
+                latency = statistics.median(latencies[stage])
+                reference.setdefault(stage, disparities[stage])
+                first_latency.setdefault(stage, latency)
+                stage_time = latency - previous
+                previous = latency
+                report["rows"].append({
+                    "size": f"{width}x{height}", "backend": backend, "precision": precision, "stage": stage,
+                    "latency_ms": latency * 1e3, "stage_ms": stage_time * 1e3, "gflop": flops[stage] / 1e9,
+                    "gflops_per_s": flops[stage] / 1e9 / stage_time if stage_time > 0 else float("nan"),
+                    "speedup": first_latency[stage] / latency,
+                    "max_abs_difference_px": float((disparities[stage] - reference[stage]).abs().max()),
+                    "peak_memory_mib": peaks[stage] / 2**20 if device.type == "cuda" else None,
+                })
+    bar.close()
+    report["reference_row"] = f"{variants[0][0]} {variants[0][1]}"
+    return report
+
+
+def format_table(report: dict[str, Any]) -> str:
+    machine = report["machine"]
+    rates = ", ".join(f"{precision} {rate:.0f} GFLOP/s" for precision, rate in report["matmul_gflops"].items())
+    lines = [
+        f"{machine['device']} ({machine['processor']}, {machine['threads']} threads), torch {machine['torch']}, "
+        f"D = {report['max_disparity']}, median of {report['repeats']} after {report['warmup']} warm-up; "
+        f"large matrix product: {rates}; speed-up and max |difference| relative to {report['reference_row']}",
+        "",
+        "| size | backend | precision | stage | latency ms | stage ms | GFLOP | GFLOP/s | speed-up | max diff px |"
+        + (" peak MiB |" if machine["device"] != "cpu" else ""),
+        "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if machine["device"] != "cpu" else ""),
+    ]
+    for row in report["rows"]:
+        line = (f"| {row['size']} | {row['backend']} | {row['precision']} | {row['stage']} | {row['latency_ms']:.1f} | "
+                f"{row['stage_ms']:.1f} | {row['gflop']:.2f} | {row['gflops_per_s']:.0f} | {row['speedup']:.2f}x | "
+                f"{row['max_abs_difference_px']:.1e} |")
+        if row["peak_memory_mib"] is not None:
+            line += f" {row['peak_memory_mib']:.0f} |"
+        lines.append(line)
+    return "\n".join(lines)
+
