@@ -1,4 +1,10 @@
-"""``hsm_eval BAG``: score every stage (and OpenCV SGBM) against the bag's ground truth."""
+"""``hsm_eval DATASET``: score every stage (and OpenCV SGBM) against a dataset's ground truth, or
+sweep the paper's perturbations (``--perturb``).
+
+DATASET is one of our rosbag2 MCAP bags, a Middlebury 2014/v3 or 2001/2003 scene (or a folder of
+scenes), a KITTI 2012/2015 ``training`` folder, a folder with left/, right/ and disparity/, or
+``skimage:motorcycle`` (scikit-image's Middlebury Motorcycle pair); the format is told by layout.
+"""
 
 from __future__ import annotations
 
@@ -6,18 +12,32 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..perturb import PERTURBATIONS
+
+DEFAULT_MAX_DISPARITY = 128.0
+
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="hsm_eval", description=__doc__)
-    parser.add_argument("bag", type=Path, help="bag with /left|right/image_rect, camera_info and /ground_truth/disparity")
+    parser = argparse.ArgumentParser(prog="hsm_eval", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("dataset", help="bag, Middlebury/KITTI/plain folder, or skimage:motorcycle")
     parser.add_argument("--out", type=Path, default=Path("out/eval"), help="report directory (default out/eval)")
     weights = parser.add_mutually_exclusive_group()
     weights.add_argument("--weights", type=Path, help="checkpoint (default: the shipped weights)")
     weights.add_argument("--random-weights", action="store_true", help="untrained network (pipeline check only)")
-    parser.add_argument("--max-disparity", type=float, default=128, help="search range in pixels (default 128)")
+    parser.add_argument("--max-disparity", type=float,
+                        help="search range in pixels (default: the first frame's hint, e.g. Middlebury's ndisp; "
+                             f"else {DEFAULT_MAX_DISPARITY:g})")
     parser.add_argument("--scale", type=float, default=1.0, help="input scale (default 1)")
     parser.add_argument("--frames", type=int, help="evaluate at most N frames")
     parser.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM (Middlebury's SGBM2 settings)")
+    parser.add_argument("--gt-scale", type=float,
+                        help="Middlebury 2001/2003 ground-truth factor for scenes it does not know by name")
+    parser.add_argument("--perturb", action="append", choices=[*PERTURBATIONS, "all"], metavar="KIND",
+                        help=f"sweep a perturbation of the right view instead: {', '.join(PERTURBATIONS)} or all "
+                             "(repeatable); writes robustness.json, robustness.md, robustness_KIND.png (always with SGBM)")
+    parser.add_argument("--levels", type=int,
+                        help="levels per sweep, spread over its range, first and last kept (default: all)")
     return parser
 
 
@@ -25,26 +45,43 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import torch
 
-    from ..bag.evaluate import evaluate, format_report
-    from ..bag.io import BagError
     from ..checkpoint import CheckpointError
+    from ..datasets import open_dataset
+    from ..evaluation.report import evaluate, format_report
+    from ..evaluation.robustness import format_sweeps, sweep, write_sweeps
     from ..matcher import StereoMatcher
     from ..model import HSMNet
 
     try:
+        dataset = open_dataset(args.dataset, gt_scale=args.gt_scale)
+        frames = list(dataset.frames(max_frames=args.frames)) if args.perturb else None
+        max_disparity = args.max_disparity
+        if max_disparity is None:
+            first = frames[0] if frames else next(iter(dataset.frames(max_frames=1)), None)
+            max_disparity = first.max_disparity if first is not None and first.max_disparity else DEFAULT_MAX_DISPARITY
         network = None
         if args.random_weights:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
             torch.manual_seed(0)
             network = HSMNet()
-        matcher = StereoMatcher(weights=args.weights, network=network, max_disparity=args.max_disparity,
-                                scale=args.scale)
-        report = evaluate(args.bag, matcher=matcher, out=args.out, sgbm=args.sgbm, max_frames=args.frames)
-    except (BagError, CheckpointError, FileNotFoundError, ValueError) as error:
+        matcher = StereoMatcher(weights=args.weights, network=network, max_disparity=max_disparity, scale=args.scale)
+        if args.perturb:
+            kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
+            report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,
+                           progress=lambda message: print(f"hsm_eval: {message}", file=sys.stderr))
+            report = {"dataset": str(args.dataset), "format": dataset.format,
+                      "weights": "random" if args.random_weights else str(args.weights or "shipped default"), **report}
+            written = write_sweeps(report, args.out)
+            print(format_sweeps(report))
+            print(f"\nwrote {', '.join(str(path) for path in written)}")
+            return 0
+        report = evaluate(dataset, matcher=matcher, out=args.out, sgbm=args.sgbm, max_frames=args.frames)
+    except (CheckpointError, FileNotFoundError, ValueError) as error:
         print(f"hsm_eval: error: {error}", file=sys.stderr)
         return 1
     print(format_report(report))
-    print(f"\nwrote {args.out}/report.json, report.md, first_frame.png, errors_by_range.png")
+    print(f"\nwrote {args.out}/report.json, report.md, first_frame.png"
+          + (", errors_by_range.png" if "ranges" in next(iter(report["methods"].values())) else ""))
     return 0
 
 
