@@ -33,3 +33,36 @@ def test_bad_size_is_an_argument_error(capsys):
         main(["node", "--weights", "x", "--size", "big"])
     assert exit.value.code == 2
     assert "size must look like 640x480" in capsys.readouterr().err
+
+
+def test_model_benchmark_table_and_json(tmp_path, capsys):
+    report_path = tmp_path / "model.json"
+    code = main(["model", "--sizes", "192x128", "--baseline", "--backend", "eager", "fast", "--repeats", "1",
+                 "--warmup", "0", "--threads", "1", "--json", str(report_path)])
+    assert code == 0
+    report = json.loads(report_path.read_text())
+    assert report["machine"]["threads"] == 1 and report["matmul_gflops"]["fp32"] > 0
+    rows = report["rows"]
+    assert [(row["backend"], row["stage"]) for row in rows] == [
+        (backend, stage) for backend in ("baseline", "eager", "fast") for stage in (1, 2, 3)]
+    for backend in ("baseline", "eager", "fast"):
+        stages = [row for row in rows if row["backend"] == backend]
+        latencies = [row["latency_ms"] for row in stages]
+        assert latencies == sorted(latencies) and latencies[0] > 0
+        assert all(row["gflop"] > 0 and row["gflops_per_s"] > 0 and row["max_abs_difference_px"] < 5e-3
+                   for row in stages)
+    # The 1/8 decoder (stage 3) holds most of the arithmetic.
+    assert rows[2]["gflop"] > rows[1]["gflop"] and rows[2]["gflop"] > rows[0]["gflop"] / 2
+    assert all(row["speedup"] == 1.0 and row["max_abs_difference_px"] == 0.0 for row in rows[:3])
+    assert "| 192x128 | fast | fp32 | 3 |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("arguments", "message"), [
+    (["--sizes", "200x128"], "multiples of 64"),
+    (["--precision", "fp16"], "fp16 needs a CUDA device"),
+    (["--threads", "0"], "--threads must be at least 1"),
+    (["--device", "tpu"], "not a torch device"),
+])
+def test_model_benchmark_bad_arguments(arguments, message, capsys):
+    assert main(["model", "--repeats", "1", *arguments]) == 1
+    assert message in capsys.readouterr().err
