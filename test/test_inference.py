@@ -119,6 +119,16 @@ def test_every_backend_stops_after_the_stage_asked_for(trained_network, real_inp
     assert calls == [0, 1, 0, 1, 2]
 
 
+def test_ablations_switch_off_one_rewrite_each(trained_network):
+    from hsm_ros.bench.model import ABLATIONS
+
+    assert ABLATIONS == ("fast-no-fold-batch-norm", "fast-no-onednn-conv3d", "fast-no-channels-last")
+    no_fold, no_onednn, no_channels_last = (build_backend(trained_network, name) for name in ABLATIONS)
+    assert any(isinstance(module, nn.BatchNorm3d) for module in no_fold.modules())
+    assert not any(isinstance(module, OneDnnConv3d) for module in no_onednn.modules())
+    assert no_onednn.channels_last and not no_channels_last.channels_last
+
+
 def test_unknown_backend_is_refused(trained_network):
     with pytest.raises(ValueError, match="unknown backend 'onnx'"):
         build_backend(trained_network, "onnx")

@@ -131,3 +131,18 @@ def test_training_forward_gives_four_scales_and_gradients(random_network):
     assert [prediction.shape for prediction in predictions] == [(2, 128, 128)] * 4
     sum(prediction.mean() for prediction in predictions).backward()
     assert all(parameter.grad is not None for parameter in random_network.parameters())
+
+
+def test_encoder_computes_finer_descriptors_only_when_asked(random_network):
+    fused = []
+    for index, fuse_conv in enumerate(random_network.encoder.fuse_convs):
+        fuse_conv.register_forward_hook(lambda module, inputs, output, _index=index: fused.append(_index))
+    left, right = _inputs()
+    stages = random_network.stages(left, right, max_disparity=128)
+    next(stages)
+    assert fused == [0], "stage 1 needs only the 1/64 and 1/32 descriptors"
+    next(stages)
+    assert fused == [0, 1]
+    stages.close()
+    whole = random_network.encoder(torch.cat((left, right)))
+    assert [descriptor.shape[-1] for descriptor in whole] == [2, 4, 8, 16] and fused == [0, 1, 0, 1, 2]

@@ -11,6 +11,7 @@ this machine can do each stage gets.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import platform
 import statistics
@@ -49,17 +50,28 @@ class PublishedStyleHSMNet(HSMNet):
         return volume
 
 
+#: Leave-one-out variants of "fast" (``--ablation``): what each rewrite buys within the others.
+ABLATIONS = tuple(f"fast-no-{field.name.replace('_', '-')}" for field in dataclasses.fields(InferenceOptions))
+
+
 def build_backend(network: HSMNet, backend: str) -> HSMNet:
-    """An eval-mode network for ``backend`` ("baseline", "eager" or "fast") with ``network``'s weights."""
+    """An eval-mode network for ``backend`` with ``network``'s weights.
+
+    ``backend`` is "baseline", one of ``BACKENDS`` or one of ``ABLATIONS``.
+    """
+    device = next(network.parameters()).device
     if backend == "baseline":
-        baseline = PublishedStyleHSMNet().to(next(network.parameters()).device)
+        baseline = PublishedStyleHSMNet().to(device)
         baseline.load_state_dict(network.state_dict())
         return baseline.eval()
     if backend == "eager":
         return network.eval()
     if backend == "fast":
-        return optimise_for_inference(network, InferenceOptions.for_device(next(network.parameters()).device))
-    raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS)}")
+        return optimise_for_inference(network, InferenceOptions.for_device(device))
+    if backend in ABLATIONS:
+        lever = backend.removeprefix("fast-no-").replace("-", "_")
+        return optimise_for_inference(network, dataclasses.replace(InferenceOptions(), **{lever: False}))
+    raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS + ABLATIONS)}")
 
 
 def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:

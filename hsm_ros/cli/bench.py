@@ -42,6 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="backends to time (default fast)")
     model.add_argument("--baseline", action="store_true",
                        help="also time the published way (loop-built volume, unfused batch norm) as the first row")
+    model.add_argument("--ablation", action="store_true",
+                       help="also time fast with each of its rewrites switched off in turn (CPU)")
     model.add_argument("--precision", nargs="+", default=["fp32"], choices=("fp32", "fp16"),
                        help="fp16 = autocast, CUDA only (default fp32)")
     model.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
@@ -87,7 +89,8 @@ def model_main(args: argparse.Namespace) -> int:
         device = parse_device(args.device)
         network, _ = load_network(args.weights or default_weights_path(), device=device)
         report = model_benchmark.run(
-            network, sizes=args.sizes, max_disparity=args.max_disparity, backends=args.backend,
+            network, sizes=args.sizes, max_disparity=args.max_disparity,
+            backends=args.backend + (list(model_benchmark.ABLATIONS) if args.ablation else []),
             baseline=args.baseline, device=device, precisions=args.precision, repeats=args.repeats,
             warmup=args.warmup,
         )

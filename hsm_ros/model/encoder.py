@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -84,15 +86,22 @@ class FeaturePyramidEncoder(nn.Module):
         )
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        return tuple(self.levels(image))
+
+    def levels(self, image: torch.Tensor) -> Iterator[torch.Tensor]:
+        """Yield the four descriptors coarsest first, each computed only when asked for.
+
+        The backbone and SPP run before the 1/64 descriptor; each step of the upward path (and
+        its projection) runs when the next finer descriptor is requested, so a caller that stops
+        after the 1/32 level never pays for the 1/16 and 1/8 maps.
+        """
         x = F.max_pool2d(self.stem(image), 3, stride=2, padding=1)
         skips = []
         for block in self.residual_blocks:
             x = block(x)
             skips.append(x)
-        coarsest = self.spatial_pyramid_pooling(skips.pop())
-        levels = [coarsest]
-        x = coarsest
-        for up_conv, fuse_conv in zip(self.up_convs, self.fuse_convs):
+        x = self.spatial_pyramid_pooling(skips.pop())
+        yield self.projections[0](x)
+        for up_conv, fuse_conv, projection in zip(self.up_convs, self.fuse_convs, self.projections[1:]):
             x = fuse_conv(torch.cat((skips.pop(), up_conv(x)), dim=1))
-            levels.append(x)
-        return tuple(projection(level) for projection, level in zip(self.projections, levels))
+            yield projection(x)

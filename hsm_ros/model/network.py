@@ -142,10 +142,10 @@ class HSMNet(nn.Module):
         images = torch.cat((left, right), dim=0)
         if self.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
-        descriptors = self.encoder(images)
+        # The encoder is lazy too: the 1/16 and 1/8 descriptors are computed with their level.
+        descriptors = self.encoder.levels(images)
         features = None
-        for level in range(last_level + 1):
-            descriptor = descriptors[level]
+        for level, descriptor in zip(range(last_level + 1), descriptors):
             num_bins = max_disparity // DESCRIPTOR_SCALES[level]
             volume = self.build_volume(descriptor[:batch], descriptor[batch:], num_bins)
             if features is not None:
