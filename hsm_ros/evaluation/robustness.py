@@ -89,7 +89,8 @@ def summary_line(kind: str, result: dict[str, Any]) -> str:
 
 def format_sweeps(report: dict[str, Any]) -> str:
     """Markdown: per sweep a table of avgerr / bad-4 (density for SGBM) per level and method."""
-    lines = [f"{report['frames']} frames of {report.get('dataset', '?')}, search range {report['max_disparity']:g} px "
+    frames = f"{report['frames']} frame" + ("s" if report["frames"] != 1 else "")
+    lines = [f"{frames} of {report.get('dataset', '?')}, search range {report['max_disparity']:g} px "
              f"(SGBM {report['sgbm_max_disparity']} px), input scale {report['scale']:g}. Cells: avgerr px / bad-4 % "
              "(over every ground-truth pixel; a missing prediction is bad for bad-4, avgerr is over predicted pixels; "
              "SGBM's density % in brackets)."]
