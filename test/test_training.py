@@ -90,7 +90,7 @@ def test_multiscale_loss_weights_and_mask():
     target = torch.tensor([[[10.0, float("nan"), 200.0, 50.0]]])
     perfect = [target.nan_to_num(0.0).clone().requires_grad_() for _ in range(4)]
     loss, terms = multiscale_loss(perfect, target, max_disparity=128)
-    assert float(loss) == 0.0 and terms == [0.0] * 4
+    assert float(loss.detach()) == 0.0 and terms == [0.0] * 4
     off = [(target.nan_to_num(0.0) + 3.0).requires_grad_() for _ in range(4)]
     loss, terms = multiscale_loss(off, target, max_disparity=128)
     assert terms == [pytest.approx(2.5)] * 4 and float(loss) == pytest.approx(2.5)  # smooth-L1 of 3 px

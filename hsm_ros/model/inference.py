@@ -92,9 +92,5 @@ def optimise_for_inference(network: HSMNet, options: InferenceOptions = Inferenc
                 if type(child) is nn.Conv3d:
                     setattr(parent, name, OneDnnConv3d.from_conv(child))
     if options.channels_last:
-        for module in optimised.modules():
-            if isinstance(module, (nn.Conv2d, nn.Conv3d)):
-                layout = torch.channels_last if module.weight.ndim == 4 else torch.channels_last_3d
-                module.weight.data = module.weight.data.contiguous(memory_format=layout)
-        optimised.channels_last = True
+        optimised.use_channels_last()
     return optimised
