@@ -29,16 +29,23 @@ def disparity_metrics(prediction: np.ndarray, ground_truth: np.ndarray, mask: np
     if evaluated is None:
         return {"pixels": 0}
     truth, error, has_prediction = evaluated
-    metrics: dict[str, float] = {"pixels": truth.size}
-    for threshold in BAD_THRESHOLDS:
+    metrics = _error_summary(error, has_prediction, BAD_THRESHOLDS)
+    metrics["D1"] = 100.0 * float(np.mean((error > 3.0) & (error > 0.05 * truth)))
+    metrics["density"] = 100.0 * float(has_prediction.mean())
+    return metrics
+
+
+def _error_summary(error: np.ndarray, has_prediction: np.ndarray, thresholds: tuple[float, ...]
+                   ) -> dict[str, float]:
+    """pixels, bad-N (%, missing = bad), avgerr and rms (px, predicted pixels), A50..A99 (px)."""
+    metrics: dict[str, float] = {"pixels": error.size}
+    for threshold in thresholds:
         metrics[f"bad{threshold:g}"] = 100.0 * float(np.mean(error > threshold))
     finite_error = error[has_prediction]
     metrics["avgerr"] = float(finite_error.mean()) if finite_error.size else float("nan")
     metrics["rms"] = float(np.sqrt(np.mean(finite_error**2))) if finite_error.size else float("nan")
     for quantile in QUANTILES:
         metrics[f"A{quantile}"] = float(np.percentile(error, quantile, method="inverted_cdf"))
-    metrics["D1"] = 100.0 * float(np.mean((error > 3.0) & (error > 0.05 * truth)))
-    metrics["density"] = 100.0 * float(has_prediction.mean())
     return metrics
 
 
@@ -69,16 +76,9 @@ def middlebury_metrics(prediction: np.ndarray, ground_truth: np.ndarray, mask: n
     evaluated = _evaluated(prediction, ground_truth, mask)
     if evaluated is None:
         return {"pixels": 0}
-    truth, error, has_prediction = evaluated
-    metrics: dict[str, float] = {"pixels": truth.size}
-    for threshold in MIDDLEBURY_THRESHOLDS:
-        metrics[f"bad{threshold:g}"] = 100.0 * float(np.mean(error > threshold))
+    _, error, has_prediction = evaluated
+    metrics = _error_summary(error, has_prediction, MIDDLEBURY_THRESHOLDS)
     metrics["invalid"] = 100.0 * float(np.mean(~has_prediction))
-    finite_error = error[has_prediction]
-    metrics["avgerr"] = float(finite_error.mean()) if finite_error.size else float("nan")
-    metrics["rms"] = float(np.sqrt(np.mean(finite_error**2))) if finite_error.size else float("nan")
-    for quantile in QUANTILES:
-        metrics[f"A{quantile}"] = float(np.percentile(error, quantile, method="inverted_cdf"))
     return metrics
 
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..bag.evaluate import sgbm_disparity
+from ..datasets import Motorcycle
 from ..matcher import StereoMatcher
 from ..metrics import disparity_metrics
 
@@ -17,12 +18,8 @@ COLUMNS = ("bad2", "bad4", "avgerr")
 
 def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Left, right (uint8 RGB) and ground truth (NaN = unknown) of the Middlebury motorcycle pair."""
-    from skimage import data
-
-    left, right, truth = data.stereo_motorcycle()
-    truth = truth.astype(np.float32)
-    truth[~np.isfinite(truth)] = np.nan
-    return left, right, truth
+    frame = next(Motorcycle(Path(Motorcycle.NAME)).frames())
+    return frame.left, frame.right, frame.ground_truth
 
 
 def pool_frames(directory: Path, count: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
