@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -135,6 +136,22 @@ def test_learning_rate_steps_down_at_each_milestone(tmp_path):
     rates = [learning_rate_at(config, step) for step in (0, 99, 100, 199, 200, 10_000)]
     assert rates == pytest.approx([1e-3, 1e-3, 5e-4, 5e-4, 2.5e-4, 2.5e-4])
     assert learning_rate_at(TrainConfig(train_pool=tmp_path, validation_pool=tmp_path, out=tmp_path), 10**6) == 1e-3
+
+
+def test_sigterm_saves_the_run_and_exits_cleanly(tiny_pool, tmp_path):
+    arguments = ["--out", str(tmp_path / "run"), "--pool", str(tiny_pool), "--iterations", "1000", "--batch-size", "2",
+                 "--crop", "128x128", "--validate-every", "1000", "--checkpoint-every", "1000"]
+    process = subprocess.Popen([sys.executable, "-m", "hsm_ros.cli.train", *arguments], stderr=subprocess.PIPE,
+                               stdout=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    seen = ""
+    while "| 1/1000" not in seen and process.poll() is None:
+        seen += process.stderr.read(1)
+    process.send_signal(signal.SIGTERM)
+    output, errors = process.communicate(timeout=120)
+    assert process.returncode == 0, errors[-2000:]
+    assert "stopped by a signal" in seen + errors + output
+    state = load_training_state(tmp_path / "run" / "last.pt")
+    assert 1 <= state["step"] < 1000 and len(state["history"]["loss"]) == state["step"]
 
 
 def test_two_process_ddp_keeps_weights_identical(tiny_pool, tmp_path):

@@ -7,7 +7,9 @@ import json
 import math
 import os
 import platform
+import signal
 import subprocess
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -78,6 +80,15 @@ def _distributed() -> tuple[int, int]:
     if world_size > 1 and not dist.is_initialized():
         dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
     return (dist.get_rank(), world_size) if world_size > 1 else (0, 1)
+
+
+def _on_any_rank(flag: bool, *, world_size: int, device: torch.device) -> bool:
+    """True on every process if ``flag`` is true on one (all ranks stop at the same step)."""
+    if world_size == 1:
+        return flag
+    vote = torch.tensor([float(flag)], device=device)
+    dist.all_reduce(vote)
+    return bool(vote.item() > 0)
 
 
 def validate(network: HSMNet, paths: list[Path], *, max_disparity: int, device: torch.device) -> dict[str, Any]:
@@ -178,10 +189,18 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
         state = {"optimizer": optimizer.state_dict(), "step": step, "history": history, "seconds": seconds}
         save_checkpoint(path, network, metadata=metadata, training_state=state)
 
+    # SIGTERM / SIGINT finish the current step, save and return: stopping a run loses nothing.
+    stop_requested = []
+    previous_handlers = {}
+    if threading.current_thread() is threading.main_thread():
+        for signal_number in (signal.SIGTERM, signal.SIGINT):
+            previous_handlers[signal_number] = signal.signal(
+                signal_number, lambda number, frame: stop_requested.append(number))
     network.train()
     bar = tqdm(total=config.iterations, initial=step, desc="training", unit="step", disable=not progress or rank != 0)
     last_saved = time.monotonic()
     epoch = step * config.batch_size * world_size // max(1, len(dataset))
+    signalled = False
     while step < config.iterations:
         dataset.epoch = epoch
         if sampler is not None:
@@ -210,13 +229,20 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
                     (step, validate(network, validation_paths, max_disparity=config.max_disparity, device=device)))
                 bar.write(f"step {step}: validation {json.dumps(history['validation'][-1][1])}")
                 plot_curves(history, config.out / "curves.png")
-            if rank == 0 and (time.monotonic() - last_saved > config.checkpoint_every_s or step == config.iterations):
+            signalled = _on_any_rank(bool(stop_requested), world_size=world_size, device=device)
+            stopping = signalled or step >= config.iterations
+            if rank == 0 and (time.monotonic() - last_saved > config.checkpoint_every_s or stopping):
                 save(last)
                 last_saved = time.monotonic()
-            if step >= config.iterations:
+            if stopping:
                 break
+        if signalled:
+            bar.write(f"stopped by a signal at step {step}; {last} holds the run")
+            break
         epoch += 1
     bar.close()
+    for signal_number, handler in previous_handlers.items():
+        signal.signal(signal_number, handler)
     if world_size > 1:
         # DDP keeps parameters in step but each process updates batch-norm statistics from its
         # own batches; rank 0's are the ones saved, so make every process hold them.
