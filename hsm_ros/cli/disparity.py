@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import CheckpointError
-from ..matcher import StereoMatcher
+from ..matcher import BACKENDS, StereoMatcher
 from ..model import STAGES, HSMNet
 from ..visualize import colorize_disparity
 
@@ -37,6 +37,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--entropy-threshold", type=float, help="mark pixels with higher entropy invalid (inf)")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (default cpu)")
     parser.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
+    parser.add_argument("--backend", default="fast", choices=BACKENDS,
+                        help="fast (batch norm folded, oneDNN, channels-last) or eager (as trained); default fast")
     return parser
 
 
@@ -73,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
             scale=args.scale,
             entropy_threshold=args.entropy_threshold,
             half_precision=args.half,
+            backend=args.backend,
         )
         args.out.mkdir(parents=True, exist_ok=True)
         print(f"{left.shape[1]}x{left.shape[0]}, max disparity {matcher.network_max_disparity / args.scale:g} px, "
