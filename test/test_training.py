@@ -127,6 +127,11 @@ def test_resume_continues_the_run(tiny_pool, tmp_path):
     _, metadata = load_checkpoint(tmp_path / "run" / "last.pt")
     assert metadata["iterations"] == 3 and metadata["augmentations"]["chromatic"] is True
     assert metadata["learning_rate_milestones"] == [3] and metadata["final_learning_rate"] == pytest.approx(5e-4)
+    assert [segment["from_step"] for segment in metadata["segments"]] == [0, 2]
+    snapshots = sorted(path.name for path in (tmp_path / "run" / "snapshots").iterdir())
+    assert snapshots == ["step_000002.pt", "step_000003.pt"]
+    content = torch.load(tmp_path / "run" / "snapshots" / "step_000003.pt", weights_only=True)
+    assert "training_state" not in content and content["metadata"]["iterations"] == 3
     assert set(metadata["metrics"]) == {"1", "2", "3"} and (tmp_path / "run" / "curves.png").is_file()
 
 

@@ -30,6 +30,8 @@ from .data import StereoPool, normalise
 from .loss import multiscale_loss
 
 LAST = "last.pt"
+#: Sub-directory of the run with a weights-only checkpoint per validation.
+SNAPSHOTS = "snapshots"
 
 
 @dataclass
@@ -173,7 +175,15 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
     sampler = (DistributedSampler(dataset, num_replicas=world_size, rank=rank, seed=config.seed)
                if world_size > 1 else None)
 
-    def save(path: Path) -> None:
+    # Each start (fresh or resumed) is one segment of the run; a run resumed with other flags
+    # (batch, processes, schedule, data) says so in its metadata.
+    history.setdefault("segments", []).append({
+        "from_step": step, "batch_size": config.batch_size * world_size, "world_size": world_size,
+        "learning_rate": config.learning_rate, "learning_rate_milestones": list(config.learning_rate_milestones),
+        "learning_rate_decay": config.learning_rate_decay, "scenes": len(train_paths),
+    })
+
+    def save(path: Path, *, with_training_state: bool = True) -> None:
         metadata = {
             "data": {"train_pool": str(config.train_pool), "scenes": len(train_paths),
                      "validation_scenes": len(validation_paths), "kind": "hsm_ros.synthetic layered + driving"},
@@ -184,10 +194,10 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
             "learning_rate_decay": config.learning_rate_decay, "final_learning_rate": learning_rate_at(config, step),
             "training_seconds": seconds, "metrics": history["validation"][-1][1] if history["validation"] else {},
             "code_version": _code_version(), "torch": str(torch.__version__), "machine": platform.platform(),
-            "world_size": world_size,
+            "world_size": world_size, "segments": history["segments"],
         }
         state = {"optimizer": optimizer.state_dict(), "step": step, "history": history, "seconds": seconds}
-        save_checkpoint(path, network, metadata=metadata, training_state=state)
+        save_checkpoint(path, network, metadata=metadata, training_state=state if with_training_state else None)
 
     # SIGTERM / SIGINT finish the current step, save and return: stopping a run loses nothing.
     stop_requested = []
@@ -229,6 +239,8 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
                     (step, validate(network, validation_paths, max_disparity=config.max_disparity, device=device)))
                 bar.write(f"step {step}: validation {json.dumps(history['validation'][-1][1])}")
                 plot_curves(history, config.out / "curves.png")
+                # A weights-only snapshot per validation, so the best one can be shipped.
+                save(config.out / SNAPSHOTS / f"step_{step:06d}.pt", with_training_state=False)
             signalled = _on_any_rank(bool(stop_requested), world_size=world_size, device=device)
             stopping = signalled or step >= config.iterations
             if rank == 0 and (time.monotonic() - last_saved > config.checkpoint_every_s or stopping):
