@@ -16,7 +16,7 @@ from hsm_ros.checkpoint import load_checkpoint, load_training_state
 from hsm_ros.training.augment import Augmentation, augment_pair, chromatic, mask_rectangle, rigid_jitter
 from hsm_ros.training.data import render_pool
 from hsm_ros.training.loss import SCALE_WEIGHTS, multiscale_loss
-from hsm_ros.training.train import TrainConfig, learning_rate_at
+from hsm_ros.training.train import TrainConfig, learning_rate_at, recalibrate_batch_norm
 
 NONE = Augmentation(chromatic=False, y_disparity=False, masking=False, scaling=False)
 
@@ -159,6 +159,27 @@ def test_sigterm_saves_the_run_and_exits_cleanly(tiny_pool, tmp_path):
     assert 1 <= state["step"] < 1000 and len(state["history"]["loss"]) == state["step"]
 
 
+def test_recalibrated_batch_norm_is_the_plain_average_over_batches(tiny_pool):
+    from hsm_ros.model import HSMNet
+    from hsm_ros.training.data import StereoPool
+
+    torch.manual_seed(0)
+    network = HSMNet()
+    norm = network.encoder.stem[1].bn
+    norm.running_var.fill_(1e4)  # statistics that fit nothing
+    seen = []
+    norm.register_forward_pre_hook(lambda module, inputs: seen.append(inputs[0].detach().clone()))
+    dataset = StereoPool(sorted((tiny_pool / "train").glob("*.npz")), crop=(128, 128), augmentation=None)
+    recalibrate_batch_norm(network, dataset, batches=2, batch_size=2, max_disparity=128)
+    assert len(seen) == 2 and not network.training and norm.momentum == 0.1
+    means = [batch.mean(dim=(0, 2, 3)) for batch in seen]
+    variances = [batch.var(dim=(0, 2, 3), unbiased=True) for batch in seen]
+    torch.testing.assert_close(norm.running_mean, (means[0] + means[1]) / 2, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(norm.running_var, (variances[0] + variances[1]) / 2, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="batch_size >= 2"):
+        recalibrate_batch_norm(network, dataset, batches=1, batch_size=1, max_disparity=128)
+
+
 def test_two_process_ddp_keeps_weights_identical(tiny_pool, tmp_path):
     launcher = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
                 str(29500 + os.getpid() % 1000), "-m"]
@@ -185,3 +206,11 @@ def test_export_strips_the_training_state(tiny_pool, tmp_path):
     assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "weights.pt")]) == 0
     content = torch.load(tmp_path / "weights.pt", weights_only=True)
     assert "training_state" not in content and content["metadata"]["iterations"] == 1
+    assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "precise.pt"), "--pool",
+                 str(tiny_pool), "--crop", "128x128", "--batch-size", "2", "--recalibrate-batch-norm", "2"]) == 0
+    precise = torch.load(tmp_path / "precise.pt", weights_only=True)
+    assert precise["metadata"]["batch_norm_recalibrated"] == {"batches": 2, "batch_size": 2, "crop": [128, 128]}
+    key = "decoders.3.blocks.0.conv1.bn.running_mean"
+    assert not torch.equal(precise["state_dict"][key], content["state_dict"][key])
+    assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "x.pt"),
+                 "--recalibrate-batch-norm", "2"]) == 2

@@ -31,25 +31,49 @@ def build_parser() -> argparse.ArgumentParser:
                         help="without RUN/last.pt: start from these weights (e.g. the shipped ones)")
     parser.add_argument("--export-weights", type=Path, metavar="FILE",
                         help="write RUN/last.pt's weights and metadata (no training state) to FILE and stop")
+    parser.add_argument("--recalibrate-batch-norm", type=int, default=0, metavar="N",
+                        help="with --export-weights: first average the batch-norm statistics over N training "
+                             "batches of the final weights (needs --pool)")
     parser.add_argument("--rank-weights-dir", type=Path, help=argparse.SUPPRESS)
     return parser
 
 
+def export(args: argparse.Namespace) -> int:
+    """``--export-weights``: RUN/last.pt's weights and metadata, without the training state."""
+    from ..checkpoint import CheckpointError, load_network, save_checkpoint
+    from ..training.augment import Augmentation
+    from ..training.data import StereoPool
+    from ..training.train import LAST, recalibrate_batch_norm
+    from .bench import parse_size
+
+    try:
+        network, metadata = load_network(args.out / LAST)
+    except CheckpointError as error:
+        print(f"hsm_train: error: {error}", file=sys.stderr)
+        return 1
+    metadata = {**metadata, "exported_from": str(args.out / LAST)}
+    if args.recalibrate_batch_norm:
+        paths = sorted((args.pool / "train").glob("*.npz")) if args.pool else []
+        if not paths:
+            print("hsm_train: error: --recalibrate-batch-norm needs --pool with rendered pairs in POOL/train",
+                  file=sys.stderr)
+            return 2
+        crop_w, crop_h = parse_size(args.crop)
+        dataset = StereoPool(paths, crop=(crop_h, crop_w), augmentation=Augmentation(), seed=args.seed)
+        recalibrate_batch_norm(network, dataset, batches=args.recalibrate_batch_norm, batch_size=args.batch_size,
+                               max_disparity=args.max_disparity, seed=args.seed)
+        metadata["batch_norm_recalibrated"] = {"batches": args.recalibrate_batch_norm, "batch_size": args.batch_size,
+                                               "crop": [crop_h, crop_w]}
+    save_checkpoint(args.export_weights, network, metadata=metadata)
+    print(f"wrote {args.export_weights} ({args.export_weights.stat().st_size / 2**20:.1f} MiB), "
+          f"{metadata['iterations']} iterations")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ..checkpoint import CheckpointError, load_network, save_checkpoint
-    from ..training.train import LAST
-
     if args.export_weights is not None:
-        try:
-            network, metadata = load_network(args.out / LAST)
-        except CheckpointError as error:
-            print(f"hsm_train: error: {error}", file=sys.stderr)
-            return 1
-        save_checkpoint(args.export_weights, network, metadata={**metadata, "exported_from": str(args.out / LAST)})
-        print(f"wrote {args.export_weights} ({args.export_weights.stat().st_size / 2**20:.1f} MiB), "
-              f"{metadata['iterations']} iterations")
-        return 0
+        return export(args)
     if args.pool is None:
         print("hsm_train: error: --pool is required for training", file=sys.stderr)
         return 2

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
@@ -66,6 +67,38 @@ def learning_rate_at(config: TrainConfig, step: int) -> float:
     """The step schedule: the base rate times ``decay`` for every milestone at or below ``step``."""
     passed = sum(1 for milestone in config.learning_rate_milestones if step >= milestone)
     return config.learning_rate * config.learning_rate_decay ** passed
+
+
+def recalibrate_batch_norm(network: HSMNet, dataset: torch.utils.data.Dataset, *, batches: int, batch_size: int,
+                           max_disparity: int, seed: int = 0) -> HSMNet:
+    """Replace every batch-norm layer's running statistics by their plain average over
+    ``batches`` training batches of the final weights ("precise BN"); returns ``network`` in eval mode.
+
+    The running statistics that training leaves behind are an exponential average (momentum
+    0.1) over the last few dozen batches, taken while the weights were still moving; when those
+    batches were small (e.g. 2 per process under DDP) they are noisy enough to wreck test-time
+    accuracy (measured: motorcycle stage-3 bad-4 45.6 % before, 12.8 % after 25 batches of 4).
+    """
+    if batches < 1 or batch_size < 2:
+        raise ValueError(f"need batches >= 1 and batch_size >= 2, got {batches}, {batch_size}")
+    norms = [module for module in network.modules() if isinstance(module, nn.modules.batchnorm._BatchNorm)]
+    for norm in norms:
+        norm.reset_running_stats()
+        norm.momentum = None  # cumulative average
+    generator = torch.Generator().manual_seed(seed)
+    loader = DataLoader(dataset, batch_size=batch_size, drop_last=True,
+                        sampler=RandomSampler(dataset, generator=generator))
+    device = next(network.parameters()).device
+    network.train()
+    with torch.no_grad():
+        for index, (left, right, _) in enumerate(tqdm(loader, total=min(batches, len(loader)), desc="batch norm",
+                                                      unit="batch")):
+            if index >= batches:
+                break
+            network(left.to(device), right.to(device), max_disparity=max_disparity)
+    for norm in norms:
+        norm.momentum = 0.1
+    return network.eval()
 
 
 def _code_version() -> str:
