@@ -20,17 +20,15 @@ from collections.abc import Iterator
 from typing import Any
 
 import cv2
-import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from ..matcher import IMAGENET_MEAN, IMAGENET_STD
+from ..matcher import BACKENDS
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
+from ..training.data import normalise
 
-#: The backends ``hsm_bench model`` knows, besides the published-way baseline.
-BACKENDS = ("eager", "fast")
 
 
 class PublishedStyleHSMNet(HSMNet):
@@ -79,12 +77,8 @@ def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[
     from .accuracy import motorcycle
 
     left, right, _ = motorcycle()
-    tensors = []
-    for image in (left, right):
-        resized = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA).astype(np.float32)
-        normalised = (resized / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-        tensors.append(torch.from_numpy(np.ascontiguousarray(normalised.transpose(2, 0, 1)))[None].to(device))
-    return tensors[0], tensors[1]
+    resized = [cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA) for image in (left, right)]
+    return normalise(resized[0])[None].to(device), normalise(resized[1])[None].to(device)
 
 
 def stage_flops(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> dict[int, int]:

@@ -8,6 +8,8 @@ import json
 import sys
 from pathlib import Path
 
+from ..matcher import BACKENDS
+
 
 def parse_size(text: str) -> tuple[int, int]:
     try:
@@ -38,7 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="input sizes WxH, multiples of 64 (default 640x384)")
     model.add_argument("--max-disparity", type=int, default=128, help="search range in pixels (default 128)")
     model.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
-    model.add_argument("--backend", nargs="+", default=["fast"], choices=("eager", "fast"),
+    model.add_argument("--backend", nargs="+", default=["fast"], choices=BACKENDS,
                        help="backends to time (default fast)")
     model.add_argument("--baseline", action="store_true",
                        help="also time the published way (loop-built volume, unfused batch norm) as the first row")
