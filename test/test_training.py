@@ -169,21 +169,22 @@ def test_recalibrated_batch_norm_is_the_plain_average_over_batches(tiny_pool):
     norm.running_var.fill_(1e4)  # statistics that fit nothing
     seen = []
     norm.register_forward_pre_hook(lambda module, inputs: seen.append(inputs[0].detach().clone()))
-    dataset = StereoPool(sorted((tiny_pool / "train").glob("*.npz")), crop=(128, 128), augmentation=None)
-    recalibrate_batch_norm(network, dataset, batches=2, batch_size=2, max_disparity=128)
+    dataset = StereoPool(sorted((tiny_pool / "train").glob("*.npz")), augmentation=None)
+    recalibrate_batch_norm(network, dataset, crops=((128, 128),), batches=2, batch_size=2, max_disparity=128)
     assert len(seen) == 2 and not network.training and norm.momentum == 0.1
     means = [batch.mean(dim=(0, 2, 3)) for batch in seen]
     variances = [batch.var(dim=(0, 2, 3), unbiased=True) for batch in seen]
     torch.testing.assert_close(norm.running_mean, (means[0] + means[1]) / 2, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(norm.running_var, (variances[0] + variances[1]) / 2, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="batch_size >= 2"):
-        recalibrate_batch_norm(network, dataset, batches=1, batch_size=1, max_disparity=128)
+        recalibrate_batch_norm(network, dataset, crops=((128, 128),), batches=1, batch_size=1, max_disparity=128)
 
 
 def test_two_process_ddp_keeps_weights_identical(tiny_pool, tmp_path):
     launcher = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
                 str(29500 + os.getpid() % 1000), "-m"]
-    _train(tiny_pool, tmp_path / "ddp", 2, launcher=launcher, extra=["--rank-weights-dir", str(tmp_path / "ranks")])
+    _train(tiny_pool, tmp_path / "ddp", 2, launcher=launcher,
+           extra=["--rank-weights-dir", str(tmp_path / "ranks"), "--crop", "128x128", "192x128"])
     ranks = [torch.load(tmp_path / "ranks" / f"rank_{rank}.pt", weights_only=True) for rank in (0, 1)]
     initial = {}
     torch.manual_seed(0)
@@ -209,8 +210,45 @@ def test_export_strips_the_training_state(tiny_pool, tmp_path):
     assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "precise.pt"), "--pool",
                  str(tiny_pool), "--crop", "128x128", "--batch-size", "2", "--recalibrate-batch-norm", "2"]) == 0
     precise = torch.load(tmp_path / "precise.pt", weights_only=True)
-    assert precise["metadata"]["batch_norm_recalibrated"] == {"batches": 2, "batch_size": 2, "crop": [128, 128]}
+    assert precise["metadata"]["batch_norm_recalibrated"] == {"batches": 2, "batch_size": 2, "crops": [[128, 128]]}
     key = "decoders.3.blocks.0.conv1.bn.running_mean"
     assert not torch.equal(precise["state_dict"][key], content["state_dict"][key])
     assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "x.pt"),
                  "--recalibrate-batch-norm", "2"]) == 2
+
+
+def test_crop_batches_agree_across_processes_and_vary_between_batches(tiny_pool):
+    from torch.utils.data import DistributedSampler
+
+    from hsm_ros.training.data import CropBatchSampler, StereoPool
+    from hsm_ros.training.train import epoch_batches
+
+    crops = [(64, 64), (64, 128), (128, 64)]
+    indices = list(range(40))
+    per_rank = []
+    for rank in (0, 1):
+        sampler = CropBatchSampler(DistributedSampler(indices, num_replicas=2, rank=rank, shuffle=False),
+                                   batch_size=2, crops=crops, seed=5)
+        batches = list(sampler)
+        assert len(batches) == len(sampler) == 10
+        assert all(len({crop for _, crop in batch}) == 1 for batch in batches)
+        per_rank.append([batch[0][1] for batch in batches])
+    assert per_rank[0] == per_rank[1], "the two processes drew different crops for the same step"
+    assert len(set(per_rank[0])) > 1, "every batch got the same crop"
+    with pytest.raises(ValueError, match="at least one crop"):
+        CropBatchSampler(indices, batch_size=2, crops=[], seed=0)
+
+    dataset = StereoPool(sorted((tiny_pool / "train").glob("*.npz")), augmentation=None)
+    shapes = {tuple(left.shape[-2:]) for left, right, disparity in
+              epoch_batches(dataset, range(4), batch_size=1, crops=tuple(crops), seed=0, epoch=0)}
+    assert shapes <= set(crops) and len(shapes) > 1
+
+
+def test_crops_that_do_not_fit_the_pool_are_refused(tiny_pool, tmp_path):
+    done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(tmp_path / "run"), "--pool",
+                           str(tiny_pool), "--crop", "128x128", "384x128"], capture_output=True, text=True)
+    assert done.returncode == 2 and "384x128" in done.stderr and "256x128" in done.stderr
+    done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(tmp_path / "run"), "--pool",
+                           str(tiny_pool), "--crop", "100x128"], capture_output=True, text=True)
+    assert done.returncode == 2 and "multiple of 64" in done.stderr
+    assert not (tmp_path / "run").exists()

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .bench import parse_size
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsm_train", description=__doc__)
@@ -16,7 +18,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--render-size", default="576x288", help="WxH of rendered scenes (default 576x288)")
     parser.add_argument("--iterations", type=int, default=3400)
     parser.add_argument("--batch-size", type=int, default=4, help="per process")
-    parser.add_argument("--crop", default="384x192", help="WxH training crop (multiples of 64; default 384x192)")
+    parser.add_argument("--crop", nargs="+", default=["384x192"], metavar="WxH",
+                        help="training crop(s), multiples of 64 (default 384x192); with several, one is drawn per "
+                             "batch, so the network sees several extents")
     parser.add_argument("--max-disparity", type=int, default=128)
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--lr-milestones", type=int, nargs="*", default=[], metavar="STEP",
@@ -38,14 +42,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse_crops(texts: list[str]) -> tuple[tuple[int, int], ...]:
+    """``["384x192", ...]`` -> ``((192, 384), ...)`` as ``(height, width)``, each a multiple of 64."""
+    crops = []
+    for text in texts:
+        width, height = parse_size(text)
+        if width % 64 or height % 64:
+            raise argparse.ArgumentTypeError(f"crop {text} must be a multiple of 64 in both directions")
+        crops.append((height, width))
+    return tuple(crops)
+
+
 def export(args: argparse.Namespace) -> int:
     """``--export-weights``: RUN/last.pt's weights and metadata, without the training state."""
     from ..checkpoint import CheckpointError, load_network, save_checkpoint
     from ..training.augment import Augmentation
     from ..training.data import StereoPool
     from ..training.train import LAST, recalibrate_batch_norm
-    from .bench import parse_size
-
     try:
         network, metadata = load_network(args.out / LAST)
     except CheckpointError as error:
@@ -58,12 +71,16 @@ def export(args: argparse.Namespace) -> int:
             print("hsm_train: error: --recalibrate-batch-norm needs --pool with rendered pairs in POOL/train",
                   file=sys.stderr)
             return 2
-        crop_w, crop_h = parse_size(args.crop)
-        dataset = StereoPool(paths, crop=(crop_h, crop_w), augmentation=Augmentation(), seed=args.seed)
-        recalibrate_batch_norm(network, dataset, batches=args.recalibrate_batch_norm, batch_size=args.batch_size,
-                               max_disparity=args.max_disparity, seed=args.seed)
+        try:
+            crops = parse_crops(args.crop)
+        except argparse.ArgumentTypeError as error:
+            print(f"hsm_train: error: {error}", file=sys.stderr)
+            return 2
+        dataset = StereoPool(paths, augmentation=Augmentation(), seed=args.seed)
+        recalibrate_batch_norm(network, dataset, crops=crops, batches=args.recalibrate_batch_norm,
+                               batch_size=args.batch_size, max_disparity=args.max_disparity, seed=args.seed)
         metadata["batch_norm_recalibrated"] = {"batches": args.recalibrate_batch_norm, "batch_size": args.batch_size,
-                                               "crop": [crop_h, crop_w]}
+                                               "crops": [list(crop) for crop in crops]}
     save_checkpoint(args.export_weights, network, metadata=metadata)
     print(f"wrote {args.export_weights} ({args.export_weights.stat().st_size / 2**20:.1f} MiB), "
           f"{metadata['iterations']} iterations")
@@ -77,20 +94,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool is None:
         print("hsm_train: error: --pool is required for training", file=sys.stderr)
         return 2
-    from .bench import parse_size
+    import numpy as np
+
     from ..training.augment import Augmentation
     from ..training.data import render_pool
     from ..training.train import TrainConfig, train
 
     try:
-        crop_w, crop_h = parse_size(args.crop)
+        crops = parse_crops(args.crop)
         render_w, render_h = parse_size(args.render_size)
     except argparse.ArgumentTypeError as error:
         print(f"hsm_train: error: {error}", file=sys.stderr)
-        return 2
-    if crop_w % 64 or crop_h % 64 or crop_w > render_w or crop_h > render_h:
-        print(f"hsm_train: error: crop {args.crop} must be multiples of 64 and fit in {args.render_size}",
-              file=sys.stderr)
         return 2
     train_pool, validation_pool = args.pool / "train", args.pool / "validation"
     if args.render:
@@ -101,10 +115,17 @@ def main(argv: list[str] | None = None) -> int:
     if not any(train_pool.glob("*.npz")):
         print(f"hsm_train: error: no rendered pairs in {train_pool} (use --render N)", file=sys.stderr)
         return 1
+    with np.load(min(train_pool.glob("*.npz"))) as first:
+        pool_height, pool_width = first["disparity"].shape
+    too_large = [f"{width}x{height}" for height, width in crops if width > pool_width or height > pool_height]
+    if too_large:
+        print(f"hsm_train: error: crops {too_large} do not fit in the pool's {pool_width}x{pool_height} pairs",
+              file=sys.stderr)
+        return 2
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling)
     config = TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
-                         iterations=args.iterations, batch_size=args.batch_size, crop=(crop_h, crop_w),
+                         iterations=args.iterations, batch_size=args.batch_size, crops=crops,
                          max_disparity=args.max_disparity, learning_rate=args.learning_rate,
                          learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
                          augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,

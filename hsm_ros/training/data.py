@@ -4,11 +4,12 @@ augments them (augmentations in :mod:`hsm_ros.training.augment`)."""
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
+from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
 from ..matcher import IMAGENET_MEAN, IMAGENET_STD
@@ -52,16 +53,19 @@ def normalise(image: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(scaled.transpose(2, 0, 1)))
 
 
+#: One training crop, ``(height, width)`` pixels.
+Crop = tuple[int, int]
+
+
 class StereoPool(Dataset):
-    """Random crops of a rendered pool: ``(left, right, disparity)`` tensors, disparity NaN where
+    """Augmented random crops of a rendered pool. Items are keyed by ``(scene index, crop)`` (see
+    :class:`CropBatchSampler`) and are ``(left, right, disparity)`` tensors, disparity NaN where
     invalid. With ``augmentation`` the paper's asymmetric augmentations are applied."""
 
-    def __init__(self, paths: list[Path], *, crop: tuple[int, int], augmentation: Augmentation | None,
-                 seed: int = 0) -> None:
+    def __init__(self, paths: list[Path], *, augmentation: Augmentation | None, seed: int = 0) -> None:
         if not paths:
             raise ValueError("the pool is empty")
         self.paths = paths
-        self.crop = crop
         self.augmentation = augmentation
         self.seed = seed
         self.epoch = 0
@@ -69,10 +73,45 @@ class StereoPool(Dataset):
     def __len__(self) -> int:
         return len(self.paths)
 
-    def __getitem__(self, index: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def __getitem__(self, key: tuple[int, Crop]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        index, crop = key
         with np.load(self.paths[index]) as data:
             left, right, disparity = data["left"], data["right"], data["disparity"].astype(np.float32)
         rng = np.random.default_rng([self.seed, self.epoch, index])
-        left, right, disparity = augment_pair(left, right, disparity, crop=self.crop, augmentation=self.augmentation,
+        left, right, disparity = augment_pair(left, right, disparity, crop=crop, augmentation=self.augmentation,
                                               rng=rng)
         return normalise(left), normalise(right), torch.from_numpy(disparity)
+
+
+class CropBatchSampler(Sampler[list[tuple[int, Crop]]]):
+    """Batches of ``batch_size`` indices from ``sampler`` (the last partial batch dropped), each
+    batch paired with one crop drawn from ``crops``.
+
+    The crop depends only on ``(seed, epoch, batch number)``, so every DDP process draws the same
+    one at the same step and their batches stay the same shape. Training on several crop shapes
+    keeps the coarse levels from learning the extent of one crop: a network trained on 192-row
+    crops only (3 rows at 1/64) fell apart on 512-row images while it was fine on 256-row strips.
+    """
+
+    def __init__(self, sampler: Sampler[int], *, batch_size: int, crops: Sequence[Crop], seed: int) -> None:
+        if batch_size < 1 or not crops:
+            raise ValueError(f"need batch_size >= 1 and at least one crop, got {batch_size}, {list(crops)}")
+        self.sampler = sampler
+        self.batch_size = batch_size
+        self.crops = list(crops)
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.sampler) // self.batch_size  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[list[tuple[int, Crop]]]:
+        batch: list[int] = []
+        batch_number = 0
+        for index in self.sampler:
+            batch.append(index)
+            if len(batch) == self.batch_size:
+                rng = np.random.default_rng([self.seed, self.epoch, batch_number])
+                crop = self.crops[int(rng.integers(len(self.crops)))]
+                yield [(index, crop) for index in batch]
+                batch, batch_number = [], batch_number + 1

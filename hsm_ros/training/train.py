@@ -27,7 +27,7 @@ from ..checkpoint import load_checkpoint, load_training_state, save_checkpoint
 from ..metrics import disparity_metrics
 from ..model import HSMNet
 from .augment import Augmentation
-from .data import StereoPool, normalise
+from .data import Crop, CropBatchSampler, StereoPool, normalise
 from .loss import multiscale_loss
 
 LAST = "last.pt"
@@ -42,7 +42,9 @@ class TrainConfig:
     out: Path
     iterations: int = 3400
     batch_size: int = 4
-    crop: tuple[int, int] = (192, 384)
+    #: Training crops ``(height, width)``; with several, one is drawn per batch (see
+    #: :class:`CropBatchSampler`).
+    crops: tuple[Crop, ...] = ((192, 384),)
     max_disparity: int = 128
     learning_rate: float = 1e-3
     #: Steps at which the learning rate is multiplied by ``learning_rate_decay`` (a step schedule).
@@ -69,10 +71,20 @@ def learning_rate_at(config: TrainConfig, step: int) -> float:
     return config.learning_rate * config.learning_rate_decay ** passed
 
 
-def recalibrate_batch_norm(network: HSMNet, dataset: torch.utils.data.Dataset, *, batches: int, batch_size: int,
-                           max_disparity: int, seed: int = 0) -> HSMNet:
+def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int, crops: tuple[Crop, ...],
+            seed: int, epoch: int) -> DataLoader:
+    """One epoch of ``dataset`` in ``sampler``'s order, a crop drawn per batch."""
+    dataset.epoch = epoch
+    batch_sampler = CropBatchSampler(sampler, batch_size=batch_size, crops=crops, seed=seed)
+    batch_sampler.epoch = epoch
+    return DataLoader(dataset, batch_sampler=batch_sampler)
+
+
+def recalibrate_batch_norm(network: HSMNet, dataset: StereoPool, *, crops: tuple[Crop, ...], batches: int,
+                           batch_size: int, max_disparity: int, seed: int = 0) -> HSMNet:
     """Replace every batch-norm layer's running statistics by their plain average over
-    ``batches`` training batches of the final weights ("precise BN"); returns ``network`` in eval mode.
+    ``batches`` training batches (crops drawn from ``crops``) of the final weights ("precise
+    BN"); returns ``network`` in eval mode.
 
     The running statistics that training leaves behind are an exponential average (momentum
     0.1) over the last few dozen batches, taken while the weights were still moving; when those
@@ -86,8 +98,8 @@ def recalibrate_batch_norm(network: HSMNet, dataset: torch.utils.data.Dataset, *
         norm.reset_running_stats()
         norm.momentum = None  # cumulative average
     generator = torch.Generator().manual_seed(seed)
-    loader = DataLoader(dataset, batch_size=batch_size, drop_last=True,
-                        sampler=RandomSampler(dataset, generator=generator))
+    loader = epoch_batches(dataset, RandomSampler(dataset, generator=generator), batch_size=batch_size, crops=crops,
+                           seed=seed, epoch=0)
     device = next(network.parameters()).device
     network.train()
     with torch.no_grad():
@@ -214,7 +226,7 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
     if device.type == "cpu":
         network.use_channels_last()  # 19 % faster steps on the CPU; same function and weights
     model = DistributedDataParallel(network) if world_size > 1 else network
-    dataset = StereoPool(train_paths, crop=config.crop, augmentation=config.augmentation, seed=config.seed)
+    dataset = StereoPool(train_paths, augmentation=config.augmentation, seed=config.seed)
     sampler = (DistributedSampler(dataset, num_replicas=world_size, rank=rank, seed=config.seed)
                if world_size > 1 else None)
 
@@ -224,6 +236,8 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
         "from_step": step, "batch_size": config.batch_size * world_size, "world_size": world_size,
         "learning_rate": config.learning_rate, "learning_rate_milestones": list(config.learning_rate_milestones),
         "learning_rate_decay": config.learning_rate_decay, "scenes": len(train_paths),
+        "train_pool": str(config.train_pool), "validation_pool": str(config.validation_pool),
+        "crops": [list(crop) for crop in config.crops],
     })
 
     def save(path: Path, *, with_training_state: bool = True) -> None:
@@ -231,7 +245,7 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
             "data": {"train_pool": str(config.train_pool), "scenes": len(train_paths),
                      "validation_scenes": len(validation_paths), "kind": "hsm_ros.synthetic layered + driving"},
             "augmentations": config.augmentation.describe(),
-            "iterations": step, "batch_size": config.batch_size * world_size, "crop": list(config.crop),
+            "iterations": step, "batch_size": config.batch_size * world_size, "crops": [list(crop) for crop in config.crops],
             "max_disparity": config.max_disparity, "learning_rate": config.learning_rate,
             "learning_rate_milestones": list(config.learning_rate_milestones),
             "learning_rate_decay": config.learning_rate_decay, "final_learning_rate": learning_rate_at(config, step),
@@ -255,12 +269,11 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
     epoch = step * config.batch_size * world_size // max(1, len(dataset))
     signalled = False
     while step < config.iterations:
-        dataset.epoch = epoch
         if sampler is not None:
             sampler.set_epoch(epoch)
         generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        loader = DataLoader(dataset, batch_size=config.batch_size, drop_last=True,
-                            sampler=sampler or RandomSampler(dataset, generator=generator))
+        loader = epoch_batches(dataset, sampler or RandomSampler(dataset, generator=generator),
+                               batch_size=config.batch_size, crops=config.crops, seed=config.seed, epoch=epoch)
         for left, right, target in loader:
             started = time.monotonic()
             for group in optimizer.param_groups:
