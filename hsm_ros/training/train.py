@@ -183,10 +183,15 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     validation_axis.set_xlabel("step")
     validation_axis.set_ylabel("validation bad-4.0 (%)")
     # Where the run was resumed with other settings, and where the learning rate stepped down.
-    for segment in history.get("segments", [])[1:]:
+    segments = history.get("segments", [])
+    for previous, segment in zip(segments, segments[1:]):
         for axis in (loss_axis, validation_axis):
             axis.axvline(segment["from_step"], color="grey", linestyle=":", linewidth=1)
-        validation_axis.annotate(f"batch {segment['batch_size']}", (segment["from_step"], 1.0),
+        crops = segment.get("crops")  # crops and pools were not recorded in the first segments
+        label = f"batch {segment['batch_size']}" + (f", {len(crops)} crops" if crops and len(crops) > 1 else "")
+        if segment.get("validation_pool", previous.get("validation_pool")) != previous.get("validation_pool"):
+            label += ", new validation set"
+        validation_axis.annotate(label, (segment["from_step"], 1.0),
                                  xycoords=("data", "axes fraction"), rotation=90, va="top", fontsize=7, color="grey")
     milestones = history["segments"][-1]["learning_rate_milestones"] if history.get("segments") else []
     for milestone in milestones:
