@@ -93,14 +93,15 @@ class CropBatchSampler(Sampler[list[tuple[int, Crop]]]):
     crops only (3 rows at 1/64) fell apart on 512-row images while it was fine on 256-row strips.
     """
 
-    def __init__(self, sampler: Sampler[int], *, batch_size: int, crops: Sequence[Crop], seed: int) -> None:
+    def __init__(self, sampler: Sampler[int], *, batch_size: int, crops: Sequence[Crop], seed: int,
+                 epoch: int = 0) -> None:
         if batch_size < 1 or not crops:
             raise ValueError(f"need batch_size >= 1 and at least one crop, got {batch_size}, {list(crops)}")
         self.sampler = sampler
         self.batch_size = batch_size
         self.crops = list(crops)
         self.seed = seed
-        self.epoch = 0
+        self.epoch = epoch
 
     def __len__(self) -> int:
         return len(self.sampler) // self.batch_size  # type: ignore[arg-type]

@@ -71,13 +71,12 @@ def learning_rate_at(config: TrainConfig, step: int) -> float:
     return config.learning_rate * config.learning_rate_decay ** passed
 
 
-def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int, crops: tuple[Crop, ...],
-            seed: int, epoch: int) -> DataLoader:
+def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int,
+                  crops: tuple[Crop, ...], seed: int, epoch: int) -> DataLoader:
     """One epoch of ``dataset`` in ``sampler``'s order, a crop drawn per batch."""
     dataset.epoch = epoch
-    batch_sampler = CropBatchSampler(sampler, batch_size=batch_size, crops=crops, seed=seed)
-    batch_sampler.epoch = epoch
-    return DataLoader(dataset, batch_sampler=batch_sampler)
+    return DataLoader(dataset, batch_sampler=CropBatchSampler(sampler, batch_size=batch_size, crops=crops, seed=seed,
+                                                              epoch=epoch))
 
 
 def recalibrate_batch_norm(network: HSMNet, dataset: StereoPool, *, crops: tuple[Crop, ...], batches: int,
