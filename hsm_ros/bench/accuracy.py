@@ -42,7 +42,28 @@ def score(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], matcher: Ster
     return {name: {key: float(np.mean([m[key] for m in runs])) for key in COLUMNS} for name, runs in results.items()}
 
 
-def run(weights: str, *, pool: Path | None, frames: int) -> dict[str, Any]:
+def strip_scores(left: np.ndarray, right: np.ndarray, truth: np.ndarray, matcher: StereoMatcher, *,
+                 heights: list[int]) -> dict[str, dict[str, dict[str, float]]]:
+    """Per stage, the mean bad-2, bad-4, avgerr over the top and bottom full-width strips of each
+    height: how accuracy depends on the image's extent (the network's coarse levels see the whole
+    image, so a network that only saw short crops can fail on tall images)."""
+    image_height = truth.shape[0]
+    bad = [height for height in heights if not 1 <= height <= image_height]
+    if bad:
+        raise ValueError(f"strip heights must lie in [1, {image_height}] (the image's height), got {bad}")
+    report = {}
+    for height in heights:
+        strips = [(slice(top, top + height), slice(None)) for top in sorted({0, image_height - height})]
+        results: dict[str, list[dict[str, float]]] = {}
+        for window in strips:
+            for result in matcher.stages(np.ascontiguousarray(left[window]), np.ascontiguousarray(right[window])):
+                results.setdefault(f"stage {result.stage}", []).append(disparity_metrics(result.disparity, truth[window]))
+        report[str(height)] = {name: {key: float(np.mean([m[key] for m in runs])) for key in COLUMNS}
+                               for name, runs in results.items()}
+    return report
+
+
+def run(weights: str, *, pool: Path | None, frames: int, strip_heights: list[int] = ()) -> dict[str, Any]:
     report: dict[str, Any] = {"weights": weights}
     left, right, truth = motorcycle()
     matcher = StereoMatcher(weights=weights, max_disparity=128)
@@ -50,6 +71,8 @@ def run(weights: str, *, pool: Path | None, frames: int) -> dict[str, Any]:
     sgbm_range = int(16 * np.ceil(np.nanmax(truth) / 16))
     report["motorcycle"] = score([(left, right, truth)], matcher, sgbm_range=sgbm_range)
     report["motorcycle_sgbm_range"] = sgbm_range
+    if strip_heights:
+        report["motorcycle_strips"] = strip_scores(left, right, truth, matcher, heights=list(strip_heights))
     if pool is not None:
         report["synthetic"] = score(pool_frames(pool, frames), matcher, sgbm_range=128)
         report["synthetic_frames"] = min(frames, len(list(pool.glob("*.npz"))))
@@ -63,4 +86,11 @@ def format_table(report: dict[str, Any]) -> str:
     for method in report[datasets[0]]:
         cells = [f"{report[d][method][c]:.2f}" for d in datasets for c in COLUMNS]
         lines.append(f"| {method} | " + " | ".join(cells) + " |")
+    strips = report.get("motorcycle_strips")
+    if strips:
+        stages = list(next(iter(strips.values())))
+        lines += ["", "motorcycle bad-4 % by strip height (full width, top and bottom strips averaged):", "",
+                  "| rows | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
+        lines += [f"| {height} | " + " | ".join(f"{strips[height][stage]['bad4']:.2f}" for stage in stages) + " |"
+                  for height in strips]
     return "\n".join(lines)

@@ -56,6 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     accuracy.add_argument("--weights", help="checkpoint (default: the shipped weights)")
     accuracy.add_argument("--pool", type=Path, help="held-out rendered pairs (hsm_train's pool/validation)")
     accuracy.add_argument("--frames", type=int, default=16, help="synthetic frames to score (default 16)")
+    accuracy.add_argument("--strip-heights", type=int, nargs="+", default=[], metavar="ROWS",
+                          help="also score motorcycle on full-width strips of these heights (top and bottom "
+                               "averaged): accuracy against image extent")
     accuracy.add_argument("--json", type=Path, help="also write the report here")
     return parser
 
@@ -66,7 +69,8 @@ def accuracy_main(args: argparse.Namespace) -> int:
     from ..matcher import default_weights_path
 
     try:
-        report = accuracy.run(args.weights or str(default_weights_path()), pool=args.pool, frames=args.frames)
+        report = accuracy.run(args.weights or str(default_weights_path()), pool=args.pool, frames=args.frames,
+                              strip_heights=args.strip_heights)
     except (FileNotFoundError, CheckpointError, ValueError) as error:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1

@@ -1,0 +1,34 @@
+"""hsm_bench accuracy: the per-stage scores and the motorcycle strips by height."""
+
+import pytest
+
+from hsm_ros.bench import accuracy
+from hsm_ros.matcher import DEFAULT_WEIGHTS, StereoMatcher
+
+pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weights shipped yet")
+
+
+@pytest.fixture(scope="module")
+def crop():
+    """A 200x300 corner of the motorcycle pair, so the network runs on 256x320 inputs."""
+    left, right, truth = accuracy.motorcycle()
+    window = (slice(150, 350), slice(300, 600))
+    return left[window], right[window], truth[window]
+
+
+def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
+    matcher = StereoMatcher(max_disparity=128)
+    whole = accuracy.score([crop], matcher, sgbm_range=64)
+    strips = accuracy.strip_scores(*crop, matcher, heights=[200, 130])
+    assert set(strips) == {"200", "130"}
+    for stage in ("stage 1", "stage 2", "stage 3"):
+        assert strips["200"][stage] == pytest.approx(whole[stage])
+    # Two different 130-row strips: their mean is not the whole image's score.
+    assert strips["130"]["stage 3"] != pytest.approx(whole["stage 3"])
+    table = accuracy.format_table({"motorcycle": whole, "motorcycle_strips": strips})
+    assert "| 130 |" in table and "| 200 |" in table
+
+
+def test_strips_taller_than_the_image_are_refused(crop):
+    with pytest.raises(ValueError, match=r"\[1, 200\].*\[201, 0\]"):
+        accuracy.strip_scores(*crop, StereoMatcher(max_disparity=128), heights=[201, 0, 100])
