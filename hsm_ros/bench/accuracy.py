@@ -39,6 +39,11 @@ def score(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], matcher: Ster
             results.setdefault(f"stage {result.stage}", []).append(disparity_metrics(result.disparity, truth))
         sgbm = sgbm_disparity(left, right, max_disparity=sgbm_range, channel_order="rgb")
         results.setdefault("SGBM2", []).append(disparity_metrics(sgbm, truth))
+    return _means(results)
+
+
+def _means(results: dict[str, list[dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """Per method, the mean of each column over its runs."""
     return {name: {key: float(np.mean([m[key] for m in runs])) for key in COLUMNS} for name, runs in results.items()}
 
 
@@ -57,9 +62,9 @@ def strip_scores(left: np.ndarray, right: np.ndarray, truth: np.ndarray, matcher
         results: dict[str, list[dict[str, float]]] = {}
         for window in strips:
             for result in matcher.stages(np.ascontiguousarray(left[window]), np.ascontiguousarray(right[window])):
-                results.setdefault(f"stage {result.stage}", []).append(disparity_metrics(result.disparity, truth[window]))
-        report[str(height)] = {name: {key: float(np.mean([m[key] for m in runs])) for key in COLUMNS}
-                               for name, runs in results.items()}
+                metrics = disparity_metrics(result.disparity, truth[window])
+                results.setdefault(f"stage {result.stage}", []).append(metrics)
+        report[str(height)] = _means(results)
     return report
 
 
