@@ -19,9 +19,9 @@ def crop():
 def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
     matcher = StereoMatcher(max_disparity=128)
     whole = accuracy.score([crop], matcher, sgbm_range=64)
-    strips = accuracy.strip_scores(*crop, matcher, heights=[200, 130])
+    strips = accuracy.strip_scores(*crop, matcher, heights=[200, 130], sgbm_range=64)
     assert set(strips) == {"200", "130"}
-    for stage in ("stage 1", "stage 2", "stage 3"):
+    for stage in ("stage 1", "stage 2", "stage 3", "SGBM2"):
         assert strips["200"][stage] == pytest.approx(whole[stage])
     # Two different 130-row strips: their mean is not the whole image's score.
     assert strips["130"]["stage 3"] != pytest.approx(whole["stage 3"])
@@ -31,4 +31,4 @@ def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
 
 def test_strips_taller_than_the_image_are_refused(crop):
     with pytest.raises(ValueError, match=r"\[1, 200\].*\[201, 0\]"):
-        accuracy.strip_scores(*crop, StereoMatcher(max_disparity=128), heights=[201, 0, 100])
+        accuracy.strip_scores(*crop, StereoMatcher(max_disparity=128), heights=[201, 0, 100], sgbm_range=64)

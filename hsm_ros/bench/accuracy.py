@@ -3,6 +3,7 @@ scikit-image's Middlebury "motorcycle" pair (our real-image yardstick, never tra
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -39,36 +40,27 @@ def score(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], matcher: Ster
             results.setdefault(f"stage {result.stage}", []).append(disparity_metrics(result.disparity, truth))
         sgbm = sgbm_disparity(left, right, max_disparity=sgbm_range, channel_order="rgb")
         results.setdefault("SGBM2", []).append(disparity_metrics(sgbm, truth))
-    return _means(results)
-
-
-def _means(results: dict[str, list[dict[str, float]]]) -> dict[str, dict[str, float]]:
-    """Per method, the mean of each column over its runs."""
     return {name: {key: float(np.mean([m[key] for m in runs])) for key in COLUMNS} for name, runs in results.items()}
 
 
 def strip_scores(left: np.ndarray, right: np.ndarray, truth: np.ndarray, matcher: StereoMatcher, *,
-                 heights: list[int]) -> dict[str, dict[str, dict[str, float]]]:
-    """Per stage, the mean bad-2, bad-4, avgerr over the top and bottom full-width strips of each
-    height: how accuracy depends on the image's extent (the network's coarse levels see the whole
-    image, so a network that only saw short crops can fail on tall images)."""
+                 heights: Sequence[int], sgbm_range: int) -> dict[str, dict[str, dict[str, float]]]:
+    """:func:`score` per strip height, over the top and bottom full-width strips of that height:
+    how accuracy depends on the image's extent (the network's coarse levels see the whole image,
+    so a network that only saw short crops can fail on tall images)."""
     image_height = truth.shape[0]
     bad = [height for height in heights if not 1 <= height <= image_height]
     if bad:
         raise ValueError(f"strip heights must lie in [1, {image_height}] (the image's height), got {bad}")
     report = {}
     for height in heights:
-        strips = [(slice(top, top + height), slice(None)) for top in sorted({0, image_height - height})]
-        results: dict[str, list[dict[str, float]]] = {}
-        for window in strips:
-            for result in matcher.stages(np.ascontiguousarray(left[window]), np.ascontiguousarray(right[window])):
-                metrics = disparity_metrics(result.disparity, truth[window])
-                results.setdefault(f"stage {result.stage}", []).append(metrics)
-        report[str(height)] = _means(results)
+        rows = [slice(top, top + height) for top in sorted({0, image_height - height})]
+        strips = [tuple(np.ascontiguousarray(image[window]) for image in (left, right, truth)) for window in rows]
+        report[str(height)] = score(strips, matcher, sgbm_range=sgbm_range)
     return report
 
 
-def run(weights: str, *, pool: Path | None, frames: int, strip_heights: list[int] = ()) -> dict[str, Any]:
+def run(weights: str, *, pool: Path | None, frames: int, strip_heights: Sequence[int] = ()) -> dict[str, Any]:
     report: dict[str, Any] = {"weights": weights}
     left, right, truth = motorcycle()
     matcher = StereoMatcher(weights=weights, max_disparity=128)
@@ -77,7 +69,8 @@ def run(weights: str, *, pool: Path | None, frames: int, strip_heights: list[int
     report["motorcycle"] = score([(left, right, truth)], matcher, sgbm_range=sgbm_range)
     report["motorcycle_sgbm_range"] = sgbm_range
     if strip_heights:
-        report["motorcycle_strips"] = strip_scores(left, right, truth, matcher, heights=list(strip_heights))
+        report["motorcycle_strips"] = strip_scores(left, right, truth, matcher, heights=strip_heights,
+                                                   sgbm_range=sgbm_range)
     if pool is not None:
         report["synthetic"] = score(pool_frames(pool, frames), matcher, sgbm_range=128)
         report["synthetic_frames"] = min(frames, len(list(pool.glob("*.npz"))))

@@ -53,6 +53,16 @@ def parse_crops(texts: list[str]) -> tuple[tuple[int, int], ...]:
     return tuple(crops)
 
 
+def crops_misfit(crops: tuple[tuple[int, int], ...], pair: Path) -> str | None:
+    """Why ``crops`` do not fit the rendered ``pair`` (the pool's pairs share one size), or None."""
+    import numpy as np
+
+    with np.load(pair) as stored:
+        pool_height, pool_width = stored["disparity"].shape
+    too_large = [f"{width}x{height}" for height, width in crops if width > pool_width or height > pool_height]
+    return f"crops {too_large} do not fit in the pool's {pool_width}x{pool_height} pairs" if too_large else None
+
+
 def export(args: argparse.Namespace) -> int:
     """``--export-weights``: RUN/last.pt's weights and metadata, without the training state."""
     from ..checkpoint import CheckpointError, load_network, save_checkpoint
@@ -76,6 +86,9 @@ def export(args: argparse.Namespace) -> int:
         except argparse.ArgumentTypeError as error:
             print(f"hsm_train: error: {error}", file=sys.stderr)
             return 2
+        if (misfit := crops_misfit(crops, paths[0])) is not None:
+            print(f"hsm_train: error: {misfit}", file=sys.stderr)
+            return 2
         dataset = StereoPool(paths, augmentation=Augmentation(), seed=args.seed)
         recalibrate_batch_norm(network, dataset, crops=crops, batches=args.recalibrate_batch_norm,
                                batch_size=args.batch_size, max_disparity=args.max_disparity, seed=args.seed)
@@ -94,8 +107,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool is None:
         print("hsm_train: error: --pool is required for training", file=sys.stderr)
         return 2
-    import numpy as np
-
     from ..training.augment import Augmentation
     from ..training.data import render_pool
     from ..training.train import TrainConfig, train
@@ -115,12 +126,8 @@ def main(argv: list[str] | None = None) -> int:
     if not any(train_pool.glob("*.npz")):
         print(f"hsm_train: error: no rendered pairs in {train_pool} (use --render N)", file=sys.stderr)
         return 1
-    with np.load(min(train_pool.glob("*.npz"))) as first:
-        pool_height, pool_width = first["disparity"].shape
-    too_large = [f"{width}x{height}" for height, width in crops if width > pool_width or height > pool_height]
-    if too_large:
-        print(f"hsm_train: error: crops {too_large} do not fit in the pool's {pool_width}x{pool_height} pairs",
-              file=sys.stderr)
+    if (error := crops_misfit(crops, min(train_pool.glob("*.npz")))) is not None:
+        print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling)
