@@ -42,7 +42,8 @@ class Recorder:
     def wait(self, topic: str, count: int, timeout_s: float = 20.0) -> list:
         deadline = time.monotonic() + timeout_s
         while len(self.received[topic]) < count:
-            assert time.monotonic() < deadline, f"{topic}: {len(self.received[topic])} of {count}"
+            assert time.monotonic() < deadline, (f"{topic}: {len(self.received[topic])} of {count}, stamps "
+                                                 f"{[m.header.stamp.nanosec for m, _ in self.received[topic]]}")
             time.sleep(0.01)
         return self.received[topic]
 
@@ -94,6 +95,19 @@ def test_topics_filter_remap_clock_and_restamp(session):
     assert clocks[0][0].clock.sec == 1_700_000_000
 
 
+def test_waits_until_reliable_subscribers_acknowledge(session):
+    recorder = Recorder(session, {"/left/image_rect": Image}, best_effort=False)
+    node = rclpy.create_node("acknowledged", context=session.context)
+    session.add(node)
+    replayer = Replayer(node, BagReader(SAMPLE), ReplayOptions(rate=100.0, topics=["/left/image_rect"]))
+    time.sleep(0.5)
+    replayer.run()
+    assert replayer.wait_for_all_acked(10.0) == []
+    assert len(recorder.wait("/left/image_rect", FRAMES, timeout_s=5.0)) == FRAMES
+    with pytest.raises(ValueError, match="0 \\(forever\\) or positive, got -1"):
+        replayer.wait_for_all_acked(-1)
+
+
 def test_loop_plays_again(session):
     recorder = Recorder(session, {"/left/camera_info": CameraInfo}, best_effort=False)
     node = rclpy.create_node("looper", context=session.context)
@@ -129,7 +143,7 @@ def _cli(*arguments: str, domain: int) -> subprocess.CompletedProcess:
 def test_installed_cli_replays_to_another_process(session):
     # Reliable here: best effort across processes may drop a message, and this test counts them.
     recorder = Recorder(session, {"/left/image_rect": Image}, best_effort=False)
-    done = _cli(str(SAMPLE), "--rate", "4", "--delay", "1.5", domain=session.domain_id)
+    done = _cli(str(SAMPLE), "--rate", "4", "--delay", "2.5", domain=session.domain_id)
     assert done.returncode == 0, done.stderr
     assert "published 30 messages" in done.stdout
     assert len(recorder.wait("/left/image_rect", FRAMES)) == FRAMES
@@ -139,6 +153,8 @@ def test_cli_errors(tmp_path, session):
     (tmp_path / "notes.mcap").write_text("not a bag")
     done = _cli(str(tmp_path / "notes.mcap"), domain=session.domain_id)
     assert done.returncode == 1 and "not an MCAP file" in done.stderr
+    done = _cli(str(SAMPLE), "--wait-for-all-acked", "-5", domain=session.domain_id)
+    assert done.returncode == 1 and "--wait-for-all-acked must be 0 (forever) or positive, got -5" in done.stderr
     done = _cli(str(tmp_path / "absent"), domain=session.domain_id)
     assert done.returncode == 1 and "no such bag" in done.stderr
     data = next(SAMPLE.glob("*.mcap")).read_bytes()

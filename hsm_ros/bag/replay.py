@@ -9,6 +9,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
@@ -106,6 +107,24 @@ class Replayer:
             if self.progress is not None:
                 self.progress(1)
         self.result.stopped_early = self.reader.stopped_early
+
+    def wait_for_all_acked(self, timeout_s: float) -> list[str]:
+        """Wait until every reliable subscriber has acknowledged everything published, so that a
+        process exiting right after ``run`` does not drop the messages still in flight (large
+        images are many UDP fragments). ``timeout_s`` is shared by all topics; 0 waits forever.
+        Returns the topics still unacknowledged at the timeout."""
+        if timeout_s < 0:
+            raise ValueError(f"the acknowledgement timeout must be 0 (forever) or positive, got {timeout_s}")
+        give_up = time.monotonic() + timeout_s
+        unacknowledged = []
+        for topic, publisher in self._publishers.items():
+            if timeout_s == 0:
+                wait = Duration(seconds=-1)  # rclpy: negative = forever
+            else:
+                wait = Duration(nanoseconds=int(max(give_up - time.monotonic(), 0.0) * 1e9))
+            if not publisher.wait_for_all_acked(wait):
+                unacknowledged.append(topic)
+        return unacknowledged
 
     def _payload(self, message: BagMessage) -> bytes:
         """The stored CDR bytes, or with ``restamp`` the message with its header stamp set to now

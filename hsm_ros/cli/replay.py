@@ -19,6 +19,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--restamp", action="store_true", help="rewrite header stamps to the current time")
     parser.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
     parser.add_argument("--delay", type=float, default=0.0, help="wait S seconds before playing (discovery)")
+    parser.add_argument("--wait-for-all-acked", type=float, default=3000.0, metavar="TIMEOUT_MS",
+                        help="at the end, wait up to TIMEOUT_MS for reliable subscribers to acknowledge every "
+                             "message before exiting (0 = forever; default 3000; ros2 bag play's option of "
+                             "the same name is off by default, which can drop the last large messages)")
     return parser
 
 
@@ -32,6 +36,8 @@ def main(argv: list[str] | None = None) -> int:
     from ..ros.transport import use_large_data_transport
 
     try:
+        if args.wait_for_all_acked < 0:
+            raise ValueError(f"--wait-for-all-acked must be 0 (forever) or positive, got {args.wait_for_all_acked}")
         remaps = dict(parse_remap(text) for text in args.remap)
         options = ReplayOptions(rate=args.rate, loop=args.loop, topics=args.topics, start_offset_s=args.start_offset,
                                 clock=args.clock, restamp=args.restamp, remaps=remaps)
@@ -49,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"hsm_replay: warning: skipping {topic}: {why}", file=sys.stderr)
             time.sleep(args.delay)
             result = replayer.run()
+        for topic in replayer.wait_for_all_acked(args.wait_for_all_acked / 1000):
+            print(f"hsm_replay: warning: {topic}: not every message was acknowledged within "
+                  f"{args.wait_for_all_acked:g} ms", file=sys.stderr)
     except KeyboardInterrupt:
         return 0
     finally:
