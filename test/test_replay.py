@@ -99,13 +99,12 @@ def test_waits_until_reliable_subscribers_acknowledge(session):
     recorder = Recorder(session, {"/left/image_rect": Image}, best_effort=False)
     node = rclpy.create_node("acknowledged", context=session.context)
     session.add(node)
-    replayer = Replayer(node, BagReader(SAMPLE), ReplayOptions(rate=100.0, topics=["/left/image_rect"]))
+    options = ReplayOptions(rate=100.0, topics=["/left/image_rect"], wait_for_all_acked_ms=10_000)
+    replayer = Replayer(node, BagReader(SAMPLE), options)
     time.sleep(0.5)
     replayer.run()
-    assert replayer.wait_for_all_acked(10.0) == []
+    assert replayer.wait_for_all_acked() == []
     assert len(recorder.wait("/left/image_rect", FRAMES, timeout_s=5.0)) == FRAMES
-    with pytest.raises(ValueError, match="0 \\(forever\\) or positive, got -1"):
-        replayer.wait_for_all_acked(-1)
 
 
 def test_loop_plays_again(session):
@@ -129,6 +128,8 @@ def test_start_offset_skips_the_beginning(session):
 def test_bad_options():
     with pytest.raises(ValueError, match="rate"):
         ReplayOptions(rate=0)
+    with pytest.raises(ValueError, match="wait-for-all-acked must be 0 \\(forever\\) or positive, got -5 ms"):
+        ReplayOptions(wait_for_all_acked_ms=-5)
     with pytest.raises(ValueError, match="FROM:=TO"):
         parse_remap("/a=/b")
 
@@ -154,7 +155,7 @@ def test_cli_errors(tmp_path, session):
     done = _cli(str(tmp_path / "notes.mcap"), domain=session.domain_id)
     assert done.returncode == 1 and "not an MCAP file" in done.stderr
     done = _cli(str(SAMPLE), "--wait-for-all-acked", "-5", domain=session.domain_id)
-    assert done.returncode == 1 and "--wait-for-all-acked must be 0 (forever) or positive, got -5" in done.stderr
+    assert done.returncode == 1 and "wait-for-all-acked must be 0 (forever) or positive, got -5 ms" in done.stderr
     done = _cli(str(tmp_path / "absent"), domain=session.domain_id)
     assert done.returncode == 1 and "no such bag" in done.stderr
     data = next(SAMPLE.glob("*.mcap")).read_bytes()

@@ -27,12 +27,17 @@ class ReplayOptions:
     clock: bool = False
     restamp: bool = False
     remaps: dict[str, str] = field(default_factory=dict)
+    #: After playing, how long ``wait_for_all_acked`` waits for reliable subscribers (0 = forever).
+    wait_for_all_acked_ms: float = 3000.0
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
             raise ValueError(f"rate must be positive, got {self.rate}")
         if self.start_offset_s < 0:
             raise ValueError(f"start offset must be non-negative, got {self.start_offset_s}")
+        if self.wait_for_all_acked_ms < 0:
+            raise ValueError("wait-for-all-acked must be 0 (forever) or positive, "
+                             f"got {self.wait_for_all_acked_ms:g} ms")
 
 
 @dataclass
@@ -108,13 +113,12 @@ class Replayer:
                 self.progress(1)
         self.result.stopped_early = self.reader.stopped_early
 
-    def wait_for_all_acked(self, timeout_s: float) -> list[str]:
+    def wait_for_all_acked(self) -> list[str]:
         """Wait until every reliable subscriber has acknowledged everything published, so that a
         process exiting right after ``run`` does not drop the messages still in flight (large
-        images are many UDP fragments). ``timeout_s`` is shared by all topics; 0 waits forever.
-        Returns the topics still unacknowledged at the timeout."""
-        if timeout_s < 0:
-            raise ValueError(f"the acknowledgement timeout must be 0 (forever) or positive, got {timeout_s}")
+        images are many UDP fragments). The options' timeout is shared by all topics. Returns the
+        topics still unacknowledged at the timeout."""
+        timeout_s = self.options.wait_for_all_acked_ms / 1000
         give_up = time.monotonic() + timeout_s
         unacknowledged = []
         for topic, publisher in self._publishers.items():

@@ -36,11 +36,10 @@ def main(argv: list[str] | None = None) -> int:
     from ..ros.transport import use_large_data_transport
 
     try:
-        if args.wait_for_all_acked < 0:
-            raise ValueError(f"--wait-for-all-acked must be 0 (forever) or positive, got {args.wait_for_all_acked}")
         remaps = dict(parse_remap(text) for text in args.remap)
         options = ReplayOptions(rate=args.rate, loop=args.loop, topics=args.topics, start_offset_s=args.start_offset,
-                                clock=args.clock, restamp=args.restamp, remaps=remaps)
+                                clock=args.clock, restamp=args.restamp, remaps=remaps,
+                                wait_for_all_acked_ms=args.wait_for_all_acked)
         reader = BagReader(args.bag)
     except (BagError, ValueError) as error:
         print(f"hsm_replay: error: {error}", file=sys.stderr)
@@ -55,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"hsm_replay: warning: skipping {topic}: {why}", file=sys.stderr)
             time.sleep(args.delay)
             result = replayer.run()
-        for topic in replayer.wait_for_all_acked(args.wait_for_all_acked / 1000):
+        for topic in replayer.wait_for_all_acked():
             print(f"hsm_replay: warning: {topic}: not every message was acknowledged within "
                   f"{args.wait_for_all_acked:g} ms", file=sys.stderr)
     except KeyboardInterrupt:
