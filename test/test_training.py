@@ -132,7 +132,8 @@ def test_resume_continues_the_run(tiny_pool, tmp_path):
     assert snapshots == ["step_000002.pt", "step_000003.pt"]
     content = torch.load(tmp_path / "run" / "snapshots" / "step_000003.pt", weights_only=True)
     assert "training_state" not in content and content["metadata"]["iterations"] == 3
-    assert set(metadata["metrics"]) == {"1", "2", "3"} and (tmp_path / "run" / "curves.png").is_file()
+    assert set(metadata["metrics"]) == {"128"} and set(metadata["metrics"]["128"]) == {"1", "2", "3"}
+    assert metadata["search_ranges"] == [128] and (tmp_path / "run" / "curves.png").is_file()
 
 
 def test_learning_rate_steps_down_at_each_milestone(tmp_path):
@@ -170,14 +171,14 @@ def test_recalibrated_batch_norm_is_the_plain_average_over_batches(tiny_pool):
     seen = []
     norm.register_forward_pre_hook(lambda module, inputs: seen.append(inputs[0].detach().clone()))
     dataset = StereoPool(sorted((tiny_pool / "train").glob("*.npz")), augmentation=None)
-    recalibrate_batch_norm(network, dataset, crops=((128, 128),), batches=2, batch_size=2, max_disparity=128)
+    recalibrate_batch_norm(network, dataset, crops=((128, 128),), batches=2, batch_size=2, search_ranges=(128,))
     assert len(seen) == 2 and not network.training and norm.momentum == 0.1
     means = [batch.mean(dim=(0, 2, 3)) for batch in seen]
     variances = [batch.var(dim=(0, 2, 3), unbiased=True) for batch in seen]
     torch.testing.assert_close(norm.running_mean, (means[0] + means[1]) / 2, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(norm.running_var, (variances[0] + variances[1]) / 2, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="batch_size >= 2"):
-        recalibrate_batch_norm(network, dataset, crops=((128, 128),), batches=1, batch_size=1, max_disparity=128)
+        recalibrate_batch_norm(network, dataset, crops=((128, 128),), batches=1, batch_size=1, search_ranges=(128,))
 
 
 def test_two_process_ddp_keeps_weights_identical(tiny_pool, tmp_path):
@@ -210,7 +211,8 @@ def test_export_strips_the_training_state(tiny_pool, tmp_path):
     assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "precise.pt"), "--pool",
                  str(tiny_pool), "--crop", "128x128", "--batch-size", "2", "--recalibrate-batch-norm", "2"]) == 0
     precise = torch.load(tmp_path / "precise.pt", weights_only=True)
-    assert precise["metadata"]["batch_norm_recalibrated"] == {"batches": 2, "batch_size": 2, "crops": [[128, 128]]}
+    assert precise["metadata"]["batch_norm_recalibrated"] == {"batches": 2, "batch_size": 2, "crops": [[128, 128]],
+                                                               "search_ranges": [128]}
     key = "decoders.3.blocks.0.conv1.bn.running_mean"
     assert not torch.equal(precise["state_dict"][key], content["state_dict"][key])
     assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "x.pt"),
@@ -224,24 +226,28 @@ def test_crop_batches_agree_across_processes_and_vary_between_batches(tiny_pool)
     from hsm_ros.training.train import epoch_batches
 
     crops = [(64, 64), (64, 128), (128, 64)]
+    ranges = [128, 192, 256]
     indices = list(range(40))
     per_rank = []
     for rank in (0, 1):
         sampler = CropBatchSampler(DistributedSampler(indices, num_replicas=2, rank=rank, shuffle=False),
-                                   batch_size=2, crops=crops, seed=5)
+                                   batch_size=2, crops=crops, search_ranges=ranges, seed=5)
         batches = list(sampler)
         assert len(batches) == len(sampler) == 10
-        assert all(len({crop for _, crop in batch}) == 1 for batch in batches)
-        per_rank.append([batch[0][1] for batch in batches])
-    assert per_rank[0] == per_rank[1], "the two processes drew different crops for the same step"
-    assert len(set(per_rank[0])) > 1, "every batch got the same crop"
+        assert all(len({(crop, search_range) for _, crop, search_range in batch}) == 1 for batch in batches)
+        per_rank.append([batch[0][1:] for batch in batches])
+    assert per_rank[0] == per_rank[1], "the two processes drew different crops or ranges for the same step"
+    assert len({crop for crop, _ in per_rank[0]}) > 1, "every batch got the same crop"
+    assert len({search_range for _, search_range in per_rank[0]}) > 1, "every batch got the same search range"
     with pytest.raises(ValueError, match="at least one crop"):
         CropBatchSampler(indices, batch_size=2, crops=[], seed=0)
 
     dataset = StereoPool(sorted((tiny_pool / "train").glob("*.npz")), augmentation=None)
-    shapes = {tuple(left.shape[-2:]) for left, right, disparity in
-              epoch_batches(dataset, range(4), batch_size=1, crops=tuple(crops), seed=0, epoch=0)}
-    assert shapes <= set(crops) and len(shapes) > 1
+    batches = [(tuple(left.shape[-2:]), int(search_range[0])) for left, right, disparity, search_range in
+               epoch_batches(dataset, range(4), batch_size=1, crops=tuple(crops), search_ranges=tuple(ranges), seed=0,
+                             epoch=0)]
+    shapes = {shape for shape, _ in batches}
+    assert shapes <= set(crops) and len(shapes) > 1 and {value for _, value in batches} <= set(ranges)
 
 
 def test_crops_that_do_not_fit_the_pool_are_refused(tiny_pool, tmp_path):
@@ -252,3 +258,62 @@ def test_crops_that_do_not_fit_the_pool_are_refused(tiny_pool, tmp_path):
                            str(tiny_pool), "--crop", "100x128"], capture_output=True, text=True)
     assert done.returncode == 2 and "multiple of 64" in done.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("search_range", [128, 512])
+def test_scaling_fits_the_scene_to_the_batch_search_range(search_range):
+    from hsm_ros.training.augment import draw_scale
+
+    disparity = np.linspace(0.0, 200.0, 400 * 600, dtype=np.float32).reshape(400, 600)
+    largest = float(np.percentile(disparity[disparity > 0], 99))
+    augmentation = Augmentation()
+    for seed in range(20):
+        scale = draw_scale(disparity, crop=(64, 64), augmentation=augmentation, rng=np.random.default_rng(seed),
+                           search_range=search_range)
+        low, high = augmentation.widest_scales
+        fill = largest * scale / search_range
+        # Either the drawn share of the range, or the scale clipped to the widest scales.
+        assert augmentation.range_fill[0] - 1e-6 <= fill <= augmentation.range_fill[1] + 1e-6 or scale in (low, high)
+    # Without a search range the scale stays in the pool's jitter.
+    scale = draw_scale(disparity, crop=(64, 64), augmentation=augmentation, rng=np.random.default_rng(0),
+                       search_range=None)
+    assert augmentation.min_scale <= scale <= augmentation.max_scale
+
+
+def test_init_weights_start_a_new_count_and_an_empty_request_is_refused(tiny_pool, tmp_path):
+    from hsm_ros.cli.train import main
+
+    _train(tiny_pool, tmp_path / "base", 2)
+    assert main(["--out", str(tmp_path / "base"), "--export-weights", str(tmp_path / "base.pt")]) == 0
+    _train(tiny_pool, tmp_path / "tune", 1, extra=["--init-weights", str(tmp_path / "base.pt")])
+    state = load_training_state(tmp_path / "tune" / "last.pt")
+    assert state["step"] == 1 and len(state["history"]["loss"]) == 1
+    _, metadata = load_checkpoint(tmp_path / "tune" / "last.pt")
+    assert metadata["iterations"] == 1 and metadata["initialised_from"]["iterations"] == 2
+    done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(tmp_path / "tune"), "--pool",
+                           str(tiny_pool), "--iterations", "1", "--crop", "128x128"], capture_output=True, text=True)
+    assert done.returncode == 2 and "nothing to train" in done.stderr
+
+
+def test_bad_options_are_refused_before_any_pool_is_rendered(tmp_path):
+    for bad in (["--search-ranges", "100"], ["--lr-decay", "0"], ["--iterations", "0"]):
+        done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(tmp_path / "run"), "--pool",
+                               str(tmp_path / "pool"), "--render", "2", *bad], capture_output=True, text=True)
+        assert done.returncode == 2 and bad[1] in done.stderr, done.stderr
+        assert not (tmp_path / "pool").exists()
+
+
+def test_bf16_autocast_keeps_the_regression_in_float32_and_close_to_fp32():
+    from hsm_ros.model import HSMNet
+
+    torch.manual_seed(0)
+    network = HSMNet().use_channels_last().train()
+    left, right = torch.randn(2, 2, 3, 128, 256).unbind(0)
+    reference = network(left, right, max_disparity=128)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        predictions = network(left, right, max_disparity=128)
+    for low, high in zip(predictions, reference):
+        assert low.dtype == torch.float32 and torch.isfinite(low).all()
+        assert (low - high).abs().mean() < 1.0  # px, over a 0..128 px range
+    sum(prediction.mean() for prediction in predictions).backward()
+    assert all(torch.isfinite(parameter.grad).all() for parameter in network.parameters() if parameter.grad is not None)

@@ -21,7 +21,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--crop", nargs="+", default=["384x192"], metavar="WxH",
                         help="training crop(s), multiples of 64 (default 384x192); with several, one is drawn per "
                              "batch, so the network sees several extents")
-    parser.add_argument("--max-disparity", type=int, default=128)
+    parser.add_argument("--search-ranges", type=int, nargs="+", default=[128], metavar="PX",
+                        help="network search ranges, multiples of 64 (default 128); one is drawn per batch and the "
+                             "scaling augmentation fits each scene's disparities to it")
+    parser.add_argument("--validation-ranges", type=int, nargs="+", metavar="PX",
+                        help="search ranges each validation scores (default: the smallest and largest of "
+                             "--search-ranges)")
+    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
+                        help="bf16 autocast for the network (softmax, regression and loss in fp32); auto = bf16 on "
+                             "CPUs with AMX or AVX-512 BF16, fp32 elsewhere")
+    parser.add_argument("--render-max-disparity", type=float, metavar="PX",
+                        help="with --render: the largest disparity of rendered scenes (default: the largest search "
+                             "range)")
     parser.add_argument("--learning-rate", type=float, default=1e-3)
     parser.add_argument("--lr-milestones", type=int, nargs="*", default=[], metavar="STEP",
                         help="steps at which the learning rate is multiplied by --lr-decay")
@@ -91,9 +102,10 @@ def export(args: argparse.Namespace) -> int:
             return 2
         dataset = StereoPool(paths, augmentation=Augmentation(), seed=args.seed)
         recalibrate_batch_norm(network, dataset, crops=crops, batches=args.recalibrate_batch_norm,
-                               batch_size=args.batch_size, max_disparity=args.max_disparity, seed=args.seed)
+                               batch_size=args.batch_size, search_ranges=tuple(args.search_ranges), seed=args.seed)
         metadata["batch_norm_recalibrated"] = {"batches": args.recalibrate_batch_norm, "batch_size": args.batch_size,
-                                               "crops": [list(crop) for crop in crops]}
+                                               "crops": [list(crop) for crop in crops],
+                                               "search_ranges": list(args.search_ranges)}
     save_checkpoint(args.export_weights, network, metadata=metadata)
     print(f"wrote {args.export_weights} ({args.export_weights.stat().st_size / 2**20:.1f} MiB), "
           f"{metadata['iterations']} iterations")
@@ -107,21 +119,41 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool is None:
         print("hsm_train: error: --pool is required for training", file=sys.stderr)
         return 2
+    from ..precision import cpu_has_fast_bf16
     from ..training.augment import Augmentation
     from ..training.data import render_pool
     from ..training.train import TrainConfig, train
 
+    train_pool, validation_pool = args.pool / "train", args.pool / "validation"
+    augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
+                                masking=not args.no_masking, scaling=not args.no_scaling)
+    precision = args.precision
+    if precision == "auto":
+        import torch
+        precision = "bf16" if not torch.cuda.is_available() and cpu_has_fast_bf16() else "fp32"
+    # Every option is checked here, before any pool is rendered.
     try:
         crops = parse_crops(args.crop)
         render_w, render_h = parse_size(args.render_size)
-    except argparse.ArgumentTypeError as error:
+        validation_ranges = args.validation_ranges or sorted({min(args.search_ranges), max(args.search_ranges)})
+        config = TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
+                             iterations=args.iterations, batch_size=args.batch_size, crops=crops,
+                             search_ranges=tuple(args.search_ranges), validation_ranges=tuple(validation_ranges),
+                             precision=precision, learning_rate=args.learning_rate,
+                             learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
+                             augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
+                             validate_every=args.validate_every, seed=args.seed,
+                             rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights)
+    except (argparse.ArgumentTypeError, ValueError) as error:
         print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2
-    train_pool, validation_pool = args.pool / "train", args.pool / "validation"
+    if args.init_weights is not None and not args.init_weights.is_file():
+        print(f"hsm_train: error: --init-weights {args.init_weights} is not a file", file=sys.stderr)
+        return 2
     if args.render:
-        render_pool(validation_pool, count=16, width=render_w, height=render_h, max_disparity=args.max_disparity,
-                    seed=1000)
-        render_pool(train_pool, count=args.render, width=render_w, height=render_h, max_disparity=args.max_disparity,
+        render_max = args.render_max_disparity or max(args.search_ranges)
+        render_pool(validation_pool, count=16, width=render_w, height=render_h, max_disparity=render_max, seed=1000)
+        render_pool(train_pool, count=args.render, width=render_w, height=render_h, max_disparity=render_max,
                     seed=args.seed)
     if not any(train_pool.glob("*.npz")):
         print(f"hsm_train: error: no rendered pairs in {train_pool} (use --render N)", file=sys.stderr)
@@ -129,20 +161,11 @@ def main(argv: list[str] | None = None) -> int:
     if (error := crops_misfit(crops, min(train_pool.glob("*.npz")))) is not None:
         print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2
-    augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
-                                masking=not args.no_masking, scaling=not args.no_scaling)
-    config = TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
-                         iterations=args.iterations, batch_size=args.batch_size, crops=crops,
-                         max_disparity=args.max_disparity, learning_rate=args.learning_rate,
-                         learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
-                         augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
-                         validate_every=args.validate_every, seed=args.seed, rank_weights_dir=args.rank_weights_dir,
-                         init_weights=args.init_weights)
-    if args.lr_decay <= 0 or any(milestone < 1 for milestone in args.lr_milestones):
-        print(f"hsm_train: error: --lr-decay must be > 0 and milestones >= 1, got {args.lr_decay}, "
-              f"{args.lr_milestones}", file=sys.stderr)
+    try:
+        path = train(config)
+    except ValueError as error:
+        print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2
-    path = train(config)
     print(f"checkpoint: {path}")
     return 0
 

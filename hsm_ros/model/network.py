@@ -139,8 +139,12 @@ class HSMNet(nn.Module):
         num_bins = max_disparity // 16
         predictions = []
         for level, features in self._features(left, right, max_disparity=max_disparity, last_level=STAGES[-1]):
-            cost = _upsample_cost(self.decoders[level].cost(features), num_bins=num_bins, size=size)
-            predictions.append(expected_disparity(F.softmax(cost, dim=1), bin_spacing=16.0))
+            cost = self.decoders[level].cost(features)
+            # Under bf16/fp16 autocast the softmax and the regression still run in float32: a
+            # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
+            with torch.autocast(device_type=cost.device.type, enabled=False):
+                cost = _upsample_cost(cost.float(), num_bins=num_bins, size=size)
+                predictions.append(expected_disparity(F.softmax(cost, dim=1), bin_spacing=16.0))
         return predictions
 
     def build_volume(self, left: torch.Tensor, right: torch.Tensor, num_bins: int) -> torch.Tensor:
@@ -166,7 +170,14 @@ class HSMNet(nn.Module):
             volume = self.build_volume(descriptor[:batch], descriptor[batch:], num_bins)
             if features is not None:
                 volume = torch.cat((self.decoders[level - 1].upsample(features), volume), dim=1)
-            features = self.decoders[level].aggregate(volume)
+            if level == 0 and torch.is_autocast_enabled(volume.device.type):
+                # The 1/64 level runs in float32 under autocast: on the CPU, bf16 gave NaN weight
+                # gradients there (2 bins at a 128 px range, torch 2.13, oneDNN), and the level
+                # costs under 1 % of the network.
+                with torch.autocast(device_type=volume.device.type, enabled=False):
+                    features = self.decoders[level].aggregate(volume.float())
+            else:
+                features = self.decoders[level].aggregate(volume)
             yield level, features
 
 

@@ -21,7 +21,7 @@ class Augmentation:
     chromatic: bool = True  # per view: brightness [0.5, 2], gamma [0.8, 1.2], contrast [0.8, 1.2]
     y_disparity: bool = True  # p 0.5: target view moved by up to 2 px and rotated by up to 0.1 degree
     masking: bool = True  # p 0.5: a 50-150 x 50-150 px rectangle of the target view set to its mean colour
-    scaling: bool = True  # both views and the ground truth scaled by [min_scale, max_scale]
+    scaling: bool = True  # both views and the ground truth scaled (see augment_pair)
     brightness: tuple[float, float] = (0.5, 2.0)
     gamma: tuple[float, float] = (0.8, 1.2)
     contrast: tuple[float, float] = (0.8, 1.2)
@@ -30,6 +30,11 @@ class Augmentation:
     mask_size: tuple[int, int] = (50, 150)
     min_scale: float = 0.9
     max_scale: float = 1.1
+    #: With a search range: the scene's largest disparity (99th percentile) is scaled to this
+    #: share of the range, drawn uniformly; scales stay in [widest_scales] and fit the crop.
+    range_fill: tuple[float, float] = (0.25, 0.95)
+    #: The paper's scaling range for high-resolution sets.
+    widest_scales: tuple[float, float] = (0.225, 1.2)
 
     def describe(self) -> dict:
         return {key: getattr(self, key) for key in self.__dataclass_fields__}
@@ -64,17 +69,39 @@ def mask_rectangle(image: np.ndarray, rng: np.random.Generator, augmentation: Au
     return masked
 
 
+def draw_scale(disparity: np.ndarray, *, crop: tuple[int, int], augmentation: Augmentation,
+               rng: np.random.Generator, search_range: int | None) -> float:
+    """The symmetric scale factor for one pair (at least what ``crop`` needs to fit).
+
+    Without ``search_range``: uniform in ``[min_scale, max_scale]``. With one, the scale that
+    brings the scene's largest disparity (its 99th percentile) to a share drawn from
+    ``range_fill`` of the range, kept in ``widest_scales``: the network sees ranges from barely
+    used to nearly full, whatever disparities the pool was rendered with. (The paper draws from
+    [0.225, 1.2] for its high-resolution sets without tying the draw to the range; tying it lets
+    one pool serve every range.)
+    """
+    fits = max(crop[0] / disparity.shape[0], crop[1] / disparity.shape[1])
+    if search_range is None:
+        low = max(augmentation.min_scale, fits)
+        return float(rng.uniform(low, max(low, augmentation.max_scale)))
+    known = disparity[np.isfinite(disparity) & (disparity > 0)]
+    largest = float(np.percentile(known, 99)) if known.size else float(search_range)
+    wanted = rng.uniform(*augmentation.range_fill) * search_range / max(largest, 1.0)
+    low, high = augmentation.widest_scales
+    return float(max(fits, min(max(wanted, low), high)))
+
+
 def augment_pair(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, crop: tuple[int, int],
-                 augmentation: Augmentation | None, rng: np.random.Generator
+                 augmentation: Augmentation | None, rng: np.random.Generator, search_range: int | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scale (symmetric), crop to ``crop = (height, width)``, then the asymmetric augmentations.
+    """Scale (symmetric, see :func:`draw_scale`), crop to ``crop = (height, width)``, then the
+    asymmetric augmentations.
 
     Returns float32 views in [0, 255] and the disparity (pixels of the crop, NaN = invalid).
     """
     crop_h, crop_w = crop
     if augmentation is not None and augmentation.scaling:
-        minimum = max(augmentation.min_scale, crop_h / left.shape[0], crop_w / left.shape[1])
-        scale = rng.uniform(minimum, max(minimum, augmentation.max_scale))
+        scale = draw_scale(disparity, crop=crop, augmentation=augmentation, rng=rng, search_range=search_range)
         if not math.isclose(scale, 1.0):
             size = (round(left.shape[1] * scale), round(left.shape[0] * scale))
             left, right = (cv2.resize(view, size, interpolation=cv2.INTER_LINEAR) for view in (left, right))

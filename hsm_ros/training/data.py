@@ -58,9 +58,11 @@ Crop = tuple[int, int]
 
 
 class StereoPool(Dataset):
-    """Augmented random crops of a rendered pool. Items are keyed by ``(scene index, crop)`` (see
-    :class:`CropBatchSampler`) and are ``(left, right, disparity)`` tensors, disparity NaN where
-    invalid. With ``augmentation`` the paper's asymmetric augmentations are applied."""
+    """Augmented random crops of a rendered pool. Items are keyed by ``(scene index, crop,
+    search range)`` (see :class:`CropBatchSampler`) and are ``(left, right, disparity, search
+    range)``, disparity NaN where invalid. With ``augmentation`` the paper's augmentations are
+    applied, the scaling one drawn so that the scene's disparities fill the batch's search range
+    (see :func:`~hsm_ros.training.augment.augment_pair`)."""
 
     def __init__(self, paths: list[Path], *, augmentation: Augmentation | None, seed: int = 0) -> None:
         if not paths:
@@ -73,40 +75,44 @@ class StereoPool(Dataset):
     def __len__(self) -> int:
         return len(self.paths)
 
-    def __getitem__(self, key: tuple[int, Crop]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        index, crop = key
+    def __getitem__(self, key: tuple[int, Crop, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+        index, crop, search_range = key
         with np.load(self.paths[index]) as data:
             left, right, disparity = data["left"], data["right"], data["disparity"].astype(np.float32)
         rng = np.random.default_rng([self.seed, self.epoch, index])
         left, right, disparity = augment_pair(left, right, disparity, crop=crop, augmentation=self.augmentation,
-                                              rng=rng)
-        return normalise(left), normalise(right), torch.from_numpy(disparity)
+                                              rng=rng, search_range=search_range)
+        return normalise(left), normalise(right), torch.from_numpy(disparity), search_range
 
 
-class CropBatchSampler(Sampler[list[tuple[int, Crop]]]):
+class CropBatchSampler(Sampler[list[tuple[int, Crop, int]]]):
     """Batches of ``batch_size`` indices from ``sampler`` (the last partial batch dropped), each
-    batch paired with one crop drawn from ``crops``.
+    batch paired with one crop drawn from ``crops`` and one search range from ``search_ranges``.
 
-    The crop depends only on ``(seed, epoch, batch number)``, so every DDP process draws the same
-    one at the same step and their batches stay the same shape. Training on several crop shapes
+    Both depend only on ``(seed, epoch, batch number)``, so every DDP process draws the same ones
+    at the same step and their batches stay the same shape. Training on several crop shapes
     keeps the coarse levels from learning the extent of one crop: a network trained on 192-row
     crops only (3 rows at 1/64) fell apart on 512-row images while it was fine on 256-row strips.
+    Several search ranges do the same along disparity: weights trained at 128 px only (2 and 4
+    bins at 1/64 and 1/32, every bin a border bin) failed at 256 px on the same scene.
     """
 
     def __init__(self, sampler: Sampler[int], *, batch_size: int, crops: Sequence[Crop], seed: int,
-                 epoch: int = 0) -> None:
-        if batch_size < 1 or not crops:
-            raise ValueError(f"need batch_size >= 1 and at least one crop, got {batch_size}, {list(crops)}")
+                 search_ranges: Sequence[int] = (128,), epoch: int = 0) -> None:
+        if batch_size < 1 or not crops or not search_ranges:
+            raise ValueError(f"need batch_size >= 1, at least one crop and one search range, got {batch_size}, "
+                             f"{list(crops)}, {list(search_ranges)}")
         self.sampler = sampler
         self.batch_size = batch_size
         self.crops = list(crops)
+        self.search_ranges = list(search_ranges)
         self.seed = seed
         self.epoch = epoch
 
     def __len__(self) -> int:
         return len(self.sampler) // self.batch_size  # type: ignore[arg-type]
 
-    def __iter__(self) -> Iterator[list[tuple[int, Crop]]]:
+    def __iter__(self) -> Iterator[list[tuple[int, Crop, int]]]:
         batch: list[int] = []
         batch_number = 0
         for index in self.sampler:
@@ -114,5 +120,6 @@ class CropBatchSampler(Sampler[list[tuple[int, Crop]]]):
             if len(batch) == self.batch_size:
                 rng = np.random.default_rng([self.seed, self.epoch, batch_number])
                 crop = self.crops[int(rng.integers(len(self.crops)))]
-                yield [(index, crop) for index in batch]
+                search_range = self.search_ranges[int(rng.integers(len(self.search_ranges)))]
+                yield [(index, crop, search_range) for index in batch]
                 batch, batch_number = [], batch_number + 1

@@ -24,13 +24,16 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
 from ..checkpoint import load_checkpoint, load_training_state, save_checkpoint
+from ..matcher import StereoMatcher
 from ..metrics import disparity_metrics
-from ..model import HSMNet
+from ..model import MIN_SIZE, SIZE_MULTIPLE, HSMNet
 from .augment import Augmentation
-from .data import Crop, CropBatchSampler, StereoPool, normalise
+from .data import Crop, CropBatchSampler, StereoPool
 from .loss import multiscale_loss
 
 LAST = "last.pt"
+#: Training precisions (see :attr:`TrainConfig.precision`).
+PRECISIONS = ("fp32", "bf16")
 #: Sub-directory of the run with a weights-only checkpoint per validation.
 SNAPSHOTS = "snapshots"
 
@@ -45,7 +48,13 @@ class TrainConfig:
     #: Training crops ``(height, width)``; with several, one is drawn per batch (see
     #: :class:`CropBatchSampler`).
     crops: tuple[Crop, ...] = ((192, 384),)
-    max_disparity: int = 128
+    #: Network search ranges (pixels, multiples of 64); one is drawn per batch and the scaling
+    #: augmentation fits the scene's disparities to it (see :class:`CropBatchSampler`).
+    search_ranges: tuple[int, ...] = (128,)
+    #: Search ranges every validation scores (the snapshot rule averages over them).
+    validation_ranges: tuple[int, ...] = (128,)
+    #: "fp32", or "bf16": autocast for the network (softmax, regression and loss stay float32).
+    precision: str = "fp32"
     learning_rate: float = 1e-3
     #: Steps at which the learning rate is multiplied by ``learning_rate_decay`` (a step schedule).
     learning_rate_milestones: tuple[int, ...] = ()
@@ -56,7 +65,22 @@ class TrainConfig:
     validation_frames: int = 8
     seed: int = 0
     rank_weights_dir: Path | None = None  # also save each rank's final weights (DDP check)
-    init_weights: Path | None = None  # start a new run from these weights (fresh optimizer)
+    init_weights: Path | None = None  # start a new run from these weights (fresh optimizer, step 0)
+
+    def __post_init__(self) -> None:
+        for name in ("search_ranges", "validation_ranges"):
+            ranges = getattr(self, name)
+            if not ranges or any(value < MIN_SIZE or value % SIZE_MULTIPLE for value in ranges):
+                raise ValueError(f"{name} must be multiples of {SIZE_MULTIPLE}, at least {MIN_SIZE}, got {list(ranges)}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.iterations < 1 or self.batch_size < 1 or self.validate_every < 1:
+            raise ValueError(f"iterations, batch_size and validate_every must be >= 1, got {self.iterations}, "
+                             f"{self.batch_size}, {self.validate_every}")
+        if self.learning_rate <= 0 or self.learning_rate_decay <= 0 or any(
+                milestone < 1 for milestone in self.learning_rate_milestones):
+            raise ValueError(f"learning_rate and learning_rate_decay must be > 0 and milestones >= 1, got "
+                             f"{self.learning_rate}, {self.learning_rate_decay}, {list(self.learning_rate_milestones)}")
 
     def describe(self) -> dict[str, Any]:
         described = {key: (str(value) if isinstance(value, Path) else value)
@@ -72,18 +96,18 @@ def learning_rate_at(config: TrainConfig, step: int) -> float:
 
 
 def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int,
-                  crops: tuple[Crop, ...], seed: int, epoch: int) -> DataLoader:
-    """One epoch of ``dataset`` in ``sampler``'s order, a crop drawn per batch."""
+                  crops: tuple[Crop, ...], search_ranges: tuple[int, ...], seed: int, epoch: int) -> DataLoader:
+    """One epoch of ``dataset`` in ``sampler``'s order, a crop and a search range drawn per batch."""
     dataset.epoch = epoch
     return DataLoader(dataset, batch_sampler=CropBatchSampler(sampler, batch_size=batch_size, crops=crops, seed=seed,
-                                                              epoch=epoch))
+                                                              search_ranges=search_ranges, epoch=epoch))
 
 
 def recalibrate_batch_norm(network: HSMNet, dataset: StereoPool, *, crops: tuple[Crop, ...], batches: int,
-                           batch_size: int, max_disparity: int, seed: int = 0) -> HSMNet:
+                           batch_size: int, search_ranges: tuple[int, ...], seed: int = 0) -> HSMNet:
     """Replace every batch-norm layer's running statistics by their plain average over
-    ``batches`` training batches (crops drawn from ``crops``) of the final weights ("precise
-    BN"); returns ``network`` in eval mode.
+    ``batches`` training batches (crops and search ranges drawn from ``crops`` and
+    ``search_ranges``) of the final weights ("precise BN"); returns ``network`` in eval mode.
 
     The running statistics that training leaves behind are an exponential average (momentum
     0.1) over the last few dozen batches, taken while the weights were still moving; when those
@@ -98,15 +122,15 @@ def recalibrate_batch_norm(network: HSMNet, dataset: StereoPool, *, crops: tuple
         norm.momentum = None  # cumulative average
     generator = torch.Generator().manual_seed(seed)
     loader = epoch_batches(dataset, RandomSampler(dataset, generator=generator), batch_size=batch_size, crops=crops,
-                           seed=seed, epoch=0)
+                           search_ranges=search_ranges, seed=seed, epoch=0)
     device = next(network.parameters()).device
     network.train()
     with torch.no_grad():
-        for index, (left, right, _) in enumerate(tqdm(loader, total=min(batches, len(loader)), desc="batch norm",
-                                                      unit="batch")):
+        for index, (left, right, _, search_range) in enumerate(
+                tqdm(loader, total=min(batches, len(loader)), desc="batch norm", unit="batch")):
             if index >= batches:
                 break
-            network(left.to(device), right.to(device), max_disparity=max_disparity)
+            network(left.to(device), right.to(device), max_disparity=int(search_range[0]))
     for norm in norms:
         norm.momentum = 0.1
     return network.eval()
@@ -137,25 +161,47 @@ def _on_any_rank(flag: bool, *, world_size: int, device: torch.device) -> bool:
     return bool(vote.item() > 0)
 
 
-def validate(network: HSMNet, paths: list[Path], *, max_disparity: int, device: torch.device) -> dict[str, Any]:
-    """Stages 1-3 on centre crops (a multiple of 64) of held-out frames: mean bad-2, bad-4, avgerr."""
-    network.eval()
-    totals: dict[int, list[dict[str, float]]] = {}
+def validate(network: HSMNet, paths: list[Path], *, search_ranges: tuple[int, ...], device: torch.device
+             ) -> dict[str, Any]:
+    """Stages 1-3 of held-out whole frames through the inference path (:class:`StereoMatcher`,
+    padded as users run it) at each search range: ``{range: {stage: mean bad-2, bad-4, avgerr}}``
+    over the pixels whose ground truth lies inside the range."""
+    frames = []
     for path in paths:
         with np.load(path) as data:
-            left, right, disparity = data["left"], data["right"], data["disparity"]
-        height, width = (extent // 64 * 64 for extent in disparity.shape)
-        top, start = (disparity.shape[0] - height) // 2, (disparity.shape[1] - width) // 2
-        window = (slice(top, top + height), slice(start, start + width))
-        truth = disparity[window].astype(np.float32)
-        truth[truth >= max_disparity] = np.nan
-        for output in network.stages(normalise(left[window])[None].to(device), normalise(right[window])[None].to(device),
-                                     max_disparity=max_disparity):
-            metrics = disparity_metrics(output.disparity[0].float().cpu().numpy(), truth)
-            totals.setdefault(output.stage, []).append(metrics)
-    network.train()
-    return {str(stage): {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
+            frames.append((data["left"], data["right"], data["disparity"].astype(np.float32)))
+    results: dict[str, Any] = {}
+    for search_range in search_ranges:
+        matcher = StereoMatcher(network=network, device=device, max_disparity=search_range, backend="eager")
+        totals: dict[int, list[dict[str, float]]] = {}
+        for left, right, disparity in frames:
+            truth = np.where(disparity < search_range, disparity, np.nan)
+            for result in matcher.stages(left, right):
+                totals.setdefault(result.stage, []).append(disparity_metrics(result.disparity, truth))
+        results[str(search_range)] = {
+            str(stage): {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
             for stage, runs in totals.items()}
+    network.train()
+    return results
+
+
+def snapshot_score(validation: dict[str, Any]) -> float:
+    """The snapshot rule: stage-3 bad-4 averaged over the validated search ranges (lower is better)."""
+    return float(np.mean([by_stage["3"]["bad4"] for by_stage in validation.values()]))
+
+
+def validation_series(validations: list[tuple[int, dict[str, Any]]]) -> dict[str, list[tuple[int, float]]]:
+    """Curves of bad-4 by step: one per stage for validations keyed by stage (a single search
+    range, as older runs recorded them), stage 3 per search range for validations keyed by range."""
+    series: dict[str, list[tuple[int, float]]] = {}
+    for step, metrics in validations:
+        if "3" in metrics and "bad4" in metrics["3"]:
+            for stage, values in metrics.items():
+                series.setdefault(f"stage {stage}", []).append((step, values["bad4"]))
+        else:
+            for search_range, by_stage in metrics.items():
+                series.setdefault(f"stage 3 at {search_range} px", []).append((step, by_stage["3"]["bad4"]))
+    return series
 
 
 def plot_curves(history: dict[str, Any], path: Path) -> None:
@@ -175,10 +221,8 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     loss_axis.set_ylabel("multi-scale smooth-L1")
     loss_axis.set_yscale("log")
     loss_axis.legend()
-    for stage in ("1", "2", "3"):
-        points = [(step, metrics[stage]["bad4"]) for step, metrics in history["validation"] if stage in metrics]
-        if points:
-            validation_axis.plot(*zip(*points), marker="o", label=f"stage {stage}")
+    for label, points in validation_series(history["validation"]).items():
+        validation_axis.plot(*zip(*points), marker="o", label=label)
     validation_axis.set_xlabel("step")
     validation_axis.set_ylabel("validation bad-4.0 (%)")
     # Where the run was resumed with other settings, and where the learning rate stepped down.
@@ -215,18 +259,26 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
     network = HSMNet().to(device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, betas=(0.9, 0.999))
     step, history, seconds = 0, {"loss": [], "validation": []}, 0.0
+    initialised_from: dict[str, Any] | None = None
     if last.exists():
         state_dict, _ = load_checkpoint(last)
         network.load_state_dict(state_dict)
         training_state = load_training_state(last)
         optimizer.load_state_dict(training_state["optimizer"])
         step, history, seconds = training_state["step"], training_state["history"], training_state["seconds"]
+        initialised_from = history.get("initialised_from")
     elif config.init_weights is not None:
-        # Continue from shipped weights when the full training state is gone (e.g. a new machine):
-        # the step count carries on, Adam's moments start afresh.
+        # A new run from other weights (a fine-tune): its own step count from 0, Adam's moments
+        # afresh; the weights' own history stays in the metadata.
         state_dict, metadata = load_checkpoint(config.init_weights)
         network.load_state_dict(state_dict)
-        step, seconds = int(metadata.get("iterations", 0)), float(metadata.get("training_seconds", 0.0))
+        initialised_from = {"path": str(config.init_weights), "iterations": metadata.get("iterations"),
+                            "search_ranges": metadata.get("search_ranges", [metadata.get("max_disparity")]),
+                            "code_version": metadata.get("code_version")}
+        history["initialised_from"] = initialised_from
+    if step >= config.iterations:
+        raise ValueError(f"nothing to train: {last} is at step {step} and iterations is {config.iterations}; "
+                         "ask for more iterations to continue the run")
     if device.type == "cpu":
         network.use_channels_last()  # 19 % faster steps on the CPU; same function and weights
     model = DistributedDataParallel(network) if world_size > 1 else network
@@ -241,7 +293,8 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
         "learning_rate": config.learning_rate, "learning_rate_milestones": list(config.learning_rate_milestones),
         "learning_rate_decay": config.learning_rate_decay, "scenes": len(train_paths),
         "train_pool": str(config.train_pool), "validation_pool": str(config.validation_pool),
-        "crops": [list(crop) for crop in config.crops],
+        "crops": [list(crop) for crop in config.crops], "search_ranges": list(config.search_ranges),
+        "precision": config.precision,
     })
 
     def save(path: Path, *, with_training_state: bool = True) -> None:
@@ -251,7 +304,9 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
             "augmentations": config.augmentation.describe(),
             "iterations": step, "batch_size": config.batch_size * world_size,
             "crops": [list(crop) for crop in config.crops],
-            "max_disparity": config.max_disparity, "learning_rate": config.learning_rate,
+            "search_ranges": list(config.search_ranges), "validation_ranges": list(config.validation_ranges),
+            "precision": config.precision, "initialised_from": initialised_from,
+            "learning_rate": config.learning_rate,
             "learning_rate_milestones": list(config.learning_rate_milestones),
             "learning_rate_decay": config.learning_rate_decay, "final_learning_rate": learning_rate_at(config, step),
             "training_seconds": seconds, "metrics": history["validation"][-1][1] if history["validation"] else {},
@@ -278,17 +333,26 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
             sampler.set_epoch(epoch)
         generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
         loader = epoch_batches(dataset, sampler or RandomSampler(dataset, generator=generator),
-                               batch_size=config.batch_size, crops=config.crops, seed=config.seed, epoch=epoch)
-        for left, right, target in loader:
+                               batch_size=config.batch_size, crops=config.crops, search_ranges=config.search_ranges,
+                               seed=config.seed, epoch=epoch)
+        for left, right, target, search_range in loader:
             started = time.monotonic()
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate_at(config, step)
             left, right, target = left.to(device), right.to(device), target.to(device)
-            loss, _ = multiscale_loss(model(left, right, max_disparity=config.max_disparity), target,
-                                      max_disparity=config.max_disparity)
+            search_range = int(search_range[0])
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+                predictions = model(left, right, max_disparity=search_range)
+            loss, _ = multiscale_loss(predictions, target, max_disparity=search_range)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            optimizer.step()
+            # A step whose gradient is not finite is dropped (as AMP's gradient scaler does), and
+            # counted: the weights never take in a NaN.
+            if math.isfinite(float(nn.utils.clip_grad_norm_(network.parameters(), math.inf))):
+                optimizer.step()
+            else:
+                history.setdefault("skipped_steps", []).append(step + 1)
+                bar.write(f"step {step + 1}: gradient not finite at search range {search_range}; step skipped")
             step += 1
             seconds += time.monotonic() - started
             if math.isfinite(float(loss)):
@@ -297,7 +361,7 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
             bar.set_postfix(loss=f"{float(loss):.3f}")
             if rank == 0 and (step % config.validate_every == 0 or step == config.iterations):
                 history["validation"].append(
-                    (step, validate(network, validation_paths, max_disparity=config.max_disparity, device=device)))
+                    (step, validate(network, validation_paths, search_ranges=config.validation_ranges, device=device)))
                 bar.write(f"step {step}: validation {json.dumps(history['validation'][-1][1])}")
                 plot_curves(history, config.out / "curves.png")
                 # A weights-only snapshot per validation, so the best one can be shipped.
