@@ -11,10 +11,11 @@ from __future__ import annotations
 import math
 import os
 import time
-from collections.abc import Iterator
+import warnings
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -27,6 +28,9 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 #: Where the package keeps its shipped default weights.
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
+#: The search range (input pixels) of the library, ``hsm_disparity`` and ``hsm_node`` when none is
+#: given: one the shipped weights are validated at (see docs/accuracy.md).
+DEFAULT_MAX_DISPARITY = 256
 
 ChannelOrder = Literal["rgb", "bgr"]
 #: How the network is run: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
@@ -64,17 +68,48 @@ def network_max_disparity(max_disparity: float, scale: float) -> int:
     return max(MIN_SIZE, SIZE_MULTIPLE * math.ceil(max_disparity * scale / SIZE_MULTIPLE))
 
 
+class SearchRangeWarning(UserWarning):
+    """The matcher searches a range its weights were not validated at."""
+
+
+def validated_search_ranges(metadata: Mapping[str, Any]) -> tuple[int, ...] | None:
+    """The network search ranges (px) a checkpoint's weights are known to work at: the ranges its
+    accuracy matrix validated, else the ranges it was trained at; None where it says neither
+    (e.g. a published checkpoint)."""
+    for key in ("validated_search_ranges", "search_ranges"):
+        if metadata.get(key):
+            return tuple(sorted(int(value) for value in metadata[key]))
+    # hsm_train checkpoints from before search ranges were drawn per batch name one range.
+    if isinstance(metadata.get("max_disparity"), int) and "iterations" in metadata:
+        return (metadata["max_disparity"],)
+    return None
+
+
+def search_range_warning(metadata: Mapping[str, Any], *, max_disparity: float, scale: float) -> str | None:
+    """Why ``max_disparity`` input pixels at input ``scale`` is a search range the weights were not
+    validated at, with the way out; None if it is one of theirs (or they say nothing)."""
+    validated = validated_search_ranges(metadata)
+    network_range = network_max_disparity(max_disparity, scale)
+    if validated is None or network_range in validated:
+        return None
+    largest = max(validated)
+    return (f"max_disparity {max_disparity:g} at input_scale {scale:g} is a network search range of "
+            f"{network_range} px, but these weights were validated at {', '.join(map(str, validated))} px only: "
+            f"expect poor depth. Keep max_disparity x input_scale within {min(validated)}..{largest} "
+            f"(e.g. input_scale {min(1.0, largest / max_disparity):.3g} for max_disparity {max_disparity:g}).")
+
+
 def padded_size(extent: int) -> int:
     """``extent`` rounded up to a multiple of 64, and at least 128 (what the network needs)."""
     return max(MIN_SIZE, SIZE_MULTIPLE * math.ceil(extent / SIZE_MULTIPLE))
 
 
 def default_weights_path() -> Path:
-    """The shipped weights file; a clear error while the package ships none."""
+    """The shipped weights file; a clear error where the installation lacks it."""
     if not DEFAULT_WEIGHTS.is_file():
         raise FileNotFoundError(
-            f"hsm_ros ships no trained weights yet ({DEFAULT_WEIGHTS} is absent): pass a checkpoint"
-            " (a published HSM .tar or an hsm_train checkpoint) as weights"
+            f"the shipped weights {DEFAULT_WEIGHTS} are missing from this installation: reinstall hsm_ros, or pass"
+            " a checkpoint (a published HSM .tar or an hsm_train checkpoint) as weights"
         )
     return DEFAULT_WEIGHTS
 
@@ -83,10 +118,14 @@ class StereoMatcher:
     """Stage-by-stage stereo matching on rectified images.
 
     Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
-    ``network``; ``device`` ("cpu", "cuda", "cuda:1", ...); ``max_disparity`` in input pixels;
+    ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda", "cuda:1", ...); ``max_disparity`` in input pixels;
     ``scale`` the input scale (0 < scale <= 1); ``entropy_threshold`` (None = keep every pixel;
     else pixels whose entropy exceeds it become ``inf``); ``half_precision`` (CUDA only); ``backend``
     (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
+
+    A search range outside the ones the weights were validated at (see
+    :func:`validated_search_ranges`) raises one :class:`SearchRangeWarning` and is kept in
+    ``range_warning``.
     """
 
     def __init__(
@@ -94,8 +133,9 @@ class StereoMatcher:
         *,
         weights: str | os.PathLike[str] | None = None,
         network: HSMNet | None = None,
+        metadata: Mapping[str, Any] | None = None,
         device: str | torch.device = "cpu",
-        max_disparity: float = 256,
+        max_disparity: float = DEFAULT_MAX_DISPARITY,
         scale: float = 1.0,
         entropy_threshold: float | None = None,
         half_precision: bool = False,
@@ -112,6 +152,8 @@ class StereoMatcher:
             raise ValueError(f"half_precision needs a CUDA device, got {self.device}")
         if weights is not None and network is not None:
             raise ValueError("pass weights or network, not both")
+        if metadata is not None and network is None:
+            raise ValueError("metadata goes with network; a weights file brings its own")
         self.network_max_disparity = network_max_disparity(max_disparity, scale)
         self.scale = scale
         self.entropy_threshold = entropy_threshold
@@ -119,11 +161,24 @@ class StereoMatcher:
         if network is None:
             network, self.metadata = load_network(weights or default_weights_path(), device=self.device)
         else:
-            self.metadata = {}
+            self.metadata = dict(metadata or {})
+        self.range_warning = search_range_warning(self.metadata, max_disparity=max_disparity, scale=scale)
+        if self.range_warning is not None:
+            warnings.warn(self.range_warning, SearchRangeWarning, stacklevel=2)
         network = network.to(self.device).eval()
         self.backend = backend
         self.network = (optimise_for_inference(network, InferenceOptions.for_device(self.device))
                         if backend == "fast" else network)
+
+    @property
+    def searched_range(self) -> float:
+        """The disparities searched, ``[0, searched_range)``, in input pixels."""
+        return self.network_max_disparity / self.scale
+
+    def describe_search(self) -> str:
+        """One line for logs: the searched range in input pixels and how it comes about."""
+        return (f"searching disparities 0-{self.searched_range:g} input px (network range {self.network_max_disparity}"
+                f" px at input_scale {self.scale:g})")
 
     def stages(
         self,
@@ -166,7 +221,7 @@ class StereoMatcher:
                 scale=output.scale,
                 disparity=self._to_input_pixels(disparity, entropy, (height, width)),
                 entropy=_resize(entropy, (height, width), cv2.INTER_LINEAR),
-                max_disparity=self.network_max_disparity / self.scale,
+                max_disparity=self.searched_range,
                 bin_spacing=output.bin_spacing / self.scale,
                 compute_time_s=output.compute_time_s,
                 latency_s=time.perf_counter() - started,

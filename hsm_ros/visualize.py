@@ -19,3 +19,13 @@ def colorize_disparity(disparity: np.ndarray, max_disparity: float) -> np.ndarra
     picture = cv2.applyColorMap(levels, cv2.COLORMAP_TURBO)
     picture[~valid] = 0
     return picture
+
+
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed), imported on first use."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as module
+
+    return module

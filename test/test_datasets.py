@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from hsm_ros.bag.evaluate import evaluation_frames, sgbm_disparity
+from hsm_ros.bag.evaluate import evaluation_frames
+from hsm_ros.sgbm import sgbm_disparity
 from hsm_ros.cli.evaluate import main
 from hsm_ros.datasets import (Bag, DatasetError, Folder, Kitti, Middlebury2003, Middlebury2014, Motorcycle, PfmError,
                               open_dataset, parse_calibration, read_pfm, write_pfm)

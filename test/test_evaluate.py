@@ -5,7 +5,8 @@ from pathlib import Path
 
 import numpy as np
 
-from hsm_ros.bag.evaluate import evaluation_frames, sgbm_disparity
+from hsm_ros.bag.evaluate import evaluation_frames
+from hsm_ros.sgbm import sgbm_disparity
 from hsm_ros.cli.evaluate import main
 from hsm_ros.metrics import disparity_metrics
 

@@ -150,3 +150,32 @@ def test_cuda_without_cuda_is_a_clear_error(random_network):
 def test_loads_weights_from_a_file(reference_dir):
     matcher = StereoMatcher(weights=reference_dir / "random_official.tar", max_disparity=128)
     assert matcher.metadata["source"] == "published"
+
+
+def test_a_search_range_the_weights_were_not_validated_at_warns_once_with_the_way_out(random_network):
+    import warnings
+
+    from hsm_ros.matcher import SearchRangeWarning
+
+    metadata = {"validated_search_ranges": [128, 192, 256]}
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        inside = StereoMatcher(network=random_network, metadata=metadata, max_disparity=256)
+        halved = StereoMatcher(network=random_network, metadata=metadata, max_disparity=512, scale=0.5)
+        unknown = StereoMatcher(network=random_network, max_disparity=1024)  # no metadata: nothing to say
+    assert not caught and inside.range_warning is halved.range_warning is unknown.range_warning is None
+    with pytest.warns(SearchRangeWarning) as record:
+        outside = StereoMatcher(network=random_network, metadata=metadata, max_disparity=384)
+    assert len(record) == 1 and outside.range_warning == str(record[0].message)
+    assert "384 px" in outside.range_warning and "128, 192, 256" in outside.range_warning
+    assert "input_scale 0.667" in outside.range_warning  # the way out: 384 x 0.667 = 256
+    assert halved.describe_search() == "searching disparities 0-512 input px (network range 256 px at input_scale 0.5)"
+
+
+def test_older_checkpoints_are_validated_at_the_range_they_were_trained_at():
+    from hsm_ros.matcher import validated_search_ranges
+
+    assert validated_search_ranges({"max_disparity": 128, "iterations": 4000}) == (128,)
+    assert validated_search_ranges({"search_ranges": [256, 128]}) == (128, 256)
+    assert validated_search_ranges({"validated_search_ranges": [512], "search_ranges": [128]}) == (512,)
+    assert validated_search_ranges({}) is None

@@ -23,8 +23,13 @@ OFFSET = LEFT_CX - RIGHT_CX
 class StubMatcher:
     """Stages that take known times; stage k's disparity is 10 k everywhere."""
 
+    range_warning = None
+
     def __init__(self, durations_s: dict[int, float]) -> None:
         self.durations_s = durations_s
+
+    def describe_search(self):
+        return "stub search"
 
     def stages(self, left, right, *, channel_order, max_stage):
         for stage in range(1, max_stage + 1):

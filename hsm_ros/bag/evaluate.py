@@ -1,15 +1,13 @@
-"""A bag's frames with ground truth, and the classical anchor they are scored against (OpenCV
-SGBM); the scoring itself is :mod:`hsm_ros.evaluation.report` (a bag is one of its datasets)."""
+"""A bag's frames with ground truth; the scoring itself is :mod:`hsm_ros.evaluation.report` (a bag
+is one of its datasets)."""
 
 from __future__ import annotations
 
-import math
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ..ros.convert import image_to_array, stereo_geometry
@@ -59,19 +57,3 @@ def evaluation_frames(path: str | os.PathLike[str], *, max_frames: int | None = 
             return
     if reader.stopped_early:
         raise ValueError(reader.stopped_early)
-
-
-def sgbm_disparity(left: np.ndarray, right: np.ndarray, *, max_disparity: int, channel_order: str) -> np.ndarray:
-    """OpenCV StereoSGBM in the configuration Middlebury lists as SGBM2 (full 8-path dynamic
-    programming, 3x3 blocks, P1/P2 = 8/32 x channels x block area); invalid pixels are NaN."""
-    block = 3
-    matcher = cv2.StereoSGBM_create(
-        minDisparity=0, numDisparities=16 * math.ceil(max_disparity / 16), blockSize=block,
-        P1=8 * 3 * block**2, P2=32 * 3 * block**2, disp12MaxDiff=1, uniquenessRatio=10,
-        speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_HH,
-    )
-    convert = cv2.COLOR_RGB2BGR if channel_order == "rgb" else None
-    views = [cv2.cvtColor(view, convert) if convert is not None and view.ndim == 3 else view for view in (left, right)]
-    disparity = matcher.compute(*views).astype(np.float32) / 16.0
-    disparity[disparity < 0] = np.nan
-    return disparity

@@ -59,6 +59,12 @@ def build_parser() -> argparse.ArgumentParser:
     accuracy.add_argument("--strip-heights", type=int, nargs="+", default=[], metavar="ROWS",
                           help="also score motorcycle on full-width strips of these heights (top and bottom "
                                "averaged): accuracy against image extent")
+    accuracy.add_argument("--search-ranges", type=int, nargs="+", metavar="PX",
+                          help="score the search-range matrix instead: driving scenes at each --sizes whose "
+                               "disparities reach ~90%% of each range, and motorcycle, at every range")
+    accuracy.add_argument("--sizes", type=parse_size, nargs="+", default=[(768, 512), (1280, 720), (1536, 1024)],
+                          metavar="WxH", help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024)")
+    accuracy.add_argument("--figure", type=Path, help="with --search-ranges: write the stage-3 heat map here (PNG)")
     accuracy.add_argument("--json", type=Path, help="also write the report here")
     return parser
 
@@ -69,8 +75,14 @@ def accuracy_main(args: argparse.Namespace) -> int:
     from ..matcher import default_weights_path
 
     try:
-        report = accuracy.run(args.weights or str(default_weights_path()), pool=args.pool, frames=args.frames,
-                              strip_heights=args.strip_heights)
+        weights = args.weights or str(default_weights_path())
+        if args.search_ranges:
+            report = accuracy.range_matrix(weights, sizes=args.sizes, search_ranges=args.search_ranges,
+                                           frames=args.frames)
+            if args.figure:
+                accuracy.plot_matrix(report, args.figure)
+            return _emit(accuracy.format_matrix_report(report), report, args.json)
+        report = accuracy.run(weights, pool=args.pool, frames=args.frames, strip_heights=args.strip_heights)
     except (FileNotFoundError, CheckpointError, ValueError) as error:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 from pathlib import Path
 
 import cv2
@@ -11,7 +12,7 @@ import numpy as np
 import torch
 
 from ..checkpoint import CheckpointError
-from ..matcher import BACKENDS, StereoMatcher
+from ..matcher import BACKENDS, DEFAULT_MAX_DISPARITY, SearchRangeWarning, StereoMatcher
 from ..model import STAGES, HSMNet
 from ..visualize import colorize_disparity
 
@@ -30,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: the weights shipped with hsm_ros)")
     weights.add_argument("--random-weights", action="store_true",
                          help="untrained network: exercises the pipeline, the disparities mean nothing")
-    parser.add_argument("--max-disparity", type=float, default=256, help="search range in input pixels (default 256)")
+    parser.add_argument("--max-disparity", type=float, default=DEFAULT_MAX_DISPARITY,
+                        help=f"search range in input pixels (default {DEFAULT_MAX_DISPARITY})")
     parser.add_argument("--scale", type=float, default=1.0, help="input scale, e.g. 1, 0.5, 0.25 (default 1)")
     parser.add_argument("--stages", type=int, default=STAGES[-1], choices=STAGES[1:],
                         help="compute stages 1 .. K (default 3)")
@@ -67,19 +69,22 @@ def main(argv: list[str] | None = None) -> int:
             print("hsm_disparity: warning: random weights, the disparities are meaningless", file=sys.stderr)
             torch.manual_seed(0)
             network = HSMNet()
-        matcher = StereoMatcher(
-            weights=args.weights,
-            network=network,
-            device=args.device,
-            max_disparity=args.max_disparity,
-            scale=args.scale,
-            entropy_threshold=args.entropy_threshold,
-            half_precision=args.half,
-            backend=args.backend,
-        )
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SearchRangeWarning)  # said below, once, in this tool's words
+            matcher = StereoMatcher(
+                weights=args.weights,
+                network=network,
+                device=args.device,
+                max_disparity=args.max_disparity,
+                scale=args.scale,
+                entropy_threshold=args.entropy_threshold,
+                half_precision=args.half,
+                backend=args.backend,
+            )
+        if matcher.range_warning is not None:
+            print(f"hsm_disparity: warning: {matcher.range_warning}", file=sys.stderr)
         args.out.mkdir(parents=True, exist_ok=True)
-        print(f"{left.shape[1]}x{left.shape[0]}, max disparity {matcher.network_max_disparity / args.scale:g} px, "
-              f"scale {args.scale:g}, device {matcher.device}")
+        print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}")
         print(f"{'stage':>5} {'volume':>7} {'stage ms':>9} {'total ms':>9}  file")
         for result in matcher.stages(left, right, channel_order="bgr", max_stage=args.stages):
             stem = args.out / f"stage_{result.stage}"

@@ -14,7 +14,8 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..bag.evaluate import sgbm_disparity
+from .. import visualize
+from ..sgbm import sgbm_disparity
 from ..datasets import Dataset, Frame
 from ..matcher import StereoMatcher
 from ..metrics import depth_range_metrics, disparity_metrics, kitti_counts, middlebury_metrics
@@ -162,17 +163,8 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot
-
-    return pyplot
-
-
 def _first_frame_figure(first: dict[str, np.ndarray], out: Path, *, max_disparity: float) -> None:
-    pyplot = _pyplot()
+    pyplot = visualize.pyplot()
     names = [name for name in first if name not in ("left", "ground truth")]
     figure, axes = pyplot.subplots(2, len(names) + 1, figsize=(4 * (len(names) + 1), 6), squeeze=False)
     axes[0, 0].imshow(first["left"])
@@ -195,7 +187,7 @@ def _first_frame_figure(first: dict[str, np.ndarray], out: Path, *, max_disparit
 
 
 def _errors_by_range_figure(report: dict[str, Any], out: Path) -> None:
-    pyplot = _pyplot()
+    pyplot = visualize.pyplot()
     methods = list(report["methods"])
     bins = ["all", *next(iter(report["methods"].values()))["ranges"]]
     figure, axes = pyplot.subplots(1, 2, figsize=(11, 4))

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import visualize
 from ..datasets import Frame
 from ..matcher import StereoMatcher
 from ..metrics import disparity_metrics, kitti_interpolate_background
@@ -124,10 +125,7 @@ def write_sweeps(report: dict[str, Any], out: str | Path) -> list[Path]:
 
 
 def _plot(kind: str, result: dict[str, Any], path: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot
+    pyplot = visualize.pyplot()
 
     figure, axes = pyplot.subplots(1, 2, figsize=(10, 3.6))
     for name, values in result["methods"].items():

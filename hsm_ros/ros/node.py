@@ -8,6 +8,7 @@ import math
 import sys
 import threading
 import time
+import warnings
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -26,7 +27,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, StageCostEstimator
-from ..matcher import MatchResult, StereoMatcher, default_weights_path
+from ..matcher import MatchResult, SearchRangeWarning, StereoMatcher, default_weights_path
 from ..model import HSMNet, STAGES
 from .convert import InputError, confidence, depth, disparity_message, float_image, image_to_array, stereo_geometry
 from .parameters import PARAMETERS, NodeSettings, ParameterSpec
@@ -38,7 +39,12 @@ THROTTLE_S = 5.0
 
 
 class Matcher(Protocol):
+    #: Why the search range is one the weights were not validated at, or None.
+    range_warning: str | None
+
     def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: str, max_stage: int) -> Any: ...
+
+    def describe_search(self) -> str: ...
 
 
 MatcherFactory = Callable[[NodeSettings], Matcher]
@@ -73,16 +79,25 @@ class NetworkMatcherFactory:
     """Builds StereoMatchers, loading each (weights, device) network once."""
 
     def __init__(self) -> None:
-        self._networks: dict[tuple[str, str], HSMNet] = {}
+        self._networks: dict[tuple[str, str], tuple[HSMNet, dict[str, Any]]] = {}
 
     def __call__(self, settings: NodeSettings) -> StereoMatcher:
         key = (settings.weights, settings.device)
-        network = self._networks.get(key)
-        if network is None:
-            weights = settings.weights or default_weights_path()
-            network, _ = load_network(weights, device="cpu")
-        matcher = StereoMatcher(
+        loaded = self._networks.get(key)
+        if loaded is None:
+            loaded = load_network(settings.weights or default_weights_path(), device="cpu")
+        network, metadata = loaded
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", SearchRangeWarning)  # the node logs matcher.range_warning itself
+            matcher = self._build(network, metadata, settings)
+        self._networks = {key: loaded}  # keep only the network in use
+        return matcher
+
+    @staticmethod
+    def _build(network: HSMNet, metadata: dict[str, Any], settings: NodeSettings) -> StereoMatcher:
+        return StereoMatcher(
             network=network,
+            metadata=metadata,
             device=settings.device,
             max_disparity=settings.max_disparity,
             scale=settings.input_scale,
@@ -90,8 +105,6 @@ class NetworkMatcherFactory:
             half_precision=settings.half_precision,
             backend=settings.backend,
         )
-        self._networks = {key: network}  # keep only the network in use
-        return matcher
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -155,8 +168,13 @@ class HsmNode(Node):
         self._worker.start()
         self.get_logger().info(
             f"ready: device {settings.device}, weights {settings.weights or 'shipped default'}, "
-            f"max disparity {settings.max_disparity}, deadline {settings.deadline_ms:g} ms"
+            f"{self._matcher.describe_search()}, deadline {settings.deadline_ms:g} ms"
         )
+        self._warn_about_range(self._matcher)
+
+    def _warn_about_range(self, matcher: Matcher) -> None:
+        if matcher.range_warning is not None:
+            self.get_logger().warning(matcher.range_warning)
 
     # --- parameters -------------------------------------------------------------------------
     def _on_set_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> SetParametersResult:
@@ -169,6 +187,8 @@ class HsmNode(Node):
             if matcher is not None:
                 self._matcher = matcher
                 self._estimator = StageCostEstimator()  # stage costs of the old matcher no longer apply
+                self.get_logger().info(f"matcher rebuilt: {matcher.describe_search()}")
+                self._warn_about_range(matcher)
             if (candidate.approximate_sync, candidate.sync_tolerance_s, candidate.queue_size) != (
                 self._settings.approximate_sync, self._settings.sync_tolerance_s, self._settings.queue_size
             ):
@@ -304,6 +324,8 @@ class HsmNode(Node):
                 "deadline misses": statistics.deadline_misses,
                 "device": settings.device,
                 "deadline ms": settings.deadline_ms,
+                "search range": self._matcher.describe_search(),
+                "search range warning": self._matcher.range_warning or "",
                 "last error": statistics.last_error,
             }
             for stage in STAGES[1:]:
@@ -316,11 +338,11 @@ class HsmNode(Node):
 
     def _publish_diagnostics(self) -> None:
         values = self.diagnostic_values()
-        healthy = not values["last error"]
+        problems = [values[key] for key in ("last error", "search range warning") if values[key]]
         status = DiagnosticStatus(
-            level=DiagnosticStatus.OK if healthy else DiagnosticStatus.WARN,
+            level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
             name=f"{self.get_fully_qualified_name()}: stereo matching",
-            message="ok" if healthy else values["last error"],
+            message="; ".join(problems) or "ok",
             hardware_id=values["device"],
             values=[KeyValue(key=key, value=value) for key, value in values.items()],
         )

@@ -9,6 +9,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from ..matcher import DEFAULT_MAX_DISPARITY
+
 
 @dataclass(frozen=True)
 class ParameterSpec:
@@ -32,7 +34,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("deadline_reference", "arrival", "Where the budget starts: 'arrival' (when the pair is "
                   "complete at the node) or 'stamp' (the images' header stamp, on the node's clock).",
                   choices=("arrival", "stamp")),
-    ParameterSpec("max_disparity", 256, "Search range in input pixels (rounded up as the published code does: "
+    ParameterSpec("max_disparity", DEFAULT_MAX_DISPARITY, "Search range in input pixels (rounded up as the published code does: "
                   "scaled, to a multiple of 64, at least 128).", 1, 4096),
     ParameterSpec("input_scale", 1.0, "Scale the images by this before matching (paper: 1 = F, 0.5 = H, "
                   "0.25 = Q); disparities are always published at full resolution.", 0.05, 1.0),

@@ -23,6 +23,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
+from .. import visualize
 from ..checkpoint import load_checkpoint, load_training_state, save_checkpoint
 from ..matcher import StereoMatcher
 from ..metrics import disparity_metrics
@@ -205,10 +206,7 @@ def validation_series(validations: list[tuple[int, dict[str, Any]]]) -> dict[str
 
 
 def plot_curves(history: dict[str, Any], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot
+    pyplot = visualize.pyplot()
 
     figure, (loss_axis, validation_axis) = pyplot.subplots(1, 2, figsize=(11, 4))
     steps, losses = zip(*history["loss"]) if history["loss"] else ((), ())
