@@ -95,7 +95,7 @@ def search_range_warning(metadata: Mapping[str, Any], *, max_disparity: float, s
     largest = max(validated)
     return (f"max_disparity {max_disparity:g} at input_scale {scale:g} is a network search range of "
             f"{network_range} px, but these weights were validated at {', '.join(map(str, validated))} px only: "
-            f"expect poor depth. Keep max_disparity x input_scale within {min(validated)}..{largest} "
+            f"expect poor depth. Keep max_disparity x input_scale at most {largest} "
             f"(e.g. input_scale {min(1.0, largest / max_disparity):.3g} for max_disparity {max_disparity:g}).")
 
 
@@ -197,8 +197,8 @@ class StereoMatcher:
         started = time.perf_counter()
         if not 1 <= max_stage <= STAGES[-1]:
             raise ValueError(f"max_stage must be between 1 and {STAGES[-1]}, got {max_stage}")
-        left_rgb = _to_rgb(left, channel_order, "left")
-        right_rgb = _to_rgb(right, channel_order, "right")
+        left_rgb = as_rgb(left, channel_order, "left")
+        right_rgb = as_rgb(right, channel_order, "right")
         if left_rgb.shape != right_rgb.shape:
             raise ValueError(f"left and right images differ in size: {left.shape} vs {right.shape}")
         height, width = left_rgb.shape[:2]
@@ -267,7 +267,9 @@ def _resize(image: np.ndarray, size: tuple[int, int], interpolation: int) -> np.
     return cv2.resize(image, (size[1], size[0]), interpolation=interpolation)
 
 
-def _to_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str) -> np.ndarray:
+def as_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str = "image") -> np.ndarray:
+    """uint8 ``(H, W)`` mono (replicated), ``(H, W, 1)`` or ``(H, W, 3)`` in ``channel_order`` -> uint8 RGB
+    ``(H, W, 3)``; the one colour conversion of the package. ValueError naming ``name`` otherwise."""
     if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
         found = image.dtype if isinstance(image, np.ndarray) else type(image).__name__
         raise ValueError(f"{name} image must be a uint8 numpy array, got {found}")
@@ -281,7 +283,7 @@ def _to_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str) -> np.nda
         raise ValueError(f"{name} image is empty: shape {image.shape}")
     if image.ndim == 2:
         return np.repeat(image[:, :, None], 3, axis=2)
-    return image[:, :, ::-1] if channel_order == "bgr" else image
+    return np.ascontiguousarray(image[:, :, ::-1]) if channel_order == "bgr" else image
 
 
 def parse_device(device: str | torch.device) -> torch.device:

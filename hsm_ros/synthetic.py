@@ -21,30 +21,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-#: scikit-image photographs used as textures (file name, metres per texel).
+from .datasets.frame import Frame
+
+#: scikit-image photographs used as textures (file names).
 OBJECT_TEXTURES = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "camera.png", "coins.png",
                    "page.png", "text.png", "moon.png", "color.png", "hubble_deep_field.jpg", "ihc.png", "horse.png")
 ROAD_TEXTURE, WALL_TEXTURE, VERGE_TEXTURE = "gravel.png", "brick.png", "grass.png"
 CAMERA_HEIGHT_M = 1.6
 SKY_DEPTH_M = 5000.0
 MIP_LEVELS = 6
-
-
-@dataclass(frozen=True)
-class StereoFrame:
-    """One rectified frame: uint8 RGB views ``(H, W, 3)``, the left view's ground truth.
-
-    ``disparity`` (float32 px, ``x_left - x_right``) and ``depth`` (float32 m) are dense;
-    ``visible_in_right`` marks left pixels whose 3D point the right camera sees.
-    """
-
-    left: np.ndarray
-    right: np.ndarray
-    disparity: np.ndarray
-    depth: np.ndarray
-    visible_in_right: np.ndarray
-    focal_length: float
-    baseline: float
 
 
 @dataclass(frozen=True)
@@ -70,7 +55,7 @@ class Scene:
     surfaces: list[Surface] = field(default_factory=list)
 
     def render(self, *, width: int, height: int, focal_length: float, baseline: float, z: float = 0.0,
-               noise: float = 0.0, seed: int = 0) -> StereoFrame:
+               noise: float = 0.0, seed: int = 0) -> Frame:
         left_rgb, left_depth = self._render_view(width, height, focal_length, np.array([0.0, 0.0, z]))
         right_rgb, right_depth = self._render_view(width, height, focal_length, np.array([baseline, 0.0, z]))
         disparity = (focal_length * baseline / left_depth).astype(np.float32)
@@ -82,8 +67,8 @@ class Scene:
         visible = (columns >= 0) & (np.abs(seen_depth - left_depth) <= 0.02 * left_depth)
         rng = np.random.default_rng(seed)
         views = [self._quantise(view, noise, rng) for view in (left_rgb, right_rgb)]
-        return StereoFrame(views[0], views[1], disparity, left_depth.astype(np.float32), visible,
-                           focal_length, baseline)
+        return Frame(name=f"z={z:g}m", left=views[0], right=views[1], ground_truth=disparity, nonoccluded=visible,
+                     focal_length=focal_length, baseline=baseline)
 
     @staticmethod
     def _quantise(view: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
@@ -299,7 +284,7 @@ def stereo_rig(*, width: int, height: int, max_disparity: float) -> tuple[float,
 
 
 def drive(*, width: int, height: int, max_disparity: float, frames: int, fps: float = 10.0,
-          speed_m_s: float = 8.0, seed: int = 0, noise: float = 1.0) -> Iterator[StereoFrame]:
+          speed_m_s: float = 8.0, seed: int = 0, noise: float = 1.0) -> Iterator[Frame]:
     """Frames of one scene with the camera driving forward at ``speed_m_s``."""
     focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=max_disparity)
     rng = np.random.default_rng(seed)

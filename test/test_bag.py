@@ -39,7 +39,7 @@ def test_rosbags_reads_topics_types_counts_stamps_and_geometry(bag):
     for name, t, message in decoded:
         assert message.header.stamp.sec * 10**9 + message.header.stamp.nanosec == t
         if name == TOPICS["right_info"]:
-            assert message.p[3] == pytest.approx(-message.p[0] * 0.54) or message.p[3] < 0
+            assert message.p[3] == pytest.approx(-message.p[0] * 0.54)  # stereo_rig's baseline for this size
         if name == TOPICS["left_info"]:
             assert message.p[3] == 0 and (message.width, message.height) == (WIDTH, HEIGHT)
         if name == TOPICS["ground_truth"]:
@@ -120,6 +120,32 @@ def test_reader_errors(tmp_path, case):
 def test_writer_refuses_to_overwrite(bag):
     with pytest.raises(BagError, match="already exists"):
         BagWriter(bag)
+
+
+def test_a_failed_write_leaves_the_existing_bag_as_it_was(bag, tmp_path):
+    copy = tmp_path / "copy"
+    with BagReader(bag) as reader, BagWriter(copy) as writer:
+        for message in reader.messages():
+            writer.write(message.topic, message.decode(), message.log_time_ns)
+    before = sorted((path.name, path.stat().st_size) for path in copy.iterdir())
+    with pytest.raises(RuntimeError, match="interrupted"), BagWriter(copy, overwrite=True) as writer:
+        writer.write("/only", next(BagReader(bag).messages()).decode(), 1)
+        raise RuntimeError("interrupted")
+    assert sorted((path.name, path.stat().st_size) for path in copy.iterdir()) == before
+    assert sorted(path.name for path in tmp_path.iterdir()) == ["copy"]  # no staging directory left
+    with BagWriter(copy, overwrite=True) as writer:  # a complete write replaces it
+        writer.write("/only", next(BagReader(bag).messages()).decode(), 1)
+    with BagReader(copy) as reader:
+        assert [message.topic for message in reader.messages()] == ["/only"]
+
+
+def test_messages_come_in_time_order_across_topics(bag):
+    with BagReader(bag) as reader:
+        messages = list(reader.messages())
+    times = [message.log_time_ns for message in messages]
+    assert times == sorted(times)
+    # Each stamp's five messages come together, not each topic's messages one after the other.
+    assert len({message.topic for message in messages[: len(TYPES)]}) == len(TYPES)
 
 
 def test_unknown_message_type():

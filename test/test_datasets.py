@@ -10,7 +10,6 @@ import cv2
 import numpy as np
 import pytest
 
-from hsm_ros.bag.evaluate import evaluation_frames
 from hsm_ros.sgbm import sgbm_disparity
 from hsm_ros.cli.evaluate import main
 from hsm_ros.datasets import (Bag, DatasetError, Folder, Kitti, Middlebury2003, Middlebury2014, Motorcycle, PfmError,
@@ -222,15 +221,28 @@ def test_folder_layout_every_ground_truth_encoding(tmp_path):
         list(dataset.frames())
 
 
-def test_bag_frames_are_rgb_with_geometry():
+def test_bag_frames_are_rgb_with_geometry(tmp_path):
+    from hsm_ros.bag.io import BagReader, BagWriter
+    from hsm_ros.ros.convert import array_to_image, image_to_array
+
     dataset = open_dataset(SAMPLE)
     assert isinstance(dataset, Bag)
     frame = next(dataset.frames())
-    raw = next(evaluation_frames(SAMPLE))
-    expected = raw.left if raw.channel_order == "rgb" else raw.left[:, :, ::-1]
-    np.testing.assert_array_equal(frame.left, expected)
-    assert frame.focal_length == raw.focal_length and frame.baseline == raw.baseline and frame.name == str(raw.stamp_ns)
-    assert len(list(dataset.frames(max_frames=2))) == 2
+    assert frame.focal_length > 0 and frame.baseline > 0 and len(list(dataset.frames(max_frames=2))) == 2
+    # The same bag with its left images stored as bgr8: the frames come out the same, in RGB.
+    with BagReader(SAMPLE) as reader, BagWriter(tmp_path / "bgr") as writer:
+        for message in reader.messages():
+            decoded = message.decode()
+            if message.topic == "/left/image_rect":
+                rgb, order = image_to_array(decoded)
+                assert order == "rgb"
+                decoded = array_to_image(np.ascontiguousarray(rgb[:, :, ::-1]), encoding="bgr8",
+                                         header=decoded.header)
+            writer.write(message.topic, decoded, message.log_time_ns)
+    converted = next(open_dataset(tmp_path / "bgr").frames())
+    assert frame.name == converted.name
+    np.testing.assert_array_equal(converted.left, frame.left)
+    np.testing.assert_array_equal(converted.right, frame.right)
 
 
 def test_motorcycle_by_name():

@@ -32,7 +32,7 @@ def test_report_figures_and_consistency(tmp_path, reference_dir, capsys):
 
 def test_sgbm_is_a_real_anchor_on_the_synthetic_scene():
     frame = next(evaluation_frames(SAMPLE))
-    disparity = sgbm_disparity(frame.left, frame.right, max_disparity=96, channel_order=frame.channel_order)
+    disparity = sgbm_disparity(frame.left, frame.right, max_disparity=96, channel_order="rgb")
     metrics = disparity_metrics(disparity, frame.ground_truth, np.isfinite(disparity))
     assert metrics["bad4"] < 25, metrics  # where SGBM answers, it is mostly right
 

@@ -12,8 +12,8 @@ from rclpy.parameter import Parameter
 from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, camera_infos
 
 from hsm_ros.matcher import MatchResult, StereoMatcher
-from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient, stamped_header
-from hsm_ros.ros.convert import array_to_image
+from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
+from hsm_ros.ros.convert import array_to_image, stamped_header
 from hsm_ros.ros.node import HsmNode
 
 HEIGHT, WIDTH = 96, 160

@@ -8,11 +8,11 @@ from hsm_ros.synthetic import drive, stereo_rig, textured_pair
 
 
 def _warp_error(frame, extra_shift: float = 0.0) -> np.ndarray:
-    height, width = frame.disparity.shape
-    columns = np.arange(width, dtype=np.float32)[None, :] - frame.disparity - extra_shift
+    height, width = frame.ground_truth.shape
+    columns = np.arange(width, dtype=np.float32)[None, :] - frame.ground_truth - extra_shift
     rows = np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
     warped = cv2.remap(frame.right.astype(np.float32), columns, rows, cv2.INTER_LINEAR)
-    return np.abs(warped - frame.left.astype(np.float32)).mean(axis=-1)[frame.visible_in_right]
+    return np.abs(warped - frame.left.astype(np.float32)).mean(axis=-1)[frame.nonoccluded]
 
 
 @pytest.fixture(scope="module")
@@ -32,17 +32,16 @@ def test_warping_the_right_view_by_the_ground_truth_gives_the_left(frames):
 def test_frames_have_range_occlusions_and_motion(frames):
     first, second = frames
     assert first.left.shape == first.right.shape == (240, 320, 3) and first.left.dtype == np.uint8
-    assert first.disparity.max() <= 96 and first.disparity.max() > 40  # near things fill the range
-    assert first.disparity.min() < 1  # the far sky
-    assert 0.02 < 1 - first.visible_in_right.mean() < 0.4  # occlusions exist, but not everywhere
+    assert first.ground_truth.max() <= 96 and first.ground_truth.max() > 40  # near things fill the range
+    assert first.ground_truth.min() < 1  # the far sky
+    assert 0.02 < 1 - first.nonoccluded.mean() < 0.4  # occlusions exist, but not everywhere
     assert not np.array_equal(first.left, second.left), "the camera did not move"
-    np.testing.assert_allclose(first.depth * first.disparity, first.focal_length * first.baseline, rtol=1e-4)
 
 
 def test_deterministic_given_a_seed():
     one, two = (next(drive(width=64, height=48, max_disparity=32, frames=1, seed=9)) for _ in range(2))
     np.testing.assert_array_equal(one.left, two.left)
-    np.testing.assert_array_equal(one.disparity, two.disparity)
+    np.testing.assert_array_equal(one.ground_truth, two.ground_truth)
     other = next(drive(width=64, height=48, max_disparity=32, frames=1, seed=10))
     assert not np.array_equal(one.left, other.left)
 

@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..ros.client import stamped_header
-from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stereo_camera_infos
+from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stamped_header, stereo_camera_infos
 from ..synthetic import drive
 from .io import BagWriter
 
@@ -51,7 +50,7 @@ def make_bag(
                                                         baseline=frame.baseline)
             left_info.header, right_info.header = left_header, right_header
             geometry = StereoGeometry(frame.focal_length, frame.baseline, 0.0)
-            ground_truth = disparity_image(frame.disparity, geometry, left_header, max_disparity=float(max_disparity),
+            ground_truth = disparity_image(frame.ground_truth, geometry, left_header, max_disparity=float(max_disparity),
                                            delta_d=1.0 / 16)
             messages = (
                 (TOPICS["left_info"], left_info), (TOPICS["right_info"], right_info),

@@ -111,7 +111,7 @@ def driving_frames(width: int, height: int, *, largest_disparity: float, count: 
     for index in range(count):
         frame = next(drive(width=width, height=height, max_disparity=largest_disparity / 0.95, frames=1,
                            seed=seed + index))
-        frames.append((frame.left, frame.right, frame.disparity))
+        frames.append((frame.left, frame.right, frame.ground_truth))
     return frames
 
 

@@ -19,7 +19,7 @@ from tqdm import tqdm
 from ..matcher import StereoMatcher
 from ..model import STAGES
 from ..ros.client import NodeProcess, RosSession, StereoClient
-from ..ros.convert import stereo_camera_infos
+from ..ros.convert import header_stamp_ns, stereo_camera_infos
 
 
 @dataclass(frozen=True)
@@ -74,7 +74,7 @@ def node_latencies(
             arrivals = {}
             for stage in STAGES[1:]:
                 for message, received_at in client.received[f"disparity/stage_{stage}"]:
-                    if message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec == stamp_ns:
+                    if header_stamp_ns(message.header) == stamp_ns:
                         arrivals[stage] = received_at - published_at
             for stage, latency in arrivals.items():
                 stage_latencies[stage].append(latency)

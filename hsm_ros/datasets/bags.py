@@ -5,15 +5,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
-
 from .frame import Dataset, Frame
-
-
-def _rgb(image: np.ndarray, channel_order: str) -> np.ndarray:
-    if image.ndim == 2:
-        return np.repeat(image[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(image[:, :, ::-1]) if channel_order == "bgr" else image
 
 
 class Bag(Dataset):
@@ -32,7 +24,4 @@ class Bag(Dataset):
     def frames(self, *, max_frames: int | None = None) -> Iterator[Frame]:
         from ..bag.evaluate import evaluation_frames
 
-        for frame in evaluation_frames(self.path, max_frames=max_frames):
-            yield Frame(name=str(frame.stamp_ns), left=_rgb(frame.left, frame.channel_order),
-                        right=_rgb(frame.right, frame.channel_order), ground_truth=frame.ground_truth,
-                        focal_length=frame.focal_length, baseline=frame.baseline)
+        yield from evaluation_frames(self.path, max_frames=max_frames)

@@ -110,7 +110,7 @@ class HSMNet(nn.Module):
         for stage, features in self._features(left, right, max_disparity=max_disparity, last_level=last_stage):
             if stage < first_stage:
                 continue
-            cost = self.decoders[stage].cost(features)
+            cost = self._decoder(stage, "cost", features)
             # Stage 1 regresses over the 1/32 volume's own bins, as the published test path
             # does; the 1/64 head (stage 0) goes through D/16 bins, as it is supervised.
             num_bins = max_disparity // 32 if stage == 1 else max_disparity // 16
@@ -139,7 +139,7 @@ class HSMNet(nn.Module):
         num_bins = max_disparity // 16
         predictions = []
         for level, features in self._features(left, right, max_disparity=max_disparity, last_level=STAGES[-1]):
-            cost = self.decoders[level].cost(features)
+            cost = self._decoder(level, "cost", features)
             # Under bf16/fp16 autocast the softmax and the regression still run in float32: a
             # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
             with torch.autocast(device_type=cost.device.type, enabled=False):
@@ -169,16 +169,21 @@ class HSMNet(nn.Module):
             num_bins = max_disparity // DESCRIPTOR_SCALES[level]
             volume = self.build_volume(descriptor[:batch], descriptor[batch:], num_bins)
             if features is not None:
-                volume = torch.cat((self.decoders[level - 1].upsample(features), volume), dim=1)
-            if level == 0 and torch.is_autocast_enabled(volume.device.type):
-                # The 1/64 level runs in float32 under autocast: on the CPU, bf16 gave NaN weight
-                # gradients there (2 bins at a 128 px range, torch 2.13, oneDNN), and the level
-                # costs under 1 % of the network.
-                with torch.autocast(device_type=volume.device.type, enabled=False):
-                    features = self.decoders[level].aggregate(volume.float())
-            else:
-                features = self.decoders[level].aggregate(volume)
+                volume = torch.cat((self._decoder(level - 1, "upsample", features), volume), dim=1)
+            features = self._decoder(level, "aggregate", volume)
             yield level, features
+
+    def _decoder(self, level: int, method: str, tensor: torch.Tensor) -> torch.Tensor:
+        """``decoders[level].<method>(tensor)``, the 1/64 decoder in float32 under autocast.
+
+        On the CPU (torch 2.13, oneDNN, 2 threads) bf16 gave NaN weight gradients in the 1/64
+        decoder now and then (2 bins at a 128 px range); it costs under 1 % of the network.
+        """
+        call = getattr(self.decoders[level], method)
+        if level != 0 or not torch.is_autocast_enabled(tensor.device.type):
+            return call(tensor)
+        with torch.autocast(device_type=tensor.device.type, enabled=False):
+            return call(tensor.float())
 
 
 def _upsample_cost(cost: torch.Tensor, *, num_bins: int, size: torch.Size) -> torch.Tensor:

@@ -26,7 +26,7 @@ from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
 from ..model import STAGES
-from .convert import array_to_image
+from .convert import array_to_image, stamped_header
 from .transport import use_large_data_transport
 
 #: What hsm_node publishes (relative names) and the message types.
@@ -175,9 +175,3 @@ class NodeProcess:
             self.process.kill()
             self.log, _ = self.process.communicate()
         return self.process.returncode
-
-
-def stamped_header(stamp_ns: int, frame_id: str = "camera") -> Header:
-    header = Header(frame_id=frame_id)
-    header.stamp.sec, header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
-    return header

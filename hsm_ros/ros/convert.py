@@ -19,6 +19,18 @@ from stereo_msgs.msg import DisparityImage
 
 from ..matcher import MatchResult
 
+
+def stamped_header(stamp_ns: int, frame_id: str = "camera") -> Header:
+    """A header stamped ``stamp_ns`` nanoseconds (the inverse of :func:`header_stamp_ns`)."""
+    header = Header(frame_id=frame_id)
+    header.stamp.sec, header.stamp.nanosec = divmod(stamp_ns, 1_000_000_000)
+    return header
+
+
+def header_stamp_ns(header: Header) -> int:
+    """A header's stamp in nanoseconds."""
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
 #: encoding -> (channels, bytes per channel, channel order handed to the matcher)
 ENCODINGS = {
     "rgb8": (3, 1, "rgb"),
@@ -43,7 +55,7 @@ class StereoGeometry:
     principal_point_offset: float  # cx_left - cx_right, pixels
 
 
-def image_to_array(message: Image, *, max_pixels: int) -> tuple[np.ndarray, str]:
+def image_to_array(message: Image, *, max_pixels: int | None = None) -> tuple[np.ndarray, str]:
     """An Image as uint8 ``(H, W)`` or ``(H, W, 3)`` and its channel order ("rgb" or "bgr")."""
     if message.encoding not in ENCODINGS:
         raise InputError(f"unsupported encoding '{message.encoding}' (expected one of {', '.join(ENCODINGS)})")
@@ -51,7 +63,7 @@ def image_to_array(message: Image, *, max_pixels: int) -> tuple[np.ndarray, str]
     height, width, step = message.height, message.width, message.step
     if height == 0 or width == 0:
         raise InputError(f"empty image ({width}x{height})")
-    if height * width > max_pixels:
+    if max_pixels is not None and height * width > max_pixels:
         raise InputError(f"image of {width}x{height} = {height * width} pixels exceeds the limit of {max_pixels}")
     if step < width * channels * depth:
         raise InputError(f"step {step} is smaller than width {width} x {channels * depth} bytes per pixel")

@@ -27,9 +27,10 @@ from stereo_msgs.msg import DisparityImage
 
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, StageCostEstimator
-from ..matcher import MatchResult, SearchRangeWarning, StereoMatcher, default_weights_path
+from ..matcher import MatchResult, SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path
 from ..model import HSMNet, STAGES
-from .convert import InputError, confidence, depth, disparity_message, float_image, image_to_array, stereo_geometry
+from .convert import (InputError, confidence, depth, disparity_message, float_image, header_stamp_ns, image_to_array,
+                      stereo_geometry)
 from .parameters import PARAMETERS, NodeSettings, ParameterSpec
 from .sync import StereoSynchronizer
 from .transport import use_large_data_transport
@@ -123,10 +124,6 @@ def _qos(reliability: str, depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=policy)
 
 
-def _stamp_ns(message: Image) -> int:
-    return message.header.stamp.sec * 1_000_000_000 + message.header.stamp.nanosec
-
-
 class HsmNode(Node):
     """The anytime HSM node (see the README for topics and parameters)."""
 
@@ -207,7 +204,7 @@ class HsmNode(Node):
     # --- input callbacks (never block on the network) ---------------------------------------
     def _on_image(self, side: str, message: Image) -> None:
         with self._lock:
-            pair = self._synchronizer.add(side, _stamp_ns(message), message)
+            pair = self._synchronizer.add(side, header_stamp_ns(message.header), message)
             if pair is None:
                 return
             self.statistics.frames_received += 1
@@ -263,12 +260,11 @@ class HsmNode(Node):
             raise InputError(
                 f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
             )
-        if right.ndim == 3 and right_order != left_order:
-            right = np.ascontiguousarray(right[:, :, ::-1])
+        left, right = as_rgb(left, left_order, "left"), as_rgb(right, right_order, "right")
         geometry = stereo_geometry(frame.left_info, frame.right_info)
         header = frame.left.header
         run = AnytimeRun(
-            matcher.stages(left, right, channel_order=left_order, max_stage=settings.max_stage),
+            matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
             estimator=estimator,
             workload=left.shape[:2],
             deadline_s=self._deadline_s(frame, settings),

@@ -42,7 +42,7 @@ def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, he
         frame = scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
                              noise=float(rng.uniform(0.0, 2.0)), seed=int(rng.integers(1 << 30)))
         temporary = path.with_suffix(".tmp.npz")
-        np.savez(temporary, left=frame.left, right=frame.right, disparity=frame.disparity)
+        np.savez(temporary, left=frame.left, right=frame.right, disparity=frame.ground_truth)
         os.replace(temporary, path)
     return paths
 
