@@ -15,17 +15,21 @@ def test_node_benchmark_report(tmp_path, reference_dir, capsys):
                  "--deadline-ms", "0", "--json", str(report_path)])
     assert code == 0
     report = json.loads(report_path.read_text())
-    assert report["size"] == [240, 320] and report["frames"] == 1
+    assert report["size"] == [240, 320] and report["frames"] == 1 and report["max_disparity"] == "node default"
     node = report["node"]["0.0"]
+    assert node["frames_answered"] == 3 and node["frames_lost"] == 0  # 1 frame after 2 warm-up frames
     for stage in ("1", "2", "3"):
         matcher, through_dds = report["matcher"][stage]["p50"], node["stages"][stage]["p50"]
-        assert 0 < matcher < 60
-        assert through_dds != through_dds or 0 < through_dds < 60  # NaN only if the one frame was lost
+        assert 0 < matcher < 60 and 0 < through_dds < 60
     stage_times = [node["stages"][stage]["p50"] for stage in ("1", "2", "3")]
-    assert stage_times == sorted(stage_times) or any(t != t for t in stage_times), "stages out of order"
-    assert node["frames_answered"] + node["frames_lost"] == 3  # 1 frame after 2 warm-up frames
-    assert node["final_stage_share"]["3"] == 1.0 or node["frames_answered"] < 3
-    assert "| 0 | 3 |" in capsys.readouterr().out
+    assert stage_times == sorted(stage_times), "stages out of order"
+    assert node["final_stage_share"]["3"] == 1.0
+    # Random weights: the scores exist for every topic and are poor, not perfect.
+    assert set(node["accuracy"]) == {"stage 1", "stage 2", "stage 3", "disparity"}
+    assert node["accuracy"]["disparity"] == node["accuracy"]["stage 3"]
+    assert all(10 < values["bad4"] <= 100 for values in node["accuracy"].values())
+    output = capsys.readouterr().out
+    assert "| 0 | 3 |" in output and "| 0 | disparity |" in output
 
 
 def test_bad_size_is_an_argument_error(capsys):

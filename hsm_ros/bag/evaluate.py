@@ -11,9 +11,9 @@ import numpy as np
 
 from ..datasets.frame import Frame
 from ..matcher import as_rgb
-from ..ros.convert import header_stamp_ns, image_to_array, stereo_geometry
+from ..ros.convert import disparity_array, header_stamp_ns, image_to_array, stereo_geometry
 from .io import BagError, BagReader
-from .make import TOPICS, ground_truth_disparity
+from .make import TOPICS
 
 
 def evaluation_frames(path: str | os.PathLike[str], *, max_frames: int | None = None) -> Iterator[Frame]:
@@ -43,7 +43,7 @@ def _frames(reader: BagReader, *, max_frames: int | None) -> Iterator[Frame]:
         del pending[stamp]
         left, right = (as_rgb(*image_to_array(parts[side]), side) for side in ("left", "right"))
         geometry = stereo_geometry(infos["left"], infos["right"])
-        truth = ground_truth_disparity(parts["truth"]) + np.float32(geometry.principal_point_offset)
+        truth = disparity_array(parts["truth"]) + np.float32(geometry.principal_point_offset)
         yield Frame(name=str(stamp), left=left, right=right, ground_truth=truth, focal_length=geometry.focal_length,
                     baseline=geometry.baseline)
         produced += 1

@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
 from tqdm import tqdm
 
 from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stamped_header, stereo_camera_infos
@@ -61,11 +60,3 @@ def make_bag(
             for topic, message in messages:
                 bag.write(topic, message, stamp_ns)
     return Path(out)
-
-
-def ground_truth_disparity(message) -> np.ndarray:
-    """The float32 disparity of a ground-truth DisparityImage (NaN where invalid)."""
-    image = np.frombuffer(bytes(message.image.data), dtype=np.float32).reshape(message.image.height,
-                                                                               message.image.width).copy()
-    image[image < message.min_disparity] = np.nan
-    return image

@@ -10,22 +10,17 @@ from __future__ import annotations
 
 import os
 import platform
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
+from ..datasets.frame import Frame
 from ..matcher import StereoMatcher
+from ..metrics import disparity_metrics
 from ..model import STAGES
 from ..ros.client import NodeProcess, RosSession, StereoClient
-from ..ros.convert import header_stamp_ns, stereo_camera_infos
-
-
-@dataclass(frozen=True)
-class Frame:
-    left: np.ndarray
-    right: np.ndarray
+from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
 
 
 def percentiles(values: list[float], points: tuple[int, ...] = (50, 90, 99)) -> dict[str, float]:
@@ -34,9 +29,10 @@ def percentiles(values: list[float], points: tuple[int, ...] = (50, 90, 99)) -> 
     return {f"p{point}": float(np.percentile(values, point)) for point in points}
 
 
-def matcher_latencies(frames: list[Frame], *, weights: str, max_disparity: int, warmup: int) -> dict[int, list[float]]:
+def matcher_latencies(frames: list[Frame], *, weights: str, max_disparity: int | None, warmup: int
+                      ) -> dict[int, list[float]]:
     """Per stage, the matcher's time from the call to the result (seconds), after ``warmup`` frames."""
-    matcher = StereoMatcher(weights=weights, max_disparity=max_disparity)
+    matcher = StereoMatcher(weights=weights, **({} if max_disparity is None else {"max_disparity": max_disparity}))
     latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
     for index, frame in enumerate(tqdm(frames, desc="matcher alone", unit="frame")):
         for result in matcher.stages(frame.left, frame.right):
@@ -46,13 +42,21 @@ def matcher_latencies(frames: list[Frame], *, weights: str, max_disparity: int, 
 
 
 def node_latencies(
-    frames: list[Frame], *, weights: str, max_disparity: int, deadline_ms: float, warmup: int, timeout_s: float = 60
+    frames: list[Frame], *, weights: str, max_disparity: int | None, deadline_ms: float, warmup: int,
+    timeout_s: float = 60
 ) -> dict[str, Any]:
-    """Run hsm_node in its own process and time every frame through DDS, one frame at a time."""
+    """Run hsm_node in its own process and time every frame through DDS, one frame at a time;
+    score what the subscriber receives against each frame's ground truth. ``max_disparity`` None
+    leaves the node's default."""
+    # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
+    # the node's default, may drop a camera-sized image between processes).
+    arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}", "-p", "input_qos:=reliable"]
+    if max_disparity is not None:
+        arguments += ["-p", f"max_disparity:={max_disparity}"]
     session = RosSession()
-    node = NodeProcess(session, ["-p", f"weights:={weights}", "-p", f"max_disparity:={max_disparity}",
-                                 "-p", f"deadline_ms:={float(deadline_ms)}"])
+    node = NodeProcess(session, arguments)
     stage_latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
+    scores: dict[str, list[dict[str, float]]] = {}
     final_latencies: list[float] = []
     final_stages: list[int] = []
     lost = 0
@@ -76,19 +80,27 @@ def node_latencies(
                 for message, received_at in client.received[f"disparity/stage_{stage}"]:
                     if header_stamp_ns(message.header) == stamp_ns:
                         arrivals[stage] = received_at - published_at
+                        scores.setdefault(f"stage {stage}", []).append(
+                            disparity_metrics(disparity_array(message), frame.ground_truth))
             for stage, latency in arrivals.items():
                 stage_latencies[stage].append(latency)
-            final_latencies.append(client.received["disparity"][-1][1] - published_at)
+            final, received_at = client.received["disparity"][-1]
+            final_latencies.append(received_at - published_at)
             final_stages.append(max(arrivals))
+            scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
     finally:
         node.stop()
         session.close()
     if lost == len(frames):
         raise TimeoutError(f"hsm_node answered none of {len(frames)} frames; its log ends:\n{node.log[-2000:]}")
-    return {"stages": stage_latencies, "final": final_latencies, "final_stages": final_stages, "lost": lost}
+    accuracy = {name: {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
+                for name, runs in scores.items()}
+    return {"stages": stage_latencies, "final": final_latencies, "final_stages": final_stages, "lost": lost,
+            "accuracy": accuracy}
 
 
-def run(frames: list[Frame], *, weights: str, max_disparity: int, deadlines_ms: list[float], warmup: int) -> dict:
+def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int
+        ) -> dict:
     """The whole benchmark: the matcher alone, then the node once per deadline."""
     alone = matcher_latencies(frames, weights=weights, max_disparity=max_disparity, warmup=warmup)
     report: dict[str, Any] = {
@@ -96,7 +108,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int, deadlines_ms: 
                     "cpus": os.cpu_count()},
         "frames": len(frames) - warmup,
         "size": list(frames[0].left.shape[:2]),
-        "max_disparity": max_disparity,
+        "max_disparity": max_disparity if max_disparity is not None else "node default",
         "matcher": {stage: percentiles(values) for stage, values in alone.items()},
         "node": {},
     }
@@ -117,6 +129,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int, deadlines_ms: 
             "deadline_overshoot_p99": percentiles(overshoot)["p99"] if overshoot else None,
             "frames_lost": measured["lost"],
             "frames_answered": len(frames) - measured["lost"],
+            "accuracy": measured["accuracy"],
         }
     return report
 
@@ -142,4 +155,11 @@ def format_table(report: dict) -> str:
                 f"{measured['p50'] * 1e3:.1f} | {measured['p90'] * 1e3:.1f} | {measured['p99'] * 1e3:.1f} | "
                 f"{overhead * 1e3:.1f} | {node['final_stage_share'][stage]:.0%} | {overshoot} | {node['frames_lost']} |"
             )
+    lines += ["", "What the subscriber received, against each frame's ground truth (every pixel with ground truth):", "",
+              "| deadline ms | topic | bad-2 % | bad-4 % | avgerr px |", "|---|---|---|---|---|"]
+    for deadline_ms, node in report["node"].items():
+        for name, values in node["accuracy"].items():
+            topic = "disparity" if name == "disparity" else f"disparity/stage_{name.split()[-1]}"
+            lines.append(f"| {deadline_ms:g} | {topic} | {values['bad2']:.1f} | {values['bad4']:.1f} | "
+                         f"{values['avgerr']:.2f} |")
     return "\n".join(lines)

@@ -30,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--size", type=parse_size, default=(640, 480),
                       help="synthetic frame size WxH when no bag is given (default 640x480)")
     node.add_argument("--frames", type=int, default=12, help="frames per run, after 2 warm-up frames (default 12)")
-    node.add_argument("--max-disparity", type=int, default=128, help="search range in pixels (default 128)")
+    node.add_argument("--max-disparity", type=int, help="search range in pixels (default: the node's default)")
     node.add_argument("--deadline-ms", type=float, nargs="+", default=[0.0],
                       help="one node run per deadline (0 = none; default 0)")
     node.add_argument("--json", type=Path, help="also write the report here")
@@ -134,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "model":
         return model_main(args)
     from ..bench import node as node_benchmark  # imports rclpy: only when asked for
+    import numpy as np
+
+    from ..datasets.frame import Frame
     from ..synthetic import textured_pair
 
     if args.frames < 1:
@@ -148,15 +151,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.bag is not None:
             from ..bag.evaluate import evaluation_frames
 
-            recorded = [node_benchmark.Frame(frame.left, frame.right)
-                        for frame in evaluation_frames(args.bag, max_frames=args.frames + warmup)]
+            recorded = list(evaluation_frames(args.bag, max_frames=args.frames + warmup))
             if not recorded:
                 raise ValueError(f"{args.bag}: no complete stereo frame")
             frames = [recorded[index % len(recorded)] for index in range(args.frames + warmup)]
         else:
             width, height = args.size
-            frames = [node_benchmark.Frame(*textured_pair(height, width, shift=16, seed=seed))
-                      for seed in range(args.frames + warmup)]
+            truth = np.full((height, width), 16.0, np.float32)
+            truth[:, :16] = np.nan  # the columns the right view does not see
+            frames = [Frame(name=f"textured {seed}", left=left, right=right, ground_truth=truth)
+                      for seed in range(args.frames + warmup)
+                      for left, right in [textured_pair(height, width, shift=16, seed=seed)]]
         report = node_benchmark.run(frames, weights=args.weights, max_disparity=args.max_disparity,
                                     deadlines_ms=args.deadline_ms, warmup=warmup)
     except (FileNotFoundError, ValueError, TimeoutError) as error:  # BagError is a ValueError

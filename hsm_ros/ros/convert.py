@@ -163,6 +163,15 @@ def disparity_image(
     return message
 
 
+def disparity_array(message: DisparityImage) -> np.ndarray:
+    """The float32 ``(H, W)`` values of a DisparityImage (the inverse of :func:`disparity_image`),
+    NaN where invalid (below ``min_disparity``)."""
+    image = np.frombuffer(bytes(message.image.data), dtype=np.float32).reshape(message.image.height,
+                                                                               message.image.width).copy()
+    image[image < message.min_disparity] = np.nan
+    return image
+
+
 def disparity_message(result: MatchResult, geometry: StereoGeometry, header: Header) -> DisparityImage:
     """A stage result as DisparityImage: ``max_disparity`` is the largest bin the stage
     evaluated (its bins sit at 0, delta_d, ...), ``delta_d`` the bin spacing."""
