@@ -90,6 +90,11 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tenso
     :class:`CheckpointError` naming the file for anything that is not a readable checkpoint.
     """
     path = Path(path)
+    return _weights(path, _read(path))
+
+
+def _read(path: Path) -> Mapping[str, Any]:
+    """The checkpoint file's content, loaded weights-only; CheckpointError for anything else."""
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
@@ -110,6 +115,11 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tenso
     for key, value in content["state_dict"].items():
         if not isinstance(value, torch.Tensor):
             raise CheckpointError(f"{path}: entry '{key}' is a {type(value).__name__}, not a tensor")
+    return content
+
+
+def _weights(path: Path, content: Mapping[str, Any]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """``(state_dict with our key names, metadata)`` of a checkpoint's content."""
     if content.get("format") == FORMAT:
         if content.get("version") != VERSION:
             raise CheckpointError(f"{path}: {FORMAT} version {content.get('version')!r}, this code reads {VERSION}")
@@ -127,12 +137,19 @@ def load_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tenso
 
 def load_training_state(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The ``training_state`` of an own checkpoint written by ``save_checkpoint``."""
+    return load_resumable(path)[2]
+
+
+def load_resumable(path: str | os.PathLike[str]
+                   ) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, Any]]:
+    """``(state_dict, metadata, training_state)`` of a run's checkpoint, from one read of the file,
+    with every check of :func:`load_checkpoint`."""
     path = Path(path)
-    load_checkpoint(path)  # every check of a weights load first
-    content = torch.load(path, map_location="cpu", weights_only=True)
+    content = _read(path)
+    state_dict, metadata = _weights(path, content)
     if "training_state" not in content:
         raise CheckpointError(f"{path}: holds weights but no training state to resume from")
-    return dict(content["training_state"])
+    return state_dict, metadata, dict(content["training_state"])
 
 
 def load_network(

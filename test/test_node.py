@@ -286,3 +286,16 @@ def test_stamp_reference_counts_from_the_header_stamp(session):
     client.publish_pair(left, right, stamp_ns=one_second_ago + 1)
     assert _final_stage(client, 3) == 1, "500 ms from a stamp 1 s old is already over"
     assert node.statistics.deadline_misses == 1
+
+
+def test_a_search_range_outside_the_validated_ones_is_reported_on_diagnostics(session):
+    # 1024 px is beyond every range the shipped weights were validated at.
+    node, client = _start(session, {"max_disparity": 1024})
+    status = client.wait_for("/diagnostics", 1)[-1].status[0]
+    values = {value.key: value.value for value in status.values}
+    assert "validated at" in values["search range warning"] and "input_scale" in values["search range warning"]
+    assert values["search range"] == "searching disparities 0-1024 input px (network range 1024 px at input_scale 1)"
+    assert status.level == status.WARN and values["search range warning"] in status.message
+    # A range they were validated at clears it.
+    assert node.set_parameters([Parameter("max_disparity", value=128)])[0].successful
+    assert node.diagnostic_values()["search range warning"] == ""

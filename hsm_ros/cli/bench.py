@@ -9,16 +9,7 @@ import sys
 from pathlib import Path
 
 from ..matcher import BACKENDS
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(part) for part in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must look like 640x480, got '{text}'") from None
-    if width < 1 or height < 1:
-        raise argparse.ArgumentTypeError(f"size must be positive, got '{text}'")
-    return width, height
+from . import parse_size
 
 
 def build_parser() -> argparse.ArgumentParser:

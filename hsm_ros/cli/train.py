@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .bench import parse_size
+from . import parse_size
 
 
 def build_parser() -> argparse.ArgumentParser:

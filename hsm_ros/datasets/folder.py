@@ -14,7 +14,7 @@ import numpy as np
 
 from .frame import Dataset, DatasetError, Frame, read_rgb
 from .kitti import read_kitti_disparity
-from .pfm import PfmError, read_pfm
+from .pfm import read_pfm
 
 SUBFOLDERS = ("left", "right", "disparity")
 
@@ -22,10 +22,7 @@ SUBFOLDERS = ("left", "right", "disparity")
 def read_disparity_file(path: Path) -> np.ndarray:
     """Ground truth from ``.pfm``, ``.npy`` or 16-bit ``.png`` as float32, NaN = unknown."""
     if path.suffix == ".pfm":
-        try:
-            disparity, _ = read_pfm(path)
-        except PfmError as error:
-            raise DatasetError(str(error)) from error
+        disparity, _ = read_pfm(path)
     elif path.suffix == ".npy":
         disparity = np.load(path, allow_pickle=False)
     elif path.suffix == ".png":

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from .frame import Dataset, DatasetError, Frame, first_existing, read_rgb, read_unchanged
-from .pfm import PfmError, read_pfm
+from .pfm import read_pfm
 
 CALIBRATION_KEYS = ("cam0", "cam1", "doffs", "baseline", "width", "height", "ndisp")
 GROUND_TRUTH_2014 = ("disp0GT.pfm", "disp0.pfm")  # MiddEval3 names it disp0GT, the 2014 scenes disp0
@@ -102,10 +102,7 @@ class Middlebury2014(Dataset):
             truth_path = first_existing(scene, GROUND_TRUTH_2014)
             if truth_path is None:
                 raise DatasetError(f"{scene}: no ground truth ({' or '.join(GROUND_TRUTH_2014)})")
-            try:
-                truth, _ = read_pfm(truth_path)
-            except PfmError as error:
-                raise DatasetError(str(error)) from error
+            truth, _ = read_pfm(truth_path)
             if truth.ndim != 2:
                 raise DatasetError(f"{truth_path}: ground truth must have one channel, got shape {truth.shape}")
             truth[~np.isfinite(truth)] = np.nan

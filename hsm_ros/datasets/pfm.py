@@ -13,9 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .frame import DatasetError
 
-class PfmError(ValueError):
-    """A file that is not a well-formed PFM image."""
+
+class PfmError(DatasetError):
+    """A file that is not a well-formed PFM image (a dataset error wherever a reader meets it)."""
 
 
 def read_pfm(path: str | os.PathLike[str]) -> tuple[np.ndarray, float]:

@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
 from tqdm import tqdm
 
 from .. import visualize
-from ..checkpoint import load_checkpoint, load_training_state, save_checkpoint
+from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
 from ..matcher import StereoMatcher
 from ..metrics import disparity_metrics
 from ..model import MIN_SIZE, SIZE_MULTIPLE, HSMNet
@@ -259,9 +259,8 @@ def train(config: TrainConfig, *, progress: bool = True) -> Path:
     step, history, seconds = 0, {"loss": [], "validation": []}, 0.0
     initialised_from: dict[str, Any] | None = None
     if last.exists():
-        state_dict, _ = load_checkpoint(last)
+        state_dict, _, training_state = load_resumable(last)
         network.load_state_dict(state_dict)
-        training_state = load_training_state(last)
         optimizer.load_state_dict(training_state["optimizer"])
         step, history, seconds = training_state["step"], training_state["history"], training_state["seconds"]
         initialised_from = history.get("initialised_from")
