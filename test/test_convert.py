@@ -19,6 +19,7 @@ from hsm_ros.ros.convert import (
     disparity_message,
     float_image,
     image_to_array,
+    disparity_array,
     invalid_disparity,
     stereo_geometry,
 )
@@ -90,7 +91,8 @@ def _result(disparity: np.ndarray) -> MatchResult:
 
 def test_disparity_message_semantics():
     geometry = stereo_geometry(*camera_infos(3, 2))
-    disparity = np.array([[10.0, 20.0, np.inf], [30.0, 2.0, 5.0]], dtype=np.float32)
+    # 0.5 px lies below the principal-point offset (2 px): its adjusted value is negative.
+    disparity = np.array([[10.0, 20.0, np.inf], [30.0, 0.5, 5.0]], dtype=np.float32)
     header = Header(frame_id="left_camera")
     message = disparity_message(_result(disparity), geometry, header)
     image = np.frombuffer(bytes(message.image.data), dtype=np.float32).reshape(2, 3)
@@ -101,6 +103,9 @@ def test_disparity_message_semantics():
         100.0, 0.5, 0.0, 112.0, 16.0)
     assert message.header.frame_id == message.image.header.frame_id == "left_camera"
     assert message.image.encoding == "32FC1" and message.image.step == 12
+    # The inverse gives the raw disparities back, the invalid pixel as NaN.
+    raw = disparity_array(message, principal_point_offset=geometry.principal_point_offset)
+    np.testing.assert_array_equal(raw, np.where(np.isfinite(disparity), disparity, np.nan))
 
 
 def test_depth_and_confidence():

@@ -77,6 +77,26 @@ def test_asymmetric_augmentations_touch_only_the_target_view_and_keep_the_ground
         np.testing.assert_array_equal(out_disparity, disparity)
 
 
+def test_chromatic_changes_both_views_each_with_its_own_draw():
+    flat = np.full((64, 64, 3), 100, np.uint8)
+    chromatic_only = Augmentation(y_disparity=False, masking=False, scaling=False)
+    differences = []
+    for seed in range(10):
+        out_left, out_right, _ = augment_pair(flat, flat, np.zeros((64, 64), np.float32), crop=(64, 64),
+                                              augmentation=chromatic_only, rng=np.random.default_rng(seed))
+        assert not np.allclose(out_left, flat) and not np.allclose(out_right, flat), "a view was left untouched"
+        differences.append(abs(float(out_left.mean()) - float(out_right.mean())))
+    assert min(differences) > 0.01, "both views got the same draw"
+
+
+def test_y_disparity_jitters_the_target_view_about_half_the_time():
+    left, right, disparity = _pair(100, 100)
+    jitter_only = Augmentation(chromatic=False, masking=False, scaling=False)
+    moved = sum(not np.array_equal(augment_pair(left, right, disparity, crop=(100, 100), augmentation=jitter_only,
+                                                rng=np.random.default_rng(seed))[1], right) for seed in range(40))
+    assert 10 <= moved <= 30  # p = 0.5
+
+
 def test_scaling_scales_the_ground_truth():
     left, right, disparity = _pair(100, 100)
     disparity[:] = 10.0

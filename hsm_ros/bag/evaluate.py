@@ -7,7 +7,6 @@ import os
 from collections.abc import Iterator
 from typing import Any
 
-import numpy as np
 
 from ..datasets.frame import Frame
 from ..matcher import as_rgb
@@ -43,7 +42,7 @@ def _frames(reader: BagReader, *, max_frames: int | None) -> Iterator[Frame]:
         del pending[stamp]
         left, right = (as_rgb(*image_to_array(parts[side]), side) for side in ("left", "right"))
         geometry = stereo_geometry(infos["left"], infos["right"])
-        truth = disparity_array(parts["truth"]) + np.float32(geometry.principal_point_offset)
+        truth = disparity_array(parts["truth"], principal_point_offset=geometry.principal_point_offset)
         yield Frame(name=str(stamp), left=left, right=right, ground_truth=truth, focal_length=geometry.focal_length,
                     baseline=geometry.baseline)
         produced += 1

@@ -163,13 +163,16 @@ def disparity_image(
     return message
 
 
-def disparity_array(message: DisparityImage) -> np.ndarray:
-    """The float32 ``(H, W)`` values of a DisparityImage (the inverse of :func:`disparity_image`),
-    NaN where invalid (below ``min_disparity``)."""
+def disparity_array(message: DisparityImage, *, principal_point_offset: float = 0.0) -> np.ndarray:
+    """The raw disparities ``x_left - x_right`` (float32 ``(H, W)``, NaN where invalid) of a
+    DisparityImage whose values are adjusted by ``principal_point_offset`` (``cx_l - cx_r``):
+    the inverse of :func:`disparity_image`. Raw disparities are never negative and
+    :func:`invalid_disparity` always is, so a negative raw value marks an invalid pixel."""
     image = np.frombuffer(bytes(message.image.data), dtype=np.float32).reshape(message.image.height,
-                                                                               message.image.width).copy()
-    image[image < message.min_disparity] = np.nan
-    return image
+                                                                               message.image.width)
+    raw = image + np.float32(principal_point_offset)
+    raw[raw < 0] = np.nan
+    return raw
 
 
 def disparity_message(result: MatchResult, geometry: StereoGeometry, header: Header) -> DisparityImage:
