@@ -93,6 +93,10 @@ def test_topics_filter_remap_clock_and_restamp(session):
     assert left_stamps == right_stamps, "a restamped pair must stay a pair"
     assert all(stamp >= before_ns for stamp in left_stamps)
     assert clocks[0][0].clock.sec == 1_700_000_000
+    # /clock follows the published messages one by one: in time order across topics, as recorded,
+    # not each topic's messages one after the other.
+    times = [message.clock.sec * 10**9 + message.clock.nanosec for message, _ in clocks]
+    assert times == sorted(times) and len(set(times)) == FRAMES
 
 
 def test_waits_until_reliable_subscribers_acknowledge(session):
