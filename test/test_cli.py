@@ -13,7 +13,7 @@ import pytest
 from conftest import textured_pair
 
 from hsm_ros.cli.disparity import main
-from hsm_ros.matcher import DEFAULT_WEIGHTS, StereoMatcher
+from hsm_ros.matcher import StereoMatcher
 
 
 @pytest.fixture()
@@ -90,10 +90,13 @@ def test_bad_checkpoint(pair_files, tmp_path, capsys):
                                str(tmp_path / "bad.pt")], capsys)
 
 
-@pytest.mark.skipif(DEFAULT_WEIGHTS.is_file(), reason="trained weights ship with the package")
-def test_no_shipped_weights_is_said_plainly(pair_files, tmp_path, capsys):
+def test_missing_shipped_weights_are_said_plainly(pair_files, tmp_path, capsys, monkeypatch):
+    import hsm_ros.matcher
+
+    monkeypatch.setattr(hsm_ros.matcher, "DEFAULT_WEIGHTS", tmp_path / "absent" / "hsm_ros_default.pt")
     left, right = pair_files
-    assert "ships no trained weights yet" in _fails([str(left), str(right), "--out", str(tmp_path / "o")], capsys)
+    error = _fails([str(left), str(right), "--out", str(tmp_path / "o")], capsys)
+    assert "shipped weights" in error and "missing from this installation" in error and "absent" in error
 
 
 def test_installed_executable(pair_files, tmp_path):

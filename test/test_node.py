@@ -53,8 +53,15 @@ def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, floa
     client = StereoClient(session)
     client.wait_for_subscribers()
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    time.sleep(0.2)  # let the camera infos arrive first
+    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
     return node, client
+
+
+def _wait_until(condition, message: str, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, message
+        time.sleep(0.01)
 
 
 def _image(message) -> np.ndarray:
@@ -199,8 +206,8 @@ def test_pairs_wait_for_camera_info(session):
     client.wait_for_subscribers()
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=7)
-    time.sleep(0.5)
-    assert client.messages("disparity") == [] and node.statistics.frames_held_for_camera_info == 1
+    _wait_until(lambda: node.statistics.frames_held_for_camera_info == 1, "the pair was not held back")
+    assert client.messages("disparity") == []
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
     assert client.wait_for("disparity", 1)[0].header.stamp.nanosec == 7
 
@@ -299,3 +306,17 @@ def test_a_search_range_outside_the_validated_ones_is_reported_on_diagnostics(se
     # A range they were validated at clears it.
     assert node.set_parameters([Parameter("max_disparity", value=128)])[0].successful
     assert node.diagnostic_values()["search range warning"] == ""
+
+
+def test_a_bgr8_right_view_beside_an_rgb8_left_gives_the_same_depth(session):
+    # The real matcher with the shipped weights: a channel-order slip changes what it sees.
+    node, client = _start(session, {"max_disparity": 128})
+    left, right = textured_pair(HEIGHT, WIDTH, shift=8)
+    client.publish_pair(left, right, stamp_ns=1_000_000_000)
+    [same] = client.wait_for("disparity", 1, timeout_s=60)
+    client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(2_000_000_000)))
+    client.publishers["right/image_rect"].publish(
+        array_to_image(np.ascontiguousarray(right[:, :, ::-1]), encoding="bgr8", header=stamped_header(2_000_000_000)))
+    mixed = client.wait_for("disparity", 2, timeout_s=60)[-1]
+    assert mixed.header.stamp.sec == 2
+    np.testing.assert_array_equal(_image(mixed), _image(same))

@@ -37,7 +37,9 @@ OUTPUTS: dict[str, type] = {
     "depth": Image,
     "/diagnostics": DiagnosticArray,
 }
-_DOMAINS = itertools.count(os.getpid() % 150)
+#: ROS advises domain ids 0-101 on Linux (higher ones reach into the ephemeral port range).
+MAX_DOMAIN_ID = 101
+_DOMAINS = itertools.count(os.getpid() % MAX_DOMAIN_ID)
 
 
 class RosSession:
@@ -48,7 +50,7 @@ class RosSession:
     """
 
     def __init__(self) -> None:
-        self.domain_id = next(_DOMAINS) % 200 + 1
+        self.domain_id = next(_DOMAINS) % MAX_DOMAIN_ID + 1
         use_large_data_transport()
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=self.domain_id)
