@@ -96,21 +96,37 @@ def format_table(report: dict[str, Any]) -> str:
 
 #: The share of a row's search range that its scenes' largest disparity reaches.
 SCENE_FILL = 0.9
+#: Scene kinds of the matrix's synthetic rows (see :func:`scene_frames`).
+SCENE_KINDS = ("driving", "layered")
 #: First seed of the matrix's scenes (training pools use seeds below 1000 and validation 1000).
 MATRIX_SEED = 5000
 
 
-def driving_frames(width: int, height: int, *, largest_disparity: float, count: int, seed: int
-                   ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """``count`` driving frames (the scenes ``hsm_make_bag`` records) whose largest disparity is
-    about ``largest_disparity`` pixels; one scene per frame."""
-    from ..synthetic import drive
+def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float, count: int, seed: int
+                 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``count`` synthetic frames, one scene each, made for a largest disparity of about
+    ``largest_disparity`` pixels: ``"driving"``, the scenes ``hsm_make_bag`` records, or
+    ``"layered"``, the training pool's generic scenes (other seeds), with dense near shapes and
+    large occlusions. Driving scenes fall short of large ranges at small sizes: their baseline is
+    capped at 0.54 m, which keeps the road's bottom row near 0.17 x the image height in pixels."""
+    from ..synthetic import drive, layered_scene
 
-    # stereo_rig keeps every disparity under ~95 % of the range it is given.
+    if kind not in SCENE_KINDS:
+        raise ValueError(f"scene kind must be one of {', '.join(SCENE_KINDS)}, got {kind!r}")
     frames = []
     for index in range(count):
-        frame = next(drive(width=width, height=height, max_disparity=largest_disparity / 0.95, frames=1,
-                           seed=seed + index))
+        if kind == "driving":
+            # stereo_rig keeps every disparity under ~95 % of the range it is given.
+            frame = next(drive(width=width, height=height, max_disparity=largest_disparity / 0.95, frames=1,
+                               seed=seed + index))
+        else:
+            rng = np.random.default_rng([seed, index])
+            focal_length, baseline = 0.8 * width, 0.5
+            # layered_scene spreads its shapes over [1, 0.95 max_disparity].
+            scene = layered_scene(rng=rng, focal_length=focal_length, baseline=baseline,
+                                  max_disparity=largest_disparity / 0.95)
+            frame = scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
+                                 noise=1.0, seed=int(rng.integers(1 << 30)))
         frames.append((frame.left, frame.right, frame.ground_truth))
     return frames
 
@@ -119,8 +135,9 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
                  progress: bool = True) -> dict[str, Any]:
     """Per-stage and SGBM scores for every (input, search range) cell.
 
-    Rows: driving scenes at each size whose largest disparity is ~90 % of each search range,
-    then the motorcycle pair. Columns: each search range (cells whose range is below the row's
+    Rows: driving scenes at each size, and layered scenes at the first size, made for a largest
+    disparity of ~90 % of each search range (each row names what its frames reach), then the
+    motorcycle pair. Columns: each search range (cells whose range is below the row's
     largest disparity are left out: those pixels cannot be found), plus ``defaults``, the
     matcher as ``hsm_disparity`` runs it with no flags.
     """
@@ -134,17 +151,19 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
     default = StereoMatcher(weights=weights)  # the library's and CLI's default range and scale
     columns = [*matchers, "defaults"]
     rows: list[dict[str, Any]] = []
-    for width, height in sizes:
-        for value in sorted(search_ranges):
-            rows.append({"name": f"{width}x{height}", "size": [width, height],
-                         "frames": (width, height, SCENE_FILL * value)})
-    rows.append({"name": "motorcycle 741x500", "size": None, "frames": None})
+    for kind, kind_sizes in (("driving", sizes), ("layered", sizes[:1])):
+        for width, height in kind_sizes:
+            for value in sorted(search_ranges):
+                rows.append({"name": f"{kind} {width}x{height}", "kind": kind, "size": [width, height],
+                             "frames": (kind, width, height, SCENE_FILL * value)})
+    rows.append({"name": "motorcycle 741x500", "kind": "middlebury", "size": None, "frames": None})
     cells = sum(1 for row in rows for _ in columns)
     bar = tqdm(total=cells, desc="accuracy matrix", unit="cell", disable=not progress)
     for index, row in enumerate(rows):
         spec = row.pop("frames")
         pairs = ([motorcycle()] if spec is None else
-                 driving_frames(spec[0], spec[1], largest_disparity=spec[2], count=frames, seed=MATRIX_SEED + 97 * index))
+                 scene_frames(spec[0], spec[1], spec[2], largest_disparity=spec[3], count=frames,
+                              seed=MATRIX_SEED + 100 * index))
         largest = max(float(np.nanmax(truth)) for _, _, truth in pairs)
         row["largest_disparity"] = largest
         row["name"] += f", disparities to {largest:.0f} px"
@@ -179,9 +198,66 @@ def format_matrix(report: dict[str, Any], *, method: str = "stage 3", column: st
 
 def format_matrix_report(report: dict[str, Any]) -> str:
     """Stage 3 and stage 2 bad-4, stage 3 avgerr and SGBM bad-4, one table each."""
-    return "\n\n".join(format_matrix(report, method=method, column=column) for method, column in
-                       (("stage 3", "bad4"), ("stage 2", "bad4"), ("SGBM2", "bad4"), ("stage 3", "avgerr"),
-                        ("stage 3", "bad2")))
+    tables = [format_matrix(report, method=method, column=column) for method, column in
+              (("stage 3", "bad4"), ("stage 2", "bad4"), ("SGBM2", "bad4"), ("stage 3", "avgerr"), ("stage 3", "bad2"))]
+    return "\n\n".join([*tables, format_targets(report)])
+
+
+def matrix_targets(report: dict[str, Any]) -> list[tuple[str, bool | None, str]]:
+    """The search-range targets, each ``(target, met or None if not measured, the cells that miss
+    it)``, stage-3 bad-4 over
+    every ground-truth pixel: at most 6 % in every driving cell and 10 % in every motorcycle cell;
+    no cell worse than 1.5x its row's best; motorcycle at 128 px at most 9.9 %; stage 2 better than
+    SGBM in every cell; the 1536x1024 driving row made for the 512 px range at most 8 % there.
+    (Layered rows are reported beside, not held to these.)"""
+    ranges = [str(value) for value in report["search_ranges"]]
+    caps = {"driving": 6.0, "middlebury": 10.0}
+    misses: dict[str, list[str]] = {key: [] for key in ("cap", "row", "motorcycle128", "sgbm", "large")}
+    for row in report["rows"]:
+        kind = row.get("kind", "driving")
+        if kind not in caps:
+            continue
+        scored = {name: cell for name, cell in row["cells"].items() if cell is not None and name in ranges}
+        best = min(cell["stage 3"]["bad4"] for cell in scored.values())
+        for name, cell in scored.items():
+            value = cell["stage 3"]["bad4"]
+            where = f"{row['name']} at {name} px: {value:.1f} %"
+            if value > caps[kind]:
+                misses["cap"].append(where)
+            if value > 1.5 * best and value > best + 0.5:
+                misses["row"].append(f"{where} (row best {best:.1f} %)")
+            if cell["stage 2"]["bad4"] >= cell["SGBM2"]["bad4"]:
+                misses["sgbm"].append(f"{row['name']} at {name} px: stage 2 {cell['stage 2']['bad4']:.1f} % vs "
+                                      f"SGBM {cell['SGBM2']['bad4']:.1f} %")
+        if kind == "middlebury" and "128" in scored and scored["128"]["stage 3"]["bad4"] > 9.9:
+            misses["motorcycle128"].append(f"{scored['128']['stage 3']['bad4']:.1f} %")
+        if kind == "driving" and row["size"] == [1536, 1024] and row is _row_made_for(report, 512, row["size"]):
+            if "512" in scored and scored["512"]["stage 3"]["bad4"] > 8.0:
+                misses["large"].append(f"{scored['512']['stage 3']['bad4']:.1f} % (disparities to "
+                                       f"{row['largest_disparity']:.0f} px)")
+    targets = (("cap", "<= 6 % (driving) / 10 % (motorcycle) wherever the range covers the scene"),
+               ("row", "no cell worse than 1.5x the best of its row"),
+               ("motorcycle128", "motorcycle at 128 px <= 9.9 %"),
+               ("sgbm", "stage 2 better than SGBM in every cell"),
+               ("large", "1536x1024 made for 512 px, at 512 px: <= 8 %"))
+    measured = {"large": _row_made_for(report, 512, [1536, 1024]) is not None,
+                "motorcycle128": 128 in report["search_ranges"]}
+    return [(text, None if not measured.get(key, True) else not misses[key], "; ".join(misses[key]))
+            for key, text in targets]
+
+
+def _row_made_for(report: dict[str, Any], search_range: int, size: list[int]) -> dict[str, Any] | None:
+    """The driving row at ``size`` made for ``search_range`` (rows come in search-range order)."""
+    rows = [row for row in report["rows"] if row.get("kind") == "driving" and row["size"] == size]
+    ranges = sorted(report["search_ranges"])
+    return rows[ranges.index(search_range)] if search_range in ranges and len(rows) == len(ranges) else None
+
+
+def format_targets(report: dict[str, Any]) -> str:
+    lines = ["| target (stage-3 bad-4) | met | cells that miss |", "|---|---|---|"]
+    verdicts = {True: "yes", False: "no", None: "not measured"}
+    lines += [f"| {text} | {verdicts[met]} | {misses or '-'} |" for text, met, misses in matrix_targets(report)]
+    return "\n".join(lines)
 
 
 def plot_matrix(report: dict[str, Any], path: Path, *, method: str = "stage 3") -> None:

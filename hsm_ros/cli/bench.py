@@ -51,8 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                           help="also score motorcycle on full-width strips of these heights (top and bottom "
                                "averaged): accuracy against image extent")
     accuracy.add_argument("--search-ranges", type=int, nargs="+", metavar="PX",
-                          help="score the search-range matrix instead: driving scenes at each --sizes whose "
-                               "disparities reach ~90%% of each range, and motorcycle, at every range")
+                          help="score the search-range matrix instead: driving scenes at each --sizes (and layered "
+                               "ones at the first) made for disparities of ~90%% of each range, and motorcycle, at "
+                               "every range")
     accuracy.add_argument("--sizes", type=parse_size, nargs="+", default=[(768, 512), (1280, 720), (1536, 1024)],
                           metavar="WxH", help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024)")
     accuracy.add_argument("--figure", type=Path, help="with --search-ranges: write the stage-3 heat map here (PNG)")
