@@ -32,3 +32,25 @@ def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
 def test_strips_taller_than_the_image_are_refused(crop):
     with pytest.raises(ValueError, match=r"\[1, 200\].*\[201, 0\]"):
         accuracy.strip_scores(*crop, StereoMatcher(max_disparity=128), heights=[201, 0, 100], sgbm_range=64)
+
+
+def test_the_range_matrix_scores_every_cell_whose_range_covers_the_row(tmp_path):
+    report = accuracy.range_matrix(str(DEFAULT_WEIGHTS), sizes=[(256, 128)], search_ranges=[128, 192], frames=1,
+                                   motorcycle_row=False, progress=False)
+    rows = report["rows"]
+    assert [row["kind"] for row in rows] == ["driving", "driving", "layered", "layered"]
+    assert report["columns"] == ["128", "192", "defaults"]
+    for row in rows:
+        assert f"disparities to {row['largest_disparity']:.0f} px" in row["name"]
+        for column, cell in row["cells"].items():
+            if column == "defaults":
+                assert cell is not None
+            else:
+                assert (cell is None) == (int(column) < row["largest_disparity"]), (row["name"], column)
+                if cell is not None:
+                    assert set(cell) == {"stage 1", "stage 2", "stage 3", "SGBM2"}
+    assert any(cell is None for row in rows for cell in row["cells"].values()), "no row exceeded a range"
+    tables = accuracy.format_matrix_report(report)
+    assert "| target (stage-3 bad-4) | met |" in tables and "not measured" in tables  # no 1536x1024 row
+    accuracy.plot_matrix(report, tmp_path / "matrix.png")
+    assert (tmp_path / "matrix.png").stat().st_size > 1000

@@ -132,7 +132,7 @@ def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float
 
 
 def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_ranges: Sequence[int], frames: int,
-                 progress: bool = True) -> dict[str, Any]:
+                 motorcycle_row: bool = True, progress: bool = True) -> dict[str, Any]:
     """Per-stage and SGBM scores for every (input, search range) cell.
 
     Rows: driving scenes at each size, and layered scenes at the first size, made for a largest
@@ -156,7 +156,8 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
             for value in sorted(search_ranges):
                 rows.append({"name": f"{kind} {width}x{height}", "kind": kind, "size": [width, height],
                              "frames": (kind, width, height, SCENE_FILL * value)})
-    rows.append({"name": "motorcycle 741x500", "kind": "middlebury", "size": None, "frames": None})
+    if motorcycle_row:
+        rows.append({"name": "motorcycle 741x500", "kind": "middlebury", "size": None, "frames": None})
     cells = sum(1 for row in rows for _ in columns)
     bar = tqdm(total=cells, desc="accuracy matrix", unit="cell", disable=not progress)
     for index, row in enumerate(rows):
