@@ -8,6 +8,7 @@ disparities at the input image's resolution and in its pixel units.
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -144,31 +145,42 @@ class StereoMatcher:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         self.device = parse_device(device)
-        if not 0 < scale <= 1:
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
-        if entropy_threshold is not None and not entropy_threshold >= 0:
-            raise ValueError(f"entropy_threshold must be non-negative or None, got {entropy_threshold}")
         if half_precision and self.device.type != "cuda":
             raise ValueError(f"half_precision needs a CUDA device, got {self.device}")
         if weights is not None and network is not None:
             raise ValueError("pass weights or network, not both")
         if metadata is not None and network is None:
             raise ValueError("metadata goes with network; a weights file brings its own")
-        self.network_max_disparity = network_max_disparity(max_disparity, scale)
-        self.scale = scale
-        self.entropy_threshold = entropy_threshold
         self.half_precision = half_precision
         if network is None:
             network, self.metadata = load_network(weights or default_weights_path(), device=self.device)
         else:
             self.metadata = dict(metadata or {})
-        self.range_warning = search_range_warning(self.metadata, max_disparity=max_disparity, scale=scale)
-        if self.range_warning is not None:
-            warnings.warn(self.range_warning, SearchRangeWarning, stacklevel=2)
+        self._set_search(max_disparity, scale, entropy_threshold)
         network = network.to(self.device).eval()
         self.backend = backend
         self.network = (optimise_for_inference(network, InferenceOptions.for_device(self.device))
                         if backend == "fast" else network)
+
+    def _set_search(self, max_disparity: float, scale: float, entropy_threshold: float | None) -> None:
+        if not 0 < scale <= 1:
+            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        if entropy_threshold is not None and not entropy_threshold >= 0:
+            raise ValueError(f"entropy_threshold must be non-negative or None, got {entropy_threshold}")
+        self.network_max_disparity = network_max_disparity(max_disparity, scale)
+        self.max_disparity = max_disparity
+        self.scale = scale
+        self.entropy_threshold = entropy_threshold
+        self.range_warning = search_range_warning(self.metadata, max_disparity=max_disparity, scale=scale)
+        if self.range_warning is not None:
+            warnings.warn(self.range_warning, SearchRangeWarning, stacklevel=3)
+
+    def with_search(self, *, max_disparity: float, scale: float, entropy_threshold: float | None) -> StereoMatcher:
+        """A matcher sharing this one's network (no reload, no re-optimisation) with another search
+        range, input scale and entropy threshold; the same checks and warning as the constructor."""
+        other = copy.copy(self)
+        other._set_search(max_disparity, scale, entropy_threshold)
+        return other
 
     @property
     def searched_range(self) -> float:

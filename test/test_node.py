@@ -31,6 +31,9 @@ class StubMatcher:
     def describe_search(self):
         return "stub search"
 
+    def with_search(self, **options):
+        return self
+
     def stages(self, left, right, *, channel_order, max_stage):
         for stage in range(1, max_stage + 1):
             time.sleep(self.durations_s.get(stage, 0.0))
@@ -320,3 +323,16 @@ def test_a_bgr8_right_view_beside_an_rgb8_left_gives_the_same_depth(session):
     mixed = client.wait_for("disparity", 2, timeout_s=60)[-1]
     assert mixed.header.stamp.sec == 2
     np.testing.assert_array_equal(_image(mixed), _image(same))
+
+
+def test_search_parameters_keep_the_network_and_network_parameters_replace_it(session, reference_dir):
+    node, _ = _start(session, {"max_disparity": 128})
+    network = node._matcher.network
+    for change in (Parameter("max_disparity", value=256), Parameter("entropy_threshold", value=1.5),
+                   Parameter("input_scale", value=0.5)):
+        assert node.set_parameters([change])[0].successful
+        assert node._matcher.network is network, f"{change.name} rebuilt the network"
+    assert (node._matcher.searched_range, node._matcher.entropy_threshold) == (256, 1.5)
+    assert node.set_parameters([Parameter("weights", value=str(reference_dir / "random_official.tar"))])[0].successful
+    assert node._matcher.network is not network
+    assert (node._matcher.max_disparity, node._matcher.scale) == (256, 0.5)  # the search carries over

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hsm_ros.ros.parameters import PARAMETERS, NodeSettings
+from hsm_ros.ros.parameters import NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, NodeSettings
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "hsm.yaml"
 
@@ -40,5 +40,7 @@ def test_invalid_values_say_why(changes, message):
 
 def test_matcher_relevant_changes():
     settings = NodeSettings.from_values({})
-    assert settings.with_changes({"max_disparity": 128}).matcher_differs(settings)
-    assert not settings.with_changes({"deadline_ms": 50.0}).matcher_differs(settings)
+    assert settings.with_changes({"max_disparity": 128}).differs(settings, SEARCH_PARAMETERS)
+    assert not settings.with_changes({"max_disparity": 128}).differs(settings, NETWORK_PARAMETERS)
+    assert settings.with_changes({"backend": "eager"}).differs(settings, NETWORK_PARAMETERS)
+    assert not settings.with_changes({"deadline_ms": 50.0}).differs(settings, NETWORK_PARAMETERS + SEARCH_PARAMETERS)

@@ -31,7 +31,7 @@ from ..matcher import MatchResult, SearchRangeWarning, StereoMatcher, as_rgb, de
 from ..model import HSMNet, STAGES
 from .convert import (InputError, confidence, depth, disparity_message, float_image, header_stamp_ns, image_to_array,
                       stereo_geometry)
-from .parameters import PARAMETERS, NodeSettings, ParameterSpec
+from .parameters import NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, NodeSettings, ParameterSpec
 from .sync import StereoSynchronizer
 from .transport import use_large_data_transport
 
@@ -46,6 +46,8 @@ class Matcher(Protocol):
     def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: str, max_stage: int) -> Any: ...
 
     def describe_search(self) -> str: ...
+
+    def with_search(self, *, max_disparity: float, scale: float, entropy_threshold: float | None) -> Matcher: ...
 
 
 MatcherFactory = Callable[[NodeSettings], Matcher]
@@ -102,10 +104,15 @@ class NetworkMatcherFactory:
             device=settings.device,
             max_disparity=settings.max_disparity,
             scale=settings.input_scale,
-            entropy_threshold=settings.entropy_threshold if settings.entropy_threshold >= 0 else None,
+            entropy_threshold=_entropy_threshold(settings),
             half_precision=settings.half_precision,
             backend=settings.backend,
         )
+
+
+def _entropy_threshold(settings: NodeSettings) -> float | None:
+    """The matcher's threshold: a negative parameter keeps every pixel."""
+    return settings.entropy_threshold if settings.entropy_threshold >= 0 else None
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -177,14 +184,25 @@ class HsmNode(Node):
     def _on_set_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> SetParametersResult:
         try:
             candidate = self._settings.with_changes({parameter.name: parameter.value for parameter in parameters})
-            matcher = self._matcher_factory(candidate) if candidate.matcher_differs(self._settings) else None
+            matcher = None
+            if candidate.differs(self._settings, NETWORK_PARAMETERS):
+                # Another network: loaded and checked here, so that a bad file is refused.
+                matcher = self._matcher_factory(candidate)
+            elif candidate.differs(self._settings, SEARCH_PARAMETERS):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", SearchRangeWarning)  # logged below
+                    matcher = self._matcher.with_search(max_disparity=candidate.max_disparity,
+                                                        scale=candidate.input_scale,
+                                                        entropy_threshold=_entropy_threshold(candidate))
         except (ValueError, FileNotFoundError, CheckpointError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         with self._lock:
             if matcher is not None:
+                # The worker takes the new matcher with its next frame; the frame in flight ends on the old.
                 self._matcher = matcher
-                self._estimator = StageCostEstimator()  # stage costs of the old matcher no longer apply
-                self.get_logger().info(f"matcher rebuilt: {matcher.describe_search()}")
+                if candidate.differs(self._settings, NETWORK_PARAMETERS + ("max_disparity", "input_scale")):
+                    self._estimator = StageCostEstimator()  # stage costs of the old matcher no longer apply
+                self.get_logger().info(f"matcher: {matcher.describe_search()}")
                 self._warn_about_range(matcher)
             if (candidate.approximate_sync, candidate.sync_tolerance_s, candidate.queue_size) != (
                 self._settings.approximate_sync, self._settings.sync_tolerance_s, self._settings.queue_size

@@ -67,9 +67,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   1, 100_000_000),
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
-#: Parameters that change how the matcher is built (the node rebuilds it when one changes).
-MATCHER_PARAMETERS = ("weights", "device", "max_disparity", "input_scale", "entropy_threshold", "half_precision",
-                      "backend")
+#: Parameters that need another network (a load, and the inference rewrites): a new matcher.
+NETWORK_PARAMETERS = ("weights", "device", "half_precision", "backend")
+#: Parameters of the search alone: the matcher keeps its network (``StereoMatcher.with_search``).
+SEARCH_PARAMETERS = ("max_disparity", "input_scale", "entropy_threshold")
 
 
 @dataclass(frozen=True)
@@ -117,5 +118,6 @@ class NodeSettings:
     def with_changes(self, changes: Mapping[str, Any]) -> NodeSettings:
         return NodeSettings.from_values({**dataclasses.asdict(self), **changes})
 
-    def matcher_differs(self, other: NodeSettings) -> bool:
-        return any(getattr(self, name) != getattr(other, name) for name in MATCHER_PARAMETERS)
+    def differs(self, other: NodeSettings, names: tuple[str, ...]) -> bool:
+        """Whether any of the parameters ``names`` differ between the two snapshots."""
+        return any(getattr(self, name) != getattr(other, name) for name in names)
