@@ -1,5 +1,8 @@
 """hsm_bench accuracy: the per-stage scores and the motorcycle strips by height."""
 
+import dataclasses
+
+import numpy as np
 import pytest
 
 from hsm_ros.bench import accuracy
@@ -11,15 +14,16 @@ pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weight
 @pytest.fixture(scope="module")
 def crop():
     """A 200x300 corner of the motorcycle pair, so the network runs on 256x320 inputs."""
-    left, right, truth = accuracy.motorcycle()
+    frame = accuracy.motorcycle()
     window = (slice(150, 350), slice(300, 600))
-    return left[window], right[window], truth[window]
+    return dataclasses.replace(frame, name="corner", **{key: np.ascontiguousarray(getattr(frame, key)[window])
+                                                        for key in ("left", "right", "ground_truth")})
 
 
 def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
     matcher = StereoMatcher(max_disparity=128)
-    whole = accuracy.score([crop], matcher, sgbm_range=64)
-    strips = accuracy.strip_scores(*crop, matcher, heights=[200, 130], sgbm_range=64)
+    whole = accuracy.score([crop], matcher, benchmark="middlebury")
+    strips = accuracy.strip_scores(crop, matcher, heights=[200, 130], benchmark="middlebury")
     assert set(strips) == {"200", "130"}
     for stage in ("stage 1", "stage 2", "stage 3", "SGBM2"):
         assert strips["200"][stage] == pytest.approx(whole[stage])
@@ -31,7 +35,29 @@ def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
 
 def test_strips_taller_than_the_image_are_refused(crop):
     with pytest.raises(ValueError, match=r"\[1, 200\].*\[201, 0\]"):
-        accuracy.strip_scores(*crop, StereoMatcher(max_disparity=128), heights=[201, 0, 100], sgbm_range=64)
+        accuracy.strip_scores(crop, StereoMatcher(max_disparity=128), heights=[201, 0, 100])
+
+
+def test_hsm_bench_and_hsm_eval_give_a_pair_the_same_scores(crop, tmp_path):
+    from hsm_ros.datasets import Dataset
+    from hsm_ros.evaluation.report import evaluate
+
+    class OnePair(Dataset):
+        format, benchmark, layout = "one pair", "middlebury", "-"
+
+        @classmethod
+        def recognises(cls, path):
+            return False
+
+        def frames(self, *, max_frames=None):
+            yield crop
+
+    matcher = StereoMatcher(max_disparity=128)
+    bench = accuracy.score([crop], matcher, benchmark="middlebury")
+    report = evaluate(OnePair(tmp_path), matcher=matcher, out=tmp_path / "eval", sgbm=True)
+    for method in ("stage 1", "stage 3", "SGBM2"):
+        for key in accuracy.COLUMNS:
+            assert bench[method][key] == pytest.approx(report["methods"][method]["all"][key]), (method, key)
 
 
 def test_the_range_matrix_scores_every_cell_whose_range_covers_the_row(tmp_path):

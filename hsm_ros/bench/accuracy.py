@@ -3,76 +3,79 @@ scikit-image's Middlebury "motorcycle" pair (our real-image yardstick, never tra
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..sgbm import sgbm_disparity
-from ..datasets import Motorcycle
+from ..datasets import Benchmark, Frame, Motorcycle
+from ..evaluation.report import SCORERS, predictions
 from ..matcher import StereoMatcher
-from ..metrics import disparity_metrics
 
 COLUMNS = ("bad2", "bad4", "avgerr")
 
 
-def motorcycle() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Left, right (uint8 RGB) and ground truth (NaN = unknown) of the Middlebury motorcycle pair."""
-    frame = next(Motorcycle(Path(Motorcycle.NAME)).frames())
-    return frame.left, frame.right, frame.ground_truth
+def motorcycle() -> Frame:
+    """The Middlebury motorcycle pair, as ``hsm_eval skimage:motorcycle`` reads it."""
+    return next(Motorcycle(Path(Motorcycle.NAME)).frames())
 
 
-def pool_frames(directory: Path, count: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def pool_frames(directory: Path, count: int) -> list[Frame]:
     frames = []
     for path in sorted(directory.glob("*.npz"))[:count]:
         with np.load(path) as stored:
-            frames.append((stored["left"], stored["right"], stored["disparity"].astype(np.float32)))
+            frames.append(Frame(name=path.stem, left=stored["left"], right=stored["right"],
+                                ground_truth=stored["disparity"].astype(np.float32)))
     return frames
 
 
-def score(frames: list[tuple[np.ndarray, np.ndarray, np.ndarray]], matcher: StereoMatcher, *,
-          sgbm_range: int) -> dict[str, dict[str, float]]:
-    """Mean bad-2, bad-4, avgerr per method over ``frames`` (every GT pixel; missing = wrong)."""
-    results: dict[str, list[dict[str, float]]] = {}
-    for left, right, truth in frames:
-        for result in matcher.stages(left, right):
-            results.setdefault(f"stage {result.stage}", []).append(disparity_metrics(result.disparity, truth))
-        sgbm = sgbm_disparity(left, right, max_disparity=sgbm_range, channel_order="rgb")
-        results.setdefault("SGBM2", []).append(disparity_metrics(sgbm, truth))
-    return {name: {key: float(np.mean([m[key] for m in runs])) for key in COLUMNS} for name, runs in results.items()}
+def score(frames: Sequence[Frame], matcher: StereoMatcher, *, benchmark: Benchmark = "generic"
+          ) -> dict[str, dict[str, float]]:
+    """Mean bad-2, bad-4, avgerr per method (every stage, then SGBM searching what the network
+    searches) over ``frames``, every ground-truth pixel, a missing prediction counted as wrong:
+    ``hsm_eval``'s own scoring with ``benchmark``'s metrics, so a pair scores the same in both."""
+    scorer = SCORERS[benchmark]
+    records: dict[str, list[dict[str, float]]] = {}
+    for frame in frames:
+        for name, disparity, _ in predictions(frame.left, frame.right, matcher=matcher, sgbm=True):
+            records.setdefault(name, []).append(scorer.score(disparity, frame, None))
+    return {name: {key: summary[key] for key in COLUMNS}
+            for name, summary in ((name, scorer.summarise(runs)) for name, runs in records.items())}
 
 
-def strip_scores(left: np.ndarray, right: np.ndarray, truth: np.ndarray, matcher: StereoMatcher, *,
-                 heights: Sequence[int], sgbm_range: int) -> dict[str, dict[str, dict[str, float]]]:
+def strip_scores(frame: Frame, matcher: StereoMatcher, *, heights: Sequence[int], benchmark: Benchmark = "generic"
+                 ) -> dict[str, dict[str, dict[str, float]]]:
     """:func:`score` per strip height, over the top and bottom full-width strips of that height:
     how accuracy depends on the image's extent (the network's coarse levels see the whole image,
     so a network that only saw short crops can fail on tall images)."""
-    image_height = truth.shape[0]
+    image_height = frame.ground_truth.shape[0]
     bad = [height for height in heights if not 1 <= height <= image_height]
     if bad:
         raise ValueError(f"strip heights must lie in [1, {image_height}] (the image's height), got {bad}")
     report = {}
     for height in heights:
-        rows = [slice(top, top + height) for top in sorted({0, image_height - height})]
-        strips = [tuple(np.ascontiguousarray(image[window]) for image in (left, right, truth)) for window in rows]
-        report[str(height)] = score(strips, matcher, sgbm_range=sgbm_range)
+        strips = [dataclasses.replace(frame, name=f"{frame.name} rows {top}-{top + height}",
+                                      **{key: np.ascontiguousarray(getattr(frame, key)[top:top + height])
+                                         for key in ("left", "right", "ground_truth", "nonoccluded", "foreground")
+                                         if getattr(frame, key) is not None})
+                  for top in sorted({0, image_height - height})]
+        report[str(height)] = score(strips, matcher, benchmark=benchmark)
     return report
 
 
 def run(weights: str, *, pool: Path | None, frames: int, strip_heights: Sequence[int] = ()) -> dict[str, Any]:
     report: dict[str, Any] = {"weights": weights}
-    left, right, truth = motorcycle()
+    pair = motorcycle()
     matcher = StereoMatcher(weights=weights, max_disparity=128)
     report["metadata"] = matcher.metadata
-    sgbm_range = int(16 * np.ceil(np.nanmax(truth) / 16))
-    report["motorcycle"] = score([(left, right, truth)], matcher, sgbm_range=sgbm_range)
-    report["motorcycle_sgbm_range"] = sgbm_range
+    report["motorcycle"] = score([pair], matcher, benchmark=Motorcycle.benchmark)
     if strip_heights:
-        report["motorcycle_strips"] = strip_scores(left, right, truth, matcher, heights=strip_heights,
-                                                   sgbm_range=sgbm_range)
+        report["motorcycle_strips"] = strip_scores(pair, matcher, heights=strip_heights,
+                                                   benchmark=Motorcycle.benchmark)
     if pool is not None:
-        report["synthetic"] = score(pool_frames(pool, frames), matcher, sgbm_range=128)
+        report["synthetic"] = score(pool_frames(pool, frames), matcher)
         report["synthetic_frames"] = min(frames, len(list(pool.glob("*.npz"))))
     return report
 
@@ -103,7 +106,7 @@ MATRIX_SEED = 5000
 
 
 def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float, count: int, seed: int
-                 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                 ) -> list[Frame]:
     """``count`` synthetic frames, one scene each, made for a largest disparity of about
     ``largest_disparity`` pixels: ``"driving"``, the scenes ``hsm_make_bag`` records, or
     ``"layered"``, the training pool's generic scenes (other seeds), with dense near shapes and
@@ -115,6 +118,7 @@ def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float
         raise ValueError(f"scene kind must be one of {', '.join(SCENE_KINDS)}, got {kind!r}")
     frames = []
     for index in range(count):
+        frame: Frame
         if kind == "driving":
             # stereo_rig keeps every disparity under ~95 % of the range it is given.
             frame = next(drive(width=width, height=height, max_disparity=largest_disparity / 0.95, frames=1,
@@ -127,7 +131,7 @@ def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float
                                   max_disparity=largest_disparity / 0.95)
             frame = scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
                                  noise=1.0, seed=int(rng.integers(1 << 30)))
-        frames.append((frame.left, frame.right, frame.ground_truth))
+        frames.append(frame)
     return frames
 
 
@@ -165,7 +169,7 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
         pairs = ([motorcycle()] if spec is None else
                  scene_frames(spec[0], spec[1], spec[2], largest_disparity=spec[3], count=frames,
                               seed=MATRIX_SEED + 100 * index))
-        largest = max(float(np.nanmax(truth)) for _, _, truth in pairs)
+        largest = max(float(np.nanmax(pair.ground_truth)) for pair in pairs)
         row["largest_disparity"] = largest
         row["name"] += f", disparities to {largest:.0f} px"
         row["cells"] = {}
@@ -174,8 +178,7 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
             if column != "defaults" and int(column) < largest:
                 row["cells"][column] = None
             else:
-                sgbm = 16 * int(np.ceil(matcher.network_max_disparity / matcher.scale / 16))
-                row["cells"][column] = score(pairs, matcher, sgbm_range=sgbm)
+                row["cells"][column] = score(pairs, matcher, benchmark="middlebury" if spec is None else "generic")
             bar.update(1)
     bar.close()
     return {"weights": weights, "metadata": default.metadata, "search_ranges": sorted(search_ranges),
