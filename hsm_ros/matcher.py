@@ -21,6 +21,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import torch
+from torch.nn import functional as F
 
 from .checkpoint import load_network
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
@@ -247,15 +248,12 @@ class StereoMatcher:
             scaled_height, scaled_width = _scaled_size(height, width, self.scale)
             # Cubic resampling of the float image, as the published test script does.
             scaled = cv2.resize(scaled, (scaled_width, scaled_height), interpolation=cv2.INTER_CUBIC)
-        normalised = (scaled / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-        scaled_height, scaled_width = normalised.shape[:2]
-        # Zero padding on top and right: the published script's layout, so that row 0 of the
-        # image sits at row top_pad of the network input.
-        padded = np.pad(
-            normalised,
-            ((padded_size(scaled_height) - scaled_height, 0), (0, padded_size(scaled_width) - scaled_width), (0, 0)),
-        )
-        return torch.from_numpy(np.ascontiguousarray(padded.transpose(2, 0, 1)))[None].to(self.device)
+        scaled_height, scaled_width = scaled.shape[:2]
+        # Zero padding (of the normalised image) on top and right: the published script's layout,
+        # so that row 0 of the image sits at row top_pad of the network input.
+        padded = F.pad(normalise(scaled), (0, padded_size(scaled_width) - scaled_width,
+                                           padded_size(scaled_height) - scaled_height, 0))
+        return padded[None].to(self.device)
 
     def _to_input_pixels(self, disparity: np.ndarray, entropy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Network-resolution disparity -> input resolution and pixel units, invalid as ``inf``."""
@@ -266,6 +264,13 @@ class StereoMatcher:
             rejected = _resize((entropy > self.entropy_threshold).astype(np.uint8), size, cv2.INTER_NEAREST)
             disparity[rejected.astype(bool)] = np.inf
         return disparity
+
+
+def normalise(image: np.ndarray) -> torch.Tensor:
+    """uint8/float RGB ``(H, W, 3)`` in [0, 255] -> ImageNet-normalised ``(3, H, W)`` float32: the
+    one normalisation of the package (inference, training and benchmarks)."""
+    scaled = (np.asarray(image, np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+    return torch.from_numpy(np.ascontiguousarray(scaled.transpose(2, 0, 1)))
 
 
 def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:

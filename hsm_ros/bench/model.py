@@ -24,10 +24,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from ..matcher import BACKENDS
+from ..matcher import BACKENDS, normalise
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
-from ..training.data import normalise
 
 
 
@@ -76,8 +75,8 @@ def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[
     """The motorcycle pair resized to ``width x height``, ImageNet-normalised ``(1, 3, H, W)`` tensors."""
     from .accuracy import motorcycle
 
-    left, right, _ = motorcycle()
-    resized = [cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA) for image in (left, right)]
+    pair = motorcycle()
+    resized = [cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA) for image in (pair.left, pair.right)]
     return normalise(resized[0])[None].to(device), normalise(resized[1])[None].to(device)
 
 

@@ -12,7 +12,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
-from ..matcher import IMAGENET_MEAN, IMAGENET_STD
+from ..matcher import normalise
 from ..synthetic import driving_scene, layered_scene, stereo_rig
 from .augment import Augmentation, augment_pair
 
@@ -45,12 +45,6 @@ def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, he
         np.savez(temporary, left=frame.left, right=frame.right, disparity=frame.ground_truth)
         os.replace(temporary, path)
     return paths
-
-
-def normalise(image: np.ndarray) -> torch.Tensor:
-    """uint8/float RGB ``(H, W, 3)`` in [0, 255] -> ImageNet-normalised ``(3, H, W)`` float32."""
-    scaled = (np.asarray(image, np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-    return torch.from_numpy(np.ascontiguousarray(scaled.transpose(2, 0, 1)))
 
 
 #: One training crop, ``(height, width)`` pixels.
