@@ -237,6 +237,12 @@ def test_export_strips_the_training_state(tiny_pool, tmp_path):
     assert not torch.equal(precise["state_dict"][key], content["state_dict"][key])
     assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "x.pt"),
                  "--recalibrate-batch-norm", "2"]) == 2
+    assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "snapshot.pt"), "--snapshot", "1",
+                 "--validated-ranges", "256", "128"]) == 0
+    snapshot = torch.load(tmp_path / "snapshot.pt", weights_only=True)["metadata"]
+    assert snapshot["validated_search_ranges"] == [128, 256] and snapshot["exported_from"].endswith("step_000001.pt")
+    assert main(["--out", str(tmp_path / "run"), "--export-weights", str(tmp_path / "y.pt"),
+                 "--validated-ranges", "100"]) == 2
 
 
 def test_crop_batches_agree_across_processes_and_vary_between_batches(tiny_pool):

@@ -46,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="without RUN/last.pt: start from these weights (e.g. the shipped ones)")
     parser.add_argument("--export-weights", type=Path, metavar="FILE",
                         help="write RUN/last.pt's weights and metadata (no training state) to FILE and stop")
+    parser.add_argument("--snapshot", type=int, metavar="STEP",
+                        help="with --export-weights: export RUN/snapshots/step_STEP.pt instead of RUN/last.pt")
+    parser.add_argument("--validated-ranges", type=int, nargs="+", metavar="PX",
+                        help="with --export-weights: the network search ranges the weights were validated at "
+                             "(hsm_bench accuracy --search-ranges); the matcher warns outside them")
     parser.add_argument("--recalibrate-batch-norm", type=int, default=0, metavar="N",
                         help="with --export-weights: first average the batch-norm statistics over N training "
                              "batches of the final weights (needs --pool)")
@@ -75,17 +80,25 @@ def crops_misfit(crops: tuple[tuple[int, int], ...], pair: Path) -> str | None:
 
 
 def export(args: argparse.Namespace) -> int:
-    """``--export-weights``: RUN/last.pt's weights and metadata, without the training state."""
+    """``--export-weights``: RUN/last.pt's (or a snapshot's) weights and metadata, without the
+    training state."""
     from ..checkpoint import CheckpointError, load_network, save_checkpoint
     from ..training.augment import Augmentation
     from ..training.data import StereoPool
-    from ..training.train import LAST, recalibrate_batch_norm
+    from ..training.train import LAST, SNAPSHOTS, recalibrate_batch_norm
+    source = args.out / LAST if args.snapshot is None else args.out / SNAPSHOTS / f"step_{args.snapshot:06d}.pt"
+    if args.validated_ranges and any(value < 128 or value % 64 for value in args.validated_ranges):
+        print(f"hsm_train: error: --validated-ranges must be multiples of 64, at least 128, got "
+              f"{args.validated_ranges}", file=sys.stderr)
+        return 2
     try:
-        network, metadata = load_network(args.out / LAST)
+        network, metadata = load_network(source)
     except CheckpointError as error:
         print(f"hsm_train: error: {error}", file=sys.stderr)
         return 1
-    metadata = {**metadata, "exported_from": str(args.out / LAST)}
+    metadata = {**metadata, "exported_from": str(source)}
+    if args.validated_ranges:
+        metadata["validated_search_ranges"] = sorted(args.validated_ranges)
     if args.recalibrate_batch_norm:
         paths = sorted((args.pool / "train").glob("*.npz")) if args.pool else []
         if not paths:
