@@ -37,6 +37,11 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def report_minutes(path: Path) -> float:
+    """The minutes the stored run took (recorded with it), for a document written with --reuse."""
+    return float(json.loads(path.read_text()).get("minutes", float("nan")))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
@@ -49,8 +54,11 @@ def main() -> int:
     started = time.monotonic()
     if not args.reuse and hsm_bench(command) != 0:
         return 1
-    minutes = (time.monotonic() - started) / 60
+    minutes = (time.monotonic() - started) / 60 if not args.reuse else report_minutes(RESULT)
     report = json.loads(RESULT.read_text())
+    if not args.reuse:
+        report["minutes"] = minutes
+        RESULT.write_text(json.dumps(report, indent=2) + "\n")
     flags = sorted(flag for flag in cpu_flags() if flag.startswith(("avx", "amx")))
     shown = " ".join(shlex.quote(part) for part in ["hsm_bench", *command]).replace(str(REPO) + "/", "")
     sections = [
@@ -70,7 +78,7 @@ def main() -> int:
         "A cell is left out (-) where the range is below the row's largest disparity. `defaults` is the matcher "
         f"as `hsm_disparity` and `hsm_node` run it with no flags (max_disparity "
         f"{report['defaults']['max_disparity']:g}, scale {report['defaults']['scale']:g}). "
-        f"{report['frames_per_row']} frames (scenes) per synthetic row.",
+        f"{report['frames_per_row']} frame(s), one scene each, per synthetic row.",
         "",
         f"Regenerate: `python scripts/accuracy_doc.py` (runs `{shown}`, {minutes:.0f} min here). "
         f"Machine: {cpu_model()}, {platform.platform()}, CPU flags {' '.join(flags) or 'none of avx/amx'}.",
