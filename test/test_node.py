@@ -336,3 +336,16 @@ def test_search_parameters_keep_the_network_and_network_parameters_replace_it(se
     assert node.set_parameters([Parameter("weights", value=str(reference_dir / "random_official.tar"))])[0].successful
     assert node._matcher.network is not network
     assert (node._matcher.max_disparity, node._matcher.scale) == (256, 0.5)  # the search carries over
+
+
+def test_help_prints_the_parameters_and_exits():
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    executable = shutil.which("hsm_node", path=str(Path(sys.executable).parent))
+    assert executable, "hsm_node is not installed next to this Python"
+    done = subprocess.run([executable, "--help"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("usage: hsm_node") and "max_disparity (default 256)" in done.stdout

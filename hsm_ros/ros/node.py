@@ -371,8 +371,24 @@ class HsmNode(Node):
         super().destroy_node()
 
 
+def usage() -> str:
+    """``hsm_node --help``: how to run it, its topics and every parameter with its default."""
+    lines = ["usage: hsm_node [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]", "",
+             "Anytime HSM stereo: subscribes to left/image_rect, right/image_rect, left/camera_info and",
+             "right/camera_info; publishes disparity/stage_1..3, disparity and /diagnostics.", "", "parameters:"]
+    for spec in PARAMETERS:
+        lines.append(f"  {spec.name} (default {spec.default!r}{', read-only' if spec.read_only else ''}): "
+                     f"{spec.description}")
+    return "\n".join(lines)
+
+
 def main(args: list[str] | None = None) -> int:
-    """``hsm_node [--ros-args ...]``"""
+    """``hsm_node [--ros-args ...]``; ``--help`` before any ROS arguments prints :func:`usage`."""
+    own = (sys.argv[1:] if args is None else args[1:])
+    own = own[: own.index("--ros-args")] if "--ros-args" in own else own
+    if "-h" in own or "--help" in own:
+        print(usage())
+        return 0
     use_large_data_transport()
     rclpy.init(args=args)
     node = None
