@@ -143,3 +143,24 @@ def test_non_tensor_entry(tmp_path, random_network):
 def test_load_checkpoint_returns_own_names(reference_dir):
     state_dict, _ = load_checkpoint(reference_dir / "random_official.tar")
     assert all(key.startswith(("encoder.", "decoders.")) for key in state_dict)
+
+
+def test_the_mapping_keeps_the_published_order_of_layers(reference_dir):
+    """A swap of two same-shaped layers (two residual blocks, two decoders, conv1 and conv2) loads
+    without a complaint; it shows as a layer out of order. The published network registers its
+    layers in our order but for five places, listed here with why."""
+    layout = json.loads((reference_dir / "official_layout.json").read_text())
+    rank = {key: index for index, key in enumerate(HSMNet().state_dict())}
+    mapped = [published_to_own_key(key) for key, _, _ in layout]
+    out_of_order = [(before, after) for before, after in zip(mapped, mapped[1:]) if rank[after] < rank[before]]
+    assert out_of_order == [
+        # The published encoder interleaves upconv6, iconv5, upconv5, iconv4, ...; ours lists all
+        # up_convs, then all fuse_convs.
+        ("encoder.fuse_convs.0.bn.num_batches_tracked", "encoder.up_convs.1.conv.conv.weight"),
+        ("encoder.fuse_convs.1.bn.num_batches_tracked", "encoder.up_convs.2.conv.conv.weight"),
+        # Its 1/64 and 1/32 decoders register their upsampling before their pyramid pooling.
+        ("decoders.0.upsampler.conv.bn.num_batches_tracked", "decoders.0.pyramid_pooling.branches.0.conv.weight"),
+        ("decoders.1.upsampler.conv.bn.num_batches_tracked", "decoders.1.pyramid_pooling.branches.0.conv.weight"),
+        # Its strided 1/8 block registers the shortcut (downsample) first.
+        ("decoders.3.blocks.0.shortcut.bn.num_batches_tracked", "decoders.3.blocks.0.conv1.conv.weight"),
+    ]
