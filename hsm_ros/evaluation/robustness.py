@@ -19,9 +19,9 @@ import numpy as np
 from .. import visualize
 from ..datasets import Frame
 from ..matcher import StereoMatcher
-from ..metrics import disparity_metrics, kitti_interpolate_background
+from ..metrics import kitti_interpolate_background
 from ..perturb import PERTURBATIONS
-from .report import mean_per_key, predictions, sgbm_range
+from .report import SCORERS, mean_per_key, predictions, sgbm_range
 
 METRICS = ("avgerr", "bad4", "density")
 LABELS = {"avgerr": "avgerr px", "bad4": "bad-4 %", "density": "density %"}
@@ -38,7 +38,8 @@ def _score(frames: Sequence[Frame], matcher: StereoMatcher, perturb: Callable[[n
         # sparse map, it is dense like the network and their avgerr compare.
         found.append(("SGBM2 filled", kitti_interpolate_background(found[-1][1]), 0.0))
         for name, disparity, _ in found:
-            records.setdefault(name, []).append(disparity_metrics(disparity, frame.ground_truth))
+            # hsm_eval's generic scorer: the sweeps compare levels, so every dataset shares one metric set.
+            records.setdefault(name, []).append(SCORERS["generic"].score(disparity, frame, None))
     return {name: {key: value for key, value in mean_per_key(runs).items() if key in METRICS}
             for name, runs in records.items()}
 

@@ -244,149 +244,206 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     pyplot.close(figure)
 
 
-def train(config: TrainConfig, *, progress: bool = True) -> Path:
-    """Train (or resume from ``out/last.pt``) until ``config.iterations``; returns the checkpoint."""
-    rank, world_size = _distributed()
-    torch.manual_seed(config.seed)
-    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
-    train_paths = sorted(Path(config.train_pool).glob("*.npz"))
-    validation_paths = sorted(Path(config.validation_pool).glob("*.npz"))[: config.validation_frames]
-    config.out.mkdir(parents=True, exist_ok=True)
-    last = config.out / LAST
+class _StopSignals:
+    """SIGTERM / SIGINT, while installed, only ask the run to stop after the current step."""
 
-    network = HSMNet().to(device)
-    optimizer = torch.optim.Adam(network.parameters(), lr=config.learning_rate, betas=(0.9, 0.999))
-    step, history, seconds = 0, {"loss": [], "validation": []}, 0.0
-    initialised_from: dict[str, Any] | None = None
-    if last.exists():
-        state_dict, _, training_state = load_resumable(last)
-        network.load_state_dict(state_dict)
-        optimizer.load_state_dict(training_state["optimizer"])
-        step, history, seconds = training_state["step"], training_state["history"], training_state["seconds"]
-        initialised_from = history.get("initialised_from")
-    elif config.init_weights is not None:
-        # A new run from other weights (a fine-tune): its own step count from 0, Adam's moments
-        # afresh; the weights' own history stays in the metadata.
-        state_dict, metadata = load_checkpoint(config.init_weights)
-        network.load_state_dict(state_dict)
-        initialised_from = {"path": str(config.init_weights), "iterations": metadata.get("iterations"),
-                            "search_ranges": metadata.get("search_ranges", [metadata.get("max_disparity")]),
-                            "code_version": metadata.get("code_version")}
-        history["initialised_from"] = initialised_from
-    if step >= config.iterations:
-        raise ValueError(f"nothing to train: {last} is at step {step} and iterations is {config.iterations}; "
-                         "ask for more iterations to continue the run")
-    if device.type == "cpu":
-        network.use_channels_last()  # 19 % faster steps on the CPU; same function and weights
-    model = DistributedDataParallel(network) if world_size > 1 else network
-    dataset = StereoPool(train_paths, augmentation=config.augmentation, seed=config.seed)
-    sampler = (DistributedSampler(dataset, num_replicas=world_size, rank=rank, seed=config.seed)
-               if world_size > 1 else None)
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, Any] = {}
 
-    # Each start (fresh or resumed) is one segment of the run; a run resumed with other flags
-    # (batch, processes, schedule, data) says so in its metadata.
-    history.setdefault("segments", []).append({
-        "from_step": step, "batch_size": config.batch_size * world_size, "world_size": world_size,
-        "learning_rate": config.learning_rate, "learning_rate_milestones": list(config.learning_rate_milestones),
-        "learning_rate_decay": config.learning_rate_decay, "scenes": len(train_paths),
-        "train_pool": str(config.train_pool), "validation_pool": str(config.validation_pool),
-        "crops": [list(crop) for crop in config.crops], "search_ranges": list(config.search_ranges),
-        "precision": config.precision,
-    })
+    def __enter__(self) -> _StopSignals:
+        if threading.current_thread() is threading.main_thread():
+            for number in (signal.SIGTERM, signal.SIGINT):
+                self._previous[number] = signal.signal(number, self._request)
+        return self
 
-    def save(path: Path, *, with_training_state: bool = True) -> None:
-        metadata = {
-            "data": {"train_pool": str(config.train_pool), "scenes": len(train_paths),
-                     "validation_scenes": len(validation_paths), "kind": "hsm_ros.synthetic layered + driving"},
+    def _request(self, number: int, frame: Any) -> None:
+        self.requested = True
+
+    def __exit__(self, *exc_info: object) -> None:
+        for number, handler in self._previous.items():
+            signal.signal(number, handler)
+
+
+class Trainer:
+    """One training run: set up (DDP, data, network), resume from ``out/last.pt`` or start from
+    ``init_weights``, then :meth:`run` steps to ``config.iterations``, validating, snapshotting
+    and checkpointing on the way. Stopping by a signal finishes the step and saves: nothing is lost.
+    """
+
+    def __init__(self, config: TrainConfig, *, progress: bool = True) -> None:
+        self.config = config
+        self.progress = progress
+        self.rank, self.world_size = _distributed()
+        torch.manual_seed(config.seed)
+        self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available()
+                                   else "cpu")
+        self.train_paths = sorted(Path(config.train_pool).glob("*.npz"))
+        self.validation_paths = sorted(Path(config.validation_pool).glob("*.npz"))[: config.validation_frames]
+        config.out.mkdir(parents=True, exist_ok=True)
+        self.last = config.out / LAST
+        self.network = HSMNet().to(self.device)
+        self.optimizer = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate, betas=(0.9, 0.999))
+        self.step, self.seconds = 0, 0.0
+        self.history: dict[str, Any] = {"loss": [], "validation": []}
+        self._start()
+        if self.step >= config.iterations:
+            raise ValueError(f"nothing to train: {self.last} is at step {self.step} and iterations is "
+                             f"{config.iterations}; ask for more iterations to continue the run")
+        if self.device.type == "cpu":
+            self.network.use_channels_last()  # 19 % faster steps on the CPU; same function and weights
+        self.model = DistributedDataParallel(self.network) if self.world_size > 1 else self.network
+        self.dataset = StereoPool(self.train_paths, augmentation=config.augmentation, seed=config.seed)
+        self.sampler = (DistributedSampler(self.dataset, num_replicas=self.world_size, rank=self.rank,
+                                           seed=config.seed) if self.world_size > 1 else None)
+        self._record_segment()
+
+    def _start(self) -> None:
+        """Resume the run, or begin a new one from ``init_weights`` (a fine-tune: its own step
+        count from 0, Adam's moments afresh, the weights' own history kept in the metadata)."""
+        config = self.config
+        if self.last.exists():
+            state_dict, _, training_state = load_resumable(self.last)
+            self.network.load_state_dict(state_dict)
+            self.optimizer.load_state_dict(training_state["optimizer"])
+            self.step, self.history, self.seconds = (training_state["step"], training_state["history"],
+                                                     training_state["seconds"])
+        elif config.init_weights is not None:
+            state_dict, metadata = load_checkpoint(config.init_weights)
+            self.network.load_state_dict(state_dict)
+            self.history["initialised_from"] = {
+                "path": str(config.init_weights), "iterations": metadata.get("iterations"),
+                "search_ranges": metadata.get("search_ranges", [metadata.get("max_disparity")]),
+                "code_version": metadata.get("code_version")}
+
+    def _record_segment(self) -> None:
+        """Each start (fresh or resumed) is one segment of the run; a run resumed with other flags
+        (batch, processes, schedule, data) says so in its metadata."""
+        config = self.config
+        self.history.setdefault("segments", []).append({
+            "from_step": self.step, "batch_size": config.batch_size * self.world_size, "world_size": self.world_size,
+            "learning_rate": config.learning_rate, "learning_rate_milestones": list(config.learning_rate_milestones),
+            "learning_rate_decay": config.learning_rate_decay, "scenes": len(self.train_paths),
+            "train_pool": str(config.train_pool), "validation_pool": str(config.validation_pool),
+            "crops": [list(crop) for crop in config.crops], "search_ranges": list(config.search_ranges),
+            "precision": config.precision,
+        })
+
+    def metadata(self) -> dict[str, Any]:
+        config, history = self.config, self.history
+        return {
+            "data": {"train_pool": str(config.train_pool), "scenes": len(self.train_paths),
+                     "validation_scenes": len(self.validation_paths), "kind": "hsm_ros.synthetic layered + driving"},
             "augmentations": config.augmentation.describe(),
-            "iterations": step, "batch_size": config.batch_size * world_size,
+            "iterations": self.step, "batch_size": config.batch_size * self.world_size,
             "crops": [list(crop) for crop in config.crops],
             "search_ranges": list(config.search_ranges), "validation_ranges": list(config.validation_ranges),
-            "precision": config.precision, "initialised_from": initialised_from,
+            "precision": config.precision, "initialised_from": history.get("initialised_from"),
             "learning_rate": config.learning_rate,
             "learning_rate_milestones": list(config.learning_rate_milestones),
-            "learning_rate_decay": config.learning_rate_decay, "final_learning_rate": learning_rate_at(config, step),
-            "training_seconds": seconds, "metrics": history["validation"][-1][1] if history["validation"] else {},
+            "learning_rate_decay": config.learning_rate_decay,
+            "final_learning_rate": learning_rate_at(config, self.step),
+            "training_seconds": self.seconds, "metrics": history["validation"][-1][1] if history["validation"] else {},
             "code_version": _code_version(), "torch": str(torch.__version__), "machine": platform.platform(),
-            "world_size": world_size, "segments": history["segments"],
+            "world_size": self.world_size, "segments": history["segments"],
         }
-        state = {"optimizer": optimizer.state_dict(), "step": step, "history": history, "seconds": seconds}
-        save_checkpoint(path, network, metadata=metadata, training_state=state if with_training_state else None)
 
-    # SIGTERM / SIGINT finish the current step, save and return: stopping a run loses nothing.
-    stop_requested = []
-    previous_handlers = {}
-    if threading.current_thread() is threading.main_thread():
-        for signal_number in (signal.SIGTERM, signal.SIGINT):
-            previous_handlers[signal_number] = signal.signal(
-                signal_number, lambda number, frame: stop_requested.append(number))
-    network.train()
-    bar = tqdm(total=config.iterations, initial=step, desc="training", unit="step", disable=not progress or rank != 0)
-    last_saved = time.monotonic()
-    epoch = step * config.batch_size * world_size // max(1, len(dataset))
-    signalled = False
-    while step < config.iterations:
-        if sampler is not None:
-            sampler.set_epoch(epoch)
-        generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        loader = epoch_batches(dataset, sampler or RandomSampler(dataset, generator=generator),
-                               batch_size=config.batch_size, crops=config.crops, search_ranges=config.search_ranges,
-                               seed=config.seed, epoch=epoch)
-        for left, right, target, search_range in loader:
-            started = time.monotonic()
-            for group in optimizer.param_groups:
-                group["lr"] = learning_rate_at(config, step)
-            left, right, target = left.to(device), right.to(device), target.to(device)
-            search_range = int(search_range[0])
-            with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-                predictions = model(left, right, max_disparity=search_range)
-            loss, _ = multiscale_loss(predictions, target, max_disparity=search_range)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            # A step whose gradient is not finite is dropped (as AMP's gradient scaler does), and
-            # counted: the weights never take in a NaN.
-            if math.isfinite(float(nn.utils.clip_grad_norm_(network.parameters(), math.inf))):
-                optimizer.step()
-            else:
-                history.setdefault("skipped_steps", []).append(step + 1)
-                bar.write(f"step {step + 1}: gradient not finite at search range {search_range}; step skipped")
-            step += 1
-            seconds += time.monotonic() - started
-            if math.isfinite(float(loss)):
-                history["loss"].append((step, float(loss)))
-            bar.update(1)
-            bar.set_postfix(loss=f"{float(loss):.3f}")
-            if rank == 0 and (step % config.validate_every == 0 or step == config.iterations):
-                history["validation"].append(
-                    (step, validate(network, validation_paths, search_ranges=config.validation_ranges, device=device)))
-                bar.write(f"step {step}: validation {json.dumps(history['validation'][-1][1])}")
-                plot_curves(history, config.out / "curves.png")
-                # A weights-only snapshot per validation, so the best one can be shipped.
-                save(config.out / SNAPSHOTS / f"step_{step:06d}.pt", with_training_state=False)
-            signalled = _on_any_rank(bool(stop_requested), world_size=world_size, device=device)
-            stopping = signalled or step >= config.iterations
-            if rank == 0 and (time.monotonic() - last_saved > config.checkpoint_every_s or stopping):
-                save(last)
-                last_saved = time.monotonic()
-            if stopping:
-                break
+    def save(self, path: Path, *, with_training_state: bool = True) -> None:
+        state = {"optimizer": self.optimizer.state_dict(), "step": self.step, "history": self.history,
+                 "seconds": self.seconds}
+        save_checkpoint(path, self.network, metadata=self.metadata(),
+                        training_state=state if with_training_state else None)
+
+    def _batches(self, epoch: int) -> DataLoader:
+        if self.sampler is not None:
+            self.sampler.set_epoch(epoch)
+        generator = torch.Generator().manual_seed(self.config.seed * 1000 + epoch)
+        return epoch_batches(self.dataset, self.sampler or RandomSampler(self.dataset, generator=generator),
+                             batch_size=self.config.batch_size, crops=self.config.crops,
+                             search_ranges=self.config.search_ranges, seed=self.config.seed, epoch=epoch)
+
+    def _train_step(self, left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, search_range: int,
+                    bar: tqdm) -> float:
+        """One optimiser step; returns the loss."""
+        started = time.monotonic()
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate_at(self.config, self.step)
+        left, right, target = left.to(self.device), right.to(self.device), target.to(self.device)
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
+                            enabled=self.config.precision == "bf16"):
+            predictions = self.model(left, right, max_disparity=search_range)
+        loss, _ = multiscale_loss(predictions, target, max_disparity=search_range)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        # A step whose gradient is not finite is dropped (as AMP's gradient scaler does), and
+        # counted: the weights never take in a NaN.
+        if math.isfinite(float(nn.utils.clip_grad_norm_(self.network.parameters(), math.inf))):
+            self.optimizer.step()
+        else:
+            self.history.setdefault("skipped_steps", []).append(self.step + 1)
+            bar.write(f"step {self.step + 1}: gradient not finite at search range {search_range}; step skipped")
+        self.step += 1
+        self.seconds += time.monotonic() - started
+        value = float(loss.detach())
+        if math.isfinite(value):
+            self.history["loss"].append((self.step, value))
+        return value
+
+    def _validate(self, bar: tqdm) -> None:
+        """Validation, curves, and a weights-only snapshot per validation (so the best can ship)."""
+        results = validate(self.network, self.validation_paths, search_ranges=self.config.validation_ranges,
+                           device=self.device)
+        self.history["validation"].append((self.step, results))
+        bar.write(f"step {self.step}: validation {json.dumps(results)}")
+        plot_curves(self.history, self.config.out / "curves.png")
+        self.save(self.config.out / SNAPSHOTS / f"step_{self.step:06d}.pt", with_training_state=False)
+
+    def run(self) -> Path:
+        """Train to ``config.iterations`` (or a stop signal); returns ``out/last.pt``."""
+        config = self.config
+        self.network.train()
+        bar = tqdm(total=config.iterations, initial=self.step, desc="training", unit="step",
+                   disable=not self.progress or self.rank != 0)
+        last_saved = time.monotonic()
+        epoch = self.step * config.batch_size * self.world_size // max(1, len(self.dataset))
+        signalled = False
+        with _StopSignals() as signals:
+            while self.step < config.iterations and not signalled:
+                for left, right, target, search_range in self._batches(epoch):
+                    loss = self._train_step(left, right, target, int(search_range[0]), bar)
+                    bar.update(1)
+                    bar.set_postfix(loss=f"{loss:.3f}")
+                    if self.rank == 0 and (self.step % config.validate_every == 0 or self.step == config.iterations):
+                        self._validate(bar)
+                    signalled = _on_any_rank(signals.requested, world_size=self.world_size, device=self.device)
+                    stopping = signalled or self.step >= config.iterations
+                    if self.rank == 0 and (time.monotonic() - last_saved > config.checkpoint_every_s or stopping):
+                        self.save(self.last)
+                        last_saved = time.monotonic()
+                    if stopping:
+                        break
+                epoch += 1
         if signalled:
-            bar.write(f"stopped by a signal at step {step}; {last} holds the run")
-            break
-        epoch += 1
-    bar.close()
-    for signal_number, handler in previous_handlers.items():
-        signal.signal(signal_number, handler)
-    if world_size > 1:
-        # DDP keeps parameters in step but each process updates batch-norm statistics from its
-        # own batches; rank 0's are the ones saved, so make every process hold them.
-        for buffer in network.buffers():
-            dist.broadcast(buffer, src=0)
-    if config.rank_weights_dir is not None:
-        config.rank_weights_dir.mkdir(parents=True, exist_ok=True)
-        torch.save({key: value.cpu() for key, value in network.state_dict().items()},
-                   config.rank_weights_dir / f"rank_{rank}.pt")
-    if world_size > 1:
-        dist.barrier()
-        dist.destroy_process_group()
-    return last
+            bar.write(f"stopped by a signal at step {self.step}; {self.last} holds the run")
+        bar.close()
+        self._finish()
+        return self.last
+
+    def _finish(self) -> None:
+        if self.world_size > 1:
+            # DDP keeps parameters in step but each process updates batch-norm statistics from its
+            # own batches; rank 0's are the ones saved, so make every process hold them.
+            for buffer in self.network.buffers():
+                dist.broadcast(buffer, src=0)
+        if self.config.rank_weights_dir is not None:
+            self.config.rank_weights_dir.mkdir(parents=True, exist_ok=True)
+            torch.save({key: value.cpu() for key, value in self.network.state_dict().items()},
+                       self.config.rank_weights_dir / f"rank_{self.rank}.pt")
+        if self.world_size > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+
+
+def train(config: TrainConfig, *, progress: bool = True) -> Path:
+    """Train (or resume from ``out/last.pt``) until ``config.iterations``; returns the checkpoint."""
+    return Trainer(config, progress=progress).run()
