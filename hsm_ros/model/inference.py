@@ -39,8 +39,8 @@ class InferenceOptions:
 
     @classmethod
     def for_device(cls, device: torch.device | str) -> InferenceOptions:
-        """All rewrites on the CPU; on CUDA only the folding (the other two are CPU levers, and
-        channels-last 3D has not been measured on a GPU yet)."""
+        """All rewrites on the CPU; on CUDA only the folding (the other two are CPU levers; see
+        docs/performance.md for what each bought)."""
         return cls() if torch.device(device).type == "cpu" else cls(onednn_conv3d=False, channels_last=False)
 
 

@@ -72,8 +72,8 @@ class HSMNet(nn.Module):
 
         Same function and parameters; on the CPU oneDNN's native layout, so convolutions skip a
         reorder and max pooling / trilinear upsampling run their vectorised channels-last
-        kernels (measured here: 5-10x faster for those two, inference 10 % and a training step
-        19 % faster overall).
+        kernels (docs/performance.md: 5-10x faster for those two, inference 10 % and a training
+        step 19 % faster overall on a 2-core CPU).
         """
         for module in self.modules():
             # Single-output-channel weights (the cost heads) stay as they are: their gradient

@@ -55,6 +55,10 @@ MatcherFactory = Callable[[NodeSettings], Matcher]
 
 @dataclass
 class Frame:
+    """A pair waiting for the worker, as it arrived: the messages themselves (decoded only on the
+    worker, with the settings of that frame), both camera infos and the arrival time the deadline
+    counts from. Hence not :class:`hsm_ros.datasets.Frame`, which holds decoded arrays."""
+
     left: Image
     right: Image
     left_info: CameraInfo
