@@ -120,8 +120,8 @@ class StereoMatcher:
     """Stage-by-stage stereo matching on rectified images.
 
     Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
-    ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda", "cuda:1", ...); ``max_disparity`` in input pixels;
-    ``scale`` the input scale (0 < scale <= 1); ``entropy_threshold`` (None = keep every pixel;
+    ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
+    "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= 1); ``entropy_threshold`` (None = keep every pixel;
     else pixels whose entropy exceeds it become ``inf``); ``half_precision`` (CUDA only); ``backend``
     (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
 

@@ -151,9 +151,10 @@ def main(argv: list[str] | None = None) -> int:
             width, height = args.size
             truth = np.full((height, width), 16.0, np.float32)
             truth[:, :16] = np.nan  # the columns the right view does not see
-            frames = [Frame(name=f"textured {seed}", left=left, right=right, ground_truth=truth)
-                      for seed in range(args.frames + warmup)
-                      for left, right in [textured_pair(height, width, shift=16, seed=seed)]]
+            frames = []
+            for seed in range(args.frames + warmup):
+                left, right = textured_pair(height, width, shift=16, seed=seed)
+                frames.append(Frame(name=f"textured {seed}", left=left, right=right, ground_truth=truth))
         report = node_benchmark.run(frames, weights=args.weights, max_disparity=args.max_disparity,
                                     deadlines_ms=args.deadline_ms, warmup=warmup)
     except (FileNotFoundError, ValueError, TimeoutError) as error:  # BagError is a ValueError

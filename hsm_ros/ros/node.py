@@ -96,22 +96,18 @@ class NetworkMatcherFactory:
         network, metadata = loaded
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", SearchRangeWarning)  # the node logs matcher.range_warning itself
-            matcher = self._build(network, metadata, settings)
+            matcher = StereoMatcher(
+                network=network,
+                metadata=metadata,
+                device=settings.device,
+                max_disparity=settings.max_disparity,
+                scale=settings.input_scale,
+                entropy_threshold=_entropy_threshold(settings),
+                half_precision=settings.half_precision,
+                backend=settings.backend,
+            )
         self._networks = {key: loaded}  # keep only the network in use
         return matcher
-
-    @staticmethod
-    def _build(network: HSMNet, metadata: dict[str, Any], settings: NodeSettings) -> StereoMatcher:
-        return StereoMatcher(
-            network=network,
-            metadata=metadata,
-            device=settings.device,
-            max_disparity=settings.max_disparity,
-            scale=settings.input_scale,
-            entropy_threshold=_entropy_threshold(settings),
-            half_precision=settings.half_precision,
-            backend=settings.backend,
-        )
 
 
 def _entropy_threshold(settings: NodeSettings) -> float | None:
