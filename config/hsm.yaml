@@ -1,60 +1,74 @@
 # hsm_node parameters, every one with its default.
 # Use: ros2 run hsm_ros hsm_node --ros-args --params-file config/hsm.yaml
-# (installed copy: share/hsm_ros/config/hsm.yaml). Doubles must be written with a decimal point.
+# (installed copy: share/hsm_ros/config/hsm.yaml). '/**' applies to any node name and namespace.
 # Runtime changes (ros2 param set) take effect on the next frame; read-only ones need a restart.
-hsm_node:
+# QoS: the standard read-only qos_overrides.<topic>.<publisher|subscription>.<policy> parameters,
+# e.g. qos_overrides./left/image_rect.subscription.reliability: reliable (topics fully qualified).
+# Generated from hsm_ros/ros/parameters.py (python -m hsm_ros.ros.parameters > config/hsm.yaml).
+/**:
   ros__parameters:
-    # deadline_ms: Latency budget per frame in ms; 0 = no deadline. A stage predicted to end
-    #   after it is not started; stage 1 always runs. (range [0.0, 60000.0])
+    # deadline_ms: Latency budget per frame in ms; 0 = no deadline. A stage predicted to end after
+    #   it is not started; stage 1 always runs. (range [0.0, 60000.0])
     deadline_ms: 0.0
-    # deadline_reference: Where the budget starts: 'arrival' (when the pair is complete at the
-    #   node) or 'stamp' (the images' header stamp, on the node's clock). (one of arrival,
-    #   stamp)
+    # deadline_reference: Where the budget starts: 'arrival' (when the pair is complete at the node)
+    #   or 'stamp' (the images' header stamp, on the node's clock). (one of arrival, stamp)
     deadline_reference: "arrival"
-    # max_disparity: Search range in input pixels (rounded up as the published code does:
-    #   scaled, to a multiple of 64, at least 128). (range [1, 4096])
+    # max_disparity: Search range in input pixels (rounded up as the published code does: scaled, to
+    #   a multiple of 64, at least 128). (range [1, 4096])
     max_disparity: 256
     # input_scale: Scale the images by this before matching (paper: 1 = F, 0.5 = H, 0.25 = Q);
     #   disparities are always published at full resolution. (range [0.05, 1.0])
     input_scale: 1.0
     # max_stage: Finest stage to compute: 1 (1/32 volume), 2 (1/16) or 3 (1/8). (range [1, 3])
     max_stage: 3
-    # entropy_threshold: Pixels whose disparity distribution has a higher entropy (nats) are
-    #   published as invalid; negative = keep every pixel. (range [-1.0, 10.0])
-    entropy_threshold: -1.0
-    # device: Torch device: 'cpu', 'cuda' or 'cuda:N'. Changing it at runtime reloads the
-    #   network on the new device before the next frame, or is refused with the reason.
+    # confidence_threshold: Pixels whose confidence (1 - entropy / log(bins), the same scale for
+    #   every stage) is below this are published as invalid; 0 keeps every pixel. (range [0.0, 1.0])
+    confidence_threshold: 0.0
+    # device: Torch device: 'cpu', 'cuda' or 'cuda:N'. Changing it at runtime reloads the network on
+    #   the new device before the next frame, or is refused with the reason.
     device: "cpu"
-    # weights: Checkpoint file (published HSM .tar or hsm_train output); empty = the weights
-    #   shipped with hsm_ros. A runtime change is loaded and checked first, then used from the
-    #   next frame; a file that does not load is refused with the reason.
+    # weights: Checkpoint file (published HSM .tar or hsm_train output); empty = the weights shipped
+    #   with hsm_ros. A runtime change is loaded and checked first, then used from the next frame; a
+    #   file that does not load is refused with the reason.
     weights: ""
     # half_precision: float16 inference (CUDA only).
     half_precision: false
-    # backend: How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions,
-    #   channels-last on the CPU; same results within float32 rounding) or 'eager' (as
-    #   trained). (one of fast, eager)
+    # backend: How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, channels-
+    #   last on the CPU; same results within float32 rounding) or 'eager' (as trained). (one of
+    #   fast, eager)
     backend: "fast"
-    # approximate_sync: Pair left and right images by nearest stamp within sync_tolerance_s
-    #   instead of by identical stamps.
+    # warmup_size: WxH: run one frame of this size through the network when the node starts (or is
+    #   configured), so the first real frame does not pay for first-call set-up; empty = no warm-up.
+    warmup_size: ""
+    # approximate_sync: Pair left and right images by nearest stamp within sync_tolerance_s instead
+    #   of by identical stamps.
     approximate_sync: false
-    # sync_tolerance_s: Largest stamp difference for approximate pairing, seconds. (range
-    #   [0.0, 1.0])
+    # sync_tolerance_s: Largest stamp difference for approximate pairing, seconds. (range [0.0,
+    #   1.0])
     sync_tolerance_s: 0.005
-    # queue_size: Unpaired images kept per side while waiting for the other side; also the
-    #   depth of the subscriptions. (range [1, 100])
+    # queue_size: Unpaired images kept per side while waiting for the other side; also the depth of
+    #   the subscriptions. (range [1, 100])
     queue_size: 5
-    # input_qos: Reliability of the subscriptions ('best_effort' receives from both kinds of
-    #   publisher). (one of best_effort, reliable; read-only)
-    input_qos: "best_effort"
-    # output_qos: Reliability of the publishers. (one of best_effort, reliable; read-only)
-    output_qos: "reliable"
+    # image_transport: Input images: 'raw' (sensor_msgs/Image on <side>/image_rect) or 'compressed'
+    #   (sensor_msgs/CompressedImage, jpeg or png, on <side>/image_rect/compressed). (one of raw,
+    #   compressed; read-only)
+    image_transport: "raw"
     # publish_stages: Publish disparity/stage_<k> as each stage finishes.
     publish_stages: true
-    # publish_confidence: Publish confidence/stage_<k> (32FC1, 1 - entropy/log(bins)).
-    publish_confidence: false
-    # publish_depth: Publish depth (32FC1, metres, NaN = invalid) for the final stage.
-    publish_depth: false
-    # max_image_pixels: Larger images are rejected (bounds memory and time). (range [1,
-    #   100000000])
+    # publish_disparity_image: Publish the final disparity as images for viewers: disparity/image
+    #   (32FC1, the DisparityImage's image) and disparity/image_color (rgb8); each only while it has
+    #   a subscriber.
+    publish_disparity_image: true
+    # publish_confidence: Publish confidence (32FC1 in [0, 1], the final stage) and
+    #   confidence/stage_<k>; each only while it has a subscriber.
+    publish_confidence: true
+    # publish_depth: Publish depth (32FC1, metres, NaN = invalid) and depth/camera_info (the left
+    #   camera's) for the final stage; only while depth has a subscriber.
+    publish_depth: true
+    # publish_points: Publish points2 (sensor_msgs/PointCloud2 as stereo_image_proc's
+    #   point_cloud_node: x, y, z, rgb, left optical frame, NaN = invalid) for the final stage.
+    publish_points: false
+    # publish_stage_points: Also publish points2/stage_<k> as each stage finishes.
+    publish_stage_points: false
+    # max_image_pixels: Larger images are rejected (bounds memory and time). (range [1, 100000000])
     max_image_pixels: 12000000

@@ -59,6 +59,22 @@ class MatchResult:
     compute_time_s: float
     latency_s: float
 
+    @property
+    def num_bins(self) -> float:
+        """The number of disparity bins of this stage's volume (at least 2)."""
+        return max(2.0, self.max_disparity / self.bin_spacing)
+
+    @property
+    def confidence(self) -> np.ndarray:
+        """float32 ``(H, W)`` in [0, 1]: ``1 - entropy / log(num_bins)``, 1 = one bin certain,
+        0 = uniform over every bin; comparable between stages with different bin counts."""
+        return confidence_from_entropy(self.entropy, self.num_bins)
+
+
+def confidence_from_entropy(entropy: np.ndarray, num_bins: float) -> np.ndarray:
+    """``1 - entropy / log(num_bins)``, clipped to [0, 1], as float32."""
+    return np.clip(1.0 - entropy / math.log(num_bins), 0.0, 1.0).astype(np.float32)
+
 
 def network_max_disparity(max_disparity: float, scale: float) -> int:
     """The network's search range for ``max_disparity`` input pixels at input ``scale``.
@@ -121,8 +137,8 @@ class StereoMatcher:
 
     Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
     ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
-    "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= 1); ``entropy_threshold`` (None = keep every pixel;
-    else pixels whose entropy exceeds it become ``inf``); ``half_precision`` (CUDA only); ``backend``
+    "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= 1); ``confidence_threshold`` in [0, 1] (pixels
+    whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel); ``half_precision`` (CUDA only); ``backend``
     (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
 
     A search range outside the ones the weights were validated at (see
@@ -139,7 +155,7 @@ class StereoMatcher:
         device: str | torch.device = "cpu",
         max_disparity: float = DEFAULT_MAX_DISPARITY,
         scale: float = 1.0,
-        entropy_threshold: float | None = None,
+        confidence_threshold: float = 0.0,
         half_precision: bool = False,
         backend: str = "fast",
     ) -> None:
@@ -157,30 +173,30 @@ class StereoMatcher:
             network, self.metadata = load_network(weights or default_weights_path(), device=self.device)
         else:
             self.metadata = dict(metadata or {})
-        self._set_search(max_disparity, scale, entropy_threshold)
+        self._set_search(max_disparity, scale, confidence_threshold)
         network = network.to(self.device).eval()
         self.backend = backend
         self.network = (optimise_for_inference(network, InferenceOptions.for_device(self.device))
                         if backend == "fast" else network)
 
-    def _set_search(self, max_disparity: float, scale: float, entropy_threshold: float | None) -> None:
+    def _set_search(self, max_disparity: float, scale: float, confidence_threshold: float) -> None:
         if not 0 < scale <= 1:
             raise ValueError(f"scale must be in (0, 1], got {scale}")
-        if entropy_threshold is not None and not entropy_threshold >= 0:
-            raise ValueError(f"entropy_threshold must be non-negative or None, got {entropy_threshold}")
+        if not 0 <= confidence_threshold <= 1:
+            raise ValueError(f"confidence_threshold must be in [0, 1], got {confidence_threshold}")
         self.network_max_disparity = network_max_disparity(max_disparity, scale)
         self.max_disparity = max_disparity
         self.scale = scale
-        self.entropy_threshold = entropy_threshold
+        self.confidence_threshold = confidence_threshold
         self.range_warning = search_range_warning(self.metadata, max_disparity=max_disparity, scale=scale)
         if self.range_warning is not None:
             warnings.warn(self.range_warning, SearchRangeWarning, stacklevel=3)
 
-    def with_search(self, *, max_disparity: float, scale: float, entropy_threshold: float | None) -> StereoMatcher:
+    def with_search(self, *, max_disparity: float, scale: float, confidence_threshold: float) -> StereoMatcher:
         """A matcher sharing this one's network (no reload, no re-optimisation) with another search
-        range, input scale and entropy threshold; the same checks and warning as the constructor."""
+        range, input scale and confidence threshold; the same checks and warning as the constructor."""
         other = copy.copy(self)
-        other._set_search(max_disparity, scale, entropy_threshold)
+        other._set_search(max_disparity, scale, confidence_threshold)
         return other
 
     @property
@@ -229,10 +245,11 @@ class StereoMatcher:
                 return
             disparity = output.disparity[0, top_pad:, :scaled_width].float().cpu().numpy()
             entropy = output.entropy[0, top_pad:, :scaled_width].float().cpu().numpy()
+            confidence = confidence_from_entropy(entropy, max(2.0, self.network_max_disparity / output.bin_spacing))
             yield MatchResult(
                 stage=output.stage,
                 scale=output.scale,
-                disparity=self._to_input_pixels(disparity, entropy, (height, width)),
+                disparity=self._to_input_pixels(disparity, confidence, (height, width)),
                 entropy=_resize(entropy, (height, width), cv2.INTER_LINEAR),
                 max_disparity=self.searched_range,
                 bin_spacing=output.bin_spacing / self.scale,
@@ -255,13 +272,15 @@ class StereoMatcher:
                                            padded_size(scaled_height) - scaled_height, 0))
         return padded[None].to(self.device)
 
-    def _to_input_pixels(self, disparity: np.ndarray, entropy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    def _to_input_pixels(self, disparity: np.ndarray, confidence: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Network-resolution disparity -> input resolution and pixel units, invalid as ``inf``."""
         disparity = _resize(disparity / self.scale, size, cv2.INTER_LINEAR)
-        if self.entropy_threshold is not None:
-            # The mask is resized on its own (nearest) rather than resizing inf values as the
-            # published script does, which would smear invalid pixels onto their neighbours.
-            rejected = _resize((entropy > self.entropy_threshold).astype(np.uint8), size, cv2.INTER_NEAREST)
+        if self.confidence_threshold > 0:
+            # The published script thresholds entropy in nats; a confidence normalised by the
+            # stage's bin count means the same for 8-bin and 16-bin stages. The mask is resized on
+            # its own (nearest) rather than resizing inf values as the published script does,
+            # which would smear invalid pixels onto their neighbours.
+            rejected = _resize((confidence < self.confidence_threshold).astype(np.uint8), size, cv2.INTER_NEAREST)
             disparity[rejected.astype(bool)] = np.inf
         return disparity
 

@@ -1,7 +1,11 @@
-"""Bags hsm_make_bag writes, read back by rosbags AND by mcap's ROS 2 decoder; reader errors."""
+"""Bags hsm_make_bag writes (raw and compressed images), read back by rosbags AND by mcap's ROS 2 decoder;
+reader errors."""
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -12,7 +16,10 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
 from hsm_ros.bag.io import BagError, BagReader, BagWriter, message_class
-from hsm_ros.bag.make import FIRST_STAMP_NS, TOPICS, make_bag
+from hsm_ros.bag.make import COMPRESSED_TOPICS, FIRST_STAMP_NS, TOPICS, make_bag
+from hsm_ros.matcher import as_rgb
+from hsm_ros.ros.compressed import decode_compressed
+from hsm_ros.ros.convert import image_to_array
 
 FRAMES, WIDTH, HEIGHT, FPS = 3, 96, 64, 5.0
 TYPES = {
@@ -151,3 +158,51 @@ def test_messages_come_in_time_order_across_topics(bag):
 def test_unknown_message_type():
     with pytest.raises(BagError, match="cannot decode message type 'nonexistent_msgs/msg/Foo'"):
         message_class("nonexistent_msgs/msg/Foo")
+
+
+def _make_bag_cli(*arguments: str) -> subprocess.CompletedProcess:
+    executable = shutil.which("hsm_make_bag", path=str(Path(sys.executable).parent))
+    assert executable, "hsm_make_bag is not installed next to this Python"
+    return subprocess.run([executable, *arguments], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("codec", ["png", "jpeg"])
+def test_compressed_bag_holds_image_transports_streams(bag, tmp_path, codec):
+    out = tmp_path / f"drive_{codec}"
+    done = _make_bag_cli(str(out), "--frames", str(FRAMES), "--size", f"{WIDTH}x{HEIGHT}", "--max-disparity", "48",
+                         "--fps", str(FPS), "--seed", "2", "--compressed", codec)
+    assert done.returncode == 0, done.stderr
+    assert f"{codec} compressed" in done.stdout
+    types = {**{topic: kind for topic, kind in TYPES.items() if kind != "sensor_msgs/msg/Image"},
+             **{topic: "sensor_msgs/msg/CompressedImage" for topic in COMPRESSED_TOPICS.values()}}
+    assert set(COMPRESSED_TOPICS.values()) == {"/left/image_rect/compressed", "/right/image_rect/compressed"}
+    with AnyReader([out]) as reader:
+        assert {c.topic: c.msgtype for c in reader.connections} == types
+        assert {c.topic: c.msgcount for c in reader.connections} == {topic: FRAMES for topic in types}
+    with open(next(out.glob("*.mcap")), "rb") as stream:
+        formats = {message.format for _, channel, _, message in
+                   make_reader(stream, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+                   if channel.topic in COMPRESSED_TOPICS.values()}
+    assert formats == {f"rgb8; {codec} compressed bgr8"}
+    raw = {(m.topic, m.log_time_ns): m.decode() for m in BagReader(bag).messages()}
+    compressed = list(BagReader(out).messages())
+    assert [(m.topic, m.log_time_ns) for m in compressed if m.topic not in COMPRESSED_TOPICS.values()] == [
+        key for key in raw if key[0] not in (TOPICS["left_image"], TOPICS["right_image"])]
+    for message in compressed:
+        side = next((key for key, topic in COMPRESSED_TOPICS.items() if topic == message.topic), None)
+        if side is None:
+            assert message.decode() == raw[message.topic, message.log_time_ns]  # infos, ground truth unchanged
+            continue
+        decoded = message.decode()
+        original = raw[TOPICS[side], message.log_time_ns]
+        assert decoded.header == original.header
+        pixels = as_rgb(*decode_compressed(decoded))
+        expected = as_rgb(*image_to_array(original))
+        if codec == "png":
+            np.testing.assert_array_equal(pixels, expected)
+        else:
+            assert np.abs(pixels.astype(np.float32) - expected).mean() < 8.0  # see test_compressed
+    done = _make_bag_cli(str(tmp_path / "bad"), "--compressed", "gif")
+    assert done.returncode == 2 and "invalid choice: 'gif'" in done.stderr
+    with pytest.raises(ValueError, match="compressed must be one of jpeg, png, got 'gif'"):
+        make_bag(tmp_path / "bad", frames=1, width=WIDTH, height=HEIGHT, max_disparity=48, compressed="gif")

@@ -7,13 +7,14 @@ import math
 import numpy as np
 import pytest
 from ros_harness import camera_infos
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from hsm_ros.matcher import MatchResult
 from hsm_ros.ros.convert import (
     array_to_image,
     InputError,
+    camera_info_warnings,
     confidence,
     depth,
     disparity_message,
@@ -49,23 +50,29 @@ def test_big_endian_mono16_and_row_padding():
     np.testing.assert_array_equal(pixels, [[0x12, 0xAB]])
 
 
-@pytest.mark.parametrize(("change", "message"), [
-    ({"encoding": "yuv422"}, "unsupported encoding 'yuv422'"),
-    ({"data": bytes(17)}, "data holds 17 bytes"),
-    ({"step": 8}, "step 8 is smaller"),
-    ({"width": 0, "step": 0, "data": b""}, "empty image"),
+@pytest.mark.parametrize(("change", "message", "reason"), [
+    ({"encoding": "yuv422"}, "unsupported encoding 'yuv422'", "encoding"),
+    ({"data": bytes(17)}, "data holds 17 bytes", "image layout"),
+    ({"step": 8}, "step 8 is smaller", "image layout"),
+    ({"width": 0, "step": 0, "data": b""}, "empty image", "empty image"),
 ])
-def test_bad_images(change, message):
+def test_bad_images(change, message, reason):
     image = array_to_image(RGB, encoding="rgb8", header=Header())
     for key, value in change.items():
         setattr(image, key, value)
-    with pytest.raises(InputError, match=message):
+    with pytest.raises(InputError, match=message) as error:
         image_to_array(image, max_pixels=100)
+    assert error.value.reason == reason
 
 
 def test_too_large_image():
-    with pytest.raises(InputError, match="exceeds the limit of 5"):
+    with pytest.raises(InputError, match="exceeds the limit of 5") as error:
         image_to_array(array_to_image(RGB, encoding="rgb8", header=Header()), max_pixels=5)
+    assert error.value.reason == "image too large"
+
+
+def test_input_error_default_reason():
+    assert InputError("left and right differ in size").reason == "invalid input"
 
 
 def test_geometry_from_projection_matrices():
@@ -80,8 +87,91 @@ def test_geometry_from_projection_matrices():
     (100.0, math.nan, "baseline"),
 ])
 def test_bad_camera_info(focal, baseline, message):
-    with pytest.raises(InputError, match=message):
+    with pytest.raises(InputError, match=message) as error:
         stereo_geometry(camera_infos(4, 4)[0], camera_infos(4, 4, focal=focal, baseline=baseline)[1])
+    assert error.value.reason == message
+
+
+def _set_p(info: CameraInfo, index: int, value: float) -> None:
+    p = list(info.p)
+    p[index] = value
+    info.p = p
+
+
+def _roi(info: CameraInfo, x_offset: int, y_offset: int, width: int, height: int) -> None:
+    info.roi.x_offset, info.roi.y_offset, info.roi.width, info.roi.height = x_offset, y_offset, width, height
+
+
+def _swap(left: CameraInfo, right: CameraInfo) -> None:
+    left.p, right.p = list(right.p), list(left.p)
+
+
+# (change to the (left, right) camera infos of a 160x96 pair, image_size, reason, message naming the values and fix)
+REJECTED_CAMERA_INFOS = {
+    "size": (lambda left, right: None, (320, 192), "camera_info size",
+             r"left camera_info is for 160x96 images but the images are 320x192; publish the camera_info that belongs"),
+    "right size": (lambda left, right: setattr(right, "height", 95), (160, 96), "camera_info size",
+                   "right camera_info is for 160x95 images"),
+    "binning": (lambda left, right: setattr(right, "binning_x", 2), None, "binning or roi",
+                "right camera_info has binning_x = 2, binning_y = 0: binned images are not supported; match "
+                "full-resolution"),
+    "roi": (lambda left, right: _roi(left, 8, 0, 152, 96), None, "binning or roi",
+            "left camera_info has roi x_offset = 8, y_offset = 0, width = 152, height = 96, not the full image: "
+            "region-of-interest images are not supported"),
+    "roi smaller": (lambda left, right: _roi(right, 0, 0, 80, 48), (160, 96), "binning or roi", "width = 80"),
+    "left tx": (lambda left, right: _set_p(left, 3, -50.0), None, "left P[0,3]",
+                r"left camera_info has P\[0,3\] = -50.0; the left camera must be the reference .* swapped"),
+    "swapped infos": (_swap, None, "left P[0,3]", r"P\[0,3\] = -50.0"),
+    "cy": (lambda left, right: _set_p(right, 6, right.p[6] + 0.5), None, "not rectified",
+           r"differ in cy P\[1,2\]: 47.5 vs 48.0 .* the pair is not rectified: publish rectified images"),
+    "fx": (lambda left, right: _set_p(right, 0, 101.0), None, "not rectified",
+           r"differ in fx P\[0,0\]: 100.0 vs 101.0; the pair is not rectified"),
+    "fy": (lambda left, right: _set_p(left, 5, 99.0), None, "not rectified", r"differ in fy P\[1,1\]"),
+    "left fy": (lambda left, right: _set_p(left, 5, 0.0), None, "focal length",
+                r"left camera_info has focal length P\[1,1\] = 0.0; it must be positive"),
+    "principal point": (lambda left, right: _set_p(left, 2, float("inf")), None, "principal point",
+                        r"principal points must be finite, got \(cx, cy\) = \(inf, 47.5\) left"),
+    "negative baseline": (lambda left, right: _set_p(right, 3, 50.0), None, "swapped cameras",
+                          r"negative baseline -P\[0,3\]/P\[0,0\] = -0.5 m \(P\[0,3\] = 50.0\).*swap the left and "
+                          r"right topics"),
+}
+
+
+@pytest.mark.parametrize("case", REJECTED_CAMERA_INFOS)
+def test_camera_info_checks(case):
+    change, image_size, reason, message = REJECTED_CAMERA_INFOS[case]
+    left, right = camera_infos(160, 96)
+    change(left, right)
+    with pytest.raises(InputError, match=message) as error:
+        stereo_geometry(left, right, image_size=image_size)
+    assert error.value.reason == reason
+
+
+@pytest.mark.parametrize("change", [
+    lambda left, right: None,
+    lambda left, right: (setattr(left, "binning_x", 1), setattr(right, "binning_y", 1)),  # 1 = no binning
+    lambda left, right: _roi(left, 0, 0, 160, 96),  # a roi covering the whole image
+    lambda left, right: (setattr(left, "width", 0), setattr(left, "height", 0)),  # size not given: not compared
+    lambda left, right: _set_p(right, 6, right.p[6] + 0.005),  # cy within the tolerance
+], ids=["good pair", "binning 1", "full roi", "no size", "cy rounding"])
+def test_camera_info_checks_pass(change):
+    left, right = camera_infos(160, 96)
+    change(left, right)
+    geometry = stereo_geometry(left, right, image_size=(160, 96))
+    assert (geometry.focal_length, geometry.principal_point_offset) == (100.0, 2.0)
+    assert math.isclose(geometry.baseline, 0.5)
+
+
+def test_camera_info_warnings():
+    left, _ = camera_infos(4, 4)
+    assert camera_info_warnings(left, frame_id="left_optical") == []
+    left.header.frame_id = "left_optical"
+    assert camera_info_warnings(left, frame_id="left_optical") == []
+    (warning,) = camera_info_warnings(left, frame_id="")
+    assert "point clouds and depth will have no frame; set the camera driver's frame_id" in warning
+    assert "'left_optical'" in warning
+    (warning,) = camera_info_warnings(left, frame_id="camera")
+    assert "frame_id 'left_optical' differs from the left image's 'camera'" in warning
 
 
 def _result(disparity: np.ndarray) -> MatchResult:
@@ -99,8 +189,10 @@ def test_disparity_message_semantics():
     np.testing.assert_array_equal(image[np.isfinite(disparity)], disparity[np.isfinite(disparity)] - 2.0)
     assert image[0, 2] == invalid_disparity(geometry) < message.min_disparity
     assert image[0, 2] < image[np.isfinite(disparity)].min()
-    assert (message.f, message.t, message.min_disparity, message.max_disparity, message.delta_d) == (
-        100.0, 0.5, 0.0, 112.0, 16.0)
+    assert (message.f, message.t, message.min_disparity, message.max_disparity) == (100.0, 0.5, 0.0, 112.0)
+    # delta_d is the continuous output's resolution: float32's spacing at 112 px (64 <= 112 < 128),
+    # not the 16 px bin spacing.
+    assert message.delta_d == 2.0 ** (6 - 23)
     assert message.header.frame_id == message.image.header.frame_id == "left_camera"
     assert message.image.encoding == "32FC1" and message.image.step == 12
     # The inverse gives the raw disparities back, the invalid pixel as NaN.

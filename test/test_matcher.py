@@ -87,15 +87,18 @@ def test_mono_and_bgr_inputs_match_rgb(random_network):
     )
 
 
-def test_entropy_threshold_marks_exactly_the_uncertain_pixels(random_network):
+def test_confidence_threshold_marks_exactly_the_uncertain_pixels(random_network):
     left, right = textured_pair(128, 192, shift=5, seed=5)
     plain = next(StereoMatcher(network=random_network, max_disparity=128).stages(left, right))
-    threshold = float(np.median(plain.entropy))
+    # Confidence is normalised by the stage's bin count: stage 1 at 128 px has 128 / 32 = 4 bins.
+    assert plain.num_bins == 4
+    np.testing.assert_allclose(plain.confidence, np.clip(1 - plain.entropy / np.log(4), 0, 1), atol=1e-6)
+    threshold = float(np.median(plain.confidence))
     cleaned = next(
-        StereoMatcher(network=random_network, max_disparity=128, entropy_threshold=threshold).stages(left, right)
+        StereoMatcher(network=random_network, max_disparity=128, confidence_threshold=threshold).stages(left, right)
     )
     rejected = np.isinf(cleaned.disparity)
-    np.testing.assert_array_equal(rejected, plain.entropy > threshold)
+    np.testing.assert_array_equal(rejected, plain.confidence < threshold)
     np.testing.assert_array_equal(cleaned.disparity[~rejected], plain.disparity[~rejected])
 
 
@@ -125,8 +128,9 @@ def test_bad_settings_are_rejected(random_network):
     image = np.zeros((64, 64, 3), np.uint8)
     with pytest.raises(ValueError, match="scale"):
         StereoMatcher(network=random_network, scale=2)
-    with pytest.raises(ValueError, match="entropy_threshold"):
-        StereoMatcher(network=random_network, entropy_threshold=-1)
+    for threshold in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="confidence_threshold"):
+            StereoMatcher(network=random_network, confidence_threshold=threshold)
     with pytest.raises(ValueError, match="half_precision"):
         StereoMatcher(network=random_network, half_precision=True)
     with pytest.raises(ValueError, match="device"):

@@ -13,7 +13,7 @@ from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, camera_infos
 
 from hsm_ros.matcher import MatchResult, StereoMatcher
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
-from hsm_ros.ros.convert import array_to_image, stamped_header
+from hsm_ros.ros.convert import array_to_image, disparity_array, stamped_header
 from hsm_ros.ros.node import HsmNode
 
 HEIGHT, WIDTH = 96, 160
@@ -73,8 +73,7 @@ def _image(message) -> np.ndarray:
 
 def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference_dir):
     weights = str(reference_dir / "random_official.tar")
-    node, client = _start(session, {"weights": weights, "max_disparity": 128, "publish_confidence": True,
-                                    "publish_depth": True})
+    node, client = _start(session, {"weights": weights, "max_disparity": 128})
     left, right = textured_pair(HEIGHT, WIDTH, shift=6)
     client.publish_pair(left, right, stamp_ns=1_500_000_123)
     final = client.wait_for("disparity", 1)[0]
@@ -85,8 +84,9 @@ def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference
         arrival.append(received_at)
         np.testing.assert_allclose(_image(message), result.disparity - OFFSET, atol=1e-4)
         assert message.f == FOCAL and message.t == pytest.approx(BASELINE)
-        assert (message.min_disparity, message.max_disparity, message.delta_d) == (
-            0.0, 128.0 - result.bin_spacing, result.bin_spacing)
+        assert (message.min_disparity, message.max_disparity) == (0.0, 128.0 - result.bin_spacing)
+        # delta_d is the output's resolution (continuous regression, float32), not the bin spacing.
+        assert 0 < message.delta_d == float(np.spacing(np.float32(message.max_disparity))) < 1e-4
         assert message.header.stamp.sec == 1 and message.header.stamp.nanosec == 500_000_123
         assert message.header.frame_id == "camera" and (message.image.height, message.image.width) == (HEIGHT, WIDTH)
     assert arrival == sorted(arrival), "stages did not arrive coarse to fine"
@@ -95,14 +95,27 @@ def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference
     adjusted = expected[-1].disparity - OFFSET
     positive = adjusted > 0
     np.testing.assert_allclose(metres[positive], FOCAL * BASELINE / adjusted[positive], rtol=1e-5)
-    confidence = np.frombuffer(bytes(client.wait_for("confidence/stage_3", 1)[0].data), dtype=np.float32)
+    [depth_info] = client.wait_for("depth/camera_info", 1)
+    assert depth_info.header == final.header and list(depth_info.p) == list(camera_infos(WIDTH, HEIGHT)[0].p)
+    confidence = np.frombuffer(bytes(client.wait_for("confidence", 1)[0].data), dtype=np.float32)
+    np.testing.assert_allclose(confidence, expected[-1].confidence.ravel(), atol=1e-6)
     assert confidence.min() >= 0 and confidence.max() <= 1
+    # The companions of `disparity`: same stamp, the stage that made it, images for viewers.
+    [info] = client.wait_for("disparity/info", 1)
+    values = {value.key: value.value for value in info.status[0].values}
+    assert info.header == final.header and values["stage"] == "3" and values["bin spacing px"] == f"{expected[-1].bin_spacing:g}"
+    [viewer] = client.wait_for("disparity/image", 1)
+    assert viewer.encoding == "32FC1" and bytes(viewer.data) == bytes(final.image.data)
+    [colour] = client.wait_for("disparity/image_color", 1)
+    assert (colour.encoding, colour.height, colour.width, colour.header) == ("rgb8", HEIGHT, WIDTH, final.header)
 
-    # A runtime change: every pixel rejected by the entropy threshold -> below min_disparity.
-    assert node.set_parameters([Parameter("entropy_threshold", value=0.0)])[0].successful
+    # A runtime change: pixels below the median confidence rejected -> below min_disparity.
+    threshold = float(np.median(expected[-1].confidence))
+    assert node.set_parameters([Parameter("confidence_threshold", value=threshold)])[0].successful
     client.publish_pair(left, right, stamp_ns=2_000_000_000)
-    rejected = _image(client.wait_for("disparity", 2)[1])
-    assert np.all(rejected < 0) and np.all(rejected == rejected[0, 0])
+    rejected = np.isnan(disparity_array(client.wait_for("disparity", 2)[1], principal_point_offset=OFFSET))
+    np.testing.assert_array_equal(rejected, expected[-1].confidence < threshold)
+    assert 0 < rejected.sum() < rejected.size
 
 
 def _final_stage(client: StereoClient, frames: int) -> int:
@@ -193,7 +206,7 @@ def test_bad_input_is_skipped_counted_and_the_node_goes_on(session, case, reason
     while node.statistics.frames_rejected == 0:
         assert time.monotonic() < deadline, "the bad frame was not rejected"
         time.sleep(0.02)
-    assert reason in node.statistics.last_error
+    assert reason in node.statistics.last_error.get()
     assert client.messages("disparity") == []
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
     time.sleep(0.2)
@@ -237,7 +250,8 @@ def test_invalid_parameters_are_refused_with_a_reason(session, reference_dir, tm
     cases = [
         (Parameter("deadline_reference", value="soon"), "one of arrival, stamp"),
         (Parameter("max_stage", value=5), ""),  # rclpy enforces the declared range
-        (Parameter("input_qos", value="reliable"), "read-only"),
+        (Parameter("image_transport", value="compressed"), "read-only"),
+        (Parameter("confidence_threshold", value=1.5), ""),  # rclpy enforces the declared range
         (Parameter("weights", value=str(tmp_path / "broken.pt")), "broken.pt"),
         (Parameter("weights", value=str(tmp_path / "absent.pt")), "no such checkpoint file"),
         (Parameter("half_precision", value=True), "CUDA"),
@@ -272,7 +286,9 @@ def test_installed_executable_in_a_namespace(reference_dir):
                 client.wait_for("disparity", 1, timeout_s=10)
                 break
         message = client.wait_for("disparity", 1, timeout_s=10)[0]
-        assert message.header.stamp.sec == 3 and message.delta_d == 32.0
+        assert message.header.stamp.sec == 3
+        [info] = client.wait_for("disparity/info", 1, timeout_s=10)
+        assert {value.key: value.value for value in info.status[0].values}["stage"] == "1"
         assert (message.image.height, message.image.width) == (480, 640)
         assert client.messages("disparity/stage_2") == [], "max_stage from -p was not applied"
     finally:
@@ -328,11 +344,11 @@ def test_a_bgr8_right_view_beside_an_rgb8_left_gives_the_same_depth(session):
 def test_search_parameters_keep_the_network_and_network_parameters_replace_it(session, reference_dir):
     node, _ = _start(session, {"max_disparity": 128})
     network = node._matcher.network
-    for change in (Parameter("max_disparity", value=256), Parameter("entropy_threshold", value=1.5),
+    for change in (Parameter("max_disparity", value=256), Parameter("confidence_threshold", value=0.5),
                    Parameter("input_scale", value=0.5)):
         assert node.set_parameters([change])[0].successful
         assert node._matcher.network is network, f"{change.name} rebuilt the network"
-    assert (node._matcher.searched_range, node._matcher.entropy_threshold) == (256, 1.5)
+    assert (node._matcher.searched_range, node._matcher.confidence_threshold) == (256, 0.5)
     assert node.set_parameters([Parameter("weights", value=str(reference_dir / "random_official.tar"))])[0].successful
     assert node._matcher.network is not network
     assert (node._matcher.max_disparity, node._matcher.scale) == (256, 0.5)  # the search carries over

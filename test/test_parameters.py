@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hsm_ros.ros.parameters import NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, NodeSettings
+from hsm_ros.ros.parameters import NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, NodeSettings, parameters_yaml
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "hsm.yaml"
 
@@ -18,10 +18,12 @@ def test_settings_fields_are_the_parameters():
     assert NodeSettings.from_values({}) == NodeSettings(**{spec.name: spec.default for spec in PARAMETERS})
 
 
-def test_config_file_lists_every_parameter_with_its_default():
-    values = yaml.safe_load(CONFIG.read_text())["hsm_node"]["ros__parameters"]
-    assert values == {spec.name: spec.default for spec in PARAMETERS}
+def test_config_file_lists_every_parameter_with_its_default_for_any_node_name():
     text = CONFIG.read_text()
+    assert text == parameters_yaml(), "config/hsm.yaml is stale: python -m hsm_ros.ros.parameters > config/hsm.yaml"
+    # '/**' and not 'hsm_node': a node under a namespace (or renamed) ignores a file keyed by its name.
+    values = yaml.safe_load(text)["/**"]["ros__parameters"]
+    assert values == {spec.name: spec.default for spec in PARAMETERS}
     for spec in PARAMETERS:
         assert f"# {spec.name}:" in text, f"{spec.name} is not documented in {CONFIG.name}"
 
@@ -30,12 +32,21 @@ def test_config_file_lists_every_parameter_with_its_default():
     ({"deadline_reference": "soon"}, "deadline_reference must be one of arrival, stamp"),
     ({"max_stage": 0}, r"max_stage must be in \[1, 3\]"),
     ({"deadline_ms": float("nan")}, "finite"),
-    ({"input_scale": 1}, "must be a float"),
+    ({"input_scale": "1"}, "must be a float"),
+    ({"max_stage": 2.0}, "must be a int"),
+    ({"warmup_size": "640"}, "WIDTHxHEIGHT"),
     ({"sideways": 1}, "unknown parameters"),
 ])
 def test_invalid_values_say_why(changes, message):
     with pytest.raises(ValueError, match=message):
         NodeSettings.from_values({}).with_changes(changes)
+
+
+def test_an_integer_for_a_double_is_taken_as_the_double():
+    # YAML and `-p deadline_ms:=150` give an integer; refusing it is a trap for every user.
+    settings = NodeSettings.from_values({"deadline_ms": 150, "input_scale": 1})
+    assert (settings.deadline_ms, settings.input_scale) == (150.0, 1.0)
+    assert type(settings.deadline_ms) is float
 
 
 def test_matcher_relevant_changes():

@@ -1,5 +1,7 @@
 """Synthetic driving bags with ground truth: the inputs hsm_node subscribes to, plus
-``/ground_truth/disparity`` (stereo_msgs/DisparityImage, same semantics as the node's output)."""
+``/ground_truth/disparity`` (stereo_msgs/DisparityImage, same semantics as the node's output).
+The images are raw sensor_msgs/Image, or image_transport's compressed streams on
+``<image topic>/compressed`` (sensor_msgs/CompressedImage) instead."""
 
 from __future__ import annotations
 
@@ -8,6 +10,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from ..ros.compressed import COMPRESSED_SUFFIX, encode_compressed
 from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stamped_header, stereo_camera_infos
 from ..synthetic import drive
 from .io import BagWriter
@@ -19,6 +22,10 @@ TOPICS = {
     "right_info": "/right/camera_info",
     "ground_truth": "/ground_truth/disparity",
 }
+#: The image topics of a bag written with ``compressed``.
+COMPRESSED_TOPICS = {key: f"{TOPICS[key]}/{COMPRESSED_SUFFIX}" for key in ("left_image", "right_image")}
+#: What ``compressed`` takes.
+COMPRESSED_FORMATS = ("jpeg", "png")
 #: Header stamp of the first frame (2023-11-14T22:13:20Z): far from zero, like a real recording.
 FIRST_STAMP_NS = 1_700_000_000 * 1_000_000_000
 
@@ -34,8 +41,13 @@ def make_bag(
     seed: int = 0,
     overwrite: bool = False,
     progress: bool = True,
+    compressed: str | None = None,
 ) -> Path:
-    """Write ``frames`` synthetic stereo frames at ``fps`` to a rosbag2 MCAP bag at ``out``."""
+    """Write ``frames`` synthetic stereo frames at ``fps`` to a rosbag2 MCAP bag at ``out``; with
+    ``compressed`` ("jpeg" or "png") the images go to :data:`COMPRESSED_TOPICS` as
+    CompressedImage (jpeg at image_transport's default quality, 95) instead of raw Images."""
+    if compressed is not None and compressed not in COMPRESSED_FORMATS:
+        raise ValueError(f"compressed must be one of {', '.join(COMPRESSED_FORMATS)}, got '{compressed}'")
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     if not fps > 0:
@@ -51,12 +63,16 @@ def make_bag(
             geometry = StereoGeometry(frame.focal_length, frame.baseline, 0.0)
             ground_truth = disparity_image(frame.ground_truth, geometry, left_header, max_disparity=float(max_disparity),
                                            delta_d=1.0 / 16)
-            messages = (
-                (TOPICS["left_info"], left_info), (TOPICS["right_info"], right_info),
-                (TOPICS["left_image"], array_to_image(frame.left, encoding="rgb8", header=left_header)),
-                (TOPICS["right_image"], array_to_image(frame.right, encoding="rgb8", header=right_header)),
-                (TOPICS["ground_truth"], ground_truth),
-            )
+            sides = (("left_image", frame.left, left_header), ("right_image", frame.right, right_header))
+            if compressed is None:
+                images = [(TOPICS[key], array_to_image(pixels, encoding="rgb8", header=header))
+                          for key, pixels, header in sides]
+            else:
+                images = [(COMPRESSED_TOPICS[key], encode_compressed(pixels, encoding="rgb8", header=header,
+                                                                     format=compressed))
+                          for key, pixels, header in sides]
+            messages = ((TOPICS["left_info"], left_info), (TOPICS["right_info"], right_info), *images,
+                        (TOPICS["ground_truth"], ground_truth))
             for topic, message in messages:
                 bag.write(topic, message, stamp_ns)
     return Path(out)

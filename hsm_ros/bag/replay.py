@@ -1,6 +1,8 @@
 """Play a bag onto ROS topics the way ``ros2 bag play`` does: original pacing scaled by a rate,
 reliable publishers (which reach best-effort and reliable subscribers), raw CDR bytes passed
-through unchanged, optional /clock, optional restamping, remaps, looping."""
+through unchanged, optional /clock, optional restamping, remaps, looping; and, unlike it, a
+bounded wait for subscribers before the first message, so that a consumer that is already
+running gets the first frame (a volatile publisher's messages reach only matched subscribers)."""
 
 from __future__ import annotations
 
@@ -9,13 +11,20 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from builtin_interfaces.msg import Time as TimeMessage
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.serialization import serialize_message
+from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
 
 from .io import BagError, BagMessage, BagReader, message_class
+
+#: How many recent original stamps restamping remembers (messages of one stamp come close together).
+RESTAMP_MEMORY = 50
+#: Longest single wait for acknowledgements: Python handles a signal only once rclpy returns.
+ACK_SLICE_S = 0.1
 
 
 @dataclass
@@ -29,6 +38,8 @@ class ReplayOptions:
     remaps: dict[str, str] = field(default_factory=dict)
     #: After playing, how long ``wait_for_all_acked`` waits for reliable subscribers (0 = forever).
     wait_for_all_acked_ms: float = 3000.0
+    #: Before playing, how long ``wait_for_subscribers`` waits for every topic to have one (0 = not at all).
+    wait_for_subscribers_s: float = 3.0
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
@@ -38,6 +49,8 @@ class ReplayOptions:
         if self.wait_for_all_acked_ms < 0:
             raise ValueError("wait-for-all-acked must be 0 (forever) or positive, "
                              f"got {self.wait_for_all_acked_ms:g} ms")
+        if self.wait_for_subscribers_s < 0:
+            raise ValueError(f"wait-for-subscribers must be 0 (no wait) or positive, got {self.wait_for_subscribers_s:g} s")
 
 
 @dataclass
@@ -81,7 +94,21 @@ class Replayer:
             for topic in set(options.topics) - set(reader.topics()):
                 self.result.skipped_topics[topic] = "not in the bag"
         self._clock = node.create_publisher(Clock, "/clock", 10) if options.clock else None
-        self._stamps: dict[tuple[int, int], Any] = {}
+        #: This pass's original stamp -> new stamp (the most recent ones), and the last new stamp in ns.
+        self._stamps: dict[tuple[int, int], TimeMessage] = {}
+        self._last_stamp_ns = -1
+
+    def wait_for_subscribers(self) -> list[str]:
+        """Wait until every played topic's publisher has matched at least one subscriber, for at
+        most the options' ``wait_for_subscribers_s`` (the match counts are polled every 10 ms).
+        Returns the topics still without a subscriber."""
+        give_up = time.monotonic() + self.options.wait_for_subscribers_s
+        while True:
+            unmatched = [topic for topic, publisher in self._publishers.items()
+                         if publisher.get_subscription_count() == 0]
+            if not unmatched or time.monotonic() >= give_up:
+                return unmatched
+            time.sleep(0.01)
 
     def run(self, *, should_stop: Callable[[], bool] = lambda: False) -> ReplayResult:
         while True:
@@ -90,6 +117,7 @@ class Replayer:
                 return self.result
 
     def _play_once(self, should_stop: Callable[[], bool]) -> None:
+        self._stamps = {}
         first_ns: int | None = None
         started = time.monotonic()
         for message in self.reader.messages(list(self._publishers)):
@@ -116,23 +144,28 @@ class Replayer:
     def wait_for_all_acked(self) -> list[str]:
         """Wait until every reliable subscriber has acknowledged everything published, so that a
         process exiting right after ``run`` does not drop the messages still in flight (large
-        images are many UDP fragments). The options' timeout is shared by all topics. Returns the
-        topics still unacknowledged at the timeout."""
+        images are many UDP fragments). The options' timeout is shared by all topics; the wait
+        goes in slices of at most 0.1 s, so that a KeyboardInterrupt ends it promptly. Returns
+        the topics still unacknowledged at the timeout."""
         timeout_s = self.options.wait_for_all_acked_ms / 1000
         give_up = time.monotonic() + timeout_s
         unacknowledged = []
+        forever = timeout_s == 0
         for topic, publisher in self._publishers.items():
-            if timeout_s == 0:
-                wait = Duration(seconds=-1)  # rclpy: negative = forever
-            else:
-                wait = Duration(nanoseconds=int(max(give_up - time.monotonic(), 0.0) * 1e9))
-            if not publisher.wait_for_all_acked(wait):
+            acknowledged = False
+            while not acknowledged:
+                slice_s = ACK_SLICE_S if forever else min(ACK_SLICE_S, max(give_up - time.monotonic(), 0.0))
+                acknowledged = publisher.wait_for_all_acked(Duration(nanoseconds=int(slice_s * 1e9)))
+                if not forever and time.monotonic() >= give_up:
+                    break
+            if not acknowledged:
                 unacknowledged.append(topic)
         return unacknowledged
 
     def _payload(self, message: BagMessage) -> bytes:
-        """The stored CDR bytes, or with ``restamp`` the message with its header stamp set to now
-        (one new stamp per original stamp, so a stereo pair stays a pair)."""
+        """The stored CDR bytes, or with ``restamp`` the message with its header stamp set to now:
+        one new stamp per original stamp within a pass (so a stereo pair and its camera infos
+        stay together), every new stamp later than all before it, across loops too."""
         if not self.options.restamp:
             return message.data
         decoded = message.decode()
@@ -141,6 +174,9 @@ class Replayer:
             return message.data
         original = (header.stamp.sec, header.stamp.nanosec)
         if original not in self._stamps:
-            self._stamps = {original: self.node.get_clock().now().to_msg()} | dict(list(self._stamps.items())[-50:])
+            self._last_stamp_ns = max(self.node.get_clock().now().nanoseconds, self._last_stamp_ns + 1)
+            self._stamps[original] = Time(nanoseconds=self._last_stamp_ns).to_msg()
+            if len(self._stamps) > RESTAMP_MEMORY:
+                del self._stamps[next(iter(self._stamps))]
         header.stamp = self._stamps[original]
         return serialize_message(decoded)

@@ -36,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scale", type=float, default=1.0, help="input scale, e.g. 1, 0.5, 0.25 (default 1)")
     parser.add_argument("--stages", type=int, default=STAGES[-1], choices=STAGES[1:],
                         help="compute stages 1 .. K (default 3)")
-    parser.add_argument("--entropy-threshold", type=float, help="mark pixels with higher entropy invalid (inf)")
+    parser.add_argument("--confidence-threshold", type=float, default=0.0,
+                        help="mark pixels whose confidence (1 - entropy / log(bins), in [0, 1]) is below this "
+                             "invalid (inf); default 0 keeps every pixel")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (default cpu)")
     parser.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
     parser.add_argument("--backend", default="fast", choices=BACKENDS,
@@ -77,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
                 device=args.device,
                 max_disparity=args.max_disparity,
                 scale=args.scale,
-                entropy_threshold=args.entropy_threshold,
+                confidence_threshold=args.confidence_threshold,
                 half_precision=args.half,
                 backend=args.backend,
             )

@@ -18,6 +18,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the stamps (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    parser.add_argument("--compressed", choices=("jpeg", "png"),
+                        help="write the images as image_transport's compressed streams (sensor_msgs/CompressedImage "
+                             "on /left/image_rect/compressed and /right/image_rect/compressed; png is lossless, jpeg "
+                             "quality 95) instead of raw /left/image_rect and /right/image_rect (default: raw)")
     return parser
 
 
@@ -29,11 +33,12 @@ def main(argv: list[str] | None = None) -> int:
     width, height = args.size
     try:
         path = make_bag(args.out, frames=args.frames, width=width, height=height, max_disparity=args.max_disparity,
-                        fps=args.fps, seed=args.seed, overwrite=args.overwrite)
+                        fps=args.fps, seed=args.seed, overwrite=args.overwrite, compressed=args.compressed)
     except (BagError, ValueError, OSError) as error:
         print(f"hsm_make_bag: error: {error}", file=sys.stderr)
         return 1
-    print(f"wrote {args.frames} frames ({width}x{height}, max disparity {args.max_disparity:g}) to {path}")
+    images = f", {args.compressed} compressed" if args.compressed else ""
+    print(f"wrote {args.frames} frames ({width}x{height}{images}, max disparity {args.max_disparity:g}) to {path}")
     return 0
 
 

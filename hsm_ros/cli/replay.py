@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 import time
 from pathlib import Path
@@ -12,13 +13,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsm_replay", description=__doc__)
     parser.add_argument("bag", type=Path, help="bag directory or .mcap file")
     parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
-    parser.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C")
+    parser.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C (which exits 0)")
     parser.add_argument("--topics", nargs="+", help="play only these topics")
-    parser.add_argument("--start-offset", type=float, default=0.0, help="skip the first S seconds of the bag")
+    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds of the bag")
     parser.add_argument("--clock", action="store_true", help="publish /clock from the bag's time (use_sim_time)")
-    parser.add_argument("--restamp", action="store_true", help="rewrite header stamps to the current time")
+    parser.add_argument("--restamp", action="store_true",
+                        help="rewrite header stamps to the current time (messages that share a stamp keep sharing "
+                             "one; stamps keep increasing across --loop passes)")
     parser.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
-    parser.add_argument("--delay", type=float, default=0.0, help="wait S seconds before playing (discovery)")
+    parser.add_argument("--wait-for-subscribers", type=float, default=3.0, metavar="SECONDS",
+                        help="before the first message, wait up to SECONDS until every played topic has a "
+                             "subscriber, so that a running consumer gets the first frame; topics nobody "
+                             "subscribes to hold the start for the whole bound (narrow them with --topics); "
+                             "0 = no wait (default 3)")
+    parser.add_argument("--delay", type=float, default=0.0, metavar="S",
+                        help="wait S more seconds before playing, after --wait-for-subscribers (default 0)")
     parser.add_argument("--wait-for-all-acked", type=float, default=3000.0, metavar="TIMEOUT_MS",
                         help="at the end, wait up to TIMEOUT_MS for reliable subscribers to acknowledge every "
                              "message before exiting (0 = forever; default 3000; ros2 bag play's option of "
@@ -29,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import rclpy
+    from rclpy.signals import SignalHandlerOptions
     from tqdm import tqdm
 
     from ..bag.io import BagError, BagReader
@@ -39,25 +49,36 @@ def main(argv: list[str] | None = None) -> int:
         remaps = dict(parse_remap(text) for text in args.remap)
         options = ReplayOptions(rate=args.rate, loop=args.loop, topics=args.topics, start_offset_s=args.start_offset,
                                 clock=args.clock, restamp=args.restamp, remaps=remaps,
-                                wait_for_all_acked_ms=args.wait_for_all_acked)
+                                wait_for_all_acked_ms=args.wait_for_all_acked,
+                                wait_for_subscribers_s=args.wait_for_subscribers)
         reader = BagReader(args.bag)
     except (BagError, ValueError) as error:
         print(f"hsm_replay: error: {error}", file=sys.stderr)
         return 1
     use_large_data_transport()
-    rclpy.init()
+    # Without rclpy's SIGINT handler, Ctrl-C raises KeyboardInterrupt here instead of shutting the
+    # context down under a publish that is about to happen.
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("hsm_replay")
+    bar = tqdm(desc=f"replaying {args.bag.name}", unit="msg")
+    replayer = Replayer(node, reader, options, progress=bar.update)
     try:
-        with tqdm(desc=f"replaying {args.bag.name}", unit="msg") as bar:
-            replayer = Replayer(node, reader, options, progress=bar.update)
-            for topic, why in replayer.result.skipped_topics.items():
-                print(f"hsm_replay: warning: skipping {topic}: {why}", file=sys.stderr)
-            time.sleep(args.delay)
-            result = replayer.run()
+        for topic, why in replayer.result.skipped_topics.items():
+            print(f"hsm_replay: warning: skipping {topic}: {why}", file=sys.stderr)
+        unmatched = replayer.wait_for_subscribers()
+        if unmatched and options.wait_for_subscribers_s > 0:
+            print(f"hsm_replay: warning: no subscriber on {', '.join(unmatched)} within "
+                  f"{options.wait_for_subscribers_s:g} s; playing anyway", file=sys.stderr)
+        time.sleep(args.delay)
+        result = replayer.run()
+        bar.close()
         for topic in replayer.wait_for_all_acked():
             print(f"hsm_replay: warning: {topic}: not every message was acknowledged within "
                   f"{args.wait_for_all_acked:g} ms", file=sys.stderr)
     except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break the clean-up
+        bar.close()
+        print(f"interrupted: published {replayer.result.published} messages")
         return 0
     finally:
         node.destroy_node()

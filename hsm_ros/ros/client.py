@@ -23,20 +23,13 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
-from stereo_msgs.msg import DisparityImage
 
-from ..model import STAGES
 from .convert import array_to_image, stamped_header
+from .outputs import OUTPUT_TYPES
 from .transport import use_large_data_transport
 
 #: What hsm_node publishes (relative names) and the message types.
-OUTPUTS: dict[str, type] = {
-    "disparity": DisparityImage,
-    **{f"disparity/stage_{stage}": DisparityImage for stage in STAGES[1:]},
-    **{f"confidence/stage_{stage}": Image for stage in STAGES[1:]},
-    "depth": Image,
-    "/diagnostics": DiagnosticArray,
-}
+OUTPUTS: dict[str, type] = {**OUTPUT_TYPES, "/diagnostics": DiagnosticArray}
 #: ROS advises domain ids 0-101 on Linux (higher ones reach into the ephemeral port range).
 MAX_DOMAIN_ID = 101
 _DOMAINS = itertools.count(os.getpid() % MAX_DOMAIN_ID)

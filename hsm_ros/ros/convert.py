@@ -43,7 +43,15 @@ ENCODINGS = {
 
 
 class InputError(ValueError):
-    """An input message the node cannot use; the message says why."""
+    """An input message the node cannot use. ``str(error)`` says why, with the offending values
+    and the fix; ``reason`` is a short stable key to count rejections by: "encoding",
+    "empty image", "image too large", "image layout" (Image messages); "camera_info size",
+    "binning or roi", "focal length", "principal point", "not rectified", "left P[0,3]",
+    "baseline", "swapped cameras" (CameraInfo pairs); "invalid input" when the raiser gives none."""
+
+    def __init__(self, message: str, *, reason: str = "invalid input") -> None:
+        super().__init__(message)
+        self.reason = reason
 
 
 @dataclass(frozen=True)
@@ -58,17 +66,21 @@ class StereoGeometry:
 def image_to_array(message: Image, *, max_pixels: int | None = None) -> tuple[np.ndarray, str]:
     """An Image as uint8 ``(H, W)`` or ``(H, W, 3)`` and its channel order ("rgb" or "bgr")."""
     if message.encoding not in ENCODINGS:
-        raise InputError(f"unsupported encoding '{message.encoding}' (expected one of {', '.join(ENCODINGS)})")
+        raise InputError(f"unsupported encoding '{message.encoding}' (expected one of {', '.join(ENCODINGS)})",
+                         reason="encoding")
     channels, depth, channel_order = ENCODINGS[message.encoding]
     height, width, step = message.height, message.width, message.step
     if height == 0 or width == 0:
-        raise InputError(f"empty image ({width}x{height})")
+        raise InputError(f"empty image ({width}x{height})", reason="empty image")
     if max_pixels is not None and height * width > max_pixels:
-        raise InputError(f"image of {width}x{height} = {height * width} pixels exceeds the limit of {max_pixels}")
+        raise InputError(f"image of {width}x{height} = {height * width} pixels exceeds the limit of {max_pixels}",
+                         reason="image too large")
     if step < width * channels * depth:
-        raise InputError(f"step {step} is smaller than width {width} x {channels * depth} bytes per pixel")
+        raise InputError(f"step {step} is smaller than width {width} x {channels * depth} bytes per pixel",
+                         reason="image layout")
     if len(message.data) != step * height:
-        raise InputError(f"data holds {len(message.data)} bytes, step x height = {step} x {height} = {step * height}")
+        raise InputError(f"data holds {len(message.data)} bytes, step x height = {step} x {height} = {step * height}",
+                         reason="image layout")
     rows = np.frombuffer(message.data, dtype=np.uint8).reshape(height, step)[:, : width * channels * depth]
     if depth == 2:
         order = ">" if message.is_bigendian else "<"
@@ -121,22 +133,109 @@ def stereo_camera_infos(
     return infos[0], infos[1]
 
 
-def stereo_geometry(left: CameraInfo, right: CameraInfo) -> StereoGeometry:
-    """Focal length, baseline and principal-point offset from the two projection matrices."""
+#: Largest ``|cy_left - cy_right|`` (pixels) still taken as one rectified row: absorbs the
+#: rounding of calibration files; a larger offset misaligns the rows being matched.
+ROW_TOLERANCE_PX = 0.01
+#: Largest relative difference between the two cameras' fx (and fy) in a rectified pair.
+FOCAL_TOLERANCE = 1e-4
+
+
+def _size_check(side: str, info: CameraInfo, image_size: tuple[int, int] | None) -> None:
+    if image_size is not None and info.width > 0 and info.height > 0 and (info.width, info.height) != tuple(image_size):
+        raise InputError(
+            f"{side} camera_info is for {info.width}x{info.height} images but the images are "
+            f"{image_size[0]}x{image_size[1]}; publish the camera_info that belongs to the rectified images being "
+            f"matched (resizing or cropping an image changes its projection matrix)",
+            reason="camera_info size",
+        )
+    if info.binning_x > 1 or info.binning_y > 1:
+        raise InputError(
+            f"{side} camera_info has binning_x = {info.binning_x}, binning_y = {info.binning_y}: binned images are not "
+            f"supported; match full-resolution rectified images (binning 0 or 1)",
+            reason="binning or roi",
+        )
+    roi = info.roi
+    # CameraInfo: an all-zero roi means the full image; so does one covering the whole image.
+    full_size = (info.width, info.height) if info.width > 0 and info.height > 0 else image_size
+    covers_full_size = full_size is None or (roi.width, roi.height) == tuple(full_size)
+    if (roi.width > 0 or roi.height > 0) and (roi.x_offset != 0 or roi.y_offset != 0 or not covers_full_size):
+        raise InputError(
+            f"{side} camera_info has roi x_offset = {roi.x_offset}, y_offset = {roi.y_offset}, width = {roi.width}, "
+            f"height = {roi.height}, not the full image: region-of-interest images are not supported; match "
+            f"full-frame rectified images (roi all zero)",
+            reason="binning or roi",
+        )
+
+
+def stereo_geometry(left: CameraInfo, right: CameraInfo, *, image_size: tuple[int, int] | None = None
+                    ) -> StereoGeometry:
+    """Focal length, baseline and principal-point offset of a horizontally rectified pair, from
+    the two projection matrices as image_geometry's StereoCameraModel reads them.
+
+    ``image_size`` is ``(width, height)`` of the images being matched; when given, camera infos
+    with a non-zero width/height must describe that size. Raises :class:`InputError` (its
+    ``reason`` names the check) for: a size mismatch, binning or a partial roi, a non-positive
+    or non-finite focal length, non-finite principal points, fx/fy or cy that differ between
+    the cameras (not rectified), a left P[0,3] other than 0 (left is not the reference camera),
+    a zero or non-finite baseline, and a negative baseline (left and right swapped).
+    """
+    for side, info in (("left", left), ("right", right)):
+        _size_check(side, info, image_size)
+    for side, info in (("left", left), ("right", right)):
+        for name, value in (("P[0,0]", info.p[0]), ("P[1,1]", info.p[5])):
+            if not (math.isfinite(float(value)) and float(value) > 0):
+                raise InputError(f"{side} camera_info has focal length {name} = {value}; it must be positive (is the "
+                                 f"camera calibrated?)", reason="focal length")
+    left_cx, right_cx, left_cy, right_cy = (float(left.p[2]), float(right.p[2]), float(left.p[6]), float(right.p[6]))
+    if not all(math.isfinite(value) for value in (left_cx, right_cx, left_cy, right_cy)):
+        raise InputError(f"camera_info principal points must be finite, got (cx, cy) = ({left_cx}, {left_cy}) left, "
+                         f"({right_cx}, {right_cy}) right", reason="principal point")
+    for name, index in (("fx P[0,0]", 0), ("fy P[1,1]", 5)):
+        if not math.isclose(float(left.p[index]), float(right.p[index]), rel_tol=FOCAL_TOLERANCE):
+            raise InputError(f"left and right camera_info differ in {name}: {left.p[index]} vs {right.p[index]}; the "
+                             f"pair is not rectified: publish the rectified images' camera_info (stereo calibration's "
+                             f"P matrices)", reason="not rectified")
+    if abs(left_cy - right_cy) > ROW_TOLERANCE_PX:
+        raise InputError(f"left and right camera_info differ in cy P[1,2]: {left_cy} vs {right_cy} (more than "
+                         f"{ROW_TOLERANCE_PX} px); the pair is not rectified: publish rectified images and their "
+                         f"camera_info (stereo calibration's P matrices)", reason="not rectified")
+    if float(left.p[3]) != 0.0:
+        raise InputError(f"left camera_info has P[0,3] = {left.p[3]}; the left camera must be the reference with "
+                         f"P[0,3] = 0 and the right one carry -fx * baseline: are the left and right topics swapped?",
+                         reason="left P[0,3]")
     focal_length = float(right.p[0])
-    if not math.isfinite(focal_length) or focal_length <= 0:
-        raise InputError(f"right camera_info has focal length P[0,0] = {focal_length}; it must be positive")
     baseline = -float(right.p[3]) / focal_length
     if not math.isfinite(baseline) or baseline == 0:
         raise InputError(
-            f"right camera_info gives baseline -P[0,3]/P[0,0] = {baseline} (P[0,3] = {right.p[3]}); it must be non-zero"
+            f"right camera_info gives baseline -P[0,3]/P[0,0] = {baseline} (P[0,3] = {right.p[3]}); it must be "
+            f"non-zero: publish the right camera's rectified projection matrix with P[0,3] = -fx * baseline",
+            reason="baseline",
         )
-    left_cx, right_cx = float(left.p[2]), float(right.p[2])
-    if not (math.isfinite(left_cx) and math.isfinite(right_cx)):
-        raise InputError(f"camera_info principal points must be finite, got cx = {left_cx}, {right_cx}")
-    if not (math.isfinite(float(left.p[0])) and float(left.p[0]) > 0):
-        raise InputError(f"left camera_info has focal length P[0,0] = {left.p[0]}; it must be positive")
+    if baseline < 0:
+        raise InputError(
+            f"right camera_info gives a negative baseline -P[0,3]/P[0,0] = {baseline} m (P[0,3] = {right.p[3]}): the "
+            f"'right' camera is left of the 'left' one; swap the left and right topics (images and camera_info)",
+            reason="swapped cameras",
+        )
     return StereoGeometry(focal_length, baseline, left_cx - right_cx)
+
+
+def camera_info_warnings(left_info: CameraInfo, *, frame_id: str) -> list[str]:
+    """Problems that leave the geometry right but the output hard to use, as sentences naming
+    the fix: an empty ``frame_id`` of the images (the disparity, depth and point cloud take the
+    left image's header), and a left camera_info whose frame differs from the images' (the
+    depth image and the camera_info beside it would disagree). The right camera_info is not
+    compared: its frame may rightly be the right camera's optical frame."""
+    warnings = []
+    info_frame = left_info.header.frame_id
+    if not frame_id:
+        hint = f" (its camera_info says '{info_frame}')" if info_frame else ""
+        warnings.append(f"the images have an empty frame_id{hint}: point clouds and depth will have no frame; set the "
+                        f"camera driver's frame_id")
+    elif info_frame and info_frame != frame_id:
+        warnings.append(f"the left camera_info's frame_id '{info_frame}' differs from the left image's '{frame_id}': "
+                        f"outputs use the image's; make the camera driver publish one frame for both")
+    return warnings
 
 
 def invalid_disparity(geometry: StereoGeometry) -> float:
@@ -177,9 +276,15 @@ def disparity_array(message: DisparityImage, *, principal_point_offset: float = 
 
 def disparity_message(result: MatchResult, geometry: StereoGeometry, header: Header) -> DisparityImage:
     """A stage result as DisparityImage: ``max_disparity`` is the largest bin the stage
-    evaluated (its bins sit at 0, delta_d, ...), ``delta_d`` the bin spacing."""
-    return disparity_image(result.disparity, geometry, header, max_disparity=result.max_disparity - result.bin_spacing,
-                           delta_d=result.bin_spacing)
+    evaluated (its bins sit at 0, ``result.bin_spacing``, ...); ``delta_d`` is the resolution of
+    the published values, float32's spacing at ``max_disparity`` (about 1e-5 px at 128 px)."""
+    max_disparity = result.max_disparity - result.bin_spacing
+    # The regression is an expectation over the bins, continuous rather than a pick of one bin,
+    # so the values are as fine as float32 makes them. As stereo_image_proc publishes 1/16 px
+    # for its 1/16-px SGBM output, delta_d is that output resolution, taken at the top of the
+    # range where float32 is coarsest; the bin spacing stays on the MatchResult.
+    return disparity_image(result.disparity, geometry, header, max_disparity=max_disparity,
+                           delta_d=float(np.spacing(np.float32(max_disparity))))
 
 
 def confidence(result: MatchResult) -> np.ndarray:

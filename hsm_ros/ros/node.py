@@ -1,6 +1,11 @@
 """hsm_node: the ROS 2 edge. Subscribes to a rectified stereo pair, publishes disparity stage by
 stage within a deadline. The work lives in the matcher and the deadline rule; this file wires
-ROS topics, parameters and a worker thread around them."""
+ROS topics, parameters, a worker thread and the node's health report around them.
+
+Two executables share one implementation: ``hsm_node`` (a plain node that configures and
+activates itself) and ``hsm_lifecycle_node`` (a managed node: configure = load the weights and
+warm up, activate = subscribe and publish, deactivate, cleanup, shutdown).
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,7 @@ import sys
 import threading
 import time
 import warnings
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -18,25 +23,35 @@ import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CameraInfo, Image
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
-from stereo_msgs.msg import DisparityImage
 
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, StageCostEstimator
-from ..matcher import MatchResult, SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path
-from ..model import HSMNet, STAGES
-from .convert import (InputError, confidence, depth, disparity_message, float_image, header_stamp_ns, image_to_array,
-                      stereo_geometry)
-from .parameters import NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, NodeSettings, ParameterSpec
+from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path
+from ..model import HSMNet
+from .compressed import decode_compressed
+from .convert import InputError, camera_info_warnings, header_stamp_ns, image_to_array, stereo_geometry
+from .health import EventRate, ExpiringText, HealthLimits, RecentShare, input_problem
+from .outputs import FrameContext, Outputs
+from .parameters import (NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings, ParameterSpec,
+                         as_declared_type, parse_size)
 from .sync import StereoSynchronizer
 from .transport import use_large_data_transport
 
+NODE_NAME = "hsm_node"
 LATENCY_WINDOW = 200  # per-stage latencies kept for the diagnostics percentiles
 THROTTLE_S = 5.0
+LIMITS = HealthLimits()
 
 
 class Matcher(Protocol):
@@ -47,7 +62,7 @@ class Matcher(Protocol):
 
     def describe_search(self) -> str: ...
 
-    def with_search(self, *, max_disparity: float, scale: float, entropy_threshold: float | None) -> Matcher: ...
+    def with_search(self, *, max_disparity: float, scale: float, confidence_threshold: float) -> Matcher: ...
 
 
 MatcherFactory = Callable[[NodeSettings], Matcher]
@@ -59,8 +74,8 @@ class Frame:
     worker, with the settings of that frame), both camera infos and the arrival time the deadline
     counts from. Hence not :class:`hsm_ros.datasets.Frame`, which holds decoded arrays."""
 
-    left: Image
-    right: Image
+    left: Image | CompressedImage
+    right: Image | CompressedImage
     left_info: CameraInfo
     right_info: CameraInfo
     stamp_ns: int
@@ -77,9 +92,19 @@ class Statistics:
     frames_rejected: int = 0
     frames_held_for_camera_info: int = 0
     deadline_misses: int = 0
+    images_received: Counter = field(default_factory=Counter)
+    rejections: Counter = field(default_factory=Counter)
     final_stage_counts: dict[int, int] = field(default_factory=dict)
     stage_latencies_s: dict[int, deque] = field(default_factory=dict)
-    last_error: str = ""
+    #: time.monotonic() of the newest pair, or of the activation before the first one.
+    last_input_monotonic_s: float = 0.0
+    #: Node clock minus the newest pair's stamp, seconds (None before the first pair).
+    stamp_offset_s: float | None = None
+    input_rate: EventRate = field(default_factory=lambda: EventRate(window_s=LIMITS.window_s))
+    output_rate: EventRate = field(default_factory=lambda: EventRate(window_s=LIMITS.window_s))
+    recent_misses: RecentShare = field(default_factory=lambda: RecentShare(window_s=LIMITS.window_s))
+    recent_rejections: RecentShare = field(default_factory=lambda: RecentShare(window_s=LIMITS.window_s))
+    last_error: ExpiringText = field(default_factory=lambda: ExpiringText(keep_s=LIMITS.window_s))
 
 
 class NetworkMatcherFactory:
@@ -102,17 +127,12 @@ class NetworkMatcherFactory:
                 device=settings.device,
                 max_disparity=settings.max_disparity,
                 scale=settings.input_scale,
-                entropy_threshold=_entropy_threshold(settings),
+                confidence_threshold=settings.confidence_threshold,
                 half_precision=settings.half_precision,
                 backend=settings.backend,
             )
         self._networks = {key: loaded}  # keep only the network in use
         return matcher
-
-
-def _entropy_threshold(settings: NodeSettings) -> float | None:
-    """The matcher's threshold: a negative parameter keeps every pixel."""
-    return settings.entropy_threshold if settings.entropy_threshold >= 0 else None
 
 
 def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -126,74 +146,148 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
     return descriptor
 
 
-def _qos(reliability: str, depth: int) -> QoSProfile:
-    policy = ReliabilityPolicy.BEST_EFFORT if reliability == "best_effort" else ReliabilityPolicy.RELIABLE
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=policy)
+def _input_qos(depth: int) -> QoSProfile:
+    """Subscriptions: best effort (receives from best-effort and reliable publishers alike)."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
-class HsmNode(Node):
-    """The anytime HSM node (see the README for topics and parameters)."""
+def _as_declared_types(parameters: list[Parameter]) -> list[Parameter]:
+    """rclpy's pre-set hook: an integer given for a double parameter becomes that double (at
+    start-up from ``-p``/YAML and at runtime), instead of a type error."""
+    converted = []
+    for parameter in parameters:
+        value = as_declared_type(parameter.name, parameter.value)
+        converted.append(parameter if value is parameter.value else Parameter(parameter.name, value=value))
+    return converted
 
-    def __init__(self, *, matcher_factory: MatcherFactory | None = None, **node_options: Any) -> None:
-        super().__init__("hsm_node", **node_options)
+
+class HsmBehaviour:
+    """What hsm_node does, for :class:`HsmNode` and :class:`HsmLifecycleNode` alike (a mixin
+    over rclpy's Node). ``_declare`` at construction; then ``_configure``, ``_activate``,
+    ``_deactivate``, ``_cleanup`` as the lifecycle transitions (a plain node runs the first two)."""
+
+    def _declare(self: Any, matcher_factory: MatcherFactory | None) -> None:
+        self.add_pre_set_parameters_callback(_as_declared_types)
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        self._settings = NodeSettings.from_values({spec.name: self.get_parameter(spec.name).value
+                                                   for spec in PARAMETERS})
         self._matcher_factory = matcher_factory or NetworkMatcherFactory()
-        settings = NodeSettings.from_values({spec.name: self.get_parameter(spec.name).value for spec in PARAMETERS})
         self._lock = threading.Condition()
-        self._settings = settings
-        self._matcher = self._matcher_factory(settings)
+        self._matcher: Matcher | None = None
         self._estimator = StageCostEstimator()
-        self._synchronizer = self._new_synchronizer(settings)
+        self._synchronizer = self._new_synchronizer(self._settings)
         self._camera_infos: dict[str, CameraInfo] = {}
-        self._held_for_camera_info: tuple[Image, Image, int, float] | None = None
+        self._held_for_camera_info: tuple[Any, Any, int, float] | None = None
         self._pending: Frame | None = None
+        self._outputs: Outputs | None = None
+        self._subscriptions: list[Any] = []
+        self._worker: threading.Thread | None = None
         self._stopping = False
+        self._busy = False
+        self._active = False
         self.statistics = Statistics()
         self.add_on_set_parameters_callback(self._on_set_parameters)
-
-        input_qos = _qos(settings.input_qos, settings.queue_size)
-        for side in ("left", "right"):
-            self.create_subscription(Image, f"{side}/image_rect", lambda m, s=side: self._on_image(s, m), input_qos)
-            self.create_subscription(CameraInfo, f"{side}/camera_info", lambda m, s=side: self._on_info(s, m),
-                                     input_qos)
-        output_qos = _qos(settings.output_qos, 5)
-        self._disparity_publisher = self.create_publisher(DisparityImage, "disparity", output_qos)
-        self._stage_publishers = {
-            stage: self.create_publisher(DisparityImage, f"disparity/stage_{stage}", output_qos) for stage in STAGES[1:]
-        }
-        self._confidence_publishers = {
-            stage: self.create_publisher(Image, f"confidence/stage_{stage}", output_qos) for stage in STAGES[1:]
-        }
-        self._depth_publisher = self.create_publisher(Image, "depth", output_qos)
         self._diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_timer(1.0, self._publish_diagnostics)
+        # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.create_timer(LIMITS.silence_s, self._check_inputs, clock=steady)
+
+    # --- lifecycle -------------------------------------------------------------------------
+    def _configure(self: Any) -> None:
+        """Load the network (ValueError, FileNotFoundError or CheckpointError if it cannot be),
+        warm it up at ``warmup_size`` and start the worker."""
+        settings = self._settings
+        matcher = self._matcher_factory(settings)
+        if settings.warmup_size:
+            self._warm_up(matcher, parse_size(settings.warmup_size, name="warmup_size"), settings)
+        with self._lock:
+            self._matcher, self._stopping = matcher, False
         self._worker = threading.Thread(target=self._work, name="hsm_inference", daemon=True)
         self._worker.start()
+        self._warn_about_range(matcher)
+
+    def _warm_up(self: Any, matcher: Matcher, size: tuple[int, int], settings: NodeSettings) -> None:
+        width, height = size
+        started = time.monotonic()
+        image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
+        for _ in matcher.stages(image, image, channel_order="rgb", max_stage=settings.max_stage):
+            pass
+        self.get_logger().info(f"warmed up at {width}x{height} in {time.monotonic() - started:.2f} s")
+
+    def _activate(self: Any) -> None:
+        """Subscribe to the inputs and create the publishers."""
+        settings = self._settings
+        outputs = Outputs(self)
+        compressed = settings.image_transport == "compressed"
+        image_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
+        qos = _input_qos(settings.queue_size)
+        options = QoSOverridingOptions.with_default_policies()
+        subscriptions = []
+        for side in ("left", "right"):
+            subscriptions.append(self.create_subscription(
+                image_type, f"{side}/image_rect{suffix}", lambda m, s=side: self._on_image(s, m), qos,
+                qos_overriding_options=options))
+            subscriptions.append(self.create_subscription(
+                CameraInfo, f"{side}/camera_info", lambda m, s=side: self._on_info(s, m), qos,
+                qos_overriding_options=options))
+        with self._lock:
+            self._outputs, self._subscriptions, self._active = outputs, subscriptions, True
+            self.statistics.last_input_monotonic_s = time.monotonic()
         self.get_logger().info(
             f"ready: device {settings.device}, weights {settings.weights or 'shipped default'}, "
-            f"{self._matcher.describe_search()}, deadline {settings.deadline_ms:g} ms"
+            f"{self._matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
+            f"in: {', '.join(subscription.topic_name for subscription in subscriptions)}; "
+            f"out: {', '.join(outputs.topics())}"
         )
-        self._warn_about_range(self._matcher)
 
-    def _warn_about_range(self, matcher: Matcher) -> None:
+    def _deactivate(self: Any) -> None:
+        """Stop taking frames, let the frame in flight end at its next stage, drop the topics."""
+        with self._lock:
+            self._active = False
+            self._pending, self._held_for_camera_info = None, None
+            self._synchronizer.clear()
+            self._lock.wait_for(lambda: not self._busy, timeout=30)
+            outputs, subscriptions = self._outputs, self._subscriptions
+            self._outputs, self._subscriptions = None, []
+        for subscription in subscriptions:
+            self.destroy_subscription(subscription)
+        if outputs is not None:
+            outputs.destroy()
+
+    def _cleanup(self: Any) -> None:
+        """Stop the worker and release the network."""
+        with self._lock:
+            self._stopping = True
+            self._lock.notify_all()
+        if self._worker is not None and self._worker.is_alive() and threading.current_thread() is not self._worker:
+            self._worker.join(timeout=30)
+        self._worker = None
+        with self._lock:
+            self._matcher = None
+            self._camera_infos.clear()
+
+    def _warn_about_range(self: Any, matcher: Matcher) -> None:
         if matcher.range_warning is not None:
             self.get_logger().warning(matcher.range_warning)
 
     # --- parameters -------------------------------------------------------------------------
-    def _on_set_parameters(self, parameters: list[rclpy.parameter.Parameter]) -> SetParametersResult:
+    def _on_set_parameters(self: Any, parameters: list[Parameter]) -> SetParametersResult:
+        # Only the table's parameters; rclpy declares the read-only qos_overrides.* itself.
+        changes = {parameter.name: parameter.value for parameter in parameters if parameter.name in SPECS}
         try:
-            candidate = self._settings.with_changes({parameter.name: parameter.value for parameter in parameters})
+            candidate = self._settings.with_changes(changes)
             matcher = None
-            if candidate.differs(self._settings, NETWORK_PARAMETERS):
+            if self._matcher is not None and candidate.differs(self._settings, NETWORK_PARAMETERS):
                 # Another network: loaded and checked here, so that a bad file is refused.
                 matcher = self._matcher_factory(candidate)
-            elif candidate.differs(self._settings, SEARCH_PARAMETERS):
+            elif self._matcher is not None and candidate.differs(self._settings, SEARCH_PARAMETERS):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", SearchRangeWarning)  # logged below
                     matcher = self._matcher.with_search(max_disparity=candidate.max_disparity,
                                                         scale=candidate.input_scale,
-                                                        entropy_threshold=_entropy_threshold(candidate))
+                                                        confidence_threshold=candidate.confidence_threshold)
         except (ValueError, FileNotFoundError, CheckpointError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         with self._lock:
@@ -220,23 +314,31 @@ class HsmNode(Node):
         )
 
     # --- input callbacks (never block on the network) ---------------------------------------
-    def _on_image(self, side: str, message: Image) -> None:
+    def _on_image(self: Any, side: str, message: Image | CompressedImage) -> None:
         with self._lock:
+            if not self._active:
+                return
+            self.statistics.images_received[side] += 1
             pair = self._synchronizer.add(side, header_stamp_ns(message.header), message)
             if pair is None:
                 return
             self.statistics.frames_received += 1
+            self.statistics.input_rate.tick()
+            self.statistics.last_input_monotonic_s = time.monotonic()
             left, right, stamp_ns = pair
+            self.statistics.stamp_offset_s = (self.get_clock().now().nanoseconds - stamp_ns) / 1e9
             self._dispatch(left, right, stamp_ns, time.monotonic())
 
-    def _on_info(self, side: str, message: CameraInfo) -> None:
+    def _on_info(self: Any, side: str, message: CameraInfo) -> None:
         with self._lock:
+            if not self._active:
+                return
             self._camera_infos[side] = message
             if self._held_for_camera_info is not None and len(self._camera_infos) == 2:
                 held, self._held_for_camera_info = self._held_for_camera_info, None
                 self._dispatch(*held)
 
-    def _dispatch(self, left: Image, right: Image, stamp_ns: int, arrival_s: float) -> None:
+    def _dispatch(self: Any, left: Any, right: Any, stamp_ns: int, arrival_s: float) -> None:
         """Hand a pair to the worker; the newest pair wins (called with the lock held)."""
         if len(self._camera_infos) < 2:
             if self._held_for_camera_info is not None:
@@ -252,10 +354,10 @@ class HsmNode(Node):
         if self._pending is not None:
             self.statistics.frames_dropped_stale += 1
         self._pending = Frame(left, right, self._camera_infos["left"], self._camera_infos["right"], stamp_ns, arrival_s)
-        self._lock.notify()
+        self._lock.notify_all()
 
     # --- the worker thread -------------------------------------------------------------------
-    def _work(self) -> None:
+    def _work(self: Any) -> None:
         while True:
             with self._lock:
                 while self._pending is None and not self._stopping:
@@ -263,53 +365,84 @@ class HsmNode(Node):
                 if self._stopping:
                     return
                 frame, self._pending = self._pending, None
-                settings, matcher, estimator = self._settings, self._matcher, self._estimator
+                settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
+                self._busy = True
             try:
-                self._process(frame, settings, matcher, estimator)
+                self._process(frame, settings, matcher, estimator, outputs)
             except InputError as error:
-                self._count_error(f"skipped a frame: {error}", rejected=True)
+                self._reject(error)
             except Exception as error:  # a failing frame must not stop the node
-                self._count_error(f"matching failed: {type(error).__name__}: {error}", rejected=False)
+                if self._interrupted():
+                    pass  # shutting down or deactivated mid-frame: nothing to report
+                else:
+                    self._count_error(f"matching failed: {type(error).__name__}: {error}")
+            finally:
+                with self._lock:
+                    self._busy = False
+                    self._lock.notify_all()
 
-    def _process(self, frame: Frame, settings: NodeSettings, matcher: Matcher, estimator: StageCostEstimator) -> None:
-        left, left_order = image_to_array(frame.left, max_pixels=settings.max_image_pixels)
-        right, right_order = image_to_array(frame.right, max_pixels=settings.max_image_pixels)
+    def _interrupted(self: Any) -> bool:
+        return self._stopping or not self._active or not self.context.ok()
+
+    def _decode(self: Any, message: Image | CompressedImage, settings: NodeSettings) -> tuple[np.ndarray, str]:
+        if isinstance(message, CompressedImage):
+            return decode_compressed(message, max_pixels=settings.max_image_pixels)
+        return image_to_array(message, max_pixels=settings.max_image_pixels)
+
+    def _process(self: Any, frame: Frame, settings: NodeSettings, matcher: Matcher, estimator: StageCostEstimator,
+                 outputs: Outputs) -> None:
+        left, left_order = self._decode(frame.left, settings)
+        right, right_order = self._decode(frame.right, settings)
         if left.shape[:2] != right.shape[:2]:
             raise InputError(
-                f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size"
-            )
+                f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size",
+                reason="image size")
         left, right = as_rgb(left, left_order, "left"), as_rgb(right, right_order, "right")
-        geometry = stereo_geometry(frame.left_info, frame.right_info)
         header = frame.left.header
+        geometry = stereo_geometry(frame.left_info, frame.right_info, image_size=(left.shape[1], left.shape[0]))
+        for warning in camera_info_warnings(frame.left_info, frame_id=header.frame_id):
+            self.get_logger().warning(warning, throttle_duration_sec=THROTTLE_S)
+        context = FrameContext(header=header, left_info=frame.left_info, right_info=frame.right_info,
+                               geometry=geometry, left_rgb=left)
+        deadline_s = self._deadline_s(frame, settings)
         run = AnytimeRun(
             matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
             estimator=estimator,
             workload=left.shape[:2],
-            deadline_s=self._deadline_s(frame, settings),
+            deadline_s=deadline_s,
         )
-        final: tuple[MatchResult, DisparityImage | None] | None = None
+        final = None
         for result in run:
-            message = None
-            if settings.publish_stages:
-                message = disparity_message(result, geometry, header)
-                self._stage_publishers[result.stage].publish(message)
-            if settings.publish_confidence:
-                self._confidence_publishers[result.stage].publish(float_image(confidence(result), header))
+            if self._interrupted():
+                run.close()
+                return
+            message = outputs.publish_stage(result, context, settings)
             with self._lock:
                 latencies = self.statistics.stage_latencies_s.setdefault(result.stage, deque(maxlen=LATENCY_WINDOW))
                 latencies.append(time.monotonic() - frame.arrival_monotonic_s)
             final = (result, message)
         result, message = final
-        self._disparity_publisher.publish(message or disparity_message(result, geometry, header))
-        if settings.publish_depth:
-            self._depth_publisher.publish(float_image(depth(result, geometry), header))
+        info = {
+            "stage": str(result.stage),
+            "bin spacing px": f"{result.bin_spacing:g}",
+            "searched range px": f"{result.max_disparity:g}",
+            "latency ms": f"{(time.monotonic() - frame.arrival_monotonic_s) * 1e3:.1f}",
+            "deadline missed": str(run.missed_deadline).lower(),
+            "skipped stage": str(run.skipped_stage or ""),
+        }
+        # Counted before publishing, so that a subscriber holding `disparity` sees it counted.
         with self._lock:
-            self.statistics.frames_processed += 1
-            self.statistics.deadline_misses += run.missed_deadline
-            counts = self.statistics.final_stage_counts
-            counts[result.stage] = counts.get(result.stage, 0) + 1
+            statistics = self.statistics
+            statistics.frames_processed += 1
+            statistics.output_rate.tick()
+            statistics.recent_rejections.add(False)
+            statistics.deadline_misses += run.missed_deadline
+            if deadline_s is not None:
+                statistics.recent_misses.add(run.missed_deadline)
+            statistics.final_stage_counts[result.stage] = statistics.final_stage_counts.get(result.stage, 0) + 1
+        outputs.publish_final(result, context, message, info, settings)
 
-    def _deadline_s(self, frame: Frame, settings: NodeSettings) -> float | None:
+    def _deadline_s(self: Any, frame: Frame, settings: NodeSettings) -> float | None:
         """The deadline on the time.monotonic() line, or None."""
         if settings.deadline_ms <= 0:
             return None
@@ -319,89 +452,225 @@ class HsmNode(Node):
         elapsed_s = (self.get_clock().now().nanoseconds - frame.stamp_ns) / 1e9
         return time.monotonic() + budget_s - elapsed_s
 
-    def _count_error(self, text: str, *, rejected: bool) -> None:
+    def _reject(self: Any, error: InputError) -> None:
+        reason = getattr(error, "reason", "input")
         with self._lock:
-            self.statistics.last_error = text
-            self.statistics.frames_rejected += rejected
+            self.statistics.frames_rejected += 1
+            self.statistics.rejections[reason] += 1
+            self.statistics.recent_rejections.add(True)
+        self._count_error(f"skipped a frame: {error}")
+
+    def _count_error(self: Any, text: str) -> None:
+        with self._lock:
+            self.statistics.last_error.set(text)
         self.get_logger().error(text, throttle_duration_sec=THROTTLE_S)
 
-    # --- diagnostics ---------------------------------------------------------------------------
-    def diagnostic_values(self) -> dict[str, str]:
+    # --- health ------------------------------------------------------------------------------
+    def input_problems(self: Any) -> list[str]:
+        """Why no stereo pairs arrive, topic by topic (empty if each input has a publisher)."""
         with self._lock:
-            statistics, settings = self.statistics, self._settings
+            subscriptions = list(self._subscriptions)
+            images = dict(self.statistics.images_received)
+        known = [name for name, _ in self.get_topic_names_and_types()]
+        problems = []
+        for subscription in subscriptions:
+            topic = subscription.topic_name
+            relative = "/".join(topic.split("/")[-2:]) if "compressed" not in topic else "/".join(topic.split("/")[-3:])
+            elsewhere = [name for name in known if name.endswith("/" + relative) and name != topic
+                         and self.count_publishers(name) > 0]
+            problem = input_problem(topic, subscription.qos_profile, self.get_publishers_info_by_topic(topic),
+                                    same_name_elsewhere=elsewhere)
+            if problem is not None:
+                problems.append(problem)
+        if not problems and images.get("left") and images.get("right"):
+            problems.append(f"images arrive ({images['left']} left, {images['right']} right) but no pair has "
+                            "formed: left and right stamps differ; set approximate_sync (and sync_tolerance_s)")
+        return problems
+
+    def _check_inputs(self: Any) -> None:
+        """A throttled warning when no pair arrived for a while: which input lacks what."""
+        with self._lock:
+            silent_s = time.monotonic() - self.statistics.last_input_monotonic_s
+            if not self._active or silent_s < LIMITS.silence_s:
+                return
+        problems = self.input_problems()
+        self.get_logger().warning(
+            f"no stereo pair for {silent_s:.0f} s: " + ("; ".join(problems) or "every input has a publisher"),
+            throttle_duration_sec=THROTTLE_S)
+
+    def diagnostic_values(self: Any) -> dict[str, str]:
+        with self._lock:
+            statistics, settings, matcher = self.statistics, self._settings, self._matcher
+            miss_share, miss_count = statistics.recent_misses.share()
+            rejection_share, rejection_count = statistics.recent_rejections.share()
             values = {
+                "state": "active" if self._active else ("inactive" if matcher is not None else "unconfigured"),
                 "frames received": statistics.frames_received,
                 "frames processed": statistics.frames_processed,
                 "frames dropped as stale": statistics.frames_dropped_stale,
                 "frames rejected": statistics.frames_rejected,
+                "rejections by reason": ", ".join(f"{reason}: {count}"
+                                                  for reason, count in sorted(statistics.rejections.items())),
                 "frames held for camera_info": statistics.frames_held_for_camera_info,
                 "deadline misses": statistics.deadline_misses,
+                "input rate hz": f"{statistics.input_rate.rate_hz():.2f}",
+                "output rate hz": f"{statistics.output_rate.rate_hz():.2f}",
+                f"recent deadline-miss share ({LIMITS.window_s:g} s)": f"{miss_share:.2f} of {miss_count}",
+                f"recent rejection share ({LIMITS.window_s:g} s)": f"{rejection_share:.2f} of {rejection_count}",
+                "stamp offset s": "" if statistics.stamp_offset_s is None else f"{statistics.stamp_offset_s:.3f}",
                 "device": settings.device,
                 "deadline ms": settings.deadline_ms,
-                "search range": self._matcher.describe_search(),
-                "search range warning": self._matcher.range_warning or "",
-                "last error": statistics.last_error,
+                "search range": matcher.describe_search() if matcher is not None else "",
+                "search range warning": (matcher.range_warning or "") if matcher is not None else "",
+                "last error": statistics.last_error.get(),
             }
-            for stage in STAGES[1:]:
+            for stage in (1, 2, 3):
                 values[f"stage {stage} final count"] = statistics.final_stage_counts.get(stage, 0)
                 latencies = statistics.stage_latencies_s.get(stage)
                 for percentile in (50, 95):
                     value = np.percentile(latencies, percentile) * 1e3 if latencies else math.nan
                     values[f"stage {stage} latency p{percentile} ms"] = f"{value:.1f}"
-        return {key: str(value) for key, value in values.items()}
+            problems = self._problems(statistics, settings, miss_share, miss_count, rejection_share, rejection_count)
+        values = {key: str(value) for key, value in values.items()}
+        values["problems"] = "; ".join(problems + [values[key] for key in ("last error", "search range warning")
+                                                   if values[key]])
+        return values
 
-    def _publish_diagnostics(self) -> None:
+    def _problems(self: Any, statistics: Statistics, settings: NodeSettings, miss_share: float, miss_count: int,
+                  rejection_share: float, rejection_count: int) -> list[str]:
+        """What turns /diagnostics WARN, besides the last error and the search-range warning
+        (called with the lock held)."""
+        problems = []
+        silent_s = time.monotonic() - statistics.last_input_monotonic_s
+        if self._active and silent_s > LIMITS.silence_s:
+            problems.append(f"no stereo pair for {silent_s:.0f} s")
+        if miss_count and miss_share > LIMITS.miss_share:
+            problems.append(f"{miss_share:.0%} of the last {miss_count} frames missed the deadline")
+        if rejection_count and rejection_share > LIMITS.rejection_share:
+            problems.append(f"{rejection_share:.0%} of the last {rejection_count} frames were rejected")
+        offset = statistics.stamp_offset_s
+        if (settings.deadline_reference == "stamp" and settings.deadline_ms > 0 and offset is not None
+                and abs(offset) > LIMITS.stamp_offset_s):
+            problems.append(f"image stamps are {offset:.2f} s from the node's clock under deadline_reference "
+                            "'stamp' (set use_sim_time for a bag with /clock, or use deadline_reference 'arrival')")
+        return problems
+
+    def _publish_diagnostics(self: Any) -> None:
         values = self.diagnostic_values()
-        problems = [values[key] for key in ("last error", "search range warning") if values[key]]
+        problems = values.pop("problems")
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
             name=f"{self.get_fully_qualified_name()}: stereo matching",
-            message="; ".join(problems) or "ok",
+            message=problems or "ok",
             hardware_id=values["device"],
             values=[KeyValue(key=key, value=value) for key, value in values.items()],
         )
-        self._diagnostics_publisher.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()), status=[status]))
+        self._diagnostics_publisher.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()),
+                                                            status=[status]))
+
+    def _stop(self: Any) -> None:
+        if self._active:
+            self._deactivate()
+        self._cleanup()
+
+
+class HsmNode(HsmBehaviour, Node):
+    """The anytime HSM node (see docs/ros.md for topics and parameters): configures and
+    activates itself at construction."""
+
+    def __init__(self, *, matcher_factory: MatcherFactory | None = None, **node_options: Any) -> None:
+        Node.__init__(self, NODE_NAME, **node_options)
+        self._declare(matcher_factory)
+        self._configure()
+        self._activate()
 
     def destroy_node(self) -> None:
-        with self._lock:
-            self._stopping = True
-            self._lock.notify_all()
-        if self._worker.is_alive() and threading.current_thread() is not self._worker:
-            self._worker.join(timeout=30)
+        self._stop()
         super().destroy_node()
 
 
-def usage() -> str:
+class HsmLifecycleNode(HsmBehaviour, LifecycleNode):
+    """The managed variant (``hsm_lifecycle_node``): starts unconfigured; configure loads the
+    weights and warms up, activate subscribes and publishes, deactivate stops both, cleanup
+    releases the network, shutdown ends it. A transition that fails says why in the log."""
+
+    def __init__(self, *, matcher_factory: MatcherFactory | None = None, **node_options: Any) -> None:
+        LifecycleNode.__init__(self, NODE_NAME, **node_options)
+        self._declare(matcher_factory)
+
+    def _transition(self, name: str, action: Callable[[], None]) -> TransitionCallbackReturn:
+        try:
+            action()
+        except (ValueError, FileNotFoundError, CheckpointError) as error:
+            self.get_logger().error(f"{name} failed: {error}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self._transition("configure", self._configure)
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self._transition("activate", self._activate)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self._transition("deactivate", self._deactivate)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self._transition("cleanup", self._cleanup)
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        return self._transition("shutdown", self._stop)
+
+    def destroy_node(self) -> None:
+        self._stop()
+        super().destroy_node()
+
+
+def usage(program: str = NODE_NAME) -> str:
     """``hsm_node --help``: how to run it, its topics and every parameter with its default."""
-    lines = ["usage: hsm_node [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]", "",
-             "Anytime HSM stereo: subscribes to left/image_rect, right/image_rect, left/camera_info and",
-             "right/camera_info; publishes disparity/stage_1..3, disparity and /diagnostics.", "", "parameters:"]
+    lines = [f"usage: {program} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]", "",
+             "Anytime HSM stereo: subscribes to left/image_rect, right/image_rect (or their /compressed",
+             "topics), left/camera_info and right/camera_info; publishes disparity/stage_1..3, disparity,",
+             "disparity/info, disparity/image, disparity/image_color, confidence, depth, depth/camera_info,",
+             "points2 and /diagnostics (see docs/ros.md).", "", "parameters:"]
     for spec in PARAMETERS:
         lines.append(f"  {spec.name} (default {spec.default!r}{', read-only' if spec.read_only else ''}): "
                      f"{spec.description}")
+    lines.append("  qos_overrides.<topic>.<publisher|subscription>.<reliability|depth|history> (read-only)")
     return "\n".join(lines)
 
 
-def main(args: list[str] | None = None) -> int:
-    """``hsm_node [--ros-args ...]``; ``--help`` before any ROS arguments prints :func:`usage`."""
+def _run(node_class: type, program: str, args: list[str] | None) -> int:
     own = (sys.argv[1:] if args is None else args[1:])
     own = own[: own.index("--ros-args")] if "--ros-args" in own else own
     if "-h" in own or "--help" in own:
-        print(usage())
+        print(usage(program))
         return 0
     use_large_data_transport()
-    rclpy.init(args=args)
+    # rclpy's own SIGINT handler shuts the context down under the worker's feet (its next publish
+    # fails); a KeyboardInterrupt instead lets the node stop its worker first.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
-        node = HsmNode()
+        node = node_class()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, FileNotFoundError, CheckpointError) as error:
-        print(f"hsm_node: error: {error}", file=sys.stderr)
+    except (ValueError, FileNotFoundError, CheckpointError, ParameterException) as error:
+        print(f"{program}: error: {error}", file=sys.stderr)
         return 1
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def main(args: list[str] | None = None) -> int:
+    """``hsm_node [--ros-args ...]``; ``--help`` before any ROS arguments prints :func:`usage`."""
+    return _run(HsmNode, NODE_NAME, args)
+
+
+def lifecycle_main(args: list[str] | None = None) -> int:
+    """``hsm_lifecycle_node [--ros-args ...]``: the managed node, driven by lifecycle_msgs services."""
+    return _run(HsmLifecycleNode, "hsm_lifecycle_node", args)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import textwrap
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -26,8 +27,6 @@ class ParameterSpec:
     read_only: bool = False
 
 
-QOS_CHOICES = ("best_effort", "reliable")
-
 PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("deadline_ms", 0.0, "Latency budget per frame in ms; 0 = no deadline. A stage predicted to "
                   "end after it is not started; stage 1 always runs.", 0.0, 60_000.0),
@@ -39,8 +38,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("input_scale", 1.0, "Scale the images by this before matching (paper: 1 = F, 0.5 = H, "
                   "0.25 = Q); disparities are always published at full resolution.", 0.05, 1.0),
     ParameterSpec("max_stage", 3, "Finest stage to compute: 1 (1/32 volume), 2 (1/16) or 3 (1/8).", 1, 3),
-    ParameterSpec("entropy_threshold", -1.0, "Pixels whose disparity distribution has a higher entropy (nats) "
-                  "are published as invalid; negative = keep every pixel.", -1.0, 10.0),
+    ParameterSpec("confidence_threshold", 0.0, "Pixels whose confidence (1 - entropy / log(bins), the same "
+                  "scale for every stage) is below this are published as invalid; 0 keeps every pixel.", 0.0, 1.0),
     ParameterSpec("device", "cpu", "Torch device: 'cpu', 'cuda' or 'cuda:N'. Changing it at runtime reloads "
                   "the network on the new device before the next frame, or is refused with the reason."),
     ParameterSpec("weights", "", "Checkpoint file (published HSM .tar or hsm_train output); empty = the "
@@ -50,19 +49,29 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("backend", "fast", "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
                   "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
                   choices=("fast", "eager")),
+    ParameterSpec("warmup_size", "", "WxH: run one frame of this size through the network when the node "
+                  "starts (or is configured), so the first real frame does not pay for first-call set-up; "
+                  "empty = no warm-up."),
     ParameterSpec("approximate_sync", False, "Pair left and right images by nearest stamp within "
                   "sync_tolerance_s instead of by identical stamps."),
     ParameterSpec("sync_tolerance_s", 0.005, "Largest stamp difference for approximate pairing, seconds.",
                   0.0, 1.0),
     ParameterSpec("queue_size", 5, "Unpaired images kept per side while waiting for the other side; also the "
                   "depth of the subscriptions.", 1, 100),
-    ParameterSpec("input_qos", "best_effort", "Reliability of the subscriptions ('best_effort' receives from "
-                  "both kinds of publisher).", choices=QOS_CHOICES, read_only=True),
-    ParameterSpec("output_qos", "reliable", "Reliability of the publishers.", choices=QOS_CHOICES,
-                  read_only=True),
+    ParameterSpec("image_transport", "raw", "Input images: 'raw' (sensor_msgs/Image on <side>/image_rect) or "
+                  "'compressed' (sensor_msgs/CompressedImage, jpeg or png, on <side>/image_rect/compressed).",
+                  choices=("raw", "compressed"), read_only=True),
     ParameterSpec("publish_stages", True, "Publish disparity/stage_<k> as each stage finishes."),
-    ParameterSpec("publish_confidence", False, "Publish confidence/stage_<k> (32FC1, 1 - entropy/log(bins))."),
-    ParameterSpec("publish_depth", False, "Publish depth (32FC1, metres, NaN = invalid) for the final stage."),
+    ParameterSpec("publish_disparity_image", True, "Publish the final disparity as images for viewers: "
+                  "disparity/image (32FC1, the DisparityImage's image) and disparity/image_color (rgb8); "
+                  "each only while it has a subscriber."),
+    ParameterSpec("publish_confidence", True, "Publish confidence (32FC1 in [0, 1], the final stage) and "
+                  "confidence/stage_<k>; each only while it has a subscriber."),
+    ParameterSpec("publish_depth", True, "Publish depth (32FC1, metres, NaN = invalid) and depth/camera_info "
+                  "(the left camera's) for the final stage; only while depth has a subscriber."),
+    ParameterSpec("publish_points", False, "Publish points2 (sensor_msgs/PointCloud2 as stereo_image_proc's "
+                  "point_cloud_node: x, y, z, rgb, left optical frame, NaN = invalid) for the final stage."),
+    ParameterSpec("publish_stage_points", False, "Also publish points2/stage_<k> as each stage finishes."),
     ParameterSpec("max_image_pixels", 12_000_000, "Larger images are rejected (bounds memory and time).",
                   1, 100_000_000),
 )
@@ -70,7 +79,58 @@ SPECS = {spec.name: spec for spec in PARAMETERS}
 #: Parameters that need another network (a load, and the inference rewrites): a new matcher.
 NETWORK_PARAMETERS = ("weights", "device", "half_precision", "backend")
 #: Parameters of the search alone: the matcher keeps its network (``StereoMatcher.with_search``).
-SEARCH_PARAMETERS = ("max_disparity", "input_scale", "entropy_threshold")
+SEARCH_PARAMETERS = ("max_disparity", "input_scale", "confidence_threshold")
+
+
+def as_declared_type(name: str, value: Any) -> Any:
+    """``value`` as the parameter's type where that loses nothing: an integer given for a double
+    (``-p deadline_ms:=150``, which YAML and the ROS command line read as an integer)."""
+    spec = SPECS.get(name)
+    if spec is not None and isinstance(spec.default, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def parse_size(text: str, *, name: str) -> tuple[int, int]:
+    """``"WxH"`` -> ``(width, height)``; ValueError naming the parameter otherwise."""
+    width, separator, height = text.lower().partition("x")
+    if not (separator and width.isdigit() and height.isdigit() and int(width) > 0 and int(height) > 0):
+        raise ValueError(f"{name} must look like WIDTHxHEIGHT (e.g. 1280x720), got '{text}'")
+    return int(width), int(height)
+
+
+def parameters_yaml() -> str:
+    """config/hsm.yaml: every parameter with its default and description, keyed ``/**`` so that
+    it applies under any node name and namespace (a file keyed ``hsm_node:`` is ignored by a node
+    started with ``-r __ns:=/stereo``)."""
+    lines = ["# hsm_node parameters, every one with its default.",
+             "# Use: ros2 run hsm_ros hsm_node --ros-args --params-file config/hsm.yaml",
+             "# (installed copy: share/hsm_ros/config/hsm.yaml). '/**' applies to any node name and namespace.",
+             "# Runtime changes (ros2 param set) take effect on the next frame; read-only ones need a restart.",
+             "# QoS: the standard read-only qos_overrides.<topic>.<publisher|subscription>.<policy> parameters,",
+             "# e.g. qos_overrides./left/image_rect.subscription.reliability: reliable (topics fully qualified).",
+             "# Generated from hsm_ros/ros/parameters.py (python -m hsm_ros.ros.parameters > config/hsm.yaml).",
+             "/**:", "  ros__parameters:"]
+    for spec in PARAMETERS:
+        notes = []
+        if spec.minimum is not None:
+            notes.append(f"range [{spec.minimum}, {spec.maximum}]")
+        if spec.choices:
+            notes.append(f"one of {', '.join(spec.choices)}")
+        if spec.read_only:
+            notes.append("read-only")
+        text = f"{spec.name}: {spec.description}" + (f" ({'; '.join(notes)})" if notes else "")
+        lines.extend("    # " + line for line in textwrap.wrap(text, 94, subsequent_indent="  "))
+        lines.append(f"    {spec.name}: {_yaml_value(spec.default)}")
+    return "\n".join(lines) + "\n"
+
+
+def _yaml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return f'"{value}"'
+    return repr(value)
 
 
 @dataclass(frozen=True)
@@ -82,19 +142,22 @@ class NodeSettings:
     max_disparity: int
     input_scale: float
     max_stage: int
-    entropy_threshold: float
+    confidence_threshold: float
     device: str
     weights: str
     half_precision: bool
     backend: str
+    warmup_size: str
     approximate_sync: bool
     sync_tolerance_s: float
     queue_size: int
-    input_qos: str
-    output_qos: str
+    image_transport: str
     publish_stages: bool
+    publish_disparity_image: bool
     publish_confidence: bool
     publish_depth: bool
+    publish_points: bool
+    publish_stage_points: bool
     max_image_pixels: int
 
     @classmethod
@@ -103,6 +166,7 @@ class NodeSettings:
         unknown = set(values) - set(SPECS)
         if unknown:
             raise ValueError(f"unknown parameters: {sorted(unknown)}")
+        values = {name: as_declared_type(name, value) for name, value in values.items()}
         for name, value in values.items():
             spec = SPECS[name]
             if type(value) is not type(spec.default):
@@ -113,6 +177,8 @@ class NodeSettings:
                 raise ValueError(f"{name} must be in [{spec.minimum}, {spec.maximum}], got {value}")
             if spec.choices and value not in spec.choices:
                 raise ValueError(f"{name} must be one of {', '.join(spec.choices)}; got '{value}'")
+        if values.get("warmup_size"):
+            parse_size(values["warmup_size"], name="warmup_size")
         return cls(**{spec.name: values.get(spec.name, spec.default) for spec in PARAMETERS})
 
     def with_changes(self, changes: Mapping[str, Any]) -> NodeSettings:
@@ -121,3 +187,7 @@ class NodeSettings:
     def differs(self, other: NodeSettings, names: tuple[str, ...]) -> bool:
         """Whether any of the parameters ``names`` differ between the two snapshots."""
         return any(getattr(self, name) != getattr(other, name) for name in names)
+
+
+if __name__ == "__main__":
+    print(parameters_yaml(), end="")

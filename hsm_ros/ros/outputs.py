@@ -1,0 +1,139 @@
+"""Everything hsm_node publishes for a frame, and the publishers behind it.
+
+Per stage, as it finishes: ``disparity/stage_<k>`` (DisparityImage), ``confidence/stage_<k>``
+and ``points2/stage_<k>``. For the frame's final stage: ``disparity`` first (what the deadline is
+for), then ``disparity/info`` (which stage, bin spacing, latency: same stamp), the viewer images
+``disparity/image`` and ``disparity/image_color``, ``confidence``, ``depth`` with
+``depth/camera_info``, and ``points2``. Every output except ``disparity``, ``disparity/info`` and
+the stage disparities is computed only while it has a subscriber.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos_overriding_options import QoSOverridingOptions
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import Header
+from stereo_msgs.msg import DisparityImage
+
+from ..matcher import MatchResult
+from ..model import STAGES
+from ..visualize import colorize_disparity
+from .convert import StereoGeometry, array_to_image, depth, disparity_message, float_image
+from .parameters import NodeSettings
+from .pointcloud import point_cloud
+
+#: Every topic hsm_node publishes (relative names) and its message type.
+OUTPUT_TYPES: dict[str, type] = {
+    "disparity": DisparityImage,
+    "disparity/info": DiagnosticArray,
+    "disparity/image": Image,
+    "disparity/image_color": Image,
+    "confidence": Image,
+    "depth": Image,
+    "depth/camera_info": CameraInfo,
+    "points2": PointCloud2,
+    **{f"disparity/stage_{stage}": DisparityImage for stage in STAGES[1:]},
+    **{f"confidence/stage_{stage}": Image for stage in STAGES[1:]},
+    **{f"points2/stage_{stage}": PointCloud2 for stage in STAGES[1:]},
+}
+
+
+def output_qos() -> QoSProfile:
+    """Publishers: reliable, keep last 1 (a subscriber wants the newest depth, not a backlog);
+    overridable through the standard ``qos_overrides.<topic>.publisher.<policy>`` parameters."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@dataclass(frozen=True)
+class FrameContext:
+    """What every output of one frame shares: the left image's header (stamp and optical frame),
+    the pair's camera infos and geometry, the left image as uint8 RGB ``(H, W, 3)`` (point
+    colours) and the time the deadline counts from."""
+
+    header: Header
+    left_info: CameraInfo
+    right_info: CameraInfo
+    geometry: StereoGeometry
+    left_rgb: np.ndarray
+
+
+class Outputs:
+    """The publishers of one active node: one per topic of :data:`OUTPUT_TYPES`, with QoS from
+    :func:`output_qos` and the node's ``qos_overrides`` parameters. Which outputs a frame gets
+    is the frame's settings' choice (``publish_*``), so those can change at runtime."""
+
+    def __init__(self, node: Node) -> None:
+        self._node = node
+        self._publishers = {
+            topic: node.create_publisher(kind, topic, output_qos(),
+                                         qos_overriding_options=QoSOverridingOptions.with_default_policies())
+            for topic, kind in OUTPUT_TYPES.items()
+        }
+
+    def topics(self) -> list[str]:
+        """The fully qualified names of the topics published."""
+        return [publisher.topic_name for publisher in self._publishers.values()]
+
+    def _subscribed(self, topic: str, enabled: bool) -> Any:
+        """The publisher of ``topic`` if ``enabled`` and someone subscribes to it, else None."""
+        publisher = self._publishers[topic]
+        return publisher if enabled and publisher.get_subscription_count() > 0 else None
+
+    def publish_stage(self, result: MatchResult, frame: FrameContext, settings: NodeSettings) -> DisparityImage:
+        """The per-stage outputs; returns the stage's DisparityImage (reused if it is the final)."""
+        message = disparity_message(result, frame.geometry, frame.header)
+        if settings.publish_stages:
+            self._publishers[f"disparity/stage_{result.stage}"].publish(message)
+        publisher = self._subscribed(f"confidence/stage_{result.stage}", settings.publish_confidence)
+        if publisher is not None:
+            publisher.publish(float_image(result.confidence, frame.header))
+        publisher = self._subscribed(f"points2/stage_{result.stage}", settings.publish_stage_points)
+        if publisher is not None:
+            publisher.publish(self._points(result, frame))
+        return message
+
+    def publish_final(self, result: MatchResult, frame: FrameContext, message: DisparityImage,
+                      info: dict[str, str], settings: NodeSettings) -> None:
+        """The frame's answer: ``disparity`` first, then its companions (same header)."""
+        self._publishers["disparity"].publish(message)
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{self._node.get_fully_qualified_name()}: disparity",
+                                  message=f"stage {result.stage}",
+                                  values=[KeyValue(key=key, value=value) for key, value in info.items()])
+        self._publishers["disparity/info"].publish(DiagnosticArray(header=frame.header, status=[status]))
+        publisher = self._subscribed("disparity/image", settings.publish_disparity_image)
+        if publisher is not None:
+            publisher.publish(message.image)
+        publisher = self._subscribed("disparity/image_color", settings.publish_disparity_image)
+        if publisher is not None:
+            colour = colorize_disparity(result.disparity, result.max_disparity)[:, :, ::-1]
+            publisher.publish(array_to_image(colour, encoding="rgb8", header=frame.header))
+        publisher = self._subscribed("confidence", settings.publish_confidence)
+        if publisher is not None:
+            publisher.publish(float_image(result.confidence, frame.header))
+        publisher = self._subscribed("depth", settings.publish_depth)
+        if publisher is not None:
+            publisher.publish(float_image(depth(result, frame.geometry), frame.header))
+            info_message = copy.copy(frame.left_info)
+            info_message.header = frame.header  # depth_image_proc pairs depth and info by stamp
+            self._publishers["depth/camera_info"].publish(info_message)
+        publisher = self._subscribed("points2", settings.publish_points)
+        if publisher is not None:
+            publisher.publish(self._points(result, frame))
+
+    @staticmethod
+    def _points(result: MatchResult, frame: FrameContext) -> PointCloud2:
+        return point_cloud(result.disparity, frame.left_info, frame.right_info, colour=frame.left_rgb,
+                           header=frame.header)
+
+    def destroy(self) -> None:
+        for publisher in self._publishers.values():
+            self._node.destroy_publisher(publisher)
+        self._publishers.clear()
