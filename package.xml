@@ -4,19 +4,38 @@
   <name>hsm_ros</name>
   <version>0.1.0</version>
   <description>Anytime stereo depth: Hierarchical Stereo Matching (HSM, CVPR 2019) publishing disparity coarse to fine, one topic per stage, within a latency deadline.</description>
-  <maintainer email="hsm_ros@example.com">hsm_ros developers</maintainer>
-  <license>MIT</license>
+  <maintainer email="hsm-ros-maintainers@googlegroups.com">hsm_ros developers</maintainer>
+  <license file="LICENSE">MIT</license>
 
+  <!-- ROS: the node, its messages, launch/hsm.launch.py -->
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
+  <exec_depend>rosgraph_msgs</exec_depend>
+  <exec_depend>builtin_interfaces</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>stereo_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>lifecycle_msgs</exec_depend>  <!-- hsm_lifecycle_node (rclpy.lifecycle) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
+  <!-- Not declared: stereo_image_proc, used only by hsm.launch.py point_cloud:=true (off by default). -->
+
+  <!-- Python -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-skimage</exec_depend>
+  <!-- pip: rosbags -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <!-- pip: mcap-ros2-support, which brings mcap (rosdep has no key for mcap alone) -->
+  <exec_depend>mcap-ros2-support</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-yaml</test_depend>
+  <test_depend>python3-setuptools</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

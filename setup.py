@@ -14,8 +14,9 @@ setup(
     package_data={PACKAGE: ["weights/*.pt", "ros/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
-        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}", ["package.xml", "LICENSE"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
     ],
     install_requires=[
         "numpy",
@@ -38,6 +39,7 @@ setup(
         "console_scripts": [
             "hsm_disparity = hsm_ros.cli.disparity:main",
             "hsm_node = hsm_ros.ros.node:main",
+            "hsm_lifecycle_node = hsm_ros.ros.node:lifecycle_main",
             "hsm_bench = hsm_ros.cli.bench:main",
             "hsm_make_bag = hsm_ros.cli.make_bag:main",
             "hsm_replay = hsm_ros.cli.replay:main",

@@ -96,7 +96,8 @@ def test_streams_other_publishers_write():
     np.testing.assert_array_equal(as_rgb(pixels, order), rgb)
     # bgra8 png: the alpha channel is dropped.
     bgra = np.concatenate([bgr, np.full((HEIGHT, WIDTH, 1), 255, np.uint8)], axis=2)
-    pixels, order = decode_compressed(CompressedImage(format="bgra8; png compressed bgra8", data=_encoded(bgra, ".png")))
+    pixels, order = decode_compressed(CompressedImage(format="bgra8; png compressed bgra8",
+                                                      data=_encoded(bgra, ".png")))
     np.testing.assert_array_equal(as_rgb(pixels, order), rgb)
 
 
@@ -105,8 +106,10 @@ def test_max_pixels_is_checked_before_decoding():
         message = encode_compressed(_texture(), encoding="rgb8", header=stamped_header(0), format=codec)
         assert decode_compressed(message, max_pixels=HEIGHT * WIDTH)[0].shape == (HEIGHT, WIDTH, 3)
         with pytest.raises(InputError, match=f"'rgb8; {codec} compressed bgr8' of {WIDTH}x{HEIGHT} = "
-                                             f"{WIDTH * HEIGHT} pixels exceeds the limit of {WIDTH * HEIGHT - 1}"):
+                                             f"{WIDTH * HEIGHT} pixels exceeds the limit of {WIDTH * HEIGHT - 1}"
+                           ) as caught:
             decode_compressed(message, max_pixels=WIDTH * HEIGHT - 1)
+        assert caught.value.reason == "image too large"
 
 
 @pytest.mark.parametrize("format_string", ["32FC1; compressedDepth png", "rgb8; tiff compressed ",
@@ -114,25 +117,36 @@ def test_max_pixels_is_checked_before_decoding():
                                            "h264", ""])
 def test_unsupported_format_strings(format_string):
     data = _encoded(_texture(), ".png")
-    with pytest.raises(InputError, match=f"unsupported CompressedImage format '{format_string}'"):
+    with pytest.raises(InputError, match=f"unsupported CompressedImage format '{format_string}'") as caught:
         decode_compressed(CompressedImage(format=format_string, data=data))
+    assert caught.value.reason == "encoding"
 
 
-def test_bad_data():
-    png = encode_compressed(_texture(), encoding="rgb8", header=stamped_header(0), format="png")
-    with pytest.raises(InputError, match="'rgb8; png compressed bgr8' holds no data"):
-        decode_compressed(CompressedImage(format=png.format))
-    with pytest.raises(InputError, match=r"'rgb8; jpeg compressed bgr8' does not hold a jpeg stream \(it starts "
-                                         r"with b'\\x89P'"):
-        decode_compressed(CompressedImage(format="rgb8; jpeg compressed bgr8", data=bytes(png.data)))
-    with pytest.raises(InputError, match=f"'rgb8; png compressed bgr8' \\({WIDTH}x{HEIGHT}\\): OpenCV cannot "
-                                         "decode its"):
-        decode_compressed(CompressedImage(format=png.format, data=bytes(png.data)[: len(png.data) // 2]))
-    with pytest.raises(InputError, match="'jpeg': its 22 bytes hold no jpeg image size"):
-        decode_compressed(CompressedImage(format="jpeg", data=b"\xff\xd8" + bytes(20)))
-    with pytest.raises(InputError, match=r"empty image \(0x0\)"):
-        header = bytes(png.data)[:16] + bytes(8)
-        decode_compressed(CompressedImage(format="png", data=header + bytes(png.data)[24:]))
+def _bad_data() -> dict[str, tuple[CompressedImage, str, str]]:
+    """case -> (message, the error's text, its reason)"""
+    png = bytes(encode_compressed(_texture(), encoding="rgb8", header=stamped_header(0), format="png").data)
+    empty_png = png[:16] + bytes(8) + png[24:]  # IHDR says 0x0
+    return {
+        "no data": (CompressedImage(format="rgb8; png compressed bgr8"), "'rgb8; png compressed bgr8' holds no data",
+                    "empty image"),
+        "png labelled jpeg": (CompressedImage(format="rgb8; jpeg compressed bgr8", data=png),
+                              r"'rgb8; jpeg compressed bgr8' does not hold a jpeg stream \(it starts with "
+                              r"b'\\x89P", "compressed data"),
+        "truncated": (CompressedImage(format="rgb8; png compressed bgr8", data=png[: len(png) // 2]),
+                      f"'rgb8; png compressed bgr8' \\({WIDTH}x{HEIGHT}\\): OpenCV cannot decode its "
+                      f"{len(png) // 2} bytes", "compressed data"),
+        "no frame header": (CompressedImage(format="jpeg", data=b"\xff\xd8" + bytes(20)),
+                            "'jpeg': its 22 bytes hold no jpeg image size", "compressed data"),
+        "0x0": (CompressedImage(format="png", data=empty_png), r"'png': empty image \(0x0\)", "empty image"),
+    }
+
+
+@pytest.mark.parametrize("case", list(_bad_data()))
+def test_bad_data(case):
+    message, text, reason = _bad_data()[case]
+    with pytest.raises(InputError, match=text) as caught:
+        decode_compressed(message)
+    assert caught.value.reason == reason
 
 
 def test_bad_encode_arguments():

@@ -119,6 +119,10 @@ REJECTED_CAMERA_INFOS = {
             "left camera_info has roi x_offset = 8, y_offset = 0, width = 152, height = 96, not the full image: "
             "region-of-interest images are not supported"),
     "roi smaller": (lambda left, right: _roi(right, 0, 0, 80, 48), (160, 96), "binning or roi", "width = 80"),
+    # The full size unknown: the offsets tell.
+    "roi offset": (lambda left, right: (_roi(left, 8, 4, 152, 92), setattr(left, "width", 0),
+                                        setattr(left, "height", 0)),
+                   None, "binning or roi", "x_offset = 8, y_offset = 4"),
     "left tx": (lambda left, right: _set_p(left, 3, -50.0), None, "left P[0,3]",
                 r"left camera_info has P\[0,3\] = -50.0; the left camera must be the reference .* swapped"),
     "swapped infos": (_swap, None, "left P[0,3]", r"P\[0,3\] = -50.0"),

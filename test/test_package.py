@@ -6,11 +6,11 @@ from __future__ import annotations
 
 import ast
 import sys
-from distutils.core import run_setup
 from pathlib import Path
 from xml.etree import ElementTree
 
 import pytest
+import setuptools  # noqa: F401 -- first: it decides which distutils (its own or Python's) setup() runs on
 
 from hsm_ros.ros.parameters import SPECS
 
@@ -49,6 +49,7 @@ MODULE_KEYS = {
     "skimage": "python3-skimage",
     "yaml": "python3-yaml",
     "pytest": "python3-pytest",
+    "setuptools": "python3-setuptools",
     "rosbags": "python3-rosbags-pip",
     # rosdep has no key for mcap alone; mcap-ros2-support (pip) depends on it.
     "mcap": "mcap-ros2-support",
@@ -108,6 +109,9 @@ def _node_actions(tree: ast.AST) -> list[dict]:
 
 def _distribution(monkeypatch: pytest.MonkeyPatch):
     """setup.py run up to the point where its arguments are known (nothing is built)."""
+    # After setuptools (imported above): the distutils that setup.py's setup() runs on.
+    from distutils.core import run_setup
+
     monkeypatch.chdir(REPO)
     return run_setup(str(REPO / "setup.py"), stop_after="init")
 
@@ -234,7 +238,9 @@ def test_package_xml_maintainer_and_licence(monkeypatch):
     assert domain.split(".")[-2:] not in (["example", "com"], ["example", "org"]) and domain != "localhost", (
         f"maintainer e-mail {email!r} is a placeholder")
     license_tag = root.find("license")
-    assert license_tag.text == "MIT" and license_tag.get("file") == "LICENSE", ElementTree.tostring(license_tag)
+    assert (license_tag.text, license_tag.get("file")) == ("MIT", "LICENSE"), (
+        f"package.xml: <license file={license_tag.get('file')!r}>{license_tag.text}</license>, "
+        "expected <license file=\"LICENSE\">MIT</license>")
     text = (REPO / "LICENSE").read_text()
     assert text.splitlines()[0] == "MIT License", f"LICENSE starts {text.splitlines()[0]!r}"
     assert "Permission is hereby granted, free of charge" in text and "hsm_ros developers" in text

@@ -118,15 +118,16 @@ def test_rgb_packing_for_rgb_and_mono():
 
 def test_reader_follows_fields_and_byte_order():
     """point_cloud_array reads another writer's layout: big-endian, rgb first, padded rows."""
-    xyz = np.array([[[1.5, -2.0, 3.25], [np.nan, np.nan, np.nan]]], np.float32)
-    cloud = PointCloud2(height=1, width=2, is_bigendian=True, point_step=20, row_step=44)
+    xyz = np.array([[[1.5, -2.0, 3.25], [np.nan, np.nan, np.nan]], [[4.0, 5.0, 6.0], [-7.0, 8.5, 9.0]]], np.float32)
+    packed = [[0xA0B0C0, 0x010203], [0xFFFFFF, 0x000080]]
+    cloud = PointCloud2(height=2, width=2, is_bigendian=True, point_step=20, row_step=44)
     cloud.fields = [PointField(name=name, offset=offset, datatype=PointField.FLOAT32, count=1)
                     for name, offset in (("rgb", 0), ("x", 8), ("y", 12), ("z", 16))]
-    points = [struct.pack(">I4x3f", 0xA0B0C0, *xyz[0, 0]), struct.pack(">I4x3f", 0x010203, *xyz[0, 1])]
-    cloud.data = b"".join(points) + bytes(4)
+    cloud.data = b"".join(b"".join(struct.pack(">I4x3f", packed[row][column], *xyz[row, column])
+                                   for column in range(2)) + bytes(4) for row in range(2))
     read_xyz, read_rgb = point_cloud_array(cloud)
     np.testing.assert_array_equal(read_xyz, xyz)
-    assert read_rgb.tolist() == [[[0xA0, 0xB0, 0xC0], [0x01, 0x02, 0x03]]]
+    assert read_rgb.tolist() == [[[0xA0, 0xB0, 0xC0], [0x01, 0x02, 0x03]], [[0xFF, 0xFF, 0xFF], [0x00, 0x00, 0x80]]]
 
 
 def test_camera_infos_must_fit_the_disparity():

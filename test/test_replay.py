@@ -1,9 +1,11 @@
-"""hsm_replay: pacing, /clock, restamping, remaps, topic filters, errors (real rclpy and DDS)."""
+"""hsm_replay: pacing, /clock, restamping (across loops too), remaps, topic filters, waiting for
+subscribers, Ctrl-C, errors (real rclpy and DDS, the installed CLI as its own process)."""
 
 from __future__ import annotations
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -15,8 +17,10 @@ import rclpy
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
+from stereo_msgs.msg import DisparityImage
 
 from hsm_ros.bag.io import BagReader
+from hsm_ros.bag.make import FIRST_STAMP_NS, TOPICS, make_bag
 from hsm_ros.bag.replay import Replayer, ReplayOptions, parse_remap
 from hsm_ros.ros.client import RosSession
 
@@ -121,6 +125,22 @@ def test_loop_plays_again(session):
     assert len(recorder.wait("/left/camera_info", 2 * FRAMES)) >= 2 * FRAMES
 
 
+def test_restamped_loops_keep_time_moving_forward(session):
+    topics = {"/left/image_rect": Image, "/right/image_rect": Image, "/left/camera_info": CameraInfo}
+    recorder = Recorder(session, topics, best_effort=False)
+    node = rclpy.create_node("restamping_looper", context=session.context)
+    session.add(node)
+    replayer = Replayer(node, BagReader(SAMPLE), ReplayOptions(rate=20.0, loop=True, restamp=True, topics=list(topics)))
+    replayer.wait_for_subscribers()
+    passes = 3
+    replayer.run(should_stop=lambda: replayer.result.published >= passes * len(topics) * FRAMES)
+    stamps = {topic: [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                      for m, _ in recorder.wait(topic, passes * FRAMES)] for topic in topics}
+    left = stamps["/left/image_rect"]
+    assert all(earlier < later for earlier, later in zip(left, left[1:])), f"stamps go back or repeat: {left}"
+    assert stamps["/right/image_rect"] == left and stamps["/left/camera_info"] == left, "a frame must share one stamp"
+
+
 def test_start_offset_skips_the_beginning(session):
     recorder = Recorder(session, {"/left/camera_info": CameraInfo}, best_effort=False)
     result, _ = _replay(session, ReplayOptions(rate=10.0, start_offset_s=0.25, topics=["/left/camera_info"]))
@@ -134,24 +154,92 @@ def test_bad_options():
         ReplayOptions(rate=0)
     with pytest.raises(ValueError, match="wait-for-all-acked must be 0 \\(forever\\) or positive, got -5 ms"):
         ReplayOptions(wait_for_all_acked_ms=-5)
+    with pytest.raises(ValueError, match="wait-for-subscribers must be 0 \\(no wait\\) or positive, got -1 s"):
+        ReplayOptions(wait_for_subscribers_s=-1)
     with pytest.raises(ValueError, match="FROM:=TO"):
         parse_remap("/a=/b")
 
 
-def _cli(*arguments: str, domain: int) -> subprocess.CompletedProcess:
+def _executable() -> str:
     executable = shutil.which("hsm_replay", path=str(Path(sys.executable).parent))
     assert executable, "hsm_replay is not installed next to this Python"
-    return subprocess.run([executable, *arguments], capture_output=True, text=True, timeout=120,
+    return executable
+
+
+def _cli(*arguments: str, domain: int) -> subprocess.CompletedProcess:
+    return subprocess.run([_executable(), *arguments], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "ROS_DOMAIN_ID": str(domain)})
+
+
+BAG_TYPES = {TOPICS["left_image"]: Image, TOPICS["right_image"]: Image, TOPICS["left_info"]: CameraInfo,
+             TOPICS["right_info"]: CameraInfo, TOPICS["ground_truth"]: DisparityImage}
 
 
 def test_installed_cli_replays_to_another_process(session):
     # Reliable here: best effort across processes may drop a message, and this test counts them.
-    recorder = Recorder(session, {"/left/image_rect": Image}, best_effort=False)
-    done = _cli(str(SAMPLE), "--rate", "4", "--delay", "2.5", domain=session.domain_id)
+    recorder = Recorder(session, BAG_TYPES, best_effort=False)
+    done = _cli(str(SAMPLE), "--rate", "4", domain=session.domain_id)
     assert done.returncode == 0, done.stderr
-    assert "published 30 messages" in done.stdout
-    assert len(recorder.wait("/left/image_rect", FRAMES)) == FRAMES
+    assert "published 30 messages" in done.stdout and "no subscriber" not in done.stderr
+    for topic in BAG_TYPES:
+        assert len(recorder.wait(topic, FRAMES)) == FRAMES
+
+
+@pytest.fixture(scope="module")
+def camera_sized_bag(tmp_path_factory) -> Path:
+    """Two 1280x720 frames: without a wait for subscribers, discovery costs the first one."""
+    return make_bag(tmp_path_factory.mktemp("bags") / "hd", frames=2, width=1280, height=720, max_disparity=128,
+                    progress=False)
+
+
+def test_cli_waits_for_subscribers_so_the_first_frame_arrives(session, camera_sized_bag):
+    images = {TOPICS["left_image"]: Image, TOPICS["right_image"]: Image}
+    recorder = Recorder(session, images)  # best effort, as hsm_node subscribes
+    started = time.monotonic()
+    done = _cli(str(camera_sized_bag), "--topics", *images, "--delay", "0", "--wait-for-subscribers", "60",
+                domain=session.domain_id)
+    assert done.returncode == 0, done.stderr
+    assert time.monotonic() - started < 30, "it waited for the bound, not for the match"
+    assert "no subscriber" not in done.stderr
+    for topic in images:
+        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m, _ in recorder.wait(topic, 2)]
+        assert stamps == [FIRST_STAMP_NS, FIRST_STAMP_NS + 100_000_000], f"{topic}: {stamps}"
+
+
+def test_cli_says_when_nobody_subscribes(session):
+    done = _cli(str(SAMPLE), "--topics", "/left/camera_info", "--rate", "10", "--wait-for-subscribers", "0.2",
+                domain=session.domain_id)
+    assert done.returncode == 0, done.stderr
+    assert "hsm_replay: warning: no subscriber on /left/camera_info within 0.2 s; playing anyway" in done.stderr
+    assert "published 6 messages" in done.stdout
+
+
+@pytest.mark.parametrize("parent", ["terminal", "script"])
+@pytest.mark.parametrize("loop", [True, False], ids=["loop", "once"])
+def test_ctrl_c_exits_cleanly(session, loop, parent):
+    """SIGINT as a terminal's Ctrl-C sends it, and as a script sends it to a background job, which
+    starts with SIGINT ignored (where only rclpy's own handler would see it)."""
+    recorder = Recorder(session, {"/left/image_rect": Image}, best_effort=False)
+    # Slow enough that a single pass is still playing when the signal comes.
+    arguments = ["--topics", "/left/image_rect", "--rate", "50" if loop else "0.2", *(["--loop"] if loop else [])]
+    ignore_sigint = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if parent == "script" else None
+    process = subprocess.Popen([_executable(), str(SAMPLE), *arguments], stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True, preexec_fn=ignore_sigint,
+                               env={**os.environ, "ROS_DOMAIN_ID": str(session.domain_id)})
+    try:
+        recorder.wait("/left/image_rect", 2)  # it is publishing
+        process.send_signal(signal.SIGINT)
+        interrupted = time.monotonic()
+        output, _ = process.communicate(timeout=10)
+        took = time.monotonic() - interrupted
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+    assert process.returncode == 0, output
+    assert took < 1.5, f"took {took:.2f} s to exit"
+    assert "Error" not in output and "Traceback" not in output, output
+    assert "interrupted: published" in output
 
 
 def test_cli_errors(tmp_path, session):
@@ -160,10 +248,12 @@ def test_cli_errors(tmp_path, session):
     assert done.returncode == 1 and "not an MCAP file" in done.stderr
     done = _cli(str(SAMPLE), "--wait-for-all-acked", "-5", domain=session.domain_id)
     assert done.returncode == 1 and "wait-for-all-acked must be 0 (forever) or positive, got -5 ms" in done.stderr
+    done = _cli(str(SAMPLE), "--wait-for-subscribers", "-1", domain=session.domain_id)
+    assert done.returncode == 1 and "wait-for-subscribers must be 0 (no wait) or positive, got -1 s" in done.stderr
     done = _cli(str(tmp_path / "absent"), domain=session.domain_id)
     assert done.returncode == 1 and "no such bag" in done.stderr
     data = next(SAMPLE.glob("*.mcap")).read_bytes()
     (tmp_path / "cut.mcap").write_bytes(data[: int(len(data) * 0.7)])
-    done = _cli(str(tmp_path / "cut.mcap"), "--rate", "10", domain=session.domain_id)
+    done = _cli(str(tmp_path / "cut.mcap"), "--rate", "10", "--wait-for-subscribers", "0", domain=session.domain_id)
     assert done.returncode == 1 and "stopped after" in done.stderr and "truncated" in done.stderr
     assert "published" in done.stdout

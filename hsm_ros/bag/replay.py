@@ -50,7 +50,8 @@ class ReplayOptions:
             raise ValueError("wait-for-all-acked must be 0 (forever) or positive, "
                              f"got {self.wait_for_all_acked_ms:g} ms")
         if self.wait_for_subscribers_s < 0:
-            raise ValueError(f"wait-for-subscribers must be 0 (no wait) or positive, got {self.wait_for_subscribers_s:g} s")
+            raise ValueError("wait-for-subscribers must be 0 (no wait) or positive, "
+                             f"got {self.wait_for_subscribers_s:g} s")
 
 
 @dataclass

@@ -21,6 +21,10 @@ from ..metrics import disparity_metrics
 from ..model import STAGES
 from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
+from ..ros.outputs import OUTPUT_TYPES
+
+RELIABLE_INPUTS = ("left/image_rect", "right/image_rect", "left/camera_info", "right/camera_info")
+MEASURED = ("disparity", *(f"disparity/stage_{stage}" for stage in STAGES[1:]))
 
 
 def percentiles(values: list[float], points: tuple[int, ...] = (50, 90, 99)) -> dict[str, float]:
@@ -50,7 +54,9 @@ def node_latencies(
     leaves the node's default."""
     # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
     # the node's default, may drop a camera-sized image between processes).
-    arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}", "-p", "input_qos:=reliable"]
+    arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}"]
+    for topic in RELIABLE_INPUTS:
+        arguments += ["-p", f"qos_overrides./{topic}.subscription.reliability:=reliable"]
     if max_disparity is not None:
         arguments += ["-p", f"max_disparity:={max_disparity}"]
     session = RosSession()
@@ -61,7 +67,8 @@ def node_latencies(
     final_stages: list[int] = []
     lost = 0
     try:
-        client = StereoClient(session)
+        # Only what is measured: the node computes its other outputs only for a subscriber.
+        client = StereoClient(session, outputs={topic: OUTPUT_TYPES[topic] for topic in MEASURED})
         client.wait_for_subscribers(timeout_s=timeout_s)
         height, width = frames[0].left.shape[:2]
         infos = stereo_camera_infos(width=width, height=height, focal_length=width, baseline=0.1)

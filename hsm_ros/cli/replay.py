@@ -15,7 +15,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     parser.add_argument("--loop", action="store_true", help="start again at the end, until Ctrl-C (which exits 0)")
     parser.add_argument("--topics", nargs="+", help="play only these topics")
-    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds of the bag")
+    parser.add_argument("--start-offset", type=float, default=0.0, metavar="S",
+                        help="skip the first S seconds of the bag")
     parser.add_argument("--clock", action="store_true", help="publish /clock from the bag's time (use_sim_time)")
     parser.add_argument("--restamp", action="store_true",
                         help="rewrite header stamps to the current time (messages that share a stamp keep sharing "
@@ -56,13 +57,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsm_replay: error: {error}", file=sys.stderr)
         return 1
     use_large_data_transport()
-    # Without rclpy's SIGINT handler, Ctrl-C raises KeyboardInterrupt here instead of shutting the
-    # context down under a publish that is about to happen.
+    # Ctrl-C (SIGINT) raises KeyboardInterrupt, handled below, even where the parent left SIGINT
+    # ignored (a background job of a script); rclpy's own handler would shut the context down
+    # under the next publish instead.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("hsm_replay")
     bar = tqdm(desc=f"replaying {args.bag.name}", unit="msg")
-    replayer = Replayer(node, reader, options, progress=bar.update)
     try:
+        replayer = Replayer(node, reader, options, progress=bar.update)
         for topic, why in replayer.result.skipped_topics.items():
             print(f"hsm_replay: warning: skipping {topic}: {why}", file=sys.stderr)
         unmatched = replayer.wait_for_subscribers()
@@ -78,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C must not break the clean-up
         bar.close()
-        print(f"interrupted: published {replayer.result.published} messages")
+        print(f"interrupted: published {bar.n} messages")
         return 0
     finally:
         node.destroy_node()

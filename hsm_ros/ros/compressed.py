@@ -38,7 +38,8 @@ def _parse_format(text: str) -> tuple[str, str]:
     if (not separator or not encoding.strip() or len(words) not in (2, 3) or words[0] not in _CODECS
             or words[1] != "compressed" or (len(words) == 3 and words[2] not in _TARGETS)):
         raise InputError(f"unsupported CompressedImage format '{text}' (expected '<encoding>; jpeg|png compressed "
-                         f"[target]' with target one of {', '.join(t for t in _TARGETS if t)}, or 'jpeg' / 'png')")
+                         f"[target]' with target one of {', '.join(t for t in _TARGETS if t)}, or 'jpeg' / 'png')",
+                         reason="encoding")
     return words[0], words[2] if len(words) == 3 else ""
 
 
@@ -73,29 +74,32 @@ def decode_compressed(message: CompressedImage, *, max_pixels: int | None = None
     Colour comes out in the stream's order: "bgr" (OpenCV's) unless the target says ``rgb``;
     an alpha channel is dropped; 16-bit streams keep their upper byte. InputError naming the
     format or size for empty or undecodable data, an unsupported format string, a stream that
-    is not the format's codec, or more than ``max_pixels`` pixels (checked before decoding).
+    is not the format's codec, or more than ``max_pixels`` pixels (checked before decoding);
+    its ``reason`` is "encoding" (the format string), "empty image", "image too large" or
+    "compressed data" (bytes that are not a stream of the format's codec).
     """
     codec, target = _parse_format(message.format)
     data = bytes(message.data)
     if not data:
-        raise InputError(f"CompressedImage '{message.format}' holds no data")
+        raise InputError(f"CompressedImage '{message.format}' holds no data", reason="empty image")
     magic = _CODECS[codec][1]
     if not data.startswith(magic):
         raise InputError(f"CompressedImage '{message.format}' does not hold a {codec} stream "
-                         f"(it starts with {data[:len(magic)]!r}, {len(data)} bytes)")
+                         f"(it starts with {data[:len(magic)]!r}, {len(data)} bytes)", reason="compressed data")
     size = _declared_size(data, codec)
     if size is None:
-        raise InputError(f"CompressedImage '{message.format}': its {len(data)} bytes hold no {codec} image size")
+        raise InputError(f"CompressedImage '{message.format}': its {len(data)} bytes hold no {codec} image size",
+                         reason="compressed data")
     width, height = size
     if width == 0 or height == 0:
-        raise InputError(f"CompressedImage '{message.format}': empty image ({width}x{height})")
+        raise InputError(f"CompressedImage '{message.format}': empty image ({width}x{height})", reason="empty image")
     if max_pixels is not None and width * height > max_pixels:
         raise InputError(f"CompressedImage '{message.format}' of {width}x{height} = {width * height} pixels "
-                         f"exceeds the limit of {max_pixels}")
+                         f"exceeds the limit of {max_pixels}", reason="image too large")
     pixels = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if pixels is None:
         raise InputError(f"CompressedImage '{message.format}' ({width}x{height}): OpenCV cannot decode its "
-                         f"{len(data)} bytes")
+                         f"{len(data)} bytes", reason="compressed data")
     if pixels.dtype == np.uint16:
         pixels = (pixels >> 8).astype(np.uint8)
     if pixels.ndim == 3:

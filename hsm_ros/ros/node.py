@@ -167,7 +167,13 @@ class HsmBehaviour:
     ``_deactivate``, ``_cleanup`` as the lifecycle transitions (a plain node runs the first two)."""
 
     def _declare(self: Any, matcher_factory: MatcherFactory | None) -> None:
-        self.add_pre_set_parameters_callback(_as_declared_types)
+        self.add_pre_set_parameters_callback(_as_declared_types)  # runtime changes
+        # Start-up values (-p, --params-file) are checked against the declared type without the
+        # pre-set hook; rclpy keeps them in _parameter_overrides, its only view of them before
+        # declaration, so the same conversion is applied there.
+        overrides = self._parameter_overrides
+        for parameter in _as_declared_types([overrides[name] for name in SPECS if name in overrides]):
+            overrides[parameter.name] = parameter
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
         self._settings = NodeSettings.from_values({spec.name: self.get_parameter(spec.name).value
@@ -181,7 +187,7 @@ class HsmBehaviour:
         self._held_for_camera_info: tuple[Any, Any, int, float] | None = None
         self._pending: Frame | None = None
         self._outputs: Outputs | None = None
-        self._subscriptions: list[Any] = []
+        self._input_subscriptions: list[Any] = []
         self._worker: threading.Thread | None = None
         self._stopping = False
         self._busy = False
@@ -222,18 +228,18 @@ class HsmBehaviour:
         outputs = Outputs(self)
         compressed = settings.image_transport == "compressed"
         image_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
-        qos = _input_qos(settings.queue_size)
         options = QoSOverridingOptions.with_default_policies()
         subscriptions = []
         for side in ("left", "right"):
+            # A profile each: rclpy applies a topic's qos_overrides to the profile object in place.
             subscriptions.append(self.create_subscription(
-                image_type, f"{side}/image_rect{suffix}", lambda m, s=side: self._on_image(s, m), qos,
-                qos_overriding_options=options))
+                image_type, f"{side}/image_rect{suffix}", lambda m, s=side: self._on_image(s, m),
+                _input_qos(settings.queue_size), qos_overriding_options=options))
             subscriptions.append(self.create_subscription(
-                CameraInfo, f"{side}/camera_info", lambda m, s=side: self._on_info(s, m), qos,
-                qos_overriding_options=options))
+                CameraInfo, f"{side}/camera_info", lambda m, s=side: self._on_info(s, m),
+                _input_qos(settings.queue_size), qos_overriding_options=options))
         with self._lock:
-            self._outputs, self._subscriptions, self._active = outputs, subscriptions, True
+            self._outputs, self._input_subscriptions, self._active = outputs, subscriptions, True
             self.statistics.last_input_monotonic_s = time.monotonic()
         self.get_logger().info(
             f"ready: device {settings.device}, weights {settings.weights or 'shipped default'}, "
@@ -249,8 +255,8 @@ class HsmBehaviour:
             self._pending, self._held_for_camera_info = None, None
             self._synchronizer.clear()
             self._lock.wait_for(lambda: not self._busy, timeout=30)
-            outputs, subscriptions = self._outputs, self._subscriptions
-            self._outputs, self._subscriptions = None, []
+            outputs, subscriptions = self._outputs, self._input_subscriptions
+            self._outputs, self._input_subscriptions = None, []
         for subscription in subscriptions:
             self.destroy_subscription(subscription)
         if outputs is not None:
@@ -469,7 +475,7 @@ class HsmBehaviour:
     def input_problems(self: Any) -> list[str]:
         """Why no stereo pairs arrive, topic by topic (empty if each input has a publisher)."""
         with self._lock:
-            subscriptions = list(self._subscriptions)
+            subscriptions = list(self._input_subscriptions)
             images = dict(self.statistics.images_received)
         known = [name for name, _ in self.get_topic_names_and_types()]
         problems = []

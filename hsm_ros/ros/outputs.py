@@ -72,7 +72,7 @@ class Outputs:
 
     def __init__(self, node: Node) -> None:
         self._node = node
-        self._publishers = {
+        self._publishers = {  # output_qos() per publisher: rclpy applies overrides to the profile in place
             topic: node.create_publisher(kind, topic, output_qos(),
                                          qos_overriding_options=QoSOverridingOptions.with_default_policies())
             for topic, kind in OUTPUT_TYPES.items()

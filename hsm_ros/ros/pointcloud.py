@@ -87,10 +87,11 @@ def point_cloud(
     32-byte points with colour, 12 instead of 16 without).
 
     A point is invalid (NaN x, y, z) where the disparity is non-finite or ``d - (cx_left -
-    cx_right) <= 0`` (at or beyond infinity), or where its coordinates overflow float32. Here
-    point_cloud_node relies on OpenCV's missing-value rule instead, which takes the smallest value
-    in the map as missing (MISSING_Z) and keeps points behind the camera; the explicit rule keeps
-    the farthest valid points of a map that has no invalid pixel and drops impossible ones.
+    cx_right) <= 0`` (at or beyond infinity), or where its coordinates overflow float32.
+    point_cloud_node instead drops the points OpenCV's missing-value rule sets to MISSING_Z (every
+    pixel holding the map's smallest value) or to infinite z, and keeps points behind the camera;
+    the explicit rule keeps the farthest points of a map without invalid pixels and drops the
+    impossible ones.
     Raises :class:`~hsm_ros.ros.convert.InputError` for camera infos that do not fit the pair or
     the disparity's size, ``ValueError`` for arrays of the wrong type or shape.
     """

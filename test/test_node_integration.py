@@ -1,0 +1,405 @@
+"""hsm_node as an AV stack meets it (real rclpy and DDS; processes where a user has processes):
+point clouds, compressed input, lifecycle, QoS overrides, parameter files, start-up errors, inputs
+that deliver nothing, diagnostics under sim time, camera_info checks and a quiet Ctrl-C."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import rclpy
+from conftest import REPO, textured_pair
+from diagnostic_msgs.msg import DiagnosticArray
+from lifecycle_msgs.msg import State, Transition
+from lifecycle_msgs.srv import ChangeState, GetState
+from rcl_interfaces.srv import GetParameters
+from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from ros_harness import camera_infos
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+from hsm_ros.bag.io import BagReader
+from hsm_ros.bag.make import make_bag
+from hsm_ros.matcher import MatchResult, StereoMatcher
+from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
+from hsm_ros.ros.compressed import decode_compressed
+from hsm_ros.ros.convert import disparity_array, image_to_array
+from hsm_ros.ros.node import HsmLifecycleNode, HsmNode
+from hsm_ros.ros.pointcloud import point_cloud_array
+
+HEIGHT, WIDTH = 96, 160
+
+
+class StubMatcher:
+    """Stage k's disparity is 10 k everywhere, after ``durations_s[k]``."""
+
+    range_warning = None
+
+    def __init__(self, durations_s: dict[int, float] | None = None) -> None:
+        self.durations_s = durations_s or {}
+
+    def describe_search(self):
+        return "stub search"
+
+    def with_search(self, **options):
+        return self
+
+    def stages(self, left, right, *, channel_order, max_stage):
+        for stage in range(1, max_stage + 1):
+            time.sleep(self.durations_s.get(stage, 0.0))
+            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
+                              entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
+                              compute_time_s=0.0, latency_s=0.0)
+
+
+@pytest.fixture()
+def session():
+    ros = RosSession()
+    yield ros
+    ros.close()
+
+
+def _wait_until(condition, message: str, timeout_s: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, message
+        time.sleep(0.02)
+
+
+def _play(client: StereoClient, bag: Path, extra_topics: dict[str, type] | None = None) -> None:
+    """Publish a bag's messages in order from the client (reliable), as hsm_replay does, one
+    frame at a time: the next pair goes out once the node answered the last (the node drops a
+    pair that a newer one overtakes, by design)."""
+    publishers = dict(client.publishers)
+    for topic, kind in (extra_topics or {}).items():
+        publishers[topic] = client.node.create_publisher(kind, topic, QoSProfile(
+            depth=10, reliability=ReliabilityPolicy.RELIABLE))
+    _wait_until(lambda: all(publishers[topic].get_subscription_count() > 0 for topic in extra_topics or {}),
+                "the node never subscribed to the compressed topics")
+    frames = 0
+    for message in BagReader(bag).messages():
+        topic = message.topic.lstrip("/")
+        if topic in publishers:
+            publishers[topic].publish(message.decode())
+        if topic.startswith("right/image_rect"):
+            frames += 1
+            client.wait_for("disparity", frames, timeout_s=120)
+
+
+def _call(node, service_type, name: str, request, timeout_s: float = 20.0):
+    client = node.create_client(service_type, name)
+    assert client.wait_for_service(timeout_sec=timeout_s), f"{name} never appeared"
+    future = client.call_async(request)
+    _wait_until(future.done, f"{name} did not answer", timeout_s)
+    return future.result()
+
+
+# --- outputs people consume ----------------------------------------------------------------
+def test_points2_from_a_synthetic_bag_match_reprojection_and_ground_truth(session, tmp_path):
+    bag = make_bag(tmp_path / "bag", frames=1, width=640, height=384, max_disparity=96, progress=False)
+    node = session.add(HsmNode(context=session.context, parameter_overrides=[
+        Parameter("max_disparity", value=128), Parameter("publish_points", value=True)]))
+    client = StereoClient(session)
+    client.wait_for_subscribers(outputs=("disparity", "points2"))
+    _play(client, bag)
+    [cloud] = client.wait_for("points2", 1, timeout_s=120)
+    [disparity] = client.wait_for("disparity", 1)
+    assert cloud.header == disparity.header and cloud.header.frame_id == "camera_left"
+    assert (cloud.height, cloud.width, cloud.is_dense) == (384, 640, False)
+    assert [field.name for field in cloud.fields] == ["x", "y", "z", "rgb"]
+    xyz, rgb = point_cloud_array(cloud)
+
+    # Independent reprojection: OpenCV's Q from the camera infos (as stereoRectify writes it).
+    messages = {message.topic: message.decode() for message in BagReader(bag).messages()}
+    left_info, right_info = messages["/left/camera_info"], messages["/right/camera_info"]
+    fx, cx, cy = left_info.p[0], left_info.p[2], left_info.p[6]
+    baseline = -right_info.p[3] / right_info.p[0]
+    q = np.array([[1, 0, 0, -cx], [0, 1, 0, -cy], [0, 0, 0, fx],
+                  [0, 0, 1 / baseline, (cx - right_info.p[2]) / baseline]], np.float64)
+    raw = disparity_array(disparity)
+    expected = cv2.reprojectImageTo3D(np.nan_to_num(raw, nan=-1).astype(np.float32), q)
+    valid = np.isfinite(raw) & (raw > 0)
+    assert valid.mean() > 0.9
+    np.testing.assert_allclose(xyz[valid], expected[valid], rtol=1e-4, atol=1e-4)
+    assert np.isnan(xyz[~valid]).all()
+    left_rgb, _ = image_to_array(messages["/left/image_rect"])
+    np.testing.assert_array_equal(rgb[valid], left_rgb[valid])
+
+    # Against ground truth: the points lie at the scene's depth, to within the matcher's error
+    # (counted in disparity, where it is uniform: 3 px at the far end is a large share of depth).
+    truth = disparity_array(messages["/ground_truth/disparity"])
+    known = valid & np.isfinite(truth) & (truth > 1)
+    error_px = np.abs(fx * baseline / xyz[known][:, 2] - truth[known])
+    assert np.mean(error_px > 3) < 0.1, f"{np.mean(error_px > 3):.1%} of points off by more than 3 px"
+    assert np.median(error_px) < 1.0, f"median error {np.median(error_px):.2f} px"
+    assert node.statistics.frames_processed == 1
+
+
+def test_a_compressed_bag_plays_through_the_node(session, tmp_path, reference_dir):
+    bag = make_bag(tmp_path / "bag", frames=2, width=WIDTH, height=HEIGHT, max_disparity=48, progress=False,
+                   compressed="png")
+    weights = str(reference_dir / "random_official.tar")
+    session.add(HsmNode(context=session.context, parameter_overrides=[
+        Parameter("weights", value=weights), Parameter("max_disparity", value=128),
+        Parameter("image_transport", value="compressed")]))
+    client = StereoClient(session)
+    _wait_until(lambda: client.subscriptions["disparity"].get_publisher_count() > 0, "the node never published")
+    _play(client, bag, {"left/image_rect/compressed": CompressedImage, "right/image_rect/compressed": CompressedImage})
+    received = client.wait_for("disparity", 2, timeout_s=60)
+    # png is lossless: the node sees exactly the recorded frames.
+    messages = [message.decode() for message in BagReader(bag).messages()]
+    lefts = [decode_compressed(m) for m in messages if isinstance(m, CompressedImage) and
+             m.header.frame_id == "camera_left"]
+    rights = [decode_compressed(m) for m in messages if isinstance(m, CompressedImage) and
+              m.header.frame_id == "camera_right"]
+    assert len(lefts) == len(rights) == 2
+    matcher = StereoMatcher(weights=weights, max_disparity=128)
+    for message, (left, order), (right, _) in zip(received, lefts, rights):
+        expected = list(matcher.stages(left, right, channel_order=order))[-1].disparity
+        np.testing.assert_allclose(disparity_array(message), expected, atol=1e-4)
+
+
+# --- lifecycle ----------------------------------------------------------------------------
+def test_lifecycle_transitions_through_the_lifecycle_services(session):
+    built = []
+
+    def factory(settings):
+        built.append(settings)
+        return StubMatcher()
+
+    node = session.add(HsmLifecycleNode(context=session.context, matcher_factory=factory))
+    client = StereoClient(session)
+    caller = client.node
+
+    def state() -> int:
+        return _call(caller, GetState, "/hsm_node/get_state", GetState.Request()).current_state.id
+
+    def change(transition: int) -> bool:
+        return _call(caller, ChangeState, "/hsm_node/change_state",
+                     ChangeState.Request(transition=Transition(id=transition))).success
+
+    subscribed = lambda: client.publishers["left/image_rect"].get_subscription_count() > 0  # noqa: E731
+    assert state() == State.PRIMARY_STATE_UNCONFIGURED and built == []
+    assert change(Transition.TRANSITION_CONFIGURE) and state() == State.PRIMARY_STATE_INACTIVE
+    assert len(built) == 1, "configure loads the network"
+    time.sleep(0.5)  # an absence: give discovery the time it takes to show a subscription
+    assert not subscribed(), "an inactive node subscribes to nothing"
+    assert change(Transition.TRANSITION_ACTIVATE) and state() == State.PRIMARY_STATE_ACTIVE
+    client.wait_for_subscribers()
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=1_000, infos=camera_infos(WIDTH, HEIGHT))
+    assert client.wait_for("disparity", 1)[0].header.stamp.nanosec == 1_000
+    assert change(Transition.TRANSITION_DEACTIVATE) and state() == State.PRIMARY_STATE_INACTIVE
+    _wait_until(lambda: not subscribed(), "deactivate left the subscriptions in place")
+    assert change(Transition.TRANSITION_CLEANUP) and state() == State.PRIMARY_STATE_UNCONFIGURED
+    assert node._matcher is None
+    assert change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN) and state() == State.PRIMARY_STATE_FINALIZED
+
+
+def test_a_lifecycle_configure_with_bad_weights_fails_and_says_why(session, tmp_path):
+    (tmp_path / "broken.pt").write_bytes(b"garbage")
+    node = session.add(HsmLifecycleNode(context=session.context,
+                                        parameter_overrides=[Parameter("weights", value=str(tmp_path / "broken.pt"))]))
+    caller = StereoClient(session).node
+    response = _call(caller, ChangeState, "/hsm_node/change_state",
+                     ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE)))
+    assert not response.success
+    state = _call(caller, GetState, "/hsm_node/get_state", GetState.Request()).current_state.id
+    assert state == State.PRIMARY_STATE_UNCONFIGURED and node._matcher is None
+
+
+# --- QoS and parameters ---------------------------------------------------------------------
+def test_qos_overrides_are_the_standard_parameters(session):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher(),
+                               parameter_overrides=[
+                                   Parameter("qos_overrides./left/image_rect.subscription.reliability", value="reliable"),
+                                   Parameter("qos_overrides./disparity.publisher.depth", value=3)]))
+    subscriptions = {subscription.topic_name: subscription.qos_profile for subscription in node.subscriptions}
+    publishers = {publisher.topic_name: publisher.qos_profile for publisher in node.publishers}
+    assert subscriptions["/left/image_rect"].reliability == ReliabilityPolicy.RELIABLE
+    assert subscriptions["/right/image_rect"].reliability == ReliabilityPolicy.BEST_EFFORT
+    assert publishers["/disparity"].depth == 3
+    assert publishers["/disparity/stage_1"].depth == 1 and publishers["/points2"].depth == 1
+    assert publishers["/disparity/stage_1"].reliability == ReliabilityPolicy.RELIABLE
+    assert node.get_parameter("qos_overrides./right/image_rect.subscription.depth").value == 5
+
+
+def test_an_integer_for_a_double_is_accepted_at_runtime(session):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher(),
+                               parameter_overrides=[Parameter("deadline_ms", value=100)]))
+    assert node.get_parameter("deadline_ms").value == 100.0
+    [result] = node.set_parameters([Parameter("deadline_ms", value=150)])
+    assert result.successful, result.reason
+    assert node.get_parameter("deadline_ms").type_ == Parameter.Type.DOUBLE
+    assert node._settings.deadline_ms == 150.0
+
+
+def test_the_params_file_applies_under_a_namespace_and_integers_pass_as_doubles(tmp_path, reference_dir):
+    # The README's command: -r __ns:=/stereo --params-file config/hsm.yaml (with values changed).
+    text = (REPO / "config" / "hsm.yaml").read_text()
+    params = tmp_path / "hsm.yaml"
+    params.write_text(text.replace("deadline_ms: 0.0", "deadline_ms: 150").replace("max_stage: 3", "max_stage: 1"))
+    session = RosSession()
+    node = NodeProcess(session, ["-r", "__ns:=/stereo", "--params-file", str(params),
+                                 "-p", f"weights:={reference_dir / 'random_official.tar'}", "-p", "input_scale:=1"])
+    try:
+        caller = rclpy.create_node("caller", context=session.context)
+        session.add(caller)
+        response = _call(caller, GetParameters, "/stereo/hsm_node/get_parameters",
+                         GetParameters.Request(names=["deadline_ms", "max_stage", "input_scale"]), timeout_s=60)
+        assert [value.double_value for value in response.values[::2]] == [150.0, 1.0]
+        assert response.values[1].integer_value == 1
+    finally:
+        code = node.stop()
+        session.close()
+    assert code == 0, node.log
+    assert "/stereo/left/image_rect" in node.log and "/stereo/disparity" in node.log, "start-up log names topics"
+
+
+@pytest.mark.parametrize(("argument", "message"), [
+    ("max_stage:=7", "max_stage"), ("deadline_reference:=soon", "deadline_reference must be one of"),
+])
+def test_an_invalid_start_up_value_is_one_line_and_exit_1(argument, message):
+    session = RosSession()
+    node = NodeProcess(session, ["-p", argument])
+    try:
+        output, _ = node.process.communicate(timeout=60)
+    finally:
+        session.close()
+    assert node.process.returncode == 1, output
+    assert "Traceback" not in output and message in output
+    assert output.strip().count("\n") == 0, output
+
+
+# --- no silent failure -----------------------------------------------------------------------
+def test_an_input_in_another_namespace_is_named_with_the_remap(session):
+    node = session.add(HsmNode(context=session.context, namespace="/stereo",
+                               matcher_factory=lambda settings: StubMatcher()))
+    client = StereoClient(session)  # publishes /left/image_rect ...: the README's trap
+    assert client.publishers["left/image_rect"].topic_name == "/left/image_rect"
+
+    def named() -> bool:
+        return any("/left/image_rect has publishers" in problem for problem in node.input_problems())
+
+    _wait_until(named, f"no hint at the remap: {node.input_problems()}")
+    problem = next(problem for problem in node.input_problems() if "/stereo/left/image_rect" in problem)
+    assert problem.startswith("no publisher on /stereo/left/image_rect") and "-r left/image_rect:=/left/image_rect" \
+        in problem
+
+
+def test_an_incompatible_publisher_qos_is_named(session):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher(),
+                               parameter_overrides=[Parameter("qos_overrides./left/image_rect.subscription.reliability",
+                                                              value="reliable")]))
+    publisher_node = rclpy.create_node("camera", context=session.context)
+    session.add(publisher_node)
+    publisher_node.create_publisher(Image, "/left/image_rect", QoSProfile(depth=1,
+                                                                           reliability=ReliabilityPolicy.BEST_EFFORT))
+    _wait_until(lambda: any("incompatible" in problem for problem in node.input_problems()),
+                f"no QoS diagnosis: {node.input_problems()}")
+    assert not any("/right/image_rect" in problem and "incompatible" in problem for problem in node.input_problems())
+
+
+def test_diagnostics_keep_coming_under_sim_time_and_warn_when_nothing_arrives(session):
+    # No /clock at all: a ROS-time timer would never fire.
+    session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher(),
+                        parameter_overrides=[Parameter("use_sim_time", value=True)]))
+    client = StereoClient(session, outputs={"/diagnostics": DiagnosticArray})
+
+    def warned() -> bool:
+        return any("no stereo pair for" in message.status[0].message for message in client.messages("/diagnostics"))
+
+    _wait_until(warned, "no WARN about missing input", timeout_s=15)
+    statuses = [message.status[0] for message in client.messages("/diagnostics")]
+    assert len(statuses) >= 4 and statuses[-1].level == statuses[-1].WARN
+
+
+def test_deadline_misses_and_stamps_far_from_the_clock_turn_diagnostics_warn(session):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher({1: 0.06}),
+                               parameter_overrides=[Parameter("deadline_ms", value=20.0),
+                                                    Parameter("max_stage", value=1)]))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=node.get_clock().now().nanoseconds, infos=camera_infos(WIDTH, HEIGHT))
+    client.wait_for("disparity", 1)
+    assert "100% of the last 1 frames missed the deadline" in node.diagnostic_values()["problems"]
+    assert node.set_parameters([Parameter("deadline_reference", value="stamp"),
+                                Parameter("deadline_ms", value=1000.0)])[0].successful
+    client.publish_pair(left, right, stamp_ns=5_000_000_000, infos=camera_infos(WIDTH, HEIGHT))  # 1970
+    client.wait_for("disparity", 2)
+    assert "image stamps are" in node.diagnostic_values()["problems"]
+
+
+def _infos(case: str):
+    left, right = camera_infos(WIDTH, HEIGHT)
+    if case == "swapped cameras":
+        right.p[3] = -right.p[3]
+    elif case == "not rectified":
+        right.p[6] += 5.0
+    elif case == "camera_info size":
+        left.width, right.width = 2 * WIDTH, 2 * WIDTH
+    elif case == "binning or roi":
+        left.binning_x = right.binning_x = 2
+    elif case == "left P[0,3]":
+        left.p[3] = -10.0
+    return left, right
+
+
+@pytest.mark.parametrize("case", ["swapped cameras", "not rectified", "camera_info size", "binning or roi",
+                                  "left P[0,3]"])
+def test_camera_info_problems_skip_the_frame_counted_by_reason(session, case):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher()))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=1, infos=_infos(case))
+    _wait_until(lambda: node.statistics.frames_rejected == 1, "the frame was not rejected")
+    assert dict(node.statistics.rejections) == {case: 1}
+    assert client.messages("disparity") == []
+    values = node.diagnostic_values()
+    assert f"{case}: 1" in values["rejections by reason"] and values["last error"]
+    # A good camera_info (once the node has it: topics are not ordered): the next frame goes through.
+    good = camera_infos(WIDTH, HEIGHT)
+    client.publish_infos(good)
+    _wait_until(lambda: list(node._camera_infos["right"].p) == list(good[1].p) and
+                list(node._camera_infos["left"].p) == list(good[0].p) and
+                node._camera_infos["left"].width == WIDTH and node._camera_infos["left"].binning_x == 0,
+                "the good camera_info never arrived")
+    client.publish_pair(left, right, stamp_ns=2)
+    assert client.wait_for("disparity", 1)[0].header.stamp.nanosec == 2
+
+
+def test_an_empty_frame_id_is_processed(session):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher()))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=3, frame_id="", infos=camera_infos(WIDTH, HEIGHT))
+    assert client.wait_for("disparity", 1)[0].header.frame_id == ""
+    assert node.statistics.frames_rejected == 0
+
+
+def test_ctrl_c_mid_frame_stops_quietly():
+    session = RosSession()
+    node = NodeProcess(session, ["-p", "max_disparity:=128"])  # the shipped weights: stages take a while
+    try:
+        client = StereoClient(session)
+        client.wait_for_subscribers(timeout_s=60)
+        left, right = textured_pair(480, 640, shift=4)
+        client.publish_pair(left, right, stamp_ns=1_000, infos=camera_infos(640, 480))
+        client.wait_for("disparity/stage_1", 1, timeout_s=60)
+        started = time.monotonic()
+        code = node.stop()  # SIGINT while stages 2 and 3 are computed
+        stopped_in = time.monotonic() - started
+    finally:
+        if node.process.poll() is None:
+            node.process.kill()
+        session.close()
+    assert code == 0, node.log
+    assert "ERROR" not in node.log and "Traceback" not in node.log, node.log
+    assert stopped_in < 10, f"took {stopped_in:.1f} s to stop"
