@@ -4,7 +4,6 @@ that deliver nothing, diagnostics under sim time, camera_info checks and a quiet
 
 from __future__ import annotations
 
-import subprocess
 import time
 from pathlib import Path
 
@@ -20,7 +19,7 @@ from rcl_interfaces.srv import GetParameters
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_harness import camera_infos
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CompressedImage, Image
 
 from hsm_ros.bag.io import BagReader
 from hsm_ros.bag.make import make_bag

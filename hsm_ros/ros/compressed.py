@@ -104,7 +104,7 @@ def decode_compressed(message: CompressedImage, *, max_pixels: int | None = None
         pixels = (pixels >> 8).astype(np.uint8)
     if pixels.ndim == 3:
         pixels = pixels[:, :, 0] if pixels.shape[2] == 1 else pixels[:, :, :3]
-    return np.ascontiguousarray(pixels), "rgb" if pixels.ndim == 2 or target.startswith("rgb") else "bgr"
+    return np.ascontiguousarray(pixels), "rgb" if pixels.ndim == 2 else "bgr"
 
 
 def encode_compressed(array: np.ndarray, *, encoding: str, header: Header, format: str = "jpeg",

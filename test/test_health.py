@@ -1,0 +1,75 @@
+"""The node's health logic with a fake clock: rates, recent shares, an expiring error, and the
+diagnosis of an input topic that delivers nothing."""
+
+from __future__ import annotations
+
+import pytest
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.topic_endpoint_info import TopicEndpointInfo
+
+from hsm_ros.ros.health import EventRate, ExpiringText, RecentShare, input_problem
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_event_rate_counts_the_window_only():
+    clock = FakeClock()
+    rate = EventRate(window_s=10.0, clock=clock)
+    for _ in range(20):
+        rate.tick()
+        clock.now += 0.5  # 2 Hz
+    assert rate.rate_hz() == pytest.approx(2.0, abs=0.11)
+    clock.now += 20
+    assert rate.rate_hz() == 0.0
+
+
+def test_recent_share_forgets_old_events():
+    clock = FakeClock()
+    share = RecentShare(window_s=10.0, clock=clock)
+    assert share.share() == (0.0, 0)
+    share.add(True)
+    clock.now += 6
+    share.add(False)
+    share.add(False)
+    assert share.share() == (pytest.approx(1 / 3), 3)
+    clock.now += 5  # the miss is 11 s old
+    assert share.share() == (0.0, 2)
+
+
+def test_the_last_error_clears_after_its_window():
+    clock = FakeClock()
+    error = ExpiringText(keep_s=10.0, clock=clock)
+    assert error.get() == ""
+    error.set("skipped a frame: bad encoding")
+    clock.now += 9
+    assert error.get() == "skipped a frame: bad encoding"
+    clock.now += 2
+    assert error.get() == ""
+
+
+def _publisher(reliability: ReliabilityPolicy) -> TopicEndpointInfo:
+    return TopicEndpointInfo(node_name="camera", node_namespace="/",
+                             qos_profile=QoSProfile(depth=1, reliability=reliability))
+
+
+def test_input_problem_names_the_missing_publisher_and_the_remap():
+    subscription = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    assert input_problem("/stereo/left/image_rect", subscription, []) == "no publisher on /stereo/left/image_rect"
+    problem = input_problem("/stereo/left/image_rect", subscription, [], same_name_elsewhere=["/left/image_rect"])
+    assert "-r left/image_rect:=/left/image_rect" in problem
+    assert input_problem("/left/image_rect", subscription, [_publisher(ReliabilityPolicy.RELIABLE)]) is None
+
+
+def test_input_problem_names_an_incompatible_qos():
+    reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
+    problem = input_problem("/left/image_rect", reliable, [_publisher(ReliabilityPolicy.BEST_EFFORT)])
+    assert "incompatible" in problem and "qos_overrides./left/image_rect.subscription.reliability" in problem
+    # One compatible publisher is enough for frames to arrive.
+    assert input_problem("/left/image_rect", reliable, [_publisher(ReliabilityPolicy.BEST_EFFORT),
+                                                        _publisher(ReliabilityPolicy.RELIABLE)]) is None
