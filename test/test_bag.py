@@ -15,6 +15,7 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
+from hsm_ros.bag.evaluate import evaluation_frames
 from hsm_ros.bag.io import BagError, BagReader, BagWriter, message_class
 from hsm_ros.bag.make import COMPRESSED_TOPICS, FIRST_STAMP_NS, TOPICS, make_bag
 from hsm_ros.matcher import as_rgb
@@ -206,3 +207,14 @@ def test_compressed_bag_holds_image_transports_streams(bag, tmp_path, codec):
     assert done.returncode == 2 and "invalid choice: 'gif'" in done.stderr
     with pytest.raises(ValueError, match="compressed must be one of jpeg, png, got 'gif'"):
         make_bag(tmp_path / "bad", frames=1, width=WIDTH, height=HEIGHT, max_disparity=48, compressed="gif")
+
+
+def test_hsm_eval_reads_a_compressed_bag_as_the_raw_one(bag, tmp_path):
+    out = make_bag(tmp_path / "png", frames=FRAMES, width=WIDTH, height=HEIGHT, max_disparity=48, fps=FPS, seed=2,
+                   progress=False, compressed="png")
+    raw, compressed = list(evaluation_frames(bag)), list(evaluation_frames(out))
+    assert len(compressed) == len(raw) == FRAMES, "frames of the compressed bag were not found"
+    for a, b in zip(raw, compressed):
+        np.testing.assert_array_equal(a.left, b.left)  # png is lossless
+        np.testing.assert_array_equal(a.right, b.right)
+        np.testing.assert_array_equal(a.ground_truth, b.ground_truth)

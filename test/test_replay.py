@@ -131,7 +131,7 @@ def test_restamped_loops_keep_time_moving_forward(session):
     node = rclpy.create_node("restamping_looper", context=session.context)
     session.add(node)
     replayer = Replayer(node, BagReader(SAMPLE), ReplayOptions(rate=20.0, loop=True, restamp=True, topics=list(topics)))
-    replayer.wait_for_subscribers()
+    assert replayer.wait_for_subscribers() == []
     passes = 3
     replayer.run(should_stop=lambda: replayer.result.published >= passes * len(topics) * FRAMES)
     stamps = {topic: [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
@@ -193,13 +193,14 @@ def camera_sized_bag(tmp_path_factory) -> Path:
 
 
 def test_cli_waits_for_subscribers_so_the_first_frame_arrives(session, camera_sized_bag):
+    # hsm_node's four inputs, best effort as it subscribes; nobody takes the bag's ground truth.
+    inputs = {topic: kind for topic, kind in BAG_TYPES.items() if topic != TOPICS["ground_truth"]}
+    recorder = Recorder(session, inputs)
     images = {TOPICS["left_image"]: Image, TOPICS["right_image"]: Image}
-    recorder = Recorder(session, images)  # best effort, as hsm_node subscribes
     started = time.monotonic()
-    done = _cli(str(camera_sized_bag), "--topics", *images, "--delay", "0", "--wait-for-subscribers", "60",
-                domain=session.domain_id)
+    done = _cli(str(camera_sized_bag), "--delay", "0", "--wait-for-subscribers", "60", domain=session.domain_id)
     assert done.returncode == 0, done.stderr
-    assert time.monotonic() - started < 30, "it waited for the bound, not for the match"
+    assert time.monotonic() - started < 30, "it waited for the bound (the ground truth's subscriber), not the match"
     assert "no subscriber" not in done.stderr
     for topic in images:
         stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m, _ in recorder.wait(topic, 2)]
@@ -220,7 +221,7 @@ def test_ctrl_c_exits_cleanly(session, loop, parent):
     """SIGINT as a terminal's Ctrl-C sends it, and as a script sends it to a background job, which
     starts with SIGINT ignored (where only rclpy's own handler would see it)."""
     recorder = Recorder(session, {"/left/image_rect": Image}, best_effort=False)
-    # Slow enough that a single pass is still playing when the signal comes.
+    # Looping fast (publishing most of the time), or one slow pass still playing when the signal comes.
     arguments = ["--topics", "/left/image_rect", "--rate", "50" if loop else "0.2", *(["--loop"] if loop else [])]
     ignore_sigint = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if parent == "script" else None
     process = subprocess.Popen([_executable(), str(SAMPLE), *arguments], stdout=subprocess.PIPE,
@@ -237,7 +238,7 @@ def test_ctrl_c_exits_cleanly(session, loop, parent):
             process.kill()
             process.communicate()
     assert process.returncode == 0, output
-    assert took < 1.5, f"took {took:.2f} s to exit"
+    assert took < 1.5, f"took {took:.2f} s to exit"  # about 0.5 s here; slack for a loaded machine
     assert "Error" not in output and "Traceback" not in output, output
     assert "interrupted: published" in output
 

@@ -10,9 +10,10 @@ from typing import Any
 
 from ..datasets.frame import Frame
 from ..matcher import as_rgb
-from ..ros.convert import disparity_array, header_stamp_ns, image_to_array, stereo_geometry
+from ..ros.compressed import decode_image
+from ..ros.convert import disparity_array, header_stamp_ns, stereo_geometry
 from .io import BagError, BagReader
-from .make import TOPICS
+from .make import COMPRESSED_TOPICS, TOPICS
 
 
 def evaluation_frames(path: str | os.PathLike[str], *, max_frames: int | None = None) -> Iterator[Frame]:
@@ -28,7 +29,8 @@ def _frames(reader: BagReader, *, max_frames: int | None) -> Iterator[Frame]:
     pending: dict[int, dict[str, Any]] = {}
     infos: dict[str, Any] = {}
     produced = 0
-    wanted = {TOPICS["left_image"]: "left", TOPICS["right_image"]: "right", TOPICS["ground_truth"]: "truth"}
+    wanted = {TOPICS["left_image"]: "left", TOPICS["right_image"]: "right", TOPICS["ground_truth"]: "truth",
+              COMPRESSED_TOPICS["left_image"]: "left", COMPRESSED_TOPICS["right_image"]: "right"}
     for message in reader.messages([*wanted, TOPICS["left_info"], TOPICS["right_info"]]):
         decoded = message.decode()
         if message.topic in (TOPICS["left_info"], TOPICS["right_info"]):
@@ -40,7 +42,7 @@ def _frames(reader: BagReader, *, max_frames: int | None) -> Iterator[Frame]:
         if len(parts) < 3 or len(infos) < 2:
             continue
         del pending[stamp]
-        left, right = (as_rgb(*image_to_array(parts[side]), side) for side in ("left", "right"))
+        left, right = (as_rgb(*decode_image(parts[side]), side) for side in ("left", "right"))
         geometry = stereo_geometry(infos["left"], infos["right"])
         truth = disparity_array(parts["truth"], principal_point_offset=geometry.principal_point_offset)
         yield Frame(name=str(stamp), left=left, right=right, ground_truth=truth, focal_length=geometry.focal_length,

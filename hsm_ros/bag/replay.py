@@ -27,6 +27,10 @@ RESTAMP_MEMORY = 50
 ACK_SLICE_S = 0.1
 
 
+#: How long the replay keeps waiting for more subscribers after the last topic matched one.
+SETTLE_S = 0.5
+
+
 @dataclass
 class ReplayOptions:
     rate: float = 1.0
@@ -99,15 +103,26 @@ class Replayer:
         self._stamps: dict[tuple[int, int], TimeMessage] = {}
         self._last_stamp_ns = -1
 
+    def topics(self) -> list[str]:
+        """The bag topics this replayer plays (before remapping)."""
+        return list(self._publishers)
+
     def wait_for_subscribers(self) -> list[str]:
-        """Wait until every played topic's publisher has matched at least one subscriber, for at
-        most the options' ``wait_for_subscribers_s`` (the match counts are polled every 10 ms).
-        Returns the topics still without a subscriber."""
+        """Wait until every played topic's publisher has matched a subscriber or, once one has,
+        until :data:`SETTLE_S` pass without another topic matching (a node's subscriptions are
+        discovered together; a bag's other topics, e.g. ground truth, may have no subscriber at
+        all); for at most the options' ``wait_for_subscribers_s``. The match counts are polled
+        every 10 ms. Returns the topics still without a subscriber."""
         give_up = time.monotonic() + self.options.wait_for_subscribers_s
+        matched_count, last_match = 0, None
         while True:
             unmatched = [topic for topic, publisher in self._publishers.items()
                          if publisher.get_subscription_count() == 0]
-            if not unmatched or time.monotonic() >= give_up:
+            now = time.monotonic()
+            if len(self._publishers) - len(unmatched) > matched_count:
+                matched_count, last_match = len(self._publishers) - len(unmatched), now
+            settled = last_match is not None and now - last_match >= SETTLE_S
+            if not unmatched or settled or now >= give_up:
                 return unmatched
             time.sleep(0.01)
 

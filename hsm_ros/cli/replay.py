@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         for topic, why in replayer.result.skipped_topics.items():
             print(f"hsm_replay: warning: skipping {topic}: {why}", file=sys.stderr)
         unmatched = replayer.wait_for_subscribers()
-        if unmatched and options.wait_for_subscribers_s > 0:
+        if options.wait_for_subscribers_s > 0 and unmatched and len(unmatched) == len(replayer.topics()):
             print(f"hsm_replay: warning: no subscriber on {', '.join(unmatched)} within "
                   f"{options.wait_for_subscribers_s:g} s; playing anyway", file=sys.stderr)
         time.sleep(args.delay)

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from sensor_msgs.msg import CompressedImage
+from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 
-from .convert import InputError
+from .convert import InputError, image_to_array
 
 #: ``<image topic>/compressed`` carries the compressed stream of ``<image topic>``.
 COMPRESSED_SUFFIX = "compressed"
@@ -104,7 +104,7 @@ def decode_compressed(message: CompressedImage, *, max_pixels: int | None = None
         pixels = (pixels >> 8).astype(np.uint8)
     if pixels.ndim == 3:
         pixels = pixels[:, :, 0] if pixels.shape[2] == 1 else pixels[:, :, :3]
-    return np.ascontiguousarray(pixels), "rgb" if pixels.ndim == 2 else "bgr"
+    return np.ascontiguousarray(pixels), "rgb" if pixels.ndim == 2 or target.startswith("rgb") else "bgr"
 
 
 def encode_compressed(array: np.ndarray, *, encoding: str, header: Header, format: str = "jpeg",
@@ -134,3 +134,11 @@ def encode_compressed(array: np.ndarray, *, encoding: str, header: Header, forma
         raise ValueError(f"OpenCV could not encode a {encoding} {array.shape} array as {format}")
     target = "bgr8" if channels == 3 else ("mono8" if format == "jpeg" else "")
     return CompressedImage(header=header, format=f"{encoding}; {format} compressed {target}", data=data.tobytes())
+
+
+def decode_image(message: Image | CompressedImage, *, max_pixels: int | None = None) -> tuple[np.ndarray, str]:
+    """Pixels and channel order of a raw Image or an image_transport CompressedImage (the
+    contract of :func:`hsm_ros.ros.convert.image_to_array`)."""
+    if isinstance(message, CompressedImage):
+        return decode_compressed(message, max_pixels=max_pixels)
+    return image_to_array(message, max_pixels=max_pixels)

@@ -39,8 +39,8 @@ from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, StageCostEstimator
 from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path
 from ..model import HSMNet
-from .compressed import decode_compressed
-from .convert import InputError, camera_info_warnings, header_stamp_ns, image_to_array, stereo_geometry
+from .compressed import decode_image
+from .convert import InputError, camera_info_warnings, header_stamp_ns, stereo_geometry
 from .health import EventRate, ExpiringText, HealthLimits, RecentShare, input_problem
 from .outputs import FrameContext, Outputs
 from .parameters import (NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings, ParameterSpec,
@@ -390,15 +390,10 @@ class HsmBehaviour:
     def _interrupted(self: Any) -> bool:
         return self._stopping or not self._active or not self.context.ok()
 
-    def _decode(self: Any, message: Image | CompressedImage, settings: NodeSettings) -> tuple[np.ndarray, str]:
-        if isinstance(message, CompressedImage):
-            return decode_compressed(message, max_pixels=settings.max_image_pixels)
-        return image_to_array(message, max_pixels=settings.max_image_pixels)
-
     def _process(self: Any, frame: Frame, settings: NodeSettings, matcher: Matcher, estimator: StageCostEstimator,
                  outputs: Outputs) -> None:
-        left, left_order = self._decode(frame.left, settings)
-        right, right_order = self._decode(frame.right, settings)
+        left, left_order = decode_image(frame.left, max_pixels=settings.max_image_pixels)
+        right, right_order = decode_image(frame.right, max_pixels=settings.max_image_pixels)
         if left.shape[:2] != right.shape[:2]:
             raise InputError(
                 f"left {left.shape[1]}x{left.shape[0]} and right {right.shape[1]}x{right.shape[0]} differ in size",
