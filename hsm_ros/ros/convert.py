@@ -296,7 +296,7 @@ def confidence(result: MatchResult) -> np.ndarray:
 def depth(result: MatchResult, geometry: StereoGeometry) -> np.ndarray:
     """Depth in metres (``f * t / d'``), NaN where the disparity is invalid or not positive."""
     adjusted = result.disparity - np.float32(geometry.principal_point_offset)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         metres = np.float32(geometry.focal_length * geometry.baseline) / adjusted
     metres[~np.isfinite(adjusted) | (adjusted <= 0)] = np.nan
     return metres.astype(np.float32)
