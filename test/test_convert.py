@@ -14,8 +14,8 @@ from hsm_ros.matcher import MatchResult
 from hsm_ros.ros.convert import (
     array_to_image,
     InputError,
+    StereoGeometry,
     camera_info_warnings,
-    confidence,
     depth,
     disparity_message,
     float_image,
@@ -208,8 +208,10 @@ def test_depth_and_confidence():
     geometry = stereo_geometry(*camera_infos(3, 1))
     metres = depth(_result(np.array([[12.0, 2.0, np.inf]], dtype=np.float32)), geometry)
     assert metres[0, 0] == pytest.approx(100.0 * 0.5 / 10.0)
-    assert np.isnan(metres[0, 1]) and np.isnan(metres[0, 2])  # d' = 0 and invalid
-    assert confidence(_result(np.zeros((1, 1), np.float32)))[0, 0] == pytest.approx(1 - 0.5 / math.log(8))
+    assert np.isnan(metres[0, 1:]).all()  # d' = 0 and invalid
+    tiny = depth(_result(np.array([[1e-38]], dtype=np.float32)), StereoGeometry(100.0, 0.5, 0.0))
+    assert np.isnan(tiny[0, 0]), "f t / d' overflowed to inf"
+    assert _result(np.zeros((1, 1), np.float32)).confidence[0, 0] == pytest.approx(1 - 0.5 / math.log(8))
 
 
 def test_float_image_round_trip():

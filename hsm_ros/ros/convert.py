@@ -287,16 +287,10 @@ def disparity_message(result: MatchResult, geometry: StereoGeometry, header: Hea
                            delta_d=float(np.spacing(np.float32(max_disparity))))
 
 
-def confidence(result: MatchResult) -> np.ndarray:
-    """``1 - entropy / log(number of bins)``: 1 = one bin certain, 0 = uniform over all bins."""
-    num_bins = max(2.0, result.max_disparity / result.bin_spacing)
-    return np.clip(1.0 - result.entropy / math.log(num_bins), 0.0, 1.0).astype(np.float32)
-
-
 def depth(result: MatchResult, geometry: StereoGeometry) -> np.ndarray:
     """Depth in metres (``f * t / d'``), NaN where the disparity is invalid or not positive."""
     adjusted = result.disparity - np.float32(geometry.principal_point_offset)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         metres = np.float32(geometry.focal_length * geometry.baseline) / adjusted
-    metres[~np.isfinite(adjusted) | (adjusted <= 0)] = np.nan
+    metres[~np.isfinite(adjusted) | (adjusted <= 0) | ~np.isfinite(metres)] = np.nan  # inf: d' underflowed
     return metres.astype(np.float32)

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..matcher import IMAGENET_MEAN
+
 
 @dataclass(frozen=True)
 class Augmentation:
@@ -71,16 +73,19 @@ def mask_rectangle(image: np.ndarray, rng: np.random.Generator, augmentation: Au
 
 def draw_scale(disparity: np.ndarray, *, crop: tuple[int, int], augmentation: Augmentation,
                rng: np.random.Generator, search_range: int | None) -> float:
-    """The symmetric scale factor for one pair (at least what ``crop`` needs to fit).
+    """The symmetric scale factor for one pair (at least what ``crop`` needs to stay covered).
 
     Without ``search_range``: uniform in ``[min_scale, max_scale]``. With one, the scale that
-    brings the scene's largest disparity (its 99th percentile) to a share drawn from
+    brings the scene's largest known disparity (its 99th percentile) to a share drawn from
     ``range_fill`` of the range, kept in ``widest_scales``: the network sees ranges from barely
     used to nearly full, whatever disparities the pool was rendered with. (The paper draws from
     [0.225, 1.2] for its high-resolution sets without tying the draw to the range; tying it lets
-    one pool serve every range.)
+    one pool serve every range.) A frame that covers the crop is never shrunk below it; along a
+    side where the frame is already smaller than the crop (a 375-row KITTI frame, a 384-row crop)
+    nothing is enlarged for it: :func:`pad_to_crop` fills the rest.
     """
-    fits = max(crop[0] / disparity.shape[0], crop[1] / disparity.shape[1])
+    covering = [wanted / have for wanted, have in zip(crop, disparity.shape) if have >= wanted]
+    fits = max(covering, default=0.0)
     if search_range is None:
         low = max(augmentation.min_scale, fits)
         return float(rng.uniform(low, max(low, augmentation.max_scale)))
@@ -91,26 +96,86 @@ def draw_scale(disparity: np.ndarray, *, crop: tuple[int, int], augmentation: Au
     return float(max(fits, min(max(wanted, low), high)))
 
 
+def nearest_known(known: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """For an output of ``size = (width, height)`` resampled from ``known`` (bool ``(H, W)``):
+    per output pixel, the flat input index of its nearest input pixel if that is known, else of
+    the known input pixel nearest to its centre within its footprint (shrinking), else -1.
+    ``(height, width)`` int64. Every index points at a known input pixel: nothing is invented."""
+    in_height, in_width = known.shape
+    out_width, out_height = size
+    factor_y, factor_x = out_height / in_height, out_width / in_width
+    rows = np.minimum(((np.arange(out_height) + 0.5) / factor_y).astype(np.int64), in_height - 1)
+    columns = np.minimum(((np.arange(out_width) + 0.5) / factor_x).astype(np.int64), in_width - 1)
+    nearest = rows[:, None] * in_width + columns[None, :]
+    chosen = np.where(known.ravel()[nearest], nearest, -1)
+    if factor_y < 1 or factor_x < 1:
+        known_rows, known_columns = np.nonzero(known)
+        out_rows = np.minimum(((known_rows + 0.5) * factor_y).astype(np.int64), out_height - 1)
+        out_columns = np.minimum(((known_columns + 0.5) * factor_x).astype(np.int64), out_width - 1)
+        distance = (((out_rows + 0.5) / factor_y - 0.5 - known_rows) ** 2
+                    + ((out_columns + 0.5) / factor_x - 0.5 - known_columns) ** 2)
+        cells = out_rows * out_width + out_columns
+        order = np.lexsort((distance, cells))
+        cells, first = np.unique(cells[order], return_index=True)
+        closest = (known_rows * in_width + known_columns)[order][first]
+        flat = chosen.ravel()
+        empty = flat[cells] < 0
+        flat[cells[empty]] = closest[empty]
+    return chosen
+
+
+def resample_ground_truth(disparity: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Disparity float32 ``(H, W)`` in pixels, NaN = unknown, resampled to ``size = (width,
+    height)``: each output pixel takes one known input value (see :func:`nearest_known`: sparse
+    LiDAR-like ground truth keeps its points when shrunk, and no value is interpolated across a
+    gap or an edge) times the horizontal factor ``width / W``; NaN where none is near."""
+    sources = nearest_known(np.isfinite(disparity), size)
+    values = disparity.ravel()[np.maximum(sources, 0)] * np.float32(size[0] / disparity.shape[1])
+    return np.where(sources >= 0, values, np.float32(np.nan)).astype(np.float32)
+
+
+def pad_to_crop(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, crop: tuple[int, int]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Views and disparity no larger than ``crop = (height, width)``, padded on top and on the
+    right as the matcher pads its input: the views with ImageNet's mean colour (0 once
+    normalised, the matcher's padding value), the disparity with NaN (unknown, out of the loss)."""
+    height, width = disparity.shape
+    if (height, width) == crop:
+        return left, right, disparity
+    top = crop[0] - height
+    padded = []
+    for view in (left, right):
+        canvas = np.empty((*crop, view.shape[2]), np.float32)
+        canvas[:] = IMAGENET_MEAN * np.float32(255.0)
+        canvas[top:, :width] = view
+        padded.append(canvas)
+    truth = np.full(crop, np.nan, np.float32)
+    truth[top:, :width] = disparity
+    return padded[0], padded[1], truth
+
+
 def augment_pair(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, crop: tuple[int, int],
                  augmentation: Augmentation | None, rng: np.random.Generator, search_range: int | None = None
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Scale (symmetric, see :func:`draw_scale`), crop to ``crop = (height, width)``, then the
-    asymmetric augmentations.
+    """Scale (symmetric, see :func:`draw_scale`; the ground truth by :func:`resample_ground_truth`),
+    crop to ``crop = (height, width)`` (padded by :func:`pad_to_crop` along a side where the scaled
+    pair is smaller), then the asymmetric augmentations on the pair's own pixels.
 
-    Returns float32 views in [0, 255] and the disparity (pixels of the crop, NaN = invalid).
+    ``left``/``right`` uint8 or float RGB ``(H, W, 3)`` in [0, 255], ``disparity`` float32 ``(H,
+    W)`` pixels, NaN = unknown. Returns float32 views ``(*crop, 3)`` in [0, 255] and the disparity
+    ``crop`` (pixels of the crop, NaN = unknown).
     """
     crop_h, crop_w = crop
     if augmentation is not None and augmentation.scaling:
         scale = draw_scale(disparity, crop=crop, augmentation=augmentation, rng=rng, search_range=search_range)
         if not math.isclose(scale, 1.0):
-            size = (round(left.shape[1] * scale), round(left.shape[0] * scale))
+            size = (max(1, round(left.shape[1] * scale)), max(1, round(left.shape[0] * scale)))
             left, right = (cv2.resize(view, size, interpolation=cv2.INTER_LINEAR) for view in (left, right))
-            disparity = cv2.resize(disparity, size, interpolation=cv2.INTER_NEAREST) * scale
+            disparity = resample_ground_truth(disparity, size)
     height, width = left.shape[:2]
-    if height < crop_h or width < crop_w:
-        raise ValueError(f"pair of {width}x{height} is smaller than the crop {crop_w}x{crop_h}")
-    top, start = int(rng.integers(0, height - crop_h + 1)), int(rng.integers(0, width - crop_w + 1))
-    window = (slice(top, top + crop_h), slice(start, start + crop_w))
+    window_h, window_w = min(height, crop_h), min(width, crop_w)
+    top, start = int(rng.integers(0, height - window_h + 1)), int(rng.integers(0, width - window_w + 1))
+    window = (slice(top, top + window_h), slice(start, start + window_w))
     left, right = left[window].astype(np.float32), right[window].astype(np.float32)
     disparity = np.ascontiguousarray(disparity[window], dtype=np.float32)
     if augmentation is not None:
@@ -120,4 +185,4 @@ def augment_pair(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, 
             right = rigid_jitter(right, rng, augmentation)
         if augmentation.masking and rng.uniform() < 0.5:
             right = mask_rectangle(right, rng, augmentation)
-    return left, right, disparity
+    return pad_to_crop(left, right, disparity, crop=crop)
