@@ -3,6 +3,12 @@
 No torch and no ROS here: the scheduler wraps any iterator of stage results (objects with a
 ``stage`` attribute, stages numbered consecutively) and a clock, so that tests can drive it
 with known durations.
+
+What a subscriber sees is the moment the answer is *published*, so a run's end is the end of the
+caller's publishing (:meth:`AnytimeRun.finish`), not the end of the last stage's compute. The
+rule therefore adds, to a stage's predicted duration, the predicted cost of finishing (what the
+caller does after its final stage: conversion, serialisation, publishing) and a margin learned
+from how much later than predicted recent runs ended.
 """
 
 from __future__ import annotations
@@ -13,6 +19,10 @@ from collections import deque
 from collections.abc import Callable, Hashable, Iterator
 from typing import Protocol, TypeVar
 
+Clock = Callable[[], float]
+#: The estimator's name for "what follows the final stage" (conversion, serialisation, publishing).
+FINISH = "finish"
+
 
 class StageResultLike(Protocol):
     stage: int
@@ -21,53 +31,117 @@ class StageResultLike(Protocol):
 Result = TypeVar("Result", bound=StageResultLike)
 
 
-class StageCostEstimator:
-    """Predicts a stage's duration from the last ``window`` durations measured for it.
+def _quantile(values: list[float], quantile: float) -> float:
+    ordered = sorted(values)
+    index = math.ceil(quantile * len(ordered)) - 1
+    return ordered[min(len(ordered) - 1, max(0, index))]
 
-    Durations are kept per ``(workload, stage)``: ``workload`` is any hashable that decides the
-    cost, e.g. ``(height, width, max_disparity)``. The prediction is the ``quantile`` of the
-    kept durations (0.9 by default: a stage is started only when it fits in 9 out of 10
-    recent cases).
+
+class StageCostEstimator:
+    """Predicts a stage's duration from the durations recently measured for it.
+
+    Durations are kept per ``(workload, stage)``: ``workload`` is any hashable holding
+    everything that sets the cost (the node uses image size, search range, input scale,
+    precision, backend and device). The prediction is the ``quantile`` (0.9: a stage is started
+    when it fits in 9 of 10 recent cases) of the last ``window`` durations that are at most
+    ``max_age_s`` old on ``clock``.
+
+    Against starvation, where one slow run (a first call, a load spike) would switch a stage
+    off for good because a skipped stage is never measured again:
+
+    * the first ``warmup_samples`` durations of each key are not kept (first-call set-up);
+    * measurements older than ``max_age_s`` are forgotten, so a stage the deadline keeps
+      skipping has no prediction after at most ``max_age_s`` and is started once more (a probe)
+      to be measured again.
+
+    ``stage`` may also be :data:`FINISH`, the caller's work after its final stage. The learned
+    margin is the ``margin_quantile`` of the last ``margin_window`` prediction errors (actual
+    end minus predicted end of runs that started a predicted stage), never negative, and 0 until
+    ``margin_min_samples`` errors are known: it takes up a systematic under-prediction
+    (contention, work the prediction misses), while a spike, which no rule foresees, moves the
+    0.9 quantile of 50 errors little.
     """
 
-    def __init__(self, *, window: int = 32, quantile: float = 0.9) -> None:
+    def __init__(self, *, window: int = 32, quantile: float = 0.9, max_age_s: float = 30.0,
+                 warmup_samples: int = 1, margin_window: int = 50, margin_quantile: float = 0.9,
+                 margin_min_samples: int = 10,
+                 clock: Clock = time.monotonic) -> None:
         if window < 1:
             raise ValueError(f"window must be at least 1, got {window}")
-        if not 0 <= quantile <= 1:
-            raise ValueError(f"quantile must be in [0, 1], got {quantile}")
+        for name, value in (("quantile", quantile), ("margin_quantile", margin_quantile)):
+            if not 0 <= value <= 1:
+                raise ValueError(f"{name} must be in [0, 1], got {value}")
+        if not max_age_s > 0:
+            raise ValueError(f"max_age_s must be positive, got {max_age_s}")
+        if warmup_samples < 0 or margin_window < 1:
+            raise ValueError(f"warmup_samples must be >= 0 and margin_window >= 1, got {warmup_samples}, "
+                             f"{margin_window}")
         self.window = window
         self.quantile = quantile
-        self._durations: dict[tuple[Hashable, int], deque[float]] = {}
+        self.max_age_s = max_age_s
+        self.warmup_samples = warmup_samples
+        self.margin_quantile = margin_quantile
+        self.margin_min_samples = margin_min_samples
+        self._clock = clock
+        self._durations: dict[tuple[Hashable, int | str], deque[tuple[float, float]]] = {}
+        self._seen: dict[tuple[Hashable, int | str], int] = {}
+        self._errors: deque[float] = deque(maxlen=margin_window)
 
-    def record(self, workload: Hashable, stage: int, duration_s: float) -> None:
+    def record(self, workload: Hashable, stage: int | str, duration_s: float) -> None:
         if not duration_s >= 0 or math.isinf(duration_s):
             raise ValueError(f"duration_s must be finite and non-negative, got {duration_s}")
-        self._durations.setdefault((workload, stage), deque(maxlen=self.window)).append(duration_s)
+        key = (workload, stage)
+        self._seen[key] = self._seen.get(key, 0) + 1
+        if self._seen[key] <= self.warmup_samples:
+            return
+        self._durations.setdefault(key, deque(maxlen=self.window)).append((self._clock(), duration_s))
 
-    def predict(self, workload: Hashable, stage: int) -> float | None:
-        """The predicted duration in seconds, or None while the stage was never measured."""
+    def predict(self, workload: Hashable, stage: int | str) -> float | None:
+        """The predicted duration in seconds, or None while the stage has no recent measurement."""
         durations = self._durations.get((workload, stage))
         if not durations:
             return None
-        ordered = sorted(durations)
-        index = math.ceil(self.quantile * len(ordered)) - 1
-        return ordered[min(len(ordered) - 1, max(0, index))]
+        oldest = self._clock() - self.max_age_s
+        while durations and durations[0][0] < oldest:
+            durations.popleft()
+        if not durations:
+            return None
+        return _quantile([duration for _, duration in durations], self.quantile)
+
+    def record_error(self, error_s: float) -> None:
+        """A run that started a predicted stage ended ``error_s`` later than predicted (negative: earlier)."""
+        if not math.isfinite(error_s):
+            raise ValueError(f"error_s must be finite, got {error_s}")
+        self._errors.append(error_s)
+
+    def margin(self) -> float:
+        """Seconds to keep free before a deadline, learned from recent prediction errors."""
+        if len(self._errors) < self.margin_min_samples:
+            return 0.0
+        return max(0.0, _quantile(list(self._errors), self.margin_quantile))
 
     def clear(self) -> None:
         self._durations.clear()
+        self._seen.clear()
+        self._errors.clear()
 
 
 class AnytimeRun(Iterator[Result]):
     """Iterate stage results until the deadline says stop.
 
-    The first stage always runs, so that every frame gets an answer. Before each later stage
-    the predicted duration is added to the clock: a stage predicted to end after
-    ``deadline_s`` is not started, and the underlying iterator is closed so that it spends
-    nothing more. A stage never measured for this workload is started (that is how it gets
-    measured). ``deadline_s`` is on ``clock``'s time line; None means no deadline.
+    The first stage always runs, so that every frame gets an answer. After each result, the
+    caller asks :meth:`next_stage_fits` (or simply iterates): stage k+1 is started only if
+    ``now + predicted(k+1) + predicted(FINISH) + margin`` is not after ``deadline_s``. A stage
+    without a prediction is started (that is how it gets measured). A stage's measured duration
+    runs from the previous result to this one, so it includes what the caller did in between
+    (publishing the previous stage). After its final result the caller publishes and calls
+    :meth:`finish`, which measures that finishing work and the prediction error. ``deadline_s``
+    is on ``clock``'s time line; None means no deadline; ``last_stage`` is the last stage the
+    iterator yields.
 
     After the run: ``skipped_stage`` is the stage the deadline cut off (None if none), and
-    ``missed_deadline`` is True when a result ended after the deadline.
+    ``missed_deadline`` is True when the run (its :meth:`finish`, or its last result if the
+    caller never calls it) ended after the deadline.
     """
 
     def __init__(
@@ -77,33 +151,72 @@ class AnytimeRun(Iterator[Result]):
         estimator: StageCostEstimator,
         workload: Hashable,
         deadline_s: float | None,
-        clock: Callable[[], float] = time.monotonic,
+        last_stage: int,
+        clock: Clock = time.monotonic,
     ) -> None:
         self._stages = stages
         self._estimator = estimator
         self._workload = workload
         self._deadline_s = deadline_s
+        self._last_stage_possible = last_stage
         self._clock = clock
+        self._started = clock()
         self._last_stage: int | None = None
+        self._last_result_s = self._started
+        self._decision: bool | None = None
+        self._predicted_end_s: float | None = None
         self.skipped_stage: int | None = None
         self.missed_deadline = False
 
-    def __next__(self) -> Result:
-        if self._last_stage is not None and self._deadline_s is not None:
-            upcoming = self._last_stage + 1
-            predicted = self._estimator.predict(self._workload, upcoming)
-            if predicted is not None and self._clock() + predicted > self._deadline_s:
-                self.skipped_stage = upcoming
+    def next_stage_fits(self) -> bool:
+        """Whether the stage after the last result will be started (decided once, now)."""
+        if self._decision is None:
+            self._decision = self._decide()
+            if not self._decision:
+                if self._last_stage is not None and self._last_stage < self._last_stage_possible:
+                    self.skipped_stage = self._last_stage + 1
                 self.close()
-                raise StopIteration
-        started = self._clock()
+        return self._decision
+
+    def _decide(self) -> bool:
+        if self._last_stage is None:
+            return True
+        upcoming = self._last_stage + 1
+        if upcoming > self._last_stage_possible:
+            return False
+        if self._deadline_s is None:
+            return True
+        predicted = self._estimator.predict(self._workload, upcoming)
+        if predicted is None:
+            self._predicted_end_s = None
+            return True
+        finish = self._estimator.predict(self._workload, FINISH) or 0.0
+        end = self._clock() + predicted + finish
+        if end + self._estimator.margin() > self._deadline_s:
+            return False
+        self._predicted_end_s = end
+        return True
+
+    def __next__(self) -> Result:
+        if not self.next_stage_fits():
+            raise StopIteration
         result = next(self._stages)
         finished = self._clock()
-        self._estimator.record(self._workload, result.stage, finished - started)
-        self._last_stage = result.stage
+        self._estimator.record(self._workload, result.stage, finished - self._last_result_s)
+        self._last_stage, self._last_result_s, self._decision = result.stage, finished, None
         if self._deadline_s is not None and finished > self._deadline_s:
             self.missed_deadline = True
         return result
+
+    def finish(self) -> None:
+        """The caller has published its final result: measure that work, the prediction error
+        and whether the deadline held."""
+        now = self._clock()
+        self._estimator.record(self._workload, FINISH, now - self._last_result_s)
+        if self._predicted_end_s is not None:
+            self._estimator.record_error(now - self._predicted_end_s)
+        if self._deadline_s is not None and now > self._deadline_s:
+            self.missed_deadline = True
 
     def close(self) -> None:
         close = getattr(self._stages, "close", None)

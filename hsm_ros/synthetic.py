@@ -271,22 +271,40 @@ def layered_scene(*, rng: np.random.Generator, focal_length: float, baseline: fl
     return Scene(surfaces)
 
 
-def stereo_rig(*, width: int, height: int, max_disparity: float) -> tuple[float, float, float]:
+def stereo_rig(*, width: int, height: int, max_disparity: float, focal_length: float | None = None,
+               baseline: float | None = None) -> tuple[float, float, float]:
     """``(focal_length, baseline, nearest object depth)`` so that no disparity exceeds ~95 % of
-    ``max_disparity``: the road at the bottom row and the nearest objects both stay inside."""
+    ``max_disparity``: the road at the bottom row and the nearest objects both stay inside.
+
+    ``focal_length`` (px, default 0.8 ``width``) and ``baseline`` (m, default the longest up to
+    0.54 m that keeps the road inside) set a rig of one's own; a baseline that puts the road at
+    the bottom row beyond 95 % of ``max_disparity`` is refused.
+    """
     if width < 16 or height < 16 or max_disparity < 4:
         raise ValueError(f"need at least 16x16 pixels and max_disparity >= 4, got {width}x{height}, {max_disparity}")
-    focal_length = 0.8 * width
+    if not (focal_length is None or focal_length > 0) or not (baseline is None or baseline > 0):
+        raise ValueError(f"focal_length and baseline must be positive, got {focal_length}, {baseline}")
+    focal_length = 0.8 * width if focal_length is None else focal_length
     reach = 0.95 * max_disparity
-    baseline = min(0.54, reach * CAMERA_HEIGHT_M / (height / 2))  # road disparity at the bottom row
+    road_reach = reach * CAMERA_HEIGHT_M / (height / 2)  # the baseline that puts the road's bottom row at reach
+    if baseline is None:
+        baseline = min(0.54, road_reach)
+    elif baseline > road_reach:
+        raise ValueError(f"baseline {baseline:g} m puts the road at the bottom row at "
+                         f"{baseline * (height / 2) / CAMERA_HEIGHT_M:.0f} px, beyond 95 % of max_disparity "
+                         f"{max_disparity:g}; raise max_disparity or shorten the baseline (at most {road_reach:.3g} m)")
     nearest_m = focal_length * baseline / reach
     return focal_length, baseline, nearest_m
 
 
 def drive(*, width: int, height: int, max_disparity: float, frames: int, fps: float = 10.0,
-          speed_m_s: float = 8.0, seed: int = 0, noise: float = 1.0) -> Iterator[Frame]:
-    """Frames of one scene with the camera driving forward at ``speed_m_s``."""
-    focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=max_disparity)
+          speed_m_s: float = 8.0, seed: int = 0, noise: float = 1.0, focal_length: float | None = None,
+          baseline: float | None = None) -> Iterator[Frame]:
+    """Frames of one scene with the camera driving forward at ``speed_m_s``; ``noise`` is the
+    sensor noise's standard deviation (8-bit grey levels, each view its own); the rig is
+    :func:`stereo_rig`'s, ``focal_length`` (px) and ``baseline`` (m) as it takes them."""
+    focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=max_disparity,
+                                                   focal_length=focal_length, baseline=baseline)
     rng = np.random.default_rng(seed)
     travel_m = speed_m_s * frames / fps
     scene = driving_scene(rng=rng, nearest_m=nearest_m + travel_m)

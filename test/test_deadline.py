@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from hsm_ros.deadline import AnytimeRun, StageCostEstimator
+from hsm_ros.deadline import FINISH, AnytimeRun, StageCostEstimator
 
 
 class FakeClock:
@@ -33,16 +33,21 @@ def stub_stages(clock: FakeClock, durations: dict[int, float], started: list[int
 DURATIONS = {1: 0.010, 2: 0.020, 3: 0.050}
 
 
-def _run(estimator, clock, deadline_s, durations=DURATIONS):
+def _run(estimator, clock, deadline_s, durations=DURATIONS, *, finish_s=0.0, workload="640x480"):
+    """One frame: iterate, then 'publish' for ``finish_s`` and call finish(), as the node does."""
     started: list[int] = []
-    run = AnytimeRun(stub_stages(clock, durations, started), estimator=estimator, workload="640x480",
-                     deadline_s=deadline_s, clock=clock)
-    return [result.stage for result in run], started, run
+    run = AnytimeRun(stub_stages(clock, durations, started), estimator=estimator, workload=workload,
+                     deadline_s=deadline_s, last_stage=max(durations), clock=clock)
+    produced = [result.stage for result in run]
+    clock.now += finish_s
+    run.finish()
+    return produced, started, run
 
 
-def _trained_estimator(clock):
-    estimator = StageCostEstimator()
-    _run(estimator, clock, None)  # one unconstrained frame measures every stage
+def _trained_estimator(clock, **options):
+    estimator = StageCostEstimator(clock=clock, **options)
+    for _ in range(2):  # unconstrained frames measure every stage (the first is a warm-up, not kept)
+        _run(estimator, clock, None)
     return estimator
 
 
@@ -80,7 +85,7 @@ def test_no_deadline_runs_everything():
 
 
 def test_estimates_follow_the_measurements_per_workload():
-    estimator = StageCostEstimator(window=4, quantile=0.75)
+    estimator = StageCostEstimator(window=4, quantile=0.75, warmup_samples=0)
     for duration in (0.1, 0.2, 0.3, 0.4, 0.5):  # the window keeps the last four
         estimator.record("a", 2, duration)
     assert estimator.predict("a", 2) == 0.4
@@ -91,7 +96,7 @@ def test_estimates_follow_the_measurements_per_workload():
 
 def test_slower_stage_cuts_later_frames():
     clock = FakeClock()
-    estimator = StageCostEstimator(window=1)
+    estimator = StageCostEstimator(window=1, clock=clock)
     _run(estimator, clock, None)
     _run(estimator, clock, None, durations={1: 0.010, 2: 0.020, 3: 0.200})  # stage 3 got slower
     produced, _, _ = _run(estimator, clock, clock.now + 0.1)
@@ -105,3 +110,84 @@ def test_bad_settings():
         StageCostEstimator(quantile=1.5)
     with pytest.raises(ValueError, match="duration_s"):
         StageCostEstimator().record("a", 1, -1.0)
+    with pytest.raises(ValueError, match="max_age_s"):
+        StageCostEstimator(max_age_s=0)
+    with pytest.raises(ValueError, match="error_s"):
+        StageCostEstimator().record_error(float("nan"))
+
+
+
+def test_a_slow_first_call_does_not_switch_a_stage_off():
+    # The first frame's stage 3 takes 3 s (first-call set-up); every later one 50 ms.
+    clock = FakeClock()
+    estimator = StageCostEstimator(clock=clock)
+    _run(estimator, clock, clock.now + 0.5, durations={1: 0.010, 2: 0.020, 3: 3.0})
+    for frame in range(5):
+        produced, _, _ = _run(estimator, clock, clock.now + 0.5)
+        assert produced == [1, 2, 3], f"frame {frame + 2}: stage 3 starved by the first call's 3 s"
+
+
+def test_a_stage_skipped_after_a_load_spike_is_probed_again():
+    clock = FakeClock()
+    estimator = _trained_estimator(clock, max_age_s=30.0)
+    _run(estimator, clock, clock.now + 0.5, durations={1: 0.010, 2: 0.020, 3: 3.0})  # a spike
+    assert _run(estimator, clock, clock.now + 0.5)[0] == [1, 2], "the 3 s measurement is the q90 now"
+    stages_per_frame = []
+    for _ in range(40):  # one frame a second
+        clock.now += 1.0
+        stages_per_frame.append(_run(estimator, clock, clock.now + 0.5)[0])
+    back = stages_per_frame.index([1, 2, 3])
+    assert back <= 30, "stage 3 was never probed again"
+    assert all(stages == [1, 2, 3] for stages in stages_per_frame[back:]), "the probe's measurement was not used"
+
+
+def test_estimates_are_kept_per_workload():
+    clock = FakeClock()
+    estimator = _trained_estimator(clock)
+    _run(estimator, clock, None, durations={1: 0.010, 2: 0.020, 3: 0.400}, workload="1280x720")
+    _run(estimator, clock, None, durations={1: 0.010, 2: 0.020, 3: 0.400}, workload="1280x720")
+    assert _run(estimator, clock, clock.now + 0.1)[0] == [1, 2, 3]
+    assert _run(estimator, clock, clock.now + 0.1, workload="1280x720")[0] == [1, 2]
+
+
+def test_the_finishing_work_counts_against_the_deadline():
+    clock = FakeClock()
+    estimator = StageCostEstimator(clock=clock)
+    for _ in range(3):
+        _run(estimator, clock, None, finish_s=0.030)
+    assert estimator.predict("640x480", FINISH) == pytest.approx(0.030)
+    # Stage 3 ends at 80 ms, its publishing at 110 ms: a 100 ms budget stops after stage 2.
+    produced, _, run = _run(estimator, clock, clock.now + 0.100, finish_s=0.030)
+    assert produced == [1, 2] and not run.missed_deadline
+    produced, _, run = _run(estimator, clock, clock.now + 0.115, finish_s=0.030)
+    assert produced == [1, 2, 3] and not run.missed_deadline
+    # A finish that overruns is a miss even though every stage ended in time.
+    produced, _, run = _run(estimator, clock, clock.now + 0.115, finish_s=0.060)
+    assert produced == [1, 2, 3] and run.missed_deadline
+
+
+def test_the_margin_is_learned_from_late_ends():
+    clock = FakeClock()
+    estimator = _trained_estimator(clock, margin_min_samples=3, window=2)
+    assert estimator.margin() == 0.0
+    # Stage 3 (predicted 50 ms) takes 70 ms: each run ends about 20 ms later than predicted.
+    late = {1: 0.010, 2: 0.020, 3: 0.070}
+    for _ in range(2):
+        _run(estimator, clock, clock.now + 1.0, durations=late)
+    assert estimator.margin() == 0.0, "fewer errors than margin_min_samples"
+    _run(estimator, clock, clock.now + 1.0, durations=late)
+    assert estimator.margin() == pytest.approx(0.020, abs=1e-9)
+    # With the margin, 85 ms no longer admits stage 3 (70 ms measured + 20 ms margin > 85 ms).
+    assert _run(estimator, clock, clock.now + 0.085, durations=late)[0] == [1, 2]
+    for _ in range(20):
+        estimator.record_error(-0.5)  # early ends never make the margin negative
+    assert estimator.margin() == 0.0
+
+
+def test_one_spike_does_not_become_the_margin():
+    clock = FakeClock()
+    estimator = _trained_estimator(clock)
+    for _ in range(20):
+        _run(estimator, clock, clock.now + 1.0)
+    _run(estimator, clock, clock.now + 5.0, durations={1: 0.010, 2: 0.020, 3: 3.0})
+    assert estimator.margin() < 0.001

@@ -119,7 +119,9 @@ def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference
 
 
 def _final_stage(client: StereoClient, frames: int) -> int:
-    """Which stage the latest `disparity` carries (the stub's disparity is 10 x stage)."""
+    """Which stage the latest `disparity` carries (the stub's disparity is 10 x stage), once the
+    frame is done (its `disparity/info` comes after the node's statistics are updated)."""
+    client.wait_for("disparity/info", frames)
     return round(float(_image(client.wait_for("disparity", frames)[-1])[0, 0]) / 10)
 
 
@@ -127,7 +129,8 @@ def test_deadline_picks_the_last_stage_that_fits(session):
     node, client = _start(session, {}, durations_s={1: 0.05, 2: 0.10, 3: 0.20})
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     settings = [
-        ({}, 3),  # no deadline: every stage, and every stage gets measured
+        ({}, 3),  # no deadline: every stage; the first measurement of each is a warm-up, not kept
+        ({}, 3),  # every stage gets measured
         ({"deadline_ms": 200.0}, 2),  # 50 + 100 fit, + 200 would not
         ({"deadline_ms": 80.0}, 1),
         ({"deadline_ms": 0.0, "max_stage": 2}, 2),
@@ -138,7 +141,7 @@ def test_deadline_picks_the_last_stage_that_fits(session):
         assert all(result.successful for result in results)
         client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
         assert _final_stage(client, frame) == expected, f"frame {frame} with {changes}"
-    assert node.statistics.final_stage_counts == {1: 1, 2: 2, 3: 2}
+    assert node.statistics.final_stage_counts == {1: 1, 2: 2, 3: 3}
     assert node.statistics.deadline_misses == 0
 
 

@@ -105,7 +105,7 @@ def test_points2_from_a_synthetic_bag_match_reprojection_and_ground_truth(sessio
     client = StereoClient(session)
     client.wait_for_subscribers(outputs=("disparity", "points2"))
     _play(client, bag)
-    [cloud] = client.wait_for("points2", 1, timeout_s=120)
+    [cloud] = client.wait_for("points2", 1, timeout_s=120)  # a companion: after the statistics
     [disparity] = client.wait_for("disparity", 1)
     assert cloud.header == disparity.header and cloud.header.frame_id == "camera_left"
     assert (cloud.height, cloud.width, cloud.is_dense) == (384, 640, False)
@@ -325,12 +325,12 @@ def test_deadline_misses_and_stamps_far_from_the_clock_turn_diagnostics_warn(ses
     client.wait_for_subscribers()
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=node.get_clock().now().nanoseconds, infos=camera_infos(WIDTH, HEIGHT))
-    client.wait_for("disparity", 1)
+    client.wait_for("disparity/info", 1)  # after the node's statistics
     assert "100% of the last 1 frames missed the deadline" in node.diagnostic_values()["problems"]
     assert node.set_parameters([Parameter("deadline_reference", value="stamp"),
                                 Parameter("deadline_ms", value=1000.0)])[0].successful
     client.publish_pair(left, right, stamp_ns=5_000_000_000, infos=camera_infos(WIDTH, HEIGHT))  # 1970
-    client.wait_for("disparity", 2)
+    client.wait_for("disparity/info", 2)
     assert "image stamps are" in node.diagnostic_values()["problems"]
 
 

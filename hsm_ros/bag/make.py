@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from ..ros.compressed import COMPRESSED_SUFFIX, encode_compressed
 from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stamped_header, stereo_camera_infos
-from ..synthetic import drive
+from ..synthetic import drive, stereo_rig
 from .io import BagWriter
 
 TOPICS = {
@@ -42,17 +42,30 @@ def make_bag(
     overwrite: bool = False,
     progress: bool = True,
     compressed: str | None = None,
+    focal_length: float | None = None,
+    baseline: float | None = None,
+    noise: float = 1.0,
 ) -> Path:
     """Write ``frames`` synthetic stereo frames at ``fps`` to a rosbag2 MCAP bag at ``out``; with
     ``compressed`` ("jpeg" or "png") the images go to :data:`COMPRESSED_TOPICS` as
-    CompressedImage (jpeg at image_transport's default quality, 95) instead of raw Images."""
+    CompressedImage (jpeg at image_transport's default quality, 95) instead of raw Images.
+
+    The rig: ``focal_length`` (px) and ``baseline`` (m), by default
+    :func:`~hsm_ros.synthetic.stereo_rig`'s for the size and ``max_disparity``; ``noise`` the
+    sensor noise's standard deviation in grey levels (default 1)."""
     if compressed is not None and compressed not in COMPRESSED_FORMATS:
         raise ValueError(f"compressed must be one of {', '.join(COMPRESSED_FORMATS)}, got '{compressed}'")
     if frames < 1:
         raise ValueError(f"frames must be at least 1, got {frames}")
     if not fps > 0:
         raise ValueError(f"fps must be positive, got {fps}")
-    scenes = drive(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed)
+    if not noise >= 0:
+        raise ValueError(f"noise must be at least 0, got {noise}")
+    # The rig is resolved (and checked) before anything is written.
+    focal_length, baseline, _ = stereo_rig(width=width, height=height, max_disparity=max_disparity,
+                                           focal_length=focal_length, baseline=baseline)
+    scenes = drive(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed,
+                   noise=noise, focal_length=focal_length, baseline=baseline)
     with BagWriter(out, overwrite=overwrite) as bag:
         for index, frame in enumerate(tqdm(scenes, total=frames, desc="frames", unit="frame", disable=not progress)):
             stamp_ns = FIRST_STAMP_NS + round(index * 1e9 / fps)

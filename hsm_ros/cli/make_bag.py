@@ -17,6 +17,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=float, default=128, help="largest ground-truth disparity ~ 0.95 x this")
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the stamps (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+    parser.add_argument("--focal-length", type=float, metavar="PX",
+                        help="focal length of both cameras in pixels (default 0.8 x width)")
+    parser.add_argument("--baseline", type=float, metavar="M",
+                        help="stereo baseline in metres (default: up to 0.54 m, short enough to keep the road "
+                             "inside --max-disparity)")
+    parser.add_argument("--noise", type=float, default=1.0, metavar="SIGMA",
+                        help="sensor noise on each view, standard deviation in grey levels (default 1)")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     parser.add_argument("--compressed", choices=("jpeg", "png"),
                         help="write the images as image_transport's compressed streams (sensor_msgs/CompressedImage "
@@ -33,7 +40,8 @@ def main(argv: list[str] | None = None) -> int:
     width, height = args.size
     try:
         path = make_bag(args.out, frames=args.frames, width=width, height=height, max_disparity=args.max_disparity,
-                        fps=args.fps, seed=args.seed, overwrite=args.overwrite, compressed=args.compressed)
+                        fps=args.fps, seed=args.seed, overwrite=args.overwrite, compressed=args.compressed,
+                        focal_length=args.focal_length, baseline=args.baseline, noise=args.noise)
     except (BagError, ValueError, OSError) as error:
         print(f"hsm_make_bag: error: {error}", file=sys.stderr)
         return 1

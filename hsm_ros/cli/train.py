@@ -1,4 +1,5 @@
-"""``hsm_train``: train HSM on rendered synthetic pairs (resumable; ``torchrun`` for several processes)."""
+"""``hsm_train``: train or fine-tune HSM on rendered synthetic pairs and on datasets with ground truth
+(Middlebury, KITTI, plain folders, bags; resumable; ``torchrun`` for several processes)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,27 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsm_train", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="run directory: last.pt, curves.png")
     parser.add_argument("--pool", type=Path, help="directory of rendered pairs (train/ and validation/)")
+    parser.add_argument("--dataset", action="append", default=[], metavar="PATH",
+                        help="train on this dataset too (repeatable): a bag, a Middlebury 2014/2001/2003 scene or "
+                             "folder of scenes, a KITTI 2012/2015 training folder, a left/right/disparity folder; "
+                             "unknown ground truth stays out of the loss")
+    parser.add_argument("--dataset-weight", type=float, nargs="+", default=[], metavar="W",
+                        help="sampling weight of each --dataset, in their order (default 1 each); a source's share of "
+                             "every epoch is its weight over the sum of all weights")
+    parser.add_argument("--pool-weight", type=float, default=1.0, metavar="W",
+                        help="sampling weight of the synthetic pool beside --dataset (default 1)")
+    parser.add_argument("--validation-split", type=float, default=0.0, metavar="FRACTION",
+                        help="hold this share of each --dataset's frames out for validation (drawn by --seed)")
+    parser.add_argument("--validation-dataset", action="append", default=[], metavar="PATH",
+                        help="validate on this dataset too (repeatable), scored with its benchmark's metrics")
+    parser.add_argument("--validation-frames", type=int, default=8, metavar="N",
+                        help="frames of each validation set scored (default 8)")
+    parser.add_argument("--min-known-fraction", type=float, default=0.02, metavar="F",
+                        help="a crop with ground truth inside the search range at fewer than this share of its "
+                             "pixels is drawn again (default 0.02)")
+    parser.add_argument("--exclude-occluded", action="store_true",
+                        help="leave the pixels a dataset marks occluded (KITTI disp_noc, Middlebury mask0nocc) out "
+                             "of the loss")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="first render N training scenes (and 16 validation scenes) into the pool if missing")
     parser.add_argument("--render-size", default="576x288", help="WxH of rendered scenes (default 576x288)")
@@ -129,15 +151,16 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.export_weights is not None:
         return export(args)
-    if args.pool is None:
-        print("hsm_train: error: --pool is required for training", file=sys.stderr)
+    if args.pool is None and not args.dataset:
+        print("hsm_train: error: --pool or --dataset is required for training", file=sys.stderr)
         return 2
     from ..precision import cpu_has_fast_bf16
     from ..training.augment import Augmentation
     from ..training.data import render_pool
+    from ..training.sources import check_dataset_path
     from ..training.train import TrainConfig, train
 
-    train_pool, validation_pool = args.pool / "train", args.pool / "validation"
+    train_pool, validation_pool = (args.pool / "train", args.pool / "validation") if args.pool else (None, None)
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling)
     precision = args.precision
@@ -149,7 +172,15 @@ def main(argv: list[str] | None = None) -> int:
         crops = parse_crops(args.crop)
         render_w, render_h = parse_size(args.render_size)
         validation_ranges = args.validation_ranges or sorted({min(args.search_ranges), max(args.search_ranges)})
+        for option, paths in (("--dataset", args.dataset), ("--validation-dataset", args.validation_dataset)):
+            for path in paths:
+                check_dataset_path(path, option=option)
         config = TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
+                             datasets=tuple(args.dataset), dataset_weights=tuple(args.dataset_weight),
+                             pool_weight=args.pool_weight, validation_split=args.validation_split,
+                             validation_datasets=tuple(args.validation_dataset),
+                             validation_frames=args.validation_frames, min_known_fraction=args.min_known_fraction,
+                             exclude_occluded=args.exclude_occluded,
                              iterations=args.iterations, batch_size=args.batch_size, crops=crops,
                              search_ranges=tuple(args.search_ranges), validation_ranges=tuple(validation_ranges),
                              precision=precision, learning_rate=args.learning_rate,
@@ -163,15 +194,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.init_weights is not None and not args.init_weights.is_file():
         print(f"hsm_train: error: --init-weights {args.init_weights} is not a file", file=sys.stderr)
         return 2
+    if args.render and args.pool is None:
+        print("hsm_train: error: --render needs --pool", file=sys.stderr)
+        return 2
     if args.render:
         render_max = args.render_max_disparity or max(args.search_ranges)
         render_pool(validation_pool, count=16, width=render_w, height=render_h, max_disparity=render_max, seed=1000)
         render_pool(train_pool, count=args.render, width=render_w, height=render_h, max_disparity=render_max,
                     seed=args.seed)
-    if not any(train_pool.glob("*.npz")):
+    if train_pool is not None and not any(train_pool.glob("*.npz")):
         print(f"hsm_train: error: no rendered pairs in {train_pool} (use --render N)", file=sys.stderr)
         return 1
-    if (error := crops_misfit(crops, min(train_pool.glob("*.npz")))) is not None:
+    if train_pool is not None and (error := crops_misfit(crops, min(train_pool.glob("*.npz")))) is not None:
         print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2
     try:

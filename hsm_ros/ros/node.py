@@ -80,6 +80,8 @@ class Frame:
     right_info: CameraInfo
     stamp_ns: int
     arrival_monotonic_s: float
+    #: When the worker took it (set by the worker).
+    started_monotonic_s: float = 0.0
 
 
 @dataclass
@@ -149,6 +151,12 @@ def _descriptor(spec: ParameterSpec) -> ParameterDescriptor:
 def _input_qos(depth: int) -> QoSProfile:
     """Subscriptions: best effort (receives from best-effort and reliable publishers alike)."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def _workload(size: tuple[int, int], settings: NodeSettings) -> tuple:
+    """Everything that sets a stage's cost: the deadline rule keeps its estimates per workload."""
+    return (*size, settings.max_disparity, settings.input_scale, settings.half_precision, settings.backend,
+            settings.device)
 
 
 def _as_declared_types(parameters: list[Parameter]) -> list[Parameter]:
@@ -300,8 +308,6 @@ class HsmBehaviour:
             if matcher is not None:
                 # The worker takes the new matcher with its next frame; the frame in flight ends on the old.
                 self._matcher = matcher
-                if candidate.differs(self._settings, NETWORK_PARAMETERS + ("max_disparity", "input_scale")):
-                    self._estimator = StageCostEstimator()  # stage costs of the old matcher no longer apply
                 self.get_logger().info(f"matcher: {matcher.describe_search()}")
                 self._warn_about_range(matcher)
             if (candidate.approximate_sync, candidate.sync_tolerance_s, candidate.queue_size) != (
@@ -371,6 +377,7 @@ class HsmBehaviour:
                 if self._stopping:
                     return
                 frame, self._pending = self._pending, None
+                frame.started_monotonic_s = time.monotonic()
                 settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
                 self._busy = True
             try:
@@ -406,32 +413,31 @@ class HsmBehaviour:
         context = FrameContext(header=header, left_info=frame.left_info, right_info=frame.right_info,
                                geometry=geometry, left_rgb=left)
         deadline_s = self._deadline_s(frame, settings)
+        times = {"queued ms": frame.started_monotonic_s, "decoded ms": time.monotonic()}
         run = AnytimeRun(
             matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
             estimator=estimator,
-            workload=left.shape[:2],
+            workload=_workload(left.shape[:2], settings),
             deadline_s=deadline_s,
+            last_stage=settings.max_stage,
         )
-        final = None
+        answer = None
         for result in run:
             if self._interrupted():
                 run.close()
                 return
-            message = outputs.publish_stage(result, context, settings)
+            times[f"stage {result.stage} ms"] = time.monotonic()
+            final = not run.next_stage_fits()
+            message = outputs.publish_disparity(result, context, settings, final=final)
+            if final:
+                run.finish()
+                times["disparity published ms"] = time.monotonic()
+                answer = (result, message)
             with self._lock:
                 latencies = self.statistics.stage_latencies_s.setdefault(result.stage, deque(maxlen=LATENCY_WINDOW))
                 latencies.append(time.monotonic() - frame.arrival_monotonic_s)
-            final = (result, message)
-        result, message = final
-        info = {
-            "stage": str(result.stage),
-            "bin spacing px": f"{result.bin_spacing:g}",
-            "searched range px": f"{result.max_disparity:g}",
-            "latency ms": f"{(time.monotonic() - frame.arrival_monotonic_s) * 1e3:.1f}",
-            "deadline missed": str(run.missed_deadline).lower(),
-            "skipped stage": str(run.skipped_stage or ""),
-        }
-        # Counted before publishing, so that a subscriber holding `disparity` sees it counted.
+            outputs.publish_stage_extras(result, context, settings)
+        result, message = answer
         with self._lock:
             statistics = self.statistics
             statistics.frames_processed += 1
@@ -441,7 +447,19 @@ class HsmBehaviour:
             if deadline_s is not None:
                 statistics.recent_misses.add(run.missed_deadline)
             statistics.final_stage_counts[result.stage] = statistics.final_stage_counts.get(result.stage, 0) + 1
-        outputs.publish_final(result, context, message, info, settings)
+        # Timings on time.monotonic() (CLOCK_MONOTONIC: one line for every process on the machine),
+        # so that a subscriber can split its latency into transport, queueing, compute and publishing.
+        info = {
+            "stage": str(result.stage),
+            "bin spacing px": f"{result.bin_spacing:g}",
+            "searched range px": f"{result.max_disparity:g}",
+            "deadline missed": str(run.missed_deadline).lower(),
+            "skipped stage": str(run.skipped_stage or ""),
+            "margin ms": f"{estimator.margin() * 1e3:.1f}",
+            "arrival monotonic s": f"{frame.arrival_monotonic_s:.6f}",
+            **{name: f"{(at - frame.arrival_monotonic_s) * 1e3:.2f}" for name, at in times.items()},
+        }
+        outputs.publish_companions(result, context, message, info, settings)
 
     def _deadline_s(self: Any, frame: Frame, settings: NodeSettings) -> float | None:
         """The deadline on the time.monotonic() line, or None."""

@@ -2,7 +2,7 @@
 
 Per stage, as it finishes: ``disparity/stage_<k>`` (DisparityImage), ``confidence/stage_<k>``
 and ``points2/stage_<k>``. For the frame's final stage: ``disparity`` first (what the deadline is
-for), then ``disparity/info`` (which stage, bin spacing, latency: same stamp), the viewer images
+for), then ``disparity/info`` (which stage, bin spacing, timings: same stamp), the viewer images
 ``disparity/image`` and ``disparity/image_color``, ``confidence``, ``depth`` with
 ``depth/camera_info``, and ``points2``. Every output except ``disparity``, ``disparity/info`` and
 the stage disparities is computed only while it has a subscriber.
@@ -87,23 +87,30 @@ class Outputs:
         publisher = self._publishers[topic]
         return publisher if enabled and publisher.get_subscription_count() > 0 else None
 
-    def publish_stage(self, result: MatchResult, frame: FrameContext, settings: NodeSettings) -> DisparityImage:
-        """The per-stage outputs; returns the stage's DisparityImage (reused if it is the final)."""
+    def publish_disparity(self, result: MatchResult, frame: FrameContext, settings: NodeSettings, *,
+                          final: bool) -> DisparityImage:
+        """A stage's DisparityImage: on ``disparity`` first when it is the frame's answer (what the
+        deadline is for), then on ``disparity/stage_<k>``. Returns the message."""
         message = disparity_message(result, frame.geometry, frame.header)
+        if final:
+            self._publishers["disparity"].publish(message)
         if settings.publish_stages:
             self._publishers[f"disparity/stage_{result.stage}"].publish(message)
+        return message
+
+    def publish_stage_extras(self, result: MatchResult, frame: FrameContext, settings: NodeSettings) -> None:
+        """``confidence/stage_<k>`` and ``points2/stage_<k>``, for their subscribers."""
         publisher = self._subscribed(f"confidence/stage_{result.stage}", settings.publish_confidence)
         if publisher is not None:
             publisher.publish(float_image(result.confidence, frame.header))
         publisher = self._subscribed(f"points2/stage_{result.stage}", settings.publish_stage_points)
         if publisher is not None:
             publisher.publish(self._points(result, frame))
-        return message
 
-    def publish_final(self, result: MatchResult, frame: FrameContext, message: DisparityImage,
-                      info: dict[str, str], settings: NodeSettings) -> None:
-        """The frame's answer: ``disparity`` first, then its companions (same header)."""
-        self._publishers["disparity"].publish(message)
+    def publish_companions(self, result: MatchResult, frame: FrameContext, message: DisparityImage,
+                           info: dict[str, str], settings: NodeSettings) -> None:
+        """What accompanies the frame's answer, after it (same header): ``disparity/info``, the
+        viewer images, ``confidence``, ``depth`` with its camera info, ``points2``."""
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{self._node.get_fully_qualified_name()}: disparity",
                                   message=f"stage {result.stage}",
                                   values=[KeyValue(key=key, value=value) for key, value in info.items()])

@@ -1,10 +1,13 @@
-"""Training data: a pool of rendered synthetic pairs on disk, and a dataset that crops and
-augments them (augmentations in :mod:`hsm_ros.training.augment`)."""
+"""Training data: frames on disk (a pool of rendered synthetic pairs, or any dataset's frames
+stored once by :func:`store_frames`), a dataset that crops and augments them (augmentations in
+:mod:`hsm_ros.training.augment`), and the sampler that weighs their sources."""
 
 from __future__ import annotations
 
+import json
+import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +15,11 @@ import torch
 from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
+from ..datasets import Frame
 from ..matcher import normalise
 from ..synthetic import driving_scene, layered_scene, stereo_rig
 from .augment import Augmentation, augment_pair
+from .loss import valid_mask
 
 POOL_BASELINE_M = 0.5
 
@@ -49,21 +54,82 @@ def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, he
 
 #: One training crop, ``(height, width)`` pixels.
 Crop = tuple[int, int]
+#: Draws of crop and augmentation for one item before a frame is given up (see :class:`StereoPool`).
+CROP_DRAWS = 20
+#: Frame fields stored as scalars (NaN = None) in a frame file.
+SCALAR_FIELDS = ("max_disparity", "focal_length", "baseline")
+#: The list of a store's frames, written last: its presence says the store is complete.
+STORE_INDEX = "frames.json"
+
+
+def save_frame(path: Path, frame: Frame) -> None:
+    """Write ``frame`` to ``path`` (.npz: ``left``, ``right``, ``disparity`` as a rendered pool's
+    pairs, plus the masks and scalars the frame has), atomically."""
+    arrays: dict[str, np.ndarray] = {"left": frame.left, "right": frame.right, "disparity": frame.ground_truth,
+                                     "name": np.array(frame.name)}
+    arrays.update({mask: getattr(frame, mask) for mask in ("nonoccluded", "foreground")
+                   if getattr(frame, mask) is not None})
+    arrays.update({field: np.array(getattr(frame, field)) for field in SCALAR_FIELDS
+                   if getattr(frame, field) is not None})
+    temporary = path.with_suffix(".tmp.npz")
+    np.savez(temporary, **arrays)
+    os.replace(temporary, path)
+
+
+def load_frame(path: Path) -> Frame:
+    """A frame file of :func:`save_frame` or a rendered pool's pair (named by its file stem)."""
+    with np.load(path) as data:
+        return Frame(name=str(data["name"]) if "name" in data else path.stem, left=data["left"], right=data["right"],
+                     ground_truth=data["disparity"].astype(np.float32),
+                     **{mask: data[mask] for mask in ("nonoccluded", "foreground") if mask in data},
+                     **{field: float(data[field]) for field in SCALAR_FIELDS if field in data})
+
+
+def store_frames(frames: Iterable[Frame], directory: Path, *, source: str, progress: bool = True) -> list[Path]:
+    """Frames of ``source`` (a dataset path, for the record) saved once to ``directory`` as
+    ``frame_NNNNN.npz`` in their order, so training can draw any frame at any step (a bag is read
+    from start to end only); a complete store of the same source is reused as it is."""
+    index = directory / STORE_INDEX
+    if index.is_file():
+        stored = json.loads(index.read_text())
+        if stored["source"] == source:
+            return [directory / name for name in stored["files"]]
+    directory.mkdir(parents=True, exist_ok=True)
+    files = []
+    for number, frame in enumerate(tqdm(frames, desc=f"reading {source}", unit="frame", disable=not progress)):
+        files.append(f"frame_{number:05d}.npz")
+        save_frame(directory / files[-1], frame)
+    if not files:
+        raise ValueError(f"{source}: no frame with both images and ground truth")
+    index.write_text(json.dumps({"source": source, "files": files}, indent=1) + "\n")
+    return [directory / name for name in files]
 
 
 class StereoPool(Dataset):
-    """Augmented random crops of a rendered pool. Items are keyed by ``(scene index, crop,
-    search range)`` (see :class:`CropBatchSampler`) and are ``(left, right, disparity, search
-    range)``, disparity NaN where invalid. With ``augmentation`` the paper's augmentations are
-    applied, the scaling one drawn so that the scene's disparities fill the batch's search range
-    (see :func:`~hsm_ros.training.augment.augment_pair`)."""
+    """Augmented random crops of frames on disk (see :func:`load_frame`). Items are keyed by
+    ``(frame index, crop, search range)`` (see :class:`CropBatchSampler`) and are ``(left, right,
+    disparity, search range)``: normalised views ``(3, *crop)`` and disparity ``crop`` in pixels,
+    NaN where unknown (never 0: unknown pixels stay out of the loss). With ``augmentation`` the
+    paper's augmentations are applied, the scaling one drawn so that the scene's disparities fill
+    the batch's search range (see :func:`~hsm_ros.training.augment.augment_pair`).
 
-    def __init__(self, paths: list[Path], *, augmentation: Augmentation | None, seed: int = 0) -> None:
+    A crop in which less than ``min_known_fraction`` of the pixels have ground truth inside the
+    search range (sparse LiDAR, a crop of sky) is drawn again, with new augmentations, up to
+    :data:`CROP_DRAWS` times; then a ValueError names the frame. With ``exclude_occluded`` the
+    pixels a frame marks occluded (its ``nonoccluded`` mask is False) are unknown too.
+    """
+
+    def __init__(self, paths: list[Path], *, augmentation: Augmentation | None, seed: int = 0,
+                 min_known_fraction: float = 0.0, exclude_occluded: bool = False) -> None:
         if not paths:
             raise ValueError("the pool is empty")
+        if not 0 <= min_known_fraction <= 1:
+            raise ValueError(f"min_known_fraction must be in [0, 1], got {min_known_fraction}")
         self.paths = paths
         self.augmentation = augmentation
         self.seed = seed
+        self.min_known_fraction = min_known_fraction
+        self.exclude_occluded = exclude_occluded
         self.epoch = 0
 
     def __len__(self) -> int:
@@ -71,12 +137,75 @@ class StereoPool(Dataset):
 
     def __getitem__(self, key: tuple[int, Crop, int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
         index, crop, search_range = key
-        with np.load(self.paths[index]) as data:
-            left, right, disparity = data["left"], data["right"], data["disparity"].astype(np.float32)
-        rng = np.random.default_rng([self.seed, self.epoch, index])
-        left, right, disparity = augment_pair(left, right, disparity, crop=crop, augmentation=self.augmentation,
-                                              rng=rng, search_range=search_range)
-        return normalise(left), normalise(right), torch.from_numpy(disparity), search_range
+        frame = load_frame(self.paths[index])
+        disparity = frame.ground_truth
+        if self.exclude_occluded and frame.nonoccluded is not None:
+            disparity = np.where(frame.nonoccluded, disparity, np.float32(np.nan))
+        best = 0.0
+        for draw in range(CROP_DRAWS):
+            rng = np.random.default_rng([self.seed, self.epoch, index] + ([draw] if draw else []))
+            left, right, target = augment_pair(frame.left, frame.right, disparity, crop=crop,
+                                               augmentation=self.augmentation, rng=rng, search_range=search_range)
+            target = torch.from_numpy(target)
+            known = float(valid_mask(target, max_disparity=search_range).float().mean())
+            if known >= self.min_known_fraction:
+                return normalise(left), normalise(right), target, search_range
+            best = max(best, known)
+        raise ValueError(
+            f"{self.paths[index]} ({frame.name}): in {CROP_DRAWS} draws of a {crop[1]}x{crop[0]} crop at a "
+            f"{search_range} px range at most {100 * best:.2f} % of the pixels had ground truth, below "
+            f"--min-known-fraction {self.min_known_fraction:g}; lower it, use larger crops or leave the frame out")
+
+
+class SourceSampler(Sampler[int]):
+    """Indices into the concatenated frames of several sources (``sizes[i]`` frames each), an
+    epoch of ``sum(sizes)`` draws (at least ``min_draws``: one batch on every process) in which
+    source ``i`` has the share ``weights[i] / sum(weights)``
+    (a small set is resampled up, a large one down, as the paper brings every set to one size),
+    each source's frames cycled in a shuffled order so none repeats before all have come.
+
+    The order depends only on ``(seed, epoch)``; process ``rank`` of ``world_size`` takes every
+    ``world_size``-th index of it, the same count on every process (DDP).
+    """
+
+    def __init__(self, sizes: Sequence[int], weights: Sequence[float], *, seed: int, rank: int = 0,
+                 world_size: int = 1, min_draws: int = 1) -> None:
+        if not sizes or len(sizes) != len(weights) or min(sizes) < 1:
+            raise ValueError(f"need one weight per source and at least one frame each, got sizes {list(sizes)} "
+                             f"and weights {list(weights)}")
+        if not all(math.isfinite(weight) and weight > 0 for weight in weights):
+            raise ValueError(f"source weights must be positive, got {list(weights)}")
+        if not 0 <= rank < world_size:
+            raise ValueError(f"need 0 <= rank < world_size, got {rank}, {world_size}")
+        self.sizes, self.weights = list(sizes), list(weights)
+        self.seed, self.rank, self.world_size = seed, rank, world_size
+        self.total = max(sum(self.sizes), min_draws)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def draws(self) -> list[int]:
+        """Draws per source in one epoch (largest remainders: they add up to the epoch's draws)."""
+        total = self.total
+        shares = [total * weight / sum(self.weights) for weight in self.weights]
+        counts = [math.floor(share) for share in shares]
+        for source in sorted(range(len(shares)), key=lambda i: counts[i] - shares[i])[: total - sum(counts)]:
+            counts[source] += 1
+        return counts
+
+    def __len__(self) -> int:
+        return self.total // self.world_size
+
+    def __iter__(self) -> Iterator[int]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        offsets = np.cumsum([0, *self.sizes[:-1]])
+        chosen = []
+        for offset, size, count in zip(offsets, self.sizes, self.draws()):
+            cycles = np.concatenate([rng.permutation(size) for _ in range(-(-count // size))]) if count else []
+            chosen.append(offset + np.asarray(cycles[:count], dtype=np.int64))
+        order = rng.permutation(np.concatenate(chosen))
+        yield from (int(index) for index in order[self.rank::self.world_size][: len(self)])
 
 
 class CropBatchSampler(Sampler[list[tuple[int, Crop, int]]]):

@@ -20,17 +20,18 @@ import torch
 import torch.distributed as dist
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader, DistributedSampler, RandomSampler
+from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
 from .. import visualize
 from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
-from ..matcher import StereoMatcher
-from ..metrics import disparity_metrics
 from ..model import MIN_SIZE, SIZE_MULTIPLE, HSMNet
 from .augment import Augmentation
-from .data import Crop, CropBatchSampler, StereoPool
+from .data import Crop, CropBatchSampler, SourceSampler, StereoPool
 from .loss import multiscale_loss
+from .sources import dataset_sources, pool_source, validation_sets
+from .validation import (HEADLINE, SNAPSHOT_RULE, ValidationSet, dataset_series, pool_summary, score_stages,
+                         snapshot_score, validation_series)
 
 LAST = "last.pt"
 #: Training precisions (see :attr:`TrainConfig.precision`).
@@ -39,11 +40,26 @@ PRECISIONS = ("fp32", "bf16")
 SNAPSHOTS = "snapshots"
 
 
-@dataclass
+@dataclass(kw_only=True)
 class TrainConfig:
-    train_pool: Path
-    validation_pool: Path
     out: Path
+    #: Rendered synthetic pairs (``*.npz``) to train on, and held-out ones to validate on; None = none.
+    train_pool: Path | None = None
+    validation_pool: Path | None = None
+    #: Datasets to train on (any path :func:`hsm_ros.datasets.open_dataset` reads, bags included).
+    datasets: tuple[str, ...] = ()
+    #: Sampling weight per dataset (same order; empty = 1 each) and of the pool: a source's share
+    #: of every epoch is its weight over the sum (see :class:`SourceSampler`).
+    dataset_weights: tuple[float, ...] = ()
+    pool_weight: float = 1.0
+    #: Share of each dataset's frames held out for validation (0 = none), drawn by ``seed``.
+    validation_split: float = 0.0
+    #: Datasets to validate on only (at most ``validation_frames`` frames of each).
+    validation_datasets: tuple[str, ...] = ()
+    #: A training crop needs ground truth inside the search range at this share of its pixels.
+    min_known_fraction: float = 0.02
+    #: Leave the pixels a dataset marks occluded out of the loss (KITTI disp_noc, Middlebury mask0nocc).
+    exclude_occluded: bool = False
     iterations: int = 3400
     batch_size: int = 4
     #: Training crops ``(height, width)``; with several, one is drawn per batch (see
@@ -82,6 +98,27 @@ class TrainConfig:
                 milestone < 1 for milestone in self.learning_rate_milestones):
             raise ValueError(f"learning_rate and learning_rate_decay must be > 0 and milestones >= 1, got "
                              f"{self.learning_rate}, {self.learning_rate_decay}, {list(self.learning_rate_milestones)}")
+        if self.train_pool is None and not self.datasets:
+            raise ValueError("nothing to train on: give a pool or at least one dataset")
+        if not self.dataset_weights:
+            self.dataset_weights = (1.0,) * len(self.datasets)
+        if len(self.dataset_weights) != len(self.datasets):
+            raise ValueError(f"need one dataset weight per dataset, got {len(self.dataset_weights)} weights "
+                             f"{list(self.dataset_weights)} for {len(self.datasets)} datasets {list(self.datasets)}")
+        weights = (*self.dataset_weights, self.pool_weight)
+        if not all(math.isfinite(weight) and weight > 0 for weight in weights):
+            raise ValueError(f"dataset and pool weights must be positive, got {list(weights)}")
+        if not 0 <= self.validation_split < 1:
+            raise ValueError(f"validation_split must be in [0, 1), got {self.validation_split}")
+        if self.validation_split and not self.datasets:
+            raise ValueError(f"validation_split {self.validation_split:g} splits datasets, but none is given")
+        if both := sorted({str(Path(p).resolve()) for p in self.datasets}
+                          & {str(Path(p).resolve()) for p in self.validation_datasets}):
+            raise ValueError(f"{', '.join(both)}: both a training and a validation dataset (its frames would be in "
+                             "both); use validation_split to hold frames of it out")
+        if not 0 <= self.min_known_fraction <= 1 or self.validation_frames < 1:
+            raise ValueError(f"min_known_fraction must be in [0, 1] and validation_frames >= 1, got "
+                             f"{self.min_known_fraction}, {self.validation_frames}")
 
     def describe(self) -> dict[str, Any]:
         described = {key: (str(value) if isinstance(value, Path) else value)
@@ -137,6 +174,10 @@ def recalibrate_batch_norm(network: HSMNet, dataset: StereoPool, *, crops: tuple
     return network.eval()
 
 
+def _optional_path(path: Path | None) -> str | None:
+    return None if path is None else str(path)
+
+
 def _code_version() -> str:
     try:
         return subprocess.run(["git", "describe", "--always", "--dirty"], capture_output=True, text=True,
@@ -162,49 +203,6 @@ def _on_any_rank(flag: bool, *, world_size: int, device: torch.device) -> bool:
     return bool(vote.item() > 0)
 
 
-def validate(network: HSMNet, paths: list[Path], *, search_ranges: tuple[int, ...], device: torch.device
-             ) -> dict[str, Any]:
-    """Stages 1-3 of held-out whole frames through the inference path (:class:`StereoMatcher`,
-    padded as users run it) at each search range: ``{range: {stage: mean bad-2, bad-4, avgerr}}``
-    over the pixels whose ground truth lies inside the range."""
-    frames = []
-    for path in paths:
-        with np.load(path) as data:
-            frames.append((data["left"], data["right"], data["disparity"].astype(np.float32)))
-    results: dict[str, Any] = {}
-    for search_range in search_ranges:
-        matcher = StereoMatcher(network=network, device=device, max_disparity=search_range, backend="eager")
-        totals: dict[int, list[dict[str, float]]] = {}
-        for left, right, disparity in frames:
-            truth = np.where(disparity < search_range, disparity, np.nan)
-            for result in matcher.stages(left, right):
-                totals.setdefault(result.stage, []).append(disparity_metrics(result.disparity, truth))
-        results[str(search_range)] = {
-            str(stage): {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
-            for stage, runs in totals.items()}
-    network.train()
-    return results
-
-
-def snapshot_score(validation: dict[str, Any]) -> float:
-    """The snapshot rule: stage-3 bad-4 averaged over the validated search ranges (lower is better)."""
-    return float(np.mean([by_stage["3"]["bad4"] for by_stage in validation.values()]))
-
-
-def validation_series(validations: list[tuple[int, dict[str, Any]]]) -> dict[str, list[tuple[int, float]]]:
-    """Curves of bad-4 by step: one per stage for validations keyed by stage (a single search
-    range, as older runs recorded them), stage 3 per search range for validations keyed by range."""
-    series: dict[str, list[tuple[int, float]]] = {}
-    for step, metrics in validations:
-        if "3" in metrics and "bad4" in metrics["3"]:
-            for stage, values in metrics.items():
-                series.setdefault(f"stage {stage}", []).append((step, values["bad4"]))
-        else:
-            for search_range, by_stage in metrics.items():
-                series.setdefault(f"stage 3 at {search_range} px", []).append((step, by_stage["3"]["bad4"]))
-    return series
-
-
 def plot_curves(history: dict[str, Any], path: Path) -> None:
     pyplot = visualize.pyplot()
 
@@ -219,10 +217,11 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     loss_axis.set_ylabel("multi-scale smooth-L1")
     loss_axis.set_yscale("log")
     loss_axis.legend()
-    for label, points in validation_series(history["validation"]).items():
+    series = {**validation_series(history["validation"]), **dataset_series(history.get("dataset_validation", []))}
+    for label, points in series.items():
         validation_axis.plot(*zip(*points), marker="o", label=label)
     validation_axis.set_xlabel("step")
-    validation_axis.set_ylabel("validation bad-4.0 (%)")
+    validation_axis.set_ylabel("validation error (%): bad-4.0, KITTI D1-all")
     # Where the run was resumed with other settings, and where the learning rate stepped down.
     segments = history.get("segments", [])
     for previous, segment in zip(segments, segments[1:]):
@@ -238,7 +237,7 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     for milestone in milestones:
         for axis in (loss_axis, validation_axis):
             axis.axvline(milestone, color="red", linestyle="--", linewidth=1)
-    validation_axis.legend()
+    validation_axis.legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(path, dpi=80)
     pyplot.close(figure)
@@ -278,14 +277,13 @@ class Trainer:
         torch.manual_seed(config.seed)
         self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available()
                                    else "cpu")
-        self.train_paths = sorted(Path(config.train_pool).glob("*.npz"))
-        self.validation_paths = sorted(Path(config.validation_pool).glob("*.npz"))[: config.validation_frames]
         config.out.mkdir(parents=True, exist_ok=True)
         self.last = config.out / LAST
         self.network = HSMNet().to(self.device)
         self.optimizer = torch.optim.Adam(self.network.parameters(), lr=config.learning_rate, betas=(0.9, 0.999))
         self.step, self.seconds = 0, 0.0
-        self.history: dict[str, Any] = {"loss": [], "validation": []}
+        self.history: dict[str, Any] = {"loss": [], "validation": [], "dataset_validation": [],
+                                        "snapshot_scores": []}
         self._start()
         if self.step >= config.iterations:
             raise ValueError(f"nothing to train: {self.last} is at step {self.step} and iterations is "
@@ -293,10 +291,41 @@ class Trainer:
         if self.device.type == "cpu":
             self.network.use_channels_last()  # 19 % faster steps on the CPU; same function and weights
         self.model = DistributedDataParallel(self.network) if self.world_size > 1 else self.network
-        self.dataset = StereoPool(self.train_paths, augmentation=config.augmentation, seed=config.seed)
-        self.sampler = (DistributedSampler(self.dataset, num_replicas=self.world_size, rank=self.rank,
-                                           seed=config.seed) if self.world_size > 1 else None)
+        self.validation_sets: list[ValidationSet] = []
+        # Rank 0 reads the datasets into the run directory; the other processes then reuse what it stored.
+        if self.rank == 0:
+            self._read_data()
+        if self.world_size > 1:
+            dist.barrier()
+        if self.rank != 0:
+            self._read_data()
+        self.train_paths = [path for source in self.sources for path in source.paths]
+        self.dataset = StereoPool(self.train_paths, augmentation=config.augmentation, seed=config.seed,
+                                  min_known_fraction=config.min_known_fraction,
+                                  exclude_occluded=config.exclude_occluded)
+        self.sampler = SourceSampler([len(source.paths) for source in self.sources],
+                                     [source.weight for source in self.sources], seed=config.seed, rank=self.rank,
+                                     world_size=self.world_size, min_draws=config.batch_size * self.world_size)
         self._record_segment()
+
+    def _read_data(self) -> None:
+        """The training sources (pool first, then the datasets, their frames stored in the run) and,
+        on rank 0, the validation sets."""
+        config = self.config
+        self.sources = dataset_sources(config.datasets, config.dataset_weights, out=config.out,
+                                       validation_split=config.validation_split, seed=config.seed,
+                                       min_known_fraction=config.min_known_fraction,
+                                       progress=self.progress and self.rank == 0)
+        if config.train_pool is not None:
+            pool = pool_source(config.train_pool, weight=config.pool_weight)
+            if not pool.paths:
+                raise ValueError(f"no rendered pairs in {config.train_pool}")
+            self.sources.insert(0, pool)
+        if self.rank == 0:
+            self.validation_sets = validation_sets(
+                pool=config.validation_pool, pool_frames=config.validation_frames, sources=self.sources,
+                datasets=config.validation_datasets, frames=config.validation_frames, out=config.out,
+                progress=self.progress)
 
     def _start(self) -> None:
         """Resume the run, or begin a new one from ``init_weights`` (a fine-tune: its own step
@@ -324,7 +353,9 @@ class Trainer:
             "from_step": self.step, "batch_size": config.batch_size * self.world_size, "world_size": self.world_size,
             "learning_rate": config.learning_rate, "learning_rate_milestones": list(config.learning_rate_milestones),
             "learning_rate_decay": config.learning_rate_decay, "scenes": len(self.train_paths),
-            "train_pool": str(config.train_pool), "validation_pool": str(config.validation_pool),
+            "train_pool": _optional_path(config.train_pool), "validation_pool": _optional_path(config.validation_pool),
+            "sources": [source.describe() for source in self.sources],
+            "validation_sets": [validation.label for validation in self.validation_sets],
             "crops": [list(crop) for crop in config.crops], "search_ranges": list(config.search_ranges),
             "precision": config.precision,
         })
@@ -332,8 +363,12 @@ class Trainer:
     def metadata(self) -> dict[str, Any]:
         config, history = self.config, self.history
         return {
-            "data": {"train_pool": str(config.train_pool), "scenes": len(self.train_paths),
-                     "validation_scenes": len(self.validation_paths), "kind": "hsm_ros.synthetic layered + driving"},
+            "data": {"train_pool": _optional_path(config.train_pool), "scenes": len(self.train_paths),
+                     "sources": [source.describe() for source in self.sources],
+                     "validation_sets": {validation.label: len(validation.frames)
+                                         for validation in self.validation_sets},
+                     "validation_split": config.validation_split, "min_known_fraction": config.min_known_fraction,
+                     "exclude_occluded": config.exclude_occluded},
             "augmentations": config.augmentation.describe(),
             "iterations": self.step, "batch_size": config.batch_size * self.world_size,
             "crops": [list(crop) for crop in config.crops],
@@ -344,6 +379,8 @@ class Trainer:
             "learning_rate_decay": config.learning_rate_decay,
             "final_learning_rate": learning_rate_at(config, self.step),
             "training_seconds": self.seconds, "metrics": history["validation"][-1][1] if history["validation"] else {},
+            "dataset_metrics": history["dataset_validation"][-1][1] if history.get("dataset_validation") else {},
+            "snapshot_rule": SNAPSHOT_RULE, "best_snapshot": self.best_snapshot(),
             "code_version": _code_version(), "torch": str(torch.__version__), "machine": platform.platform(),
             "world_size": self.world_size, "segments": history["segments"],
         }
@@ -355,11 +392,8 @@ class Trainer:
                         training_state=state if with_training_state else None)
 
     def _batches(self, epoch: int) -> DataLoader:
-        if self.sampler is not None:
-            self.sampler.set_epoch(epoch)
-        generator = torch.Generator().manual_seed(self.config.seed * 1000 + epoch)
-        return epoch_batches(self.dataset, self.sampler or RandomSampler(self.dataset, generator=generator),
-                             batch_size=self.config.batch_size, crops=self.config.crops,
+        self.sampler.set_epoch(epoch)
+        return epoch_batches(self.dataset, self.sampler, batch_size=self.config.batch_size, crops=self.config.crops,
                              search_ranges=self.config.search_ranges, seed=self.config.seed, epoch=epoch)
 
     def _train_step(self, left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, search_range: int,
@@ -390,13 +424,39 @@ class Trainer:
         return value
 
     def _validate(self, bar: tqdm) -> None:
-        """Validation, curves, and a weights-only snapshot per validation (so the best can ship)."""
-        results = validate(self.network, self.validation_paths, search_ranges=self.config.validation_ranges,
-                           device=self.device)
-        self.history["validation"].append((self.step, results))
-        bar.write(f"step {self.step}: validation {json.dumps(results)}")
-        plot_curves(self.history, self.config.out / "curves.png")
+        """Validation of every set (see :func:`score_stages`), its snapshot-rule score, curves, and
+        a weights-only snapshot per validation (so the best can ship)."""
+        pool, datasets = None, {}
+        for validation in self.validation_sets:
+            results = score_stages(self.network, validation, search_ranges=self.config.validation_ranges,
+                                   device=self.device)
+            if validation.within_range:
+                pool = pool_summary(results)
+            else:
+                datasets[validation.label] = {"benchmark": validation.benchmark, "results": results}
+        if pool is not None:
+            self.history["validation"].append((self.step, pool))
+            bar.write(f"step {self.step}: validation {json.dumps(pool)}")
+        if datasets:
+            self.history.setdefault("dataset_validation", []).append((self.step, datasets))
+            for label, entry in datasets.items():
+                headline = HEADLINE[entry["benchmark"]]
+                scores = ", ".join(f"{search_range} px {by_stage['3']['all'][headline]:.2f}"
+                                   for search_range, by_stage in entry["results"].items())
+                bar.write(f"step {self.step}: {label}: stage-3 {headline} % {scores}")
+        if pool is not None or datasets:
+            self.history.setdefault("snapshot_scores", []).append(
+                (self.step, snapshot_score(pool=pool, datasets=datasets)))
+            plot_curves(self.history, self.config.out / "curves.png")
         self.save(self.config.out / SNAPSHOTS / f"step_{self.step:06d}.pt", with_training_state=False)
+
+    def best_snapshot(self) -> dict[str, float] | None:
+        """``{"step", "score"}`` of the validation the snapshot rule scores best, or None."""
+        scores = self.history.get("snapshot_scores", [])
+        if not scores:
+            return None
+        step, score = min(scores, key=lambda entry: (entry[1], -entry[0]))
+        return {"step": step, "score": score}
 
     def run(self) -> Path:
         """Train to ``config.iterations`` (or a stop signal); returns ``out/last.pt``."""
@@ -405,7 +465,7 @@ class Trainer:
         bar = tqdm(total=config.iterations, initial=self.step, desc="training", unit="step",
                    disable=not self.progress or self.rank != 0)
         last_saved = time.monotonic()
-        epoch = self.step * config.batch_size * self.world_size // max(1, len(self.dataset))
+        epoch = self.step // (len(self.sampler) // config.batch_size)
         signalled = False
         with _StopSignals() as signals:
             while self.step < config.iterations and not signalled:
