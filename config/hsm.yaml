@@ -31,8 +31,11 @@
     #   with hsm_ros. A runtime change is loaded and checked first, then used from the next frame; a
     #   file that does not load is refused with the reason.
     weights: ""
-    # half_precision: float16 inference (CUDA only).
-    half_precision: false
+    # precision: Network precision: 'auto' (fp16 on CUDA, bf16 on CPUs with native bf16 arithmetic
+    #   (AMX, AVX-512 BF16), fp32 elsewhere), 'fp32', 'bf16' or 'fp16' (CUDA only). Softmax,
+    #   regression and confidence are computed in float32 in every case. (one of auto, fp32, bf16,
+    #   fp16)
+    precision: "auto"
     # backend: How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, channels-
     #   last on the CPU; same results within float32 rounding) or 'eager' (as trained). (one of
     #   fast, eager)

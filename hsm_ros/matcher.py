@@ -24,6 +24,7 @@ import torch
 from torch.nn import functional as F
 
 from .checkpoint import load_network
+from .precision import resolve_precision
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
@@ -75,6 +76,9 @@ def confidence_from_entropy(entropy: np.ndarray, num_bins: float) -> np.ndarray:
     """``1 - entropy / log(num_bins)``, clipped to [0, 1], as float32."""
     return np.clip(1.0 - entropy / math.log(num_bins), 0.0, 1.0).astype(np.float32)
 
+
+#: torch dtype of each resolved precision.
+DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 def network_max_disparity(max_disparity: float, scale: float) -> int:
     """The network's search range for ``max_disparity`` input pixels at input ``scale``.
@@ -138,7 +142,10 @@ class StereoMatcher:
     Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
     ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
     "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= 1); ``confidence_threshold`` in [0, 1] (pixels
-    whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel); ``half_precision`` (CUDA only); ``backend``
+    whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel);
+    ``precision`` (one of :data:`hsm_ros.precision.PRECISIONS`: "auto" = fp16 on CUDA, bf16 on CPUs with native bf16,
+    fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
+    and entropy in float32; the resolved choice is in ``precision``); ``backend``
     (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
 
     A search range outside the ones the weights were validated at (see
@@ -156,19 +163,17 @@ class StereoMatcher:
         max_disparity: float = DEFAULT_MAX_DISPARITY,
         scale: float = 1.0,
         confidence_threshold: float = 0.0,
-        half_precision: bool = False,
+        precision: str = "auto",
         backend: str = "fast",
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         self.device = parse_device(device)
-        if half_precision and self.device.type != "cuda":
-            raise ValueError(f"half_precision needs a CUDA device, got {self.device}")
+        self.precision = resolve_precision(precision, self.device.type)
         if weights is not None and network is not None:
             raise ValueError("pass weights or network, not both")
         if metadata is not None and network is None:
             raise ValueError("metadata goes with network; a weights file brings its own")
-        self.half_precision = half_precision
         if network is None:
             network, self.metadata = load_network(weights or default_weights_path(), device=self.device)
         else:
@@ -176,8 +181,12 @@ class StereoMatcher:
         self._set_search(max_disparity, scale, confidence_threshold)
         network = network.to(self.device).eval()
         self.backend = backend
-        self.network = (optimise_for_inference(network, InferenceOptions.for_device(self.device))
-                        if backend == "fast" else network)
+        if backend == "fast":
+            network = optimise_for_inference(network, InferenceOptions.for_device(self.device))  # a copy
+        elif self.precision != "fp32":
+            network = copy.deepcopy(network)  # the caller's network stays in float32
+        self._dtype = DTYPES[self.precision]
+        self.network = network.to(self._dtype)
 
     def _set_search(self, max_disparity: float, scale: float, confidence_threshold: float) -> None:
         if not 0 < scale <= 1:
@@ -238,9 +247,7 @@ class StereoMatcher:
             left_tensor, right_tensor, max_disparity=self.network_max_disparity, last_stage=max_stage
         )
         while True:
-            # Autocast only while the network computes, not while the caller holds a result.
-            with torch.autocast(device_type=self.device.type, dtype=torch.float16, enabled=self.half_precision):
-                output = next(outputs, None)
+            output = next(outputs, None)
             if output is None:
                 return
             disparity = output.disparity[0, top_pad:, :scaled_width].float().cpu().numpy()
@@ -270,7 +277,7 @@ class StereoMatcher:
         # so that row 0 of the image sits at row top_pad of the network input.
         padded = F.pad(normalise(scaled), (0, padded_size(scaled_width) - scaled_width,
                                            padded_size(scaled_height) - scaled_height, 0))
-        return padded[None].to(self.device)
+        return padded[None].to(self.device, self._dtype)
 
     def _to_input_pixels(self, disparity: np.ndarray, confidence: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Network-resolution disparity -> input resolution and pixel units, invalid as ``inf``."""

@@ -20,6 +20,42 @@ def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
     return frozenset()
 
 
+#: The flags a benchmark records: what decides which kernels (and precisions) run fast.
+NOTABLE_CPU_FLAGS = frozenset({"avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16",
+                               "amx_int8", "avx512_fp16"})
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The first processor's model name ("AMD EPYC 9R14 ..."), empty where unknown."""
+    try:
+        text = cpuinfo.read_text()
+    except OSError:
+        return ""
+    for line in text.splitlines():
+        if line.startswith("model name"):
+            return line.partition(":")[2].strip()
+    return ""
+
+
 def cpu_has_fast_bf16(flags: frozenset[str] | None = None) -> bool:
     """True where the CPU has native bf16 arithmetic (AMX or AVX-512 BF16)."""
     return any(flag in (cpu_flags() if flags is None else flags) for flag in BF16_CPU_FLAGS)
+
+
+#: The precisions the network runs in; "auto" picks per device (:func:`resolve_precision`).
+PRECISIONS = ("auto", "fp32", "bf16", "fp16")
+
+
+def resolve_precision(precision: str, device_type: str, *, flags: frozenset[str] | None = None) -> str:
+    """``precision`` for a device of ``device_type`` ("cpu", "cuda", ...): "auto" is fp16 on CUDA,
+    bf16 on CPUs with native bf16 arithmetic (see :func:`cpu_has_fast_bf16`), fp32 elsewhere.
+    ValueError for an unknown name, or fp16 off CUDA (CPUs have no fast float16 path)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+    if precision == "auto":
+        if device_type == "cuda":
+            return "fp16"
+        return "bf16" if device_type == "cpu" and cpu_has_fast_bf16(flags) else "fp32"
+    if precision == "fp16" and device_type != "cuda":
+        raise ValueError(f"precision fp16 needs a CUDA device, got {device_type}; on the CPU use bf16 (or auto)")
+    return precision

@@ -52,9 +52,9 @@ def test_cli_eager_backend_is_the_trained_network(pair_files, tmp_path):
     left, right = pair_files
     for backend in ("eager", "fast"):
         assert main([str(left), str(right), "--out", str(tmp_path / backend), "--max-disparity", "128",
-                     "--stages", "1", "--backend", backend]) == 0
+                     "--stages", "1", "--backend", backend, "--precision", "fp32"]) == 0
     eager, fast = (np.load(tmp_path / backend / "stage_1.npy") for backend in ("eager", "fast"))
-    matcher = StereoMatcher(max_disparity=128, backend="eager")
+    matcher = StereoMatcher(max_disparity=128, backend="eager", precision="fp32")
     expected = next(matcher.stages(cv2.imread(str(left)), cv2.imread(str(right)), channel_order="bgr"))
     np.testing.assert_array_equal(eager, expected.disparity)
     assert np.abs(fast - eager).max() < 5e-3

@@ -8,7 +8,10 @@ import pytest
 import torch
 from conftest import textured_pair
 
-from hsm_ros.matcher import IMAGENET_MEAN, IMAGENET_STD, StereoMatcher, network_max_disparity, padded_size
+from hsm_ros.checkpoint import load_network
+from hsm_ros.matcher import (IMAGENET_MEAN, IMAGENET_STD, StereoMatcher, default_weights_path, network_max_disparity,
+                             padded_size)
+from hsm_ros.precision import resolve_precision
 
 
 @pytest.mark.parametrize(
@@ -32,7 +35,7 @@ def test_padded_size(extent, expected):
 def test_pad_and_crop_round_trip(random_network):
     """The matcher's output is the network's output on the top/right zero-padded input, cropped."""
     left, right = textured_pair(100, 150, shift=6)
-    matcher = StereoMatcher(network=random_network, max_disparity=128)
+    matcher = StereoMatcher(network=random_network, max_disparity=128, precision="fp32")
     results = list(matcher.stages(left, right))
     assert [result.stage for result in results] == [1, 2, 3]
 
@@ -131,8 +134,10 @@ def test_bad_settings_are_rejected(random_network):
     for threshold in (-0.1, 1.5):
         with pytest.raises(ValueError, match="confidence_threshold"):
             StereoMatcher(network=random_network, confidence_threshold=threshold)
-    with pytest.raises(ValueError, match="half_precision"):
-        StereoMatcher(network=random_network, half_precision=True)
+    with pytest.raises(ValueError, match="fp16 needs a CUDA device"):
+        StereoMatcher(network=random_network, precision="fp16")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        StereoMatcher(network=random_network, precision="int8")
     with pytest.raises(ValueError, match="device"):
         StereoMatcher(network=random_network, device="tpu")
     with pytest.raises(ValueError, match="not both"):
@@ -183,3 +188,26 @@ def test_older_checkpoints_are_validated_at_the_range_they_were_trained_at():
     assert validated_search_ranges({"search_ranges": [256, 128]}) == (128, 256)
     assert validated_search_ranges({"validated_search_ranges": [512], "search_ranges": [128]}) == (512,)
     assert validated_search_ranges({}) is None
+
+
+def test_precision_auto_follows_the_device_and_the_cpu():
+    assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "avx512_bf16"})) == "bf16"
+    assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "amx_bf16"})) == "bf16"
+    assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "fma"})) == "fp32"
+    assert resolve_precision("auto", "cuda") == "fp16"
+    assert resolve_precision("bf16", "cpu", flags=frozenset()) == "bf16"  # asked for: slow, not wrong
+
+
+@pytest.mark.parametrize("backend", ["fast", "eager"])
+def test_bf16_stays_close_to_fp32_and_leaves_the_callers_network_alone(backend):
+    network, metadata = load_network(default_weights_path())
+    left, right = textured_pair(192, 320, shift=9, seed=3)
+    exact, low = (list(StereoMatcher(network=network, metadata=metadata, max_disparity=128, precision=precision,
+                                     backend=backend).stages(left, right)) for precision in ("fp32", "bf16"))
+    assert all(parameter.dtype == torch.float32 for parameter in network.parameters()), "the caller's network was cast"
+    for a, b in zip(exact, low):
+        assert b.disparity.dtype == b.entropy.dtype == np.float32  # regression and entropy in float32
+        difference = np.abs(a.disparity - b.disparity)
+        assert np.mean(difference) < 0.3 and np.percentile(difference, 99) < 2.0, (
+            f"stage {a.stage}: mean {np.mean(difference):.3f}, p99 {np.percentile(difference, 99):.3f} px")
+        assert 0 < np.mean(difference), "bf16 gave the fp32 result: it did not run in bf16"

@@ -24,6 +24,7 @@ class StubMatcher:
     """Stages that take known times; stage k's disparity is 10 k everywhere."""
 
     range_warning = None
+    precision = "fp32"
 
     def __init__(self, durations_s: dict[int, float]) -> None:
         self.durations_s = durations_s
@@ -257,7 +258,7 @@ def test_invalid_parameters_are_refused_with_a_reason(session, reference_dir, tm
         (Parameter("confidence_threshold", value=1.5), ""),  # rclpy enforces the declared range
         (Parameter("weights", value=str(tmp_path / "broken.pt")), "broken.pt"),
         (Parameter("weights", value=str(tmp_path / "absent.pt")), "no such checkpoint file"),
-        (Parameter("half_precision", value=True), "CUDA"),
+        (Parameter("precision", value="fp16"), "CUDA"),
         (Parameter("device", value="cuda:3"), "CUDA is not available"),
     ]
     for parameter, reason in cases:

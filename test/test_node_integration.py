@@ -4,6 +4,7 @@ that deliver nothing, diagnostics under sim time, camera_info checks and a quiet
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
@@ -23,6 +24,7 @@ from sensor_msgs.msg import CompressedImage, Image
 
 from hsm_ros.bag.io import BagReader
 from hsm_ros.bag.make import make_bag
+from hsm_ros.bench.node import RELIABLE_INPUTS
 from hsm_ros.matcher import MatchResult, StereoMatcher
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.compressed import decode_compressed
@@ -37,6 +39,7 @@ class StubMatcher:
     """Stage k's disparity is 10 k everywhere, after ``durations_s[k]``."""
 
     range_warning = None
+    precision = "fp32"
 
     def __init__(self, durations_s: dict[int, float] | None = None) -> None:
         self.durations_s = durations_s or {}
@@ -383,9 +386,16 @@ def test_an_empty_frame_id_is_processed(session):
     assert node.statistics.frames_rejected == 0
 
 
-def test_ctrl_c_mid_frame_stops_quietly():
+@pytest.mark.parametrize(("parent", "sent"), [("terminal", signal.SIGINT), ("script", signal.SIGINT),
+                                              ("launch", signal.SIGTERM)])
+def test_ctrl_c_mid_frame_stops_quietly(parent, sent):
+    """Ctrl-C in a terminal; SIGINT to a script's background job (which starts with SIGINT
+    ignored); SIGTERM, as a launch system sends it."""
     session = RosSession()
-    node = NodeProcess(session, ["-p", "max_disparity:=128"])  # the shipped weights: stages take a while
+    reliable = [argument for topic in RELIABLE_INPUTS  # a lost pair would leave nothing to interrupt
+                for argument in ("-p", f"qos_overrides./{topic}.subscription.reliability:=reliable")]
+    node = NodeProcess(session, ["-p", "max_disparity:=128", *reliable],  # the shipped weights: stages take a while
+                       ignore_sigint=parent == "script")
     try:
         client = StereoClient(session)
         client.wait_for_subscribers(timeout_s=60)
@@ -393,7 +403,7 @@ def test_ctrl_c_mid_frame_stops_quietly():
         client.publish_pair(left, right, stamp_ns=1_000, infos=camera_infos(640, 480))
         client.wait_for("disparity/stage_1", 1, timeout_s=60)
         started = time.monotonic()
-        code = node.stop()  # SIGINT while stages 2 and 3 are computed
+        code = node.stop(sent)  # while stages 2 and 3 are computed
         stopped_in = time.monotonic() - started
     finally:
         if node.process.poll() is None:

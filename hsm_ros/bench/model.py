@@ -11,6 +11,7 @@ this machine can do each stage gets.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import platform
@@ -24,9 +25,10 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from ..matcher import BACKENDS, normalise
+from ..matcher import BACKENDS, DTYPES, normalise
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
+from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model, resolve_precision
 
 
 
@@ -103,19 +105,14 @@ def matmul_rate(*, device: torch.device, dtype: torch.dtype = torch.float32, rep
     return 2 * size**3 / best / 1e9
 
 
-def _timed_run(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int,
-               half_precision: bool) -> Iterator[tuple[int, float, torch.Tensor, int]]:
+def _timed_run(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int
+               ) -> Iterator[tuple[int, float, torch.Tensor, int]]:
     """Yield (stage, latency s, disparity, peak bytes) for one pass; peak memory on CUDA only."""
     device = left.device
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     started = device_clock(device)
-    outputs = network.stages(left, right, max_disparity=max_disparity)
-    while True:
-        with torch.autocast(device_type=device.type, dtype=torch.float16, enabled=half_precision):
-            output = next(outputs, None)
-        if output is None:
-            return
+    for output in network.stages(left, right, max_disparity=max_disparity):
         latency = device_clock(device) - started
         peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else 0
         yield output.stage, latency, output.disparity.float(), peak
@@ -134,39 +131,42 @@ def run(
     warmup: int,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Median per-stage latency of every (size, backend, precision), with ratios to the first row."""
-    if device.type != "cuda" and "fp16" in precisions:
-        raise ValueError(f"fp16 needs a CUDA device, got {device}")
+    """Median per-stage latency of every (size, backend, precision), with ratios to the first row.
+    ``precisions`` are names of :data:`hsm_ros.precision.PRECISIONS` ("auto" is resolved for
+    ``device``); the network runs cast to each, as :class:`hsm_ros.StereoMatcher` runs it."""
+    precisions = list(dict.fromkeys(resolve_precision(precision, device.type) for precision in precisions))
     if repeats < 1 or warmup < 0:
         raise ValueError(f"need repeats >= 1 and warmup >= 0, got {repeats}, {warmup}")
     network = network.to(device).eval()
     variants = [("baseline", "fp32")] if baseline else []
     variants += [(backend, precision) for backend in backends for precision in precisions]
     report: dict[str, Any] = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+        "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
+                    "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS),
                     "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(), "torch": str(torch.__version__),
                     "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"},
-        "matmul_gflops": {"fp32": matmul_rate(device=device)},
+        "matmul_gflops": {precision: matmul_rate(device=device, dtype=DTYPES[precision])
+                          for precision in dict.fromkeys(["fp32", *precisions])},
         "date": time.strftime("%Y-%m-%d"),
         "max_disparity": max_disparity, "repeats": repeats, "warmup": warmup, "rows": [],
     }
-    if "fp16" in precisions:
-        report["matmul_gflops"]["fp16"] = matmul_rate(device=device, dtype=torch.float16)
     bar = tqdm(total=len(sizes) * len(variants) * (repeats + warmup), desc="hsm_bench model", unit="run",
                disable=not progress)
     for width, height in sizes:
-        left, right = benchmark_inputs(width, height, device=device)
-        flops = stage_flops(network, left, right, max_disparity=max_disparity)
+        inputs = benchmark_inputs(width, height, device=device)
+        flops = stage_flops(network, *inputs, max_disparity=max_disparity)
         reference: dict[int, torch.Tensor] = {}
         first_latency: dict[int, float] = {}
         for backend, precision in variants:
             model = build_backend(network, backend)
+            if precision != "fp32":
+                model = (copy.deepcopy(model) if model is network else model).to(DTYPES[precision])
+            left, right = (tensor.to(DTYPES[precision]) for tensor in inputs)
             latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
             peaks: dict[int, int] = {}
             disparities: dict[int, torch.Tensor] = {}
             for repeat in range(warmup + repeats):
-                for stage, latency, disparity, peak in _timed_run(model, left, right, max_disparity=max_disparity,
-                                                                  half_precision=precision == "fp16"):
+                for stage, latency, disparity, peak in _timed_run(model, left, right, max_disparity=max_disparity):
                     if repeat >= warmup:
                         latencies[stage].append(latency)
                     peaks[stage], disparities[stage] = max(peak, peaks.get(stage, 0)), disparity
@@ -195,7 +195,8 @@ def format_table(report: dict[str, Any]) -> str:
     machine = report["machine"]
     rates = ", ".join(f"{precision} {rate:.0f} GFLOP/s" for precision, rate in report["matmul_gflops"].items())
     lines = [
-        f"{machine['device']} ({machine['processor']}, {machine['threads']} threads), torch {machine['torch']}, "
+        f"{machine['device']} ({machine['processor']}; {' '.join(machine['cpu_flags'])}; {machine['threads']} threads), "
+        f"torch {machine['torch']}, "
         f"D = {report['max_disparity']}, median of {report['repeats']} after {report['warmup']} warm-up; "
         f"large matrix product: {rates}; speed-up and max |difference| relative to {report['reference_row']}",
         "",

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from ..matcher import BACKENDS
+from ..precision import PRECISIONS
 from . import parse_size
 
 
@@ -37,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="also time the published way (loop-built volume, unfused batch norm) as the first row")
     model.add_argument("--ablation", action="store_true",
                        help="also time fast with each of its rewrites switched off in turn (CPU)")
-    model.add_argument("--precision", nargs="+", default=["fp32"], choices=("fp32", "fp16"),
-                       help="fp16 = autocast, CUDA only (default fp32)")
+    model.add_argument("--precision", nargs="+", default=["fp32", "auto"], choices=PRECISIONS,
+                       help="precisions to time (default fp32 and auto: bf16 on CPUs with native bf16, fp16 on "
+                            "CUDA; a repeated precision is timed once)")
     model.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     model.add_argument("--repeats", type=int, default=5, help="timed runs per row (default 5)")
     model.add_argument("--warmup", type=int, default=1, help="untimed runs first (default 1)")

@@ -14,6 +14,7 @@ import torch
 from ..checkpoint import CheckpointError
 from ..matcher import BACKENDS, DEFAULT_MAX_DISPARITY, SearchRangeWarning, StereoMatcher
 from ..model import STAGES, HSMNet
+from ..precision import PRECISIONS
 from ..visualize import colorize_disparity
 
 
@@ -40,7 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="mark pixels whose confidence (1 - entropy / log(bins), in [0, 1]) is below this "
                              "invalid (inf); default 0 keeps every pixel")
     parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (default cpu)")
-    parser.add_argument("--half", action="store_true", help="float16 inference (CUDA only)")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="auto (default): fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, AVX-512 BF16), "
+                             "fp32 elsewhere")
     parser.add_argument("--backend", default="fast", choices=BACKENDS,
                         help="fast (batch norm folded, oneDNN, channels-last) or eager (as trained); default fast")
     return parser
@@ -80,13 +83,14 @@ def main(argv: list[str] | None = None) -> int:
                 max_disparity=args.max_disparity,
                 scale=args.scale,
                 confidence_threshold=args.confidence_threshold,
-                half_precision=args.half,
+                precision=args.precision,
                 backend=args.backend,
             )
         if matcher.range_warning is not None:
             print(f"hsm_disparity: warning: {matcher.range_warning}", file=sys.stderr)
         args.out.mkdir(parents=True, exist_ok=True)
-        print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}")
+        print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}, "
+              f"precision {matcher.precision}")
         print(f"{'stage':>5} {'volume':>7} {'stage ms':>9} {'total ms':>9}  file")
         for result in matcher.stages(left, right, channel_order="bgr", max_stage=args.stages):
             stem = args.out / f"stage_{result.stage}"

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from ..perturb import PERTURBATIONS
+from ..precision import PRECISIONS
 
 DEFAULT_MAX_DISPARITY = 128.0
 
@@ -30,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
                              f"else {DEFAULT_MAX_DISPARITY:g})")
     parser.add_argument("--scale", type=float, default=1.0, help="input scale (default 1)")
     parser.add_argument("--frames", type=int, help="evaluate at most N frames")
+    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
+                        help="network precision: auto (default; bf16 on CPUs with native bf16, fp16 on CUDA), "
+                             "fp32, bf16, fp16")
     parser.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM (Middlebury's SGBM2 settings)")
     parser.add_argument("--gt-scale", type=float,
                         help="Middlebury 2001/2003 ground-truth factor for scenes it does not know by name")
@@ -64,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
             torch.manual_seed(0)
             network = HSMNet()
-        matcher = StereoMatcher(weights=args.weights, network=network, max_disparity=max_disparity, scale=args.scale)
+        matcher = StereoMatcher(weights=args.weights, network=network, max_disparity=max_disparity, scale=args.scale,
+                                precision=args.precision)
         if args.perturb:
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
             report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,

@@ -124,7 +124,8 @@ def evaluate(dataset: Dataset, *, matcher: StereoMatcher, out: str | Path, sgbm:
                                       "max": float(np.max(latencies[name]))}
     report = {
         "dataset": str(dataset.path), "format": dataset.format, "benchmark": dataset.benchmark, "frames": count,
-        "max_disparity": matcher.network_max_disparity / matcher.scale, "scale": matcher.scale, "methods": methods,
+        "max_disparity": matcher.network_max_disparity / matcher.scale, "scale": matcher.scale,
+        "precision": matcher.precision, "methods": methods,
     }
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
     (out / "report.md").write_text(format_report(report) + "\n")
@@ -143,6 +144,7 @@ def format_report(report: dict[str, Any]) -> str:
     columns = SCORERS[report["benchmark"]].columns
     lines = [f"# Evaluation of {report['dataset']} ({report['format']})", "",
              f"{report['frames']} frames, search range {report['max_disparity']:g} px, input scale {report['scale']:g}, "
+             f"precision {report['precision']}, "
              f"{report['benchmark']} metrics. A missing prediction counts as wrong"
              + (" (after KITTI's background interpolation)." if report["benchmark"] == "kitti" else ".")]
     first = next(iter(report["methods"].values()))

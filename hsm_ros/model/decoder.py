@@ -26,9 +26,12 @@ class VolumetricPyramidPooling(nn.Module):
         # Unlike the 2D SPP, the published network gives the finest pool size to the first branch.
         pool_sizes = pyramid_pool_sizes(min(size))
         total = x
+        # torch has no bfloat16 CPU kernel for avg_pool3d on this layout: pool in float32 (cheap
+        # next to the convolutions) and go on in the input's precision.
+        pooling_input = x.float() if x.dtype == torch.bfloat16 and x.device.type == "cpu" else x
         for branch, pool_size in zip(self.branches, pool_sizes):
             window = tuple(extent // pool_size for extent in size)
-            pooled = branch(F.avg_pool3d(x, window, stride=window))
+            pooled = branch(F.avg_pool3d(pooling_input, window, stride=window).to(x.dtype))
             total = total + 0.25 * F.interpolate(pooled, size=size, mode="trilinear", align_corners=False)
         return F.relu(total / 2.0)
 

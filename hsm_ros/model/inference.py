@@ -45,14 +45,16 @@ class InferenceOptions:
 
 
 class OneDnnConv3d(nn.Conv3d):
-    """``nn.Conv3d`` that always runs oneDNN for float32 CPU tensors (any batch or volume size).
+    """``nn.Conv3d`` that always runs oneDNN for float32 and bfloat16 CPU tensors (any batch or
+    volume size; bfloat16 where the weights are bfloat16 too).
 
-    Same parameters, shapes and results (within float32 rounding) as ``nn.Conv3d``; other
-    devices and dtypes (CUDA, fp16 under autocast) take the ordinary path.
+    Same parameters, shapes and results (within rounding) as ``nn.Conv3d``; other devices and
+    dtypes take the ordinary path.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.device.type != "cpu" or x.dtype != torch.float32 or self.padding_mode != "zeros":
+        if (x.device.type != "cpu" or x.dtype not in (torch.float32, torch.bfloat16) or x.dtype != self.weight.dtype
+                or self.padding_mode != "zeros"):
             return super().forward(x)
         if not (x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last_3d)):
             x = x.contiguous()

@@ -114,7 +114,9 @@ class HSMNet(nn.Module):
             # Stage 1 regresses over the 1/32 volume's own bins, as the published test path
             # does; the 1/64 head (stage 0) goes through D/16 bins, as it is supervised.
             num_bins = max_disparity // 32 if stage == 1 else max_disparity // 16
-            probabilities = F.softmax(_upsample_cost(cost, num_bins=num_bins, size=size), dim=1)
+            # Softmax, regression and entropy in float32 whatever the network's precision: a
+            # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
+            probabilities = F.softmax(_upsample_cost(cost.float(), num_bins=num_bins, size=size), dim=1)
             bin_spacing = max_disparity / num_bins
             disparity = expected_disparity(probabilities, bin_spacing=bin_spacing)
             entropy = distribution_entropy(probabilities)

@@ -148,9 +148,10 @@ class StereoClient:
 
 
 class NodeProcess:
-    """The installed ``hsm_node`` running as its own process on ``session``'s DDS domain."""
+    """The installed ``hsm_node`` running as its own process on ``session``'s DDS domain; with
+    ``ignore_sigint`` it starts with SIGINT ignored, as a background job of a shell script does."""
 
-    def __init__(self, session: RosSession, ros_arguments: list[str]) -> None:
+    def __init__(self, session: RosSession, ros_arguments: list[str], *, ignore_sigint: bool = False) -> None:
         executable = shutil.which("hsm_node", path=str(Path(sys.executable).parent)) or shutil.which("hsm_node")
         if executable is None:
             raise FileNotFoundError("hsm_node is not installed (pip install -e '.[ros]' or colcon build)")
@@ -158,12 +159,14 @@ class NodeProcess:
             [executable, "--ros-args", *ros_arguments],
             env={**os.environ, "ROS_DOMAIN_ID": str(session.domain_id)},
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None,
         )
         self.log = ""
 
-    def stop(self) -> int:
-        """Interrupt it as Ctrl-C would; its exit status (its output is in ``log``)."""
-        self.process.send_signal(signal.SIGINT)
+    def stop(self, sent: signal.Signals = signal.SIGINT) -> int:
+        """Interrupt it as Ctrl-C would (or with another signal); its exit status (its output is
+        in ``log``)."""
+        self.process.send_signal(sent)
         try:
             self.log, _ = self.process.communicate(timeout=20)
         except subprocess.TimeoutExpired:

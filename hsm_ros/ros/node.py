@@ -10,6 +10,7 @@ warm up, activate = subscribe and publish, deactivate, cleanup, shutdown).
 from __future__ import annotations
 
 import math
+import signal
 import sys
 import threading
 import time
@@ -57,6 +58,8 @@ LIMITS = HealthLimits()
 class Matcher(Protocol):
     #: Why the search range is one the weights were not validated at, or None.
     range_warning: str | None
+    #: The precision the network runs in ("fp32", "bf16", "fp16").
+    precision: str
 
     def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: str, max_stage: int) -> Any: ...
 
@@ -130,7 +133,7 @@ class NetworkMatcherFactory:
                 max_disparity=settings.max_disparity,
                 scale=settings.input_scale,
                 confidence_threshold=settings.confidence_threshold,
-                half_precision=settings.half_precision,
+                precision=settings.precision,
                 backend=settings.backend,
             )
         self._networks = {key: loaded}  # keep only the network in use
@@ -155,7 +158,7 @@ def _input_qos(depth: int) -> QoSProfile:
 
 def _workload(size: tuple[int, int], settings: NodeSettings) -> tuple:
     """Everything that sets a stage's cost: the deadline rule keeps its estimates per workload."""
-    return (*size, settings.max_disparity, settings.input_scale, settings.half_precision, settings.backend,
+    return (*size, settings.max_disparity, settings.input_scale, settings.precision, settings.backend,
             settings.device)
 
 
@@ -250,7 +253,8 @@ class HsmBehaviour:
             self._outputs, self._input_subscriptions, self._active = outputs, subscriptions, True
             self.statistics.last_input_monotonic_s = time.monotonic()
         self.get_logger().info(
-            f"ready: device {settings.device}, weights {settings.weights or 'shipped default'}, "
+            f"ready: device {settings.device}, precision {self._matcher.precision}, "
+            f"weights {settings.weights or 'shipped default'}, "
             f"{self._matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
             f"in: {', '.join(subscription.topic_name for subscription in subscriptions)}; "
             f"out: {', '.join(outputs.topics())}"
@@ -667,7 +671,11 @@ def _run(node_class: type, program: str, args: list[str] | None) -> int:
         return 0
     use_large_data_transport()
     # rclpy's own SIGINT handler shuts the context down under the worker's feet (its next publish
-    # fails); a KeyboardInterrupt instead lets the node stop its worker first.
+    # fails); a KeyboardInterrupt instead lets the node stop its worker first. Installed
+    # explicitly: a background job of a script starts with SIGINT ignored, and Python then keeps it
+    # ignored. SIGTERM (what a launch system sends after SIGINT) ends the node the same way.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..matcher import DEFAULT_MAX_DISPARITY
+from ..precision import PRECISIONS
 
 
 @dataclass(frozen=True)
@@ -45,7 +46,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("weights", "", "Checkpoint file (published HSM .tar or hsm_train output); empty = the "
                   "weights shipped with hsm_ros. A runtime change is loaded and checked first, then used "
                   "from the next frame; a file that does not load is refused with the reason."),
-    ParameterSpec("half_precision", False, "float16 inference (CUDA only)."),
+    ParameterSpec("precision", "auto", "Network precision: 'auto' (fp16 on CUDA, bf16 on CPUs with native bf16 "
+                  "arithmetic (AMX, AVX-512 BF16), fp32 elsewhere), 'fp32', 'bf16' or 'fp16' (CUDA only). Softmax, "
+                  "regression and confidence are computed in float32 in every case.", choices=PRECISIONS),
     ParameterSpec("backend", "fast", "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
                   "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
                   choices=("fast", "eager")),
@@ -77,7 +80,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
 #: Parameters that need another network (a load, and the inference rewrites): a new matcher.
-NETWORK_PARAMETERS = ("weights", "device", "half_precision", "backend")
+NETWORK_PARAMETERS = ("weights", "device", "precision", "backend")
 #: Parameters of the search alone: the matcher keeps its network (``StereoMatcher.with_search``).
 SEARCH_PARAMETERS = ("max_disparity", "input_scale", "confidence_threshold")
 
@@ -145,7 +148,7 @@ class NodeSettings:
     confidence_threshold: float
     device: str
     weights: str
-    half_precision: bool
+    precision: str
     backend: str
     warmup_size: str
     approximate_sync: bool
