@@ -42,7 +42,7 @@ def test_bad_size_is_an_argument_error(capsys):
 def test_model_benchmark_table_and_json(tmp_path, capsys):
     report_path = tmp_path / "model.json"
     code = main(["model", "--sizes", "192x128", "--baseline", "--backend", "eager", "fast", "--repeats", "1",
-                 "--warmup", "0", "--threads", "1", "--json", str(report_path)])
+                 "--warmup", "0", "--threads", "1", "--precision", "fp32", "--json", str(report_path)])
     assert code == 0
     report = json.loads(report_path.read_text())
     assert report["machine"]["threads"] == 1 and report["matmul_gflops"]["fp32"] > 0
@@ -59,6 +59,19 @@ def test_model_benchmark_table_and_json(tmp_path, capsys):
     assert rows[2]["gflop"] > rows[1]["gflop"] and rows[2]["gflop"] > rows[0]["gflop"] / 2
     assert all(row["speedup"] == 1.0 and row["max_abs_difference_px"] == 0.0 for row in rows[:3])
     assert "| 192x128 | fast | fp32 | 3 |" in capsys.readouterr().out
+
+
+def test_model_benchmark_times_each_precision_and_records_the_cpu(tmp_path):
+    report_path = tmp_path / "model.json"
+    assert main(["model", "--sizes", "192x128", "--repeats", "1", "--warmup", "0", "--precision", "fp32", "bf16",
+                 "fp32", "--json", str(report_path)]) == 0
+    report = json.loads(report_path.read_text())
+    assert [(row["precision"], row["stage"]) for row in report["rows"]] == [
+        (precision, stage) for precision in ("fp32", "bf16") for stage in (1, 2, 3)]
+    assert set(report["matmul_gflops"]) == {"fp32", "bf16"}
+    assert report["machine"]["processor"] and isinstance(report["machine"]["cpu_flags"], list)
+    for row in report["rows"][3:]:
+        assert 0 < row["max_abs_difference_px"] < 4.0, row  # bf16 differs from fp32, but not by much
 
 
 @pytest.mark.parametrize(("arguments", "message"), [
