@@ -11,13 +11,21 @@ from hsm_ros.cli.bench import main
 def test_node_benchmark_report(tmp_path, reference_dir, capsys):
     report_path = tmp_path / "report.json"
     sample = Path(__file__).resolve().parents[1] / "bags" / "sample"
-    code = main(["node", str(sample), "--weights", str(reference_dir / "random_official.tar"), "--frames", "1",
-                 "--deadline-ms", "0", "--json", str(report_path)])
+    code = main(["node", str(sample), "--weights", str(reference_dir / "random_official.tar"), "--frames", "2",
+                 "--deadline-ms", "0", "1000", "--load", "0", "1", "--json", str(report_path)])
     assert code == 0
     report = json.loads(report_path.read_text())
-    assert report["size"] == [240, 320] and report["frames"] == 1 and report["max_disparity"] == "node default"
-    node = report["node"]["0.0"]
-    assert node["frames_answered"] == 3 and node["frames_lost"] == 0  # 1 frame after 2 warm-up frames
+    assert report["size"] == [240, 320] and report["frames"] == 2 and report["max_disparity"] == "node default"
+    assert [(run["load"], run["deadline_ms"]) for run in report["runs"]] == [(0, 0.0), (0, 1000.0), (1, 0.0),
+                                                                             (1, 1000.0)]
+    node = report["runs"][0]
+    assert node["lateness_ms"] is None and report["runs"][1]["lateness_ms"]["p99"] < 0, "1 s is plenty here"
+    assert report["runs"][1]["miss_share"] == 0.0
+    # The node's timeline adds up to what the subscriber measured for `disparity`.
+    timeline = sum(node["timeline_ms"][step]["p50"] for step in node["timeline_ms"])
+    assert all(node["timeline_ms"][step]["p50"] >= 0 for step in node["timeline_ms"])
+    assert 0.5 * timeline < node["stages"]["3"]["p50"] * 1e3 < 2 * timeline
+    assert node["frames_answered"] == 4 and node["frames_lost"] == 0  # 2 frames after 2 warm-up frames
     for stage in ("1", "2", "3"):
         matcher, through_dds = report["matcher"][stage]["p50"], node["stages"][stage]["p50"]
         assert 0 < matcher < 60 and 0 < through_dds < 60
@@ -29,7 +37,7 @@ def test_node_benchmark_report(tmp_path, reference_dir, capsys):
     assert node["accuracy"]["disparity"] == node["accuracy"]["stage 3"]
     assert all(10 < values["bad4"] <= 100 for values in node["accuracy"].values())
     output = capsys.readouterr().out
-    assert "| 0 | 3 |" in output and "| 0 | disparity |" in output
+    assert "| 0 | 0 | 3 |" in output and "| 0 | 0 | disparity |" in output and "| 1 | 1000 |" in output
 
 
 def test_bad_size_is_an_argument_error(capsys):

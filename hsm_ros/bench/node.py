@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 import platform
+import subprocess
+import sys
 from typing import Any
 
 import numpy as np
@@ -19,12 +21,15 @@ from ..datasets.frame import Frame
 from ..matcher import StereoMatcher
 from ..metrics import disparity_metrics
 from ..model import STAGES
+from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
 from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
 
 RELIABLE_INPUTS = ("left/image_rect", "right/image_rect", "left/camera_info", "right/camera_info")
-MEASURED = ("disparity", *(f"disparity/stage_{stage}" for stage in STAGES[1:]))
+MEASURED = ("disparity", "disparity/info", *(f"disparity/stage_{stage}" for stage in STAGES[1:]))
+#: The matcher-alone reference runs at most this many frames (its spread is small).
+MATCHER_FRAMES = 40
 
 
 def percentiles(values: list[float], points: tuple[int, ...] = (50, 90, 99)) -> dict[str, float]:
@@ -45,13 +50,39 @@ def matcher_latencies(frames: list[Frame], *, weights: str, max_disparity: int |
     return latencies
 
 
+class CpuLoad:
+    """``processes`` busy loops at normal priority for as long as the ``with`` block runs: the
+    competing load of a robot's other nodes."""
+
+    def __init__(self, processes: int) -> None:
+        if processes < 0:
+            raise ValueError(f"load must be 0 or more processes, got {processes}")
+        self.processes = processes
+        self._running: list[subprocess.Popen] = []
+
+    def __enter__(self) -> CpuLoad:
+        self._running = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(self.processes)]
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        for process in self._running:
+            process.kill()
+            process.wait()
+
+
+#: A frame's time from the pair's publication to ``disparity`` at the subscriber, in steps: the
+#: node's timeline (``disparity/info``) on the clock both processes share. "to subscriber" is
+#: conversion, serialisation, DDS and the subscriber's deserialisation of ``disparity``.
+TIMELINE = ("input transport", "queued", "decoded", "computed", "to subscriber")
+
+
 def node_latencies(
     frames: list[Frame], *, weights: str, max_disparity: int | None, deadline_ms: float, warmup: int,
-    timeout_s: float = 60
+    load: int = 0, timeout_s: float = 60
 ) -> dict[str, Any]:
-    """Run hsm_node in its own process and time every frame through DDS, one frame at a time;
-    score what the subscriber receives against each frame's ground truth. ``max_disparity`` None
-    leaves the node's default."""
+    """Run hsm_node in its own process and time every frame through DDS, one frame at a time,
+    with ``load`` busy processes competing; score what the subscriber receives against each
+    frame's ground truth. ``max_disparity`` None leaves the node's default."""
     # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
     # the node's default, may drop a camera-sized image between processes).
     arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}"]
@@ -65,6 +96,7 @@ def node_latencies(
     scores: dict[str, list[dict[str, float]]] = {}
     final_latencies: list[float] = []
     final_stages: list[int] = []
+    timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
     lost = 0
     try:
         # Only what is measured: the node computes its other outputs only for a subscriber.
@@ -72,29 +104,39 @@ def node_latencies(
         client.wait_for_subscribers(timeout_s=timeout_s)
         height, width = frames[0].left.shape[:2]
         infos = stereo_camera_infos(width=width, height=height, focal_length=width, baseline=0.1)
-        for index, frame in enumerate(tqdm(frames, desc=f"node, deadline {deadline_ms:g} ms", unit="frame")):
-            stamp_ns = (index + 1) * 100_000_000
-            published_at = client.publish_pair(frame.left, frame.right, stamp_ns, infos=infos)
-            try:
-                client.wait_for("disparity", index + 1 - lost, timeout_s=timeout_s)
-            except TimeoutError:
-                lost += 1  # best effort: a frame may be lost on the way; the run goes on
-                continue
-            if index < warmup:
-                continue
-            arrivals = {}
-            for stage in STAGES[1:]:
-                for message, received_at in client.received[f"disparity/stage_{stage}"]:
-                    if header_stamp_ns(message.header) == stamp_ns:
-                        arrivals[stage] = received_at - published_at
-                        scores.setdefault(f"stage {stage}", []).append(
-                            disparity_metrics(disparity_array(message), frame.ground_truth))
-            for stage, latency in arrivals.items():
-                stage_latencies[stage].append(latency)
-            final, received_at = client.received["disparity"][-1]
-            final_latencies.append(received_at - published_at)
-            final_stages.append(max(arrivals))
-            scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
+        with CpuLoad(load):
+            for index, frame in enumerate(tqdm(frames, desc=f"node, deadline {deadline_ms:g} ms, load {load}",
+                                               unit="frame")):
+                stamp_ns = (index + 1) * 100_000_000
+                published_at = client.publish_pair(frame.left, frame.right, stamp_ns, infos=infos)
+                try:
+                    # disparity/info follows disparity and carries the node's timeline of the frame.
+                    client.wait_for("disparity/info", index + 1 - lost, timeout_s=timeout_s)
+                except TimeoutError:
+                    lost += 1  # a frame may be lost on the way; the run goes on
+                    continue
+                if index < warmup:
+                    continue
+                arrivals = {}
+                for stage in STAGES[1:]:
+                    for message, received_at in client.received[f"disparity/stage_{stage}"]:
+                        if header_stamp_ns(message.header) == stamp_ns:
+                            arrivals[stage] = received_at - published_at
+                            scores.setdefault(f"stage {stage}", []).append(
+                                disparity_metrics(disparity_array(message), frame.ground_truth))
+                for stage, latency in arrivals.items():
+                    stage_latencies[stage].append(latency)
+                final, received_at = client.received["disparity"][-1]
+                final_latencies.append(received_at - published_at)
+                final_stages.append(max(arrivals))
+                info = {value.key: value.value for value in client.messages("disparity/info")[-1].status[0].values}
+                arrival_s = float(info["arrival monotonic s"])
+                marks_ms = [0.0, float(info["queued ms"]), float(info["decoded ms"]),
+                            float(info[f"stage {info['stage']} ms"]), (received_at - arrival_s) * 1e3]
+                timeline["input transport"].append((arrival_s - published_at) * 1e3)
+                for step, start, end in zip(TIMELINE[1:], marks_ms, marks_ms[1:]):
+                    timeline[step].append(end - start)
+                scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
     finally:
         node.stop()
         session.close()
@@ -103,70 +145,94 @@ def node_latencies(
     accuracy = {name: {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
                 for name, runs in scores.items()}
     return {"stages": stage_latencies, "final": final_latencies, "final_stages": final_stages, "lost": lost,
-            "accuracy": accuracy}
+            "accuracy": accuracy, "timeline_ms": timeline}
 
 
-def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int
-        ) -> dict:
-    """The whole benchmark: the matcher alone, then the node once per deadline."""
-    alone = matcher_latencies(frames, weights=weights, max_disparity=max_disparity, warmup=warmup)
+def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
+        loads: list[int] = (0,)) -> dict:
+    """The whole benchmark: the matcher alone, then the node once per (load, deadline)."""
+    alone = matcher_latencies(frames[:MATCHER_FRAMES + warmup], weights=weights, max_disparity=max_disparity,
+                              warmup=warmup)
     report: dict[str, Any] = {
-        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count()},
+        "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
+                    "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()},
         "frames": len(frames) - warmup,
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
         "matcher": {stage: percentiles(values) for stage, values in alone.items()},
-        "node": {},
+        "runs": [],
     }
-    for deadline_ms in deadlines_ms:
-        measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                                  warmup=warmup)
-        overshoot = [latency - deadline_ms / 1e3 for latency in measured["final"]] if deadline_ms > 0 else []
-        report["node"][deadline_ms] = {
-            "stages": {stage: percentiles(values) for stage, values in measured["stages"].items()},
-            "overhead_p50": {
-                stage: percentiles(values)["p50"] - report["matcher"][stage]["p50"]
-                for stage, values in measured["stages"].items() if values
-            },
-            "final_stage_share": {
-                stage: measured["final_stages"].count(stage) / max(1, len(measured["final_stages"]))
-                for stage in STAGES[1:]
-            },
-            "deadline_overshoot_p99": percentiles(overshoot)["p99"] if overshoot else None,
-            "frames_lost": measured["lost"],
-            "frames_answered": len(frames) - measured["lost"],
-            "accuracy": measured["accuracy"],
-        }
+    for load in loads:
+        for deadline_ms in deadlines_ms:
+            measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
+                                      warmup=warmup, load=load)
+            lateness_ms = [latency * 1e3 - deadline_ms for latency in measured["final"]] if deadline_ms > 0 else []
+            report["runs"].append({
+                "load": load,
+                "deadline_ms": deadline_ms,
+                "stages": {stage: percentiles(values) for stage, values in measured["stages"].items()},
+                "overhead_p50": {
+                    stage: percentiles(values)["p50"] - report["matcher"][stage]["p50"]
+                    for stage, values in measured["stages"].items() if values
+                },
+                "final_stage_share": {
+                    stage: measured["final_stages"].count(stage) / max(1, len(measured["final_stages"]))
+                    for stage in STAGES[1:]
+                },
+                "lateness_ms": percentiles(lateness_ms) if lateness_ms else None,
+                "miss_share": float(np.mean([value > 0 for value in lateness_ms])) if lateness_ms else None,
+                "timeline_ms": {step: percentiles(values) for step, values in measured["timeline_ms"].items()},
+                "frames_lost": measured["lost"],
+                "frames_answered": len(frames) - measured["lost"],
+                "accuracy": measured["accuracy"],
+            })
     return report
 
 
 def format_table(report: dict) -> str:
-    """The report as a Markdown table (milliseconds)."""
+    """The report as Markdown tables (milliseconds)."""
     height, width = report["size"]
+    machine = report["machine"]
     lines = [
         f"hsm_node end to end through DDS vs the matcher alone: {width}x{height}, D={report['max_disparity']}, "
-        f"{report['frames']} frames, {report['machine']['cpus']} CPUs, {report['machine']['platform']}",
+        f"{report['frames']} frames per run, {machine['processor']} ({' '.join(machine['cpu_flags'])}), "
+        f"{machine['cpus']} CPUs, {machine['platform']}",
         "",
-        "| deadline ms | stage | matcher p50 | node p50 | node p90 | node p99 | overhead p50 | final share |"
-        " overshoot p99 | frames lost |",
+        "| load | deadline ms | stage | matcher p50 | node p50 | node p90 | node p99 | overhead p50 | final share |"
+        " frames lost |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for deadline_ms, node in report["node"].items():
-        overshoot = "-" if node["deadline_overshoot_p99"] is None else f"{node['deadline_overshoot_p99'] * 1e3:.1f}"
+    for run in report["runs"]:
         for stage in STAGES[1:]:
-            measured = node["stages"][stage]
-            overhead = node["overhead_p50"].get(stage, float("nan"))
+            measured = run["stages"][stage]
+            overhead = run["overhead_p50"].get(stage, float("nan"))
             lines.append(
-                f"| {deadline_ms:g} | {stage} | {report['matcher'][stage]['p50'] * 1e3:.1f} | "
+                f"| {run['load']} | {run['deadline_ms']:g} | {stage} | {report['matcher'][stage]['p50'] * 1e3:.1f} | "
                 f"{measured['p50'] * 1e3:.1f} | {measured['p90'] * 1e3:.1f} | {measured['p99'] * 1e3:.1f} | "
-                f"{overhead * 1e3:.1f} | {node['final_stage_share'][stage]:.0%} | {overshoot} | {node['frames_lost']} |"
+                f"{overhead * 1e3:.1f} | {run['final_stage_share'][stage]:.0%} | {run['frames_lost']} |"
             )
+    lines += ["", "Lateness of `disparity` at the subscriber (received minus published minus the deadline; "
+              "negative = early):", "",
+              "| load | deadline ms | lateness p50 | p90 | p99 | p99 within +10 % | deadline-miss share |",
+              "|---|---|---|---|---|---|---|"]
+    for run in report["runs"]:
+        if run["lateness_ms"] is None:
+            continue
+        lateness = run["lateness_ms"]
+        within = "yes" if lateness["p99"] <= 0.1 * run["deadline_ms"] else "**no**"
+        lines.append(f"| {run['load']} | {run['deadline_ms']:g} | {lateness['p50']:.1f} | {lateness['p90']:.1f} | "
+                     f"{lateness['p99']:.1f} | {within} | {run['miss_share']:.1%} |")
+    lines += ["", "Where a frame's time goes (p50, ms; from the node's timeline in `disparity/info`, one clock for "
+              "both processes):", "",
+              "| load | deadline ms | " + " | ".join(TIMELINE) + " |", "|---|---|" + "---|" * len(TIMELINE)]
+    for run in report["runs"]:
+        lines.append(f"| {run['load']} | {run['deadline_ms']:g} | "
+                     + " | ".join(f"{run['timeline_ms'][step]['p50']:.1f}" for step in TIMELINE) + " |")
     lines += ["", "What the subscriber received, against each frame's ground truth (every pixel with ground truth):", "",
-              "| deadline ms | topic | bad-2 % | bad-4 % | avgerr px |", "|---|---|---|---|---|"]
-    for deadline_ms, node in report["node"].items():
-        for name, values in node["accuracy"].items():
+              "| load | deadline ms | topic | bad-2 % | bad-4 % | avgerr px |", "|---|---|---|---|---|---|"]
+    for run in report["runs"]:
+        for name, values in run["accuracy"].items():
             topic = "disparity" if name == "disparity" else f"disparity/stage_{name.split()[-1]}"
-            lines.append(f"| {deadline_ms:g} | {topic} | {values['bad2']:.1f} | {values['bad4']:.1f} | "
-                         f"{values['avgerr']:.2f} |")
+            lines.append(f"| {run['load']} | {run['deadline_ms']:g} | {topic} | {values['bad2']:.1f} | "
+                         f"{values['bad4']:.1f} | {values['avgerr']:.2f} |")
     return "\n".join(lines)

@@ -23,6 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="synthetic frame size WxH when no bag is given (default 640x480)")
     node.add_argument("--frames", type=int, default=12, help="frames per run, after 2 warm-up frames (default 12)")
     node.add_argument("--max-disparity", type=int, help="search range in pixels (default: the node's default)")
+    node.add_argument("--load", type=int, nargs="+", default=[0], metavar="N",
+                      help="competing busy processes during the node runs; one set of runs per value (default 0)")
     node.add_argument("--deadline-ms", type=float, nargs="+", default=[0.0],
                       help="one node run per deadline (0 = none; default 0)")
     node.add_argument("--json", type=Path, help="also write the report here")
@@ -158,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
                 left, right = textured_pair(height, width, shift=16, seed=seed)
                 frames.append(Frame(name=f"textured {seed}", left=left, right=right, ground_truth=truth))
         report = node_benchmark.run(frames, weights=args.weights, max_disparity=args.max_disparity,
-                                    deadlines_ms=args.deadline_ms, warmup=warmup)
+                                    deadlines_ms=args.deadline_ms, warmup=warmup, loads=args.load)
     except (FileNotFoundError, ValueError, TimeoutError) as error:  # BagError is a ValueError
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1
