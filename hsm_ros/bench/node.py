@@ -12,6 +12,7 @@ import os
 import platform
 import subprocess
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -48,6 +49,19 @@ def matcher_latencies(frames: list[Frame], *, weights: str, max_disparity: int |
             if index >= warmup:
                 latencies[result.stage].append(result.latency_s)
     return latencies
+
+
+def _wait_for_stamp(client: StereoClient, topic: str, stamp_ns: int, timeout_s: float) -> tuple[Any, float]:
+    """The message of ``topic`` stamped ``stamp_ns`` and when it arrived, once it has."""
+    give_up = time.monotonic() + timeout_s
+    while True:
+        with client.lock:
+            for message, received_at in reversed(client.received[topic]):
+                if header_stamp_ns(message.header) == stamp_ns:
+                    return message, received_at
+        if time.monotonic() > give_up:
+            raise TimeoutError(f"{topic}: nothing stamped {stamp_ns} within {timeout_s} s")
+        time.sleep(0.001)
 
 
 class CpuLoad:
@@ -115,21 +129,21 @@ def node_latencies(
                 except TimeoutError:
                     lost += 1  # a frame may be lost on the way; the run goes on
                     continue
+                info = {value.key: value.value for value in client.messages("disparity/info")[-1].status[0].values}
+                # Topics are not ordered with each other: wait for this frame's disparity and stages too.
+                final_stage = int(info["stage"])
+                client.wait_for("disparity", index + 1 - lost, timeout_s=timeout_s)
+                received = {stage: _wait_for_stamp(client, f"disparity/stage_{stage}", stamp_ns, timeout_s)
+                            for stage in range(1, final_stage + 1)}
                 if index < warmup:
                     continue
-                arrivals = {}
-                for stage in STAGES[1:]:
-                    for message, received_at in client.received[f"disparity/stage_{stage}"]:
-                        if header_stamp_ns(message.header) == stamp_ns:
-                            arrivals[stage] = received_at - published_at
-                            scores.setdefault(f"stage {stage}", []).append(
-                                disparity_metrics(disparity_array(message), frame.ground_truth))
-                for stage, latency in arrivals.items():
-                    stage_latencies[stage].append(latency)
+                for stage, (message, received_at) in received.items():
+                    stage_latencies[stage].append(received_at - published_at)
+                    scores.setdefault(f"stage {stage}", []).append(
+                        disparity_metrics(disparity_array(message), frame.ground_truth))
                 final, received_at = client.received["disparity"][-1]
                 final_latencies.append(received_at - published_at)
-                final_stages.append(max(arrivals))
-                info = {value.key: value.value for value in client.messages("disparity/info")[-1].status[0].values}
+                final_stages.append(final_stage)
                 arrival_s = float(info["arrival monotonic s"])
                 marks_ms = [0.0, float(info["queued ms"]), float(info["decoded ms"]),
                             float(info[f"stage {info['stage']} ms"]), (received_at - arrival_s) * 1e3]

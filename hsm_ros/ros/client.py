@@ -90,7 +90,7 @@ class StereoClient:
         reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         self.publishers = {topic: self.node.create_publisher(kind, topic, reliable) for topic, kind in self.INPUTS}
         self.received: dict[str, list[tuple[Any, float]]] = defaultdict(list)
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()
         self.subscriptions = {
             topic: self.node.create_subscription(kind, topic, lambda message, t=topic: self._record(t, message),
                                                  reliable)
@@ -100,11 +100,11 @@ class StereoClient:
 
     def _record(self, topic: str, message: Any) -> None:
         received_at = time.monotonic()
-        with self._lock:
+        with self.lock:
             self.received[topic].append((message, received_at))
 
     def messages(self, topic: str) -> list[Any]:
-        with self._lock:
+        with self.lock:
             return [message for message, _ in self.received[topic]]
 
     def wait_for_subscribers(self, timeout_s: float = 10.0, *, outputs: tuple[str, ...] = ("disparity",)) -> None:

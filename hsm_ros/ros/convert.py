@@ -8,6 +8,7 @@ pixels below ``min_disparity`` (and below every valid value), header from the le
 
 from __future__ import annotations
 
+import array
 import math
 import sys
 from dataclasses import dataclass
@@ -93,13 +94,16 @@ def image_to_array(message: Image, *, max_pixels: int | None = None) -> tuple[np
     return np.ascontiguousarray(pixels), channel_order
 
 
-def array_to_image(array: np.ndarray, *, encoding: str, header: Header) -> Image:
+def array_to_image(pixels: np.ndarray, *, encoding: str, header: Header) -> Image:
     """The inverse of :func:`image_to_array` for uint8 encodings, and mono16 / 32FC1 arrays."""
-    data = np.ascontiguousarray(array)
+    data = np.ascontiguousarray(pixels)
     message = Image(header=header, height=data.shape[0], width=data.shape[1], encoding=encoding)
     message.is_bigendian = data.dtype.byteorder == ">" or (data.dtype.byteorder == "=" and sys.byteorder == "big")
     message.step = data.shape[1] * (data.shape[2] if data.ndim == 3 else 1) * data.dtype.itemsize
-    message.data = data.tobytes()
+    # One copy straight into the message's array('B'); assigning bytes would copy twice.
+    buffer = array.array("B")
+    buffer.frombytes(memoryview(data).cast("B"))
+    message.data = buffer
     return message
 
 
