@@ -50,9 +50,14 @@ class StageCostEstimator:
     off for good because a skipped stage is never measured again:
 
     * the first ``warmup_samples`` durations of each key are not kept (first-call set-up);
-    * measurements older than ``max_age_s`` are forgotten, so a stage the deadline keeps
-      skipping has no prediction after at most ``max_age_s`` and is started once more (a probe)
-      to be measured again.
+    * measurements older than ``max_age_s`` are stale: a stage the deadline keeps skipping is
+      never measured again, so once its measurements are stale it is predicted from them
+      rescaled to the machine's present speed (each duration times the ratio of this frame's
+      stage-1 duration to the stage-1 duration of the frame it was measured on; stage 1 runs on
+      every frame) and by their median rather than the ``quantile``, so that one slow run among
+      them does not keep the stage off. A stage that truly does not fit stays off without a
+      probe that would miss the deadline; one that got slow once, or a machine that got faster,
+      brings it back.
 
     ``stage`` may also be :data:`FINISH`, the caller's work after its final stage. The learned
     margin is the ``margin_quantile`` of the last ``margin_window`` prediction errors (actual
@@ -83,30 +88,39 @@ class StageCostEstimator:
         self.margin_quantile = margin_quantile
         self.margin_min_samples = margin_min_samples
         self._clock = clock
-        self._durations: dict[tuple[Hashable, int | str], deque[tuple[float, float]]] = {}
+        #: (time measured, duration, that frame's stage-1 duration) per key.
+        self._durations: dict[tuple[Hashable, int | str], deque[tuple[float, float, float]]] = {}
         self._seen: dict[tuple[Hashable, int | str], int] = {}
         self._errors: deque[float] = deque(maxlen=margin_window)
 
-    def record(self, workload: Hashable, stage: int | str, duration_s: float) -> None:
+    def record(self, workload: Hashable, stage: int | str, duration_s: float, *,
+               reference_s: float | None = None) -> None:
+        """A measured duration; ``reference_s`` is the stage-1 duration of the same frame
+        (default: ``duration_s`` itself, as for stage 1)."""
         if not duration_s >= 0 or math.isinf(duration_s):
             raise ValueError(f"duration_s must be finite and non-negative, got {duration_s}")
         key = (workload, stage)
         self._seen[key] = self._seen.get(key, 0) + 1
         if self._seen[key] <= self.warmup_samples:
             return
-        self._durations.setdefault(key, deque(maxlen=self.window)).append((self._clock(), duration_s))
+        reference = duration_s if reference_s is None else reference_s
+        self._durations.setdefault(key, deque(maxlen=self.window)).append((self._clock(), duration_s, reference))
 
-    def predict(self, workload: Hashable, stage: int | str) -> float | None:
-        """The predicted duration in seconds, or None while the stage has no recent measurement."""
+    def predict(self, workload: Hashable, stage: int | str, *, reference_s: float | None = None) -> float | None:
+        """The predicted duration in seconds; None while the stage was never measured, or when
+        all its measurements are stale and no ``reference_s`` (this frame's stage-1 duration)
+        is given to rescale them."""
         durations = self._durations.get((workload, stage))
         if not durations:
             return None
         oldest = self._clock() - self.max_age_s
-        while durations and durations[0][0] < oldest:
-            durations.popleft()
-        if not durations:
+        fresh = [duration for measured, duration, _ in durations if measured >= oldest]
+        if fresh:
+            return _quantile(fresh, self.quantile)
+        if reference_s is None:
             return None
-        return _quantile([duration for _, duration in durations], self.quantile)
+        return _quantile([duration * reference_s / reference if reference > 0 else duration
+                          for _, duration, reference in durations], 0.5)
 
     def record_error(self, error_s: float) -> None:
         """A run that started a predicted stage ended ``error_s`` later than predicted (negative: earlier)."""
@@ -165,6 +179,7 @@ class AnytimeRun(Iterator[Result]):
         self._last_result_s = self._started
         self._decision: bool | None = None
         self._predicted_end_s: float | None = None
+        self._stage_one_s: float | None = None
         self.skipped_stage: int | None = None
         self.missed_deadline = False
 
@@ -186,7 +201,7 @@ class AnytimeRun(Iterator[Result]):
             return False
         if self._deadline_s is None:
             return True
-        predicted = self._estimator.predict(self._workload, upcoming)
+        predicted = self._estimator.predict(self._workload, upcoming, reference_s=self._stage_one_s)
         if predicted is None:
             self._predicted_end_s = None
             return True
@@ -202,7 +217,10 @@ class AnytimeRun(Iterator[Result]):
             raise StopIteration
         result = next(self._stages)
         finished = self._clock()
-        self._estimator.record(self._workload, result.stage, finished - self._last_result_s)
+        duration = finished - self._last_result_s
+        if self._stage_one_s is None:
+            self._stage_one_s = duration
+        self._estimator.record(self._workload, result.stage, duration, reference_s=self._stage_one_s)
         self._last_stage, self._last_result_s, self._decision = result.stage, finished, None
         if self._deadline_s is not None and finished > self._deadline_s:
             self.missed_deadline = True
@@ -212,7 +230,7 @@ class AnytimeRun(Iterator[Result]):
         """The caller has published its final result: measure that work, the prediction error
         and whether the deadline held."""
         now = self._clock()
-        self._estimator.record(self._workload, FINISH, now - self._last_result_s)
+        self._estimator.record(self._workload, FINISH, now - self._last_result_s, reference_s=self._stage_one_s)
         if self._predicted_end_s is not None:
             self._estimator.record_error(now - self._predicted_end_s)
         if self._deadline_s is not None and now > self._deadline_s:

@@ -141,6 +141,23 @@ def test_a_stage_skipped_after_a_load_spike_is_probed_again():
     assert all(stages == [1, 2, 3] for stages in stages_per_frame[back:]), "the probe's measurement was not used"
 
 
+def test_a_stage_that_does_not_fit_is_not_probed_when_its_measurements_expire():
+    # Stage 3 takes 1.4 s on a 0.7 s budget, frame after frame: a probe would only miss.
+    clock = FakeClock()
+    slow = {1: 0.25, 2: 0.30, 3: 1.40}
+    estimator = StageCostEstimator(clock=clock, max_age_s=30.0)
+    for _ in range(3):
+        _run(estimator, clock, None, durations=slow)
+    for _ in range(100):  # 100 s of frames, far past max_age_s
+        clock.now += 1.0
+        produced, _, run = _run(estimator, clock, clock.now + 0.7, durations=slow)
+        assert produced == [1, 2] and not run.missed_deadline
+    # The machine gets four times as fast (stage 1 shows it): stage 3 now fits and comes back.
+    fast = {stage: duration / 4 for stage, duration in slow.items()}
+    produced, _, _ = _run(estimator, clock, clock.now + 0.7, durations=fast)
+    assert produced == [1, 2, 3]
+
+
 def test_estimates_are_kept_per_workload():
     clock = FakeClock()
     estimator = _trained_estimator(clock)
