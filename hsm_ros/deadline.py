@@ -60,16 +60,17 @@ class StageCostEstimator:
       brings it back.
 
     ``stage`` may also be :data:`FINISH`, the caller's work after its final stage. The learned
-    margin is the ``margin_quantile`` of the last ``margin_window`` prediction errors (actual
-    end minus predicted end of runs that started a predicted stage), never negative, and 0 until
-    ``margin_min_samples`` errors are known: it takes up a systematic under-prediction
-    (contention, work the prediction misses), while a spike, which no rule foresees, moves the
-    0.9 quantile of 50 errors little.
+    margin is the ``margin_quantile`` (0.99: the contract is on the 99th percentile) of the last
+    ``margin_window`` prediction errors (actual end minus predicted end of runs that started a
+    predicted stage), never negative, 0 until ``margin_min_samples`` errors are known, and never
+    the largest error alone (the second largest at most): it takes up under-prediction
+    (contention, work the prediction misses), while one spike, which no rule foresees, does not
+    become the margin.
     """
 
     def __init__(self, *, window: int = 32, quantile: float = 0.9, max_age_s: float = 30.0,
-                 warmup_samples: int = 1, margin_window: int = 50, margin_quantile: float = 0.9,
-                 margin_min_samples: int = 10,
+                 warmup_samples: int = 1, margin_window: int = 100, margin_quantile: float = 0.99,
+                 margin_min_samples: int = 20,
                  clock: Clock = time.monotonic) -> None:
         if window < 1:
             raise ValueError(f"window must be at least 1, got {window}")
@@ -130,9 +131,11 @@ class StageCostEstimator:
 
     def margin(self) -> float:
         """Seconds to keep free before a deadline, learned from recent prediction errors."""
-        if len(self._errors) < self.margin_min_samples:
+        if len(self._errors) < max(2, self.margin_min_samples):
             return 0.0
-        return max(0.0, _quantile(list(self._errors), self.margin_quantile))
+        ordered = sorted(self._errors)
+        index = min(len(ordered) - 2, max(0, math.ceil(self.margin_quantile * len(ordered)) - 1))
+        return max(0.0, ordered[index])
 
     def clear(self) -> None:
         self._durations.clear()

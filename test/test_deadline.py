@@ -185,18 +185,19 @@ def test_the_finishing_work_counts_against_the_deadline():
 
 def test_the_margin_is_learned_from_late_ends():
     clock = FakeClock()
-    estimator = _trained_estimator(clock, margin_min_samples=3, window=2)
-    assert estimator.margin() == 0.0
-    # Stage 3 (predicted 50 ms) takes 70 ms: each run ends about 20 ms later than predicted.
+    estimator = StageCostEstimator(clock=clock, margin_min_samples=2)
+    for _ in range(21):  # stage 3 at 50 ms, twenty times: one slower run does not move its q90
+        _run(estimator, clock, None)
+    # Stage 3 (predicted 50 ms) takes 70 ms: the run ends 20 ms later than predicted.
     late = {1: 0.010, 2: 0.020, 3: 0.070}
-    for _ in range(2):
-        _run(estimator, clock, clock.now + 1.0, durations=late)
+    _run(estimator, clock, clock.now + 1.0, durations=late)
     assert estimator.margin() == 0.0, "fewer errors than margin_min_samples"
     _run(estimator, clock, clock.now + 1.0, durations=late)
     assert estimator.margin() == pytest.approx(0.020, abs=1e-9)
-    # With the margin, 85 ms no longer admits stage 3 (70 ms measured + 20 ms margin > 85 ms).
-    assert _run(estimator, clock, clock.now + 0.085, durations=late)[0] == [1, 2]
-    for _ in range(20):
+    # With the margin, 85 ms no longer admits stage 3 (80 ms predicted end + 20 ms > 85 ms).
+    assert _run(estimator, clock, clock.now + 0.085)[0] == [1, 2]
+    assert _run(estimator, clock, clock.now + 0.105)[0] == [1, 2, 3]
+    for _ in range(100):
         estimator.record_error(-0.5)  # early ends never make the margin negative
     assert estimator.margin() == 0.0
 
