@@ -218,3 +218,27 @@ def test_hsm_eval_reads_a_compressed_bag_as_the_raw_one(bag, tmp_path):
         np.testing.assert_array_equal(a.left, b.left)  # png is lossless
         np.testing.assert_array_equal(a.right, b.right)
         np.testing.assert_array_equal(a.ground_truth, b.ground_truth)
+
+
+def test_the_default_bag_is_the_committed_sample(tmp_path):
+    """hsm_make_bag's defaults (rig, noise) still write bags/sample exactly (bags/README.md's command)."""
+    fresh = make_bag(tmp_path / "sample", frames=6, width=320, height=240, max_disparity=96, seed=1, progress=False)
+    with BagReader(SAMPLE) as committed, BagReader(fresh) as written:
+        assert [(m.topic, m.log_time_ns, m.decode()) for m in written.messages()] == [
+            (m.topic, m.log_time_ns, m.decode()) for m in committed.messages()]
+
+
+def test_rig_options_reach_the_camera_infos_ground_truth_and_images(tmp_path):
+    done = _make_bag_cli(str(tmp_path / "rig"), "--frames", "1", "--size", f"{WIDTH}x{HEIGHT}", "--max-disparity",
+                         "48", "--focal-length", "150", "--baseline", "0.3", "--noise", "0")
+    assert done.returncode == 0, done.stderr
+    noisy = make_bag(tmp_path / "noisy", frames=1, width=WIDTH, height=HEIGHT, max_disparity=48, focal_length=150,
+                     baseline=0.3, noise=8.0, progress=False)
+    clean, = evaluation_frames(tmp_path / "rig")
+    frame, = evaluation_frames(noisy)
+    assert (clean.focal_length, clean.baseline) == pytest.approx((150.0, 0.3))
+    np.testing.assert_array_equal(frame.ground_truth, clean.ground_truth)
+    assert np.nanmax(clean.ground_truth) <= 0.95 * 48 + 1e-3
+    assert 6.0 < np.std(frame.left.astype(np.float32) - clean.left) < 10.0  # sigma 8, clipped at 0 and 255
+    done = _make_bag_cli(str(tmp_path / "bad"), "--baseline", "3", "--max-disparity", "48")
+    assert done.returncode == 1 and "baseline 3 m puts the road" in done.stderr and not (tmp_path / "bad").exists()

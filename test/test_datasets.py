@@ -311,3 +311,27 @@ def test_hsm_eval_on_kitti_reports_d1(tmp_path):
     assert 0 <= sgbm["D1-all"] <= sgbm["Out-3"] <= 100 and sgbm["density"] < 100  # sparse, then interpolated
     assert np.isnan(sgbm["D1-fg"])  # no obj_map
     assert methods["stage 3"]["all"]["density"] == 100
+
+
+# Writers -------------------------------------------------------------------------------------------
+
+def test_kitti_and_middlebury_writers_round_trip_through_the_readers(tmp_path):
+    from hsm_ros.datasets.write import write_kitti, write_middlebury2014
+    from hsm_ros.synthetic import drive
+
+    frames = list(drive(width=96, height=64, max_disparity=48, frames=2, seed=4))
+    kitti = open_dataset(write_kitti(frames, tmp_path / "kitti", keep=0.2, seed=0))
+    assert isinstance(kitti, Kitti)
+    for written, read in zip(frames, kitti.frames()):
+        known = np.isfinite(read.ground_truth)
+        assert 0.15 < known.mean() < 0.25  # LiDAR-like: a fifth of the pixels
+        np.testing.assert_allclose(read.ground_truth[known], written.ground_truth[known], atol=1 / 512)
+        np.testing.assert_array_equal(read.nonoccluded, known & written.nonoccluded)
+        np.testing.assert_array_equal(read.left, written.left)
+    named = [type(frame)(**{**frame.__dict__, "name": f"s{index}"}) for index, frame in enumerate(frames)]
+    middlebury = open_dataset(write_middlebury2014(named, tmp_path / "mb", ndisp=48))
+    assert isinstance(middlebury, Middlebury2014)
+    for written, read in zip(named, middlebury.frames()):
+        np.testing.assert_array_equal(read.ground_truth, written.ground_truth)
+        np.testing.assert_array_equal(read.nonoccluded, written.nonoccluded)
+        assert read.max_disparity == 48 and read.name == written.name

@@ -59,3 +59,15 @@ def test_bad_rig():
 def test_textured_pair_ground_truth():
     left, right = textured_pair(20, 30, shift=7, seed=3)
     np.testing.assert_array_equal(left[:, 7:], right[:, :-7])  # left(x) = right(x - d)
+
+
+def test_a_rig_of_ones_own_sets_focal_length_and_baseline_and_keeps_the_range():
+    frame = next(drive(width=320, height=240, max_disparity=96, frames=1, seed=5, focal_length=500.0, baseline=0.9))
+    assert (frame.focal_length, frame.baseline) == (500.0, 0.9)
+    assert 0.5 * 96 < frame.ground_truth.max() <= 0.95 * 96 + 1e-3  # near objects fill the range
+    default = next(drive(width=320, height=240, max_disparity=96, frames=1, seed=5))
+    assert (default.focal_length, default.baseline) == stereo_rig(width=320, height=240, max_disparity=96)[:2]
+    with pytest.raises(ValueError, match=r"baseline 2 m puts the road at the bottom row at 150 px"):
+        stereo_rig(width=320, height=240, max_disparity=96, baseline=2.0)
+    with pytest.raises(ValueError, match="must be positive, got -1"):
+        stereo_rig(width=320, height=240, max_disparity=96, focal_length=-1.0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -343,3 +344,203 @@ def test_bf16_autocast_keeps_the_regression_in_float32_and_close_to_fp32():
         assert (low - high).abs().mean() < 1.0  # px, over a 0..128 px range
     sum(prediction.mean() for prediction in predictions).backward()
     assert all(torch.isfinite(parameter.grad).all() for parameter in network.parameters() if parameter.grad is not None)
+
+
+# Fine-tuning on datasets ------------------------------------------------------------------------------
+
+def _synthetic_frames(count: int, *, width: int = 256, height: int = 128, seed: int = 0):
+    from hsm_ros.synthetic import drive
+
+    return list(drive(width=width, height=height, max_disparity=96, frames=count, seed=seed))
+
+
+def test_unknown_ground_truth_stays_out_of_the_loss(tmp_path):
+    """A KITTI frame with LiDAR-like ground truth (0 = unknown in the file), through the reader, the
+    run's frame store, the crop (padded: it is taller than the frame) and the loss: the target is
+    NaN exactly where nothing is known, and the loss and its gradient are those of the known
+    pixels alone."""
+    from hsm_ros.datasets.write import write_kitti
+    from hsm_ros.training.data import StereoPool
+    from hsm_ros.training.sources import dataset_sources
+
+    frame, = _synthetic_frames(1, width=192, height=120)
+    write_kitti([frame], tmp_path / "kitti", keep=0.2, seed=3)
+    source, = dataset_sources((str(tmp_path / "kitti"),), (1.0,), out=tmp_path / "run", validation_split=0,
+                              seed=0, min_known_fraction=0.0, progress=False)
+    stored = np.load(source.paths[0])["disparity"]
+    known = np.isfinite(stored)
+    assert 0.15 < known.mean() < 0.25
+    _, _, target, _ = StereoPool(list(source.paths), augmentation=None)[0, (128, 256), 128]
+    expected = torch.full((128, 256), float("nan"))
+    expected[8:, :192] = torch.from_numpy(stored)  # padded on top and on the right, as the matcher pads
+    torch.testing.assert_close(target, expected, equal_nan=True)
+    predictions = [(torch.rand(1, 128, 256) * 90).requires_grad_() for _ in range(4)]
+    loss, _ = multiscale_loss(predictions, target[None], max_disparity=128)
+    inside = torch.isfinite(expected) & (expected < 128)
+    alone = sum(weight * torch.nn.functional.smooth_l1_loss(prediction[0][inside], expected[inside])
+                for weight, prediction in zip(SCALE_WEIGHTS, predictions))
+    assert float(loss.detach()) == pytest.approx(float(alone.detach()), rel=1e-6)
+    loss.backward()
+    assert torch.all(predictions[3].grad[0][~inside] == 0) and torch.all(predictions[3].grad[0][inside] != 0)
+
+
+def test_sparse_ground_truth_is_resampled_without_inventing_values():
+    from hsm_ros.training.augment import resample_ground_truth
+
+    rng = np.random.default_rng(0)
+    dense = rng.uniform(1.0, 60.0, (120, 200)).astype(np.float32)
+    sparse = np.where(rng.uniform(size=dense.shape) < 0.2, dense, np.float32(np.nan)).astype(np.float32)
+    sparse[:30] = np.nan  # no LiDAR return from the sky
+    for size in ((60, 36), (45, 27), (240, 144)):  # 0.3x, 0.225x (the paper's smallest scale) and 1.2x
+        factor = np.float32(size[0] / 200)
+        out = resample_ground_truth(sparse, size)
+        assert out.shape == (size[1], size[0]) and out.dtype == np.float32
+        measured = set((sparse[np.isfinite(sparse)] * factor).tolist())
+        assert set(out[np.isfinite(out)].tolist()) <= measured, "a value was interpolated, not measured"
+        assert np.isnan(out[: int(size[1] * 30 / 120) - 1]).all(), "the unknown sky got values"
+        if size[0] < 200:  # shrinking keeps the points: nearly every output pixel's footprint holds one
+            assert np.isfinite(out[int(size[1] * 30 / 120) + 1:]).mean() > 0.85
+    # The scaling augmentation resamples that way too.
+    halve = Augmentation(chromatic=False, y_disparity=False, masking=False, min_scale=0.5, max_scale=0.5)
+    _, _, out = augment_pair(*_pair(120, 200)[:2], sparse, crop=(60, 100), augmentation=halve,
+                             rng=np.random.default_rng(0))
+    assert set(out[np.isfinite(out)].tolist()) <= set((sparse[np.isfinite(sparse)] * np.float32(0.5)).tolist())
+
+
+def test_scaling_may_shrink_a_frame_smaller_than_the_crop():
+    """A 375-row KITTI frame and a 384-row crop: the range-fitting scale is not overruled by the
+    rows (they are padded), only the width keeps covering the crop."""
+    from hsm_ros.training.augment import draw_scale
+
+    disparity = np.full((375, 1242), 200.0, np.float32)
+    scales = [draw_scale(disparity, crop=(384, 512), augmentation=Augmentation(), rng=np.random.default_rng(seed),
+                         search_range=128) for seed in range(10)]
+    assert all(512 / 1242 <= scale < 0.7 for scale in scales), scales
+
+
+def test_a_crop_with_too_few_known_pixels_is_drawn_again_then_refused(tmp_path):
+    from hsm_ros.training.data import CROP_DRAWS, StereoPool
+
+    left, right, disparity = _pair(64, 256)
+    disparity[:, 64:] = np.nan  # ground truth in the left quarter only
+    np.savez(tmp_path / "quarter.npz", left=left, right=right, disparity=disparity)
+    pool = StereoPool([tmp_path / "quarter.npz"], augmentation=NONE, min_known_fraction=0.5)
+    for epoch in range(8):
+        pool.epoch = epoch
+        _, _, target, _ = pool[0, (64, 64), 128]
+        assert torch.isfinite(target).float().mean() >= 0.5
+    disparity[:, 8:] = np.nan
+    np.savez(tmp_path / "sliver.npz", left=left, right=right, disparity=disparity)
+    with pytest.raises(ValueError, match=rf"sliver.npz.*{CROP_DRAWS} draws of a 64x64 crop.*below --min-known"):
+        StereoPool([tmp_path / "sliver.npz"], augmentation=NONE, min_known_fraction=0.5)[0, (64, 64), 128]
+
+
+def test_source_weights_set_each_sources_share_of_an_epoch():
+    from hsm_ros.training.data import SourceSampler
+
+    def counts(sampler):
+        drawn = list(sampler)
+        return [sum(index < 2 for index in drawn), sum(index >= 2 for index in drawn)], drawn
+
+    (small, large), drawn = counts(SourceSampler([2, 10], [1.0, 1.0], seed=0))
+    assert (small, large) == (6, 6) and sorted(i for i in drawn if i < 2) == [0, 0, 0, 1, 1, 1]
+    assert counts(SourceSampler([2, 10], [3.0, 1.0], seed=0))[0] == [9, 3]
+    large_only = [index for index in SourceSampler([2, 10], [1.0, 5.0], seed=0) if index >= 2]
+    assert len(large_only) == 10 and len(set(large_only)) == 10, "a frame repeated before all had come"
+    one, other = (SourceSampler([2, 10], [1.0, 1.0], seed=4, rank=rank, world_size=2) for rank in (0, 1))
+    assert len(list(one)) == len(list(other)) == 6
+    assert sorted(list(one) + list(other)) == sorted(SourceSampler([2, 10], [1.0, 1.0], seed=4))
+    epochs = []
+    for epoch in (0, 1):
+        sampler = SourceSampler([2, 10], [1.0, 1.0], seed=4)
+        sampler.set_epoch(epoch)
+        epochs.append(list(sampler))
+    assert epochs[0] != epochs[1]
+    assert len(list(SourceSampler([3], [1.0], seed=0, min_draws=8))) == 8  # one batch of 8 from 3 frames
+    with pytest.raises(ValueError, match=r"positive, got \[1.0, 0.0\]"):
+        SourceSampler([2, 10], [1.0, 0.0], seed=0)
+
+
+def test_validation_split_is_deterministic_and_disjoint():
+    from hsm_ros.training.sources import split_frames
+
+    training, held_out = split_frames(20, fraction=0.25, seed=7, label="x")
+    assert len(held_out) == 5 and not set(training) & set(held_out)
+    assert sorted(training + held_out) == list(range(20))
+    assert split_frames(20, fraction=0.25, seed=7, label="x") == (training, held_out)
+    assert split_frames(20, fraction=0.25, seed=8, label="x")[1] != held_out
+    assert len(split_frames(3, fraction=0.01, seed=0, label="x")[1]) == 1
+    with pytest.raises(ValueError, match="leaves no training frame in one.bag"):
+        split_frames(1, fraction=0.5, seed=0, label="one.bag")
+
+
+@pytest.fixture(scope="module")
+def layouts(tmp_path_factory) -> dict[str, Path]:
+    """Tiny KITTI (sparse, 20 % known) and Middlebury 2014 fixtures written from synthetic frames."""
+    from hsm_ros.datasets.write import write_kitti, write_middlebury2014
+
+    root = tmp_path_factory.mktemp("layouts")
+    frames = _synthetic_frames(5, seed=2)
+    write_kitti(frames[:3], root / "kitti", keep=0.2)
+    write_kitti(frames[3:4], root / "kitti_validation", keep=0.2)
+    named = [type(frame)(**{**frame.__dict__, "name": f"scene{index}"}) for index, frame in enumerate(frames)]
+    write_middlebury2014(named[:3], root / "middlebury", ndisp=96)
+    return {"kitti": root / "kitti", "kitti_validation": root / "kitti_validation", "middlebury": root / "middlebury"}
+
+
+def test_fine_tune_on_kitti_middlebury_and_a_bag_validated_as_hsm_eval_scores(layouts, tmp_path):
+    from hsm_ros.cli.evaluate import main as evaluate
+    from hsm_ros.cli.train import main
+
+    shipped = Path(__file__).resolve().parents[1] / "hsm_ros" / "weights" / "hsm_ros_default.pt"
+    sample = Path(__file__).resolve().parents[1] / "bags" / "sample"
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--dataset", str(layouts["kitti"]), "--dataset", str(layouts["middlebury"]),
+                 "--dataset", str(sample), "--dataset-weight", "2", "1", "1", "--validation-split", "0.34",
+                 "--validation-dataset", str(layouts["kitti_validation"]), "--validation-frames", "1",
+                 "--init-weights", str(shipped), "--iterations", "2", "--batch-size", "2", "--crop", "128x128",
+                 "--learning-rate", "1e-6", "--validate-every", "2", "--precision", "fp32"]) == 0
+    state = load_training_state(run / "last.pt")
+    _, metadata = load_checkpoint(run / "last.pt")
+    sources = metadata["data"]["sources"]
+    assert [(source["format"], source["weight"], source["frames"], source["held_out"]) for source in sources] == [
+        ("kitti", 2.0, 2, 1), ("middlebury2014", 1.0, 2, 1), ("rosbag2-mcap", 1.0, 4, 2)]
+    assert metadata["segments"][-1]["sources"] == sources and state["step"] == 2
+    (step, entries), = state["history"]["dataset_validation"]
+    assert set(entries) == {f"{layouts['kitti']} (held out)", f"{layouts['middlebury']} (held out)",
+                            f"{sample} (held out)", str(layouts["kitti_validation"])}
+    assert set(entries[str(layouts["kitti_validation"])]["results"]["128"]) == {"1", "2", "3"}
+    middlebury = entries[f"{layouts['middlebury']} (held out)"]["results"]["128"]["3"]
+    assert set(middlebury) == {"all", "nonocc"} and "bad0.5" in middlebury["all"]
+    assert metadata["best_snapshot"]["step"] == 2 and (run / "curves.png").is_file()
+    # The snapshot's weights through hsm_eval give the numbers the run recorded.
+    evaluate([str(layouts["kitti_validation"]), "--weights", str(run / "snapshots" / "step_000002.pt"),
+              "--max-disparity", "128", "--out", str(tmp_path / "eval")])
+    report = json.loads((tmp_path / "eval" / "report.json").read_text())
+    for stage in ("1", "2", "3"):
+        recorded = entries[str(layouts["kitti_validation"])]["results"]["128"][stage]["all"]
+        assert recorded == pytest.approx(report["methods"][f"stage {stage}"]["all"], nan_ok=True, abs=1e-3)
+    assert main(["--out", str(run), "--export-weights", str(tmp_path / "tuned.pt"), "--dataset",
+                 str(layouts["kitti"]), "--validation-split", "0.34", "--recalibrate-batch-norm", "1", "--crop",
+                 "128x128", "--batch-size", "2"]) == 0
+    assert load_checkpoint(tmp_path / "tuned.pt")[1]["batch_norm_recalibrated"]["batches"] == 1
+
+
+@pytest.mark.parametrize("bad, named", [
+    (["--dataset", "{tmp}/absent"], "--dataset {tmp}/absent: no such bag or dataset"),
+    (["--dataset", "skimage:motorcycle"], "skimage:motorcycle: the Motorcycle pair is the accuracy yardstick"),
+    (["--dataset", "{kitti}", "--dataset-weight", "1", "2"], "2 weights [1.0, 2.0] for 1 datasets"),
+    (["--dataset", "{kitti}", "--dataset-weight", "-1"], "positive, got [-1.0, 1.0]"),
+    (["--dataset", "{kitti}", "--validation-split", "1.5"], "validation_split must be in [0, 1), got 1.5"),
+    (["--dataset", "{kitti}", "--validation-dataset", "{kitti}"], "both a training and a validation dataset"),
+    ([], "--pool or --dataset is required"),
+])
+def test_bad_dataset_options_are_refused_up_front(layouts, tmp_path, bad, named):
+    from hsm_ros.cli.train import main
+
+    values = {"tmp": tmp_path, "kitti": layouts["kitti"]}
+    arguments = [value.format(**values) for value in bad]
+    done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(tmp_path / "run"), "--iterations",
+                           "1", "--crop", "128x128", *arguments], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 2 and named.format(**values) in done.stderr, done.stderr
+    assert not (tmp_path / "run").exists()

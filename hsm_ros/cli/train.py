@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "(hsm_bench accuracy --search-ranges); the matcher warns outside them")
     parser.add_argument("--recalibrate-batch-norm", type=int, default=0, metavar="N",
                         help="with --export-weights: first average the batch-norm statistics over N training "
-                             "batches of the final weights (needs --pool)")
+                             "batches of the final weights (needs --pool or the run's --dataset and "
+                             "--validation-split)")
     parser.add_argument("--rank-weights-dir", type=Path, help=argparse.SUPPRESS)
     return parser
 
@@ -107,6 +108,7 @@ def export(args: argparse.Namespace) -> int:
     from ..checkpoint import CheckpointError, load_network, save_checkpoint
     from ..training.augment import Augmentation
     from ..training.data import StereoPool
+    from ..training.sources import dataset_sources
     from ..training.train import LAST, SNAPSHOTS, recalibrate_batch_norm
     source = args.out / LAST if args.snapshot is None else args.out / SNAPSHOTS / f"step_{args.snapshot:06d}.pt"
     if args.validated_ranges and any(value < 128 or value % 64 for value in args.validated_ranges):
@@ -123,19 +125,23 @@ def export(args: argparse.Namespace) -> int:
         metadata["validated_search_ranges"] = sorted(args.validated_ranges)
     if args.recalibrate_batch_norm:
         paths = sorted((args.pool / "train").glob("*.npz")) if args.pool else []
-        if not paths:
-            print("hsm_train: error: --recalibrate-batch-norm needs --pool with rendered pairs in POOL/train",
-                  file=sys.stderr)
+        if not paths and not args.dataset:
+            print("hsm_train: error: --recalibrate-batch-norm needs --pool with rendered pairs in POOL/train or "
+                  "the run's --dataset paths", file=sys.stderr)
             return 2
         try:
             crops = parse_crops(args.crop)
-        except argparse.ArgumentTypeError as error:
+            if paths and (misfit := crops_misfit(crops, paths[0])) is not None:
+                raise ValueError(misfit)
+            # The run's own training frames (stored in RUN, the same split): held-out frames stay out.
+            sources = dataset_sources(tuple(args.dataset), (1.0,) * len(args.dataset), out=args.out,
+                                      validation_split=args.validation_split, seed=args.seed, min_known_fraction=0.0)
+        except (argparse.ArgumentTypeError, ValueError) as error:
             print(f"hsm_train: error: {error}", file=sys.stderr)
             return 2
-        if (misfit := crops_misfit(crops, paths[0])) is not None:
-            print(f"hsm_train: error: {misfit}", file=sys.stderr)
-            return 2
-        dataset = StereoPool(paths, augmentation=Augmentation(), seed=args.seed)
+        paths += [path for source in sources for path in source.paths]
+        dataset = StereoPool(paths, augmentation=Augmentation(), seed=args.seed,
+                             min_known_fraction=args.min_known_fraction)
         recalibrate_batch_norm(network, dataset, crops=crops, batches=args.recalibrate_batch_norm,
                                batch_size=args.batch_size, search_ranges=tuple(args.search_ranges), seed=args.seed)
         metadata["batch_norm_recalibrated"] = {"batches": args.recalibrate_batch_norm, "batch_size": args.batch_size,
