@@ -1,9 +1,14 @@
-"""Shared geometry for the ROS tests: a 2 px principal-point offset, so adjustment shows."""
+"""Shared pieces of the ROS tests: a geometry with a 2 px principal-point offset (so adjustment
+shows) and a matcher whose stages take known times."""
 
 from __future__ import annotations
 
+import time
+
+import numpy as np
 from sensor_msgs.msg import CameraInfo
 
+from hsm_ros.matcher import MatchResult
 from hsm_ros.ros.convert import stereo_camera_infos
 
 FOCAL = 100.0
@@ -15,3 +20,27 @@ def camera_infos(width: int, height: int, *, focal: float = FOCAL, baseline: flo
                  ) -> tuple[CameraInfo, CameraInfo]:
     return stereo_camera_infos(width=width, height=height, focal_length=focal, baseline=baseline,
                                left_cx=LEFT_CX, right_cx=RIGHT_CX)
+
+
+class StubMatcher:
+    """Stages that take known times (``durations_s[k]``, 0 by default); stage k's disparity is
+    10 k everywhere, its entropy 0."""
+
+    range_warning = None
+    precision = "fp32"
+
+    def __init__(self, durations_s: dict[int, float] | None = None) -> None:
+        self.durations_s = durations_s or {}
+
+    def describe_search(self) -> str:
+        return "stub search"
+
+    def with_search(self, **options) -> StubMatcher:
+        return self
+
+    def stages(self, left, right, *, channel_order, max_stage):
+        for stage in range(1, max_stage + 1):
+            time.sleep(self.durations_s.get(stage, 0.0))
+            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
+                              entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
+                              compute_time_s=self.durations_s.get(stage, 0.0), latency_s=0.0)

@@ -9,38 +9,15 @@ import numpy as np
 import pytest
 from conftest import REPO, textured_pair
 from rclpy.parameter import Parameter
-from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, camera_infos
+from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, StubMatcher, camera_infos
 
-from hsm_ros.matcher import MatchResult, StereoMatcher
+from hsm_ros.matcher import StereoMatcher
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.convert import array_to_image, disparity_array, stamped_header
 from hsm_ros.ros.node import HsmNode
 
 HEIGHT, WIDTH = 96, 160
 OFFSET = LEFT_CX - RIGHT_CX
-
-
-class StubMatcher:
-    """Stages that take known times; stage k's disparity is 10 k everywhere."""
-
-    range_warning = None
-    precision = "fp32"
-
-    def __init__(self, durations_s: dict[int, float]) -> None:
-        self.durations_s = durations_s
-
-    def describe_search(self):
-        return "stub search"
-
-    def with_search(self, **options):
-        return self
-
-    def stages(self, left, right, *, channel_order, max_stage):
-        for stage in range(1, max_stage + 1):
-            time.sleep(self.durations_s.get(stage, 0.0))
-            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
-                              entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
-                              compute_time_s=self.durations_s.get(stage, 0.0), latency_s=0.0)
 
 
 @pytest.fixture()

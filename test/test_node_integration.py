@@ -19,13 +19,13 @@ from lifecycle_msgs.srv import ChangeState, GetState
 from rcl_interfaces.srv import GetParameters
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
-from ros_harness import camera_infos
+from ros_harness import StubMatcher, camera_infos
 from sensor_msgs.msg import CompressedImage, Image
 
 from hsm_ros.bag.io import BagReader
 from hsm_ros.bag.make import make_bag
 from hsm_ros.bench.node import RELIABLE_INPUTS
-from hsm_ros.matcher import MatchResult, StereoMatcher
+from hsm_ros.matcher import StereoMatcher
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.compressed import decode_compressed
 from hsm_ros.ros.convert import disparity_array, image_to_array
@@ -33,29 +33,6 @@ from hsm_ros.ros.node import HsmLifecycleNode, HsmNode
 from hsm_ros.ros.pointcloud import point_cloud_array
 
 HEIGHT, WIDTH = 96, 160
-
-
-class StubMatcher:
-    """Stage k's disparity is 10 k everywhere, after ``durations_s[k]``."""
-
-    range_warning = None
-    precision = "fp32"
-
-    def __init__(self, durations_s: dict[int, float] | None = None) -> None:
-        self.durations_s = durations_s or {}
-
-    def describe_search(self):
-        return "stub search"
-
-    def with_search(self, **options):
-        return self
-
-    def stages(self, left, right, *, channel_order, max_stage):
-        for stage in range(1, max_stage + 1):
-            time.sleep(self.durations_s.get(stage, 0.0))
-            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
-                              entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
-                              compute_time_s=0.0, latency_s=0.0)
 
 
 @pytest.fixture()

@@ -536,7 +536,6 @@ def test_fine_tune_on_kitti_middlebury_and_a_bag_validated_as_hsm_eval_scores(la
     ([], "--pool or --dataset is required"),
 ])
 def test_bad_dataset_options_are_refused_up_front(layouts, tmp_path, bad, named):
-    from hsm_ros.cli.train import main
 
     values = {"tmp": tmp_path, "kitti": layouts["kitti"]}
     arguments = [value.format(**values) for value in bad]
