@@ -60,16 +60,20 @@ def _publisher(reliability: ReliabilityPolicy) -> TopicEndpointInfo:
 
 def test_input_problem_names_the_missing_publisher_and_the_remap():
     subscription = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
-    assert input_problem("/stereo/left/image_rect", subscription, []) == "no publisher on /stereo/left/image_rect"
-    problem = input_problem("/stereo/left/image_rect", subscription, [], same_name_elsewhere=["/left/image_rect"])
+    topic, relative = "/stereo/left/image_rect", "left/image_rect"
+    assert input_problem(topic, subscription, [], relative_name=relative) == "no publisher on /stereo/left/image_rect"
+    problem = input_problem(topic, subscription, [], relative_name=relative, same_name_elsewhere=["/left/image_rect"])
     assert "-r left/image_rect:=/left/image_rect" in problem
-    assert input_problem("/left/image_rect", subscription, [_publisher(ReliabilityPolicy.RELIABLE)]) is None
+    assert input_problem("/left/image_rect", subscription, [_publisher(ReliabilityPolicy.RELIABLE)],
+                         relative_name=relative) is None
 
 
 def test_input_problem_names_an_incompatible_qos():
     reliable = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
-    problem = input_problem("/left/image_rect", reliable, [_publisher(ReliabilityPolicy.BEST_EFFORT)])
+    problem = input_problem("/left/image_rect", reliable, [_publisher(ReliabilityPolicy.BEST_EFFORT)],
+                            relative_name="left/image_rect")
     assert "incompatible" in problem and "qos_overrides./left/image_rect.subscription.reliability" in problem
     # One compatible publisher is enough for frames to arrive.
     assert input_problem("/left/image_rect", reliable, [_publisher(ReliabilityPolicy.BEST_EFFORT),
-                                                        _publisher(ReliabilityPolicy.RELIABLE)]) is None
+                                                        _publisher(ReliabilityPolicy.RELIABLE)],
+                         relative_name="left/image_rect") is None

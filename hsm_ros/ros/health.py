@@ -95,17 +95,15 @@ class HealthLimits:
 
 
 def input_problem(topic: str, subscription_qos: QoSProfile, publishers: Sequence[TopicEndpointInfo],
-                  *, same_name_elsewhere: Sequence[str] = ()) -> str | None:
-    """Why ``topic`` (fully qualified) delivers nothing to a subscription with ``subscription_qos``,
-    or None when a compatible publisher exists. ``same_name_elsewhere`` lists topics in the graph
-    that end in the same relative name (e.g. ``/left/image_rect`` for ``/stereo/left/image_rect``),
-    named as the likely remap."""
+                  *, relative_name: str, same_name_elsewhere: Sequence[str] = ()) -> str | None:
+    """Why ``topic`` (fully qualified; the node subscribed to ``relative_name``) delivers nothing
+    to a subscription with ``subscription_qos``, or None when a compatible publisher exists.
+    ``same_name_elsewhere`` lists topics in the graph that end in the same relative name (e.g.
+    ``/left/image_rect`` for ``/stereo/left/image_rect``), named as the likely remap."""
     if not publishers:
         hint = ""
         if same_name_elsewhere:
-            relative = topic.rsplit("/", 2)
-            relative = "/".join(relative[-2:]) if len(relative) >= 2 else topic
-            hint = (f"; {', '.join(same_name_elsewhere)} has publishers: remap (-r {relative}:="
+            hint = (f"; {', '.join(same_name_elsewhere)} has publishers: remap (-r {relative_name}:="
                     f"{same_name_elsewhere[0]}) or start the node in that namespace")
         return f"no publisher on {topic}{hint}"
     reasons = []

@@ -198,7 +198,8 @@ class HsmBehaviour:
         self._held_for_camera_info: tuple[Any, Any, int, float] | None = None
         self._pending: Frame | None = None
         self._outputs: Outputs | None = None
-        self._input_subscriptions: list[Any] = []
+        #: (relative topic name, subscription) of each input.
+        self._input_subscriptions: list[tuple[str, Any]] = []
         self._worker: threading.Thread | None = None
         self._stopping = False
         self._busy = False
@@ -242,13 +243,12 @@ class HsmBehaviour:
         options = QoSOverridingOptions.with_default_policies()
         subscriptions = []
         for side in ("left", "right"):
-            # A profile each: rclpy applies a topic's qos_overrides to the profile object in place.
-            subscriptions.append(self.create_subscription(
-                image_type, f"{side}/image_rect{suffix}", lambda m, s=side: self._on_image(s, m),
-                _input_qos(settings.queue_size), qos_overriding_options=options))
-            subscriptions.append(self.create_subscription(
-                CameraInfo, f"{side}/camera_info", lambda m, s=side: self._on_info(s, m),
-                _input_qos(settings.queue_size), qos_overriding_options=options))
+            for kind, topic, callback in ((image_type, f"{side}/image_rect{suffix}", self._on_image),
+                                          (CameraInfo, f"{side}/camera_info", self._on_info)):
+                # A profile each: rclpy applies a topic's qos_overrides to the profile object in place.
+                subscriptions.append((topic, self.create_subscription(
+                    kind, topic, lambda message, s=side, c=callback: c(s, message), _input_qos(settings.queue_size),
+                    qos_overriding_options=options)))
         with self._lock:
             self._outputs, self._input_subscriptions, self._active = outputs, subscriptions, True
             self.statistics.last_input_monotonic_s = time.monotonic()
@@ -256,7 +256,7 @@ class HsmBehaviour:
             f"ready: device {settings.device}, precision {self._matcher.precision}, "
             f"weights {settings.weights or 'shipped default'}, "
             f"{self._matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
-            f"in: {', '.join(subscription.topic_name for subscription in subscriptions)}; "
+            f"in: {', '.join(subscription.topic_name for _, subscription in subscriptions)}; "
             f"out: {', '.join(outputs.topics())}"
         )
 
@@ -269,7 +269,7 @@ class HsmBehaviour:
             self._lock.wait_for(lambda: not self._busy, timeout=30)
             outputs, subscriptions = self._outputs, self._input_subscriptions
             self._outputs, self._input_subscriptions = None, []
-        for subscription in subscriptions:
+        for _, subscription in subscriptions:
             self.destroy_subscription(subscription)
         if outputs is not None:
             outputs.destroy()
@@ -496,13 +496,12 @@ class HsmBehaviour:
             images = dict(self.statistics.images_received)
         known = [name for name, _ in self.get_topic_names_and_types()]
         problems = []
-        for subscription in subscriptions:
+        for relative, subscription in subscriptions:
             topic = subscription.topic_name
-            relative = "/".join(topic.split("/")[-2:]) if "compressed" not in topic else "/".join(topic.split("/")[-3:])
             elsewhere = [name for name in known if name.endswith("/" + relative) and name != topic
                          and self.count_publishers(name) > 0]
             problem = input_problem(topic, subscription.qos_profile, self.get_publishers_info_by_topic(topic),
-                                    same_name_elsewhere=elsewhere)
+                                    relative_name=relative, same_name_elsewhere=elsewhere)
             if problem is not None:
                 problems.append(problem)
         if not problems and images.get("left") and images.get("right"):
