@@ -8,33 +8,32 @@ from pathlib import Path
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
-def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
-    """The first processor's flags, empty where /proc/cpuinfo is not readable (e.g. macOS)."""
-    try:
-        text = cpuinfo.read_text()
-    except OSError:
-        return frozenset()
-    for line in text.splitlines():
-        if line.startswith("flags"):
-            return frozenset(line.partition(":")[2].split())
-    return frozenset()
-
-
-#: The flags a benchmark records: what decides which kernels (and precisions) run fast.
-NOTABLE_CPU_FLAGS = frozenset({"avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16",
-                               "amx_int8", "avx512_fp16"})
-
-
-def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
-    """The first processor's model name ("AMD EPYC 9R14 ..."), empty where unknown."""
+def _first_processor_field(key: str, cpuinfo: Path) -> str:
+    """The value of ``key`` for the first processor in /proc/cpuinfo, empty where it is not
+    readable (e.g. macOS) or has no such line."""
     try:
         text = cpuinfo.read_text()
     except OSError:
         return ""
     for line in text.splitlines():
-        if line.startswith("model name"):
+        if line.startswith(key):
             return line.partition(":")[2].strip()
     return ""
+
+
+def cpu_flags(cpuinfo: Path = Path("/proc/cpuinfo")) -> frozenset[str]:
+    """The first processor's flags, empty where unknown."""
+    return frozenset(_first_processor_field("flags", cpuinfo).split())
+
+
+def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
+    """The first processor's model name ("AMD EPYC 9R14 ..."), empty where unknown."""
+    return _first_processor_field("model name", cpuinfo)
+
+
+#: The flags a benchmark records: what decides which kernels (and precisions) run fast.
+NOTABLE_CPU_FLAGS = frozenset({"avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16",
+                               "amx_int8", "avx512_fp16"})
 
 
 def cpu_has_fast_bf16(flags: frozenset[str] | None = None) -> bool:

@@ -20,13 +20,15 @@ $bin/python - "$work" "$out/precision_accuracy.md" <<'PY'
 import json, sys
 from pathlib import Path
 work, target = Path(sys.argv[1]), Path(sys.argv[2])
-lines = ["Stage bad-4 % (all pixels with ground truth) by precision, hsm_eval defaults (search range 256 px):", "",
-         "| input | stage | fp32 | bf16 | difference (points) |", "|---|---|---|---|---|"]
+lines = ["Stage bad-4 % (all pixels with ground truth) by precision, hsm_eval's defaults (the search range is the "
+         "input's own hint, else 256 px):", "",
+         "| input | range px | stage | fp32 | bf16 | difference (points) |", "|---|---|---|---|---|---|"]
 for name in ("motorcycle", "drive"):
     reports = {p: json.loads((work / f"{name}_{p}" / "report.json").read_text()) for p in ("fp32", "bf16")}
     for stage in (1, 2, 3):
         values = [reports[p]["methods"][f"stage {stage}"]["all"]["bad4"] for p in ("fp32", "bf16")]
-        lines.append(f"| {name} | {stage} | {values[0]:.2f} | {values[1]:.2f} | {values[1] - values[0]:+.2f} |")
+        lines.append(f"| {name} | {reports['fp32']['max_disparity']:g} | {stage} | {values[0]:.2f} | {values[1]:.2f} "
+                     f"| {values[1] - values[0]:+.2f} |")
 target.write_text("\n".join(lines) + "\n")
 print("\n".join(lines))
 PY

@@ -7,7 +7,7 @@ import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.topic_endpoint_info import TopicEndpointInfo
 
-from hsm_ros.ros.health import EventRate, ExpiringText, RecentShare, input_problem
+from hsm_ros.ros.health import ExpiringText, RecentEvents, input_problem
 
 
 class FakeClock:
@@ -18,11 +18,11 @@ class FakeClock:
         return self.now
 
 
-def test_event_rate_counts_the_window_only():
+def test_the_rate_counts_the_window_only():
     clock = FakeClock()
-    rate = EventRate(window_s=10.0, clock=clock)
+    rate = RecentEvents(window_s=10.0, clock=clock)
     for _ in range(20):
-        rate.tick()
+        rate.add()
         clock.now += 0.5  # 2 Hz
     assert rate.rate_hz() == pytest.approx(2.0, abs=0.11)
     clock.now += 20
@@ -31,7 +31,7 @@ def test_event_rate_counts_the_window_only():
 
 def test_recent_share_forgets_old_events():
     clock = FakeClock()
-    share = RecentShare(window_s=10.0, clock=clock)
+    share = RecentEvents(window_s=10.0, clock=clock)
     assert share.share() == (0.0, 0)
     share.add(True)
     clock.now += 6

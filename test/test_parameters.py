@@ -34,7 +34,7 @@ def test_config_file_lists_every_parameter_with_its_default_for_any_node_name():
     ({"deadline_ms": float("nan")}, "finite"),
     ({"input_scale": "1"}, "must be a float"),
     ({"max_stage": 2.0}, "must be a int"),
-    ({"warmup_size": "640"}, "WIDTHxHEIGHT"),
+    ({"warmup_size": "640"}, "warmup_size must look like 640x480"),
     ({"sideways": 1}, "unknown parameters"),
 ])
 def test_invalid_values_say_why(changes, message):

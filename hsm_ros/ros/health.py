@@ -1,5 +1,5 @@
-"""What the node says about its own health: event rates (as diagnostic_updater's FrequencyStatus),
-recent shares of missed deadlines and rejected frames, an error text that expires, and why an
+"""What the node says about its own health: recent events (input and output rates as
+diagnostic_updater's FrequencyStatus, shares of missed deadlines and rejected frames), an error text that expires, and why an
 input topic delivers nothing. Pure logic with an injected clock, except :func:`input_problem`,
 which reads rclpy's endpoint information."""
 
@@ -16,32 +16,9 @@ from rclpy.topic_endpoint_info import TopicEndpointInfo
 Clock = Callable[[], float]
 
 
-class EventRate:
-    """Events per second over the last ``window_s`` seconds of ``clock``."""
-
-    def __init__(self, *, window_s: float, clock: Clock = time.monotonic) -> None:
-        if not window_s > 0:
-            raise ValueError(f"window_s must be positive, got {window_s}")
-        self.window_s = window_s
-        self._clock = clock
-        self._times: deque[float] = deque()
-
-    def tick(self) -> None:
-        self._times.append(self._clock())
-        self._forget()
-
-    def rate_hz(self) -> float:
-        self._forget()
-        return len(self._times) / self.window_s
-
-    def _forget(self) -> None:
-        oldest = self._clock() - self.window_s
-        while self._times and self._times[0] < oldest:
-            self._times.popleft()
-
-
-class RecentShare:
-    """The share of events with a flag set among those of the last ``window_s`` seconds."""
+class RecentEvents:
+    """Events of the last ``window_s`` seconds of ``clock``, each flagged or not: their rate (as
+    diagnostic_updater's FrequencyStatus) and the share of flagged ones."""
 
     def __init__(self, *, window_s: float, clock: Clock = time.monotonic) -> None:
         if not window_s > 0:
@@ -50,17 +27,26 @@ class RecentShare:
         self._clock = clock
         self._events: deque[tuple[float, bool]] = deque()
 
-    def add(self, flag: bool) -> None:
+    def add(self, flag: bool = False) -> None:
         self._events.append((self._clock(), bool(flag)))
+        self._forget()
+
+    def rate_hz(self) -> float:
+        """Events per second over the window."""
+        self._forget()
+        return len(self._events) / self.window_s
 
     def share(self) -> tuple[float, int]:
         """(share of flagged events, number of events) in the window; (0.0, 0) when empty."""
-        oldest = self._clock() - self.window_s
-        while self._events and self._events[0][0] < oldest:
-            self._events.popleft()
+        self._forget()
         if not self._events:
             return 0.0, 0
         return sum(flag for _, flag in self._events) / len(self._events), len(self._events)
+
+    def _forget(self) -> None:
+        oldest = self._clock() - self.window_s
+        while self._events and self._events[0][0] < oldest:
+            self._events.popleft()
 
 
 class ExpiringText:

@@ -40,12 +40,13 @@ from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, StageCostEstimator
 from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path
 from ..model import HSMNet
+from ..sizes import parse_size
 from .compressed import decode_image
 from .convert import InputError, camera_info_warnings, header_stamp_ns, stereo_geometry
-from .health import EventRate, ExpiringText, HealthLimits, RecentShare, input_problem
+from .health import ExpiringText, HealthLimits, RecentEvents, input_problem
 from .outputs import FrameContext, Outputs
 from .parameters import (NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings, ParameterSpec,
-                         as_declared_type, parse_size)
+                         as_declared_type)
 from .sync import StereoSynchronizer
 from .transport import use_large_data_transport
 
@@ -105,10 +106,10 @@ class Statistics:
     last_input_monotonic_s: float = 0.0
     #: Node clock minus the newest pair's stamp, seconds (None before the first pair).
     stamp_offset_s: float | None = None
-    input_rate: EventRate = field(default_factory=lambda: EventRate(window_s=LIMITS.window_s))
-    output_rate: EventRate = field(default_factory=lambda: EventRate(window_s=LIMITS.window_s))
-    recent_misses: RecentShare = field(default_factory=lambda: RecentShare(window_s=LIMITS.window_s))
-    recent_rejections: RecentShare = field(default_factory=lambda: RecentShare(window_s=LIMITS.window_s))
+    input_rate: RecentEvents = field(default_factory=lambda: RecentEvents(window_s=LIMITS.window_s))
+    output_rate: RecentEvents = field(default_factory=lambda: RecentEvents(window_s=LIMITS.window_s))
+    recent_misses: RecentEvents = field(default_factory=lambda: RecentEvents(window_s=LIMITS.window_s))
+    recent_rejections: RecentEvents = field(default_factory=lambda: RecentEvents(window_s=LIMITS.window_s))
     last_error: ExpiringText = field(default_factory=lambda: ExpiringText(keep_s=LIMITS.window_s))
 
 
@@ -339,7 +340,7 @@ class HsmBehaviour:
             if pair is None:
                 return
             self.statistics.frames_received += 1
-            self.statistics.input_rate.tick()
+            self.statistics.input_rate.add()
             self.statistics.last_input_monotonic_s = time.monotonic()
             left, right, stamp_ns = pair
             self.statistics.stamp_offset_s = (self.get_clock().now().nanoseconds - stamp_ns) / 1e9
@@ -445,7 +446,7 @@ class HsmBehaviour:
         with self._lock:
             statistics = self.statistics
             statistics.frames_processed += 1
-            statistics.output_rate.tick()
+            statistics.output_rate.add()
             statistics.recent_rejections.add(False)
             statistics.deadline_misses += run.missed_deadline
             if deadline_s is not None:

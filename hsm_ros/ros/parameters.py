@@ -12,6 +12,7 @@ from typing import Any
 
 from ..matcher import DEFAULT_MAX_DISPARITY
 from ..precision import PRECISIONS
+from ..sizes import parse_size
 
 
 @dataclass(frozen=True)
@@ -92,14 +93,6 @@ def as_declared_type(name: str, value: Any) -> Any:
     if spec is not None and isinstance(spec.default, float) and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     return value
-
-
-def parse_size(text: str, *, name: str) -> tuple[int, int]:
-    """``"WxH"`` -> ``(width, height)``; ValueError naming the parameter otherwise."""
-    width, separator, height = text.lower().partition("x")
-    if not (separator and width.isdigit() and height.isdigit() and int(width) > 0 and int(height) > 0):
-        raise ValueError(f"{name} must look like WIDTHxHEIGHT (e.g. 1280x720), got '{text}'")
-    return int(width), int(height)
 
 
 def parameters_yaml() -> str:
