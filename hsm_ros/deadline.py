@@ -16,7 +16,8 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Hashable, Iterator
+from collections.abc import Callable, Hashable, Iterator, Mapping
+from dataclasses import dataclass
 from typing import Protocol, TypeVar
 
 Clock = Callable[[], float]
@@ -122,6 +123,12 @@ class StageCostEstimator:
             return None
         return _quantile([duration * reference_s / reference if reference > 0 else duration
                           for _, duration, reference in durations], 0.5)
+
+    def last_known(self, workload: Hashable, stage: int | str) -> float | None:
+        """The median of every kept duration of the stage, however old (None if none): what a
+        planner falls back on where nothing fresh is known."""
+        durations = self._durations.get((workload, stage))
+        return _quantile([duration for _, duration, _ in durations], 0.5) if durations else None
 
     def record_error(self, error_s: float) -> None:
         """A run that started a predicted stage ended ``error_s`` later than predicted (negative: earlier)."""
@@ -243,3 +250,102 @@ class AnytimeRun(Iterator[Result]):
         close = getattr(self._stages, "close", None)
         if close is not None:
             close()
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One frame's choice: run at input ``scale`` up to ``last_stage``. ``expected_error`` is the
+    accuracy table's value for the pair; ``predicted_s`` the predicted time from the plan to the
+    published answer (None where a cost was unknown)."""
+
+    scale: float
+    last_stage: int
+    expected_error: float
+    predicted_s: float | None
+
+
+class ScaleStagePlanner:
+    """Picks, per frame, the (input scale, last stage) with the lowest expected error that is
+    predicted to be published within the budget (the paper's Table 3 made a rule: a finer stage at
+    a coarser scale can beat a coarser stage at full scale, for less time).
+
+    ``errors`` maps ``(scale, stage)`` to an expected error (lower is better; an accuracy table's
+    entries); ``network_ranges`` maps each scale to the network's search range there (px), which
+    with the pixel count sets how a cost measured at one scale carries over to another.
+
+    A pair's predicted time is the sum of its stages' predictions, plus finishing, plus the
+    learned margin, from the :class:`StageCostEstimator` the frames' :class:`AnytimeRun` feed. A
+    stage's prediction at a scale is, in order: fresh there; fresh at the nearest other scale,
+    scaled by the larger of the pixel ratio and the cost-volume ratio (pixels x network range), so
+    that an extrapolated stage is never predicted cheaper than either model says; the last known
+    duration there; the last known at another scale, scaled. With nothing known anywhere the cost
+    is unknown: such a pair is not chosen, but the stage after the chosen pair is run once when its
+    cost is unknown (``last_stage`` one higher), so that every stage gets measured. When nothing
+    fits, the cheapest answer is chosen: stage 1 at the scale predicted fastest (the smallest scale
+    when nothing is known), since a frame always gets an answer.
+    """
+
+    def __init__(self, errors: Mapping[tuple[float, int], float], *, network_ranges: Mapping[float, int]) -> None:
+        if not errors:
+            raise ValueError("a planner needs at least one (scale, stage) error")
+        missing = sorted({scale for scale, _ in errors} - set(network_ranges))
+        if missing:
+            raise ValueError(f"network_ranges lacks the scales {missing}")
+        self.errors = dict(errors)
+        self.network_ranges = dict(network_ranges)
+        self.scales = sorted({scale for scale, _ in errors})
+
+    def _ratio(self, source: float, target: float) -> float:
+        pixels = (target / source) ** 2
+        return max(pixels, pixels * self.network_ranges[target] / self.network_ranges[source])
+
+    def stage_cost(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
+                   stage: int | str) -> float | None:
+        """The predicted duration of ``stage`` (or :data:`FINISH`) at ``scale``, None if unknown."""
+        others = sorted((other for other in self.scales if other != scale),
+                        key=lambda other: abs(math.log(other / scale)))
+        # Finishing works on full-resolution outputs: its cost does not scale with the input scale.
+        carry = (lambda source: 1.0) if stage == FINISH else (lambda source: self._ratio(source, scale))
+        for lookup in (estimator.predict, estimator.last_known):
+            found = lookup(workload(scale), stage)
+            if found is not None:
+                return found
+            for other in others:
+                found = lookup(workload(other), stage)
+                if found is not None:
+                    return found * carry(other)
+        return None
+
+    def plan(self, estimator: StageCostEstimator, *, workload: Callable[[float], Hashable], budget_s: float | None,
+             max_stage: int) -> Plan:
+        """The pair for a frame with ``budget_s`` seconds left (None: no deadline, the lowest
+        error wins); ``workload(scale)`` is the estimator's key at that scale."""
+        candidates = {pair: error for pair, error in self.errors.items() if pair[1] <= max_stage}
+        if not candidates:
+            raise ValueError(f"no (scale, stage) pair at or below max_stage {max_stage}")
+        if budget_s is None:
+            (scale, stage), error = min(candidates.items(), key=lambda item: (item[1], -item[0][0]))
+            return Plan(scale, stage, error, None)
+        costs = {pair: self._pair_cost(estimator, workload, *pair) for pair in candidates}
+        fitting = [pair for pair, cost in costs.items() if cost is not None and cost <= budget_s]
+        if fitting:
+            chosen = min(fitting, key=lambda pair: (candidates[pair], costs[pair]))
+        else:
+            known = [pair for pair in candidates if pair[1] == 1 and costs[pair] is not None]
+            chosen = (min(known, key=lambda pair: costs[pair]) if known
+                      else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
+        scale, stage = chosen
+        last_stage = stage
+        if stage < max_stage and (scale, stage + 1) in candidates and costs[(scale, stage + 1)] is None:
+            last_stage = stage + 1  # measure the next stage once
+        return Plan(scale, last_stage, candidates[chosen], costs[chosen])
+
+    def _pair_cost(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
+                   last_stage: int) -> float | None:
+        total = self.stage_cost(estimator, workload, scale, FINISH) or 0.0
+        for stage in range(1, last_stage + 1):
+            cost = self.stage_cost(estimator, workload, scale, stage)
+            if cost is None:
+                return None
+            total += cost
+        return total + estimator.margin()

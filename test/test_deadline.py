@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import pytest
 
-from hsm_ros.deadline import FINISH, AnytimeRun, StageCostEstimator
+from hsm_ros.deadline import FINISH, AnytimeRun, ScaleStagePlanner, StageCostEstimator
 
 
 class FakeClock:
@@ -209,3 +209,147 @@ def test_one_spike_does_not_become_the_margin():
         _run(estimator, clock, clock.now + 1.0)
     _run(estimator, clock, clock.now + 5.0, durations={1: 0.010, 2: 0.020, 3: 3.0})
     assert estimator.margin() < 0.001
+
+
+# --- the (scale, stage) planner -------------------------------------------------------------
+# Errors and per-stage durations shaped like the shipped weights' at 1280x720, D=256 (bf16):
+# F2 beats H3, H3 beats F1, and H costs an eighth of F.
+ERRORS = {(1.0, 1): 63.0, (1.0, 2): 12.9, (1.0, 3): 5.6, (0.5, 1): 78.0, (0.5, 2): 34.8, (0.5, 3): 16.1,
+          (0.25, 1): 85.6, (0.25, 2): 67.6, (0.25, 3): 44.5}
+NETWORK_RANGES = {1.0: 256, 0.5: 128, 0.25: 128}
+SCALE_DURATIONS = {1.0: {1: 0.180, 2: 0.300, 3: 0.770}, 0.5: {1: 0.044, 2: 0.028, 3: 0.083},
+                   0.25: {1: 0.017, 2: 0.009, 3: 0.019}}
+
+
+def _planned_frame(planner, estimator, clock, budget_s, durations=SCALE_DURATIONS, max_stage=3):
+    """One frame as the node runs it under scale_policy auto: plan, then the anytime run at the
+    plan's scale and last stage."""
+    deadline_s = None if budget_s is None else clock.now + budget_s
+    plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=budget_s,
+                        max_stage=max_stage)
+    started: list[int] = []
+    run = AnytimeRun(stub_stages(clock, {stage: durations[plan.scale][stage] for stage in range(1, plan.last_stage + 1)},
+                                 started),
+                     estimator=estimator, workload=("1280x720", plan.scale), deadline_s=deadline_s,
+                     last_stage=plan.last_stage, clock=clock)
+    produced = [result.stage for result in run]
+    run.finish()
+    return plan, produced, run
+
+
+def _measured(clock, **options):
+    """An estimator that has measured every stage at every scale (two unconstrained frames each)."""
+    estimator = StageCostEstimator(clock=clock, **options)
+    for scale in SCALE_DURATIONS:
+        for _ in range(2):
+            planner = ScaleStagePlanner({(scale, 3): 0.0}, network_ranges=NETWORK_RANGES)
+            _planned_frame(planner, estimator, clock, None)
+    return estimator
+
+
+@pytest.mark.parametrize(("budget_s", "expected"), [
+    (0.010, (0.25, 1)),  # nothing fits: the cheapest answer
+    (0.030, (0.25, 2)), (0.050, (0.25, 3)), (0.080, (0.5, 2)), (0.160, (0.5, 3)),
+    (0.300, (0.5, 3)),   # F1 fits but is worse than H3
+    (0.485, (1.0, 2)), (1.245, (1.0, 2)), (1.255, (1.0, 3)), (None, (1.0, 3)),
+])
+def test_the_plan_is_the_lowest_error_that_fits(budget_s, expected):
+    clock = FakeClock()
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    estimator = _measured(clock)
+    plan, produced, run = _planned_frame(planner, estimator, clock, budget_s)
+    assert (plan.scale, plan.last_stage) == expected
+    assert produced == list(range(1, expected[1] + 1))
+    if budget_s is not None and budget_s >= 0.030:
+        assert not run.missed_deadline
+
+
+def test_the_plan_respects_max_stage():
+    clock = FakeClock()
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    plan = planner.plan(_measured(clock), workload=lambda scale: ("1280x720", scale), budget_s=2.0, max_stage=2)
+    assert (plan.scale, plan.last_stage) == (1.0, 2)
+
+
+def test_a_cost_carries_over_to_other_scales_by_the_larger_of_pixel_and_volume_ratio():
+    clock = FakeClock()
+    estimator = StageCostEstimator(clock=clock, warmup_samples=0)
+    workload = lambda scale: ("1280x720", scale)  # noqa: E731
+    estimator.record(workload(0.25), 3, 0.020)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    # Q -> H: 4x the pixels at the same network range; H -> F: 4x the pixels and 2x the range.
+    assert planner.stage_cost(estimator, workload, 0.5, 3) == pytest.approx(0.080)
+    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.020 * 16 * 2)
+    estimator.record(workload(0.5), 3, 0.100)  # the nearest measured scale is used
+    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.800)
+    assert planner.stage_cost(estimator, workload, 1.0, 2) is None
+    estimator.record(workload(0.25), FINISH, 0.030)  # finishing does not scale with the input
+    assert planner.stage_cost(estimator, workload, 1.0, FINISH) == pytest.approx(0.030)
+
+
+def test_fresh_costs_elsewhere_win_over_stale_ones_here():
+    clock = FakeClock()
+    estimator = _measured(clock, max_age_s=30.0)
+    clock.now += 60.0  # everything stale
+    workload = lambda scale: ("1280x720", scale)  # noqa: E731
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.770), "stale: the last known"
+    # The machine is twice as fast now; H shows it, F has not run since.
+    fast = {scale: {stage: duration / 2 for stage, duration in stages.items()}
+            for scale, stages in SCALE_DURATIONS.items()}
+    for _ in range(3):
+        _planned_frame(ScaleStagePlanner({(0.5, 3): 0.0}, network_ranges=NETWORK_RANGES), estimator, clock, None,
+                       durations=fast)
+    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.083 / 2 * 8)
+
+
+def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing():
+    clock = FakeClock()
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    estimator = StageCostEstimator(clock=clock)
+    plans, misses = [], []
+    for _ in range(12):
+        plan, _, run = _planned_frame(planner, estimator, clock, 0.200)
+        plans.append((plan.scale, plan.last_stage))
+        misses.append(run.missed_deadline)
+    assert plans[0] == (0.25, 2), "nothing known: the smallest scale, measuring one stage more"
+    assert plans[-3:] == [(0.5, 3)] * 3, plans
+    assert not any(misses), plans
+
+
+def test_a_scale_slowed_by_a_spike_comes_back():
+    # One 3 s F3 (a load spike) must not keep F3 off: its measurements expire and are re-derived.
+    clock = FakeClock()
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    estimator = _measured(clock, max_age_s=30.0)
+    spike = {**SCALE_DURATIONS, 1.0: {1: 0.180, 2: 0.300, 3: 3.0}}
+    _planned_frame(planner, estimator, clock, 5.0, durations=spike)
+    chosen = []
+    for _ in range(40):
+        clock.now += 1.0
+        plan, _, _ = _planned_frame(planner, estimator, clock, 1.5)
+        chosen.append((plan.scale, plan.last_stage))
+    assert chosen[0] == (1.0, 2)
+    assert chosen[-1] == (1.0, 3), "F3 never came back after the spike"
+
+
+def test_bad_planner_settings():
+    with pytest.raises(ValueError, match="at least one"):
+        ScaleStagePlanner({}, network_ranges=NETWORK_RANGES)
+    with pytest.raises(ValueError, match=r"lacks the scales \[0.75\]"):
+        ScaleStagePlanner({(0.75, 1): 1.0}, network_ranges=NETWORK_RANGES)
+    with pytest.raises(ValueError, match="max_stage 1"):
+        ScaleStagePlanner({(1.0, 3): 1.0}, network_ranges=NETWORK_RANGES).plan(
+            StageCostEstimator(), workload=lambda scale: scale, budget_s=1.0, max_stage=1)
+
+
+def test_the_plan_keeps_the_learned_margin_free():
+    clock = FakeClock()
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    estimator = _measured(clock)
+    for _ in range(20):
+        estimator.record_error(0.020)  # runs ended 20 ms later than predicted
+    # H3 is predicted at 155 ms: it fits 160 ms only without the 20 ms margin.
+    plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=0.160, max_stage=3)
+    assert (plan.scale, plan.last_stage) == (0.5, 2)
+    assert plan.predicted_s == pytest.approx(0.044 + 0.028 + 0.020)

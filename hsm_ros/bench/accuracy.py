@@ -4,15 +4,17 @@ scikit-image's Middlebury "motorcycle" pair (our real-image yardstick, never tra
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..calibration import AccuracyTable, file_sha256
 from ..datasets import Benchmark, Frame, Motorcycle
 from ..evaluation.report import SCORERS, predictions
-from ..matcher import StereoMatcher
+from ..matcher import SearchRangeWarning, StereoMatcher
 
 COLUMNS = ("bad2", "bad4", "avgerr")
 
@@ -31,15 +33,16 @@ def pool_frames(directory: Path, count: int) -> list[Frame]:
     return frames
 
 
-def score(frames: Sequence[Frame], matcher: StereoMatcher, *, benchmark: Benchmark = "generic"
+def score(frames: Sequence[Frame], matcher: StereoMatcher, *, benchmark: Benchmark = "generic", sgbm: bool = True
           ) -> dict[str, dict[str, float]]:
-    """Mean bad-2, bad-4, avgerr per method (every stage, then SGBM searching what the network
-    searches) over ``frames``, every ground-truth pixel, a missing prediction counted as wrong:
-    ``hsm_eval``'s own scoring with ``benchmark``'s metrics, so a pair scores the same in both."""
+    """Mean bad-2, bad-4, avgerr per method (every stage, then, with ``sgbm``, SGBM searching what
+    the network searches) over ``frames``, every ground-truth pixel, a missing prediction counted
+    as wrong: ``hsm_eval``'s own scoring with ``benchmark``'s metrics, so a pair scores the same in
+    both."""
     scorer = SCORERS[benchmark]
     records: dict[str, list[dict[str, float]]] = {}
     for frame in frames:
-        for name, disparity, _ in predictions(frame.left, frame.right, matcher=matcher, sgbm=True):
+        for name, disparity, _ in predictions(frame.left, frame.right, matcher=matcher, sgbm=sgbm):
             records.setdefault(name, []).append(scorer.score(disparity, frame, None))
     return {name: {key: summary[key] for key in COLUMNS}
             for name, summary in ((name, scorer.summarise(runs)) for name, runs in records.items())}
@@ -285,3 +288,76 @@ def plot_matrix(report: dict[str, Any], path: Path, *, method: str = "stage 3") 
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, dpi=90)
     pyplot.close(figure)
+
+
+#: The input scales an accuracy table is measured at: the paper's F, H and Q.
+CALIBRATION_SCALES = (1.0, 0.5, 0.25)
+#: First seed of the calibration scenes (the matrix uses 5000, the anytime benchmark 8000).
+CALIBRATION_SEED = 7000
+
+
+def calibration_frames(*, size: tuple[int, int], search_range: int, frames: int, motorcycle_pair: bool = True
+                       ) -> list[tuple[Frame, Benchmark]]:
+    """What a table is measured on at ``search_range``: ``frames`` driving scenes and half as many
+    (at least one) layered scenes at ``size``, made for disparities to ~90 % of the range, and the
+    motorcycle pair (with its Middlebury scoring)."""
+    width, height = size
+    pairs: list[tuple[Frame, Benchmark]] = []
+    for index, (kind, count) in enumerate((("driving", frames), ("layered", max(1, frames // 2)))):
+        pairs += [(frame, "generic") for frame in scene_frames(
+            kind, width, height, largest_disparity=SCENE_FILL * search_range, count=count,
+            seed=CALIBRATION_SEED + 100 * index + search_range)]
+    if motorcycle_pair:
+        pairs.append((motorcycle(), Motorcycle.benchmark))
+    return pairs
+
+
+def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, int], frames: int,
+              scales: Sequence[float] = CALIBRATION_SCALES, metric: str = "bad4", motorcycle_pair: bool = True,
+              command: str = "", progress: bool = True) -> AccuracyTable:
+    """The accuracy table of ``weights``: the mean ``metric`` of every (scale, stage) over
+    :func:`calibration_frames` at each search range, with the precision ``auto`` resolves to here
+    (what the node runs by default)."""
+    from tqdm import tqdm
+
+    if not search_ranges or min(search_ranges) < 1 or frames < 1 or not scales:
+        raise ValueError(f"need positive search ranges, frames >= 1 and scales, got {list(search_ranges)}, "
+                         f"{frames}, {list(scales)}")
+    bad = [scale for scale in scales if not 0 < scale <= 1]
+    if bad:
+        raise ValueError(f"scales must be in (0, 1], got {bad}")
+    base = StereoMatcher(weights=weights)
+    errors: dict[int, dict[tuple[float, int], float]] = {}
+    bar = tqdm(total=len(search_ranges) * len(scales), desc="calibration", unit="cell", disable=not progress)
+    for search_range in sorted(search_ranges):
+        pairs = calibration_frames(size=size, search_range=search_range, frames=frames,
+                                   motorcycle_pair=motorcycle_pair)
+        errors[search_range] = {}
+        for scale in scales:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", SearchRangeWarning)  # the table measures what a range costs
+                matcher = base.with_search(max_disparity=search_range, scale=scale, confidence_threshold=0.0)
+            per_frame = [score([frame], matcher, benchmark=benchmark, sgbm=False) for frame, benchmark in pairs]
+            for stage in (1, 2, 3):
+                errors[search_range][(scale, stage)] = float(np.mean([scores[f"stage {stage}"][metric]
+                                                                      for scores in per_frame]))
+            bar.update(1)
+    bar.close()
+    width, height = size
+    inputs = (f"{frames} driving and {max(1, frames // 2)} layered synthetic scenes at {width}x{height} per search "
+              f"range, made for disparities to {SCENE_FILL:.0%} of it" + (", and Middlebury motorcycle" if
+                                                                          motorcycle_pair else "")
+              + f"; {base.precision}, every ground-truth pixel, mean over frames")
+    return AccuracyTable(weights_sha256=file_sha256(weights), metric=metric, errors=errors, inputs=inputs,
+                         command=command)
+
+
+def format_calibration(table: AccuracyTable) -> str:
+    """The table as Markdown: one row per search range and scale, a column per stage."""
+    lines = [f"{table.metric} per input scale and last stage ({table.inputs})", "",
+             "| search range px | input scale | stage 1 | stage 2 | stage 3 |", "|---|---|---|---|---|"]
+    for search_range, entries in sorted(table.errors.items()):
+        for scale in sorted({scale for scale, _ in entries}, reverse=True):
+            cells = [f"{entries[(scale, stage)]:.2f}" if (scale, stage) in entries else "-" for stage in (1, 2, 3)]
+            lines.append(f"| {search_range} | {scale:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
