@@ -19,6 +19,13 @@
     # input_scale: Scale the images by this before matching (paper: 1 = F, 0.5 = H, 0.25 = Q);
     #   disparities are always published at full resolution. (range [0.05, 1.0])
     input_scale: 1.0
+    # scale_policy: 'auto': under a deadline, run each frame at the (input scale, last stage) with
+    #   the lowest expected error that is predicted to fit, from the weights' accuracy table
+    #   (<weights stem>.accuracy.json, made by hsm_bench accuracy --calibrate; shipped for the
+    #   default weights) and the measured stage costs, among the table's scales up to input_scale;
+    #   without a deadline, or without a table (logged), it runs as 'fixed'. 'fixed': always
+    #   input_scale. (one of auto, fixed)
+    scale_policy: "auto"
     # max_stage: Finest stage to compute: 1 (1/32 volume), 2 (1/16) or 3 (1/8). (range [1, 3])
     max_stage: 3
     # confidence_threshold: Pixels whose confidence (1 - entropy / log(bins), the same scale for
@@ -40,8 +47,9 @@
     #   last on the CPU; same results within float32 rounding) or 'eager' (as trained). (one of
     #   fast, eager)
     backend: "fast"
-    # warmup_size: WxH: run one frame of this size through the network when the node starts (or is
-    #   configured), so the first real frame does not pay for first-call set-up; empty = no warm-up.
+    # warmup_size: WxH: run two frames of this size through the network when the node starts (or is
+    #   configured), at every input scale scale_policy may choose, so that the first real frame does
+    #   not pay for first-call set-up and is planned on measured stage costs; empty = no warm-up.
     warmup_size: ""
     # approximate_sync: Pair left and right images by nearest stamp within sync_tolerance_s instead
     #   of by identical stamps.

@@ -24,19 +24,24 @@ def camera_infos(width: int, height: int, *, focal: float = FOCAL, baseline: flo
 
 class StubMatcher:
     """Stages that take known times (``durations_s[k]``, 0 by default); stage k's disparity is
-    10 k everywhere, its entropy 0."""
+    10 k everywhere, its entropy 0. With ``scale_durations_s`` (durations per input scale),
+    ``with_search(scale=...)`` gives a matcher taking that scale's times."""
 
     range_warning = None
     precision = "fp32"
 
-    def __init__(self, durations_s: dict[int, float] | None = None) -> None:
-        self.durations_s = durations_s or {}
+    def __init__(self, durations_s: dict[int, float] | None = None, *,
+                 scale_durations_s: dict[float, dict[int, float]] | None = None) -> None:
+        self.scale_durations_s = scale_durations_s
+        self.durations_s = durations_s or (scale_durations_s or {}).get(1.0, {})
 
     def describe_search(self) -> str:
         return "stub search"
 
-    def with_search(self, **options) -> StubMatcher:
-        return self
+    def with_search(self, *, scale: float, **options) -> StubMatcher:
+        if self.scale_durations_s is None:
+            return self
+        return StubMatcher(self.scale_durations_s[scale], scale_durations_s=self.scale_durations_s)
 
     def stages(self, left, right, *, channel_order, max_stage):
         for stage in range(1, max_stage + 1):

@@ -91,3 +91,44 @@ def test_model_benchmark_times_each_precision_and_records_the_cpu(tmp_path):
 def test_model_benchmark_bad_arguments(arguments, message, capsys):
     assert main(["model", "--repeats", "1", *arguments]) == 1
     assert message in capsys.readouterr().err
+
+
+def test_anytime_cells_count_a_late_frame_as_all_wrong():
+    from hsm_ros.bench.anytime import summarise
+
+    cell = summarise(latencies_s=[0.09, 0.11, 0.05, 0.10], errors=[10.0, 20.0, 30.0, 40.0],
+                     scales=[0.5, 0.5, 0.25, 1.0], stages=[3, 3, 2, 1], deadline_ms=100)
+    assert cell["error_on_time"] == pytest.approx((10 + 100 + 30 + 40) / 4)  # 100 ms on the dot is on time
+    assert cell["error_received"] == pytest.approx(25.0) and cell["miss_share"] == 0.25
+    assert cell["choices"] == {"H3": 2, "Q2": 1, "F1": 1}
+    with pytest.raises(ValueError, match="one latency, error"):
+        summarise(latencies_s=[0.1], errors=[], scales=[1.0], stages=[1], deadline_ms=100)
+
+
+def test_the_anytime_verdict_compares_auto_with_the_best_fixed_policy_at_each_deadline():
+    from hsm_ros.bench.anytime import auto_verdict
+
+    cells = [{"policy": policy, "deadline_ms": deadline, "error_on_time": error} for policy, deadline, error in (
+        ("F", 100, 90.0), ("H", 100, 30.0), ("auto", 100, 30.0),
+        ("F", 500, 12.0), ("H", 500, 16.0), ("auto", 500, 14.0))]
+    assert auto_verdict({"cells": cells}) == (False, ["500 ms: auto 14.0 vs best fixed 12.0"])
+    cells[-1]["error_on_time"] = 12.0
+    assert auto_verdict({"cells": cells}) == (True, [])
+    assert auto_verdict({"cells": cells[:2]}) == (None, [])
+
+
+def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsys):
+    report_path = tmp_path / "anytime.json"
+    assert main(["anytime", "--size", "256x128", "--scenes", "1", "--frames", "2", "--warmup", "6",
+                 "--deadline-ms", "2000", "--policies", "Q", "auto", "--json", str(report_path),
+                 "--figure", str(tmp_path / "anytime.png")]) == 0
+    report = json.loads(report_path.read_text())
+    assert [(cell["policy"], cell["deadline_ms"]) for cell in report["cells"]] == [("Q", 2000.0), ("auto", 2000.0)]
+    quarter, auto = report["cells"]
+    assert set(quarter["choices"]) == {"Q3"}, "fixed Q runs every stage at input scale 0.25 within 2 s"
+    assert auto["choices"] == {"F3": 2}, "2 s is plenty: auto publishes the lowest-error pair"
+    for cell in report["cells"]:
+        assert cell["miss_share"] == 0 and cell["error_on_time"] == cell["error_received"]
+    assert auto["error_on_time"] < quarter["error_on_time"]
+    assert (tmp_path / "anytime.png").stat().st_size > 1000
+    assert "| 2000 | " in capsys.readouterr().out

@@ -28,6 +28,10 @@ def session():
 
 
 def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, float] | None = None):
+    if durations_s is not None:
+        # A stub takes the same time at every input scale: scale_policy auto would be planning on
+        # costs the stub does not have (its own tests give the stub per-scale times).
+        parameters = {"scale_policy": "fixed", **parameters}
     overrides = [Parameter(name, value=value) for name, value in parameters.items()]
     factory = None if durations_s is None else (lambda settings: StubMatcher(durations_s))
     node = session.add(HsmNode(context=session.context, parameter_overrides=overrides, matcher_factory=factory))
@@ -346,3 +350,96 @@ def test_help_prints_the_parameters_and_exits():
     done = subprocess.run([executable, "--help"], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("usage: hsm_node") and "max_disparity (default 256)" in done.stdout
+
+
+# Durations per input scale shaped like the shipped weights' at 720p (F costs 8x H): F1 alone
+# overruns a 150 ms budget, H3 fits it.
+SCALE_DURATIONS = {1.0: {1: 0.16, 2: 0.20, 3: 0.40}, 0.5: {1: 0.02, 2: 0.02, 3: 0.05},
+                   0.25: {1: 0.01, 2: 0.01, 3: 0.01}}
+TABLE_ERRORS = {(1.0, 1): 63.0, (1.0, 2): 12.9, (1.0, 3): 5.6, (0.5, 1): 78.0, (0.5, 2): 34.8, (0.5, 3): 16.1,
+                (0.25, 1): 85.6, (0.25, 2): 67.6, (0.25, 3): 44.5}
+
+
+def _weights_with_table(directory, errors=TABLE_ERRORS):
+    from hsm_ros.calibration import AccuracyTable, file_sha256, table_path
+
+    weights = directory / "rig.pt"
+    weights.write_bytes(b"stand-in weights: the stub matcher never reads them")
+    AccuracyTable(weights_sha256=file_sha256(weights), metric="bad4", errors={256: errors}).save(table_path(weights))
+    return weights
+
+
+def _info(client, frames):
+    [*_, info] = client.wait_for("disparity/info", frames)
+    return {value.key: value.value for value in info.status[0].values}
+
+
+def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path):
+    weights = _weights_with_table(tmp_path)
+    overrides = [Parameter("weights", value=str(weights)), Parameter("deadline_ms", value=150.0)]
+    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides,
+                               matcher_factory=lambda settings: StubMatcher(scale_durations_s=SCALE_DURATIONS)))
+    assert node.diagnostic_values()["scale policy"].startswith("auto")
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    client.publish_infos(camera_infos(WIDTH, HEIGHT))
+    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    chosen = []
+    for frame in range(1, 11):
+        client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
+        values = _info(client, frame)
+        chosen.append((values["input scale"], values["stage"]))
+    # From a cold start it measures the small scales first, then settles on H3.
+    assert chosen[0] == ("0.25", "2") and chosen[-3:] == [("0.5", "3")] * 3, chosen
+    assert values["plan"].startswith("input scale 0.5 to stage 3: expected bad4 16.1, predicted")
+    assert node.statistics.deadline_misses == 0, chosen
+    # fixed: full scale, where F1 alone overruns the budget.
+    assert node.set_parameters([Parameter("scale_policy", value="fixed")])[0].successful
+    client.publish_pair(left, right, stamp_ns=11_000_000_000)
+    values = _info(client, 11)
+    assert (values["input scale"], values["plan"], values["deadline missed"]) == ("1", "", "true")
+
+
+def test_scale_policy_auto_without_a_usable_table(session, tmp_path):
+    weights = tmp_path / "other.pt"
+    weights.write_bytes(b"weights without a table")
+    node, _ = _start(session, {"weights": str(weights), "deadline_ms": 100.0, "scale_policy": "auto"}, durations_s={})
+    note = node.diagnostic_values()["scale policy"]
+    assert "runs input_scale 1 fixed: no accuracy table" in note and "hsm_bench accuracy --calibrate" in note
+    # A table beside other weights is refused, naming both.
+    stale = _weights_with_table(tmp_path)
+    stale.write_bytes(b"retrained weights")
+    result = node.set_parameters([Parameter("weights", value=str(stale))])[0]
+    assert not result.successful and "measured for other weights" in result.reason
+    assert node._settings.weights == str(weights)
+
+
+def test_a_warm_up_lets_the_first_frame_be_planned_on_measurements(session, tmp_path):
+    weights = _weights_with_table(tmp_path)
+    overrides = [Parameter("weights", value=str(weights)), Parameter("deadline_ms", value=150.0),
+                 Parameter("warmup_size", value=f"{WIDTH}x{HEIGHT}")]
+    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides,
+                               matcher_factory=lambda settings: StubMatcher(scale_durations_s=SCALE_DURATIONS)))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    client.publish_infos(camera_infos(WIDTH, HEIGHT))
+    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=1_000_000_000)
+    values = _info(client, 1)
+    assert (values["input scale"], values["stage"], values["deadline missed"]) == ("0.5", "3", "false")
+
+
+def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_path):
+    from hsm_ros.ros.node import auto_scale
+    from hsm_ros.ros.parameters import NodeSettings
+
+    weights = _weights_with_table(tmp_path)
+    stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
+    auto, why = auto_scale(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.5}), stub)
+    assert why is None and sorted(auto.matchers) == [0.25, 0.5]
+    assert auto.matchers[0.25].durations_s == SCALE_DURATIONS[0.25]
+    auto, why = auto_scale(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.2}), stub)
+    assert auto is None and "no scale at or below input_scale 0.2" in why
+    assert auto_scale(NodeSettings.from_values({"weights": str(weights), "scale_policy": "fixed"}), stub) == (None, None)

@@ -300,7 +300,7 @@ def calibration_frames(*, size: tuple[int, int], search_range: int, frames: int,
                        ) -> list[tuple[Frame, Benchmark]]:
     """What a table is measured on at ``search_range``: ``frames`` driving scenes and half as many
     (at least one) layered scenes at ``size``, made for disparities to ~90 % of the range, and the
-    motorcycle pair (with its Middlebury scoring)."""
+    motorcycle pair (with its Middlebury scoring) where the range covers its disparities (60 px)."""
     width, height = size
     pairs: list[tuple[Frame, Benchmark]] = []
     for index, (kind, count) in enumerate((("driving", frames), ("layered", max(1, frames // 2)))):
@@ -308,7 +308,9 @@ def calibration_frames(*, size: tuple[int, int], search_range: int, frames: int,
             kind, width, height, largest_disparity=SCENE_FILL * search_range, count=count,
             seed=CALIBRATION_SEED + 100 * index + search_range)]
     if motorcycle_pair:
-        pairs.append((motorcycle(), Motorcycle.benchmark))
+        pair = motorcycle()
+        if search_range >= np.nanmax(pair.ground_truth):  # a narrower range cannot find its disparities
+            pairs.append((pair, Motorcycle.benchmark))
     return pairs
 
 

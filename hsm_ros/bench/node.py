@@ -13,6 +13,7 @@ import platform
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -92,11 +93,12 @@ TIMELINE = ("input transport", "queued", "decoded", "computed", "to subscriber")
 
 def node_latencies(
     frames: list[Frame], *, weights: str, max_disparity: int | None, deadline_ms: float, warmup: int,
-    load: int = 0, timeout_s: float = 60
+    load: int = 0, parameters: Mapping[str, str] | None = None, timeout_s: float = 60
 ) -> dict[str, Any]:
     """Run hsm_node in its own process and time every frame through DDS, one frame at a time,
     with ``load`` busy processes competing; score what the subscriber receives against each
-    frame's ground truth. ``max_disparity`` None leaves the node's default."""
+    frame's ground truth. ``max_disparity`` None leaves the node's default; ``parameters`` are
+    further node parameters (name to value as ``-p`` takes it)."""
     # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
     # the node's default, may drop a camera-sized image between processes).
     arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}"]
@@ -104,12 +106,15 @@ def node_latencies(
         arguments += ["-p", f"qos_overrides./{topic}.subscription.reliability:=reliable"]
     if max_disparity is not None:
         arguments += ["-p", f"max_disparity:={max_disparity}"]
+    for name, value in (parameters or {}).items():
+        arguments += ["-p", f"{name}:={value}"]
     session = RosSession()
     node = NodeProcess(session, arguments)
     stage_latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
     scores: dict[str, list[dict[str, float]]] = {}
     final_latencies: list[float] = []
     final_stages: list[int] = []
+    final_scales: list[float] = []
     timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
     lost = 0
     try:
@@ -144,6 +149,7 @@ def node_latencies(
                 final, received_at = client.received["disparity"][-1]
                 final_latencies.append(received_at - published_at)
                 final_stages.append(final_stage)
+                final_scales.append(float(info["input scale"]))
                 arrival_s = float(info["arrival monotonic s"])
                 marks_ms = [0.0, float(info["queued ms"]), float(info["decoded ms"]),
                             float(info[f"stage {info['stage']} ms"]), (received_at - arrival_s) * 1e3]
@@ -158,13 +164,15 @@ def node_latencies(
         raise TimeoutError(f"hsm_node answered none of {len(frames)} frames; its log ends:\n{node.log[-2000:]}")
     accuracy = {name: {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
                 for name, runs in scores.items()}
-    return {"stages": stage_latencies, "final": final_latencies, "final_stages": final_stages, "lost": lost,
+    return {"stages": stage_latencies, "final": final_latencies, "final_stages": final_stages,
+            "final_scales": final_scales, "final_scores": scores.get("disparity", []), "lost": lost,
             "accuracy": accuracy, "timeline_ms": timeline}
 
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
-        loads: list[int] = (0,)) -> dict:
-    """The whole benchmark: the matcher alone, then the node once per (load, deadline)."""
+        loads: list[int] = (0,), parameters: Mapping[str, str] | None = None) -> dict:
+    """The whole benchmark: the matcher alone, then the node once per (load, deadline), with
+    further node ``parameters`` if given."""
     alone = matcher_latencies(frames[:MATCHER_FRAMES + warmup], weights=weights, max_disparity=max_disparity,
                               warmup=warmup)
     report: dict[str, Any] = {
@@ -173,13 +181,16 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
         "frames": len(frames) - warmup,
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
+        "parameters": dict(parameters or {}),
         "matcher": {stage: percentiles(values) for stage, values in alone.items()},
         "runs": [],
     }
     for load in loads:
         for deadline_ms in deadlines_ms:
             measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                                      warmup=warmup, load=load)
+                                      warmup=warmup, load=load, parameters=parameters)
+            # The matcher alone runs input scale 1: the overhead means something only where every frame did.
+            full_scale = all(scale == 1.0 for scale in measured["final_scales"])
             lateness_ms = [latency * 1e3 - deadline_ms for latency in measured["final"]] if deadline_ms > 0 else []
             report["runs"].append({
                 "load": load,
@@ -187,8 +198,10 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
                 "stages": {stage: percentiles(values) for stage, values in measured["stages"].items()},
                 "overhead_p50": {
                     stage: percentiles(values)["p50"] - report["matcher"][stage]["p50"]
-                    for stage, values in measured["stages"].items() if values
+                    for stage, values in measured["stages"].items() if values and full_scale
                 },
+                "final_scale_share": {f"{scale:g}": measured["final_scales"].count(scale) / len(measured["final_scales"])
+                                      for scale in sorted(set(measured["final_scales"]), reverse=True)},
                 "final_stage_share": {
                     stage: measured["final_stages"].count(stage) / max(1, len(measured["final_stages"]))
                     for stage in STAGES[1:]
@@ -210,7 +223,14 @@ def format_table(report: dict) -> str:
     lines = [
         f"hsm_node end to end through DDS vs the matcher alone: {width}x{height}, D={report['max_disparity']}, "
         f"{report['frames']} frames per run, {machine['processor']} ({' '.join(machine['cpu_flags'])}), "
-        f"{machine['cpus']} CPUs, {machine['platform']}",
+        f"{machine['cpus']} CPUs, {machine['platform']}"
+        + "".join(f", {name}:={value}" for name, value in report.get("parameters", {}).items()),
+        "",
+        "The matcher alone runs input scale 1; a run whose frames the node ran at other scales (scale_policy "
+        "auto under a deadline) has no overhead (-). Input scales published per run: "
+        + "; ".join(f"load {run['load']}, {run['deadline_ms']:g} ms: "
+                    + ", ".join(f"{scale} {share:.0%}" for scale, share in run["final_scale_share"].items())
+                    for run in report["runs"]) + ".",
         "",
         "| load | deadline ms | stage | matcher p50 | node p50 | node p90 | node p99 | overhead p50 | final share |"
         " frames lost |",

@@ -1,5 +1,7 @@
-"""``hsm_bench``: ``node`` (hsm_node through DDS vs the matcher alone), ``model`` (per-stage latency
-of each backend beside the published way of computing the network), ``accuracy`` (vs SGBM)."""
+"""``hsm_bench``: ``node`` (hsm_node through DDS vs the matcher alone), ``anytime`` (the error of
+hsm_node's answer against the deadline, per scale policy), ``model`` (per-stage latency of each
+backend beside the published way of computing the network), ``accuracy`` (vs SGBM, the
+search-range matrix, or the weights' accuracy table)."""
 
 from __future__ import annotations
 
@@ -27,7 +29,25 @@ def build_parser() -> argparse.ArgumentParser:
                       help="competing busy processes during the node runs; one set of runs per value (default 0)")
     node.add_argument("--deadline-ms", type=float, nargs="+", default=[0.0],
                       help="one node run per deadline (0 = none; default 0)")
+    node.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
+                      help="a further node parameter, as -p takes it (repeatable), e.g. scale_policy:=fixed")
     node.add_argument("--json", type=Path, help="also write the report here")
+    anytime = commands.add_parser("anytime", help="error of hsm_node's disparity against the deadline, fixed "
+                                  "input scales vs scale_policy auto")
+    anytime.add_argument("--weights", help="checkpoint the node loads (default: the shipped weights)")
+    anytime.add_argument("--size", type=parse_size, default=(1280, 720), help="scene size WxH (default 1280x720)")
+    anytime.add_argument("--max-disparity", type=int,
+                         help="the node's search range (default: the node's default); scenes are made for 90%% of it")
+    anytime.add_argument("--scenes", type=int, default=8, help="distinct driving scenes (default 8)")
+    anytime.add_argument("--frames", type=int, default=16, help="measured frames per run (default 16)")
+    anytime.add_argument("--warmup", type=int, default=8,
+                         help="frames per run before measuring, for the stage costs to be learned (default 8)")
+    anytime.add_argument("--deadline-ms", type=float, nargs="+", default=[50, 100, 150, 250, 400, 600, 1000],
+                         help="deadlines, one node run per deadline and policy (default 50 100 150 250 400 600 1000)")
+    anytime.add_argument("--policies", nargs="+", default=["F", "H", "Q", "auto"], choices=["F", "H", "Q", "auto"],
+                         help="fixed input scales 1 (F), 0.5 (H), 0.25 (Q) and scale_policy auto (default all)")
+    anytime.add_argument("--figure", type=Path, help="also plot the profile here (PNG)")
+    anytime.add_argument("--json", type=Path, help="also write the report here")
     model = commands.add_parser("model", help="per-stage latency and GFLOP/s of the network, per backend")
     model.add_argument("--weights", help="checkpoint (default: the shipped weights)")
     model.add_argument("--sizes", type=parse_size, nargs="+", default=[(640, 384)],
@@ -50,7 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     accuracy = commands.add_parser("accuracy", help="per-stage accuracy vs SGBM: synthetic held-out + motorcycle")
     accuracy.add_argument("--weights", help="checkpoint (default: the shipped weights)")
     accuracy.add_argument("--pool", type=Path, help="held-out rendered pairs (hsm_train's pool/validation)")
-    accuracy.add_argument("--frames", type=int, default=16, help="synthetic frames to score (default 16)")
+    accuracy.add_argument("--frames", type=int, default=16, help="synthetic frames to score (default 16; with --calibrate: driving scenes per search "
+                               "range, and half as many layered ones)")
     accuracy.add_argument("--strip-heights", type=int, nargs="+", default=[], metavar="ROWS",
                           help="also score motorcycle on full-width strips of these heights (top and bottom "
                                "averaged): accuracy against image extent")
@@ -58,8 +79,16 @@ def build_parser() -> argparse.ArgumentParser:
                           help="score the search-range matrix instead: driving scenes at each --sizes (and layered "
                                "ones at the first) made for disparities of ~90%% of each range, and motorcycle, at "
                                "every range")
-    accuracy.add_argument("--sizes", type=parse_size, nargs="+", default=[(768, 512), (1280, 720), (1536, 1024)],
-                          metavar="WxH", help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024)")
+    accuracy.add_argument("--sizes", type=parse_size, nargs="+", metavar="WxH",
+                          help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024); with "
+                               "--calibrate: the one scene size (default 1280x720)")
+    accuracy.add_argument("--calibrate", action="store_true",
+                          help="measure the weights' accuracy table instead: bad-4 of every (input scale 1, 0.5, "
+                               "0.25; last stage) at each --search-ranges (default 128 256 512), which hsm_node's "
+                               "scale_policy auto ranks its choices by; written beside the weights (see --output)")
+    accuracy.add_argument("--output", type=Path,
+                          help="with --calibrate: where to write the table (default: beside the weights, "
+                               "<stem>.accuracy.json, where hsm_node finds it)")
     accuracy.add_argument("--figure", type=Path, help="with --search-ranges: write the stage-3 heat map here (PNG)")
     accuracy.add_argument("--json", type=Path, help="also write the report here")
     return parser
@@ -72,7 +101,12 @@ def accuracy_main(args: argparse.Namespace) -> int:
 
     try:
         weights = args.weights or str(default_weights_path())
+        if args.calibrate:
+            return calibrate_main(args, weights)
+        if args.output:
+            raise ValueError("--output goes with --calibrate")
         if args.search_ranges:
+            args.sizes = args.sizes or [(768, 512), (1280, 720), (1536, 1024)]
             report = accuracy.range_matrix(weights, sizes=args.sizes, search_ranges=args.search_ranges,
                                            frames=args.frames)
             if args.figure:
@@ -83,6 +117,44 @@ def accuracy_main(args: argparse.Namespace) -> int:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1
     return _emit(accuracy.format_table(report), report, args.json)
+
+
+def calibrate_main(args: argparse.Namespace, weights: str) -> int:
+    from ..bench import accuracy
+    from ..calibration import table_path
+
+    sizes = args.sizes or [(1280, 720)]
+    if len(sizes) != 1:
+        raise ValueError(f"--calibrate takes one --sizes, got {len(sizes)}")
+    command = " ".join(["hsm_bench", *sys.argv[1:]]) if sys.argv[0].endswith("hsm_bench") else ""
+    table = accuracy.calibrate(weights, search_ranges=args.search_ranges or [128, 256, 512], size=sizes[0],
+                               frames=args.frames, command=command)
+    output = args.output or table_path(weights)
+    table.save(output)
+    print(accuracy.format_calibration(table))
+    print(f"\nwrote {output}")
+    return 0
+
+
+def anytime_main(args: argparse.Namespace) -> int:
+    from ..bench import anytime
+    from ..matcher import DEFAULT_MAX_DISPARITY, default_weights_path
+
+    try:
+        if min(args.scenes, args.frames) < 1 or args.warmup < 0:
+            raise ValueError(f"--scenes and --frames must be at least 1 and --warmup at least 0, got {args.scenes}, "
+                             f"{args.frames}, {args.warmup}")
+        frames = anytime.profile_frames(size=args.size, max_disparity=args.max_disparity or DEFAULT_MAX_DISPARITY,
+                                        scenes=args.scenes, count=args.frames + args.warmup)
+        report = anytime.run(frames, weights=args.weights or str(default_weights_path()),
+                             max_disparity=args.max_disparity, deadlines_ms=args.deadline_ms, policies=args.policies,
+                             warmup=args.warmup)
+    except (FileNotFoundError, ValueError, TimeoutError) as error:
+        print(f"hsm_bench: error: {error}", file=sys.stderr)
+        return 1
+    if args.figure:
+        anytime.plot(report, args.figure)
+    return _emit(anytime.format_table(report), report, args.json)
 
 
 def model_main(args: argparse.Namespace) -> int:
@@ -129,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
         return accuracy_main(args)
     if args.command == "model":
         return model_main(args)
+    if args.command == "anytime":
+        return anytime_main(args)
     from ..bench import node as node_benchmark  # imports rclpy: only when asked for
     import numpy as np
 
@@ -159,8 +233,15 @@ def main(argv: list[str] | None = None) -> int:
             for seed in range(args.frames + warmup):
                 left, right = textured_pair(height, width, shift=16, seed=seed)
                 frames.append(Frame(name=f"textured {seed}", left=left, right=right, ground_truth=truth))
+        parameters = {}
+        for text in args.param:
+            name, separator, value = text.partition(":=")
+            if not separator or not name:
+                raise ValueError(f"--param takes NAME:=VALUE, got {text!r}")
+            parameters[name] = value
         report = node_benchmark.run(frames, weights=args.weights, max_disparity=args.max_disparity,
-                                    deadlines_ms=args.deadline_ms, warmup=warmup, loads=args.load)
+                                    deadlines_ms=args.deadline_ms, warmup=warmup, loads=args.load,
+                                    parameters=parameters)
     except (FileNotFoundError, ValueError, TimeoutError) as error:  # BagError is a ValueError
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1

@@ -36,17 +36,18 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
+from ..calibration import find_table, table_path
 from ..checkpoint import CheckpointError, load_network
-from ..deadline import AnytimeRun, StageCostEstimator
-from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path
+from ..deadline import AnytimeRun, Plan, ScaleStagePlanner, StageCostEstimator
+from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity
 from ..model import HSMNet
 from ..sizes import parse_size
 from .compressed import decode_image
 from .convert import InputError, camera_info_warnings, header_stamp_ns, stereo_geometry
 from .health import ExpiringText, HealthLimits, RecentEvents, input_problem
 from .outputs import FrameContext, Outputs
-from .parameters import (NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings, ParameterSpec,
-                         as_declared_type)
+from .parameters import (NETWORK_PARAMETERS, PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings,
+                         ParameterSpec, as_declared_type)
 from .sync import StereoSynchronizer
 from .transport import use_large_data_transport
 
@@ -157,10 +158,54 @@ def _input_qos(depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
-def _workload(size: tuple[int, int], settings: NodeSettings) -> tuple:
+def _workload(size: tuple[int, int], settings: NodeSettings, scale: float) -> tuple:
     """Everything that sets a stage's cost: the deadline rule keeps its estimates per workload."""
-    return (*size, settings.max_disparity, settings.input_scale, settings.precision, settings.backend,
-            settings.device)
+    return (*size, settings.max_disparity, scale, settings.precision, settings.backend, settings.device)
+
+
+@dataclass(frozen=True)
+class AutoScale:
+    """``scale_policy: auto`` for one matcher: the planner over the accuracy table's entries and a
+    matcher (sharing the network) per scale it may choose."""
+
+    planner: ScaleStagePlanner
+    matchers: dict[float, Matcher]
+    metric: str
+    table: str
+
+
+def auto_scale(settings: NodeSettings, matcher: Matcher) -> tuple[AutoScale | None, str | None]:
+    """``(AutoScale, None)`` under ``scale_policy: auto``; ``(None, why the node runs input_scale
+    fixed)`` where no table serves; ``(None, None)`` under ``fixed``. AccuracyTableError (a
+    ValueError) for a table file that is broken or belongs to other weights."""
+    if settings.scale_policy != "auto":
+        return None, None
+    weights = settings.weights or str(default_weights_path())
+    table = find_table(weights)
+    fixed = f"scale_policy auto runs input_scale {settings.input_scale:g} fixed"
+    if table is None:
+        return None, (f"{fixed}: no accuracy table {table_path(weights)} for these weights (measure one with "
+                      f"hsm_bench accuracy --calibrate --weights {weights})")
+    errors = {pair: error for pair, error in table.errors_for(settings.max_disparity).items()
+              if pair[0] <= settings.input_scale}
+    if not errors:
+        return None, f"{fixed}: {table_path(weights)} has no scale at or below input_scale {settings.input_scale:g}"
+    scales = sorted({scale for scale, _ in errors})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SearchRangeWarning)  # the fixed matcher's warning is the one logged
+        matchers = {scale: matcher.with_search(max_disparity=settings.max_disparity, scale=scale,
+                                               confidence_threshold=settings.confidence_threshold)
+                    for scale in scales}
+    planner = ScaleStagePlanner(errors, network_ranges={
+        scale: network_max_disparity(settings.max_disparity, scale) for scale in scales})
+    return AutoScale(planner, matchers, table.metric, str(table_path(weights))), None
+
+
+def _describe_plan(plan: Plan, metric: str) -> str:
+    """``disparity/info``'s account of a frame's scale_policy auto choice."""
+    predicted = "unknown" if plan.predicted_s is None else f"{plan.predicted_s * 1e3:.0f} ms"
+    return (f"input scale {plan.scale:g} to stage {plan.last_stage}: expected {metric} {plan.expected_error:.1f}, "
+            f"predicted {predicted}")
 
 
 def _as_declared_types(parameters: list[Parameter]) -> list[Parameter]:
@@ -193,6 +238,8 @@ class HsmBehaviour:
         self._matcher_factory = matcher_factory or NetworkMatcherFactory()
         self._lock = threading.Condition()
         self._matcher: Matcher | None = None
+        self._auto: AutoScale | None = None
+        self._policy_note = ""
         self._estimator = StageCostEstimator()
         self._synchronizer = self._new_synchronizer(self._settings)
         self._camera_infos: dict[str, CameraInfo] = {}
@@ -219,21 +266,33 @@ class HsmBehaviour:
         warm it up at ``warmup_size`` and start the worker."""
         settings = self._settings
         matcher = self._matcher_factory(settings)
+        auto, fixed_because = auto_scale(settings, matcher)
         if settings.warmup_size:
-            self._warm_up(matcher, parse_size(settings.warmup_size, name="warmup_size"), settings)
+            # Under auto, every scale it may choose: each size pays its own first-call set-up.
+            scales = auto.matchers if auto is not None else {settings.input_scale: matcher}
+            for scale, each in scales.items():
+                self._warm_up(each, parse_size(settings.warmup_size, name="warmup_size"), settings, scale)
         with self._lock:
-            self._matcher, self._stopping = matcher, False
+            self._matcher, self._auto, self._stopping = matcher, auto, False
         self._worker = threading.Thread(target=self._work, name="hsm_inference", daemon=True)
         self._worker.start()
         self._warn_about_range(matcher)
+        self._log_policy(auto, fixed_because)
 
-    def _warm_up(self: Any, matcher: Matcher, size: tuple[int, int], settings: NodeSettings) -> None:
+    def _warm_up(self: Any, matcher: Matcher, size: tuple[int, int], settings: NodeSettings, scale: float) -> None:
+        """Two frames of ``size`` through every stage: the first pays the first-call set-up (the
+        estimator does not keep a key's first duration), the second measures the stage costs at
+        ``scale``, so that the first real frame of that size is planned on measurements."""
         width, height = size
         started = time.monotonic()
         image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
-        for _ in matcher.stages(image, image, channel_order="rgb", max_stage=settings.max_stage):
-            pass
-        self.get_logger().info(f"warmed up at {width}x{height} in {time.monotonic() - started:.2f} s")
+        for _ in range(2):
+            for _ in AnytimeRun(matcher.stages(image, image, channel_order="rgb", max_stage=settings.max_stage),
+                                estimator=self._estimator, workload=_workload((height, width), settings, scale),
+                                deadline_s=None, last_stage=settings.max_stage):
+                pass
+        self.get_logger().info(f"warmed up at {width}x{height}, input scale {scale:g}, in "
+                               f"{time.monotonic() - started:.2f} s")
 
     def _activate(self: Any) -> None:
         """Subscribe to the inputs and create the publishers."""
@@ -287,6 +346,18 @@ class HsmBehaviour:
             self._matcher = None
             self._camera_infos.clear()
 
+    def _log_policy(self: Any, auto: AutoScale | None, fixed_because: str | None) -> None:
+        """Log the scale policy in force and keep it for /diagnostics."""
+        if fixed_because is not None:
+            self._policy_note = fixed_because
+            self.get_logger().warning(fixed_because)
+        elif auto is not None:
+            self._policy_note = (f"auto: under a deadline, input scales {', '.join(f'{scale:g}' for scale in auto.matchers)}"
+                                 f" ranked by {auto.table}")
+            self.get_logger().info(f"scale_policy {self._policy_note}")
+        else:
+            self._policy_note = "fixed"
+
     def _warn_about_range(self: Any, matcher: Matcher) -> None:
         if matcher.range_warning is not None:
             self.get_logger().warning(matcher.range_warning)
@@ -307,6 +378,10 @@ class HsmBehaviour:
                     matcher = self._matcher.with_search(max_disparity=candidate.max_disparity,
                                                         scale=candidate.input_scale,
                                                         confidence_threshold=candidate.confidence_threshold)
+            policy = None
+            if self._matcher is not None and (matcher is not None or candidate.differs(self._settings,
+                                                                                       POLICY_PARAMETERS)):
+                policy = auto_scale(candidate, matcher or self._matcher)
         except (ValueError, FileNotFoundError, CheckpointError) as error:
             return SetParametersResult(successful=False, reason=str(error))
         with self._lock:
@@ -315,6 +390,9 @@ class HsmBehaviour:
                 self._matcher = matcher
                 self.get_logger().info(f"matcher: {matcher.describe_search()}")
                 self._warn_about_range(matcher)
+            if policy is not None:
+                self._auto = policy[0]
+                self._log_policy(*policy)
             if (candidate.approximate_sync, candidate.sync_tolerance_s, candidate.queue_size) != (
                 self._settings.approximate_sync, self._settings.sync_tolerance_s, self._settings.queue_size
             ):
@@ -384,9 +462,10 @@ class HsmBehaviour:
                 frame, self._pending = self._pending, None
                 frame.started_monotonic_s = time.monotonic()
                 settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
+                auto = self._auto
                 self._busy = True
             try:
-                self._process(frame, settings, matcher, estimator, outputs)
+                self._process(frame, settings, matcher, auto, estimator, outputs)
             except InputError as error:
                 self._reject(error)
             except Exception as error:  # a failing frame must not stop the node
@@ -402,8 +481,8 @@ class HsmBehaviour:
     def _interrupted(self: Any) -> bool:
         return self._stopping or not self._active or not self.context.ok()
 
-    def _process(self: Any, frame: Frame, settings: NodeSettings, matcher: Matcher, estimator: StageCostEstimator,
-                 outputs: Outputs) -> None:
+    def _process(self: Any, frame: Frame, settings: NodeSettings, matcher: Matcher, auto: AutoScale | None,
+                 estimator: StageCostEstimator, outputs: Outputs) -> None:
         left, left_order = decode_image(frame.left, max_pixels=settings.max_image_pixels)
         right, right_order = decode_image(frame.right, max_pixels=settings.max_image_pixels)
         if left.shape[:2] != right.shape[:2]:
@@ -419,12 +498,18 @@ class HsmBehaviour:
                                geometry=geometry, left_rgb=left)
         deadline_s = self._deadline_s(frame, settings)
         times = {"queued ms": frame.started_monotonic_s, "decoded ms": time.monotonic()}
+        size = left.shape[:2]
+        scale, last_stage, plan = settings.input_scale, settings.max_stage, None
+        if auto is not None and deadline_s is not None:
+            plan = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
+                                     budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
+            scale, last_stage, matcher = plan.scale, plan.last_stage, auto.matchers[plan.scale]
         run = AnytimeRun(
-            matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
+            matcher.stages(left, right, channel_order="rgb", max_stage=last_stage),
             estimator=estimator,
-            workload=_workload(left.shape[:2], settings),
+            workload=_workload(size, settings, scale),
             deadline_s=deadline_s,
-            last_stage=settings.max_stage,
+            last_stage=last_stage,
         )
         answer = None
         for result in run:
@@ -461,6 +546,8 @@ class HsmBehaviour:
             "deadline missed": str(run.missed_deadline).lower(),
             "skipped stage": str(run.skipped_stage or ""),
             "margin ms": f"{estimator.margin() * 1e3:.1f}",
+            "input scale": f"{scale:g}",
+            "plan": "" if plan is None else _describe_plan(plan, auto.metric),
             "arrival monotonic s": f"{frame.arrival_monotonic_s:.6f}",
             **{name: f"{(at - frame.arrival_monotonic_s) * 1e3:.2f}" for name, at in times.items()},
         }
@@ -542,6 +629,7 @@ class HsmBehaviour:
                 f"recent rejection share ({LIMITS.window_s:g} s)": f"{rejection_share:.2f} of {rejection_count}",
                 "stamp offset s": "" if statistics.stamp_offset_s is None else f"{statistics.stamp_offset_s:.3f}",
                 "device": settings.device,
+                "scale policy": self._policy_note,
                 "deadline ms": settings.deadline_ms,
                 "search range": matcher.describe_search() if matcher is not None else "",
                 "search range warning": (matcher.range_warning or "") if matcher is not None else "",

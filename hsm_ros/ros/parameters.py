@@ -39,6 +39,12 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "scaled, to a multiple of 64, at least 128).", 1, 4096),
     ParameterSpec("input_scale", 1.0, "Scale the images by this before matching (paper: 1 = F, 0.5 = H, "
                   "0.25 = Q); disparities are always published at full resolution.", 0.05, 1.0),
+    ParameterSpec("scale_policy", "auto", "'auto': under a deadline, run each frame at the (input scale, last "
+                  "stage) with the lowest expected error that is predicted to fit, from the weights' accuracy table "
+                  "(<weights stem>.accuracy.json, made by hsm_bench accuracy --calibrate; shipped for the default "
+                  "weights) and the measured stage costs, among the table's scales up to input_scale; without a "
+                  "deadline, or without a table (logged), it runs as 'fixed'. 'fixed': always input_scale.",
+                  choices=("auto", "fixed")),
     ParameterSpec("max_stage", 3, "Finest stage to compute: 1 (1/32 volume), 2 (1/16) or 3 (1/8).", 1, 3),
     ParameterSpec("confidence_threshold", 0.0, "Pixels whose confidence (1 - entropy / log(bins), the same "
                   "scale for every stage) is below this are published as invalid; 0 keeps every pixel.", 0.0, 1.0),
@@ -53,9 +59,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("backend", "fast", "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
                   "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
                   choices=("fast", "eager")),
-    ParameterSpec("warmup_size", "", "WxH: run one frame of this size through the network when the node "
-                  "starts (or is configured), so the first real frame does not pay for first-call set-up; "
-                  "empty = no warm-up."),
+    ParameterSpec("warmup_size", "", "WxH: run two frames of this size through the network when the node "
+                  "starts (or is configured), at every input scale scale_policy may choose, so that the first real "
+                  "frame does not pay for first-call set-up and is planned on measured stage costs; empty = no "
+                  "warm-up."),
     ParameterSpec("approximate_sync", False, "Pair left and right images by nearest stamp within "
                   "sync_tolerance_s instead of by identical stamps."),
     ParameterSpec("sync_tolerance_s", 0.005, "Largest stamp difference for approximate pairing, seconds.",
@@ -84,6 +91,8 @@ SPECS = {spec.name: spec for spec in PARAMETERS}
 NETWORK_PARAMETERS = ("weights", "device", "precision", "backend")
 #: Parameters of the search alone: the matcher keeps its network (``StereoMatcher.with_search``).
 SEARCH_PARAMETERS = ("max_disparity", "input_scale", "confidence_threshold")
+#: Parameters that set the scale policy's choices (with the network and search ones).
+POLICY_PARAMETERS = ("scale_policy",)
 
 
 def as_declared_type(name: str, value: Any) -> Any:
@@ -137,6 +146,7 @@ class NodeSettings:
     deadline_reference: str
     max_disparity: int
     input_scale: float
+    scale_policy: str
     max_stage: int
     confidence_threshold: float
     device: str

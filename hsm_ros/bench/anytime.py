@@ -1,0 +1,193 @@
+"""The anytime profile: the error of what a subscriber receives on ``disparity`` against the
+deadline, for the node at fixed input scales (the paper's F, H, Q) and under ``scale_policy:
+auto``, through real DDS with hsm_node in its own process.
+
+A frame whose ``disparity`` arrives after the deadline brings the subscriber nothing in time: it
+counts as every pixel wrong in the profile's error (and is reported as a miss beside it).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datasets.frame import Frame
+from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
+from .accuracy import SCENE_FILL, scene_frames
+
+#: The policies a profile can compare: name -> node parameters.
+POLICIES: dict[str, dict[str, str]] = {
+    "F": {"scale_policy": "fixed", "input_scale": "1.0"},
+    "H": {"scale_policy": "fixed", "input_scale": "0.5"},
+    "Q": {"scale_policy": "fixed", "input_scale": "0.25"},
+    "auto": {},  # the node's default
+}
+#: First seed of the profile's scenes (the calibration uses 7000: the profile is measured on others).
+ANYTIME_SEED = 8000
+#: What the profile ranks by: bad-4 over every ground-truth pixel, as the accuracy table.
+METRIC = "bad4"
+
+
+def profile_frames(*, size: tuple[int, int], max_disparity: int, scenes: int, count: int) -> list[Frame]:
+    """``count`` frames cycling over ``scenes`` driving scenes at ``size``, made for disparities to
+    ~90 % of ``max_disparity``."""
+    width, height = size
+    unique = scene_frames("driving", width, height, largest_disparity=SCENE_FILL * max_disparity, count=scenes,
+                          seed=ANYTIME_SEED)
+    return [unique[index % len(unique)] for index in range(count)]
+
+
+def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: Sequence[float],
+        policies: Sequence[str], warmup: int) -> dict[str, Any]:
+    """One node run per (policy, deadline): per-frame error, lateness and the (scale, stage) the
+    subscriber got, after ``warmup`` frames."""
+    from tqdm import tqdm
+
+    from .node import node_latencies
+
+    unknown = sorted(set(policies) - set(POLICIES))
+    if unknown or not policies:
+        raise ValueError(f"policies must be among {', '.join(POLICIES)}, got {list(policies)}")
+    bad = [value for value in deadlines_ms if not value > 0]
+    if bad or not deadlines_ms:
+        raise ValueError(f"deadlines must be positive (ms), got {list(deadlines_ms)}")
+    report: dict[str, Any] = {
+        "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
+                    "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()},
+        "size": list(frames[0].left.shape[:2]),
+        "max_disparity": max_disparity if max_disparity is not None else "node default",
+        "frames": len(frames) - warmup,
+        "warmup": warmup,
+        "metric": METRIC,
+        "cells": [],
+    }
+    bar = tqdm(total=len(policies) * len(deadlines_ms), desc="anytime profile", unit="run")
+    for policy in policies:
+        for deadline_ms in deadlines_ms:
+            measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
+                                      warmup=warmup, parameters=POLICIES[policy])
+            cell = summarise(latencies_s=measured["final"], errors=[scores[METRIC] for scores in measured["final_scores"]],
+                             scales=measured["final_scales"], stages=measured["final_stages"], deadline_ms=deadline_ms)
+            report["cells"].append({"policy": policy, "deadline_ms": deadline_ms, **cell,
+                                    "frames_lost": measured["lost"]})
+            bar.update(1)
+    bar.close()
+    return report
+
+
+def summarise(*, latencies_s: Sequence[float], errors: Sequence[float], scales: Sequence[float],
+              stages: Sequence[int], deadline_ms: float) -> dict[str, Any]:
+    """One run's cell from its frames (each its latency at the subscriber, error in %, input scale
+    and stage): the error on time (a late frame counts 100 %), the error of what was received,
+    the miss share, the p99 lateness and how often each (scale, stage) was published."""
+    if not latencies_s or not len(latencies_s) == len(errors) == len(scales) == len(stages):
+        raise ValueError(f"need one latency, error, scale and stage per frame, got {len(latencies_s)}, "
+                         f"{len(errors)}, {len(scales)}, {len(stages)}")
+    late = [latency * 1e3 > deadline_ms for latency in latencies_s]
+    choices: dict[str, int] = {}
+    for scale, stage in zip(scales, stages):
+        name = f"{_scale_name(scale)}{stage}"
+        choices[name] = choices.get(name, 0) + 1
+    return {
+        "error_on_time": float(np.mean([100.0 if miss else error for miss, error in zip(late, errors)])),
+        "error_received": float(np.mean(errors)),
+        "miss_share": float(np.mean(late)),
+        "lateness_p99_ms": float(np.percentile([latency * 1e3 - deadline_ms for latency in latencies_s], 99)),
+        "choices": dict(sorted(choices.items(), key=lambda item: -item[1])),
+    }
+
+
+def _scale_name(scale: float) -> str:
+    return {1.0: "F", 0.5: "H", 0.25: "Q"}.get(scale, f"x{scale:g} ")
+
+
+def auto_verdict(report: dict[str, Any]) -> tuple[bool | None, list[str]]:
+    """Whether auto's on-time error is at or below the best fixed policy's at every deadline, and
+    the deadlines where it is not (None when the report lacks auto or every fixed policy)."""
+    cells = {(cell["policy"], cell["deadline_ms"]): cell["error_on_time"] for cell in report["cells"]}
+    fixed = [policy for policy in ("F", "H", "Q") if any(key[0] == policy for key in cells)]
+    if not fixed or not any(key[0] == "auto" for key in cells):
+        return None, []
+    worse = []
+    for (policy, deadline_ms), error in sorted(cells.items(), key=lambda item: item[0][1]):
+        if policy != "auto":
+            continue
+        best = min(cells[(other, deadline_ms)] for other in fixed if (other, deadline_ms) in cells)
+        if error > best:
+            worse.append(f"{deadline_ms:g} ms: auto {error:.1f} vs best fixed {best:.1f}")
+    return not worse, worse
+
+
+def format_table(report: dict[str, Any]) -> str:
+    height, width = report["size"]
+    machine = report["machine"]
+    policies = list(dict.fromkeys(cell["policy"] for cell in report["cells"]))
+    deadlines = sorted({cell["deadline_ms"] for cell in report["cells"]})
+    cells = {(cell["policy"], cell["deadline_ms"]): cell for cell in report["cells"]}
+    metric = report["metric"]
+    lines = [
+        f"Anytime profile of hsm_node through DDS: {width}x{height} driving scenes, D={report['max_disparity']}, "
+        f"{report['frames']} frames per run after {report['warmup']} warm-up frames, {machine['processor']} "
+        f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}",
+        "",
+        f"{metric} % of `disparity` at the subscriber, a frame later than the deadline counting as every pixel "
+        "wrong (miss share in brackets):",
+        "",
+        "| deadline ms | " + " | ".join(policies) + " |",
+        "|---|" + "---|" * len(policies),
+    ]
+    for deadline_ms in deadlines:
+        row = []
+        for policy in policies:
+            cell = cells.get((policy, deadline_ms))
+            row.append("-" if cell is None else f"{cell['error_on_time']:.1f} ({cell['miss_share']:.0%})")
+        lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
+    lines += ["", "What each run published (input scale F/H/Q and last stage: frames) and its p99 lateness "
+              "(ms past the deadline, negative = early):", "",
+              "| deadline ms | " + " | ".join(policies) + " |", "|---|" + "---|" * len(policies)]
+    for deadline_ms in deadlines:
+        row = []
+        for policy in policies:
+            cell = cells.get((policy, deadline_ms))
+            row.append("-" if cell is None else
+                       " ".join(f"{name}: {count}" for name, count in cell["choices"].items())
+                       + f"; p99 {cell['lateness_p99_ms']:+.0f}")
+        lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
+    met, worse = auto_verdict(report)
+    if met is not None:
+        lines += ["", f"auto at or below the best fixed policy at every deadline: {'yes' if met else 'no'}"
+                  + ("" if met else f" ({'; '.join(worse)})")]
+    return "\n".join(lines)
+
+
+def plot(report: dict[str, Any], path: Path) -> None:
+    """Error on time against the deadline, one line per policy."""
+    from ..visualize import pyplot as load_pyplot
+
+    pyplot = load_pyplot()
+    figure, axis = pyplot.subplots(figsize=(7, 4.2))
+    styles = {"F": ("tab:blue", "o"), "H": ("tab:orange", "s"), "Q": ("tab:green", "^"), "auto": ("black", "D")}
+    for policy in dict.fromkeys(cell["policy"] for cell in report["cells"]):
+        cells = sorted((cell for cell in report["cells"] if cell["policy"] == policy),
+                       key=lambda cell: cell["deadline_ms"])
+        colour, marker = styles.get(policy, ("grey", "x"))
+        axis.plot([cell["deadline_ms"] for cell in cells], [cell["error_on_time"] for cell in cells], marker=marker,
+                  color=colour, linewidth=2.5 if policy == "auto" else 1.5,
+                  label="auto (scale_policy default)" if policy == "auto" else f"fixed {policy}")
+    height, width = report["size"]
+    axis.set_xscale("log")
+    axis.set_xlabel("deadline ms (log)")
+    axis.set_ylabel(f"{report['metric']} % on time (late = all wrong)")
+    axis.set_ylim(0, 100)
+    axis.set_title(f"hsm_node anytime profile, {width}x{height}, D={report['max_disparity']}")
+    axis.grid(True, which="both", alpha=0.3)
+    axis.legend()
+    figure.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    figure.savefig(path, dpi=90)
+    pyplot.close(figure)
