@@ -47,9 +47,10 @@
     #   last on the CPU; same results within float32 rounding) or 'eager' (as trained). (one of
     #   fast, eager)
     backend: "fast"
-    # warmup_size: WxH: run two frames of this size through the network when the node starts (or is
-    #   configured), at every input scale scale_policy may choose, so that the first real frame does
-    #   not pay for first-call set-up and is planned on measured stage costs; empty = no warm-up.
+    # warmup_size: WxH: run three frames of this size through the network when the node starts (or
+    #   is configured), at every input scale scale_policy may choose, so that the first real frame
+    #   does not pay for first-call set-up and is planned on measured stage costs; empty = no warm-
+    #   up.
     warmup_size: ""
     # approximate_sync: Pair left and right images by nearest stamp within sync_tolerance_s instead
     #   of by identical stamps.

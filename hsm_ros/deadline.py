@@ -254,14 +254,18 @@ class AnytimeRun(Iterator[Result]):
 
 @dataclass(frozen=True)
 class Plan:
-    """One frame's choice: run at input ``scale`` up to ``last_stage``. ``expected_error`` is the
-    accuracy table's value for the pair; ``predicted_s`` the predicted time from the plan to the
-    published answer (None where a cost was unknown)."""
+    """One frame's choice: input ``scale`` and the ``last_stage`` predicted to fit there (the node
+    then runs that scale under :class:`AnytimeRun`, which goes further when a later stage turns out
+    to fit). ``expected_error`` is the accuracy table's value for the pair; ``predicted_s`` the
+    predicted time from the plan to the published answer (None without a deadline, or where a
+    cost was unknown)."""
 
     scale: float
     last_stage: int
     expected_error: float
     predicted_s: float | None
+    #: True when the plan re-measures a scale whose measurements went stale (see ScaleStagePlanner).
+    probe: bool = False
 
 
 class ScaleStagePlanner:
@@ -275,25 +279,39 @@ class ScaleStagePlanner:
 
     A pair's predicted time is the sum of its stages' predictions, plus finishing, plus the
     learned margin, from the :class:`StageCostEstimator` the frames' :class:`AnytimeRun` feed. A
-    stage's prediction at a scale is, in order: fresh there; fresh at the nearest other scale,
-    scaled by the larger of the pixel ratio and the cost-volume ratio (pixels x network range), so
-    that an extrapolated stage is never predicted cheaper than either model says; the last known
-    duration there; the last known at another scale, scaled. With nothing known anywhere the cost
-    is unknown: such a pair is not chosen, but the stage after the chosen pair is run once when its
-    cost is unknown (``last_stage`` one higher), so that every stage gets measured. When nothing
-    fits, the cheapest answer is chosen: stage 1 at the scale predicted fastest (the smallest scale
-    when nothing is known), since a frame always gets an answer.
+    stage's prediction at a scale is, in order: fresh there; the last known there (a scale not
+    chosen lately keeps its measured cost, so that it is chosen again when it fits; a machine that
+    got slower since shows on that scale's next run, which the anytime rule still guards stage by
+    stage); fresh at the nearest other scale, scaled by the larger of the pixel ratio and the
+    cost-volume ratio (pixels x network range), so that an extrapolated stage is never predicted
+    cheaper than either model says; the last known at another scale, scaled. A pair with a stage
+    known nowhere is not chosen (the node measures every scale before planning a new image size).
+    When nothing fits, the cheapest answer is chosen: stage 1 at the scale predicted fastest (the
+    smallest scale when nothing is known), since a frame always gets an answer.
+
+    Against a scale switched off for good by old measurements (a load spike, a machine that got
+    faster): when a pair better than the chosen one has a stage without a fresh measurement, and
+    its stage 1 is predicted to fit, the plan is that pair, marked ``probe``, at most once per
+    ``probe_interval_s`` per scale (on ``clock``). The anytime rule then runs as many of its stages
+    as fit, rescaling the stale ones by this frame's stage 1: a probe costs at most one frame that
+    ends at an earlier stage, and never a stage started that is predicted to end late.
     """
 
-    def __init__(self, errors: Mapping[tuple[float, int], float], *, network_ranges: Mapping[float, int]) -> None:
+    def __init__(self, errors: Mapping[tuple[float, int], float], *, network_ranges: Mapping[float, int],
+                 probe_interval_s: float = 30.0, clock: Clock = time.monotonic) -> None:
         if not errors:
             raise ValueError("a planner needs at least one (scale, stage) error")
+        if not probe_interval_s > 0:
+            raise ValueError(f"probe_interval_s must be positive, got {probe_interval_s}")
         missing = sorted({scale for scale, _ in errors} - set(network_ranges))
         if missing:
             raise ValueError(f"network_ranges lacks the scales {missing}")
         self.errors = dict(errors)
         self.network_ranges = dict(network_ranges)
         self.scales = sorted({scale for scale, _ in errors})
+        self.probe_interval_s = probe_interval_s
+        self._clock = clock
+        self._probed: dict[float, float] = {}
 
     def _ratio(self, source: float, target: float) -> float:
         pixels = (target / source) ** 2
@@ -310,6 +328,7 @@ class ScaleStagePlanner:
             found = lookup(workload(scale), stage)
             if found is not None:
                 return found
+        for lookup in (estimator.predict, estimator.last_known):
             for other in others:
                 found = lookup(workload(other), stage)
                 if found is not None:
@@ -334,11 +353,16 @@ class ScaleStagePlanner:
             known = [pair for pair in candidates if pair[1] == 1 and costs[pair] is not None]
             chosen = (min(known, key=lambda pair: costs[pair]) if known
                       else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
-        scale, stage = chosen
-        last_stage = stage
-        if stage < max_stage and (scale, stage + 1) in candidates and costs[(scale, stage + 1)] is None:
-            last_stage = stage + 1  # measure the next stage once
-        return Plan(scale, last_stage, candidates[chosen], costs[chosen])
+        now = self._clock()
+        probes = [(scale, stage) for (scale, stage), error in candidates.items() if error < candidates[chosen]
+                  and now - self._probed.get(scale, -math.inf) >= self.probe_interval_s
+                  and any(estimator.predict(workload(scale), each) is None for each in range(1, stage + 1))
+                  and (self._pair_cost(estimator, workload, scale, 1) or math.inf) <= budget_s]
+        if probes:
+            probe = min(probes, key=lambda pair: candidates[pair])
+            self._probed[probe[0]] = now
+            return Plan(*probe, candidates[probe], costs[probe], probe=True)
+        return Plan(*chosen, candidates[chosen], costs[chosen])
 
     def _pair_cost(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
                    last_stage: int) -> float | None:

@@ -223,15 +223,15 @@ SCALE_DURATIONS = {1.0: {1: 0.180, 2: 0.300, 3: 0.770}, 0.5: {1: 0.044, 2: 0.028
 
 def _planned_frame(planner, estimator, clock, budget_s, durations=SCALE_DURATIONS, max_stage=3):
     """One frame as the node runs it under scale_policy auto: plan, then the anytime run at the
-    plan's scale and last stage."""
+    plan's scale up to ``max_stage``."""
     deadline_s = None if budget_s is None else clock.now + budget_s
     plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=budget_s,
                         max_stage=max_stage)
     started: list[int] = []
-    run = AnytimeRun(stub_stages(clock, {stage: durations[plan.scale][stage] for stage in range(1, plan.last_stage + 1)},
+    run = AnytimeRun(stub_stages(clock, {stage: durations[plan.scale][stage] for stage in range(1, max_stage + 1)},
                                  started),
                      estimator=estimator, workload=("1280x720", plan.scale), deadline_s=deadline_s,
-                     last_stage=plan.last_stage, clock=clock)
+                     last_stage=max_stage, clock=clock)
     produced = [result.stage for result in run]
     run.finish()
     return plan, produced, run
@@ -255,7 +255,7 @@ def _measured(clock, **options):
 ])
 def test_the_plan_is_the_lowest_error_that_fits(budget_s, expected):
     clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     estimator = _measured(clock)
     plan, produced, run = _planned_frame(planner, estimator, clock, budget_s)
     assert (plan.scale, plan.last_stage) == expected
@@ -266,7 +266,7 @@ def test_the_plan_is_the_lowest_error_that_fits(budget_s, expected):
 
 def test_the_plan_respects_max_stage():
     clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     plan = planner.plan(_measured(clock), workload=lambda scale: ("1280x720", scale), budget_s=2.0, max_stage=2)
     assert (plan.scale, plan.last_stage) == (1.0, 2)
 
@@ -276,7 +276,7 @@ def test_a_cost_carries_over_to_other_scales_by_the_larger_of_pixel_and_volume_r
     estimator = StageCostEstimator(clock=clock, warmup_samples=0)
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
     estimator.record(workload(0.25), 3, 0.020)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     # Q -> H: 4x the pixels at the same network range; H -> F: 4x the pixels and 2x the range.
     assert planner.stage_cost(estimator, workload, 0.5, 3) == pytest.approx(0.080)
     assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.020 * 16 * 2)
@@ -287,32 +287,40 @@ def test_a_cost_carries_over_to_other_scales_by_the_larger_of_pixel_and_volume_r
     assert planner.stage_cost(estimator, workload, 1.0, FINISH) == pytest.approx(0.030)
 
 
-def test_fresh_costs_elsewhere_win_over_stale_ones_here():
+def test_a_scale_not_run_lately_keeps_its_measured_cost():
+    # Extrapolation is a guess (here it would put F3 at 8 x H3 = 0.66 s); a measurement, even an
+    # old one, is not: a scale left out for a while is chosen again as soon as it fits.
     clock = FakeClock()
     estimator = _measured(clock, max_age_s=30.0)
-    clock.now += 60.0  # everything stale
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
-    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.770), "stale: the last known"
-    # The machine is twice as fast now; H shows it, F has not run since.
-    fast = {scale: {stage: duration / 2 for stage, duration in stages.items()}
-            for scale, stages in SCALE_DURATIONS.items()}
-    for _ in range(3):
-        _planned_frame(ScaleStagePlanner({(0.5, 3): 0.0}, network_ranges=NETWORK_RANGES), estimator, clock, None,
-                       durations=fast)
-    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.083 / 2 * 8)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    plans = []
+    for _ in range(60):  # a minute of frames on a budget that only H3 fits
+        clock.now += 1.0
+        plan, produced, run = _planned_frame(planner, estimator, clock, 0.300)
+        plans.append((plan.scale, plan.last_stage, plan.probe, produced))
+        assert not run.missed_deadline
+    # Once F's measurements are stale (30 s), it is probed once per 30 s: stage 1 runs, F2 does not fit.
+    probes = [index for index, plan in enumerate(plans) if plan[2]]
+    assert len(probes) == 2 and probes[1] - probes[0] >= 25, plans
+    assert all(plans[index] == (1.0, 3, True, [1]) for index in probes), plans
+    assert all(plan == (0.5, 3, False, [1, 2, 3]) for index, plan in enumerate(plans) if index not in probes)
+    assert estimator.predict(workload(1.0), 3) is None, "F3's measurements are stale"
+    assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.770)
+    plan, produced, run = _planned_frame(planner, estimator, clock, 0.485)
+    assert (plan.scale, plan.last_stage, produced) == (1.0, 2, [1, 2]) and not run.missed_deadline
 
 
 def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing():
     clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     estimator = StageCostEstimator(clock=clock)
     plans, misses = [], []
     for _ in range(12):
         plan, _, run = _planned_frame(planner, estimator, clock, 0.200)
         plans.append((plan.scale, plan.last_stage))
         misses.append(run.missed_deadline)
-    assert plans[0] == (0.25, 2), "nothing known: the smallest scale, measuring one stage more"
+    assert plans[0] == (0.25, 1), "nothing known: stage 1 at the smallest scale (the run measures the rest)"
     assert plans[-3:] == [(0.5, 3)] * 3, plans
     assert not any(misses), plans
 
@@ -320,7 +328,7 @@ def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing
 def test_a_scale_slowed_by_a_spike_comes_back():
     # One 3 s F3 (a load spike) must not keep F3 off: its measurements expire and are re-derived.
     clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     estimator = _measured(clock, max_age_s=30.0)
     spike = {**SCALE_DURATIONS, 1.0: {1: 0.180, 2: 0.300, 3: 3.0}}
     _planned_frame(planner, estimator, clock, 5.0, durations=spike)
@@ -345,7 +353,7 @@ def test_bad_planner_settings():
 
 def test_the_plan_keeps_the_learned_margin_free():
     clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     estimator = _measured(clock)
     for _ in range(20):
         estimator.record_error(0.020)  # runs ended 20 ms later than predicted
@@ -353,3 +361,24 @@ def test_the_plan_keeps_the_learned_margin_free():
     plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=0.160, max_stage=3)
     assert (plan.scale, plan.last_stage) == (0.5, 2)
     assert plan.predicted_s == pytest.approx(0.044 + 0.028 + 0.020)
+
+
+def test_a_scale_measured_slow_once_is_probed_and_comes_back():
+    # F was measured during a load spike (three times its cost) and is not chosen since; its
+    # stage 1 still fits, so once the measurement is stale F is probed and, measured again, kept.
+    clock = FakeClock()
+    spike = {**SCALE_DURATIONS, 1.0: {stage: 3 * duration for stage, duration in SCALE_DURATIONS[1.0].items()}}
+    estimator = StageCostEstimator(clock=clock, max_age_s=30.0)
+    for scale in SCALE_DURATIONS:
+        for _ in range(3):
+            _planned_frame(ScaleStagePlanner({(scale, 3): 0.0}, network_ranges=NETWORK_RANGES), estimator, clock,
+                           None, durations=spike)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    chosen = []
+    for _ in range(70):
+        clock.now += 1.0
+        plan, produced, run = _planned_frame(planner, estimator, clock, 0.600)
+        chosen.append((plan.scale, produced[-1]))
+        assert not run.missed_deadline
+    assert chosen[0] == (0.5, 3), "the spiked F2 (1.44 s) does not fit 0.6 s"
+    assert chosen[-5:] == [(1.0, 2)] * 5, chosen

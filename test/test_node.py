@@ -386,18 +386,20 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     chosen = []
-    for frame in range(1, 11):
+    for frame in range(1, 7):
         client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
         values = _info(client, frame)
         chosen.append((values["input scale"], values["stage"]))
-    # From a cold start it measures the small scales first, then settles on H3.
-    assert chosen[0] == ("0.25", "2") and chosen[-3:] == [("0.5", "3")] * 3, chosen
+        if frame == 1:
+            # The first frame of a size measures every scale first (1.8 s of stub stages): late.
+            assert values["deadline missed"] == "true"
+    assert chosen[1:] == [("0.5", "3")] * 5, chosen
     assert values["plan"].startswith("input scale 0.5 to stage 3: expected bad4 16.1, predicted")
-    assert node.statistics.deadline_misses == 0, chosen
+    assert node.statistics.deadline_misses == 1, chosen
     # fixed: full scale, where F1 alone overruns the budget.
     assert node.set_parameters([Parameter("scale_policy", value="fixed")])[0].successful
-    client.publish_pair(left, right, stamp_ns=11_000_000_000)
-    values = _info(client, 11)
+    client.publish_pair(left, right, stamp_ns=7_000_000_000)
+    values = _info(client, 7)
     assert (values["input scale"], values["plan"], values["deadline missed"]) == ("1", "", "true")
 
 

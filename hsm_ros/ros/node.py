@@ -205,7 +205,7 @@ def _describe_plan(plan: Plan, metric: str) -> str:
     """``disparity/info``'s account of a frame's scale_policy auto choice."""
     predicted = "unknown" if plan.predicted_s is None else f"{plan.predicted_s * 1e3:.0f} ms"
     return (f"input scale {plan.scale:g} to stage {plan.last_stage}: expected {metric} {plan.expected_error:.1f}, "
-            f"predicted {predicted}")
+            f"predicted {predicted}" + (" (a probe: this scale's costs are re-measured)" if plan.probe else ""))
 
 
 def _as_declared_types(parameters: list[Parameter]) -> list[Parameter]:
@@ -269,9 +269,14 @@ class HsmBehaviour:
         auto, fixed_because = auto_scale(settings, matcher)
         if settings.warmup_size:
             # Under auto, every scale it may choose: each size pays its own first-call set-up.
+            width, height = parse_size(settings.warmup_size, name="warmup_size")
+            image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
             scales = auto.matchers if auto is not None else {settings.input_scale: matcher}
+            started = time.monotonic()
             for scale, each in scales.items():
-                self._warm_up(each, parse_size(settings.warmup_size, name="warmup_size"), settings, scale)
+                self._warm_up(each, image, image, settings, scale)
+            self.get_logger().info(f"warmed up at {width}x{height}, input scales "
+                                   f"{', '.join(f'{scale:g}' for scale in scales)}, in {time.monotonic() - started:.2f} s")
         with self._lock:
             self._matcher, self._auto, self._stopping = matcher, auto, False
         self._worker = threading.Thread(target=self._work, name="hsm_inference", daemon=True)
@@ -279,20 +284,17 @@ class HsmBehaviour:
         self._warn_about_range(matcher)
         self._log_policy(auto, fixed_because)
 
-    def _warm_up(self: Any, matcher: Matcher, size: tuple[int, int], settings: NodeSettings, scale: float) -> None:
-        """Two frames of ``size`` through every stage: the first pays the first-call set-up (the
-        estimator does not keep a key's first duration), the second measures the stage costs at
-        ``scale``, so that the first real frame of that size is planned on measurements."""
-        width, height = size
-        started = time.monotonic()
-        image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
-        for _ in range(2):
-            for _ in AnytimeRun(matcher.stages(image, image, channel_order="rgb", max_stage=settings.max_stage),
-                                estimator=self._estimator, workload=_workload((height, width), settings, scale),
+    def _warm_up(self: Any, matcher: Matcher, left: np.ndarray, right: np.ndarray, settings: NodeSettings,
+                 scale: float) -> None:
+        """The pair through every stage three times, unpublished: the first run pays the
+        first-call set-up (the estimator does not keep a key's first duration), the other two
+        measure the stage costs at ``scale`` for the pair's size (two, so that one slow run does
+        not set a scale's cost), so that frames of that size are planned on measurements."""
+        for _ in range(3):
+            for _ in AnytimeRun(matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
+                                estimator=self._estimator, workload=_workload(left.shape[:2], settings, scale),
                                 deadline_s=None, last_stage=settings.max_stage):
                 pass
-        self.get_logger().info(f"warmed up at {width}x{height}, input scale {scale:g}, in "
-                               f"{time.monotonic() - started:.2f} s")
 
     def _activate(self: Any) -> None:
         """Subscribe to the inputs and create the publishers."""
@@ -499,17 +501,31 @@ class HsmBehaviour:
         deadline_s = self._deadline_s(frame, settings)
         times = {"queued ms": frame.started_monotonic_s, "decoded ms": time.monotonic()}
         size = left.shape[:2]
-        scale, last_stage, plan = settings.input_scale, settings.max_stage, None
+        scale, plan = settings.input_scale, None
         if auto is not None and deadline_s is not None:
+            unmeasured = {each: scaled for each, scaled in auto.matchers.items()
+                          if estimator.last_known(_workload(size, settings, each), 1) is None}
+            if unmeasured:
+                # A plan needs every scale's costs at this size; guessing them leaves a scale
+                # unused (guessed too high) or misses deadlines (too low). Measured once per size.
+                started = time.monotonic()
+                for each, scaled in unmeasured.items():
+                    self._warm_up(scaled, left, right, settings, each)
+                self.get_logger().info(
+                    f"scale_policy auto: measured input scales {', '.join(f'{each:g}' for each in unmeasured)} at "
+                    f"{size[1]}x{size[0]} in {time.monotonic() - started:.2f} s (once per image size; warmup_size "
+                    "does it at start-up)")
             plan = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
                                      budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
-            scale, last_stage, matcher = plan.scale, plan.last_stage, auto.matchers[plan.scale]
+            scale, matcher = plan.scale, auto.matchers[plan.scale]
+        # At the planned scale the anytime rule still decides stage by stage: it stops early when
+        # the frame runs late, and goes past the planned stage when a later one turns out to fit.
         run = AnytimeRun(
-            matcher.stages(left, right, channel_order="rgb", max_stage=last_stage),
+            matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
             estimator=estimator,
             workload=_workload(size, settings, scale),
             deadline_s=deadline_s,
-            last_stage=last_stage,
+            last_stage=settings.max_stage,
         )
         answer = None
         for result in run:

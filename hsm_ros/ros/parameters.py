@@ -59,7 +59,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("backend", "fast", "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
                   "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
                   choices=("fast", "eager")),
-    ParameterSpec("warmup_size", "", "WxH: run two frames of this size through the network when the node "
+    ParameterSpec("warmup_size", "", "WxH: run three frames of this size through the network when the node "
                   "starts (or is configured), at every input scale scale_policy may choose, so that the first real "
                   "frame does not pay for first-call set-up and is planned on measured stage costs; empty = no "
                   "warm-up."),
