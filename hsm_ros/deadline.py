@@ -292,17 +292,20 @@ class ScaleStagePlanner:
     Against a scale switched off for good by old measurements (a load spike, a machine that got
     faster): when a pair better than the chosen one has a stage without a fresh measurement, and
     its stage 1 is predicted to fit, the plan is that pair, marked ``probe``, at most once per
-    ``probe_interval_s`` per scale (on ``clock``). The anytime rule then runs as many of its stages
-    as fit, rescaling the stale ones by this frame's stage 1: a probe costs at most one frame that
-    ends at an earlier stage, and never a stage started that is predicted to end late.
+    ``probe_interval_s`` (on ``clock``) and per ``probe_every`` plans, per scale. The anytime rule
+    then runs as many of its stages as fit, rescaling the stale ones by this frame's stage 1: a
+    probe costs at most one frame that ends at an earlier stage (or, where its stale stage-1
+    prediction is low, late), and never a stage started that is predicted to end late. At a camera's
+    10 Hz that is one frame in 300 per scale.
     """
 
     def __init__(self, errors: Mapping[tuple[float, int], float], *, network_ranges: Mapping[float, int],
-                 probe_interval_s: float = 30.0, clock: Clock = time.monotonic) -> None:
+                 probe_interval_s: float = 30.0, probe_every: int = 100, clock: Clock = time.monotonic) -> None:
         if not errors:
             raise ValueError("a planner needs at least one (scale, stage) error")
-        if not probe_interval_s > 0:
-            raise ValueError(f"probe_interval_s must be positive, got {probe_interval_s}")
+        if not probe_interval_s > 0 or probe_every < 1:
+            raise ValueError(f"probe_interval_s must be positive and probe_every at least 1, got {probe_interval_s}, "
+                             f"{probe_every}")
         missing = sorted({scale for scale, _ in errors} - set(network_ranges))
         if missing:
             raise ValueError(f"network_ranges lacks the scales {missing}")
@@ -310,8 +313,11 @@ class ScaleStagePlanner:
         self.network_ranges = dict(network_ranges)
         self.scales = sorted({scale for scale, _ in errors})
         self.probe_interval_s = probe_interval_s
+        self.probe_every = probe_every
         self._clock = clock
-        self._probed: dict[float, float] = {}
+        self._plans = 0
+        #: Per scale, (clock time, plan count) of its last probe.
+        self._probed: dict[float, tuple[float, int]] = {}
 
     def _ratio(self, source: float, target: float) -> float:
         pixels = (target / source) ** 2
@@ -354,13 +360,15 @@ class ScaleStagePlanner:
             chosen = (min(known, key=lambda pair: costs[pair]) if known
                       else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
         now = self._clock()
+        self._plans += 1
         probes = [(scale, stage) for (scale, stage), error in candidates.items() if error < candidates[chosen]
-                  and now - self._probed.get(scale, -math.inf) >= self.probe_interval_s
+                  and now - self._probed.get(scale, (-math.inf, 0))[0] >= self.probe_interval_s
+                  and self._plans - self._probed.get(scale, (-math.inf, 0))[1] >= self.probe_every
                   and any(estimator.predict(workload(scale), each) is None for each in range(1, stage + 1))
                   and (self._pair_cost(estimator, workload, scale, 1) or math.inf) <= budget_s]
         if probes:
             probe = min(probes, key=lambda pair: candidates[pair])
-            self._probed[probe[0]] = now
+            self._probed[probe[0]] = (now, self._plans)
             return Plan(*probe, candidates[probe], costs[probe], probe=True)
         return Plan(*chosen, candidates[chosen], costs[chosen])
 

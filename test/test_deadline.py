@@ -293,16 +293,17 @@ def test_a_scale_not_run_lately_keeps_its_measured_cost():
     clock = FakeClock()
     estimator = _measured(clock, max_age_s=30.0)
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=20, clock=clock)
     plans = []
     for _ in range(60):  # a minute of frames on a budget that only H3 fits
         clock.now += 1.0
         plan, produced, run = _planned_frame(planner, estimator, clock, 0.300)
         plans.append((plan.scale, plan.last_stage, plan.probe, produced))
         assert not run.missed_deadline
-    # Once F's measurements are stale (30 s), it is probed once per 30 s: stage 1 runs, F2 does not fit.
+    # Once F's measurements are stale (30 s), it is probed once per 30 s and 20 plans: stage 1 runs,
+    # F2 does not fit.
     probes = [index for index, plan in enumerate(plans) if plan[2]]
-    assert len(probes) == 2 and probes[1] - probes[0] >= 25, plans
+    assert len(probes) == 2 and probes[0] >= 19 and probes[1] - probes[0] >= 25, plans
     assert all(plans[index] == (1.0, 3, True, [1]) for index in probes), plans
     assert all(plan == (0.5, 3, False, [1, 2, 3]) for index, plan in enumerate(plans) if index not in probes)
     assert estimator.predict(workload(1.0), 3) is None, "F3's measurements are stale"
@@ -346,6 +347,8 @@ def test_bad_planner_settings():
         ScaleStagePlanner({}, network_ranges=NETWORK_RANGES)
     with pytest.raises(ValueError, match=r"lacks the scales \[0.75\]"):
         ScaleStagePlanner({(0.75, 1): 1.0}, network_ranges=NETWORK_RANGES)
+    with pytest.raises(ValueError, match="probe_every at least 1"):
+        ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=0)
     with pytest.raises(ValueError, match="max_stage 1"):
         ScaleStagePlanner({(1.0, 3): 1.0}, network_ranges=NETWORK_RANGES).plan(
             StageCostEstimator(), workload=lambda scale: scale, budget_s=1.0, max_stage=1)
@@ -373,7 +376,7 @@ def test_a_scale_measured_slow_once_is_probed_and_comes_back():
         for _ in range(3):
             _planned_frame(ScaleStagePlanner({(scale, 3): 0.0}, network_ranges=NETWORK_RANGES), estimator, clock,
                            None, durations=spike)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=10, clock=clock)
     chosen = []
     for _ in range(70):
         clock.now += 1.0
@@ -382,3 +385,16 @@ def test_a_scale_measured_slow_once_is_probed_and_comes_back():
         assert not run.missed_deadline
     assert chosen[0] == (0.5, 3), "the spiked F2 (1.44 s) does not fit 0.6 s"
     assert chosen[-5:] == [(1.0, 2)] * 5, chosen
+
+
+def test_probes_wait_for_enough_plans():
+    # At a slow frame rate, 30 s is few frames: a probe also waits for probe_every plans.
+    clock = FakeClock()
+    estimator = _measured(clock, max_age_s=30.0)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=100, clock=clock)
+    probes = []
+    for _ in range(120):
+        clock.now += 5.0  # one frame per 5 s: F is stale from the seventh frame on
+        plan, _, _ = _planned_frame(planner, estimator, clock, 0.300)
+        probes.append(plan.probe)
+    assert probes.index(True) == 99 and sum(probes) == 1

@@ -44,11 +44,13 @@ def profile_frames(*, size: tuple[int, int], max_disparity: int, scenes: int, co
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: Sequence[float],
         policies: Sequence[str], warmup: int) -> dict[str, Any]:
-    """One node run per (policy, deadline): per-frame error, lateness and the (scale, stage) the
-    subscriber got, after ``warmup`` frames."""
+    """Per deadline, one node per policy, side by side: each frame goes to every node in turn
+    (the order rotating from frame to frame), so that all policies see the same machine at the
+    same time. Per cell: the error, lateness and (scale, stage) of what the subscriber got, after
+    ``warmup`` frames."""
     from tqdm import tqdm
 
-    from .node import node_latencies
+    from .node import NodeUnderTest
 
     unknown = sorted(set(policies) - set(POLICIES))
     if unknown or not policies:
@@ -66,17 +68,29 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
         "metric": METRIC,
         "cells": [],
     }
-    bar = tqdm(total=len(policies) * len(deadlines_ms), desc="anytime profile", unit="run")
-    for policy in policies:
-        for deadline_ms in deadlines_ms:
-            measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                                      warmup=warmup, parameters=POLICIES[policy])
+    bar = tqdm(total=len(deadlines_ms) * len(frames) * len(policies), desc="anytime profile", unit="frame")
+    cells: dict[tuple[str, float], dict[str, Any]] = {}
+    for deadline_ms in deadlines_ms:
+        nodes: dict[str, NodeUnderTest] = {}
+        try:
+            for policy in policies:
+                nodes[policy] = NodeUnderTest(weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
+                                              parameters=POLICIES[policy])
+            for index, frame in enumerate(frames):
+                for turn in range(len(policies)):
+                    nodes[policies[(index + turn) % len(policies)]].measure(frame, record=index >= warmup)
+                    bar.update(1)
+        finally:
+            for node in nodes.values():
+                node.close()
+        for policy, node in nodes.items():
+            measured = node.results()
             cell = summarise(latencies_s=measured["final"], errors=[scores[METRIC] for scores in measured["final_scores"]],
                              scales=measured["final_scales"], stages=measured["final_stages"], deadline_ms=deadline_ms)
-            report["cells"].append({"policy": policy, "deadline_ms": deadline_ms, **cell,
-                                    "frames_lost": measured["lost"]})
-            bar.update(1)
+            cells[(policy, deadline_ms)] = {"policy": policy, "deadline_ms": deadline_ms, **cell,
+                                            "frames_lost": measured["lost"]}
     bar.close()
+    report["cells"] = [cells[(policy, deadline_ms)] for policy in policies for deadline_ms in deadlines_ms]
     return report
 
 

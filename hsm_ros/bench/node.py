@@ -91,88 +91,130 @@ class CpuLoad:
 TIMELINE = ("input transport", "queued", "decoded", "computed", "to subscriber")
 
 
+class NodeUnderTest:
+    """One hsm_node process on a DDS domain of its own, and a subscriber that publishes it one
+    frame at a time and records what comes back: the per-stage and final latencies at the
+    subscriber, the (scale, stage) of each answer, the node's timeline and the error of what was
+    received against each frame's ground truth.
+
+    ``max_disparity`` None leaves the node's default; ``parameters`` are further node parameters
+    (name to value as ``-p`` takes it). Without ``stage_topics`` the subscriber takes
+    ``disparity`` and ``disparity/info`` only, and the final stage's latency is that of
+    ``disparity``. Several can run side by side, their frames interleaved, so that they see the
+    same machine.
+    """
+
+    def __init__(self, *, weights: str, max_disparity: int | None, deadline_ms: float,
+                 parameters: Mapping[str, str] | None = None, stage_topics: bool = True, timeout_s: float = 60) -> None:
+        # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
+        # the node's default, may drop a camera-sized image between processes).
+        arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}"]
+        for topic in RELIABLE_INPUTS:
+            arguments += ["-p", f"qos_overrides./{topic}.subscription.reliability:=reliable"]
+        if max_disparity is not None:
+            arguments += ["-p", f"max_disparity:={max_disparity}"]
+        for name, value in (parameters or {}).items():
+            arguments += ["-p", f"{name}:={value}"]
+        self.stage_topics = stage_topics
+        self.timeout_s = timeout_s
+        self.stage_latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
+        self.scores: dict[str, list[dict[str, float]]] = {}
+        self.final_latencies: list[float] = []
+        self.final_stages: list[int] = []
+        self.final_scales: list[float] = []
+        self.timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
+        self.lost = 0
+        self.sent = 0
+        self._session = RosSession()
+        self._node = NodeProcess(self._session, arguments)
+        try:
+            # Only what is measured: the node computes its other outputs only for a subscriber.
+            topics = MEASURED if stage_topics else MEASURED[:2]
+            self._client = StereoClient(self._session, outputs={topic: OUTPUT_TYPES[topic] for topic in topics})
+            self._client.wait_for_subscribers(timeout_s=timeout_s)
+        except BaseException:
+            self.close()
+            raise
+
+    def measure(self, frame: Frame, *, record: bool = True) -> None:
+        """Publish ``frame`` and wait for the node's answer; keep its numbers if ``record``."""
+        client, timeout_s = self._client, self.timeout_s
+        height, width = frame.left.shape[:2]
+        infos = stereo_camera_infos(width=width, height=height, focal_length=width, baseline=0.1)
+        self.sent += 1
+        stamp_ns = self.sent * 100_000_000
+        published_at = client.publish_pair(frame.left, frame.right, stamp_ns, infos=infos)
+        try:
+            # disparity/info follows disparity and carries the node's timeline of the frame.
+            client.wait_for("disparity/info", self.sent - self.lost, timeout_s=timeout_s)
+        except TimeoutError:
+            self.lost += 1  # a frame may be lost on the way; the run goes on
+            return
+        info = {value.key: value.value for value in client.messages("disparity/info")[-1].status[0].values}
+        # Topics are not ordered with each other: wait for this frame's disparity and stages too.
+        final_stage = int(info["stage"])
+        client.wait_for("disparity", self.sent - self.lost, timeout_s=timeout_s)
+        received = {stage: _wait_for_stamp(client, f"disparity/stage_{stage}", stamp_ns, timeout_s)
+                    for stage in range(1, final_stage + 1)} if self.stage_topics else {}
+        if not record:
+            return
+        for stage, (message, received_at) in received.items():
+            self.stage_latencies[stage].append(received_at - published_at)
+            self.scores.setdefault(f"stage {stage}", []).append(
+                disparity_metrics(disparity_array(message), frame.ground_truth))
+        final, received_at = client.received["disparity"][-1]
+        self.final_latencies.append(received_at - published_at)
+        if not self.stage_topics:
+            self.stage_latencies[final_stage].append(received_at - published_at)
+        self.final_stages.append(final_stage)
+        self.final_scales.append(float(info["input scale"]))
+        arrival_s = float(info["arrival monotonic s"])
+        marks_ms = [0.0, float(info["queued ms"]), float(info["decoded ms"]),
+                    float(info[f"stage {info['stage']} ms"]), (received_at - arrival_s) * 1e3]
+        self.timeline["input transport"].append((arrival_s - published_at) * 1e3)
+        for step, begin, end in zip(TIMELINE[1:], marks_ms, marks_ms[1:]):
+            self.timeline[step].append(end - begin)
+        self.scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
+
+    def close(self) -> None:
+        self._node.stop()
+        self._session.close()
+
+    def results(self) -> dict[str, Any]:
+        """What :func:`node_latencies` returns; TimeoutError (with the node's log) if no frame
+        was answered. Call after :meth:`close`."""
+        if self.lost == self.sent:
+            raise TimeoutError(f"hsm_node answered none of {self.sent} frames; its log ends:\n{self._node.log[-2000:]}")
+        accuracy = {name: {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
+                    for name, runs in self.scores.items()}
+        return {"stages": self.stage_latencies, "final": self.final_latencies, "final_stages": self.final_stages,
+                "final_scales": self.final_scales, "final_scores": self.scores.get("disparity", []), "lost": self.lost,
+                "accuracy": accuracy, "timeline_ms": self.timeline}
+
+
 def node_latencies(
     frames: list[Frame], *, weights: str, max_disparity: int | None, deadline_ms: float, warmup: int,
-    load: int = 0, parameters: Mapping[str, str] | None = None, timeout_s: float = 60
+    load: int = 0, parameters: Mapping[str, str] | None = None, stage_topics: bool = True, timeout_s: float = 60
 ) -> dict[str, Any]:
-    """Run hsm_node in its own process and time every frame through DDS, one frame at a time,
-    with ``load`` busy processes competing; score what the subscriber receives against each
-    frame's ground truth. ``max_disparity`` None leaves the node's default; ``parameters`` are
-    further node parameters (name to value as ``-p`` takes it)."""
-    # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
-    # the node's default, may drop a camera-sized image between processes).
-    arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}"]
-    for topic in RELIABLE_INPUTS:
-        arguments += ["-p", f"qos_overrides./{topic}.subscription.reliability:=reliable"]
-    if max_disparity is not None:
-        arguments += ["-p", f"max_disparity:={max_disparity}"]
-    for name, value in (parameters or {}).items():
-        arguments += ["-p", f"{name}:={value}"]
-    session = RosSession()
-    node = NodeProcess(session, arguments)
-    stage_latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
-    scores: dict[str, list[dict[str, float]]] = {}
-    final_latencies: list[float] = []
-    final_stages: list[int] = []
-    final_scales: list[float] = []
-    timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
-    lost = 0
+    """Run hsm_node in its own process (:class:`NodeUnderTest`) and time every frame through DDS,
+    one frame at a time, with ``load`` busy processes competing; the first ``warmup`` frames are
+    not recorded."""
+    node = NodeUnderTest(weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
+                         parameters=parameters, stage_topics=stage_topics, timeout_s=timeout_s)
     try:
-        # Only what is measured: the node computes its other outputs only for a subscriber.
-        client = StereoClient(session, outputs={topic: OUTPUT_TYPES[topic] for topic in MEASURED})
-        client.wait_for_subscribers(timeout_s=timeout_s)
-        height, width = frames[0].left.shape[:2]
-        infos = stereo_camera_infos(width=width, height=height, focal_length=width, baseline=0.1)
         with CpuLoad(load):
             for index, frame in enumerate(tqdm(frames, desc=f"node, deadline {deadline_ms:g} ms, load {load}",
                                                unit="frame")):
-                stamp_ns = (index + 1) * 100_000_000
-                published_at = client.publish_pair(frame.left, frame.right, stamp_ns, infos=infos)
-                try:
-                    # disparity/info follows disparity and carries the node's timeline of the frame.
-                    client.wait_for("disparity/info", index + 1 - lost, timeout_s=timeout_s)
-                except TimeoutError:
-                    lost += 1  # a frame may be lost on the way; the run goes on
-                    continue
-                info = {value.key: value.value for value in client.messages("disparity/info")[-1].status[0].values}
-                # Topics are not ordered with each other: wait for this frame's disparity and stages too.
-                final_stage = int(info["stage"])
-                client.wait_for("disparity", index + 1 - lost, timeout_s=timeout_s)
-                received = {stage: _wait_for_stamp(client, f"disparity/stage_{stage}", stamp_ns, timeout_s)
-                            for stage in range(1, final_stage + 1)}
-                if index < warmup:
-                    continue
-                for stage, (message, received_at) in received.items():
-                    stage_latencies[stage].append(received_at - published_at)
-                    scores.setdefault(f"stage {stage}", []).append(
-                        disparity_metrics(disparity_array(message), frame.ground_truth))
-                final, received_at = client.received["disparity"][-1]
-                final_latencies.append(received_at - published_at)
-                final_stages.append(final_stage)
-                final_scales.append(float(info["input scale"]))
-                arrival_s = float(info["arrival monotonic s"])
-                marks_ms = [0.0, float(info["queued ms"]), float(info["decoded ms"]),
-                            float(info[f"stage {info['stage']} ms"]), (received_at - arrival_s) * 1e3]
-                timeline["input transport"].append((arrival_s - published_at) * 1e3)
-                for step, start, end in zip(TIMELINE[1:], marks_ms, marks_ms[1:]):
-                    timeline[step].append(end - start)
-                scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
+                node.measure(frame, record=index >= warmup)
     finally:
-        node.stop()
-        session.close()
-    if lost == len(frames):
-        raise TimeoutError(f"hsm_node answered none of {len(frames)} frames; its log ends:\n{node.log[-2000:]}")
-    accuracy = {name: {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
-                for name, runs in scores.items()}
-    return {"stages": stage_latencies, "final": final_latencies, "final_stages": final_stages,
-            "final_scales": final_scales, "final_scores": scores.get("disparity", []), "lost": lost,
-            "accuracy": accuracy, "timeline_ms": timeline}
+        node.close()
+    return node.results()
 
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
-        loads: list[int] = (0,), parameters: Mapping[str, str] | None = None) -> dict:
+        loads: list[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
     """The whole benchmark: the matcher alone, then the node once per (load, deadline), with
-    further node ``parameters`` if given."""
+    further node ``parameters`` if given (``stage_topics``: as :func:`node_latencies`)."""
     alone = matcher_latencies(frames[:MATCHER_FRAMES + warmup], weights=weights, max_disparity=max_disparity,
                               warmup=warmup)
     report: dict[str, Any] = {
@@ -182,13 +224,14 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
         "parameters": dict(parameters or {}),
+        "stage_topics": stage_topics,
         "matcher": {stage: percentiles(values) for stage, values in alone.items()},
         "runs": [],
     }
     for load in loads:
         for deadline_ms in deadlines_ms:
             measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                                      warmup=warmup, load=load, parameters=parameters)
+                                      warmup=warmup, load=load, parameters=parameters, stage_topics=stage_topics)
             # The matcher alone runs input scale 1: the overhead means something only where every frame did.
             full_scale = all(scale == 1.0 for scale in measured["final_scales"])
             lateness_ms = [latency * 1e3 - deadline_ms for latency in measured["final"]] if deadline_ms > 0 else []
@@ -224,7 +267,9 @@ def format_table(report: dict) -> str:
         f"hsm_node end to end through DDS vs the matcher alone: {width}x{height}, D={report['max_disparity']}, "
         f"{report['frames']} frames per run, {machine['processor']} ({' '.join(machine['cpu_flags'])}), "
         f"{machine['cpus']} CPUs, {machine['platform']}"
-        + "".join(f", {name}:={value}" for name, value in report.get("parameters", {}).items()),
+        + "".join(f", {name}:={value}" for name, value in report.get("parameters", {}).items())
+        + ("" if report.get("stage_topics", True) else
+           "; the subscriber takes disparity and disparity/info only (the final stage's latency is disparity's)"),
         "",
         "The matcher alone runs input scale 1; a run whose frames the node ran at other scales (scale_policy "
         "auto under a deadline) has no overhead (-). Input scales published per run: "

@@ -31,6 +31,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="one node run per deadline (0 = none; default 0)")
     node.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
                       help="a further node parameter, as -p takes it (repeatable), e.g. scale_policy:=fixed")
+    node.add_argument("--final-only", action="store_true",
+                      help="subscribe to disparity and disparity/info only, not to the stage topics: the node's "
+                           "overhead without a subscriber taking every stage")
     node.add_argument("--json", type=Path, help="also write the report here")
     anytime = commands.add_parser("anytime", help="error of hsm_node's disparity against the deadline, fixed "
                                   "input scales vs scale_policy auto")
@@ -241,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
             parameters[name] = value
         report = node_benchmark.run(frames, weights=args.weights, max_disparity=args.max_disparity,
                                     deadlines_ms=args.deadline_ms, warmup=warmup, loads=args.load,
-                                    parameters=parameters)
+                                    parameters=parameters, stage_topics=not args.final_only)
     except (FileNotFoundError, ValueError, TimeoutError) as error:  # BagError is a ValueError
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1
