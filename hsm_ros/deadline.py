@@ -125,10 +125,11 @@ class StageCostEstimator:
                           for _, duration, reference in durations], 0.5)
 
     def last_known(self, workload: Hashable, stage: int | str) -> float | None:
-        """The median of every kept duration of the stage, however old (None if none): what a
-        planner falls back on where nothing fresh is known."""
+        """The ``quantile`` of every kept duration of the stage, however old (None if none): what
+        a planner falls back on where nothing fresh is known (as cautious as a fresh prediction:
+        a scale chosen on an old measurement that is now too low would miss)."""
         durations = self._durations.get((workload, stage))
-        return _quantile([duration for _, duration, _ in durations], 0.5) if durations else None
+        return _quantile([duration for _, duration, _ in durations], self.quantile) if durations else None
 
     def record_error(self, error_s: float) -> None:
         """A run that started a predicted stage ended ``error_s`` later than predicted (negative: earlier)."""
