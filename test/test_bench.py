@@ -27,7 +27,7 @@ def test_node_benchmark_report(tmp_path, reference_dir, capsys):
     assert 0.5 * timeline < node["stages"]["3"]["p50"] * 1e3 < 2 * timeline
     assert node["frames_answered"] == 4 and node["frames_lost"] == 0  # 2 frames after 2 warm-up frames
     for stage in ("1", "2", "3"):
-        matcher, through_dds = report["matcher"][stage]["p50"], node["stages"][stage]["p50"]
+        matcher, through_dds = node["matcher"][stage]["p50"], node["stages"][stage]["p50"]
         assert 0 < matcher < 60 and 0 < through_dds < 60
     stage_times = [node["stages"][stage]["p50"] for stage in ("1", "2", "3")]
     assert stage_times == sorted(stage_times), "stages out of order"

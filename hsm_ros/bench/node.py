@@ -2,8 +2,9 @@
 
 The node runs as its own process (the installed ``hsm_node``); this process publishes each
 frame, waits for its ``disparity``, and records when every stage topic arrived. The matcher
-alone runs the same frames in this process first, so the difference is the node's overhead
-(conversion, DDS transport both ways, scheduling).
+alone runs each frame in this process just before the node gets it (the node idle meanwhile), so
+that both see the same machine and the difference is the node's overhead (conversion, DDS
+transport both ways, scheduling).
 """
 
 from __future__ import annotations
@@ -30,26 +31,12 @@ from ..ros.outputs import OUTPUT_TYPES
 
 RELIABLE_INPUTS = ("left/image_rect", "right/image_rect", "left/camera_info", "right/camera_info")
 MEASURED = ("disparity", "disparity/info", *(f"disparity/stage_{stage}" for stage in STAGES[1:]))
-#: The matcher-alone reference runs at most this many frames (its spread is small).
-MATCHER_FRAMES = 40
 
 
 def percentiles(values: list[float], points: tuple[int, ...] = (50, 90, 99)) -> dict[str, float]:
     if not values:
         return {f"p{point}": float("nan") for point in points}
     return {f"p{point}": float(np.percentile(values, point)) for point in points}
-
-
-def matcher_latencies(frames: list[Frame], *, weights: str, max_disparity: int | None, warmup: int
-                      ) -> dict[int, list[float]]:
-    """Per stage, the matcher's time from the call to the result (seconds), after ``warmup`` frames."""
-    matcher = StereoMatcher(weights=weights, **({} if max_disparity is None else {"max_disparity": max_disparity}))
-    latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
-    for index, frame in enumerate(tqdm(frames, desc="matcher alone", unit="frame")):
-        for result in matcher.stages(frame.left, frame.right):
-            if index >= warmup:
-                latencies[result.stage].append(result.latency_s)
-    return latencies
 
 
 def _wait_for_stamp(client: StereoClient, topic: str, stamp_ns: int, timeout_s: float) -> tuple[Any, float]:
@@ -194,29 +181,35 @@ class NodeUnderTest:
 
 def node_latencies(
     frames: list[Frame], *, weights: str, max_disparity: int | None, deadline_ms: float, warmup: int,
-    load: int = 0, parameters: Mapping[str, str] | None = None, stage_topics: bool = True, timeout_s: float = 60
+    load: int = 0, parameters: Mapping[str, str] | None = None, stage_topics: bool = True,
+    matcher: StereoMatcher | None = None, timeout_s: float = 60
 ) -> dict[str, Any]:
     """Run hsm_node in its own process (:class:`NodeUnderTest`) and time every frame through DDS,
     one frame at a time, with ``load`` busy processes competing; the first ``warmup`` frames are
-    not recorded."""
+    not recorded. With ``matcher``, each frame first runs through it here, and the results have
+    its per-stage latencies under ``"matcher"``."""
     node = NodeUnderTest(weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
                          parameters=parameters, stage_topics=stage_topics, timeout_s=timeout_s)
+    alone: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
     try:
         with CpuLoad(load):
             for index, frame in enumerate(tqdm(frames, desc=f"node, deadline {deadline_ms:g} ms, load {load}",
                                                unit="frame")):
+                for result in (matcher.stages(frame.left, frame.right) if matcher is not None else ()):
+                    if index >= warmup:
+                        alone[result.stage].append(result.latency_s)
                 node.measure(frame, record=index >= warmup)
     finally:
         node.close()
-    return node.results()
+    return {**node.results(), "matcher": alone}
 
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
         loads: list[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
-    """The whole benchmark: the matcher alone, then the node once per (load, deadline), with
-    further node ``parameters`` if given (``stage_topics``: as :func:`node_latencies`)."""
-    alone = matcher_latencies(frames[:MATCHER_FRAMES + warmup], weights=weights, max_disparity=max_disparity,
-                              warmup=warmup)
+    """The whole benchmark: the node once per (load, deadline), with further node ``parameters``
+    if given (``stage_topics``: as :func:`node_latencies`), the matcher alone beside it frame by
+    frame."""
+    matcher = StereoMatcher(weights=weights, **({} if max_disparity is None else {"max_disparity": max_disparity}))
     report: dict[str, Any] = {
         "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
                     "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()},
@@ -225,22 +218,24 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
         "max_disparity": max_disparity if max_disparity is not None else "node default",
         "parameters": dict(parameters or {}),
         "stage_topics": stage_topics,
-        "matcher": {stage: percentiles(values) for stage, values in alone.items()},
         "runs": [],
     }
     for load in loads:
         for deadline_ms in deadlines_ms:
             measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                                      warmup=warmup, load=load, parameters=parameters, stage_topics=stage_topics)
+                                      warmup=warmup, load=load, parameters=parameters, stage_topics=stage_topics,
+                                      matcher=matcher)
+            alone = {stage: percentiles(values) for stage, values in measured["matcher"].items()}
             # The matcher alone runs input scale 1: the overhead means something only where every frame did.
             full_scale = all(scale == 1.0 for scale in measured["final_scales"])
             lateness_ms = [latency * 1e3 - deadline_ms for latency in measured["final"]] if deadline_ms > 0 else []
             report["runs"].append({
                 "load": load,
                 "deadline_ms": deadline_ms,
+                "matcher": alone,
                 "stages": {stage: percentiles(values) for stage, values in measured["stages"].items()},
                 "overhead_p50": {
-                    stage: percentiles(values)["p50"] - report["matcher"][stage]["p50"]
+                    stage: percentiles(values)["p50"] - alone[stage]["p50"]
                     for stage, values in measured["stages"].items() if values and full_scale
                 },
                 "final_scale_share": {f"{scale:g}": measured["final_scales"].count(scale) / len(measured["final_scales"])
@@ -284,11 +279,12 @@ def format_table(report: dict) -> str:
     for run in report["runs"]:
         for stage in STAGES[1:]:
             measured = run["stages"][stage]
-            overhead = run["overhead_p50"].get(stage, float("nan"))
+            overhead = run["overhead_p50"].get(stage)
+            overhead_text = "-" if overhead is None else f"{overhead * 1e3:.1f}"
             lines.append(
-                f"| {run['load']} | {run['deadline_ms']:g} | {stage} | {report['matcher'][stage]['p50'] * 1e3:.1f} | "
+                f"| {run['load']} | {run['deadline_ms']:g} | {stage} | {run['matcher'][stage]['p50'] * 1e3:.1f} | "
                 f"{measured['p50'] * 1e3:.1f} | {measured['p90'] * 1e3:.1f} | {measured['p99'] * 1e3:.1f} | "
-                f"{overhead * 1e3:.1f} | {run['final_stage_share'][stage]:.0%} | {run['frames_lost']} |"
+                f"{overhead_text} | {run['final_stage_share'][stage]:.0%} | {run['frames_lost']} |"
             )
     lines += ["", "Lateness of `disparity` at the subscriber (received minus published minus the deadline; "
               "negative = early):", "",

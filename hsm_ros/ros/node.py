@@ -43,7 +43,7 @@ from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights
 from ..model import HSMNet
 from ..sizes import parse_size
 from .compressed import decode_image
-from .convert import InputError, camera_info_warnings, header_stamp_ns, stereo_geometry
+from .convert import InputError, camera_info_warnings, disparity_message, header_stamp_ns, stereo_geometry
 from .health import ExpiringText, HealthLimits, RecentEvents, input_problem
 from .outputs import FrameContext, Outputs
 from .parameters import (NETWORK_PARAMETERS, PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings,
@@ -285,16 +285,19 @@ class HsmBehaviour:
         self._log_policy(auto, fixed_because)
 
     def _warm_up(self: Any, matcher: Matcher, left: np.ndarray, right: np.ndarray, settings: NodeSettings,
-                 scale: float) -> None:
+                 scale: float, context: FrameContext | None = None) -> None:
         """The pair through every stage three times, unpublished: the first run pays the
         first-call set-up (the estimator does not keep a key's first duration), the other two
         measure the stage costs at ``scale`` for the pair's size (two, so that one slow run does
-        not set a scale's cost), so that frames of that size are planned on measurements."""
+        not set a scale's cost), so that frames of that size are planned on measurements. With the
+        frame's ``context``, each stage is also converted to its message as publishing would,
+        since a stage's measured duration includes publishing the one before."""
         for _ in range(3):
-            for _ in AnytimeRun(matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
-                                estimator=self._estimator, workload=_workload(left.shape[:2], settings, scale),
-                                deadline_s=None, last_stage=settings.max_stage):
-                pass
+            for result in AnytimeRun(matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
+                                     estimator=self._estimator, workload=_workload(left.shape[:2], settings, scale),
+                                     deadline_s=None, last_stage=settings.max_stage):
+                if context is not None:
+                    disparity_message(result, context.geometry, context.header)
 
     def _activate(self: Any) -> None:
         """Subscribe to the inputs and create the publishers."""
@@ -510,7 +513,7 @@ class HsmBehaviour:
                 # unused (guessed too high) or misses deadlines (too low). Measured once per size.
                 started = time.monotonic()
                 for each, scaled in unmeasured.items():
-                    self._warm_up(scaled, left, right, settings, each)
+                    self._warm_up(scaled, left, right, settings, each, context)
                 self.get_logger().info(
                     f"scale_policy auto: measured input scales {', '.join(f'{each:g}' for each in unmeasured)} at "
                     f"{size[1]}x{size[0]} in {time.monotonic() - started:.2f} s (once per image size; warmup_size "
