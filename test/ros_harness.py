@@ -25,15 +25,19 @@ def camera_infos(width: int, height: int, *, focal: float = FOCAL, baseline: flo
 class StubMatcher:
     """Stages that take known times (``durations_s[k]``, 0 by default); stage k's disparity is
     10 k everywhere, its entropy 0. With ``scale_durations_s`` (durations per input scale),
-    ``with_search(scale=...)`` gives a matcher taking that scale's times."""
+    ``with_search(scale=...)`` gives a matcher taking that scale's times; ``produced`` lists the
+    (scale, stage) of every stage computed, by this matcher and the ones it made."""
 
     range_warning = None
     precision = "fp32"
 
     def __init__(self, durations_s: dict[int, float] | None = None, *,
-                 scale_durations_s: dict[float, dict[int, float]] | None = None) -> None:
+                 scale_durations_s: dict[float, dict[int, float]] | None = None, scale: float = 1.0,
+                 produced: list[tuple[float, int]] | None = None) -> None:
         self.scale_durations_s = scale_durations_s
         self.durations_s = durations_s or (scale_durations_s or {}).get(1.0, {})
+        self.scale = scale
+        self.produced = [] if produced is None else produced
 
     def describe_search(self) -> str:
         return "stub search"
@@ -41,11 +45,13 @@ class StubMatcher:
     def with_search(self, *, scale: float, **options) -> StubMatcher:
         if self.scale_durations_s is None:
             return self
-        return StubMatcher(self.scale_durations_s[scale], scale_durations_s=self.scale_durations_s)
+        return StubMatcher(self.scale_durations_s[scale], scale_durations_s=self.scale_durations_s, scale=scale,
+                           produced=self.produced)
 
     def stages(self, left, right, *, channel_order, max_stage):
         for stage in range(1, max_stage + 1):
             time.sleep(self.durations_s.get(stage, 0.0))
+            self.produced.append((self.scale, stage))
             yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
                               entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
                               compute_time_s=self.durations_s.get(stage, 0.0), latency_s=0.0)

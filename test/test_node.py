@@ -445,3 +445,21 @@ def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_
     auto, why = auto_scale(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.2}), stub)
     assert auto is None and "no scale at or below input_scale 0.2" in why
     assert auto_scale(NodeSettings.from_values({"weights": str(weights), "scale_policy": "fixed"}), stub) == (None, None)
+
+
+def test_the_first_frame_of_a_size_measures_no_stage_past_four_budgets(session, tmp_path):
+    # F2 ends 0.7 s into a run, past 4 x 150 ms: F3 (2 s) could never fit, so it is not measured.
+    weights = _weights_with_table(tmp_path)
+    slow = {**SCALE_DURATIONS, 1.0: {1: 0.2, 2: 0.5, 3: 2.0}}
+    stub = StubMatcher(scale_durations_s=slow)
+    overrides = [Parameter("weights", value=str(weights)), Parameter("deadline_ms", value=150.0)]
+    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides, matcher_factory=lambda s: stub))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    client.publish_infos(camera_infos(WIDTH, HEIGHT))
+    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=1_000_000_000)
+    _info(client, 1)
+    assert stub.produced.count((1.0, 2)) == 3 and (1.0, 3) not in stub.produced, stub.produced
+    assert stub.produced.count((0.5, 3)) >= 3, "H3 ends within 4 budgets: measured three times"

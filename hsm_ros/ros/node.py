@@ -291,13 +291,23 @@ class HsmBehaviour:
         measure the stage costs at ``scale`` for the pair's size (two, so that one slow run does
         not set a scale's cost), so that frames of that size are planned on measurements. With the
         frame's ``context``, each stage is also converted to its message as publishing would,
-        since a stage's measured duration includes publishing the one before."""
+        since a stage's measured duration includes publishing the one before. Under a deadline a
+        run stops at the stage that ends past four times the budget: later stages could not fit,
+        and at a large size a full run at full scale would cost seconds for nothing."""
+        limit_s = 4 * settings.deadline_ms / 1e3 if settings.deadline_ms > 0 else math.inf
+        last_stage = settings.max_stage
         for _ in range(3):
-            for result in AnytimeRun(matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
-                                     estimator=self._estimator, workload=_workload(left.shape[:2], settings, scale),
-                                     deadline_s=None, last_stage=settings.max_stage):
+            started = time.monotonic()
+            run = AnytimeRun(matcher.stages(left, right, channel_order="rgb", max_stage=last_stage),
+                             estimator=self._estimator, workload=_workload(left.shape[:2], settings, scale),
+                             deadline_s=None, last_stage=last_stage)
+            for result in run:
                 if context is not None:
                     disparity_message(result, context.geometry, context.header)
+                if time.monotonic() - started > limit_s:
+                    last_stage = result.stage
+                    run.close()
+                    break
 
     def _activate(self: Any) -> None:
         """Subscribe to the inputs and create the publishers."""
