@@ -352,7 +352,9 @@ class ScaleStagePlanner:
         if budget_s is None:
             (scale, stage), error = min(candidates.items(), key=lambda item: (item[1], -item[0][0]))
             return Plan(scale, stage, error, None)
-        costs = {pair: self._pair_cost(estimator, workload, *pair) for pair in candidates}
+        costs = {(scale, stage): cost for scale in self.scales
+                 for stage, cost in enumerate(self._cumulative_costs(estimator, workload, scale, max_stage), start=1)
+                 if (scale, stage) in candidates}
         fitting = [pair for pair, cost in costs.items() if cost is not None and cost <= budget_s]
         if fitting:
             chosen = min(fitting, key=lambda pair: (candidates[pair], costs[pair]))
@@ -366,19 +368,21 @@ class ScaleStagePlanner:
                   and now - self._probed.get(scale, (-math.inf, 0))[0] >= self.probe_interval_s
                   and self._plans - self._probed.get(scale, (-math.inf, 0))[1] >= self.probe_every
                   and any(estimator.predict(workload(scale), each) is None for each in range(1, stage + 1))
-                  and (self._pair_cost(estimator, workload, scale, 1) or math.inf) <= budget_s]
+                  and (costs.get((scale, 1)) or math.inf) <= budget_s]
         if probes:
             probe = min(probes, key=lambda pair: candidates[pair])
             self._probed[probe[0]] = (now, self._plans)
             return Plan(*probe, candidates[probe], costs[probe], probe=True)
         return Plan(*chosen, candidates[chosen], costs[chosen])
 
-    def _pair_cost(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
-                   last_stage: int) -> float | None:
-        total = self.stage_cost(estimator, workload, scale, FINISH) or 0.0
-        for stage in range(1, last_stage + 1):
+    def _cumulative_costs(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
+                          max_stage: int) -> list[float | None]:
+        """The predicted time to the published answer of stage 1 .. ``max_stage`` at ``scale``
+        (stages so far, finishing and the margin); None from the first stage known nowhere on."""
+        total = (self.stage_cost(estimator, workload, scale, FINISH) or 0.0) + estimator.margin()
+        costs: list[float | None] = []
+        for stage in range(1, max_stage + 1):
             cost = self.stage_cost(estimator, workload, scale, stage)
-            if cost is None:
-                return None
-            total += cost
-        return total + estimator.margin()
+            total = None if total is None or cost is None else total + cost
+            costs.append(total)
+        return costs

@@ -398,3 +398,15 @@ def test_probes_wait_for_enough_plans():
         plan, _, _ = _planned_frame(planner, estimator, clock, 0.300)
         probes.append(plan.probe)
     assert probes.index(True) == 99 and sum(probes) == 1
+
+
+def test_a_scale_whose_stage_1_cannot_fit_is_never_probed():
+    # F1 alone (180 ms) overruns a 160 ms budget: probing F would only publish late.
+    clock = FakeClock()
+    estimator = _measured(clock, max_age_s=30.0)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_interval_s=1.0, probe_every=1,
+                                clock=clock)
+    for _ in range(60):
+        clock.now += 1.0
+        plan, _, run = _planned_frame(planner, estimator, clock, 0.160)
+        assert plan.scale != 1.0 and not run.missed_deadline, plan

@@ -27,13 +27,17 @@ def session():
     ros.close()
 
 
-def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, float] | None = None):
+def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, float] | None = None,
+           matcher: StubMatcher | None = None):
+    """The node in this process with ``parameters``: the real matcher, a stub taking
+    ``durations_s`` at every stage, or the given stub ``matcher``; its client; both camera infos."""
     if durations_s is not None:
         # A stub takes the same time at every input scale: scale_policy auto would be planning on
         # costs the stub does not have (its own tests give the stub per-scale times).
         parameters = {"scale_policy": "fixed", **parameters}
+        matcher = StubMatcher(durations_s)
     overrides = [Parameter(name, value=value) for name, value in parameters.items()]
-    factory = None if durations_s is None else (lambda settings: StubMatcher(durations_s))
+    factory = None if matcher is None else (lambda settings: matcher)
     node = session.add(HsmNode(context=session.context, parameter_overrides=overrides, matcher_factory=factory))
     client = StereoClient(session)
     client.wait_for_subscribers()
@@ -376,14 +380,9 @@ def _info(client, frames):
 
 def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path):
     weights = _weights_with_table(tmp_path)
-    overrides = [Parameter("weights", value=str(weights)), Parameter("deadline_ms", value=150.0)]
-    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides,
-                               matcher_factory=lambda settings: StubMatcher(scale_durations_s=SCALE_DURATIONS)))
+    node, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0},
+                          matcher=StubMatcher(scale_durations_s=SCALE_DURATIONS))
     assert node.diagnostic_values()["scale policy"].startswith("auto")
-    client = StereoClient(session)
-    client.wait_for_subscribers()
-    client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     chosen = []
     for frame in range(1, 7):
@@ -419,14 +418,8 @@ def test_scale_policy_auto_without_a_usable_table(session, tmp_path):
 
 def test_a_warm_up_lets_the_first_frame_be_planned_on_measurements(session, tmp_path):
     weights = _weights_with_table(tmp_path)
-    overrides = [Parameter("weights", value=str(weights)), Parameter("deadline_ms", value=150.0),
-                 Parameter("warmup_size", value=f"{WIDTH}x{HEIGHT}")]
-    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides,
-                               matcher_factory=lambda settings: StubMatcher(scale_durations_s=SCALE_DURATIONS)))
-    client = StereoClient(session)
-    client.wait_for_subscribers()
-    client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    _, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0, "warmup_size": f"{WIDTH}x{HEIGHT}"},
+                       matcher=StubMatcher(scale_durations_s=SCALE_DURATIONS))
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1_000_000_000)
     values = _info(client, 1)
@@ -452,12 +445,7 @@ def test_the_first_frame_of_a_size_measures_no_stage_past_four_budgets(session, 
     weights = _weights_with_table(tmp_path)
     slow = {**SCALE_DURATIONS, 1.0: {1: 0.2, 2: 0.5, 3: 2.0}}
     stub = StubMatcher(scale_durations_s=slow)
-    overrides = [Parameter("weights", value=str(weights)), Parameter("deadline_ms", value=150.0)]
-    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides, matcher_factory=lambda s: stub))
-    client = StereoClient(session)
-    client.wait_for_subscribers()
-    client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    _, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0}, matcher=stub)
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1_000_000_000)
     _info(client, 1)

@@ -129,9 +129,8 @@ def calibrate_main(args: argparse.Namespace, weights: str) -> int:
     sizes = args.sizes or [(1280, 720)]
     if len(sizes) != 1:
         raise ValueError(f"--calibrate takes one --sizes, got {len(sizes)}")
-    command = " ".join(["hsm_bench", *sys.argv[1:]]) if sys.argv[0].endswith("hsm_bench") else ""
     table = accuracy.calibrate(weights, search_ranges=args.search_ranges or [128, 256, 512], size=sizes[0],
-                               frames=args.frames, command=command)
+                               frames=args.frames, command=args.command_line)
     output = args.output or table_path(weights)
     table.save(output)
     print(accuracy.format_calibration(table))
@@ -200,6 +199,7 @@ def _emit(table: str, report: dict, json_path: Path | None) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.command_line = " ".join(["hsm_bench", *(sys.argv[1:] if argv is None else argv)])  # what a table records
     if args.command == "accuracy":
         return accuracy_main(args)
     if args.command == "model":
