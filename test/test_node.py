@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 
 import numpy as np
@@ -341,6 +342,36 @@ def test_search_parameters_keep_the_network_and_network_parameters_replace_it(se
     assert node.set_parameters([Parameter("weights", value=str(reference_dir / "random_official.tar"))])[0].successful
     assert node._matcher.network is not network
     assert (node._matcher.max_disparity, node._matcher.scale) == (256, 0.5)  # the search carries over
+
+
+def test_every_network_call_runs_on_the_worker_thread(session):
+    # Bug caught: loading the weights, warming up or building a new network on the calling
+    # thread (the constructor's, the executor's for a parameter change). A second thread that
+    # runs torch keeps an OpenMP team of its own, and with more OpenMP threads than cores
+    # libgomp stops spinning between parallel regions: the network ran a fifth slower.
+    threads = []
+
+    class RecordingMatcher(StubMatcher):
+        def stages(self, left, right, **options):
+            threads.append(("stages", threading.current_thread()))
+            yield from super().stages(left, right, **options)
+
+    def factory(settings):
+        threads.append(("load", threading.current_thread()))
+        return RecordingMatcher()
+
+    overrides = [Parameter("warmup_size", value=f"{WIDTH}x{HEIGHT}"), Parameter("scale_policy", value="fixed")]
+    node = session.add(HsmNode(context=session.context, parameter_overrides=overrides, matcher_factory=factory))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    client.publish_infos(camera_infos(WIDTH, HEIGHT))
+    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    client.publish_pair(*textured_pair(HEIGHT, WIDTH, shift=4), stamp_ns=1_000_000_000)
+    client.wait_for("disparity", 1)
+    assert node.set_parameters([Parameter("backend", value="eager")])[0].successful
+    calls = [call for call, _ in threads]
+    assert calls.count("load") == 2 and "stages" in calls, calls  # start-up, the change; warm-up and the frame
+    assert {thread for _, thread in threads} == {node._worker}, [(call, thread.name) for call, thread in threads]
 
 
 def test_help_prints_the_parameters_and_exits():

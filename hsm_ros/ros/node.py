@@ -17,6 +17,7 @@ import time
 import warnings
 from collections import Counter, deque
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -249,6 +250,8 @@ class HsmBehaviour:
         #: (relative topic name, subscription) of each input.
         self._input_subscriptions: list[tuple[str, Any]] = []
         self._worker: threading.Thread | None = None
+        #: Work for the worker besides frames (:meth:`_on_worker`), done first.
+        self._jobs: deque[tuple[Callable[[], Any], Future]] = deque()
         self._stopping = False
         self._busy = False
         self._active = False
@@ -262,9 +265,25 @@ class HsmBehaviour:
 
     # --- lifecycle -------------------------------------------------------------------------
     def _configure(self: Any) -> None:
-        """Load the network (ValueError, FileNotFoundError or CheckpointError if it cannot be),
-        warm it up at ``warmup_size`` and start the worker."""
+        """Start the worker, load the network on it (ValueError, FileNotFoundError or
+        CheckpointError if it cannot be) and warm it up at ``warmup_size``."""
         settings = self._settings
+        with self._lock:
+            self._stopping = False
+        self._worker = threading.Thread(target=self._work, name="hsm_inference", daemon=True)
+        self._worker.start()
+        try:
+            matcher, auto, fixed_because = self._on_worker(lambda: self._load(settings))
+        except BaseException:
+            self._cleanup()
+            raise
+        with self._lock:
+            self._matcher, self._auto = matcher, auto
+        self._warn_about_range(matcher)
+        self._log_policy(auto, fixed_because)
+
+    def _load(self: Any, settings: NodeSettings) -> tuple[Matcher, AutoScale | None, str | None]:
+        """The matcher and scale policy for ``settings``, warmed up at ``warmup_size`` (on the worker)."""
         matcher = self._matcher_factory(settings)
         auto, fixed_because = auto_scale(settings, matcher)
         if settings.warmup_size:
@@ -277,12 +296,23 @@ class HsmBehaviour:
                 self._warm_up(each, image, image, settings, scale)
             self.get_logger().info(f"warmed up at {width}x{height}, input scales "
                                    f"{', '.join(f'{scale:g}' for scale in scales)}, in {time.monotonic() - started:.2f} s")
+        return matcher, auto, fixed_because
+
+    def _on_worker(self: Any, job: Callable[[], Any]) -> Any:
+        """``job()`` run on the worker thread, after the frame in flight; its result or its
+        exception. Every torch call of the node runs on that one thread: a second thread that
+        ran one (loading weights, say) would keep a second OpenMP thread team, and with more
+        OpenMP threads than cores libgomp stops spinning between parallel regions, which slowed
+        the network by a fifth (docs/performance.md, "One thread for the network")."""
+        if threading.current_thread() is self._worker:
+            return job()
+        done = Future()
         with self._lock:
-            self._matcher, self._auto, self._stopping = matcher, auto, False
-        self._worker = threading.Thread(target=self._work, name="hsm_inference", daemon=True)
-        self._worker.start()
-        self._warn_about_range(matcher)
-        self._log_policy(auto, fixed_because)
+            if self._stopping or self._worker is None:
+                raise RuntimeError("the node's worker has stopped")
+            self._jobs.append((job, done))
+            self._lock.notify_all()
+        return done.result()
 
     def _warm_up(self: Any, matcher: Matcher, left: np.ndarray, right: np.ndarray, settings: NodeSettings,
                  scale: float, context: FrameContext | None = None) -> None:
@@ -360,6 +390,9 @@ class HsmBehaviour:
         with self._lock:
             self._matcher = None
             self._camera_infos.clear()
+            jobs, self._jobs = self._jobs, deque()
+        for _, done in jobs:
+            done.set_exception(RuntimeError("the node's worker has stopped"))
 
     def _log_policy(self: Any, auto: AutoScale | None, fixed_because: str | None) -> None:
         """Log the scale policy in force and keep it for /diagnostics."""
@@ -385,8 +418,9 @@ class HsmBehaviour:
             candidate = self._settings.with_changes(changes)
             matcher = None
             if self._matcher is not None and candidate.differs(self._settings, NETWORK_PARAMETERS):
-                # Another network: loaded and checked here, so that a bad file is refused.
-                matcher = self._matcher_factory(candidate)
+                # Another network: loaded and checked now (on the worker, after the frame in
+                # flight), so that a bad file is refused.
+                matcher = self._on_worker(lambda: self._matcher_factory(candidate))
             elif self._matcher is not None and candidate.differs(self._settings, SEARCH_PARAMETERS):
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", SearchRangeWarning)  # logged below
@@ -470,15 +504,25 @@ class HsmBehaviour:
     def _work(self: Any) -> None:
         while True:
             with self._lock:
-                while self._pending is None and not self._stopping:
+                while self._pending is None and not self._jobs and not self._stopping:
                     self._lock.wait()
                 if self._stopping:
                     return
-                frame, self._pending = self._pending, None
-                frame.started_monotonic_s = time.monotonic()
-                settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
-                auto = self._auto
-                self._busy = True
+                if self._jobs:
+                    job, done = self._jobs.popleft()
+                    frame = None
+                else:
+                    frame, self._pending = self._pending, None
+                    frame.started_monotonic_s = time.monotonic()
+                    settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
+                    auto = self._auto
+                    self._busy = True
+            if frame is None:
+                try:
+                    done.set_result(job())
+                except BaseException as error:  # the caller re-raises it
+                    done.set_exception(error)
+                continue
             try:
                 self._process(frame, settings, matcher, auto, estimator, outputs)
             except InputError as error:
