@@ -6,6 +6,10 @@ network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.deadline` for the 
 :mod:`hsm_ros.calibration` for a checkpoint's accuracy table.
 """
 
+from .openmp import set_spin_default
+
+set_spin_default()  # before the imports below load torch, and libgomp with it
+
 from .calibration import AccuracyTable, AccuracyTableError, find_table
 from .checkpoint import CheckpointError, load_checkpoint, load_network, save_checkpoint
 from .deadline import AnytimeRun, ScaleStagePlanner, StageCostEstimator

@@ -16,9 +16,9 @@ $bench node --frames 200 --size 640x480 --deadline-ms 250 --load 0 1 --json "$ou
     | tee "$out/node_deadline_640x480.md"
 $bench node --frames 200 --size 1280x720 --deadline-ms 700 --load 0 1 --json "$out/node_deadline_1280x720.json" \
     | tee "$out/node_deadline_1280x720.md"
-$bench node --frames 40 --size 640x480 --max-disparity 128 --deadline-ms 0 200 350 --param scale_policy:=fixed \
+$bench node --frames 100 --size 640x480 --max-disparity 128 --deadline-ms 0 200 350 --param scale_policy:=fixed \
     --json "$out/node_overhead_640x480_d128.json" | tee "$out/node_overhead_640x480_d128.md"
-$bench node --frames 40 --size 640x480 --max-disparity 128 --param scale_policy:=fixed --final-only \
+$bench node --frames 100 --size 640x480 --max-disparity 128 --param scale_policy:=fixed --final-only \
     --json "$out/node_overhead_640x480_d128_final_only.json" | tee "$out/node_overhead_640x480_d128_final_only.md"
-$bench node --frames 40 --size 640x480 --max-disparity 128 --param scale_policy:=fixed --param publish_stages:=false \
+$bench node --frames 100 --size 640x480 --max-disparity 128 --param scale_policy:=fixed --param publish_stages:=false \
     --final-only --json "$out/node_overhead_640x480_d128_no_stages.json" | tee "$out/node_overhead_640x480_d128_no_stages.md"

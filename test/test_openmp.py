@@ -1,0 +1,51 @@
+"""The OpenMP spin default reaches libgomp: it is in the environment when torch is first
+imported, by every hsm_ros entry point, and a user's own choice stands."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from hsm_ros.openmp import SPIN_COUNT
+
+# Records GOMP_SPINCOUNT at the moment torch is first imported, then imports the module named.
+PROBE = """
+import importlib, json, os, sys
+seen = {}
+class Watch:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" and "torch" not in seen:
+            seen["torch"] = os.environ.get("GOMP_SPINCOUNT")
+        return None
+sys.meta_path.insert(0, Watch())
+importlib.import_module(sys.argv[1])
+print(json.dumps(seen))
+"""
+
+
+def spin_count_when_torch_loads(module: str, **environment: str) -> str | None:
+    clean = {name: value for name, value in os.environ.items() if name not in ("GOMP_SPINCOUNT", "OMP_WAIT_POLICY")}
+    output = subprocess.run([sys.executable, "-c", PROBE, module], env={**clean, **environment}, check=True,
+                            capture_output=True, text=True).stdout
+    seen = json.loads(output)
+    assert "torch" in seen, f"importing {module} did not import torch"
+    return seen["torch"]
+
+
+@pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.cli.disparity", "hsm_ros.cli.bench",
+                                    "hsm_ros.cli.evaluate", "hsm_ros.cli.train"])
+def test_every_entry_point_sets_the_spin_count_before_torch_loads(module):
+    # Bug caught: the default set after the package's imports have loaded torch (libgomp has read
+    # its environment by then), or not set at all.
+    assert spin_count_when_torch_loads(module) == str(SPIN_COUNT)
+
+
+def test_a_users_choice_stands():
+    # Bug caught: overwriting the user's GOMP_SPINCOUNT, or setting one under OMP_WAIT_POLICY
+    # (GOMP_SPINCOUNT would override the policy's spinning).
+    assert spin_count_when_torch_loads("hsm_ros.ros.node", GOMP_SPINCOUNT="50") == "50"
+    assert spin_count_when_torch_loads("hsm_ros.ros.node", OMP_WAIT_POLICY="passive") is None
