@@ -348,7 +348,7 @@ def test_every_network_call_runs_on_the_worker_thread(session):
     # Bug caught: loading the weights, warming up or building a new network on the calling
     # thread (the constructor's, the executor's for a parameter change). A second thread that
     # runs torch keeps an OpenMP team of its own, and with more OpenMP threads than cores
-    # libgomp stops spinning between parallel regions: the network ran a fifth slower.
+    # libgomp stops spinning between parallel regions: the network ran 13-38 % slower.
     threads = []
 
     class RecordingMatcher(StubMatcher):

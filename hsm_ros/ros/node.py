@@ -303,7 +303,7 @@ class HsmBehaviour:
         exception. Every torch call of the node runs on that one thread: a second thread that
         ran one (loading weights, say) would keep a second OpenMP thread team, and with more
         OpenMP threads than cores libgomp stops spinning between parallel regions, which slowed
-        the network by a fifth (docs/performance.md, "One thread for the network")."""
+        the network by 13-38 % at stage 3 (docs/performance.md, "The node's overhead")."""
         if threading.current_thread() is self._worker:
             return job()
         done = Future()
