@@ -127,6 +127,9 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
     quarter, auto = report["cells"]
     assert set(quarter["choices"]) == {"Q3"}, "fixed Q runs every stage at input scale 0.25 within 2 s"
     assert auto["choices"] == {"F3": 2}, "2 s is plenty: auto publishes the lowest-error pair"
+    # Bug caught: the node's plan per frame not kept in the report.
+    assert [frame["plan"].split(":")[0] for frame in auto["frames"]] == ["input scale 1 to stage 3"] * 2
+    assert [frame["plan"] for frame in quarter["frames"]] == ["", ""]  # fixed: nothing planned
     for cell in report["cells"]:
         assert cell["miss_share"] == 0 and cell["error_on_time"] == cell["error_received"]
     assert auto["error_on_time"] < quarter["error_on_time"]

@@ -87,8 +87,13 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
             measured = node.results()
             cell = summarise(latencies_s=measured["final"], errors=[scores[METRIC] for scores in measured["final_scores"]],
                              scales=measured["final_scales"], stages=measured["final_stages"], deadline_ms=deadline_ms)
+            # Per frame, what the node planned and what came of it: why a cell is what it is.
+            frames_measured = [{"plan": plan, "published": f"{_scale_name(scale)}{stage}",
+                                "lateness_ms": latency * 1e3 - deadline_ms}
+                               for plan, scale, stage, latency in zip(measured["final_plans"], measured["final_scales"],
+                                                                      measured["final_stages"], measured["final"])]
             cells[(policy, deadline_ms)] = {"policy": policy, "deadline_ms": deadline_ms, **cell,
-                                            "frames_lost": measured["lost"]}
+                                            "frames_lost": measured["lost"], "frames": frames_measured}
     bar.close()
     report["cells"] = [cells[(policy, deadline_ms)] for policy in policies for deadline_ms in deadlines_ms]
     return report

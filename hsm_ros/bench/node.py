@@ -109,6 +109,8 @@ class NodeUnderTest:
         self.final_latencies: list[float] = []
         self.final_stages: list[int] = []
         self.final_scales: list[float] = []
+        #: disparity/info's ``plan`` of each answer (empty unless scale_policy auto planned it).
+        self.final_plans: list[str] = []
         self.timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
         self.lost = 0
         self.sent = 0
@@ -155,6 +157,7 @@ class NodeUnderTest:
             self.stage_latencies[final_stage].append(received_at - published_at)
         self.final_stages.append(final_stage)
         self.final_scales.append(float(info["input scale"]))
+        self.final_plans.append(info["plan"])
         arrival_s = float(info["arrival monotonic s"])
         marks_ms = [0.0, float(info["queued ms"]), float(info["decoded ms"]),
                     float(info[f"stage {info['stage']} ms"]), (received_at - arrival_s) * 1e3]
@@ -175,7 +178,7 @@ class NodeUnderTest:
         accuracy = {name: {key: float(np.mean([m[key] for m in runs])) for key in ("bad2", "bad4", "avgerr")}
                     for name, runs in self.scores.items()}
         return {"stages": self.stage_latencies, "final": self.final_latencies, "final_stages": self.final_stages,
-                "final_scales": self.final_scales, "final_scores": self.scores.get("disparity", []), "lost": self.lost,
+                "final_scales": self.final_scales, "final_plans": self.final_plans, "final_scores": self.scores.get("disparity", []), "lost": self.lost,
                 "accuracy": accuracy, "timeline_ms": self.timeline}
 
 
