@@ -7,7 +7,7 @@ machine with a core for every thread. On a computer whose other processes want t
 spinning thread holds a core that the thread it waits for needs, and every parallel region waits
 for its slowest thread: with one competing busy process on 2 cores the network ran stage 3
 about 1.4x slower with the default than with :data:`SPIN_COUNT`, and as fast without one
-(docs/performance.md, "OpenMP spinning").
+(docs/performance.md, "The node's overhead, and where it goes").
 """
 
 from __future__ import annotations

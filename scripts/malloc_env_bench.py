@@ -31,9 +31,9 @@ MATCHER_CASES = ((1280, 720, 256), (640, 480, 128))
 DELIVERY_SIZES = ((640, 480), (1280, 720), (1920, 1080))
 
 
-def measure_matcher(setting: str, width: int, height: int, max_disparity: int, frames: int) -> dict:
+def measure_matcher(width: int, height: int, max_disparity: int, frames: int) -> dict:
     """Median per-stage latency (ms), minor page faults per frame and resident memory of the
-    default matcher, in this process (started with ``setting``'s environment)."""
+    default matcher, in this process (started with the setting's environment)."""
     import numpy as np
 
     from hsm_ros.matcher import StereoMatcher
@@ -55,9 +55,9 @@ def measure_matcher(setting: str, width: int, height: int, max_disparity: int, f
             "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def measure_delivery(setting: str, width: int, height: int, frames: int) -> dict:
+def measure_delivery(width: int, height: int, frames: int) -> dict:
     """Median time from ``publish()`` to the subscriber's callback for a ``width x height``
-    DisparityImage, the subscriber (this process) under ``setting``, the publisher (a child
+    DisparityImage, the subscriber (this process) under the setting's environment, the publisher (a child
     process, as hsm_node) with glibc's defaults."""
     from hsm_ros.ros.transport import use_large_data_transport
 
@@ -135,7 +135,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=4)
     parser.add_argument("--frames", type=int, default=8)
-    parser.add_argument("--child", nargs=2, metavar=("WHAT", "SETTING"), help=argparse.SUPPRESS)
+    parser.add_argument("--child", choices=("matcher", "delivery"), help=argparse.SUPPRESS)
     parser.add_argument("--case", help=argparse.SUPPRESS)
     parser.add_argument("--publish", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -143,10 +143,9 @@ def main() -> None:
         width, height = map(int, args.publish.split("x"))
         return publish(width, height, args.frames)
     if args.child:
-        what, setting = args.child
         numbers = [int(value) for value in args.case.split(",")]
-        result = (measure_matcher(setting, *numbers, args.frames) if what == "matcher"
-                  else measure_delivery(setting, *numbers, 30))
+        result = (measure_matcher(*numbers, args.frames) if args.child == "matcher"
+                  else measure_delivery(*numbers, 30))
         print(json.dumps(result))
         return None
     from tqdm import tqdm
@@ -162,7 +161,7 @@ def main() -> None:
             for what, case in cases:
                 for setting in order:
                     results.setdefault((what, case, setting), []).append(
-                        _child(setting, ["--child", what, setting, "--case", ",".join(map(str, case)), "--frames",
+                        _child(setting, ["--child", what, "--case", ",".join(map(str, case)), "--frames",
                                 str(args.frames)]))
                     progress.update()
     print(f"{cpu_model() or platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; "

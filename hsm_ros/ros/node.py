@@ -508,18 +508,17 @@ class HsmBehaviour:
                     self._lock.wait()
                 if self._stopping:
                     return
-                if self._jobs:
-                    job, done = self._jobs.popleft()
-                    frame = None
-                else:
+                job = self._jobs.popleft() if self._jobs else None
+                if job is None:
                     frame, self._pending = self._pending, None
                     frame.started_monotonic_s = time.monotonic()
                     settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
                     auto = self._auto
                     self._busy = True
-            if frame is None:
+            if job is not None:
+                work, done = job
                 try:
-                    done.set_result(job())
+                    done.set_result(work())
                 except BaseException as error:  # the caller re-raises it
                     done.set_exception(error)
                 continue
