@@ -24,6 +24,10 @@ TABLE_SUFFIX = ".accuracy.json"
 FORMAT = "hsm_ros accuracy table 1"
 #: The metrics a table may rank by (lower is better for each).
 METRICS = ("bad2", "bad4", "avgerr")
+#: What an answer published after the deadline is worth in each metric, to weigh a plan's risk of
+#: being late: every pixel wrong for a bad-N share; an average error has no worst value (None: the
+#: planner ranks by the table's error alone).
+LATE_ERRORS: dict[str, float | None] = {"bad2": 100.0, "bad4": 100.0, "avgerr": None}
 
 
 class AccuracyTableError(ValueError):

@@ -267,6 +267,14 @@ class Plan:
     predicted_s: float | None
     #: True when the plan re-measures a scale whose measurements went stale (see ScaleStagePlanner).
     probe: bool = False
+    #: The share of recent planned frames that, as slow relative to their prediction, would have
+    #: published this pair after the budget (0 while too few are known, or without a deadline).
+    miss_risk: float = 0.0
+    #: Predicted time from the plan to each stage's published answer at ``scale`` (stage 1 first;
+    #: without the margin; None where unknown), for :meth:`ScaleStagePlanner.observe`.
+    stage_predictions_s: tuple[float | None, ...] = ()
+    #: When the plan was made, on the planner's clock.
+    made_s: float = 0.0
 
 
 class ScaleStagePlanner:
@@ -298,15 +306,33 @@ class ScaleStagePlanner:
     probe costs at most one frame that ends at an earlier stage (or, where its stale stage-1
     prediction is low, late), and never a stage started that is predicted to end late. At a camera's
     10 Hz that is one frame in 300 per scale.
+
+    A pair that fits can still end late: the predictions are quantiles, and a frame slowed by
+    contention overruns them. With ``miss_error`` (what a late answer is worth to the subscriber
+    in the table's metric: 100 for a bad-N share, every pixel wrong), the pairs that fit are
+    ranked by their expected error counting that risk, ``(1 - risk) x error + risk x miss_error``,
+    where ``risk`` is the share of the last ``outcome_window`` planned frames (:meth:`observe`)
+    whose time to the published answer, relative to its prediction, would have put this pair past
+    the budget (0 until ``outcome_min_samples`` are known). A pair predicted close to the budget
+    thus gives way to a slightly less accurate one with room to spare, where late frames would
+    cost more than the accuracy gained (at 150 ms, H2 at 32 % bad-4 against Q3 at 41 %: H2 is
+    worth its risk only below 13 %). Without ``miss_error`` the table's error alone ranks them.
     """
 
     def __init__(self, errors: Mapping[tuple[float, int], float], *, network_ranges: Mapping[float, int],
-                 probe_interval_s: float = 30.0, probe_every: int = 100, clock: Clock = time.monotonic) -> None:
+                 probe_interval_s: float = 30.0, probe_every: int = 100, miss_error: float | None = None,
+                 outcome_window: int = 100, outcome_min_samples: int = 20, clock: Clock = time.monotonic) -> None:
         if not errors:
             raise ValueError("a planner needs at least one (scale, stage) error")
         if not probe_interval_s > 0 or probe_every < 1:
             raise ValueError(f"probe_interval_s must be positive and probe_every at least 1, got {probe_interval_s}, "
                              f"{probe_every}")
+        if outcome_window < 1 or outcome_min_samples < 1:
+            raise ValueError(f"outcome_window and outcome_min_samples must be at least 1, got {outcome_window}, "
+                             f"{outcome_min_samples}")
+        worst = max(errors.values())
+        if miss_error is not None and not miss_error >= worst:
+            raise ValueError(f"miss_error must be at least the worst error in the table ({worst:g}), got {miss_error}")
         missing = sorted({scale for scale, _ in errors} - set(network_ranges))
         if missing:
             raise ValueError(f"network_ranges lacks the scales {missing}")
@@ -315,10 +341,14 @@ class ScaleStagePlanner:
         self.scales = sorted({scale for scale, _ in errors})
         self.probe_interval_s = probe_interval_s
         self.probe_every = probe_every
+        self.miss_error = miss_error
+        self.outcome_min_samples = outcome_min_samples
         self._clock = clock
         self._plans = 0
         #: Per scale, (clock time, plan count) of its last probe.
         self._probed: dict[float, tuple[float, int]] = {}
+        #: Per planned frame, its time to the published answer over the time predicted for it.
+        self._outcomes: deque[float] = deque(maxlen=outcome_window)
 
     def _ratio(self, source: float, target: float) -> float:
         pixels = (target / source) ** 2
@@ -342,6 +372,29 @@ class ScaleStagePlanner:
                     return found * carry(other)
         return None
 
+    def observe(self, plan: Plan, *, stage: int, published_s: float) -> None:
+        """A planned frame's outcome: its answer, stage ``stage`` at the plan's scale, was published
+        at ``published_s`` on the planner's clock. Probes (stale predictions by design) and stages
+        without a prediction teach nothing and are left out."""
+        if plan.probe or not 1 <= stage <= len(plan.stage_predictions_s):
+            return
+        predicted = plan.stage_predictions_s[stage - 1]
+        if predicted is not None and predicted > 0:
+            self._outcomes.append((published_s - plan.made_s) / predicted)
+
+    @property
+    def outcomes(self) -> int:
+        """How many planned frames' outcomes the risk is taken from."""
+        return len(self._outcomes)
+
+    def miss_risk(self, predicted_s: float, budget_s: float) -> float:
+        """The share of recent outcomes by which an answer predicted at ``predicted_s`` (without
+        the margin) would be published after ``budget_s``; 0 while fewer than
+        ``outcome_min_samples`` are known."""
+        if len(self._outcomes) < self.outcome_min_samples:
+            return 0.0
+        return sum(predicted_s * ratio > budget_s for ratio in self._outcomes) / len(self._outcomes)
+
     def plan(self, estimator: StageCostEstimator, *, workload: Callable[[float], Hashable], budget_s: float | None,
              max_stage: int) -> Plan:
         """The pair for a frame with ``budget_s`` seconds left (None: no deadline, the lowest
@@ -349,37 +402,46 @@ class ScaleStagePlanner:
         candidates = {pair: error for pair, error in self.errors.items() if pair[1] <= max_stage}
         if not candidates:
             raise ValueError(f"no (scale, stage) pair at or below max_stage {max_stage}")
+        now = self._clock()
         if budget_s is None:
             (scale, stage), error = min(candidates.items(), key=lambda item: (item[1], -item[0][0]))
-            return Plan(scale, stage, error, None)
+            return Plan(scale, stage, error, None, made_s=now)
+        predictions = {scale: tuple(self._cumulative_costs(estimator, workload, scale, max_stage))
+                       for scale in self.scales}
         costs = {(scale, stage): cost for scale in self.scales
-                 for stage, cost in enumerate(self._cumulative_costs(estimator, workload, scale, max_stage), start=1)
-                 if (scale, stage) in candidates}
-        fitting = [pair for pair, cost in costs.items() if cost is not None and cost <= budget_s]
+                 for stage, cost in enumerate(predictions[scale], start=1) if (scale, stage) in candidates}
+        margin = estimator.margin()
+        fitting = [pair for pair, cost in costs.items() if cost is not None and cost + margin <= budget_s]
+        risks = {pair: 0.0 if self.miss_error is None else self.miss_risk(costs[pair], budget_s) for pair in fitting}
         if fitting:
-            chosen = min(fitting, key=lambda pair: (candidates[pair], costs[pair]))
+            # With miss_error None every risk is 0: the table's error alone.
+            expected = {pair: candidates[pair] + risks[pair] * ((self.miss_error or 0.0) - candidates[pair])
+                        for pair in fitting}
+            chosen = min(fitting, key=lambda pair: (expected[pair], costs[pair]))
         else:
             known = [pair for pair in candidates if pair[1] == 1 and costs[pair] is not None]
             chosen = (min(known, key=lambda pair: costs[pair]) if known
                       else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
-        now = self._clock()
         self._plans += 1
         probes = [(scale, stage) for (scale, stage), error in candidates.items() if error < candidates[chosen]
                   and now - self._probed.get(scale, (-math.inf, 0))[0] >= self.probe_interval_s
                   and self._plans - self._probed.get(scale, (-math.inf, 0))[1] >= self.probe_every
                   and any(estimator.predict(workload(scale), each) is None for each in range(1, stage + 1))
-                  and (costs.get((scale, 1)) or math.inf) <= budget_s]
+                  and (costs.get((scale, 1)) or math.inf) + margin <= budget_s]
         if probes:
-            probe = min(probes, key=lambda pair: candidates[pair])
-            self._probed[probe[0]] = (now, self._plans)
-            return Plan(*probe, candidates[probe], costs[probe], probe=True)
-        return Plan(*chosen, candidates[chosen], costs[chosen])
+            chosen = min(probes, key=lambda pair: candidates[pair])
+            self._probed[chosen[0]] = (now, self._plans)
+        predicted = costs[chosen]
+        return Plan(*chosen, candidates[chosen], None if predicted is None else predicted + margin,
+                    probe=bool(probes), miss_risk=risks.get(chosen, 0.0), stage_predictions_s=predictions[chosen[0]],
+                    made_s=now)
 
     def _cumulative_costs(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
                           max_stage: int) -> list[float | None]:
         """The predicted time to the published answer of stage 1 .. ``max_stage`` at ``scale``
-        (stages so far, finishing and the margin); None from the first stage known nowhere on."""
-        total = (self.stage_cost(estimator, workload, scale, FINISH) or 0.0) + estimator.margin()
+        (stages so far and finishing, without the margin); None from the first stage known
+        nowhere on."""
+        total: float | None = self.stage_cost(estimator, workload, scale, FINISH) or 0.0
         costs: list[float | None] = []
         for stage in range(1, max_stage + 1):
             cost = self.stage_cost(estimator, workload, scale, stage)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import pytest
 
@@ -234,6 +234,7 @@ def _planned_frame(planner, estimator, clock, budget_s, durations=SCALE_DURATION
                      last_stage=max_stage, clock=clock)
     produced = [result.stage for result in run]
     run.finish()
+    planner.observe(plan, stage=produced[-1], published_s=clock.now)
     return plan, produced, run
 
 
@@ -262,6 +263,48 @@ def test_the_plan_is_the_lowest_error_that_fits(budget_s, expected):
     assert produced == list(range(1, expected[1] + 1))
     if budget_s is not None and budget_s >= 0.030:
         assert not run.missed_deadline
+
+
+@pytest.mark.parametrize(("late_share", "outcomes", "expected"), [
+    (0.10, 40, (0.5, 2)),   # H2 expected 34.8 + 10 % x 65.2 = 41.3: still better than Q3's 44.5
+    (0.25, 40, (0.25, 3)),  # H2 expected 51.1: Q3, which ends in time however slow, wins
+    (1.00, 19, (0.5, 2)),   # too few outcomes to judge the risk by
+])
+def test_a_pair_that_would_often_end_late_gives_way_to_a_safer_one(late_share, outcomes, expected):
+    # H2 is predicted at 72 ms and fits an 80 ms budget by the anytime rule; a frame 1.2x slower than
+    # its prediction publishes it at 86 ms, late, and Q3 (45 ms) at 54 ms, in time.
+    clock = FakeClock()
+    estimator = _measured(clock)
+    workload = lambda scale: ("1280x720", scale)  # noqa: E731
+    planners = {miss_error: ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=miss_error,
+                                              clock=clock) for miss_error in (100.0, None)}
+    for planner in planners.values():
+        for index in range(outcomes):
+            plan = planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3)
+            ratio = 1.2 if index < late_share * outcomes else 0.9
+            predicted = plan.stage_predictions_s[plan.last_stage - 1]
+            planner.observe(plan, stage=plan.last_stage, published_s=plan.made_s + ratio * predicted)
+    plan = planners[100.0].plan(estimator, workload=workload, budget_s=0.080, max_stage=3)
+    assert (plan.scale, plan.last_stage) == expected
+    if outcomes >= 20:
+        assert plan.miss_risk == (pytest.approx(late_share) if expected == (0.5, 2) else 0.0)
+    # Without a value for a late answer the table's error alone ranks the pairs.
+    plan = planners[None].plan(estimator, workload=workload, budget_s=0.080, max_stage=3)
+    assert (plan.scale, plan.last_stage, plan.miss_risk) == (0.5, 2, 0.0)
+
+
+def test_probes_and_unpredicted_stages_teach_no_risk():
+    clock = FakeClock()
+    estimator = _measured(clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=100.0, outcome_min_samples=1,
+                                clock=clock)
+    plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=0.080, max_stage=3)
+    late = plan.made_s + 2 * plan.stage_predictions_s[plan.last_stage - 1]
+    planner.observe(replace(plan, probe=True), stage=plan.last_stage, published_s=late)
+    planner.observe(replace(plan, stage_predictions_s=(None,) * 3), stage=plan.last_stage, published_s=late)
+    assert planner.miss_risk(0.072, 0.080) == 0.0
+    planner.observe(plan, stage=plan.last_stage, published_s=late)
+    assert planner.miss_risk(0.072, 0.080) == 1.0
 
 
 def test_the_plan_respects_max_stage():
@@ -349,6 +392,10 @@ def test_bad_planner_settings():
         ScaleStagePlanner({(0.75, 1): 1.0}, network_ranges=NETWORK_RANGES)
     with pytest.raises(ValueError, match="probe_every at least 1"):
         ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=0)
+    with pytest.raises(ValueError, match=r"miss_error must be at least the worst error in the table \(85.6\), got 50"):
+        ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=50.0)
+    with pytest.raises(ValueError, match="outcome_min_samples must be at least 1"):
+        ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, outcome_min_samples=0)
     with pytest.raises(ValueError, match="max_stage 1"):
         ScaleStagePlanner({(1.0, 3): 1.0}, network_ranges=NETWORK_RANGES).plan(
             StageCostEstimator(), workload=lambda scale: scale, budget_s=1.0, max_stage=1)

@@ -374,6 +374,20 @@ def test_every_network_call_runs_on_the_worker_thread(session):
     assert {thread for _, thread in threads} == {node._worker}, [(call, thread.name) for call, thread in threads]
 
 
+def test_the_loaded_node_leaves_full_collections_nothing_to_walk(session):
+    # Bug caught: not freezing the heap after loading. A full garbage collection then walks every
+    # object of torch, rclpy and the network with the GIL held (~90 ms on a 2-core EPYC), in the
+    # middle of whatever stage is running.
+    import gc
+
+    gc.unfreeze()
+    node, client = _start(session, {}, durations_s={})
+    assert gc.get_freeze_count() > 50_000, "the node's heap is not frozen after loading"
+    client.publish_pair(*textured_pair(HEIGHT, WIDTH, shift=4), stamp_ns=1_000_000_000)
+    client.wait_for("disparity", 1)
+    assert len(gc.get_objects(generation=2)) < 0.1 * gc.get_freeze_count()
+
+
 def test_help_prints_the_parameters_and_exits():
     import shutil
     import subprocess
@@ -426,6 +440,9 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     assert chosen[1:] == [("0.5", "3")] * 5, chosen
     assert values["plan"].startswith("input scale 0.5 to stage 3: expected bad4 16.1, predicted")
     assert node.statistics.deadline_misses == 1, chosen
+    # Every planned frame's outcome teaches the planner the risk of a late answer (bad-4: 100 %).
+    assert node._auto.planner.miss_error == 100.0
+    assert node._auto.planner.outcomes == 6
     # fixed: full scale, where F1 alone overruns the budget.
     assert node.set_parameters([Parameter("scale_policy", value="fixed")])[0].successful
     client.publish_pair(left, right, stamp_ns=7_000_000_000)

@@ -9,6 +9,7 @@ warm up, activate = subscribe and publish, deactivate, cleanup, shutdown).
 
 from __future__ import annotations
 
+import gc
 import math
 import signal
 import sys
@@ -37,7 +38,7 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from ..calibration import find_table, table_path
+from ..calibration import LATE_ERRORS, find_table, table_path
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, Plan, ScaleStagePlanner, StageCostEstimator
 from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity
@@ -159,6 +160,17 @@ def _input_qos(depth: int) -> QoSProfile:
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 
+def freeze_heap() -> None:
+    """Take every object alive now (the imports, rclpy, torch, the network) out of the garbage
+    collector's full collections. A full collection walks every tracked object while it holds the
+    GIL: with torch loaded that is ~180,000 objects and ~90 ms on a 2-core EPYC, a stall of the
+    stage in flight that no cost estimate foresees. Frozen, it walks only what was created since
+    (``python scripts/gc_pause_bench.py``). Frozen objects are still freed by reference counting
+    (a network replaced at runtime is); only reference cycles among them are never collected."""
+    gc.collect()
+    gc.freeze()
+
+
 def _workload(size: tuple[int, int], settings: NodeSettings, scale: float) -> tuple:
     """Everything that sets a stage's cost: the deadline rule keeps its estimates per workload."""
     return (*size, settings.max_disparity, scale, settings.precision, settings.backend, settings.device)
@@ -198,7 +210,8 @@ def auto_scale(settings: NodeSettings, matcher: Matcher) -> tuple[AutoScale | No
                                                confidence_threshold=settings.confidence_threshold)
                     for scale in scales}
     planner = ScaleStagePlanner(errors, network_ranges={
-        scale: network_max_disparity(settings.max_disparity, scale) for scale in scales})
+        scale: network_max_disparity(settings.max_disparity, scale) for scale in scales},
+        miss_error=LATE_ERRORS[table.metric])
     return AutoScale(planner, matchers, table.metric, str(table_path(weights))), None
 
 
@@ -206,7 +219,8 @@ def _describe_plan(plan: Plan, metric: str) -> str:
     """``disparity/info``'s account of a frame's scale_policy auto choice."""
     predicted = "unknown" if plan.predicted_s is None else f"{plan.predicted_s * 1e3:.0f} ms"
     return (f"input scale {plan.scale:g} to stage {plan.last_stage}: expected {metric} {plan.expected_error:.1f}, "
-            f"predicted {predicted}" + (" (a probe: this scale's costs are re-measured)" if plan.probe else ""))
+            f"predicted {predicted}, miss risk {plan.miss_risk:.0%}"
+            + (" (a probe: this scale's costs are re-measured)" if plan.probe else ""))
 
 
 def _as_declared_types(parameters: list[Parameter]) -> list[Parameter]:
@@ -296,6 +310,7 @@ class HsmBehaviour:
                 self._warm_up(each, image, image, settings, scale)
             self.get_logger().info(f"warmed up at {width}x{height}, input scales "
                                    f"{', '.join(f'{scale:g}' for scale in scales)}, in {time.monotonic() - started:.2f} s")
+        freeze_heap()
         return matcher, auto, fixed_because
 
     def _on_worker(self: Any, job: Callable[[], Any]) -> Any:
@@ -595,6 +610,8 @@ class HsmBehaviour:
                 run.finish()
                 times["disparity published ms"] = time.monotonic()
                 answer = (result, message)
+                if plan is not None:
+                    auto.planner.observe(plan, stage=result.stage, published_s=times["disparity published ms"])
             with self._lock:
                 latencies = self.statistics.stage_latencies_s.setdefault(result.stage, deque(maxlen=LATENCY_WINDOW))
                 latencies.append(time.monotonic() - frame.arrival_monotonic_s)
