@@ -42,9 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     anytime.add_argument("--max-disparity", type=int,
                          help="the node's search range (default: the node's default); scenes are made for 90%% of it")
     anytime.add_argument("--scenes", type=int, default=8, help="distinct driving scenes (default 8)")
-    anytime.add_argument("--frames", type=int, default=32, help="measured frames per run (default 32)")
-    anytime.add_argument("--warmup", type=int, default=8,
-                         help="frames per run before measuring, for the stage costs to be learned (default 8)")
+    anytime.add_argument("--frames", type=int, default=64, help="measured frames per run (default 64)")
+    anytime.add_argument("--warmup", type=int, default=24,
+                         help="frames per run before measuring, for the stage costs, the margin and the risk of a "
+                              "late answer to be learned (20 frames each; default 24)")
     anytime.add_argument("--deadline-ms", type=float, nargs="+", default=[50, 100, 150, 250, 400, 600, 1000],
                          help="deadlines, one node run per deadline and policy (default 50 100 150 250 400 600 1000)")
     anytime.add_argument("--policies", nargs="+", default=["F", "H", "Q", "auto"], choices=["F", "H", "Q", "auto"],
