@@ -117,6 +117,28 @@ def test_the_anytime_verdict_compares_auto_with_the_best_fixed_policy_at_each_de
     assert auto_verdict({"cells": cells[:2]}) == (None, [])
 
 
+def test_the_anytime_comparison_pairs_the_frames():
+    # Bug caught: an unpaired difference (each cell's mean), or a late frame counted by its error.
+    from hsm_ros.bench.anytime import paired_difference
+
+    def cell(policy, errors, late=()):
+        frames = [{"bad4": error, "lateness_ms": 5.0 if index in late else -5.0} for index, error in enumerate(errors)]
+        return {"policy": policy, "deadline_ms": 100, "frames": frames,
+                "error_on_time": sum(100.0 if index in late else error for index, error in enumerate(errors)) / 4}
+
+    # Auto is better than H by 1 point on every frame: the mean is -1, and no resample says otherwise.
+    report = {"cells": [cell("H", [10.0, 40.0, 20.0, 30.0]), cell("Q", [50.0] * 4),
+                        cell("auto", [9.0, 39.0, 19.0, 29.0])]}
+    assert paired_difference(report, 100) == ("H", pytest.approx(-1.0), pytest.approx(-1.0), pytest.approx(-1.0))
+    # A late frame counts 100 % however good.
+    report["cells"][2] = cell("auto", [9.0, 39.0, 19.0, 29.0], late={0})
+    best, mean, low, high = paired_difference(report, 100)
+    assert (best, mean) == ("H", pytest.approx((90 - 1 - 1 - 1) / 4)) and low < mean < high
+    assert paired_difference(report, 250) is None
+    del report["cells"][0]["frames"][0]["bad4"]
+    assert paired_difference(report, 100) is None, "a cell without per-frame errors"
+
+
 def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsys):
     report_path = tmp_path / "anytime.json"
     assert main(["anytime", "--size", "256x128", "--scenes", "1", "--frames", "2", "--warmup", "6",
@@ -134,4 +156,5 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
         assert cell["miss_share"] == 0 and cell["error_on_time"] == cell["error_received"]
     assert auto["error_on_time"] < quarter["error_on_time"]
     assert (tmp_path / "anytime.png").stat().st_size > 1000
-    assert "| 2000 | " in capsys.readouterr().out
+    output = capsys.readouterr().out
+    assert "| 2000 | " in output and "| 2000 | Q | " in output, "the paired comparison's row"

@@ -89,9 +89,10 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
                              scales=measured["final_scales"], stages=measured["final_stages"], deadline_ms=deadline_ms)
             # Per frame, what the node planned and what came of it: why a cell is what it is.
             frames_measured = [{"plan": plan, "published": f"{_scale_name(scale)}{stage}",
-                                "lateness_ms": latency * 1e3 - deadline_ms}
-                               for plan, scale, stage, latency in zip(measured["final_plans"], measured["final_scales"],
-                                                                      measured["final_stages"], measured["final"])]
+                                "lateness_ms": latency * 1e3 - deadline_ms, METRIC: scores[METRIC]}
+                               for plan, scale, stage, latency, scores in zip(
+                                   measured["final_plans"], measured["final_scales"], measured["final_stages"],
+                                   measured["final"], measured["final_scores"])]
             cells[(policy, deadline_ms)] = {"policy": policy, "deadline_ms": deadline_ms, **cell,
                                             "frames_lost": measured["lost"], "frames": frames_measured}
     bar.close()
@@ -142,6 +143,33 @@ def auto_verdict(report: dict[str, Any]) -> tuple[bool | None, list[str]]:
     return not worse, worse
 
 
+def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: int = 10_000,
+                      seed: int = 0) -> tuple[str, float, float, float] | None:
+    """Auto against the best fixed policy at ``deadline_ms``, frame by frame: every node got the
+    same frames, so the difference of their on-time errors (a late frame 100 %) is paired. Returns
+    (the best fixed policy, the mean difference, the 2.5 and 97.5 percentiles of its bootstrap over
+    the frames); None where the cells lack auto, a fixed policy or per-frame errors."""
+    cells = {cell["policy"]: cell for cell in report["cells"] if cell["deadline_ms"] == deadline_ms}
+    fixed = [policy for policy in ("F", "H", "Q") if policy in cells]
+    if "auto" not in cells or not fixed:
+        return None
+    best = min(fixed, key=lambda policy: cells[policy]["error_on_time"])
+
+    def on_time(cell: dict[str, Any]) -> np.ndarray | None:
+        frames = cell.get("frames", [])
+        if not frames or any(METRIC not in frame for frame in frames):
+            return None
+        return np.array([100.0 if frame["lateness_ms"] > 0 else frame[METRIC] for frame in frames])
+
+    auto, other = on_time(cells["auto"]), on_time(cells[best])
+    if auto is None or other is None or len(auto) != len(other):
+        return None
+    difference = auto - other
+    picks = np.random.default_rng(seed).integers(0, len(difference), (resamples, len(difference)))
+    low, high = np.percentile(difference[picks].mean(axis=1), [2.5, 97.5])
+    return best, float(difference.mean()), float(low), float(high)
+
+
 def format_table(report: dict[str, Any]) -> str:
     height, width = report["size"]
     machine = report["machine"]
@@ -177,6 +205,16 @@ def format_table(report: dict[str, Any]) -> str:
                        " ".join(f"{name}: {count}" for name, count in cell["choices"].items())
                        + f"; p99 {cell['lateness_p99_ms']:+.0f}")
         lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
+    differences = {deadline_ms: paired_difference(report, deadline_ms) for deadline_ms in deadlines}
+    if any(difference is not None for difference in differences.values()):
+        lines += ["", f"auto minus the best fixed policy, frame by frame ({metric} points on time; the 95 % "
+                  "interval of the mean from 10,000 bootstrap resamples of the frames; an interval across 0 is "
+                  "within what chance gives):", "",
+                  "| deadline ms | best fixed | auto - best fixed | 95 % interval |", "|---|---|---|---|"]
+        for deadline_ms, difference in differences.items():
+            if difference is not None:
+                best, mean, low, high = difference
+                lines.append(f"| {deadline_ms:g} | {best} | {mean:+.1f} | {low:+.1f} .. {high:+.1f} |")
     met, worse = auto_verdict(report)
     if met is not None:
         lines += ["", f"auto at or below the best fixed policy at every deadline: {'yes' if met else 'no'}"
