@@ -164,6 +164,13 @@ class AnytimeRun(Iterator[Result]):
     is on ``clock``'s time line; None means no deadline; ``last_stage`` is the last stage the
     iterator yields.
 
+    With ``planned_stage`` (a :class:`ScaleStagePlanner`'s choice), a stage after it is not
+    started on stale measurements rescaled, only on a fresh prediction that fits (or, never
+    measured, to be measured): the planner found that stage not to fit, or not worth its risk, on
+    the same measurements, and re-measures stale scales itself by its probes. (Rescaled stale
+    medians are the fixed policy's way back for a skipped stage; past a plan they started stages
+    that ended late.)
+
     After the run: ``skipped_stage`` is the stage the deadline cut off (None if none), and
     ``missed_deadline`` is True when the run (its :meth:`finish`, or its last result if the
     caller never calls it) ended after the deadline.
@@ -177,6 +184,7 @@ class AnytimeRun(Iterator[Result]):
         workload: Hashable,
         deadline_s: float | None,
         last_stage: int,
+        planned_stage: int | None = None,
         clock: Clock = time.monotonic,
     ) -> None:
         self._stages = stages
@@ -184,6 +192,7 @@ class AnytimeRun(Iterator[Result]):
         self._workload = workload
         self._deadline_s = deadline_s
         self._last_stage_possible = last_stage
+        self._planned_stage = planned_stage
         self._clock = clock
         self._started = clock()
         self._last_stage: int | None = None
@@ -212,8 +221,12 @@ class AnytimeRun(Iterator[Result]):
             return False
         if self._deadline_s is None:
             return True
-        predicted = self._estimator.predict(self._workload, upcoming, reference_s=self._stage_one_s)
+        past_plan = self._planned_stage is not None and upcoming > self._planned_stage
+        predicted = self._estimator.predict(self._workload, upcoming,
+                                            reference_s=None if past_plan else self._stage_one_s)
         if predicted is None:
+            if past_plan and self._estimator.last_known(self._workload, upcoming) is not None:
+                return False  # measured, but only stale: the planner's probes re-measure it
             self._predicted_end_s = None
             return True
         finish = self._estimator.predict(self._workload, FINISH) or 0.0

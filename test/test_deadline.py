@@ -158,6 +158,29 @@ def test_a_stage_that_does_not_fit_is_not_probed_when_its_measurements_expire():
     assert produced == [1, 2, 3]
 
 
+def test_past_the_planned_stage_only_a_fresh_prediction_starts_a_stage():
+    # Bug caught: a run going past its plan on stale measurements rescaled by this frame's stage 1
+    # (their median): the planner had found that stage not to fit on the same measurements, and
+    # at 1280x720 / 250 ms such runs published H3 late.
+    clock = FakeClock()
+    estimator = _trained_estimator(clock, max_age_s=30.0)
+    clock.now += 60.0  # every measurement stale
+    # Past the plan a stale stage 3 is not started; up to the plan it is, rescaled (and so measured
+    # afresh); past the plan a fresh stage 3 that fits is started.
+    for planned, expected in ((2, [1, 2]), (3, [1, 2, 3]), (2, [1, 2, 3])):
+        produced, _, _ = _run_planned(estimator, clock, planned)
+        assert produced == expected, (planned, produced)
+
+
+def _run_planned(estimator, clock, planned_stage):
+    started: list[int] = []
+    run = AnytimeRun(stub_stages(clock, DURATIONS, started), estimator=estimator, workload="640x480",
+                     deadline_s=clock.now + 1.0, last_stage=3, planned_stage=planned_stage, clock=clock)
+    produced = [result.stage for result in run]
+    run.finish()
+    return produced, started, run
+
+
 def test_estimates_are_kept_per_workload():
     clock = FakeClock()
     estimator = _trained_estimator(clock)
@@ -231,7 +254,7 @@ def _planned_frame(planner, estimator, clock, budget_s, durations=SCALE_DURATION
     run = AnytimeRun(stub_stages(clock, {stage: durations[plan.scale][stage] for stage in range(1, max_stage + 1)},
                                  started),
                      estimator=estimator, workload=("1280x720", plan.scale), deadline_s=deadline_s,
-                     last_stage=max_stage, clock=clock)
+                     last_stage=max_stage, planned_stage=plan.last_stage, clock=clock)
     produced = [result.stage for result in run]
     run.finish()
     planner.observe(plan, stage=produced[-1], published_s=clock.now)
@@ -370,9 +393,10 @@ def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing
 
 
 def test_a_scale_slowed_by_a_spike_comes_back():
-    # One 3 s F3 (a load spike) must not keep F3 off: its measurements expire and are re-derived.
+    # One 3 s F3 (a load spike) must not keep F3 off: its measurements expire, F3 is probed and
+    # re-measured.
     clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=10, clock=clock)
     estimator = _measured(clock, max_age_s=30.0)
     spike = {**SCALE_DURATIONS, 1.0: {1: 0.180, 2: 0.300, 3: 3.0}}
     _planned_frame(planner, estimator, clock, 5.0, durations=spike)

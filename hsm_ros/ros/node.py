@@ -590,13 +590,15 @@ class HsmBehaviour:
                                      budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
             scale, matcher = plan.scale, auto.matchers[plan.scale]
         # At the planned scale the anytime rule still decides stage by stage: it stops early when
-        # the frame runs late, and goes past the planned stage when a later one turns out to fit.
+        # the frame runs late, and goes past the planned stage when a later one is freshly
+        # measured and turns out to fit.
         run = AnytimeRun(
             matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
             estimator=estimator,
             workload=_workload(size, settings, scale),
             deadline_s=deadline_s,
             last_stage=settings.max_stage,
+            planned_stage=None if plan is None else plan.last_stage,
         )
         answer = None
         for result in run:
