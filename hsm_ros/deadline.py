@@ -315,10 +315,12 @@ class ScaleStagePlanner:
     faster): when a pair better than the chosen one has a stage without a fresh measurement, and
     its stage 1 is predicted to fit, the plan is that pair, marked ``probe``, at most once per
     ``probe_interval_s`` (on ``clock``) and per ``probe_every`` plans, per scale. The anytime rule
-    then runs as many of its stages as fit, rescaling the stale ones by this frame's stage 1: a
-    probe costs at most one frame that ends at an earlier stage (or, where its stale stage-1
-    prediction is low, late), and never a stage started that is predicted to end late. At a camera's
-    10 Hz that is one frame in 300 per scale.
+    then runs as many of its stages as fit, rescaling the stale ones by this frame's stage 1, and
+    never starts a stage that is predicted to end late. A node runs a probe unpublished and, when it
+    ends at a pair worse than the best plan for the time left (``plan(..., allow_probe=False)``),
+    answers with that plan: a probe costs an answer only where nothing better fits after it (or,
+    where its stale stage-1 prediction is low, a late frame). At a camera's 10 Hz that is at most
+    one frame in 300 per scale.
 
     A pair that fits can still end late: the predictions are quantiles, and a frame slowed by
     contention overruns them. With ``miss_error`` (what a late answer is worth to the subscriber
@@ -408,10 +410,18 @@ class ScaleStagePlanner:
             return 0.0
         return sum(predicted_s * ratio > budget_s for ratio in self._outcomes) / len(self._outcomes)
 
+    def expected_error(self, plan: Plan) -> float:
+        """A plan's expected error with its risk of a late answer counted."""
+        if self.miss_error is None:
+            return plan.expected_error
+        return plan.expected_error + plan.miss_risk * (self.miss_error - plan.expected_error)
+
     def plan(self, estimator: StageCostEstimator, *, workload: Callable[[float], Hashable], budget_s: float | None,
-             max_stage: int) -> Plan:
+             max_stage: int, allow_probe: bool = True) -> Plan:
         """The pair for a frame with ``budget_s`` seconds left (None: no deadline, the lowest
-        error wins); ``workload(scale)`` is the estimator's key at that scale."""
+        error wins); ``workload(scale)`` is the estimator's key at that scale. ``allow_probe=False``
+        gives the best plan without a probe (and does not count as a plan for the probes' rate):
+        the answer of a frame whose probe ended at a stage worse than it."""
         candidates = {pair: error for pair, error in self.errors.items() if pair[1] <= max_stage}
         if not candidates:
             raise ValueError(f"no (scale, stage) pair at or below max_stage {max_stage}")
@@ -435,18 +445,20 @@ class ScaleStagePlanner:
             known = [pair for pair in candidates if pair[1] == 1 and costs[pair] is not None]
             chosen = (min(known, key=lambda pair: costs[pair]) if known
                       else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
-        self._plans += 1
-        probes = [(scale, stage) for (scale, stage), error in candidates.items() if error < candidates[chosen]
-                  and now - self._probed.get(scale, (-math.inf, 0))[0] >= self.probe_interval_s
-                  and self._plans - self._probed.get(scale, (-math.inf, 0))[1] >= self.probe_every
-                  and any(estimator.predict(workload(scale), each) is None for each in range(1, stage + 1))
-                  and (costs.get((scale, 1)) or math.inf) + margin <= budget_s]
-        if probes:
-            chosen = min(probes, key=lambda pair: candidates[pair])
+        due: list[tuple[float, int]] = []
+        if allow_probe:
+            self._plans += 1
+            due = [(scale, stage) for (scale, stage), error in candidates.items() if error < candidates[chosen]
+                   and now - self._probed.get(scale, (-math.inf, 0))[0] >= self.probe_interval_s
+                   and self._plans - self._probed.get(scale, (-math.inf, 0))[1] >= self.probe_every
+                   and any(estimator.predict(workload(scale), each) is None for each in range(1, stage + 1))
+                   and (costs.get((scale, 1)) or math.inf) + margin <= budget_s]
+        if due:
+            chosen = min(due, key=lambda pair: candidates[pair])
             self._probed[chosen[0]] = (now, self._plans)
         predicted = costs[chosen]
         return Plan(*chosen, candidates[chosen], None if predicted is None else predicted + margin,
-                    probe=bool(probes), miss_risk=risks.get(chosen, 0.0), stage_predictions_s=predictions[chosen[0]],
+                    probe=bool(due), miss_risk=risks.get(chosen, 0.0), stage_predictions_s=predictions[chosen[0]],
                     made_s=now)
 
     def _cumulative_costs(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,

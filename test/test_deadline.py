@@ -471,6 +471,22 @@ def test_probes_wait_for_enough_plans():
     assert probes.index(True) == 99 and sum(probes) == 1
 
 
+def test_a_plan_without_probes_neither_probes_nor_counts_towards_them():
+    # The node's second plan in a probe frame (the answer when the probe ends worse) must not be a
+    # probe again, nor bring the next probe sooner. Bug caught: allow_probe ignored.
+    clock = FakeClock()
+    estimator = _measured(clock, max_age_s=30.0)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=3, clock=clock)
+    workload = lambda scale: ("1280x720", scale)  # noqa: E731
+    clock.now += 60.0  # every measurement stale
+    for _ in range(5):
+        assert not planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3, allow_probe=False).probe
+    assert [planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3).probe
+            for _ in range(3)] == [False, False, True]
+    plan = planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3)
+    assert planner.expected_error(plan) == plan.expected_error == ERRORS[(0.5, 3)]
+
+
 def test_a_scale_whose_stage_1_cannot_fit_is_never_probed():
     # F1 alone (180 ms) overruns a 160 ms budget: probing F would only publish late.
     clock = FakeClock()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import pytest
@@ -448,6 +449,31 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     client.publish_pair(left, right, stamp_ns=7_000_000_000)
     values = _info(client, 7)
     assert (values["input scale"], values["plan"], values["deadline missed"]) == ("1", "", "true")
+
+
+def test_a_probe_that_ends_worse_than_the_plan_it_displaced_gives_way_to_it(session, tmp_path):
+    # At 300 ms, H3 (90 ms) is the plan; F2 (360 ms) does not fit, F1 (160 ms) does. With F's
+    # measurements stale, a probe runs F1, finds F2 still too slow, and the 140 ms left still fit
+    # H3: the frame publishes H3, in time. Bug caught: publishing the probe's F1 (63 % bad-4).
+    weights = _weights_with_table(tmp_path)
+    stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
+    node, client = _start(session, {"weights": str(weights), "deadline_ms": 300.0}, matcher=stub)
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    for frame in (1, 2):
+        client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
+        values = _info(client, frame)
+    assert (values["input scale"], values["stage"]) == ("0.5", "3")
+    durations = node._estimator._durations  # per (workload, stage); the workload's scale is its 4th item
+    for key in [key for key in durations if key[0][3] == 1.0]:  # F's measurements made stale
+        durations[key] = deque(((0.0, duration, reference) for _, duration, reference in durations[key]),
+                               maxlen=durations[key].maxlen)
+    node._auto.planner.probe_every = 1
+    del stub.produced[:]
+    client.publish_pair(left, right, stamp_ns=3_000_000_000)
+    values = _info(client, 3)
+    assert stub.produced == [(1.0, 1), (0.5, 1), (0.5, 2), (0.5, 3)], "F1 probed, then H3"
+    assert (values["input scale"], values["stage"], values["deadline missed"]) == ("0.5", "3", "false")
+    assert values["plan"].startswith("input scale 0.5 to stage 3")
 
 
 def test_scale_policy_auto_without_a_usable_table(session, tmp_path):

@@ -17,7 +17,7 @@ import threading
 import time
 import warnings
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -41,7 +41,8 @@ from std_msgs.msg import Header
 from ..calibration import LATE_ERRORS, find_table, table_path
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, Plan, ScaleStagePlanner, StageCostEstimator
-from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity
+from ..matcher import (MatchResult, SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path,
+                       network_max_disparity)
 from ..model import HSMNet
 from ..sizes import parse_size
 from .compressed import decode_image
@@ -589,19 +590,28 @@ class HsmBehaviour:
             plan = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
                                      budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
             scale, matcher = plan.scale, auto.matchers[plan.scale]
-        # At the planned scale the anytime rule still decides stage by stage: it stops early when
-        # the frame runs late, and goes past the planned stage when a later one is freshly
-        # measured and turns out to fit.
-        run = AnytimeRun(
-            matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
-            estimator=estimator,
-            workload=_workload(size, settings, scale),
-            deadline_s=deadline_s,
-            last_stage=settings.max_stage,
-            planned_stage=None if plan is None else plan.last_stage,
-        )
+        run = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s, estimator)
+        results: Iterable[MatchResult] = run
+        if plan is not None and plan.probe:
+            # A probe re-measures a scale whose measurements went stale, unpublished. When it ends at
+            # a stage worse than the best plan for the time left, that plan is the frame's answer,
+            # so that a probe costs an answer only where nothing better fits after it.
+            probed = None
+            for probed in run:
+                if self._interrupted():
+                    run.close()
+                    return
+            fallback = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
+                                         budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage,
+                                         allow_probe=False)
+            if auto.planner.errors[(scale, probed.stage)] > auto.planner.expected_error(fallback):
+                plan, scale, matcher = fallback, fallback.scale, auto.matchers[fallback.scale]
+                run = results = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s,
+                                                  estimator)
+            else:
+                results = [probed]
         answer = None
-        for result in run:
+        for result in results:
             if self._interrupted():
                 run.close()
                 return
@@ -643,6 +653,22 @@ class HsmBehaviour:
             **{name: f"{(at - frame.arrival_monotonic_s) * 1e3:.2f}" for name, at in times.items()},
         }
         outputs.publish_companions(result, context, message, info, settings)
+
+    @staticmethod
+    def _anytime_run(matcher: Matcher, left: np.ndarray, right: np.ndarray, size: tuple[int, int],
+                     settings: NodeSettings, scale: float, plan: Plan | None, deadline_s: float | None,
+                     estimator: StageCostEstimator) -> AnytimeRun:
+        """The frame's stages at ``scale`` under the anytime rule. At a planned scale the rule still
+        decides stage by stage: it stops early when the frame runs late, and goes past the planned
+        stage when a later one is freshly measured and turns out to fit."""
+        return AnytimeRun(
+            matcher.stages(left, right, channel_order="rgb", max_stage=settings.max_stage),
+            estimator=estimator,
+            workload=_workload(size, settings, scale),
+            deadline_s=deadline_s,
+            last_stage=settings.max_stage,
+            planned_stage=None if plan is None else plan.last_stage,
+        )
 
     def _deadline_s(self: Any, frame: Frame, settings: NodeSettings) -> float | None:
         """The deadline on the time.monotonic() line, or None."""
