@@ -288,6 +288,8 @@ class Plan:
     stage_predictions_s: tuple[float | None, ...] = ()
     #: When the plan was made, on the planner's clock.
     made_s: float = 0.0
+    #: True for a frame's second plan, made when the first stopped short (see ScaleStagePlanner.plan).
+    fallback: bool = False
 
 
 class ScaleStagePlanner:
@@ -316,19 +318,20 @@ class ScaleStagePlanner:
     its stage 1 is predicted to fit, the plan is that pair, marked ``probe``, at most once per
     ``probe_interval_s`` (on ``clock``) and per ``probe_every`` plans, per scale. The anytime rule
     then runs as many of its stages as fit, rescaling the stale ones by this frame's stage 1, and
-    never starts a stage that is predicted to end late. A node runs a probe unpublished and, when it
-    ends at a pair worse than the best plan for the time left (``plan(..., allow_probe=False)``),
-    answers with that plan: a probe costs an answer only where nothing better fits after it (or,
-    where its stale stage-1 prediction is low, a late frame). At a camera's 10 Hz that is at most
-    one frame in 300 per scale.
+    never starts a stage that is predicted to end late. When a run (a probe's or any other) stops
+    short of its plan at a pair worse than the best plan for the time left (``plan(...,
+    fallback=True)``), the node answers with that plan: a probe costs an answer only where nothing
+    better fits after it (or, where its stale stage-1 prediction is low, a late frame). At a
+    camera's 10 Hz that is at most one frame in 300 per scale.
 
     A pair that fits can still end late: the predictions are quantiles, and a frame slowed by
     contention overruns them. With ``miss_error`` (what a late answer is worth to the subscriber
     in the table's metric: 100 for a bad-N share, every pixel wrong), the pairs that fit are
     ranked by their expected error counting that risk, ``(1 - risk) x error + risk x miss_error``,
-    where ``risk`` is the share of the last ``outcome_window`` planned frames (:meth:`observe`)
-    whose time to the published answer, relative to its prediction, would have put this pair past
-    the budget (0 until ``outcome_min_samples`` are known). A pair predicted close to the budget
+    where ``risk`` is the share of the last ``outcome_window`` planned frames at the pair's scale
+    (at any scale while fewer than ``outcome_min_samples`` are known there; :meth:`observe`) whose
+    time to the published answer, relative to its prediction, would have put this pair past the
+    budget (0 until ``outcome_min_samples`` are known). A pair predicted close to the budget
     thus gives way to a slightly less accurate one with room to spare, where late frames would
     cost more than the accuracy gained (at 150 ms, H2 at 32 % bad-4 against Q3 at 41 %: H2 is
     worth its risk only below 13 %). Without ``miss_error`` the table's error alone ranks them.
@@ -362,8 +365,11 @@ class ScaleStagePlanner:
         self._plans = 0
         #: Per scale, (clock time, plan count) of its last probe.
         self._probed: dict[float, tuple[float, int]] = {}
-        #: Per planned frame, its time to the published answer over the time predicted for it.
+        #: Per planned frame, its time to the published answer over the time predicted for it: all
+        #: frames, and per scale (how far a prediction is off depends on the scale: DDS jitter
+        #: weighs on a 50 ms answer, contention on a 900 ms one).
         self._outcomes: deque[float] = deque(maxlen=outcome_window)
+        self._scale_outcomes: dict[float, deque[float]] = {scale: deque(maxlen=outcome_window) for scale in self.scales}
 
     def _ratio(self, source: float, target: float) -> float:
         pixels = (target / source) ** 2
@@ -395,20 +401,25 @@ class ScaleStagePlanner:
             return
         predicted = plan.stage_predictions_s[stage - 1]
         if predicted is not None and predicted > 0:
-            self._outcomes.append((published_s - plan.made_s) / predicted)
+            ratio = (published_s - plan.made_s) / predicted
+            self._outcomes.append(ratio)
+            self._scale_outcomes[plan.scale].append(ratio)
 
     @property
     def outcomes(self) -> int:
         """How many planned frames' outcomes the risk is taken from."""
         return len(self._outcomes)
 
-    def miss_risk(self, predicted_s: float, budget_s: float) -> float:
+    def miss_risk(self, predicted_s: float, budget_s: float, *, scale: float | None = None) -> float:
         """The share of recent outcomes by which an answer predicted at ``predicted_s`` (without
-        the margin) would be published after ``budget_s``; 0 while fewer than
-        ``outcome_min_samples`` are known."""
-        if len(self._outcomes) < self.outcome_min_samples:
+        the margin) would be published after ``budget_s``: those at ``scale`` where at least
+        ``outcome_min_samples`` are known, else all; 0 while fewer than that are known at all."""
+        outcomes = self._scale_outcomes.get(scale, ())
+        if len(outcomes) < self.outcome_min_samples:
+            outcomes = self._outcomes
+        if len(outcomes) < self.outcome_min_samples:
             return 0.0
-        return sum(predicted_s * ratio > budget_s for ratio in self._outcomes) / len(self._outcomes)
+        return sum(predicted_s * ratio > budget_s for ratio in outcomes) / len(outcomes)
 
     def expected_error(self, plan: Plan) -> float:
         """A plan's expected error with its risk of a late answer counted."""
@@ -417,11 +428,11 @@ class ScaleStagePlanner:
         return plan.expected_error + plan.miss_risk * (self.miss_error - plan.expected_error)
 
     def plan(self, estimator: StageCostEstimator, *, workload: Callable[[float], Hashable], budget_s: float | None,
-             max_stage: int, allow_probe: bool = True) -> Plan:
+             max_stage: int, fallback: bool = False) -> Plan:
         """The pair for a frame with ``budget_s`` seconds left (None: no deadline, the lowest
-        error wins); ``workload(scale)`` is the estimator's key at that scale. ``allow_probe=False``
-        gives the best plan without a probe (and does not count as a plan for the probes' rate):
-        the answer of a frame whose probe ended at a stage worse than it."""
+        error wins); ``workload(scale)`` is the estimator's key at that scale. ``fallback=True``
+        is a frame's second plan, for the time left after its first stopped short: it is never a
+        probe and does not count towards the probes' rate."""
         candidates = {pair: error for pair, error in self.errors.items() if pair[1] <= max_stage}
         if not candidates:
             raise ValueError(f"no (scale, stage) pair at or below max_stage {max_stage}")
@@ -435,7 +446,8 @@ class ScaleStagePlanner:
                  for stage, cost in enumerate(predictions[scale], start=1) if (scale, stage) in candidates}
         margin = estimator.margin()
         fitting = [pair for pair, cost in costs.items() if cost is not None and cost + margin <= budget_s]
-        risks = {pair: 0.0 if self.miss_error is None else self.miss_risk(costs[pair], budget_s) for pair in fitting}
+        risks = {pair: 0.0 if self.miss_error is None else self.miss_risk(costs[pair], budget_s, scale=pair[0])
+                 for pair in fitting}
         if fitting:
             # With miss_error None every risk is 0: the table's error alone.
             expected = {pair: candidates[pair] + risks[pair] * ((self.miss_error or 0.0) - candidates[pair])
@@ -446,7 +458,7 @@ class ScaleStagePlanner:
             chosen = (min(known, key=lambda pair: costs[pair]) if known
                       else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
         due: list[tuple[float, int]] = []
-        if allow_probe:
+        if not fallback:
             self._plans += 1
             due = [(scale, stage) for (scale, stage), error in candidates.items() if error < candidates[chosen]
                    and now - self._probed.get(scale, (-math.inf, 0))[0] >= self.probe_interval_s
@@ -459,7 +471,7 @@ class ScaleStagePlanner:
         predicted = costs[chosen]
         return Plan(*chosen, candidates[chosen], None if predicted is None else predicted + margin,
                     probe=bool(due), miss_risk=risks.get(chosen, 0.0), stage_predictions_s=predictions[chosen[0]],
-                    made_s=now)
+                    made_s=now, fallback=fallback)
 
     def _cumulative_costs(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
                           max_stage: int) -> list[float | None]:

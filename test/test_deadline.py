@@ -316,6 +316,26 @@ def test_a_pair_that_would_often_end_late_gives_way_to_a_safer_one(late_share, o
     assert (plan.scale, plan.last_stage, plan.miss_risk) == (0.5, 2, 0.0)
 
 
+def test_the_risk_of_a_scale_is_taken_from_its_own_outcomes():
+    # Bug caught: one pool for every scale. Q's answers, small and jittery, ran 1.5x their
+    # predictions; F's ran at 0.7x. F2 predicted at 480 ms for a 500 ms budget is safe by F's own
+    # outcomes, and would look late every time by Q's.
+    clock = FakeClock()
+    estimator = _measured(clock)
+    workload = lambda scale: ("1280x720", scale)  # noqa: E731
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=100.0, clock=clock)
+    for budget_s, ratio in ((0.050, 1.5), (1.0, 0.7)):
+        for _ in range(30):
+            plan = planner.plan(estimator, workload=workload, budget_s=budget_s, max_stage=3)
+            predicted = plan.stage_predictions_s[plan.last_stage - 1]
+            planner.observe(plan, stage=plan.last_stage, published_s=plan.made_s + ratio * predicted)
+        assert plan.scale == {0.050: 0.25, 1.0: 1.0}[budget_s]
+    assert planner.miss_risk(0.480, 0.500, scale=1.0) == 0.0
+    assert planner.miss_risk(0.480, 0.500, scale=0.5) == 0.5, "no outcomes at H: all of them"
+    plan = planner.plan(estimator, workload=workload, budget_s=0.500, max_stage=3)
+    assert (plan.scale, plan.last_stage, plan.miss_risk) == (1.0, 2, 0.0)
+
+
 def test_probes_and_unpredicted_stages_teach_no_risk():
     clock = FakeClock()
     estimator = _measured(clock)
@@ -471,16 +491,16 @@ def test_probes_wait_for_enough_plans():
     assert probes.index(True) == 99 and sum(probes) == 1
 
 
-def test_a_plan_without_probes_neither_probes_nor_counts_towards_them():
-    # The node's second plan in a probe frame (the answer when the probe ends worse) must not be a
-    # probe again, nor bring the next probe sooner. Bug caught: allow_probe ignored.
+def test_a_fallback_plan_neither_probes_nor_counts_towards_probes():
+    # A frame's second plan (the answer when its first run stopped short) must not be a probe, nor
+    # bring the next probe sooner. Bug caught: fallback ignored.
     clock = FakeClock()
     estimator = _measured(clock, max_age_s=30.0)
     planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=3, clock=clock)
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
     clock.now += 60.0  # every measurement stale
     for _ in range(5):
-        assert not planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3, allow_probe=False).probe
+        assert not planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3, fallback=True).probe
     assert [planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3).probe
             for _ in range(3)] == [False, False, True]
     plan = planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3)

@@ -451,7 +451,7 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     assert (values["input scale"], values["plan"], values["deadline missed"]) == ("1", "", "true")
 
 
-def test_a_probe_that_ends_worse_than_the_plan_it_displaced_gives_way_to_it(session, tmp_path):
+def test_a_run_that_stops_short_of_its_plan_gives_way_to_the_best_plan_for_the_time_left(session, tmp_path):
     # At 300 ms, H3 (90 ms) is the plan; F2 (360 ms) does not fit, F1 (160 ms) does. With F's
     # measurements stale, a probe runs F1, finds F2 still too slow, and the 140 ms left still fit
     # H3: the frame publishes H3, in time. Bug caught: publishing the probe's F1 (63 % bad-4).

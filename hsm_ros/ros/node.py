@@ -17,7 +17,7 @@ import threading
 import time
 import warnings
 from collections import Counter, deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -41,8 +41,7 @@ from std_msgs.msg import Header
 from ..calibration import LATE_ERRORS, find_table, table_path
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import AnytimeRun, Plan, ScaleStagePlanner, StageCostEstimator
-from ..matcher import (MatchResult, SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path,
-                       network_max_disparity)
+from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity
 from ..model import HSMNet
 from ..sizes import parse_size
 from .compressed import decode_image
@@ -591,43 +590,40 @@ class HsmBehaviour:
                                      budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
             scale, matcher = plan.scale, auto.matchers[plan.scale]
         run = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s, estimator)
-        results: Iterable[MatchResult] = run
-        if plan is not None and plan.probe:
-            # A probe re-measures a scale whose measurements went stale, unpublished. When it ends at
-            # a stage worse than the best plan for the time left, that plan is the frame's answer,
-            # so that a probe costs an answer only where nothing better fits after it.
-            probed = None
-            for probed in run:
+        answer = None
+        while answer is None:
+            for result in run:
                 if self._interrupted():
                     run.close()
                     return
-            fallback = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
-                                         budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage,
-                                         allow_probe=False)
-            if auto.planner.errors[(scale, probed.stage)] > auto.planner.expected_error(fallback):
-                plan, scale, matcher = fallback, fallback.scale, auto.matchers[fallback.scale]
-                run = results = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s,
-                                                  estimator)
-            else:
-                results = [probed]
-        answer = None
-        for result in results:
-            if self._interrupted():
-                run.close()
-                return
-            times[f"stage {result.stage} ms"] = time.monotonic()
-            final = not run.next_stage_fits()
-            message = outputs.publish_disparity(result, context, settings, final=final)
-            if final:
-                run.finish()
-                times["disparity published ms"] = time.monotonic()
-                answer = (result, message)
-                if plan is not None:
-                    auto.planner.observe(plan, stage=result.stage, published_s=times["disparity published ms"])
-            with self._lock:
-                latencies = self.statistics.stage_latencies_s.setdefault(result.stage, deque(maxlen=LATENCY_WINDOW))
-                latencies.append(time.monotonic() - frame.arrival_monotonic_s)
-            outputs.publish_stage_extras(result, context, settings)
+                times[f"stage {result.stage} ms"] = time.monotonic()
+                final = not run.next_stage_fits()
+                if final and plan is not None and result.stage < plan.last_stage and not plan.fallback:
+                    # The run stopped short of its plan (the frame ran slow, or stale measurements
+                    # rescaled by this frame's stage 1 put the next stage past the deadline): when a
+                    # plan for the time left is better than this stage, that is the frame's answer.
+                    candidate = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
+                                                  budget_s=deadline_s - time.monotonic(),
+                                                  max_stage=settings.max_stage, fallback=True)
+                    if auto.planner.expected_error(candidate) < auto.planner.errors[(scale, result.stage)]:
+                        # This stage is not published: the fallback's stages are (the stage topics
+                        # carry the stages this run published before it, then the fallback's).
+                        plan, scale, matcher = candidate, candidate.scale, auto.matchers[candidate.scale]
+                        run = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s,
+                                                estimator)
+                        break
+                message = outputs.publish_disparity(result, context, settings, final=final)
+                if final:
+                    run.finish()
+                    times["disparity published ms"] = time.monotonic()
+                    answer = (result, message)
+                    if plan is not None:
+                        auto.planner.observe(plan, stage=result.stage, published_s=times["disparity published ms"])
+                with self._lock:
+                    latencies = self.statistics.stage_latencies_s.setdefault(result.stage,
+                                                                             deque(maxlen=LATENCY_WINDOW))
+                    latencies.append(time.monotonic() - frame.arrival_monotonic_s)
+                outputs.publish_stage_extras(result, context, settings)
         result, message = answer
         with self._lock:
             statistics = self.statistics
