@@ -319,8 +319,8 @@ class ScaleStagePlanner:
     ``probe_interval_s`` (on ``clock``) and per ``probe_every`` plans, per scale. The anytime rule
     then runs as many of its stages as fit, rescaling the stale ones by this frame's stage 1, and
     never starts a stage that is predicted to end late. When a run (a probe's or any other) stops
-    short of its plan at a pair worse than the best plan for the time left (``plan(...,
-    fallback=True)``), the node answers with that plan: a probe costs an answer only where nothing
+    short of its plan at a pair worse than the best plan for the time left (:meth:`fall_back`), the
+    node answers with that plan: a probe costs an answer only where nothing
     better fits after it (or, where its stale stage-1 prediction is low, a late frame). At a
     camera's 10 Hz that is at most one frame in 300 per scale.
 
@@ -423,16 +423,28 @@ class ScaleStagePlanner:
 
     def expected_error(self, plan: Plan) -> float:
         """A plan's expected error with its risk of a late answer counted."""
-        if self.miss_error is None:
-            return plan.expected_error
-        return plan.expected_error + plan.miss_risk * (self.miss_error - plan.expected_error)
+        return self._with_risk(plan.expected_error, plan.miss_risk)
+
+    def _with_risk(self, error: float, risk: float) -> float:
+        return error if self.miss_error is None else error + risk * (self.miss_error - error)
+
+    def fall_back(self, plan: Plan, *, stage: int, estimator: StageCostEstimator,
+                  workload: Callable[[float], Hashable], budget_s: float, max_stage: int) -> Plan | None:
+        """Where a run of ``plan`` stopped short of it, at ``stage``, with ``budget_s`` left: the plan
+        for the time left when its expected error is lower than that stage's (the frame then
+        answers with it), else None. None too for a fallback plan (one per frame) or a run that
+        reached its plan."""
+        if plan.fallback or stage >= plan.last_stage:
+            return None
+        candidate = self.plan(estimator, workload=workload, budget_s=budget_s, max_stage=max_stage, fallback=True)
+        return candidate if self.expected_error(candidate) < self.errors[(plan.scale, stage)] else None
 
     def plan(self, estimator: StageCostEstimator, *, workload: Callable[[float], Hashable], budget_s: float | None,
              max_stage: int, fallback: bool = False) -> Plan:
         """The pair for a frame with ``budget_s`` seconds left (None: no deadline, the lowest
         error wins); ``workload(scale)`` is the estimator's key at that scale. ``fallback=True``
-        is a frame's second plan, for the time left after its first stopped short: it is never a
-        probe and does not count towards the probes' rate."""
+        is a frame's second plan (:meth:`fall_back`): it is never a probe and does not count
+        towards the probes' rate."""
         candidates = {pair: error for pair, error in self.errors.items() if pair[1] <= max_stage}
         if not candidates:
             raise ValueError(f"no (scale, stage) pair at or below max_stage {max_stage}")
@@ -449,10 +461,7 @@ class ScaleStagePlanner:
         risks = {pair: 0.0 if self.miss_error is None else self.miss_risk(costs[pair], budget_s, scale=pair[0])
                  for pair in fitting}
         if fitting:
-            # With miss_error None every risk is 0: the table's error alone.
-            expected = {pair: candidates[pair] + risks[pair] * ((self.miss_error or 0.0) - candidates[pair])
-                        for pair in fitting}
-            chosen = min(fitting, key=lambda pair: (expected[pair], costs[pair]))
+            chosen = min(fitting, key=lambda pair: (self._with_risk(candidates[pair], risks[pair]), costs[pair]))
         else:
             known = [pair for pair in candidates if pair[1] == 1 and costs[pair] is not None]
             chosen = (min(known, key=lambda pair: costs[pair]) if known

@@ -491,6 +491,22 @@ def test_probes_wait_for_enough_plans():
     assert probes.index(True) == 99 and sum(probes) == 1
 
 
+def test_a_run_that_stops_short_falls_back_only_to_a_better_plan():
+    # F2 planned; the run stopped at F1 (63 %) with 200 ms left, where H3 (16.1 %, 155 ms) fits.
+    # Bugs caught: falling back to a worse plan (Q1, the cheapest, when nothing fits), or twice.
+    clock = FakeClock()
+    estimator = _measured(clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    options = {"estimator": estimator, "workload": lambda scale: ("1280x720", scale), "max_stage": 3}
+    plan = planner.plan(budget_s=0.500, **options)
+    assert (plan.scale, plan.last_stage) == (1.0, 2)
+    fallback = planner.fall_back(plan, stage=1, budget_s=0.200, **options)
+    assert (fallback.scale, fallback.last_stage, fallback.fallback, fallback.probe) == (0.5, 3, True, False)
+    assert planner.fall_back(plan, stage=1, budget_s=0.001, **options) is None, "Q1 is worse than F1"
+    assert planner.fall_back(plan, stage=2, budget_s=0.200, **options) is None, "the run reached its plan"
+    assert planner.fall_back(fallback, stage=1, budget_s=0.100, **options) is None, "one fallback per frame"
+
+
 def test_a_fallback_plan_neither_probes_nor_counts_towards_probes():
     # A frame's second plan (the answer when its first run stopped short) must not be a probe, nor
     # bring the next probe sooner. Bug caught: fallback ignored.

@@ -163,7 +163,7 @@ def _input_qos(depth: int) -> QoSProfile:
 def freeze_heap() -> None:
     """Take every object alive now (the imports, rclpy, torch, the network) out of the garbage
     collector's full collections. A full collection walks every tracked object while it holds the
-    GIL: with torch loaded that is ~180,000 objects and ~90 ms on a 2-core EPYC, a stall of the
+    GIL: with torch loaded that is ~190,000 objects and ~100 ms on a 2-core EPYC, a stall of the
     stage in flight that no cost estimate foresees. Frozen, it walks only what was created since
     (``python scripts/gc_pause_bench.py``). Frozen objects are still freed by reference counting
     (a network replaced at runtime is); only reference cycles among them are never collected."""
@@ -598,20 +598,17 @@ class HsmBehaviour:
                     return
                 times[f"stage {result.stage} ms"] = time.monotonic()
                 final = not run.next_stage_fits()
-                if final and plan is not None and result.stage < plan.last_stage and not plan.fallback:
-                    # The run stopped short of its plan (the frame ran slow, or stale measurements
-                    # rescaled by this frame's stage 1 put the next stage past the deadline): when a
-                    # plan for the time left is better than this stage, that is the frame's answer.
-                    candidate = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
-                                                  budget_s=deadline_s - time.monotonic(),
-                                                  max_stage=settings.max_stage, fallback=True)
-                    if auto.planner.expected_error(candidate) < auto.planner.errors[(scale, result.stage)]:
-                        # This stage is not published: the fallback's stages are (the stage topics
-                        # carry the stages this run published before it, then the fallback's).
-                        plan, scale, matcher = candidate, candidate.scale, auto.matchers[candidate.scale]
-                        run = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s,
-                                                estimator)
-                        break
+                # A run that stopped short of its plan (the frame ran slow, or stale measurements
+                # rescaled by this frame's stage 1 put the next stage past the deadline) gives way
+                # to a better plan for the time left. Its stage is then not published: the stage
+                # topics carry the stages this run published before it, then the fallback's.
+                fallback = None if not final or plan is None else auto.planner.fall_back(
+                    plan, stage=result.stage, estimator=estimator, workload=lambda each: _workload(size, settings, each),
+                    budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
+                if fallback is not None:
+                    plan, scale, matcher = fallback, fallback.scale, auto.matchers[fallback.scale]
+                    run = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s, estimator)
+                    break
                 message = outputs.publish_disparity(result, context, settings, final=final)
                 if final:
                     run.finish()
