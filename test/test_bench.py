@@ -96,13 +96,39 @@ def test_model_benchmark_bad_arguments(arguments, message, capsys):
 def test_anytime_cells_count_a_late_frame_as_all_wrong():
     from hsm_ros.bench.anytime import summarise
 
-    cell = summarise(latencies_s=[0.09, 0.11, 0.05, 0.10], errors=[10.0, 20.0, 30.0, 40.0],
-                     scales=[0.5, 0.5, 0.25, 1.0], stages=[3, 3, 2, 1], deadline_ms=100)
-    assert cell["error_on_time"] == pytest.approx((10 + 100 + 30 + 40) / 4)  # 100 ms on the dot is on time
+    frames = [{"published": published, "lateness_ms": lateness, "bad4": error} for published, lateness, error in (
+        ("H3", -10.0, 10.0), ("H3", 10.0, 20.0), ("Q2", -50.0, 30.0), ("F1", 0.0, 40.0))]
+    cell = summarise(frames)
+    assert cell["error_on_time"] == pytest.approx((10 + 100 + 30 + 40) / 4)  # on the dot is on time
     assert cell["error_received"] == pytest.approx(25.0) and cell["miss_share"] == 0.25
     assert cell["choices"] == {"H3": 2, "Q2": 1, "F1": 1}
-    with pytest.raises(ValueError, match="one latency, error"):
-        summarise(latencies_s=[0.1], errors=[], scales=[1.0], stages=[1], deadline_ms=100)
+    with pytest.raises(ValueError, match="need frames with published, lateness_ms and bad4"):
+        summarise([{"published": "H3", "lateness_ms": 1.0}])
+
+
+def test_pooled_anytime_runs_keep_their_frame_pairs_and_must_match():
+    # Bugs caught: runs of other machines pooled (their timings are not one profile), or a cell's
+    # numbers left at the first run's.
+    from hsm_ros.bench.anytime import paired_difference, pool
+
+    def report(fixed, auto, processor="AMD EPYC"):
+        def cell(policy, errors):
+            return {"policy": policy, "deadline_ms": 100, "frames_lost": 0,
+                    "frames": [{"published": "H2", "lateness_ms": -1.0, "bad4": error} for error in errors]}
+        return {"machine": {"processor": processor}, "size": [720, 1280], "max_disparity": "node default",
+                "metric": "bad4", "warmup": 4, "frames": len(fixed), "cells": [cell("H", fixed), cell("auto", auto)]}
+
+    pooled = pool([report([10.0, 30.0], [12.0, 30.0]), report([50.0, 20.0], [50.0, 18.0])])
+    assert (pooled["runs"], pooled["frames"]) == (2, 4)
+    assert [frame["bad4"] for frame in pooled["cells"][1]["frames"]] == [12.0, 30.0, 50.0, 18.0]
+    assert pooled["cells"][0]["error_on_time"] == pytest.approx(27.5)
+    assert paired_difference(pooled, 100)[:2] == ("H", pytest.approx(0.0))
+    with pytest.raises(ValueError, match="report 2 differs from report 1 in machine"):
+        pool([report([1.0], [1.0]), report([1.0], [1.0], processor="Intel Xeon")])
+    other = report([1.0], [1.0])
+    other["cells"][1]["deadline_ms"] = 250
+    with pytest.raises(ValueError, match="other cells"):
+        pool([report([1.0], [1.0]), other])
 
 
 def test_the_anytime_verdict_compares_auto_with_the_best_fixed_policy_at_each_deadline():
@@ -139,6 +165,24 @@ def test_the_anytime_comparison_pairs_the_frames():
     assert paired_difference(report, 100) is None, "a cell without per-frame errors"
 
 
+def test_the_anytime_verdict_beyond_chance_tells_a_worse_auto_from_a_tie():
+    # Bug caught: the verdict taken from the mean (a tie whose noise came out +0.5 called worse)
+    # rather than from the whole interval being above 0.
+    from hsm_ros.bench.anytime import worse_beyond_chance
+
+    def cells(deadline_ms, fixed, auto):
+        return [{"policy": policy, "deadline_ms": deadline_ms,
+                 "error_on_time": sum(errors) / len(errors),
+                 "frames": [{"bad4": error, "lateness_ms": -1.0} for error in errors]}
+                for policy, errors in (("H", fixed), ("auto", auto))]
+
+    # 100 ms: auto 1 point worse on every frame. 250 ms: 20 points better or worse frame by frame,
+    # +0.5 on average (a tie).
+    report = {"cells": cells(100, [10.0, 40.0] * 8, [11.0, 41.0] * 8)
+              + cells(250, [30.0, 50.0] * 8, [50.0, 30.0] * 7 + [38.0, 50.0])}
+    assert worse_beyond_chance(report) == ["100 ms: +1.0 (+1.0 .. +1.0) against H"]
+
+
 def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsys):
     report_path = tmp_path / "anytime.json"
     assert main(["anytime", "--size", "256x128", "--scenes", "1", "--frames", "2", "--warmup", "6",
@@ -158,3 +202,10 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
     assert (tmp_path / "anytime.png").stat().st_size > 1000
     output = capsys.readouterr().out
     assert "| 2000 | " in output and "| 2000 | Q | " in output, "the paired comparison's row"
+    # The report pools with others of its kind; a file that is not a report is named.
+    assert main(["anytime", "--pool", str(report_path), str(report_path)]) == 0
+    assert "2 runs pooled, 4 frames per cell" in capsys.readouterr().out
+    broken = tmp_path / "broken.json"
+    broken.write_text("{")
+    assert main(["anytime", "--pool", str(report_path), str(broken)]) == 1
+    assert "broken.json: not a readable hsm_bench anytime --json report" in capsys.readouterr().err

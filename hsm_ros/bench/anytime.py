@@ -85,41 +85,63 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
                 node.close()
         for policy, node in nodes.items():
             measured = node.results()
-            cell = summarise(latencies_s=measured["final"], errors=[scores[METRIC] for scores in measured["final_scores"]],
-                             scales=measured["final_scales"], stages=measured["final_stages"], deadline_ms=deadline_ms)
             # Per frame, what the node planned and what came of it: why a cell is what it is.
             frames_measured = [{"plan": plan, "published": f"{_scale_name(scale)}{stage}",
                                 "lateness_ms": latency * 1e3 - deadline_ms, METRIC: scores[METRIC]}
                                for plan, scale, stage, latency, scores in zip(
                                    measured["final_plans"], measured["final_scales"], measured["final_stages"],
                                    measured["final"], measured["final_scores"])]
-            cells[(policy, deadline_ms)] = {"policy": policy, "deadline_ms": deadline_ms, **cell,
-                                            "frames_lost": measured["lost"], "frames": frames_measured}
+            cells[(policy, deadline_ms)] = {"policy": policy, "deadline_ms": deadline_ms,
+                                            **summarise(frames_measured), "frames_lost": measured["lost"],
+                                            "frames": frames_measured}
     bar.close()
     report["cells"] = [cells[(policy, deadline_ms)] for policy in policies for deadline_ms in deadlines_ms]
     return report
 
 
-def summarise(*, latencies_s: Sequence[float], errors: Sequence[float], scales: Sequence[float],
-              stages: Sequence[int], deadline_ms: float) -> dict[str, Any]:
-    """One run's cell from its frames (each its latency at the subscriber, error in %, input scale
-    and stage): the error on time (a late frame counts 100 %), the error of what was received,
-    the miss share, the p99 lateness and how often each (scale, stage) was published."""
-    if not latencies_s or not len(latencies_s) == len(errors) == len(scales) == len(stages):
-        raise ValueError(f"need one latency, error, scale and stage per frame, got {len(latencies_s)}, "
-                         f"{len(errors)}, {len(scales)}, {len(stages)}")
-    late = [latency * 1e3 > deadline_ms for latency in latencies_s]
+def summarise(frames: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One cell's numbers from its frames (each as :func:`run` records it: ``published`` (scale
+    and stage), ``lateness_ms`` and the metric's error in %): the error on time (a late frame
+    counts 100 %), the error of what was received, the miss share, the p99 lateness and how often
+    each (scale, stage) was published."""
+    if not frames or any(key not in frame for frame in frames for key in ("published", "lateness_ms", METRIC)):
+        raise ValueError(f"need frames with published, lateness_ms and {METRIC}, got {list(frames)[:2]}")
+    late = [frame["lateness_ms"] > 0 for frame in frames]
+    errors = [frame[METRIC] for frame in frames]
     choices: dict[str, int] = {}
-    for scale, stage in zip(scales, stages):
-        name = f"{_scale_name(scale)}{stage}"
-        choices[name] = choices.get(name, 0) + 1
+    for frame in frames:
+        choices[frame["published"]] = choices.get(frame["published"], 0) + 1
     return {
         "error_on_time": float(np.mean([100.0 if miss else error for miss, error in zip(late, errors)])),
         "error_received": float(np.mean(errors)),
         "miss_share": float(np.mean(late)),
-        "lateness_p99_ms": float(np.percentile([latency * 1e3 - deadline_ms for latency in latencies_s], 99)),
+        "lateness_p99_ms": float(np.percentile([frame["lateness_ms"] for frame in frames], 99)),
         "choices": dict(sorted(choices.items(), key=lambda item: -item[1])),
     }
+
+
+def pool(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """One report of several runs' frames (their ``--json`` reports): each cell holds every run's
+    frames of that policy and deadline, in run order, so that the paired comparison pairs frame
+    ``i`` of run ``k`` across the policies. ValueError for reports of different machines, sizes,
+    search ranges or cells, which do not pool."""
+    if not reports:
+        raise ValueError("nothing to pool")
+    first = reports[0]
+    for index, report in enumerate(reports[1:], start=2):
+        for key in ("machine", "size", "max_disparity", "metric", "warmup"):
+            if report[key] != first[key]:
+                raise ValueError(f"report {index} differs from report 1 in {key}: {report[key]!r} vs {first[key]!r}")
+        keys = [(cell["policy"], cell["deadline_ms"]) for cell in report["cells"]]
+        if keys != [(cell["policy"], cell["deadline_ms"]) for cell in first["cells"]]:
+            raise ValueError(f"report {index} has other cells (policy, deadline) than report 1: {keys}")
+    cells = []
+    for position, cell in enumerate(first["cells"]):
+        frames = [frame for report in reports for frame in report["cells"][position]["frames"]]
+        cells.append({"policy": cell["policy"], "deadline_ms": cell["deadline_ms"], **summarise(frames),
+                      "frames_lost": sum(report["cells"][position]["frames_lost"] for report in reports),
+                      "frames": frames})
+    return {**first, "frames": sum(report["frames"] for report in reports), "runs": len(reports), "cells": cells}
 
 
 def _scale_name(scale: float) -> str:
@@ -141,6 +163,21 @@ def auto_verdict(report: dict[str, Any]) -> tuple[bool | None, list[str]]:
         if error > best:
             worse.append(f"{deadline_ms:g} ms: auto {error:.1f} vs best fixed {best:.1f}")
     return not worse, worse
+
+
+def worse_beyond_chance(report: dict[str, Any]) -> list[str]:
+    """The deadlines where auto's paired difference from the best fixed policy
+    (:func:`paired_difference`) is above 0 with its whole 95 % interval: auto worse than chance
+    explains. The best fixed policy is picked per deadline after the fact, from means that carry
+    the frames' noise, so a policy equal to it in distribution is literally above it at about half
+    the deadlines where they tie; this is the verdict that tells a worse policy from a tie."""
+    worse = []
+    for deadline_ms in sorted({cell["deadline_ms"] for cell in report["cells"]}):
+        difference = paired_difference(report, deadline_ms)
+        if difference is not None and difference[2] > 0:
+            best, mean, low, high = difference
+            worse.append(f"{deadline_ms:g} ms: {mean:+.1f} ({low:+.1f} .. {high:+.1f}) against {best}")
+    return worse
 
 
 def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: int = 10_000,
@@ -179,7 +216,9 @@ def format_table(report: dict[str, Any]) -> str:
     metric = report["metric"]
     lines = [
         f"Anytime profile of hsm_node through DDS: {width}x{height} driving scenes, D={report['max_disparity']}, "
-        f"{report['frames']} frames per run after {report['warmup']} warm-up frames, {machine['processor']} "
+        + (f"{report['runs']} runs pooled, {report['frames']} frames per cell, each run " if report.get("runs")
+           else f"{report['frames']} frames per run ")
+        + f"after {report['warmup']} warm-up frames, {machine['processor']} "
         f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}",
         "",
         f"{metric} % of `disparity` at the subscriber, a frame later than the deadline counting as every pixel "
@@ -219,6 +258,10 @@ def format_table(report: dict[str, Any]) -> str:
     if met is not None:
         lines += ["", f"auto at or below the best fixed policy at every deadline: {'yes' if met else 'no'}"
                   + ("" if met else f" ({'; '.join(worse)})")]
+    if any(difference is not None for difference in differences.values()):
+        beyond = worse_beyond_chance(report)
+        lines += ["", "auto worse than the best fixed policy beyond chance (the 95 % interval above 0) at any "
+                  f"deadline: {'yes (' + '; '.join(beyond) + ')' if beyond else 'no'}"]
     return "\n".join(lines)
 
 
@@ -241,7 +284,8 @@ def plot(report: dict[str, Any], path: Path) -> None:
     axis.set_xlabel("deadline ms (log)")
     axis.set_ylabel(f"{report['metric']} % on time (late = all wrong)")
     axis.set_ylim(0, 100)
-    axis.set_title(f"hsm_node anytime profile, {width}x{height}, D={report['max_disparity']}")
+    axis.set_title(f"hsm_node anytime profile, {width}x{height}, D={report['max_disparity']}"
+                   + (f", {report['runs']} runs pooled" if report.get("runs") else ""))
     axis.grid(True, which="both", alpha=0.3)
     axis.legend()
     figure.tight_layout()

@@ -50,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
                          help="deadlines, one node run per deadline and policy (default 50 100 150 250 400 600 1000)")
     anytime.add_argument("--policies", nargs="+", default=["F", "H", "Q", "auto"], choices=["F", "H", "Q", "auto"],
                          help="fixed input scales 1 (F), 0.5 (H), 0.25 (Q) and scale_policy auto (default all)")
+    anytime.add_argument("--pool", type=Path, nargs="+", metavar="JSON",
+                         help="run nothing: pool the frames of earlier runs' --json reports (same machine, size "
+                              "and cells) into one profile, frame pairs kept per run")
     anytime.add_argument("--figure", type=Path, help="also plot the profile here (PNG)")
     anytime.add_argument("--json", type=Path, help="also write the report here")
     model = commands.add_parser("model", help="per-stage latency and GFLOP/s of the network, per backend")
@@ -144,6 +147,8 @@ def anytime_main(args: argparse.Namespace) -> int:
     from ..matcher import DEFAULT_MAX_DISPARITY, default_weights_path
 
     try:
+        if args.pool:
+            return _pooled_anytime(args)
         if min(args.scenes, args.frames) < 1 or args.warmup < 0:
             raise ValueError(f"--scenes and --frames must be at least 1 and --warmup at least 0, got {args.scenes}, "
                              f"{args.frames}, {args.warmup}")
@@ -155,6 +160,26 @@ def anytime_main(args: argparse.Namespace) -> int:
     except (FileNotFoundError, ValueError, TimeoutError) as error:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1
+    if args.figure:
+        anytime.plot(report, args.figure)
+    return _emit(anytime.format_table(report), report, args.json)
+
+
+def _pooled_anytime(args: argparse.Namespace) -> int:
+    from ..bench import anytime
+
+    reports = []
+    for path in args.pool:
+        try:
+            reports.append(json.loads(path.read_text()))
+        except (OSError, json.JSONDecodeError) as error:
+            raise ValueError(f"{path}: not a readable hsm_bench anytime --json report ({error})") from error
+        if not isinstance(reports[-1], dict) or "cells" not in reports[-1]:
+            raise ValueError(f"{path}: not an hsm_bench anytime --json report (no cells)")
+    try:
+        report = anytime.pool(reports)
+    except KeyError as error:
+        raise ValueError(f"a report lacks {error} (written by an older hsm_bench anytime?)") from error
     if args.figure:
         anytime.plot(report, args.figure)
     return _emit(anytime.format_table(report), report, args.json)
