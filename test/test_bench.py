@@ -123,6 +123,11 @@ def test_pooled_anytime_runs_keep_their_frame_pairs_and_must_match():
     assert [frame["bad4"] for frame in pooled["cells"][1]["frames"]] == [12.0, 30.0, 50.0, 18.0]
     assert pooled["cells"][0]["error_on_time"] == pytest.approx(27.5)
     assert paired_difference(pooled, 100)[:2] == ("H", pytest.approx(0.0))
+    # Run 1's auto 3 points worse on every frame, run 2's 3 points better: the runs, not the frames,
+    # say how far the mean can be off. Bug caught: a pool's frames resampled as if from one run
+    # (about -1.5 .. +1.5 here).
+    pooled = pool([report([10.0] * 8, [13.0] * 8), report([10.0] * 8, [7.0] * 8)])
+    assert paired_difference(pooled, 100) == ("H", 0.0, -3.0, 3.0)
     with pytest.raises(ValueError, match="report 2 differs from report 1 in machine"):
         pool([report([1.0], [1.0]), report([1.0], [1.0], processor="Intel Xeon")])
     other = report([1.0], [1.0])
@@ -196,6 +201,9 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
     # Bug caught: the node's plan per frame not kept in the report.
     assert [frame["plan"].split(":")[0] for frame in auto["frames"]] == ["input scale 1 to stage 3"] * 2
     assert [frame["plan"] for frame in quarter["frames"]] == ["", ""]  # fixed: nothing planned
+    # Bug caught: the frames' timelines not kept (where a late frame's time went).
+    from hsm_ros.bench.node import TIMELINE
+    assert all(set(frame["timeline_ms"]) == set(TIMELINE) for cell in report["cells"] for frame in cell["frames"])
     for cell in report["cells"]:
         assert cell["miss_share"] == 0 and cell["error_on_time"] == cell["error_received"]
     assert auto["error_on_time"] < quarter["error_on_time"]

@@ -85,12 +85,15 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
                 node.close()
         for policy, node in nodes.items():
             measured = node.results()
-            # Per frame, what the node planned and what came of it: why a cell is what it is.
+            # Per frame, what the node planned, what came of it and where its time went (the
+            # node's timeline, ms): why a cell is what it is.
+            timelines = [dict(zip(measured["timeline_ms"], steps)) for steps in zip(*measured["timeline_ms"].values())]
             frames_measured = [{"plan": plan, "published": f"{_scale_name(scale)}{stage}",
-                                "lateness_ms": latency * 1e3 - deadline_ms, METRIC: scores[METRIC]}
-                               for plan, scale, stage, latency, scores in zip(
+                                "lateness_ms": latency * 1e3 - deadline_ms, METRIC: scores[METRIC],
+                                "timeline_ms": timeline}
+                               for plan, scale, stage, latency, scores, timeline in zip(
                                    measured["final_plans"], measured["final_scales"], measured["final_stages"],
-                                   measured["final"], measured["final_scores"])]
+                                   measured["final"], measured["final_scores"], timelines)]
             cells[(policy, deadline_ms)] = {"policy": policy, "deadline_ms": deadline_ms,
                                             **summarise(frames_measured), "frames_lost": measured["lost"],
                                             "frames": frames_measured}
@@ -122,8 +125,9 @@ def summarise(frames: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def pool(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """One report of several runs' frames (their ``--json`` reports): each cell holds every run's
-    frames of that policy and deadline, in run order, so that the paired comparison pairs frame
-    ``i`` of run ``k`` across the policies. ValueError for reports of different machines, sizes,
+    frames of that policy and deadline, in run order and marked with their ``run`` (1, 2, ...), so
+    that the paired comparison pairs frame ``i`` of run ``k`` across the policies and resamples
+    the runs as well as the frames. ValueError for reports of different machines, sizes,
     search ranges or cells, which do not pool."""
     if not reports:
         raise ValueError("nothing to pool")
@@ -137,7 +141,8 @@ def pool(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
             raise ValueError(f"report {index} has other cells (policy, deadline) than report 1: {keys}")
     cells = []
     for position, cell in enumerate(first["cells"]):
-        frames = [frame for report in reports for frame in report["cells"][position]["frames"]]
+        frames = [{**frame, "run": run} for run, report in enumerate(reports, start=1)
+                  for frame in report["cells"][position]["frames"]]
         cells.append({"policy": cell["policy"], "deadline_ms": cell["deadline_ms"], **summarise(frames),
                       "frames_lost": sum(report["cells"][position]["frames_lost"] for report in reports),
                       "frames": frames})
@@ -184,8 +189,14 @@ def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: 
                       seed: int = 0) -> tuple[str, float, float, float] | None:
     """Auto against the best fixed policy at ``deadline_ms``, frame by frame: every node got the
     same frames, so the difference of their on-time errors (a late frame 100 %) is paired. Returns
-    (the best fixed policy, the mean difference, the 2.5 and 97.5 percentiles of its bootstrap over
-    the frames); None where the cells lack auto, a fixed policy or per-frame errors."""
+    (the best fixed policy, the mean difference, the 2.5 and 97.5 percentiles of its bootstrap);
+    None where the cells lack auto, a fixed policy or per-frame errors.
+
+    Within one run the bootstrap resamples the frames. That leaves out what differs between runs:
+    each run starts its own node processes, and two nodes running the same plan differ by a few ms
+    per frame for as long as they run (at 50 ms, where Q1 ends at the deadline, by 10-15 points of
+    misses; docs/performance.md). For a :func:`pool` of runs the bootstrap therefore resamples the
+    runs, then the frames within each."""
     cells = {cell["policy"]: cell for cell in report["cells"] if cell["deadline_ms"] == deadline_ms}
     fixed = [policy for policy in ("F", "H", "Q") if policy in cells]
     if "auto" not in cells or not fixed:
@@ -202,8 +213,23 @@ def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: 
     if auto is None or other is None or len(auto) != len(other):
         return None
     difference = auto - other
-    picks = np.random.default_rng(seed).integers(0, len(difference), (resamples, len(difference)))
-    low, high = np.percentile(difference[picks].mean(axis=1), [2.5, 97.5])
+    runs = np.array([frame.get("run", 1) for frame in cells["auto"]["frames"]])
+    groups = [difference[runs == run] for run in np.unique(runs)]
+    rng = np.random.default_rng(seed)
+    if len(groups) == 1:
+        picks = rng.integers(0, len(difference), (resamples, len(difference)))
+        means = difference[picks].mean(axis=1)
+    else:
+        # Per slot of a resample, a run drawn at random and its frames resampled on their own.
+        chosen = rng.integers(0, len(groups), (resamples, len(groups)))
+        sizes = np.array([len(group) for group in groups])
+        totals = np.zeros(resamples)
+        for slot in range(len(groups)):
+            sums = np.stack([group[rng.integers(0, len(group), (resamples, len(group)))].sum(axis=1)
+                             for group in groups], axis=1)
+            totals += sums[np.arange(resamples), chosen[:, slot]]
+        means = totals / sizes[chosen].sum(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
     return best, float(difference.mean()), float(low), float(high)
 
 
@@ -246,9 +272,10 @@ def format_table(report: dict[str, Any]) -> str:
         lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
     differences = {deadline_ms: paired_difference(report, deadline_ms) for deadline_ms in deadlines}
     if any(difference is not None for difference in differences.values()):
+        resampled = "the runs and their frames" if report.get("runs") else "the frames (within this run)"
         lines += ["", f"auto minus the best fixed policy, frame by frame ({metric} points on time; the 95 % "
-                  "interval of the mean from 10,000 bootstrap resamples of the frames; an interval across 0 is "
-                  "within what chance gives):", "",
+                  f"interval of the mean from 10,000 bootstrap resamples of {resampled}; an interval across 0 "
+                  "is within what chance gives):", "",
                   "| deadline ms | best fixed | auto - best fixed | 95 % interval |", "|---|---|---|---|"]
         for deadline_ms, difference in differences.items():
             if difference is not None:
