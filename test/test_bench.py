@@ -130,6 +130,8 @@ def test_pooled_anytime_runs_keep_their_frame_pairs_and_must_match():
     assert paired_difference(pooled, 100) == ("H", 0.0, -3.0, 3.0)
     with pytest.raises(ValueError, match="report 2 differs from report 1 in machine"):
         pool([report([1.0], [1.0]), report([1.0], [1.0], processor="Intel Xeon")])
+    with pytest.raises(ValueError, match="report 2 is a pool already"):
+        pool([report([1.0], [1.0]), pooled])
     other = report([1.0], [1.0])
     other["cells"][1]["deadline_ms"] = 250
     with pytest.raises(ValueError, match="other cells"):

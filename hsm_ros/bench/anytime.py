@@ -131,6 +131,9 @@ def pool(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     search ranges or cells, which do not pool."""
     if not reports:
         raise ValueError("nothing to pool")
+    pooled = [index for index, report in enumerate(reports, start=1) if report.get("runs")]
+    if pooled:
+        raise ValueError(f"report {pooled[0]} is a pool already: pool the runs' own reports")
     first = reports[0]
     for index, report in enumerate(reports[1:], start=2):
         for key in ("machine", "size", "max_disparity", "metric", "warmup"):
@@ -174,8 +177,9 @@ def worse_beyond_chance(report: dict[str, Any]) -> list[str]:
     """The deadlines where auto's paired difference from the best fixed policy
     (:func:`paired_difference`) is above 0 with its whole 95 % interval: auto worse than chance
     explains. The best fixed policy is picked per deadline after the fact, from means that carry
-    the frames' noise, so a policy equal to it in distribution is literally above it at about half
-    the deadlines where they tie; this is the verdict that tells a worse policy from a tie."""
+    the frames' (and, in a pool, the runs') noise, so a policy equal to it in distribution is
+    literally above it at about half the deadlines where they tie; this is the verdict that tells
+    a worse policy from a tie."""
     worse = []
     for deadline_ms in sorted({cell["deadline_ms"] for cell in report["cells"]}):
         difference = paired_difference(report, deadline_ms)
