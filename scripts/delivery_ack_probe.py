@@ -26,13 +26,6 @@ SIZES = ((640, 480), (1280, 720), (1920, 1080))
 TOPIC = "delivery_ack_probe"
 
 
-def _qos():
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-    # hsm_node's output QoS (hsm_ros.ros.outputs.output_qos) without importing the node.
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
-
-
 def measure(width: int, height: int, frames: int) -> dict:
     """Subscribe, start the publisher child, and return the medians (ms) of publish() itself,
     publish() to acknowledged, publish() to the callback, and the counting thread's rate during
@@ -44,12 +37,13 @@ def measure(width: int, height: int, frames: int) -> dict:
     from stereo_msgs.msg import DisparityImage
 
     from hsm_ros.ros.convert import header_stamp_ns
+    from hsm_ros.ros.outputs import output_qos
 
     rclpy.init()
     node = rclpy.create_node("delivery_ack_probe_subscriber")
     received: dict[int, int] = {}
     node.create_subscription(DisparityImage, TOPIC, lambda message: received.setdefault(
-        header_stamp_ns(message.header), time.monotonic_ns()), _qos())
+        header_stamp_ns(message.header), time.monotonic_ns()), output_qos())
     child = subprocess.Popen([sys.executable, __file__, "--publish", f"{width}x{height}", "--frames", str(frames)],
                              stdout=subprocess.PIPE, text=True)
     try:
@@ -85,10 +79,11 @@ def publish(width: int, height: int, frames: int) -> None:
     from stereo_msgs.msg import DisparityImage
 
     from hsm_ros.ros.convert import float_image, stamped_header
+    from hsm_ros.ros.outputs import output_qos
 
     rclpy.init()
     node = rclpy.create_node("delivery_ack_probe_publisher")
-    publisher = node.create_publisher(DisparityImage, TOPIC, _qos())
+    publisher = node.create_publisher(DisparityImage, TOPIC, output_qos())
     while publisher.get_subscription_count() == 0:
         time.sleep(0.01)
     time.sleep(1.0)  # discovery completes on both sides before the first sample

@@ -212,6 +212,7 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
     assert (tmp_path / "anytime.png").stat().st_size > 1000
     output = capsys.readouterr().out
     assert "| 2000 | " in output and "| 2000 | Q | " in output, "the paired comparison's row"
+    assert "| 2000 | auto | " in output.split("Where a frame's time went")[1], "the timeline's row"
     # The report pools with others of its kind; a file that is not a report is named.
     assert main(["anytime", "--pool", str(report_path), str(report_path)]) == 0
     assert "2 runs pooled, 4 frames per cell" in capsys.readouterr().out

@@ -168,17 +168,17 @@ def test_past_the_planned_stage_only_a_fresh_prediction_starts_a_stage():
     # Past the plan a stale stage 3 is not started; up to the plan it is, rescaled (and so measured
     # afresh); past the plan a fresh stage 3 that fits is started.
     for planned, expected in ((2, [1, 2]), (3, [1, 2, 3]), (2, [1, 2, 3])):
-        produced, _, _ = _run_planned(estimator, clock, planned)
+        produced = _run_planned(estimator, clock, planned)
         assert produced == expected, (planned, produced)
 
 
 def _run_planned(estimator, clock, planned_stage):
-    started: list[int] = []
-    run = AnytimeRun(stub_stages(clock, DURATIONS, started), estimator=estimator, workload="640x480",
+    """The stages a run planned to ``planned_stage`` produced (its frame has 1 s)."""
+    run = AnytimeRun(stub_stages(clock, DURATIONS, []), estimator=estimator, workload="640x480",
                      deadline_s=clock.now + 1.0, last_stage=3, planned_stage=planned_stage, clock=clock)
     produced = [result.stage for result in run]
     run.finish()
-    return produced, started, run
+    return produced
 
 
 def test_estimates_are_kept_per_workload():

@@ -274,6 +274,17 @@ def format_table(report: dict[str, Any]) -> str:
                        " ".join(f"{name}: {count}" for name, count in cell["choices"].items())
                        + f"; p99 {cell['lateness_p99_ms']:+.0f}")
         lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
+    timed = [cell for cell in report["cells"]
+             if cell.get("frames") and all("timeline_ms" in frame for frame in cell["frames"])]
+    if timed:
+        steps = list(timed[0]["frames"][0]["timeline_ms"])
+        lines += ["", "Where a frame's time went (p50 over the frames of the node's timeline in `disparity/info`, ms; "
+                  "computed = decoded to the answer's stage, planning included):", "",
+                  "| deadline ms | policy | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
+        for cell in sorted(timed, key=lambda cell: cell["deadline_ms"]):
+            medians = [np.median([frame["timeline_ms"][step] for frame in cell["frames"]]) for step in steps]
+            lines.append(f"| {cell['deadline_ms']:g} | {cell['policy']} | " + " | ".join(f"{value:.1f}" for value in medians)
+                         + " |")
     differences = {deadline_ms: paired_difference(report, deadline_ms) for deadline_ms in deadlines}
     if any(difference is not None for difference in differences.values()):
         resampled = "the runs and their frames" if report.get("runs") else "the frames (within this run)"

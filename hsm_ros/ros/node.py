@@ -606,6 +606,7 @@ class HsmBehaviour:
                     plan, stage=result.stage, estimator=estimator, workload=lambda each: _workload(size, settings, each),
                     budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
                 if fallback is not None:
+                    run.close()
                     plan, scale, matcher = fallback, fallback.scale, auto.matchers[fallback.scale]
                     run = self._anytime_run(matcher, left, right, size, settings, scale, plan, deadline_s, estimator)
                     break
