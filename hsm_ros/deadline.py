@@ -9,6 +9,17 @@ caller's publishing (:meth:`AnytimeRun.finish`), not the end of the last stage's
 rule therefore adds, to a stage's predicted duration, the predicted cost of finishing (what the
 caller does after its final stage: conversion, serialisation, publishing) and a margin learned
 from how much later than predicted recent runs ended.
+
+A stage never measured is not a stage without a cost: it is predicted from its arithmetic (the
+caller's ``work``, e.g. FLOPs) and the measured time of a stage that ran, as a range from its
+lowest to its highest plausible duration (:meth:`StageCostEstimator.prior`). Under a deadline a
+stage starts only when its highest plausible end is in time, so a stage whose lowest plausible
+cost already overruns never starts, measured or not. Real costs are learned off the critical
+path, between frames (:func:`idle_measurement`, :class:`AnytimeRun`'s ``slot_s``).
+
+What a first frame gets, with nothing measured: stage 1 (always; under a planner, at the smallest
+scale), then each further stage whose prior's highest plausible end, from this frame's measured
+previous stage, is before the deadline.
 """
 
 from __future__ import annotations
@@ -16,13 +27,16 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Hashable, Iterator, Mapping
+from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Protocol, TypeVar
 
 Clock = Callable[[], float]
 #: The estimator's name for "what follows the final stage" (conversion, serialisation, publishing).
 FINISH = "finish"
+#: A stage's arithmetic for the prior: ``(rate class, amount)``. Costs carry only between workloads
+#: of one rate class (what runs them: device, precision, backend), in proportion to the amount.
+Work = tuple[Hashable, float]
 
 
 class StageResultLike(Protocol):
@@ -67,11 +81,17 @@ class StageCostEstimator:
     the largest error alone (the second largest at most): it takes up under-prediction
     (contention, work the prediction misses), while one spike, which no rule foresees, does not
     become the margin.
+
+    ``work(workload, stage)`` (None: no prior) gives a stage's arithmetic as a :data:`Work` (None
+    where unknown, as for :data:`FINISH`); with it, :meth:`prior` predicts stages never measured.
+    ``prior_band`` is the (lowest, highest) plausible duration of a stage as a multiple of its
+    duration carried over in proportion to the arithmetic.
     """
 
     def __init__(self, *, window: int = 32, quantile: float = 0.9, max_age_s: float = 30.0,
                  warmup_samples: int = 1, margin_window: int = 100, margin_quantile: float = 0.99,
-                 margin_min_samples: int = 20,
+                 margin_min_samples: int = 20, work: Callable[[Hashable, int | str], Work | None] | None = None,
+                 prior_band: tuple[float, float] = (0.25, 1.5),
                  clock: Clock = time.monotonic) -> None:
         if window < 1:
             raise ValueError(f"window must be at least 1, got {window}")
@@ -83,16 +103,22 @@ class StageCostEstimator:
         if warmup_samples < 0 or margin_window < 1:
             raise ValueError(f"warmup_samples must be >= 0 and margin_window >= 1, got {warmup_samples}, "
                              f"{margin_window}")
+        if not 0 < prior_band[0] <= prior_band[1]:
+            raise ValueError(f"prior_band must be (lowest, highest) with 0 < lowest <= highest, got {prior_band}")
         self.window = window
         self.quantile = quantile
         self.max_age_s = max_age_s
         self.warmup_samples = warmup_samples
         self.margin_quantile = margin_quantile
         self.margin_min_samples = margin_min_samples
+        self.work = work
+        self.prior_band = prior_band
         self._clock = clock
         #: (time measured, duration, that frame's stage-1 duration) per key.
         self._durations: dict[tuple[Hashable, int | str], deque[tuple[float, float, float]]] = {}
         self._seen: dict[tuple[Hashable, int | str], int] = {}
+        #: The newest duration of each key, first calls included: what the prior carries over.
+        self._latest: dict[tuple[Hashable, int | str], float] = {}
         self._errors: deque[float] = deque(maxlen=margin_window)
 
     def record(self, workload: Hashable, stage: int | str, duration_s: float, *,
@@ -103,6 +129,7 @@ class StageCostEstimator:
             raise ValueError(f"duration_s must be finite and non-negative, got {duration_s}")
         key = (workload, stage)
         self._seen[key] = self._seen.get(key, 0) + 1
+        self._latest[key] = duration_s
         if self._seen[key] <= self.warmup_samples:
             return
         reference = duration_s if reference_s is None else reference_s
@@ -131,6 +158,52 @@ class StageCostEstimator:
         durations = self._durations.get((workload, stage))
         return _quantile([duration for _, duration, _ in durations], self.quantile) if durations else None
 
+    def prior(self, workload: Hashable, stage: int, *, previous_s: float | None = None) -> tuple[float, float] | None:
+        """The (lowest, highest) plausible duration of ``stage`` at ``workload`` from its arithmetic,
+        for a stage without a measurement of its own. It is carried over from the previous stage
+        of the same workload (``previous_s``, this frame's, else its newest duration: the stages
+        that ran set the machine's present rate) and from the same stage at the workload of the
+        same rate class nearest in arithmetic; where both are known, the range is where theirs
+        overlap (the tighter highest of the two). A duration ``d`` carried at an arithmetic ratio
+        ``r`` spans ``(d r lowest, d max(1, r) highest)`` (``prior_band``): a smaller workload is
+        never predicted cheaper than ``highest`` times the measured larger one, since fixed
+        overheads do not shrink with the arithmetic. None without ``work``, for a stage whose
+        arithmetic is unknown, or where nothing of its rate class was measured."""
+        target = None if self.work is None else self.work(workload, stage)
+        if target is None:
+            return None
+        kind, amount = target
+        if not amount > 0:
+            raise ValueError(f"work must be positive, got {amount} for stage {stage} at {workload!r}")
+        sources = []
+        previous = self.work(workload, stage - 1) if stage > 1 else None
+        duration = previous_s if previous_s is not None else self._latest.get((workload, stage - 1))
+        if previous is not None and duration is not None:
+            sources.append((duration, previous[1]))
+        measured = [(duration, work[1]) for (other, each), duration in self._latest.items() if each == stage
+                    for work in (self.work(other, each),) if work is not None and work[0] == kind]
+        if measured:
+            sources.append(min(measured, key=lambda source: abs(math.log(amount / source[1]))))
+        if not sources:
+            return None
+        lowest, highest = self.prior_band
+        ranges = [(duration * amount / source * lowest, duration * max(1.0, amount / source) * highest)
+                  for duration, source in sources]
+        high = min(high for _, high in ranges)
+        return min(high, max(low for low, _ in ranges)), high
+
+    def plausible(self, workload: Hashable, stage: int, *, reference_s: float | None = None,
+                  previous_s: float | None = None) -> tuple[float, float] | None:
+        """The (lowest, highest) plausible duration of ``stage``: its prediction (with
+        ``reference_s`` as in :meth:`predict`), else its last known duration, twice; else the
+        :meth:`prior` (with ``previous_s``); None where none of them is known."""
+        measured = self.predict(workload, stage, reference_s=reference_s)
+        if measured is None:
+            measured = self.last_known(workload, stage)
+        if measured is not None:
+            return measured, measured
+        return self.prior(workload, stage, previous_s=previous_s)
+
     def record_error(self, error_s: float) -> None:
         """A run that started a predicted stage ended ``error_s`` later than predicted (negative: earlier)."""
         if not math.isfinite(error_s):
@@ -148,6 +221,7 @@ class StageCostEstimator:
     def clear(self) -> None:
         self._durations.clear()
         self._seen.clear()
+        self._latest.clear()
         self._errors.clear()
 
 
@@ -157,7 +231,10 @@ class AnytimeRun(Iterator[Result]):
     The first stage always runs, so that every frame gets an answer. After each result, the
     caller asks :meth:`next_stage_fits` (or simply iterates): stage k+1 is started only if
     ``now + predicted(k+1) + predicted(FINISH) + margin`` is not after ``deadline_s``. A stage
-    without a prediction is started (that is how it gets measured). A stage's measured duration
+    never measured is predicted by the estimator's :meth:`~StageCostEstimator.prior` from this
+    run's previous stage and started only if its highest plausible end (with finishing, without
+    the margin, which is learned from measured predictions) is in time; without a prior it is not
+    started under a deadline (it is measured between frames). A stage's measured duration
     runs from the previous result to this one, so it includes what the caller did in between
     (publishing the previous stage). After its final result the caller publishes and calls
     :meth:`finish`, which measures that finishing work and the prediction error. ``deadline_s``
@@ -170,6 +247,11 @@ class AnytimeRun(Iterator[Result]):
     the same measurements, and re-measures stale scales itself by its probes. (Rescaled stale
     medians are the fixed policy's way back for a skipped stage; past a plan they started stages
     that ended late.)
+
+    With ``slot_s`` instead of a deadline (a measurement between frames), every stage, the first
+    included, is started only if its highest plausible duration (measured, else the prior's) is
+    at most ``slot_s``: the caller sizes the slot so that a frame arriving as a stage starts still
+    gets its answer in time (:func:`idle_measurement`).
 
     After the run: ``skipped_stage`` is the stage the deadline cut off (None if none), and
     ``missed_deadline`` is True when the run (its :meth:`finish`, or its last result if the
@@ -185,14 +267,19 @@ class AnytimeRun(Iterator[Result]):
         deadline_s: float | None,
         last_stage: int,
         planned_stage: int | None = None,
+        slot_s: float | None = None,
         clock: Clock = time.monotonic,
     ) -> None:
+        if slot_s is not None and (deadline_s is not None or not slot_s > 0):
+            raise ValueError(f"slot_s must be positive and goes without a deadline, got slot_s {slot_s}, "
+                             f"deadline_s {deadline_s}")
         self._stages = stages
         self._estimator = estimator
         self._workload = workload
         self._deadline_s = deadline_s
         self._last_stage_possible = last_stage
         self._planned_stage = planned_stage
+        self._slot_s = slot_s
         self._clock = clock
         self._started = clock()
         self._last_stage: int | None = None
@@ -200,6 +287,7 @@ class AnytimeRun(Iterator[Result]):
         self._decision: bool | None = None
         self._predicted_end_s: float | None = None
         self._stage_one_s: float | None = None
+        self._previous_s: float | None = None
         self.skipped_stage: int | None = None
         self.missed_deadline = False
 
@@ -214,27 +302,34 @@ class AnytimeRun(Iterator[Result]):
         return self._decision
 
     def _decide(self) -> bool:
-        if self._last_stage is None:
-            return True
-        upcoming = self._last_stage + 1
+        upcoming = 1 if self._last_stage is None else self._last_stage + 1
         if upcoming > self._last_stage_possible:
             return False
-        if self._deadline_s is None:
+        if self._slot_s is not None:
+            highest = self._highest(upcoming)
+            return highest is not None and highest <= self._slot_s
+        if self._last_stage is None or self._deadline_s is None:
             return True
         past_plan = self._planned_stage is not None and upcoming > self._planned_stage
         predicted = self._estimator.predict(self._workload, upcoming,
                                             reference_s=None if past_plan else self._stage_one_s)
+        finish = self._estimator.predict(self._workload, FINISH) or 0.0
         if predicted is None:
             if past_plan and self._estimator.last_known(self._workload, upcoming) is not None:
                 return False  # measured, but only stale: the planner's probes re-measure it
-            self._predicted_end_s = None
-            return True
-        finish = self._estimator.predict(self._workload, FINISH) or 0.0
+            prior = self._estimator.prior(self._workload, upcoming, previous_s=self._previous_s)
+            self._predicted_end_s = None  # a prior teaches the margin nothing
+            return prior is not None and self._clock() + prior[1] + finish <= self._deadline_s
         end = self._clock() + predicted + finish
         if end + self._estimator.margin() > self._deadline_s:
             return False
         self._predicted_end_s = end
         return True
+
+    def _highest(self, stage: int) -> float | None:
+        plausible = self._estimator.plausible(self._workload, stage, reference_s=self._stage_one_s,
+                                              previous_s=self._previous_s)
+        return None if plausible is None else plausible[1]
 
     def __next__(self) -> Result:
         if not self.next_stage_fits():
@@ -244,6 +339,7 @@ class AnytimeRun(Iterator[Result]):
         duration = finished - self._last_result_s
         if self._stage_one_s is None:
             self._stage_one_s = duration
+        self._previous_s = duration
         self._estimator.record(self._workload, result.stage, duration, reference_s=self._stage_one_s)
         self._last_stage, self._last_result_s, self._decision = result.stage, finished, None
         if self._deadline_s is not None and finished > self._deadline_s:
@@ -308,7 +404,9 @@ class ScaleStagePlanner:
     got slower since shows on that scale's next run, which the anytime rule still guards stage by
     stage); fresh at the nearest other scale, scaled by the larger of the pixel ratio and the
     cost-volume ratio (pixels x network range), so that an extrapolated stage is never predicted
-    cheaper than either model says; the last known at another scale, scaled. A pair with a stage
+    cheaper than either model says, and a smaller scale never cheaper than the larger one measured
+    (fixed overheads do not shrink with the pixels: at 640x480 on 2 busy cores Q1 took a quarter
+    to a half of F1, not a sixteenth); the last known at another scale, scaled. A pair with a stage
     known nowhere is not chosen (the node measures every scale before planning a new image size).
     When nothing fits, the cheapest answer is chosen: stage 1 at the scale predicted fastest (the
     smallest scale when nothing is known), since a frame always gets an answer.
@@ -373,7 +471,7 @@ class ScaleStagePlanner:
 
     def _ratio(self, source: float, target: float) -> float:
         pixels = (target / source) ** 2
-        return max(pixels, pixels * self.network_ranges[target] / self.network_ranges[source])
+        return max(1.0, pixels, pixels * self.network_ranges[target] / self.network_ranges[source])
 
     def stage_cost(self, estimator: StageCostEstimator, workload: Callable[[float], Hashable], scale: float,
                    stage: int | str) -> float | None:
@@ -464,7 +562,7 @@ class ScaleStagePlanner:
             chosen = min(fitting, key=lambda pair: (self._with_risk(candidates[pair], risks[pair]), costs[pair]))
         else:
             known = [pair for pair in candidates if pair[1] == 1 and costs[pair] is not None]
-            chosen = (min(known, key=lambda pair: costs[pair]) if known
+            chosen = (min(known, key=lambda pair: (costs[pair], pair[0])) if known
                       else min((pair for pair in candidates if pair[1] == 1), default=min(candidates)))
         due: list[tuple[float, int]] = []
         if not fallback:
@@ -494,3 +592,50 @@ class ScaleStagePlanner:
             total = None if total is None or cost is None else total + cost
             costs.append(total)
         return costs
+
+
+@dataclass(frozen=True)
+class IdleMeasurement:
+    """A run to make while no frame waits: input ``scale`` from stage 1 on, each stage started only
+    if its highest plausible duration is at most ``slot_s`` (:class:`AnytimeRun`'s ``slot_s``)."""
+
+    scale: float
+    slot_s: float
+
+
+def idle_measurement(estimator: StageCostEstimator, *, workload: Callable[[float], Hashable],
+                     scales: Iterable[float], budget_s: float, max_stage: int) -> IdleMeasurement | None:
+    """What to measure between frames for a ``budget_s`` deadline, so that frames are planned on
+    measured costs rather than priors; None when nothing is both worth it and safe.
+
+    Safe: the slot is the budget less the learned margin and the highest plausible time of the
+    cheapest answer (stage 1 and finishing at the scale where that is lowest), so that a frame
+    arriving as a measured stage starts still gets an answer in time. Nothing is measured before
+    any stage-1 cost is plausibly known (a first frame sets the rate). Worth it: a scale's first
+    stage without a kept measurement, whose lowest plausible time to the published answer (its
+    stages and finishing) is within the budget, and every stage up to it fitting the slot. The
+    smallest such scale comes first: its measurements narrow the priors of the larger ones. Each
+    (scale, stage) is measured until the estimator keeps it (its first call is not kept), then
+    never again here."""
+    scales = sorted(scales)
+    finish = {scale: estimator.plausible(workload(scale), FINISH) for scale in scales}
+    finish = {scale: 0.0 if known is None else known[1] for scale, known in finish.items()}
+    answers = [known[1] + finish[scale] for scale in scales
+               for known in (estimator.plausible(workload(scale), 1),) if known is not None]
+    if not answers:
+        return None
+    slot_s = budget_s - estimator.margin() - min(answers)
+    if not slot_s > 0:
+        return None
+    for scale in scales:
+        unmeasured = next((stage for stage in range(1, max_stage + 1)
+                           if estimator.last_known(workload(scale), stage) is None), None)
+        if unmeasured is None:
+            continue
+        bounds = [estimator.plausible(workload(scale), stage) for stage in range(1, unmeasured + 1)]
+        if any(known is None for known in bounds):
+            continue
+        if (sum(lowest for lowest, _ in bounds) + finish[scale] <= budget_s
+                and all(highest <= slot_s for _, highest in bounds)):
+            return IdleMeasurement(scale, slot_s)
+    return None

@@ -126,6 +126,22 @@ def padded_size(extent: int) -> int:
     return max(MIN_SIZE, SIZE_MULTIPLE * math.ceil(extent / SIZE_MULTIPLE))
 
 
+#: FLOPs per network-input pixel (padded) of each stage alone, ``a + b x network range`` in px:
+#: the encoder and the 2D layers grow with the pixels, the cost volumes with pixels x bins. Counted
+#: by torch's FlopCounterMode on HSMNet (test_bench checks them at another size and range).
+STAGE_FLOPS_PER_PIXEL = {1: (17_213.875, 25.365234375), 2: (4_640.0, 182.671875), 3: (9_280.0, 651.6875)}
+
+
+def stage_flops(height: int, width: int, *, max_disparity: float, scale: float) -> dict[int, float]:
+    """The arithmetic (FLOPs, multiply-add = 2) of each stage for an ``height`` x ``width`` pair at
+    input ``scale`` and ``max_disparity`` input px: what a stage costs before it is measured."""
+    scaled_height, scaled_width = _scaled_size(height, width, scale)
+    pixels = padded_size(scaled_height) * padded_size(scaled_width)
+    network_range = network_max_disparity(max_disparity, scale)
+    return {stage: pixels * (per_pixel + per_bin * network_range)
+            for stage, (per_pixel, per_bin) in STAGE_FLOPS_PER_PIXEL.items()}
+
+
 def default_weights_path() -> Path:
     """The shipped weights file; a clear error where the installation lacks it."""
     if not DEFAULT_WEIGHTS.is_file():

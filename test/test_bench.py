@@ -220,3 +220,23 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
     broken.write_text("{")
     assert main(["anytime", "--pool", str(report_path), str(broken)]) == 1
     assert "broken.json: not a readable hsm_bench anytime --json report" in capsys.readouterr().err
+
+
+def test_the_prior_arithmetic_is_the_networks_own():
+    # The node predicts never-measured stages from hsm_ros.matcher.stage_flops. Bug caught: a
+    # coefficient that drifts from the network (checked at another size, scale and range than it
+    # was counted at, padding included).
+    import torch
+
+    from hsm_ros.bench.model import stage_flops as counted_flops
+    from hsm_ros.matcher import network_max_disparity, padded_size, stage_flops
+    from hsm_ros.model import HSMNet
+
+    height, width, max_disparity, scale = 150, 260, 384, 0.5  # network input 128x192, range 192
+    image = torch.zeros(1, 3, padded_size(round(height * scale)), padded_size(round(width * scale)))
+    with torch.no_grad():
+        counted = counted_flops(HSMNet().eval(), image, image,
+                                max_disparity=network_max_disparity(max_disparity, scale))
+    predicted = stage_flops(height, width, max_disparity=max_disparity, scale=scale)
+    # Stage 1's pooled 1/32 and 1/64 volumes are not quite linear in the range (3 bins at 1/64 here).
+    assert predicted == pytest.approx(counted, rel=1e-3)

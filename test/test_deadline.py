@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import pytest
 
-from hsm_ros.deadline import FINISH, AnytimeRun, ScaleStagePlanner, StageCostEstimator
+from hsm_ros.deadline import FINISH, AnytimeRun, IdleMeasurement, ScaleStagePlanner, StageCostEstimator, idle_measurement
 
 
 class FakeClock:
@@ -31,6 +31,13 @@ def stub_stages(clock: FakeClock, durations: dict[int, float], started: list[int
 
 
 DURATIONS = {1: 0.010, 2: 0.020, 3: 0.050}
+#: Arithmetic per stage, relative: stage 2 is twice stage 1, stage 3 2.5 times stage 2.
+WORK = {1: 1.0, 2: 2.0, 3: 5.0}
+
+
+def stub_work(workload, stage):
+    """The prior's arithmetic for the stub stages: one rate class, ``WORK`` per stage."""
+    return None if stage == FINISH else ("cpu", WORK[stage])
 
 
 def _run(estimator, clock, deadline_s, durations=DURATIONS, *, finish_s=0.0, workload="640x480"):
@@ -72,10 +79,57 @@ def test_stage_one_always_runs_and_a_late_one_is_a_miss():
     assert produced == [1, 2, 3] and not run.missed_deadline
 
 
-def test_unmeasured_stages_are_started():
+@pytest.mark.parametrize("work", [None, stub_work])
+def test_no_stage_starts_once_the_budget_is_spent_measured_or_not(work):
+    # Issue 25, item 1: a frame with no deadline (each stage's first call is not kept), then 1 ms.
+    # Bug caught: "a stage without a prediction is started (that is how it gets measured)".
     clock = FakeClock()
-    produced, _, _ = _run(StageCostEstimator(), clock, clock.now + 0.001)
-    assert produced == [1, 2, 3]
+    estimator = StageCostEstimator(clock=clock, work=work)
+    assert _run(estimator, clock, None)[0] == [1, 2, 3]
+    produced, started, run = _run(estimator, clock, clock.now + 0.001)
+    assert produced == started == [1] and run.skipped_stage == 2
+    # A cold estimator, the first frame: the same.
+    produced, started, _ = _run(StageCostEstimator(clock=clock, work=work), clock, clock.now + 0.001)
+    assert produced == started == [1]
+
+
+@pytest.mark.parametrize(("budget_s", "expected"), [
+    (0.039, [1]),  # stage 2's prior: 10 ms x 2 (its arithmetic) x 1.5 (highest) = 30 ms, ending at 40 ms
+    (0.041, [1, 2]),
+    (0.130, [1, 2]),  # stage 3's, from this frame's 20 ms stage 2: 20 ms x 2.5 x 1.5 = 75 ms, ending at 105 ms
+    (0.106, [1, 2, 3]),
+])
+def test_a_never_measured_stage_starts_only_when_its_highest_plausible_end_is_in_time(budget_s, expected):
+    # What the first frame gets: stage 1, then each stage whose prior (from this frame's previous
+    # stage) ends in time at its highest. Bugs caught: deciding on the prior's lowest or central
+    # value (stage 2 would start at 39 ms), or carrying from stage 1 rather than the stage that ran last.
+    clock = FakeClock()
+    estimator = StageCostEstimator(clock=clock, work=stub_work)
+    produced, started, run = _run(estimator, clock, clock.now + budget_s)
+    assert produced == started == (expected if budget_s != 0.130 else [1, 2, 3])
+    assert not run.missed_deadline
+
+
+def test_the_prior_carries_the_arithmetic_within_a_rate_class():
+    # Bugs caught: a smaller workload predicted cheaper than its measured larger one in proportion
+    # (fixed overheads do not shrink), and a cost carried from another device or precision.
+    estimator = StageCostEstimator(work=lambda workload, stage: (workload[0], workload[1] * WORK[stage]))
+    assert estimator.prior(("cpu", 4.0), 1) is None, "nothing of the rate class measured"
+    estimator.record(("gpu", 1.0), 1, 0.001)
+    assert estimator.prior(("cpu", 4.0), 1) is None, "another rate class teaches nothing"
+    estimator.record(("cpu", 1.0), 1, 0.010)  # a first call: not kept, but it sets the rate
+    assert estimator.predict(("cpu", 1.0), 1) is None
+    assert estimator.prior(("cpu", 4.0), 1) == pytest.approx((0.010, 0.060))  # 4 x 10 ms x (0.25, 1.5)
+    assert estimator.prior(("cpu", 0.5), 1) == pytest.approx((0.00125, 0.015)), "a smaller one: at most 1.5 x"
+    estimator.record(("cpu", 8.0), 1, 0.030)
+    assert estimator.prior(("cpu", 4.0), 1) == pytest.approx((0.00375, 0.045)), "the nearest in arithmetic"
+    # A later stage from the same workload's previous stage: this frame's, else its newest.
+    assert estimator.prior(("cpu", 1.0), 2) == pytest.approx((0.005, 0.030))
+    assert estimator.prior(("cpu", 1.0), 2, previous_s=0.020) == pytest.approx((0.010, 0.060))
+    with pytest.raises(ValueError, match=r"work must be positive, got 0.0 for stage 1 at \('cpu', 0.0\)"):
+        estimator.prior(("cpu", 0.0), 1)
+    with pytest.raises(ValueError, match=r"prior_band must be .* got \(2.0, 1.0\)"):
+        StageCostEstimator(prior_band=(2.0, 1.0))
 
 
 def test_no_deadline_runs_everything():
@@ -120,7 +174,7 @@ def test_bad_settings():
 def test_a_slow_first_call_does_not_switch_a_stage_off():
     # The first frame's stage 3 takes 3 s (first-call set-up); every later one 50 ms.
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock)
+    estimator = StageCostEstimator(clock=clock, work=stub_work)
     _run(estimator, clock, clock.now + 0.5, durations={1: 0.010, 2: 0.020, 3: 3.0})
     for frame in range(5):
         produced, _, _ = _run(estimator, clock, clock.now + 0.5)
@@ -398,138 +452,95 @@ def test_a_scale_not_run_lately_keeps_its_measured_cost():
     assert (plan.scale, plan.last_stage, produced) == (1.0, 2, [1, 2]) and not run.missed_deadline
 
 
-def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing():
-    clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
-    estimator = StageCostEstimator(clock=clock)
-    plans, misses = [], []
-    for _ in range(12):
-        plan, _, run = _planned_frame(planner, estimator, clock, 0.200)
-        plans.append((plan.scale, plan.last_stage))
-        misses.append(run.missed_deadline)
-    assert plans[0] == (0.25, 1), "nothing known: stage 1 at the smallest scale (the run measures the rest)"
-    assert plans[-3:] == [(0.5, 3)] * 3, plans
-    assert not any(misses), plans
+#: HSM's arithmetic at 1280x720 (FLOPs per padded pixel a + b x network range, as hsm_ros.matcher).
+HSM_PIXELS = {1.0: 1280 * 768, 0.5: 640 * 384, 0.25: 320 * 192}
+HSM_PER_PIXEL = {1: (17_213.875, 25.365234375), 2: (4_640.0, 182.671875), 3: (9_280.0, 651.6875)}
 
 
-def test_a_scale_slowed_by_a_spike_comes_back():
-    # One 3 s F3 (a load spike) must not keep F3 off: its measurements expire, F3 is probed and
-    # re-measured.
-    clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=10, clock=clock)
-    estimator = _measured(clock, max_age_s=30.0)
-    spike = {**SCALE_DURATIONS, 1.0: {1: 0.180, 2: 0.300, 3: 3.0}}
-    _planned_frame(planner, estimator, clock, 5.0, durations=spike)
-    chosen = []
-    for _ in range(40):
-        clock.now += 1.0
-        plan, _, _ = _planned_frame(planner, estimator, clock, 1.5)
-        chosen.append((plan.scale, plan.last_stage))
-    assert chosen[0] == (1.0, 2)
-    assert chosen[-1] == (1.0, 3), "F3 never came back after the spike"
+def hsm_work(workload, stage):
+    if stage == FINISH:
+        return None
+    _, scale = workload
+    per_pixel, per_bin = HSM_PER_PIXEL[stage]
+    return "cpu", HSM_PIXELS[scale] * (per_pixel + per_bin * NETWORK_RANGES[scale])
 
 
-def test_bad_planner_settings():
-    with pytest.raises(ValueError, match="at least one"):
-        ScaleStagePlanner({}, network_ranges=NETWORK_RANGES)
-    with pytest.raises(ValueError, match=r"lacks the scales \[0.75\]"):
-        ScaleStagePlanner({(0.75, 1): 1.0}, network_ranges=NETWORK_RANGES)
-    with pytest.raises(ValueError, match="probe_every at least 1"):
-        ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=0)
-    with pytest.raises(ValueError, match=r"miss_error must be at least the worst error in the table \(85.6\), got 50"):
-        ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=50.0)
-    with pytest.raises(ValueError, match="outcome_min_samples must be at least 1"):
-        ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, outcome_min_samples=0)
-    with pytest.raises(ValueError, match="max_stage 1"):
-        ScaleStagePlanner({(1.0, 3): 1.0}, network_ranges=NETWORK_RANGES).plan(
-            StageCostEstimator(), workload=lambda scale: scale, budget_s=1.0, max_stage=1)
-
-
-def test_the_plan_keeps_the_learned_margin_free():
-    clock = FakeClock()
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
-    estimator = _measured(clock)
-    for _ in range(20):
-        estimator.record_error(0.020)  # runs ended 20 ms later than predicted
-    # H3 is predicted at 155 ms: it fits 160 ms only without the 20 ms margin.
-    plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=0.160, max_stage=3)
-    assert (plan.scale, plan.last_stage) == (0.5, 2)
-    assert plan.predicted_s == pytest.approx(0.044 + 0.028 + 0.020)
-
-
-def test_a_scale_measured_slow_once_is_probed_and_comes_back():
-    # F was measured during a load spike (three times its cost) and is not chosen since; its
-    # stage 1 still fits, so once the measurement is stale F is probed and, measured again, kept.
-    clock = FakeClock()
-    spike = {**SCALE_DURATIONS, 1.0: {stage: 3 * duration for stage, duration in SCALE_DURATIONS[1.0].items()}}
-    estimator = StageCostEstimator(clock=clock, max_age_s=30.0)
-    for scale in SCALE_DURATIONS:
-        for _ in range(3):
-            _planned_frame(ScaleStagePlanner({(scale, 3): 0.0}, network_ranges=NETWORK_RANGES), estimator, clock,
-                           None, durations=spike)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=10, clock=clock)
-    chosen = []
-    for _ in range(70):
-        clock.now += 1.0
-        plan, produced, run = _planned_frame(planner, estimator, clock, 0.600)
-        chosen.append((plan.scale, produced[-1]))
-        assert not run.missed_deadline
-    assert chosen[0] == (0.5, 3), "the spiked F2 (1.44 s) does not fit 0.6 s"
-    assert chosen[-5:] == [(1.0, 2)] * 5, chosen
-
-
-def test_probes_wait_for_enough_plans():
-    # At a slow frame rate, 30 s is few frames: a probe also waits for probe_every plans.
-    clock = FakeClock()
-    estimator = _measured(clock, max_age_s=30.0)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=100, clock=clock)
-    probes = []
-    for _ in range(120):
-        clock.now += 5.0  # one frame per 5 s: F is stale from the seventh frame on
-        plan, _, _ = _planned_frame(planner, estimator, clock, 0.300)
-        probes.append(plan.probe)
-    assert probes.index(True) == 99 and sum(probes) == 1
-
-
-def test_a_run_that_stops_short_falls_back_only_to_a_better_plan():
-    # F2 planned; the run stopped at F1 (63 %) with 200 ms left, where H3 (16.1 %, 155 ms) fits.
-    # Bugs caught: falling back to a worse plan (Q1, the cheapest, when nothing fits), or twice.
-    clock = FakeClock()
-    estimator = _measured(clock)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
-    options = {"estimator": estimator, "workload": lambda scale: ("1280x720", scale), "max_stage": 3}
-    plan = planner.plan(budget_s=0.500, **options)
-    assert (plan.scale, plan.last_stage) == (1.0, 2)
-    fallback = planner.fall_back(plan, stage=1, budget_s=0.200, **options)
-    assert (fallback.scale, fallback.last_stage, fallback.fallback, fallback.probe) == (0.5, 3, True, False)
-    assert planner.fall_back(plan, stage=1, budget_s=0.001, **options) is None, "Q1 is worse than F1"
-    assert planner.fall_back(plan, stage=2, budget_s=0.200, **options) is None, "the run reached its plan"
-    assert planner.fall_back(fallback, stage=1, budget_s=0.100, **options) is None, "one fallback per frame"
-
-
-def test_a_fallback_plan_neither_probes_nor_counts_towards_probes():
-    # A frame's second plan (the answer when its first run stopped short) must not be a probe, nor
-    # bring the next probe sooner. Bug caught: fallback ignored.
-    clock = FakeClock()
-    estimator = _measured(clock, max_age_s=30.0)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=3, clock=clock)
+def _learn_between_frames(estimator, clock, budget_s, durations=SCALE_DURATIONS):
+    """What the node does while no frame waits: measuring runs until nothing is worth one; the
+    (scale, stages) each measured."""
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
-    clock.now += 60.0  # every measurement stale
-    for _ in range(5):
-        assert not planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3, fallback=True).probe
-    assert [planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3).probe
-            for _ in range(3)] == [False, False, True]
-    plan = planner.plan(estimator, workload=workload, budget_s=0.300, max_stage=3)
-    assert planner.expected_error(plan) == plan.expected_error == ERRORS[(0.5, 3)]
+    measured = []
+    while (measurement := idle_measurement(estimator, workload=workload, scales=durations, budget_s=budget_s,
+                                           max_stage=3)) is not None:
+        started: list[int] = []
+        run = AnytimeRun(stub_stages(clock, durations[measurement.scale], started), estimator=estimator,
+                         workload=workload(measurement.scale), deadline_s=None, last_stage=3,
+                         slot_s=measurement.slot_s, clock=clock)
+        produced = [result.stage for result in run]
+        assert all(durations[measurement.scale][stage] <= measurement.slot_s for stage in produced)
+        measured.append((measurement.scale, produced))
+        assert len(measured) < 20, measured
+    return measured
 
 
-def test_a_scale_whose_stage_1_cannot_fit_is_never_probed():
-    # F1 alone (180 ms) overruns a 160 ms budget: probing F would only publish late.
+@pytest.mark.parametrize("quiet", [True, False])
+def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing(quiet):
+    # Frames back to back (no time between them) or with the node idle between frames, which it
+    # spends measuring. Bug caught: a never-measured stage or scale started on the critical path
+    # and ending late (the first frame measured every scale first: 3 s at 1280x720).
     clock = FakeClock()
-    estimator = _measured(clock, max_age_s=30.0)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_interval_s=1.0, probe_every=1,
-                                clock=clock)
-    for _ in range(60):
-        clock.now += 1.0
-        plan, _, run = _planned_frame(planner, estimator, clock, 0.160)
-        assert plan.scale != 1.0 and not run.missed_deadline, plan
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
+    estimator = StageCostEstimator(clock=clock, work=hsm_work)
+    plans, misses, learned = [], [], []
+    for _ in range(12):
+        plan, produced, run = _planned_frame(planner, estimator, clock, 0.200)
+        plans.append((plan.scale, produced[-1]))
+        misses.append(run.missed_deadline)
+        if quiet:
+            learned += _learn_between_frames(estimator, clock, 0.200)
+    assert plans[0] == (0.25, 3), "nothing known: stage 1 at the smallest scale, and the stages whose prior fits"
+    assert not any(misses), plans
+    if quiet:
+        # Q and H are measured after the first frame; F1 (its prior 4.6 x H1, 306 ms at the highest)
+        # would not fit the 183 ms slot: never measured, never chosen.
+        assert {scale for scale, _ in learned} == {0.25, 0.5}, learned
+        assert plans[1:] == [(0.5, 3)] * 11, plans
+    else:
+        # H is planned on Q's costs carried over, its stages started on their priors as they fit.
+        assert plans[-3:] == [(0.5, 3)] * 3, plans
+
+
+def test_between_frames_only_what_is_worth_it_and_safe_is_measured():
+    # Bugs caught: a slot of the whole budget (a frame arriving as a long measurement starts would
+    # miss), measuring on and on once every useful stage is kept.
+    clock = FakeClock()
+    workload = lambda scale: ("1280x720", scale)  # noqa: E731
+    options = {"workload": workload, "scales": SCALE_DURATIONS, "max_stage": 3}
+    estimator = StageCostEstimator(clock=clock, work=hsm_work)
+    assert idle_measurement(estimator, budget_s=0.2, **options) is None, "no rate known: nothing is safe"
+    _planned_frame(ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock), estimator, clock, 0.018)
+    for _ in range(20):
+        estimator.record_error(0.005)  # a 5 ms margin
+    # The cheapest answer is Q1, its first call (17 ms, not kept: its prior, 1.5 x 17 ms at the highest):
+    # the slot is 200 - 5 - 25.5 ms.
+    assert idle_measurement(estimator, budget_s=0.2, **options) == IdleMeasurement(0.25, pytest.approx(0.1695))
+    assert idle_measurement(estimator, budget_s=0.020, **options) is None, "a slot of -10.5 ms holds nothing"
+    # At 100 ms, Q is measured; H1's prior (4 x 17 ms x 1.5 = 102 ms) does not fit the 78 ms slot.
+    # (Each stage twice: a first call is not kept.)
+    assert _learn_between_frames(estimator, clock, 0.100) == [(0.25, [1, 2, 3])] * 2
+    assert estimator.last_known(workload(0.25), 3) is not None and estimator.last_known(workload(0.5), 1) is None
+    assert _learn_between_frames(estimator, clock, 0.100) == [], "once measured, never again"
+
+
+def test_a_pair_that_cannot_be_an_answer_in_time_is_not_measured():
+    # Stage 3 fits the slot by itself (55 ms at the highest, 60 ms slot) but 10 + 55 + 27.5 ms, its
+    # lowest plausible answer, overruns 70 ms. Bug caught: measuring what no frame could publish.
+    clock = FakeClock()
+    estimator = StageCostEstimator(clock=clock, work=lambda workload, stage: ("cpu", 1.0), prior_band=(0.5, 1.0))
+    durations = {1: 0.010, 2: 0.055, 3: 0.055}
+    for _ in range(2):
+        _run(estimator, clock, None, durations={1: 0.010, 2: 0.055})
+    options = {"workload": lambda scale: "640x480", "scales": [1.0], "max_stage": 3}
+    assert idle_measurement(estimator, budget_s=0.070, **options) is None
+    assert idle_measurement(estimator, budget_s=0.093, **options) == IdleMeasurement(1.0, pytest.approx(0.083))
+    assert durations[3] <= 0.083

@@ -424,6 +424,14 @@ def _info(client, frames):
     return {value.key: value.value for value in info.status[0].values}
 
 
+def _learned(node) -> None:
+    """Wait until the node, idle, has nothing left to measure between frames."""
+    def done():
+        with node._lock:
+            return not node._busy and node._pending is None and node._idle_measurement() is None
+    _wait_until(done, "the node kept measuring between frames")
+
+
 def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path):
     weights = _weights_with_table(tmp_path)
     node, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0},
@@ -434,16 +442,17 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     for frame in range(1, 7):
         client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
         values = _info(client, frame)
-        chosen.append((values["input scale"], values["stage"]))
-        if frame == 1:
-            # The first frame of a size measures every scale first (1.8 s of stub stages): late.
-            assert values["deadline missed"] == "true"
-    assert chosen[1:] == [("0.5", "3")] * 5, chosen
+        chosen.append((values["input scale"], values["stage"], values["deadline missed"]))
+        _learned(node)
+    # The first frame, with nothing measured, gets stage 1 at the smallest scale and the stages
+    # whose priors fit; the node measures H between frames, and in time (issue 25, item 5).
+    assert chosen[0][:2] == ("0.25", "3") and chosen[1:] == [("0.5", "3", "false")] * 5, chosen
     assert values["plan"].startswith("input scale 0.5 to stage 3: expected bad4 16.1, predicted")
-    assert node.statistics.deadline_misses == 1, chosen
-    # Every planned frame's outcome teaches the planner the risk of a late answer (bad-4: 100 %).
+    assert node.statistics.deadline_misses == 0, chosen
+    # Planned frames' outcomes teach the planner the risk of a late answer (bad-4: 100 %); those
+    # planned on nothing measured (the first) teach nothing.
     assert node._auto.planner.miss_error == 100.0
-    assert node._auto.planner.outcomes == 6
+    assert 3 <= node._auto.planner.outcomes <= 5
     # fixed: full scale, where F1 alone overruns the budget.
     assert node.set_parameters([Parameter("scale_policy", value="fixed")])[0].successful
     client.publish_pair(left, right, stamp_ns=7_000_000_000)
@@ -462,6 +471,7 @@ def test_a_run_that_stops_short_of_its_plan_gives_way_to_the_best_plan_for_the_t
     for frame in (1, 2):
         client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
         values = _info(client, frame)
+        _learned(node)
     assert (values["input scale"], values["stage"]) == ("0.5", "3")
     durations = node._estimator._durations  # per (workload, stage); the workload's scale is its 4th item
     for key in [key for key in durations if key[0][3] == 1.0]:  # F's measurements made stale
@@ -514,14 +524,34 @@ def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_
     assert auto_scale(NodeSettings.from_values({"weights": str(weights), "scale_policy": "fixed"}), stub) == (None, None)
 
 
-def test_the_first_frame_of_a_size_measures_no_stage_past_four_budgets(session, tmp_path):
-    # F2 ends 0.7 s into a run, past 4 x 150 ms: F3 (2 s) could never fit, so it is not measured.
+def test_from_a_cold_start_no_stage_runs_past_the_budget_and_the_rest_is_learned_between_frames(session, tmp_path):
+    # Issue 25, item 5: a deadline from start-up, nothing measured, no warmup_size. Bug caught:
+    # the first frame of a size measuring every scale first (3 s late at 1280x720).
     weights = _weights_with_table(tmp_path)
-    slow = {**SCALE_DURATIONS, 1.0: {1: 0.2, 2: 0.5, 3: 2.0}}
-    stub = StubMatcher(scale_durations_s=slow)
-    _, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0}, matcher=stub)
+    stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
+    node, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0}, matcher=stub)
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1_000_000_000)
-    _info(client, 1)
-    assert stub.produced.count((1.0, 2)) == 3 and (1.0, 3) not in stub.produced, stub.produced
-    assert stub.produced.count((0.5, 3)) >= 3, "H3 ends within 4 budgets: measured three times"
+    values = _info(client, 1)
+    assert values["input scale"] != "1" and values["deadline missed"] == "false", values
+    _learned(node)
+    assert stub.produced.count((0.5, 3)) >= 2, "H is measured between frames"
+    client.publish_pair(left, right, stamp_ns=2_000_000_000)
+    values = _info(client, 2)
+    assert (values["input scale"], values["stage"], values["deadline missed"]) == ("0.5", "3", "false"), values
+
+
+def test_a_budget_set_at_runtime_holds_from_the_next_frame(session):
+    # Issue 25, item 1, with the shipped weights: a frame without a deadline (every stage runs once,
+    # first calls, not kept), then deadline_ms 1. Bug caught: the stages without a kept
+    # measurement started anyway, and the frame published stage 3, 3.9 s late.
+    node, client = _start(session, {})
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=1_000_000_000)
+    assert _info(client, 1)["stage"] == "3"
+    assert node.set_parameters([Parameter("deadline_ms", value=1.0)])[0].successful
+    for frame in (2, 3):
+        client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
+        values = _info(client, frame)
+        assert (values["stage"], values["skipped stage"], values["deadline missed"]) == ("1", "2", "true"), values
+    assert [len(client.messages(f"disparity/stage_{stage}")) for stage in (1, 2, 3)] == [3, 1, 1]

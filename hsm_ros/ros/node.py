@@ -40,12 +40,14 @@ from std_msgs.msg import Header
 
 from ..calibration import LATE_ERRORS, find_table, table_path
 from ..checkpoint import CheckpointError, load_network
-from ..deadline import AnytimeRun, Plan, ScaleStagePlanner, StageCostEstimator
-from ..matcher import SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity
-from ..model import HSMNet
+from ..deadline import (FINISH, AnytimeRun, IdleMeasurement, Plan, ScaleStagePlanner, StageCostEstimator, Work,
+                        idle_measurement)
+from ..matcher import (SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity,
+                       stage_flops)
+from ..model import MIN_SIZE, HSMNet
 from ..sizes import parse_size
 from .compressed import decode_image
-from .convert import InputError, camera_info_warnings, disparity_message, header_stamp_ns, stereo_geometry
+from .convert import InputError, camera_info_warnings, header_stamp_ns, stereo_geometry
 from .health import ExpiringText, HealthLimits, RecentEvents, input_problem
 from .outputs import FrameContext, Outputs
 from .parameters import (NETWORK_PARAMETERS, PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings,
@@ -176,6 +178,15 @@ def _workload(size: tuple[int, int], settings: NodeSettings, scale: float) -> tu
     return (*size, settings.max_disparity, scale, settings.precision, settings.backend, settings.device)
 
 
+def _stage_work(workload: tuple, stage: int | str) -> Work | None:
+    """A stage's arithmetic for the estimator's prior: its FLOPs, within the rate class of what
+    runs it (precision, backend, device); None for the finishing work."""
+    if stage == FINISH:
+        return None
+    height, width, max_disparity, scale, *runs_on = workload
+    return tuple(runs_on), stage_flops(height, width, max_disparity=max_disparity, scale=scale)[stage]
+
+
 @dataclass(frozen=True)
 class AutoScale:
     """``scale_policy: auto`` for one matcher: the planner over the accuracy table's entries and a
@@ -255,7 +266,11 @@ class HsmBehaviour:
         self._matcher: Matcher | None = None
         self._auto: AutoScale | None = None
         self._policy_note = ""
-        self._estimator = StageCostEstimator()
+        self._estimator = StageCostEstimator(work=_stage_work)
+        #: (height, width) the node learns stage costs at between frames: the newest frame's, or
+        #: the camera_info's before the first frame.
+        self._idle_size: tuple[int, int] | None = None
+        self._idle_image: np.ndarray | None = None
         self._synchronizer = self._new_synchronizer(self._settings)
         self._camera_infos: dict[str, CameraInfo] = {}
         self._held_for_camera_info: tuple[Any, Any, int, float] | None = None
@@ -300,14 +315,20 @@ class HsmBehaviour:
         """The matcher and scale policy for ``settings``, warmed up at ``warmup_size`` (on the worker)."""
         matcher = self._matcher_factory(settings)
         auto, fixed_because = auto_scale(settings, matcher)
-        if settings.warmup_size:
+        scales = auto.matchers if auto is not None else {settings.input_scale: matcher}
+        if not settings.warmup_size:
+            # The smallest pair the network takes, once, at the smallest scale: the process's
+            # first-call set-up (thread pool, oneDNN) is paid here rather than by the first frame,
+            # and the priors get a first measured rate. The camera's size is learned between frames.
+            smallest = min(scales)
+            self._warm_up(scales[smallest], np.zeros((MIN_SIZE, MIN_SIZE, 3), np.uint8), settings, smallest, runs=1)
+        else:
             # Under auto, every scale it may choose: each size pays its own first-call set-up.
             width, height = parse_size(settings.warmup_size, name="warmup_size")
             image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
-            scales = auto.matchers if auto is not None else {settings.input_scale: matcher}
             started = time.monotonic()
             for scale, each in scales.items():
-                self._warm_up(each, image, image, settings, scale)
+                self._warm_up(each, image, settings, scale, runs=3)
             self.get_logger().info(f"warmed up at {width}x{height}, input scales "
                                    f"{', '.join(f'{scale:g}' for scale in scales)}, in {time.monotonic() - started:.2f} s")
         freeze_heap()
@@ -329,26 +350,23 @@ class HsmBehaviour:
             self._lock.notify_all()
         return done.result()
 
-    def _warm_up(self: Any, matcher: Matcher, left: np.ndarray, right: np.ndarray, settings: NodeSettings,
-                 scale: float, context: FrameContext | None = None) -> None:
-        """The pair through every stage three times, unpublished: the first run pays the
-        first-call set-up (the estimator does not keep a key's first duration), the other two
-        measure the stage costs at ``scale`` for the pair's size (two, so that one slow run does
-        not set a scale's cost), so that frames of that size are planned on measurements. With the
-        frame's ``context``, each stage is also converted to its message as publishing would,
-        since a stage's measured duration includes publishing the one before. Under a deadline a
-        run stops at the stage that ends past four times the budget: later stages could not fit,
-        and at a large size a full run at full scale would cost seconds for nothing."""
+    def _warm_up(self: Any, matcher: Matcher, image: np.ndarray, settings: NodeSettings, scale: float, *,
+                 runs: int) -> None:
+        """``image`` as both views through every stage ``runs`` times, unpublished: the first run
+        pays the first-call set-up (the estimator does not keep a key's first duration), the
+        others measure the stage costs at ``scale`` for the image's size (two, so that one slow
+        run does not set a scale's cost), so that frames of that size are planned on
+        measurements. Under a deadline a run stops at the stage that ends past four times the
+        budget: later stages could not fit, and at a large size a full run at full scale would
+        cost seconds for nothing."""
         limit_s = 4 * settings.deadline_ms / 1e3 if settings.deadline_ms > 0 else math.inf
         last_stage = settings.max_stage
-        for _ in range(3):
+        for _ in range(runs):
             started = time.monotonic()
-            run = AnytimeRun(matcher.stages(left, right, channel_order="rgb", max_stage=last_stage),
-                             estimator=self._estimator, workload=_workload(left.shape[:2], settings, scale),
+            run = AnytimeRun(matcher.stages(image, image, channel_order="rgb", max_stage=last_stage),
+                             estimator=self._estimator, workload=_workload(image.shape[:2], settings, scale),
                              deadline_s=None, last_stage=last_stage)
             for result in run:
-                if context is not None:
-                    disparity_message(result, context.geometry, context.header)
                 if time.monotonic() - started > limit_s:
                     last_stage = result.stage
                     run.close()
@@ -493,6 +511,9 @@ class HsmBehaviour:
             if not self._active:
                 return
             self._camera_infos[side] = message
+            if side == "left" and self._idle_size is None and message.height and message.width:
+                self._idle_size = (message.height, message.width)
+                self._lock.notify_all()  # the worker may learn costs at this size
             if self._held_for_camera_info is not None and len(self._camera_infos) == 2:
                 held, self._held_for_camera_info = self._held_for_camera_info, None
                 self._dispatch(*held)
@@ -519,12 +540,18 @@ class HsmBehaviour:
     def _work(self: Any) -> None:
         while True:
             with self._lock:
+                learning = None
                 while self._pending is None and not self._jobs and not self._stopping:
+                    learning = self._idle_measurement()
+                    if learning is not None:
+                        break
                     self._lock.wait()
                 if self._stopping:
                     return
                 job = self._jobs.popleft() if self._jobs else None
-                if job is None:
+                if learning is not None:
+                    self._busy = True
+                elif job is None:
                     frame, self._pending = self._pending, None
                     frame.started_monotonic_s = time.monotonic()
                     settings, matcher, estimator, outputs = self._settings, self._matcher, self._estimator, self._outputs
@@ -536,6 +563,17 @@ class HsmBehaviour:
                     done.set_result(work())
                 except BaseException as error:  # the caller re-raises it
                     done.set_exception(error)
+                continue
+            if learning is not None:
+                try:
+                    self._learn(*learning)
+                except Exception as error:  # learning must not stop the node either
+                    if not self._interrupted():
+                        self._count_error(f"measuring stage costs failed: {type(error).__name__}: {error}")
+                finally:
+                    with self._lock:
+                        self._busy = False
+                        self._lock.notify_all()
                 continue
             try:
                 self._process(frame, settings, matcher, auto, estimator, outputs)
@@ -553,6 +591,35 @@ class HsmBehaviour:
 
     def _interrupted(self: Any) -> bool:
         return self._stopping or not self._active or not self.context.ok()
+
+    def _idle_measurement(self: Any) -> tuple[IdleMeasurement, Matcher, NodeSettings, tuple[int, int]] | None:
+        """What the worker measures while no frame waits (called with the lock held): the
+        deadline rule's :func:`idle_measurement` at the newest frame's size, None when there is
+        nothing to learn (no deadline, no size yet, every useful stage measured)."""
+        settings, auto, matcher, size = self._settings, self._auto, self._matcher, self._idle_size
+        if not self._active or matcher is None or size is None or settings.deadline_ms <= 0:
+            return None
+        matchers = auto.matchers if auto is not None else {settings.input_scale: matcher}
+        measurement = idle_measurement(self._estimator, workload=lambda scale: _workload(size, settings, scale),
+                                       scales=matchers, budget_s=settings.deadline_ms / 1e3,
+                                       max_stage=settings.max_stage)
+        return None if measurement is None else (measurement, matchers[measurement.scale], settings, size)
+
+    def _learn(self: Any, measurement: IdleMeasurement, matcher: Matcher, settings: NodeSettings,
+               size: tuple[int, int]) -> None:
+        """One measuring run between frames (on the worker): as many stages as fit the slot, each
+        measured; it ends at the stage in flight when a frame or a job arrives."""
+        if self._idle_image is None or self._idle_image.shape[:2] != size:
+            self._idle_image = np.random.default_rng(0).integers(0, 256, (*size, 3), dtype=np.uint8)
+        image = self._idle_image
+        run = AnytimeRun(matcher.stages(image, image, channel_order="rgb", max_stage=settings.max_stage),
+                         estimator=self._estimator, workload=_workload(size, settings, measurement.scale),
+                         deadline_s=None, last_stage=settings.max_stage, slot_s=measurement.slot_s)
+        for _ in run:
+            with self._lock:
+                if self._pending is not None or self._jobs or self._interrupted():
+                    run.close()
+                    return
 
     def _process(self: Any, frame: Frame, settings: NodeSettings, matcher: Matcher, auto: AutoScale | None,
                  estimator: StageCostEstimator, outputs: Outputs) -> None:
@@ -573,19 +640,9 @@ class HsmBehaviour:
         times = {"queued ms": frame.started_monotonic_s, "decoded ms": time.monotonic()}
         size = left.shape[:2]
         scale, plan = settings.input_scale, None
+        with self._lock:
+            self._idle_size = size  # costs are learned between frames at the size frames have
         if auto is not None and deadline_s is not None:
-            unmeasured = {each: scaled for each, scaled in auto.matchers.items()
-                          if estimator.last_known(_workload(size, settings, each), 1) is None}
-            if unmeasured:
-                # A plan needs every scale's costs at this size; guessing them leaves a scale
-                # unused (guessed too high) or misses deadlines (too low). Measured once per size.
-                started = time.monotonic()
-                for each, scaled in unmeasured.items():
-                    self._warm_up(scaled, left, right, settings, each, context)
-                self.get_logger().info(
-                    f"scale_policy auto: measured input scales {', '.join(f'{each:g}' for each in unmeasured)} at "
-                    f"{size[1]}x{size[0]} in {time.monotonic() - started:.2f} s (once per image size; warmup_size "
-                    "does it at start-up)")
             plan = auto.planner.plan(estimator, workload=lambda each: _workload(size, settings, each),
                                      budget_s=deadline_s - time.monotonic(), max_stage=settings.max_stage)
             scale, matcher = plan.scale, auto.matchers[plan.scale]
