@@ -240,3 +240,19 @@ def test_the_prior_arithmetic_is_the_networks_own():
     predicted = stage_flops(height, width, max_disparity=max_disparity, scale=scale)
     # Stage 1's pooled 1/32 and 1/64 volumes are not quite linear in the range (3 bins at 1/64 here).
     assert predicted == pytest.approx(counted, rel=1e-3)
+
+
+def test_cold_starts_count_every_frame_from_a_fresh_node(tmp_path, reference_dir, capsys):
+    # Done-when of issue 25: deadline 1 ms from a cold node gives stage 1 only, the first frame
+    # included. Bugs caught: warm-up frames left out of a cold start, a stage past the budget.
+    report_path = tmp_path / "cold.json"
+    sample = Path(__file__).resolve().parents[1] / "bags" / "sample"
+    code = main(["node", str(sample), "--weights", str(reference_dir / "random_official.tar"), "--frames", "2",
+                 "--cold-starts", "2", "--deadline-ms", "1", "--json", str(report_path)])
+    assert code == 0
+    report = json.loads(report_path.read_text())
+    assert report["mode"] == "cold start" and report["frames"] == 2 and "cpu_flags" in report["machine"]
+    assert [(run["run"], len(run["lateness_ms"]), run["answers"]) for run in report["runs"]] == [
+        (1, 2, ["1/1", "1/1"]), (2, 2, ["1/1", "1/1"])]
+    assert "| 1 | all |" in capsys.readouterr().out
+    assert main(["node", str(sample), "--cold-starts", "1"]) == 1, "a cold start needs a deadline"

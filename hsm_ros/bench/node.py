@@ -5,6 +5,9 @@ frame, waits for its ``disparity``, and records when every stage topic arrived. 
 alone runs each frame in this process just before the node gets it (the node idle meanwhile), so
 that both see the same machine and the difference is the node's overhead (conversion, DDS
 transport both ways, scheduling).
+
+:func:`cold_starts` instead starts a fresh node per run and counts every frame from the first:
+whether a deadline holds before the node has measured anything.
 """
 
 from __future__ import annotations
@@ -207,6 +210,12 @@ def node_latencies(
     return {**node.results(), "matcher": alone}
 
 
+def machine() -> dict[str, Any]:
+    """What a report records of the machine it was measured on."""
+    return {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
+            "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()}
+
+
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
         loads: list[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
     """The whole benchmark: the node once per (load, deadline), with further node ``parameters``
@@ -214,8 +223,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
     frame."""
     matcher = StereoMatcher(weights=weights, **({} if max_disparity is None else {"max_disparity": max_disparity}))
     report: dict[str, Any] = {
-        "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
-                    "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()},
+        "machine": machine(),
         "frames": len(frames) - warmup,
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
@@ -313,4 +321,60 @@ def format_table(report: dict) -> str:
             topic = "disparity" if name == "disparity" else f"disparity/stage_{name.split()[-1]}"
             lines.append(f"| {run['load']} | {run['deadline_ms']:g} | {topic} | {values['bad2']:.1f} | "
                          f"{values['bad4']:.1f} | {values['avgerr']:.2f} |")
+    return "\n".join(lines)
+
+
+def cold_starts(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float],
+                runs: int, parameters: Mapping[str, str] | None = None) -> dict[str, Any]:
+    """Per deadline, ``runs`` fresh nodes (each started for its run, nothing measured, no
+    ``warmup_size`` unless ``parameters`` set one), each sent ``frames`` from its first: the
+    lateness of ``disparity`` at this process for every frame, the first one included. The
+    subscriber takes ``disparity`` and ``disparity/info`` only."""
+    if runs < 1 or not all(deadline > 0 for deadline in deadlines_ms):
+        raise ValueError(f"cold starts need runs >= 1 and positive deadlines, got {runs} runs, {deadlines_ms} ms")
+    report: dict[str, Any] = {
+        "machine": machine(), "mode": "cold start", "frames": len(frames), "size": list(frames[0].left.shape[:2]),
+        "max_disparity": max_disparity if max_disparity is not None else "node default",
+        "parameters": dict(parameters or {}), "runs_per_deadline": runs, "runs": []}
+    for deadline_ms in deadlines_ms:
+        for index in range(runs):
+            measured = node_latencies(frames, weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
+                                      warmup=0, parameters=parameters, stage_topics=False)
+            report["runs"].append({
+                "deadline_ms": deadline_ms, "run": index + 1, "frames_lost": measured["lost"],
+                "lateness_ms": [latency * 1e3 - deadline_ms for latency in measured["final"]],
+                "answers": [f"{scale:g}/{stage}" for scale, stage in zip(measured["final_scales"],
+                                                                         measured["final_stages"])],
+            })
+    return report
+
+
+def format_cold_starts(report: dict) -> str:
+    """A cold-start report as a Markdown table (milliseconds; lateness: received minus published
+    minus the deadline, negative = early)."""
+    height, width = report["size"]
+    machine = report["machine"]
+    lines = [f"hsm_node from a cold start through DDS: {width}x{height}, D={report['max_disparity']}, a fresh node per "
+             f"run, {report['frames']} frames per run counted from the first, {machine['processor']} "
+             f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}"
+             + "".join(f", {name}:={value}" for name, value in report["parameters"].items()), "",
+             "| deadline ms | run | first frame lateness | p50 | p99 | worst | p99 within +10 % | late frames |"
+             " frames lost | answers (input scale/stage) |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for deadline_ms in sorted({run["deadline_ms"] for run in report["runs"]}):
+        runs = [run for run in report["runs"] if run["deadline_ms"] == deadline_ms]
+        for run in runs + [{"run": "all", "lateness_ms": [value for each in runs for value in each["lateness_ms"]],
+                            "frames_lost": sum(each["frames_lost"] for each in runs),
+                            "answers": [answer for each in runs for answer in each["answers"]]}]:
+            lateness = run["lateness_ms"]
+            if not lateness:
+                lines.append(f"| {deadline_ms:g} | {run['run']} | - | - | - | - | **no** | - | {run['frames_lost']} | - |")
+                continue
+            first = ", ".join(f"{each['lateness_ms'][0]:.1f}" for each in runs if each["lateness_ms"]) \
+                if run["run"] == "all" else f"{lateness[0]:.1f}"
+            shares = ", ".join(f"{answer} {run['answers'].count(answer)}" for answer in sorted(set(run["answers"])))
+            p99 = float(np.percentile(lateness, 99))
+            within = "yes" if p99 <= 0.1 * deadline_ms and not run["frames_lost"] else "**no**"
+            lines.append(f"| {deadline_ms:g} | {run['run']} | {first} | {np.percentile(lateness, 50):.1f} | {p99:.1f} "
+                         f"| {max(lateness):.1f} | {within} | {sum(value > 0 for value in lateness)} of "
+                         f"{len(lateness)} | {run['frames_lost']} | {shares} |")
     return "\n".join(lines)

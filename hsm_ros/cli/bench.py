@@ -34,6 +34,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--final-only", action="store_true",
                       help="subscribe to disparity and disparity/info only, not to the stage topics: the node's "
                            "overhead without a subscriber taking every stage")
+    node.add_argument("--cold-starts", type=int, metavar="RUNS",
+                      help="start a fresh node for each of RUNS runs per deadline and count --frames frames from "
+                           "its first (no warm-up frames): first-frame lateness and p99 from start-up")
     node.add_argument("--json", type=Path, help="also write the report here")
     anytime = commands.add_parser("anytime", help="error of hsm_node's disparity against the deadline, fixed "
                                   "input scales vs scale_policy auto")
@@ -241,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.frames < 1:
         print("hsm_bench: error: --frames must be at least 1", file=sys.stderr)
         return 2
-    warmup = 2
+    warmup = 0 if args.cold_starts else 2
     try:
         if args.weights is None:
             from ..matcher import default_weights_path
@@ -268,6 +271,11 @@ def main(argv: list[str] | None = None) -> int:
             if not separator or not name:
                 raise ValueError(f"--param takes NAME:=VALUE, got {text!r}")
             parameters[name] = value
+        if args.cold_starts:
+            report = node_benchmark.cold_starts(frames, weights=args.weights, max_disparity=args.max_disparity,
+                                                deadlines_ms=args.deadline_ms, runs=args.cold_starts,
+                                                parameters=parameters)
+            return _emit(node_benchmark.format_cold_starts(report), report, args.json)
         report = node_benchmark.run(frames, weights=args.weights, max_disparity=args.max_disparity,
                                     deadlines_ms=args.deadline_ms, warmup=warmup, loads=args.load,
                                     parameters=parameters, stage_topics=not args.final_only)
