@@ -407,7 +407,8 @@ class ScaleStagePlanner:
     cheaper than either model says, and a smaller scale never cheaper than the larger one measured
     (fixed overheads do not shrink with the pixels: at 640x480 on 2 busy cores Q1 took a quarter
     to a half of F1, not a sixteenth); the last known at another scale, scaled. A pair with a stage
-    known nowhere is not chosen (the node measures every scale before planning a new image size).
+    known nowhere is not chosen (the anytime rule may still reach it on its priors; the node
+    measures the other scales between frames, :func:`idle_measurement`).
     When nothing fits, the cheapest answer is chosen: stage 1 at the scale predicted fastest (the
     smallest scale when nothing is known), since a frame always gets an answer.
 

@@ -61,8 +61,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   choices=("fast", "eager")),
     ParameterSpec("warmup_size", "", "WxH: run three frames of this size through the network when the node "
                   "starts (or is configured), at every input scale scale_policy may choose, so that the first real "
-                  "frame does not pay for first-call set-up and is planned on measured stage costs; empty = no "
-                  "warm-up."),
+                  "frame does not pay for first-call set-up and is planned on measured stage costs; empty = the "
+                  "costs are learned between frames at the camera's size (the first frames get what the stage "
+                  "costs predicted from the network's arithmetic fit)."),
     ParameterSpec("approximate_sync", False, "Pair left and right images by nearest stamp within "
                   "sync_tolerance_s instead of by identical stamps."),
     ParameterSpec("sync_tolerance_s", 0.005, "Largest stamp difference for approximate pairing, seconds.",
