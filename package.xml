@@ -32,6 +32,8 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- pip: mcap-ros2-support, which brings mcap (rosdep has no key for mcap alone) -->
   <exec_depend>mcap-ros2-support</exec_depend>
+  <!-- training data only (hsm_ros.mesh_world): trimesh, and embreex from pip (x86_64 wheels) -->
+  <exec_depend>python3-trimesh</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-yaml</test_depend>

@@ -59,12 +59,7 @@ class Scene:
         left_rgb, left_depth = self._render_view(width, height, focal_length, np.array([0.0, 0.0, z]))
         right_rgb, right_depth = self._render_view(width, height, focal_length, np.array([baseline, 0.0, z]))
         disparity = (focal_length * baseline / left_depth).astype(np.float32)
-        # A left pixel is visible on the right if the right view's nearest surface at x - d is
-        # the same point (same depth, to a relative tolerance).
-        columns = np.arange(width, dtype=np.float32)[None, :] - disparity
-        rows = np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
-        seen_depth = cv2.remap(right_depth, columns, rows, cv2.INTER_NEAREST, borderValue=0.0)
-        visible = (columns >= 0) & (np.abs(seen_depth - left_depth) <= 0.02 * left_depth)
+        visible = visible_in_right(left_depth, right_depth, disparity)
         rng = np.random.default_rng(seed)
         views = [self._quantise(view, noise, rng) for view in (left_rgb, right_rgb)]
         return Frame(name=f"z={z:g}m", left=views[0], right=views[1], ground_truth=disparity, nonoccluded=visible,
@@ -102,6 +97,16 @@ class Scene:
         return colour, depth.astype(np.float32)
 
 
+def visible_in_right(left_depth: np.ndarray, right_depth: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+    """Which left pixels the right view sees: the right view's nearest surface at ``x - d`` is the
+    same point (the same depth, to 2 %). Depths ``(H, W)`` along the optical axis, disparity in px."""
+    height, width = disparity.shape
+    columns = np.arange(width, dtype=np.float32)[None, :] - disparity
+    rows = np.repeat(np.arange(height, dtype=np.float32)[:, None], width, axis=1)
+    seen_depth = cv2.remap(right_depth, columns, rows, cv2.INTER_NEAREST, borderValue=0.0)
+    return (columns >= 0) & (np.abs(seen_depth - left_depth) <= 0.02 * left_depth)
+
+
 def _inside(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray) -> np.ndarray:
     half_u, half_v = surface.extent
     if surface.shape == "rectangle":
@@ -135,10 +140,21 @@ def _mip_map(name: str) -> tuple[np.ndarray, ...]:
 def _sample(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray, footprint: np.ndarray,
             hit: np.ndarray) -> np.ndarray:
     """Colours of the hit pixels: the texture (tiled) at the hit points, at the footprint's mip level."""
-    levels = _mip_map(surface.texture)
-    level = np.clip(np.floor(np.log2(np.maximum(footprint[hit], 1e-6))), 0, MIP_LEVELS - 1).astype(int)
-    tex_u = (plane_u[hit] / surface.texel_m).astype(np.float32)
-    tex_v = (plane_v[hit] / surface.texel_m).astype(np.float32)
+    colours = sample_texture(surface.texture, plane_u[hit] / surface.texel_m, plane_v[hit] / surface.texel_m,
+                             footprint[hit])
+    colours *= np.asarray(surface.tint, np.float32)
+    if surface.lanes:
+        colours[_lane_markings(plane_u[hit], plane_v[hit])] = 235.0
+    return colours
+
+
+def sample_texture(name: str, tex_u: np.ndarray, tex_v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    """RGB float32 ``(N, 3)`` in [0, 255] of the scikit-image photograph ``name``, tiled, at texel
+    coordinates ``tex_u``, ``tex_v`` ``(N,)``, each from the mip-map level that matches its pixel's
+    ``footprint`` (texels per pixel)."""
+    levels = _mip_map(name)
+    level = np.clip(np.floor(np.log2(np.maximum(footprint, 1e-6))), 0, MIP_LEVELS - 1).astype(int)
+    tex_u, tex_v = tex_u.astype(np.float32), tex_v.astype(np.float32)
     colours = np.empty((tex_u.size, 3), np.float32)
     for index in np.unique(level):
         chosen = level == index
@@ -149,9 +165,6 @@ def _sample(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray, footprin
         map_y = _as_map(np.mod(tex_v[chosen] * scale, image.shape[0] - 1))
         sampled = cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
         colours[chosen] = sampled.reshape(-1, 3)[: int(chosen.sum())]
-    colours *= np.asarray(surface.tint, np.float32)
-    if surface.lanes:
-        colours[_lane_markings(plane_u[hit], plane_v[hit])] = 235.0
     return colours
 
 

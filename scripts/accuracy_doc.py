@@ -1,10 +1,14 @@
-"""Regenerate docs/accuracy.md, docs/accuracy_matrix.png and benchmarks/results/accuracy_matrix.json:
-the search-range matrix of the shipped weights (``hsm_bench accuracy --search-ranges ...``).
+"""Regenerate docs/accuracy.md, docs/accuracy_matrix.png and benchmarks/results/accuracy_matrix.json
+and accuracy_real.json: the shipped weights on real pairs with ground truth (Middlebury and ETH3D
+folders, motorcycle) and the synthetic search-range matrix (``hsm_bench accuracy --search-ranges ...``).
 
-    .venv/bin/python scripts/accuracy_doc.py [--weights W] [--frames 2] [--compare OLD.json LABEL]
+    .venv/bin/python scripts/accuracy_doc.py [--weights W] [--frames 2] [--real DIR]
+        [--compare OLD.json LABEL] [--reuse] [--reuse-real]
 
-``--compare`` adds the stage-3 table of an earlier matrix JSON (e.g. other weights) beside it.
-Every number in the document comes from the JSON files it names.
+``--real`` (default ../shared/real beside the repository) holds middlebury/ and eth3d/ in the
+plain-folder layout. ``--reuse`` / ``--reuse-real`` write the document from the stored synthetic /
+real JSON instead of measuring again. ``--compare`` adds the stage-3 table of an earlier matrix
+JSON (e.g. other weights) beside it. Every number in the document comes from the JSON files it names.
 """
 
 from __future__ import annotations
@@ -16,53 +20,118 @@ import shlex
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from hsm_ros.bench import accuracy
 from hsm_ros.cli.bench import main as hsm_bench
 from hsm_ros.matcher import DEFAULT_WEIGHTS
-from hsm_ros.precision import cpu_flags
+from hsm_ros.precision import cpu_flags, cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "accuracy.md"
 FIGURE = REPO / "docs" / "accuracy_matrix.png"
 RESULT = REPO / "benchmarks" / "results" / "accuracy_matrix.json"
+REAL_RESULT = REPO / "benchmarks" / "results" / "accuracy_real.json"
 RANGES = ("128", "192", "256", "384", "512")
+REAL_RANGES = ("128", "256", "512")
 SIZES = ("768x512", "1280x720", "1536x1024")
+#: Real rows by the start of their name: (the metric their benchmarks report, the stage-3 target %).
+REAL_TARGETS = {"middlebury": ("bad4", 7.0), "eth3d": ("bad2", 6.0), "motorcycle": ("bad4", 8.0)}
+METRIC_NAMES = {"bad2": "bad-2", "bad4": "bad-4", "avgerr": "avgerr"}
 
 
-def cpu_model() -> str:
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.partition(":")[2].strip()
-    return platform.processor() or platform.machine()
+def measured(command: list[str], path: Path, *, reuse: bool) -> dict[str, Any]:
+    """``hsm_bench command``'s JSON report at ``path``, with the minutes it took and the machine
+    it ran on recorded in it; with ``reuse``, the stored report as it is."""
+    if not reuse:
+        started = time.monotonic()
+        if hsm_bench(command) != 0:
+            raise SystemExit(1)
+        report = json.loads(path.read_text())
+        flags = sorted(flag for flag in cpu_flags() if flag.startswith(("avx", "amx")))
+        report["minutes"] = (time.monotonic() - started) / 60
+        report["machine"] = (f"{cpu_model() or platform.processor()}, {platform.platform()}, CPU flags "
+                             f"{' '.join(flags) or 'none of avx/amx'}")
+        path.write_text(json.dumps(report, indent=2) + "\n")
+    return json.loads(path.read_text())
 
 
-def report_minutes(path: Path) -> float:
-    """The minutes the stored run took (recorded with it), for a document written with --reuse."""
-    return float(json.loads(path.read_text()).get("minutes", float("nan")))
+def shown(command: list[str]) -> str:
+    text = " ".join(shlex.quote(part) for part in ["hsm_bench", *command])
+    return text.replace(str(REPO) + "/", "").replace(str(REPO.parent) + "/", "../")
+
+
+def real_rows(report: dict[str, Any]) -> list[tuple[dict[str, Any], str, float]]:
+    """The real rows with their headline metric and target."""
+    rows = []
+    for row in report["rows"]:
+        key = next((key for key in REAL_TARGETS if row["name"].startswith(key)), None)
+        if key is not None:
+            rows.append((row, *REAL_TARGETS[key]))
+    return rows
+
+
+def real_section(report: dict[str, Any], command: list[str]) -> list[str]:
+    """Real images: every method at the defaults, the targets, stage 3 by search range."""
+    lines = ["## Real images", "",
+             "The shipped weights with `hsm_disparity`'s defaults (256 px, full resolution) on real pairs with "
+             "ground truth, never trained on: ../shared/real's Middlebury folder (2005 Reindeer, 2006 Cloth3 and "
+             "Wood2, 2014 Teddy) and ETH3D folder (delivery_area_1l, electro_1s, forest_1s), and scikit-image's "
+             "Middlebury motorcycle; every pixel with ground truth, a missing prediction counted as wrong, SGBM "
+             "searching the same range. Means over each folder's pairs.", "",
+             f"Regenerate: `python scripts/accuracy_doc.py --reuse` measures these again (runs "
+             f"`{shown(command)}`, {report.get('minutes', float('nan')):.0f} min on {report.get('machine', '?')}).",
+             "", "| input | method | bad-2 % | bad-4 % | avgerr px |", "|---|---|---|---|---|"]
+    for row, _, _ in real_rows(report):
+        for method, values in row["cells"]["defaults"].items():
+            lines.append(f"| {row['name']} | {method} | {values['bad2']:.1f} | {values['bad4']:.1f} | "
+                         f"{values['avgerr']:.2f} |")
+    lines += ["", "Targets (stage 3 at the defaults; stage 2 against SGBM in the folder's metric):", "",
+              "| target | measured | met |", "|---|---|---|"]
+    for row, metric, target in real_rows(report):
+        cell = row["cells"]["defaults"]
+        name = row["name"].split(" (")[0].split(",")[0]
+        value = cell["stage 3"][metric]
+        lines.append(f"| {name} stage 3 {METRIC_NAMES[metric]} <= {target:g} % | {value:.1f} % | "
+                     f"{'yes' if value <= target else 'no'} |")
+        stage2, sgbm = cell["stage 2"][metric], cell["SGBM2"][metric]
+        lines.append(f"| {name} stage 2 {METRIC_NAMES[metric]} <= half of SGBM ({sgbm / 2:.1f} %) | {stage2:.1f} % | "
+                     f"{'yes' if stage2 <= sgbm / 2 else 'no'} |")
+    ranges = [str(value) for value in report["search_ranges"]]
+    lines += ["", "Stage 3 by search range (the folder's metric):", "",
+              "| input | metric | " + " | ".join(f"{value} px" for value in ranges) + " |",
+              "|---|---|" + "---|" * len(ranges)]
+    for row, metric, _ in real_rows(report):
+        cells = ["-" if row["cells"][value] is None else f"{row['cells'][value]['stage 3'][metric]:.1f}"
+                 for value in ranges]
+        lines.append(f"| {row['name']} | {METRIC_NAMES[metric]} | " + " | ".join(cells) + " |")
+    return lines + [""]
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
     parser.add_argument("--frames", type=int, default=2)
+    parser.add_argument("--real", type=Path, default=REPO.parent / "shared" / "real")
     parser.add_argument("--compare", nargs=2, metavar=("JSON", "LABEL"))
-    parser.add_argument("--reuse", action="store_true", help="write the document from the existing JSON")
+    parser.add_argument("--reuse", action="store_true", help="write the synthetic matrix from the existing JSON")
+    parser.add_argument("--reuse-real", action="store_true", help="write the real-image rows from the existing JSON")
     args = parser.parse_args()
+    folders = [args.real / name for name in ("middlebury", "eth3d")]
+    if not args.reuse_real and not all(folder.is_dir() for folder in folders):
+        parser.error(f"--real {args.real} must hold middlebury/ and eth3d/ (or pass --reuse-real)")
+    real_command = ["accuracy", "--weights", args.weights, "--search-ranges", *REAL_RANGES, "--sizes",
+                    *(part for folder in folders for part in ("--dataset", str(folder))), "--json", str(REAL_RESULT)]
+    real = measured(real_command, REAL_RESULT, reuse=args.reuse_real)
     command = ["accuracy", "--weights", args.weights, "--search-ranges", *RANGES, "--sizes", *SIZES,
                "--frames", str(args.frames), "--json", str(RESULT), "--figure", str(FIGURE)]
-    started = time.monotonic()
-    if not args.reuse and hsm_bench(command) != 0:
-        return 1
-    minutes = (time.monotonic() - started) / 60 if not args.reuse else report_minutes(RESULT)
-    report = json.loads(RESULT.read_text())
-    if not args.reuse:
-        report["minutes"] = minutes
-        RESULT.write_text(json.dumps(report, indent=2) + "\n")
-    flags = sorted(flag for flag in cpu_flags() if flag.startswith(("avx", "amx")))
-    shown = " ".join(shlex.quote(part) for part in ["hsm_bench", *command]).replace(str(REPO) + "/", "")
+    report = measured(command, RESULT, reuse=args.reuse)
+    minutes = report.get("minutes", float("nan"))
     sections = [
-        "# Accuracy by search range and image size",
+        "# Accuracy",
+        "",
+        *real_section(real, real_command),
+        "## Synthetic scenes by search range and image size",
         "",
         "Stage-3 bad-4 (%, over every pixel with ground truth; a missing prediction counts as wrong) of the "
         "shipped weights at every network search range (`max_disparity`, input_scale 1), on inputs made for "
@@ -80,22 +149,22 @@ def main() -> int:
         f"{report['defaults']['max_disparity']:g}, scale {report['defaults']['scale']:g}). "
         f"{report['frames_per_row']} frame(s), one scene each, per synthetic row.",
         "",
-        f"Regenerate: `python scripts/accuracy_doc.py` (runs `{shown}`, {minutes:.0f} min here). "
-        f"Machine: {cpu_model()}, {platform.platform()}, CPU flags {' '.join(flags) or 'none of avx/amx'}.",
+        f"Regenerate: `python scripts/accuracy_doc.py` (runs `{shown(command)}`, {minutes:.0f} min on "
+        f"{report.get('machine', 'the machine the JSON does not name')}).",
         "",
         "![stage-3 bad-4 by search range](accuracy_matrix.png)",
         "",
-        "## Targets",
+        "### Targets",
         "",
         accuracy.format_targets(report),
         "",
-        "## Tables",
+        "### Tables",
         "",
         accuracy.format_matrix_report(report).rsplit("\n\n| target", 1)[0],
     ]
     if args.compare:
         path, label = args.compare
-        sections += ["", f"## For comparison: {label}", "", f"From `{Path(path).name}`.", "",
+        sections += ["", f"### For comparison: {label}", "", f"From `{Path(path).name}`.", "",
                      accuracy.format_matrix(json.loads(Path(path).read_text()))]
     sections += ["", "Earlier weights trained at 128 px only, and how they were chosen: "
                  "[research/weights_128px.md](research/weights_128px.md).", ""]

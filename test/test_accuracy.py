@@ -80,3 +80,29 @@ def test_the_range_matrix_scores_every_cell_whose_range_covers_the_row(tmp_path)
     assert "| target (stage-3 bad-4) | met |" in tables and "not measured" in tables  # no 1536x1024 row
     accuracy.plot_matrix(report, tmp_path / "matrix.png")
     assert (tmp_path / "matrix.png").stat().st_size > 1000
+
+
+def test_a_dataset_row_scores_its_frames_as_hsm_eval_would(crop, tmp_path):
+    """``hsm_bench accuracy --search-ranges 128 --sizes --dataset FOLDER``: one row for the folder,
+    its frames scored with its benchmark's metrics (generic for a plain folder), no synthetic rows."""
+    import cv2
+
+    from hsm_ros.cli.bench import main as hsm_bench
+
+    for side in ("left", "right", "disparity"):
+        (tmp_path / "real" / side).mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "real" / "left" / "corner.png"), crop.left[..., ::-1])
+    cv2.imwrite(str(tmp_path / "real" / "right" / "corner.png"), crop.right[..., ::-1])
+    np.save(tmp_path / "real" / "disparity" / "corner.npy", crop.ground_truth)
+    assert hsm_bench(["accuracy", "--search-ranges", "128", "--sizes", "--dataset", str(tmp_path / "real"),
+                      "--json", str(tmp_path / "real.json")]) == 0
+    import json
+
+    report = json.loads((tmp_path / "real.json").read_text())
+    rows = report["rows"]
+    assert [row["kind"] for row in rows] == ["dataset", "middlebury"]  # the folder, then motorcycle
+    assert rows[0]["name"].startswith("real (1 pairs, 300x200-300x200)") and rows[0]["benchmark"] == "generic"
+    expected = accuracy.score([crop], StereoMatcher(max_disparity=128), benchmark="generic")
+    for method in ("stage 3", "SGBM2"):
+        assert rows[0]["cells"]["128"][method] == pytest.approx(expected[method], abs=1e-3), method
+    assert hsm_bench(["accuracy", "--dataset", str(tmp_path / "real")]) == 1  # needs --search-ranges

@@ -54,6 +54,7 @@ MODULE_KEYS = {
     # rosdep has no key for mcap alone; mcap-ros2-support (pip) depends on it.
     "mcap": "mcap-ros2-support",
     "mcap_ros2": "mcap-ros2-support",
+    "trimesh": "python3-trimesh",
 }
 RUN_TAGS = ("exec_depend", "depend")
 TEST_TAGS = ("test_depend", "exec_depend", "depend")

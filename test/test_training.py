@@ -14,12 +14,13 @@ import pytest
 import torch
 
 from hsm_ros.checkpoint import load_checkpoint, load_training_state
-from hsm_ros.training.augment import Augmentation, augment_pair, chromatic, mask_rectangle, rigid_jitter
-from hsm_ros.training.data import render_pool
+from hsm_ros.training.augment import (Augmentation, augment_pair, chromatic, draw_scale, mask_rectangle, rigid_jitter,
+                                      sensor_effects)
+from hsm_ros.training.data import SMALLEST_SCENE_DISPARITY, render_pool, scene_max_disparity
 from hsm_ros.training.loss import SCALE_WEIGHTS, multiscale_loss
 from hsm_ros.training.train import TrainConfig, learning_rate_at, recalibrate_batch_norm
 
-NONE = Augmentation(chromatic=False, y_disparity=False, masking=False, scaling=False)
+NONE = Augmentation(chromatic=False, y_disparity=False, masking=False, scaling=False, sensor=False)
 
 
 def _pair(height=80, width=120, seed=0):
@@ -70,7 +71,7 @@ def test_masking_sets_a_rectangle_to_the_mean_colour():
 
 def test_asymmetric_augmentations_touch_only_the_target_view_and_keep_the_ground_truth():
     left, right, disparity = _pair(160, 200)
-    only_target = Augmentation(chromatic=False, scaling=False)
+    only_target = Augmentation(chromatic=False, scaling=False, sensor=False)
     for seed in range(6):
         out_left, out_right, out_disparity = augment_pair(left, right, disparity, crop=(160, 200),
                                                           augmentation=only_target, rng=np.random.default_rng(seed))
@@ -80,7 +81,7 @@ def test_asymmetric_augmentations_touch_only_the_target_view_and_keep_the_ground
 
 def test_chromatic_changes_both_views_each_with_its_own_draw():
     flat = np.full((64, 64, 3), 100, np.uint8)
-    chromatic_only = Augmentation(y_disparity=False, masking=False, scaling=False)
+    chromatic_only = Augmentation(y_disparity=False, masking=False, scaling=False, sensor=False)
     differences = []
     for seed in range(10):
         out_left, out_right, _ = augment_pair(flat, flat, np.zeros((64, 64), np.float32), crop=(64, 64),
@@ -92,7 +93,7 @@ def test_chromatic_changes_both_views_each_with_its_own_draw():
 
 def test_y_disparity_jitters_the_target_view_about_half_the_time():
     left, right, disparity = _pair(100, 100)
-    jitter_only = Augmentation(chromatic=False, masking=False, scaling=False)
+    jitter_only = Augmentation(chromatic=False, masking=False, scaling=False, sensor=False)
     moved = sum(not np.array_equal(augment_pair(left, right, disparity, crop=(100, 100), augmentation=jitter_only,
                                                 rng=np.random.default_rng(seed))[1], right) for seed in range(40))
     assert 10 <= moved <= 30  # p = 0.5
@@ -101,10 +102,49 @@ def test_y_disparity_jitters_the_target_view_about_half_the_time():
 def test_scaling_scales_the_ground_truth():
     left, right, disparity = _pair(100, 100)
     disparity[:] = 10.0
-    scaled_only = Augmentation(chromatic=False, y_disparity=False, masking=False, min_scale=1.2, max_scale=1.2)
+    scaled_only = Augmentation(chromatic=False, y_disparity=False, masking=False, sensor=False, min_scale=1.2,
+                               max_scale=1.2)
     _, _, out = augment_pair(left, right, disparity, crop=(64, 64), augmentation=scaled_only,
                              rng=np.random.default_rng(0))
     assert out.shape == (64, 64) and np.allclose(out, 12.0)
+
+
+def test_sensor_effects_draw_each_view_its_own_camera_within_the_ranges():
+    rng = np.random.default_rng(0)
+    image = rng.uniform(40, 200, (96, 128, 3)).astype(np.float32)
+    augmentation = Augmentation()
+    outputs = [sensor_effects(image, np.random.default_rng(seed), augmentation) for seed in range(60)]
+    assert all(out.dtype == np.float32 and out.shape == image.shape and out.min() >= 0 and out.max() <= 255
+               for out in outputs)
+    # White balance: each channel's gain within 0.85-1.15, away from the vignetted corners.
+    gains = np.array([out[32:64, 48:80].mean(axis=(0, 1)) / image[32:64, 48:80].mean(axis=(0, 1)) for out in outputs])
+    assert gains.min() > 0.8 and gains.max() < 1.2 and np.ptp(gains, axis=1).mean() > 0.05  # per channel
+    # Noise and blur: some draws sharpen nothing and add noise, others smooth.
+    roughness = [float(np.abs(np.diff(out - image, axis=1)).mean()) for out in outputs]
+    assert min(roughness) < 5 < max(roughness)
+    # The two views of a pair get different cameras; the ground truth is untouched.
+    left, right, disparity = _pair(96, 128)
+    sensor_only = Augmentation(chromatic=False, y_disparity=False, masking=False, scaling=False)
+    out_left, out_right, out_disparity = augment_pair(left, left, disparity, crop=(96, 128), augmentation=sensor_only,
+                                                      rng=np.random.default_rng(3))
+    assert not np.array_equal(out_left, out_right)
+    np.testing.assert_array_equal(out_disparity, disparity)
+
+
+def test_range_fill_reaches_the_small_shares_real_scenes_fill_at_the_default_range():
+    """Real scenes at 256 px fill 2-25 % of the range: the drawn share is log-uniform over 2-95 %
+    (as many draws under 14 % as above), and a pool's scenes reach small largest disparities, the
+    only ones the scales [0.225, 1.2] can bring under 25 % of 256 px."""
+    disparity = np.linspace(1.0, 100.0 / 0.99, 200 * 300, dtype=np.float32).reshape(200, 300)
+    unclamped = Augmentation(widest_scales=(1e-3, 1e3))
+    fills = np.array([100.0 * draw_scale(disparity, crop=(16, 16), augmentation=unclamped,
+                                         rng=np.random.default_rng(seed), search_range=256) / 256
+                      for seed in range(400)])
+    assert fills.min() >= 0.02 - 1e-3 and fills.max() <= 0.95 + 1e-3
+    assert 0.42 < (fills < np.sqrt(0.02 * 0.95)).mean() < 0.58 and (fills < 0.25).mean() > 0.55
+    drawn = np.array([scene_max_disparity(np.random.default_rng(seed), 384.0) for seed in range(400)])
+    assert drawn.min() >= SMALLEST_SCENE_DISPARITY and drawn.max() <= 384.0
+    assert 0.3 < (drawn < 0.25 * 256 / 0.67).mean() < 0.7  # fill under 25 % at 256 px in a 512x256 crop of 768x512
 
 
 def test_multiscale_loss_weights_and_mask():
@@ -153,7 +193,8 @@ def test_resume_continues_the_run(tiny_pool, tmp_path):
     assert snapshots == ["step_000002.pt", "step_000003.pt"]
     content = torch.load(tmp_path / "run" / "snapshots" / "step_000003.pt", weights_only=True)
     assert "training_state" not in content and content["metadata"]["iterations"] == 3
-    assert set(metadata["metrics"]) == {"128"} and set(metadata["metrics"]["128"]) == {"1", "2", "3"}
+    # Validated at the training range and at 256 px, the range hsm_disparity and hsm_node search by default.
+    assert set(metadata["metrics"]) == {"128", "256"} and set(metadata["metrics"]["128"]) == {"1", "2", "3"}
     assert metadata["search_ranges"] == [128] and (tmp_path / "run" / "curves.png").is_file()
 
 
@@ -401,7 +442,7 @@ def test_sparse_ground_truth_is_resampled_without_inventing_values():
         if size[0] < 200:  # shrinking keeps the points: nearly every output pixel's footprint holds one
             assert np.isfinite(out[int(size[1] * 30 / 120) + 1:]).mean() > 0.85
     # The scaling augmentation resamples that way too.
-    halve = Augmentation(chromatic=False, y_disparity=False, masking=False, min_scale=0.5, max_scale=0.5)
+    halve = Augmentation(chromatic=False, y_disparity=False, masking=False, sensor=False, min_scale=0.5, max_scale=0.5)
     _, _, out = augment_pair(*_pair(120, 200)[:2], sparse, crop=(60, 100), augmentation=halve,
                              rng=np.random.default_rng(0))
     assert set(out[np.isfinite(out)].tolist()) <= set((sparse[np.isfinite(sparse)] * np.float32(0.5)).tolist())

@@ -139,21 +139,26 @@ def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float
 
 
 def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_ranges: Sequence[int], frames: int,
-                 motorcycle_row: bool = True, progress: bool = True) -> dict[str, Any]:
+                 datasets: Sequence[str] = (), motorcycle_row: bool = True, progress: bool = True
+                 ) -> dict[str, Any]:
     """Per-stage and SGBM scores for every (input, search range) cell.
 
-    Rows: driving scenes at each size, and layered scenes at the first size, made for a largest
-    disparity of ~90 % of each search range (each row names what its frames reach), then the
-    motorcycle pair. Columns: each search range (cells whose range is below the row's
-    largest disparity are left out: those pixels cannot be found), plus ``defaults``, the
-    matcher as ``hsm_disparity`` runs it with no flags.
+    Rows: driving scenes at each of ``sizes``, and layered scenes at the first size, made for a
+    largest disparity of ~90 % of each search range (each row names what its frames reach); then
+    one row per dataset of ``datasets`` (any path ``hsm_eval`` reads; all its frames, scored with
+    its benchmark's metrics; kind "dataset"); then the motorcycle pair. Columns: each search
+    range (cells whose range is below the row's largest disparity are left out: those pixels
+    cannot be found), plus ``defaults``, the matcher as ``hsm_disparity`` runs it with no flags.
     """
     from tqdm import tqdm
 
+    from ..datasets import open_dataset
+
     bad = [value for value in search_ranges if value < 1]
-    if bad or not search_ranges or not sizes or frames < 1:
-        raise ValueError(f"need positive search ranges, at least one size and frames >= 1, got "
-                         f"{list(search_ranges)}, {list(sizes)}, {frames}")
+    if bad or not search_ranges or not (sizes or datasets or motorcycle_row) or frames < 1:
+        raise ValueError(f"need positive search ranges, at least one row and frames >= 1, got "
+                         f"{list(search_ranges)}, sizes {list(sizes)}, datasets {list(datasets)}, {frames}")
+    opened = {path: open_dataset(path) for path in datasets}  # a bad path fails before anything is scored
     matchers = {str(value): StereoMatcher(weights=weights, max_disparity=value) for value in sorted(search_ranges)}
     default = StereoMatcher(weights=weights)  # the library's and CLI's default range and scale
     columns = [*matchers, "defaults"]
@@ -163,15 +168,24 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
             for value in sorted(search_ranges):
                 rows.append({"name": f"{kind} {width}x{height}", "kind": kind, "size": [width, height],
                              "frames": (kind, width, height, SCENE_FILL * value)})
+    for path in datasets:
+        rows.append({"name": f"{Path(path).name}", "kind": "dataset", "size": None, "dataset": path})
     if motorcycle_row:
         rows.append({"name": "motorcycle 741x500", "kind": "middlebury", "size": None, "frames": None})
     cells = sum(1 for row in rows for _ in columns)
     bar = tqdm(total=cells, desc="accuracy matrix", unit="cell", disable=not progress)
     for index, row in enumerate(rows):
-        spec = row.pop("frames")
-        pairs = ([motorcycle()] if spec is None else
-                 scene_frames(spec[0], spec[1], spec[2], largest_disparity=spec[3], count=frames,
-                              seed=MATRIX_SEED + 100 * index))
+        spec, path = row.pop("frames", None), row.pop("dataset", None)
+        if path is not None:
+            pairs, benchmark = list(opened[path].frames()), opened[path].benchmark
+            sizes_seen = sorted({pair.ground_truth.shape[::-1] for pair in pairs})
+            row.update(dataset=path, benchmark=benchmark, pairs=len(pairs))
+            row["name"] += f" ({len(pairs)} pairs, {'-'.join(f'{w}x{h}' for w, h in (sizes_seen[0], sizes_seen[-1]))})"
+        elif spec is None:
+            pairs, benchmark = [motorcycle()], "middlebury"
+        else:
+            pairs, benchmark = scene_frames(spec[0], spec[1], spec[2], largest_disparity=spec[3], count=frames,
+                                            seed=MATRIX_SEED + 100 * index), "generic"
         largest = max(float(np.nanmax(pair.ground_truth)) for pair in pairs)
         row["largest_disparity"] = largest
         row["name"] += f", disparities to {largest:.0f} px"
@@ -181,7 +195,7 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
             if column != "defaults" and int(column) < largest:
                 row["cells"][column] = None
             else:
-                row["cells"][column] = score(pairs, matcher, benchmark="middlebury" if spec is None else "generic")
+                row["cells"][column] = score(pairs, matcher, benchmark=benchmark)
             bar.update(1)
     bar.close()
     return {"weights": weights, "metadata": default.metadata, "search_ranges": sorted(search_ranges),

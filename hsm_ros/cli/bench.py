@@ -89,9 +89,12 @@ def build_parser() -> argparse.ArgumentParser:
                           help="score the search-range matrix instead: driving scenes at each --sizes (and layered "
                                "ones at the first) made for disparities of ~90%% of each range, and motorcycle, at "
                                "every range")
-    accuracy.add_argument("--sizes", type=parse_size, nargs="+", metavar="WxH",
-                          help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024); with "
-                               "--calibrate: the one scene size (default 1280x720)")
+    accuracy.add_argument("--sizes", type=parse_size, nargs="*", metavar="WxH",
+                          help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024; none: no "
+                               "synthetic rows); with --calibrate: the one scene size (default 1280x720)")
+    accuracy.add_argument("--dataset", action="append", default=[], metavar="PATH",
+                          help="with --search-ranges: a row for this dataset too (repeatable; anything hsm_eval "
+                               "reads, e.g. a folder of real pairs with ground truth), all its frames")
     accuracy.add_argument("--calibrate", action="store_true",
                           help="measure the weights' accuracy table instead: bad-4 of every (input scale 1, 0.5, "
                                "0.25; last stage) at each --search-ranges (default 128 256 512), which hsm_node's "
@@ -115,10 +118,12 @@ def accuracy_main(args: argparse.Namespace) -> int:
             return calibrate_main(args, weights)
         if args.output:
             raise ValueError("--output goes with --calibrate")
+        if args.dataset and not args.search_ranges:
+            raise ValueError("--dataset goes with --search-ranges")
         if args.search_ranges:
-            args.sizes = args.sizes or [(768, 512), (1280, 720), (1536, 1024)]
+            args.sizes = [(768, 512), (1280, 720), (1536, 1024)] if args.sizes is None else args.sizes
             report = accuracy.range_matrix(weights, sizes=args.sizes, search_ranges=args.search_ranges,
-                                           frames=args.frames)
+                                           frames=args.frames, datasets=args.dataset)
             if args.figure:
                 accuracy.plot_matrix(report, args.figure)
             return _emit(accuracy.format_matrix_report(report), report, args.json)

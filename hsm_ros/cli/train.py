@@ -38,6 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="first render N training scenes (and 16 validation scenes) into the pool if missing")
     parser.add_argument("--render-size", default="576x288", help="WxH of rendered scenes (default 576x288)")
+    parser.add_argument("--render-mesh-share", type=float, default=0.5, metavar="F",
+                        help="with --render: the share of scenes from the mesh world (solids, shading, shadows, "
+                             "highlights; needs embreex), the rest planar (default 0.5)")
     parser.add_argument("--iterations", type=int, default=3400)
     parser.add_argument("--batch-size", type=int, default=4, help="per process")
     parser.add_argument("--crop", nargs="+", default=["384x192"], metavar="WxH",
@@ -48,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "scaling augmentation fits each scene's disparities to it")
     parser.add_argument("--validation-ranges", type=int, nargs="+", metavar="PX",
                         help="search ranges each validation scores (default: the smallest and largest of "
-                             "--search-ranges)")
+                             "--search-ranges and 256, the range hsm_disparity and hsm_node search by default)")
     parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
                         help="bf16 autocast for the network (softmax, regression and loss in fp32); auto = bf16 on "
                              "CPUs with AMX or AVX-512 BF16, fp32 elsewhere")
@@ -62,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--validate-every", type=int, default=500)
     parser.add_argument("--checkpoint-every", type=float, default=180.0, help="seconds between checkpoints")
     parser.add_argument("--seed", type=int, default=0)
-    for name in ("chromatic", "y-disparity", "masking", "scaling"):
+    for name in ("chromatic", "y-disparity", "masking", "scaling", "sensor"):
         parser.add_argument(f"--no-{name}", action="store_true", help=f"switch off the {name} augmentation")
     parser.add_argument("--init-weights", type=Path, metavar="FILE",
                         help="without RUN/last.pt: start from these weights (e.g. the shipped ones)")
@@ -160,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool is None and not args.dataset:
         print("hsm_train: error: --pool or --dataset is required for training", file=sys.stderr)
         return 2
+    from ..matcher import DEFAULT_MAX_DISPARITY
     from ..precision import cpu_has_fast_bf16
     from ..training.augment import Augmentation
     from ..training.data import render_pool
@@ -168,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
 
     train_pool, validation_pool = (args.pool / "train", args.pool / "validation") if args.pool else (None, None)
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
-                                masking=not args.no_masking, scaling=not args.no_scaling)
+                                masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
     precision = args.precision
     if precision == "auto":
         import torch
@@ -177,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         crops = parse_crops(args.crop)
         render_w, render_h = parse_size(args.render_size)
-        validation_ranges = args.validation_ranges or sorted({min(args.search_ranges), max(args.search_ranges)})
+        if not 0 <= args.render_mesh_share <= 1:
+            raise ValueError(f"--render-mesh-share must be in [0, 1], got {args.render_mesh_share:g}")
+        validation_ranges = args.validation_ranges or sorted({min(args.search_ranges), max(args.search_ranges),
+                                                              DEFAULT_MAX_DISPARITY})
         for option, paths in (("--dataset", args.dataset), ("--validation-dataset", args.validation_dataset)):
             for path in paths:
                 check_dataset_path(path, option=option)
@@ -200,14 +207,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.init_weights is not None and not args.init_weights.is_file():
         print(f"hsm_train: error: --init-weights {args.init_weights} is not a file", file=sys.stderr)
         return 2
+    if not args.validation_dataset:
+        print("hsm_train: warning: no --validation-dataset: synthetic validation cannot see what a recipe does to "
+              "real images; add real pairs with ground truth (at least --validation-dataset skimage:motorcycle)",
+              file=sys.stderr)
     if args.render and args.pool is None:
         print("hsm_train: error: --render needs --pool", file=sys.stderr)
         return 2
     if args.render:
         render_max = args.render_max_disparity or max(args.search_ranges)
-        render_pool(validation_pool, count=16, width=render_w, height=render_h, max_disparity=render_max, seed=1000)
+        render_pool(validation_pool, count=16, width=render_w, height=render_h, max_disparity=render_max, seed=1000,
+                    mesh_share=args.render_mesh_share)
         render_pool(train_pool, count=args.render, width=render_w, height=render_h, max_disparity=render_max,
-                    seed=args.seed)
+                    seed=args.seed, mesh_share=args.render_mesh_share)
     if train_pool is not None and not any(train_pool.glob("*.npz")):
         print(f"hsm_train: error: no rendered pairs in {train_pool} (use --render N)", file=sys.stderr)
         return 1

@@ -1,8 +1,11 @@
-"""The paper's training augmentations (Yang et al. 2019, Sec. 4), each switchable for ablations.
+"""The paper's training augmentations (Yang et al. 2019, Sec. 4) and a camera model, each
+switchable for ablations.
 
 Asymmetric ones touch the two views independently or only the target (right) view, so the
-network learns to match despite real-world calibration and exposure differences. Ground truth
-is only changed by the symmetric scaling and cropping.
+network learns to match despite real-world calibration and exposure differences. The camera
+model (:func:`sensor_effects`, not in the paper) gives each view its own white balance, blur,
+vignetting, noise and JPEG compression: what a real camera adds and a renderer does not. Ground
+truth is only changed by the symmetric scaling and cropping.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ class Augmentation:
     y_disparity: bool = True  # p 0.5: target view moved by up to 2 px and rotated by up to 0.1 degree
     masking: bool = True  # p 0.5: a 50-150 x 50-150 px rectangle of the target view set to its mean colour
     scaling: bool = True  # both views and the ground truth scaled (see augment_pair)
+    sensor: bool = True  # per view: white balance, blur, vignetting, noise, JPEG (see sensor_effects)
     brightness: tuple[float, float] = (0.5, 2.0)
     gamma: tuple[float, float] = (0.8, 1.2)
     contrast: tuple[float, float] = (0.8, 1.2)
@@ -33,10 +37,20 @@ class Augmentation:
     min_scale: float = 0.9
     max_scale: float = 1.1
     #: With a search range: the scene's largest disparity (99th percentile) is scaled to this
-    #: share of the range, drawn uniformly; scales stay in [widest_scales] and fit the crop.
-    range_fill: tuple[float, float] = (0.25, 0.95)
+    #: share of the range, drawn log-uniformly (as many scenes fill 2-14 % as 14-95 %: real scenes
+    #: at the default 256 px fill little of it, motorcycle 23 %, driving mostly under 20 %, ETH3D
+    #: under 10 %); scales stay in [widest_scales] and fit the crop.
+    range_fill: tuple[float, float] = (0.02, 0.95)
     #: The paper's scaling range for high-resolution sets.
     widest_scales: tuple[float, float] = (0.225, 1.2)
+    #: Camera model, each effect drawn per view: gain per channel (white balance), Gaussian blur
+    #: (probability, sigma px), vignetting (probability, darkening at the corners), Gaussian noise
+    #: (probability, sigma in 8-bit levels), JPEG (probability, quality).
+    white_balance: tuple[float, float] = (0.85, 1.15)
+    blur: tuple[float, float, float] = (0.4, 0.3, 1.5)
+    vignetting: tuple[float, float, float] = (0.3, 0.1, 0.5)
+    noise: tuple[float, float, float] = (0.7, 1.0, 8.0)
+    jpeg: tuple[float, float, float] = (0.4, 30.0, 90.0)
 
     def describe(self) -> dict:
         return {key: getattr(self, key) for key in self.__dataclass_fields__}
@@ -50,6 +64,34 @@ def chromatic(image: np.ndarray, rng: np.random.Generator, augmentation: Augment
     mean = values.mean()
     values = (values - mean) * rng.uniform(*augmentation.contrast) + mean
     return np.clip(values * 255.0, 0.0, 255.0)
+
+
+def sensor_effects(image: np.ndarray, rng: np.random.Generator, augmentation: Augmentation) -> np.ndarray:
+    """One camera's imperfections on one view, float32 RGB ``(H, W, 3)`` in [0, 255]: a gain per
+    channel (white balance), then with their probabilities Gaussian blur, vignetting (a radial
+    darkening to ``1 - strength`` at the corners), Gaussian noise and JPEG compression (the way
+    compressed image transport and bags deliver frames)."""
+    values = image * rng.uniform(*augmentation.white_balance, 3).astype(np.float32)
+    chance, low, high = augmentation.blur
+    if rng.uniform() < chance:
+        values = cv2.GaussianBlur(values, (0, 0), sigmaX=float(rng.uniform(low, high)))
+    chance, low, high = augmentation.vignetting
+    if rng.uniform() < chance:
+        height, width = values.shape[:2]
+        rows, columns = np.ogrid[:height, :width]
+        radius = ((rows - (height - 1) / 2) ** 2 + (columns - (width - 1) / 2) ** 2) / (
+            ((height - 1) / 2) ** 2 + ((width - 1) / 2) ** 2)
+        values = values * (1.0 - rng.uniform(low, high) * radius).astype(np.float32)[..., None]
+    chance, low, high = augmentation.noise
+    if rng.uniform() < chance:
+        values = values + rng.normal(0.0, rng.uniform(low, high), values.shape).astype(np.float32)
+    values = np.clip(values, 0.0, 255.0)
+    chance, low, high = augmentation.jpeg
+    if rng.uniform() < chance:
+        quality = int(rng.integers(round(low), round(high) + 1))
+        _, encoded = cv2.imencode(".jpg", np.rint(values).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
+        values = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED).astype(np.float32)
+    return values.astype(np.float32)
 
 
 def rigid_jitter(image: np.ndarray, rng: np.random.Generator, augmentation: Augmentation) -> np.ndarray:
@@ -77,8 +119,10 @@ def draw_scale(disparity: np.ndarray, *, crop: tuple[int, int], augmentation: Au
 
     Without ``search_range``: uniform in ``[min_scale, max_scale]``. With one, the scale that
     brings the scene's largest known disparity (its 99th percentile) to a share drawn from
-    ``range_fill`` of the range, kept in ``widest_scales``: the network sees ranges from barely
-    used to nearly full, whatever disparities the pool was rendered with. (The paper draws from
+    ``range_fill`` of the range (log-uniformly), kept in ``widest_scales``: the network sees
+    ranges from barely used to nearly full, whatever disparities the pool was rendered with (a
+    scene whose largest disparity is far above 2 % of the range, shrunk by the smallest scale,
+    still fills more; the pool's scenes therefore span small largest disparities too). (The paper draws from
     [0.225, 1.2] for its high-resolution sets without tying the draw to the range; tying it lets
     one pool serve every range.) A frame that covers the crop is never shrunk below it; along a
     side where the frame is already smaller than the crop (a 375-row KITTI frame, a 384-row crop)
@@ -91,7 +135,8 @@ def draw_scale(disparity: np.ndarray, *, crop: tuple[int, int], augmentation: Au
         return float(rng.uniform(low, max(low, augmentation.max_scale)))
     known = disparity[np.isfinite(disparity) & (disparity > 0)]
     largest = float(np.percentile(known, 99)) if known.size else float(search_range)
-    wanted = rng.uniform(*augmentation.range_fill) * search_range / max(largest, 1.0)
+    fill = math.exp(rng.uniform(*np.log(augmentation.range_fill)))
+    wanted = fill * search_range / max(largest, 1.0)
     low, high = augmentation.widest_scales
     return float(max(fits, min(max(wanted, low), high)))
 
@@ -181,6 +226,8 @@ def augment_pair(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, 
     if augmentation is not None:
         if augmentation.chromatic:
             left, right = chromatic(left, rng, augmentation), chromatic(right, rng, augmentation)
+        if augmentation.sensor:
+            left, right = sensor_effects(left, rng, augmentation), sensor_effects(right, rng, augmentation)
         if augmentation.y_disparity and rng.uniform() < 0.5:
             right = rigid_jitter(right, rng, augmentation)
         if augmentation.masking and rng.uniform() < 0.5:

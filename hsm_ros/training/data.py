@@ -24,11 +24,48 @@ from .loss import valid_mask
 POOL_BASELINE_M = 0.5
 
 
+#: The smallest largest-disparity (px) of a rendered scene (see :func:`scene_max_disparity`).
+SMALLEST_SCENE_DISPARITY = 8.0
+
+
+def scene_max_disparity(rng: np.random.Generator, max_disparity: float) -> float:
+    """A scene's largest disparity, log-uniform in ``[SMALLEST_SCENE_DISPARITY, max_disparity]``.
+
+    The scaling augmentation fits each scene to a share of the batch's range, but only within
+    the paper's scales [0.225, 1.2] and what the crop needs (at least 0.67 for a 512x256 crop of a
+    768x512 pair): a pool whose scenes all reach the largest range could never fill 2-25 % of a
+    256 px range, the way real scenes at the default range do."""
+    low = min(SMALLEST_SCENE_DISPARITY, max_disparity)
+    return float(math.exp(rng.uniform(math.log(low), math.log(max_disparity))))
+
+
+def render_scene(rng: np.random.Generator, *, width: int, height: int, max_disparity: float,
+                 driving_share: float = 0.2, mesh_share: float = 0.5) -> Frame:
+    """One random training pair: from the mesh world (a ``mesh_share`` of draws; solids, shading,
+    shadows, highlights: :func:`~hsm_ros.mesh_world.render_mesh_pair`) or the planar world,
+    ``driving_share`` of either a street, with its largest disparity drawn by
+    :func:`scene_max_disparity`."""
+    if not 0 <= mesh_share <= 1 or not 0 <= driving_share <= 1:
+        raise ValueError(f"mesh_share and driving_share must be in [0, 1], got {mesh_share}, {driving_share}")
+    driving, largest = rng.uniform() < driving_share, scene_max_disparity(rng, max_disparity)
+    if rng.uniform() < mesh_share:
+        from ..mesh_world import render_mesh_pair  # trimesh and Embree load only where they are used
+
+        return render_mesh_pair(rng, width=width, height=height, max_disparity=largest, driving_share=float(driving))
+    if driving:
+        focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=largest)
+        scene = driving_scene(rng=rng, nearest_m=nearest_m)
+    else:
+        focal_length, baseline = 0.8 * width, POOL_BASELINE_M
+        scene = layered_scene(rng=rng, focal_length=focal_length, baseline=baseline, max_disparity=largest)
+    return scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
+                        noise=float(rng.uniform(0.0, 2.0)), seed=int(rng.integers(1 << 30)))
+
+
 def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, height: int, max_disparity: float,
-                seed: int, driving_share: float = 0.2, progress: bool = True) -> list[Path]:
-    """Render ``count`` scenes to ``directory/scene_<seed>_<i>.npz`` (skipping ones already there,
-    so an interrupted pool resumes). A ``driving_share`` of them are driving scenes, the rest
-    generic layered scenes."""
+                seed: int, driving_share: float = 0.2, mesh_share: float = 0.5, progress: bool = True) -> list[Path]:
+    """Render ``count`` scenes (:func:`render_scene`) to ``directory/scene_<seed>_<i>.npz``
+    (skipping ones already there, so an interrupted pool resumes)."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -37,15 +74,8 @@ def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, he
         paths.append(path)
         if path.exists():
             continue
-        rng = np.random.default_rng([seed, index])
-        if rng.uniform() < driving_share:
-            focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=max_disparity)
-            scene = driving_scene(rng=rng, nearest_m=nearest_m)
-        else:
-            focal_length, baseline = 0.8 * width, POOL_BASELINE_M
-            scene = layered_scene(rng=rng, focal_length=focal_length, baseline=baseline, max_disparity=max_disparity)
-        frame = scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
-                             noise=float(rng.uniform(0.0, 2.0)), seed=int(rng.integers(1 << 30)))
+        frame = render_scene(np.random.default_rng([seed, index]), width=width, height=height,
+                             max_disparity=max_disparity, driving_share=driving_share, mesh_share=mesh_share)
         temporary = path.with_suffix(".tmp.npz")
         np.savez(temporary, left=frame.left, right=frame.right, disparity=frame.ground_truth)
         os.replace(temporary, path)
