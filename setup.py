@@ -40,8 +40,8 @@ setup(
     entry_points={
         "console_scripts": [
             "hsm_disparity = hsm_ros.cli.disparity:main",
-            "hsm_node = hsm_ros.ros.node:main",
-            "hsm_lifecycle_node = hsm_ros.ros.node:lifecycle_main",
+            "hsm_node = hsm_ros.cli.node:main",
+            "hsm_lifecycle_node = hsm_ros.cli.node:lifecycle_main",
             "hsm_bench = hsm_ros.cli.bench:main",
             "hsm_make_bag = hsm_ros.cli.make_bag:main",
             "hsm_replay = hsm_ros.cli.replay:main",

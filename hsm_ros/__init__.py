@@ -4,29 +4,47 @@ Library API (no ROS): :class:`StereoMatcher` for image pairs, :mod:`hsm_ros.mode
 network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.deadline` for the anytime rule
 (:class:`AnytimeRun`, :class:`StageCostEstimator`, :class:`ScaleStagePlanner`) and
 :mod:`hsm_ros.calibration` for a checkpoint's accuracy table.
+
+Each name loads its module on first use (PEP 562), so that a tool that builds no network never
+pays for importing torch.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from .openmp import set_spin_default
 
-set_spin_default()  # before the imports below load torch, and libgomp with it
+set_spin_default()  # before anything loads torch, and libgomp with it
 
-from .calibration import AccuracyTable, AccuracyTableError, find_table
-from .checkpoint import CheckpointError, load_checkpoint, load_network, save_checkpoint
-from .deadline import AnytimeRun, ScaleStagePlanner, StageCostEstimator
-from .matcher import MatchResult, StereoMatcher, network_max_disparity
+#: Public name -> the module that defines it.
+_EXPORTS = {
+    "AccuracyTable": "calibration",
+    "AccuracyTableError": "calibration",
+    "AnytimeRun": "deadline",
+    "CheckpointError": "checkpoint",
+    "MatchResult": "matcher",
+    "ScaleStagePlanner": "deadline",
+    "StageCostEstimator": "deadline",
+    "StereoMatcher": "matcher",
+    "find_table": "calibration",
+    "load_checkpoint": "checkpoint",
+    "load_network": "checkpoint",
+    "network_max_disparity": "matcher",
+    "save_checkpoint": "checkpoint",
+}
 
-__all__ = [
-    "AccuracyTable",
-    "AccuracyTableError",
-    "AnytimeRun",
-    "CheckpointError",
-    "MatchResult",
-    "ScaleStagePlanner",
-    "StageCostEstimator",
-    "StereoMatcher",
-    "find_table",
-    "load_checkpoint",
-    "load_network",
-    "network_max_disparity",
-    "save_checkpoint",
-]
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})

@@ -24,6 +24,7 @@ import torch
 from torch.nn import functional as F
 
 from .checkpoint import load_network
+from .choices import BACKENDS, DEFAULT_MAX_DISPARITY
 from .precision import resolve_precision
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 
@@ -31,14 +32,8 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 #: Where the package keeps its shipped default weights.
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
-#: The search range (input pixels) of the library, ``hsm_disparity`` and ``hsm_node`` when none is
-#: given: one the shipped weights are validated at (see docs/accuracy.md).
-DEFAULT_MAX_DISPARITY = 256
 
 ChannelOrder = Literal["rgb", "bgr"]
-#: How the network is run: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
-#: folded, oneDNN 3D convolutions, channels-last on the CPU); "eager" = the network as trained.
-BACKENDS = ("fast", "eager")
 
 
 @dataclass(frozen=True)

@@ -41,20 +41,44 @@ def cpu_has_fast_bf16(flags: frozenset[str] | None = None) -> bool:
     return any(flag in (cpu_flags() if flags is None else flags) for flag in BF16_CPU_FLAGS)
 
 
+#: oneDNN's bf16 convolutions run on a CPU with every flag of one of these sets; elsewhere they
+#: raise ("mkldnn_convolution: bf16 path needs the cpu support ..."), and torch's other kernels
+#: emulate bf16 about a hundred times slower than fp32.
+BF16_CONVOLUTION_FLAGS = (("avx512bw", "avx512vl", "avx512dq"), ("avx_ne_convert",))
+
+
+def bf16_refusal(flags: frozenset[str] | None = None, model: str | None = None) -> str | None:
+    """Why this CPU cannot run the network in bf16, in one sentence naming the flags it needs and
+    the CPU (``model``, default :func:`cpu_model`); None where it can, or where its flags are
+    unknown (no /proc/cpuinfo flags line, e.g. macOS or an ARM CPU: torch decides there)."""
+    flags = cpu_flags() if flags is None else flags
+    if not flags or any(flags.issuperset(needed) for needed in BF16_CONVOLUTION_FLAGS):
+        return None
+    model = cpu_model() if model is None else model
+    needed = " or ".join(" + ".join(names) for names in BF16_CONVOLUTION_FLAGS)
+    return (f"precision bf16 needs a CPU with {needed} (oneDNN's bf16 convolutions); this one "
+            f"({model or 'model unknown'}) has neither set: use fp32, or auto, which picks fp32 here")
+
+
 #: The precisions the network runs in; "auto" picks per device (:func:`resolve_precision`).
 PRECISIONS = ("auto", "fp32", "bf16", "fp16")
 
 
-def resolve_precision(precision: str, device_type: str, *, flags: frozenset[str] | None = None) -> str:
+def resolve_precision(precision: str, device_type: str, *, flags: frozenset[str] | None = None,
+                      model: str | None = None) -> str:
     """``precision`` for a device of ``device_type`` ("cpu", "cuda", ...): "auto" is fp16 on CUDA,
     bf16 on CPUs with native bf16 arithmetic (see :func:`cpu_has_fast_bf16`), fp32 elsewhere.
-    ValueError for an unknown name, or fp16 off CUDA (CPUs have no fast float16 path)."""
+    ValueError for an unknown name, fp16 off CUDA (CPUs have no fast float16 path), or bf16 on a
+    CPU that cannot run it (:func:`bf16_refusal`; ``flags`` and ``model`` default to this CPU's)."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
     if precision == "auto":
         if device_type == "cuda":
             return "fp16"
-        return "bf16" if device_type == "cpu" and cpu_has_fast_bf16(flags) else "fp32"
+        fast = device_type == "cpu" and cpu_has_fast_bf16(flags) and bf16_refusal(flags, model) is None
+        return "bf16" if fast else "fp32"
     if precision == "fp16" and device_type != "cuda":
         raise ValueError(f"precision fp16 needs a CUDA device, got {device_type}; on the CPU use bf16 (or auto)")
+    if precision == "bf16" and device_type == "cpu" and (refusal := bf16_refusal(flags, model)) is not None:
+        raise ValueError(refusal)
     return precision

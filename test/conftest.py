@@ -11,9 +11,14 @@ import torch
 
 from hsm_ros.checkpoint import load_network
 from hsm_ros.model import HSMNet
+from hsm_ros.precision import bf16_refusal
 from hsm_ros.synthetic import textured_pair
 
-__all__ = ["textured_pair"]  # the tests import it from here
+__all__ = ["requires_bf16", "textured_pair"]  # the tests import them from here
+
+#: For a test that runs the network in bf16 on the CPU: skipped, with the flags it lacks, on a CPU
+#: that cannot (e.g. an AVX2-only EPYC), run on one that can (AVX-512, AMX).
+requires_bf16 = pytest.mark.skipif(bf16_refusal() is not None, reason=bf16_refusal() or "")
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_DIR = Path(os.environ.get("HSM_REFERENCE_DIR", REPO.parent / "shared" / "hsm_reference"))

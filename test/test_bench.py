@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import requires_bf16
 
 from hsm_ros.cli.bench import main
 
@@ -69,6 +70,7 @@ def test_model_benchmark_table_and_json(tmp_path, capsys):
     assert "| 192x128 | fast | fp32 | 3 |" in capsys.readouterr().out
 
 
+@requires_bf16
 def test_model_benchmark_times_each_precision_and_records_the_cpu(tmp_path):
     report_path = tmp_path / "model.json"
     assert main(["model", "--sizes", "192x128", "--repeats", "1", "--warmup", "0", "--precision", "fp32", "bf16",

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from conftest import textured_pair
+from conftest import requires_bf16, textured_pair
 
 from hsm_ros.checkpoint import load_network
 from hsm_ros.matcher import (IMAGENET_MEAN, IMAGENET_STD, StereoMatcher, default_weights_path, network_max_disparity,
@@ -191,13 +191,15 @@ def test_older_checkpoints_are_validated_at_the_range_they_were_trained_at():
 
 
 def test_precision_auto_follows_the_device_and_the_cpu():
-    assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "avx512_bf16"})) == "bf16"
-    assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "amx_bf16"})) == "bf16"
+    avx512 = {"avx2", "avx512f", "avx512bw", "avx512vl", "avx512dq"}
+    assert resolve_precision("auto", "cpu", flags=frozenset({*avx512, "avx512_bf16"})) == "bf16"
+    assert resolve_precision("auto", "cpu", flags=frozenset({*avx512, "amx_bf16"})) == "bf16"
     assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "fma"})) == "fp32"
     assert resolve_precision("auto", "cuda") == "fp16"
-    assert resolve_precision("bf16", "cpu", flags=frozenset()) == "bf16"  # asked for: slow, not wrong
+    assert resolve_precision("bf16", "cpu", flags=frozenset()) == "bf16"  # flags unknown: torch decides
 
 
+@requires_bf16
 @pytest.mark.parametrize("backend", ["fast", "eager"])
 def test_bf16_stays_close_to_fp32_and_leaves_the_callers_network_alone(backend):
     network, metadata = load_network(default_weights_path())

@@ -1,5 +1,5 @@
 """The OpenMP spin default reaches libgomp: it is in the environment when torch is first
-imported, by every hsm_ros entry point, and a user's own choice stands."""
+imported, through every hsm_ros module that imports it, and a user's own choice stands."""
 
 from __future__ import annotations
 
@@ -36,11 +36,11 @@ def spin_count_when_torch_loads(module: str, **environment: str) -> str | None:
     return seen["torch"]
 
 
-@pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.cli.disparity", "hsm_ros.cli.bench",
-                                    "hsm_ros.cli.evaluate", "hsm_ros.cli.train"])
-def test_every_entry_point_sets_the_spin_count_before_torch_loads(module):
+@pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.matcher", "hsm_ros.checkpoint", "hsm_ros.model",
+                                    "hsm_ros.bench.model", "hsm_ros.training.train"])
+def test_every_module_that_loads_torch_sets_the_spin_count_first(module):
     # Bug caught: the default set after the package's imports have loaded torch (libgomp has read
-    # its environment by then), or not set at all.
+    # its environment by then), or not set at all. The tools import these inside main().
     assert spin_count_when_torch_loads(module) == str(SPIN_COUNT)
 
 

@@ -15,14 +15,15 @@ import shutil
 import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 from rclpy.serialization import deserialize_message, serialize_message
-from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
 
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+if TYPE_CHECKING:
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys.store import Typestore
 
 
 class BagError(ValueError):
@@ -57,6 +58,15 @@ class BagMessage:
         return deserialize_message(self.data, message_class(self.msgtype))
 
 
+@cache
+def _typestore() -> Typestore:
+    """The message definitions a written bag records (importing rosbags takes a few tenths of a
+    second: only writers pay it)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
 class BagWriter:
     """Write a rosbag2 bag (directory with metadata.yaml and one .mcap file).
 
@@ -78,6 +88,8 @@ class BagWriter:
         self._connections: dict[str, Any] = {}
 
     def __enter__(self) -> BagWriter:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._staging = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
         # rosbags names the .mcap file after the bag directory: stage under the final name.
@@ -104,7 +116,7 @@ class BagWriter:
         msgtype = msgtype_of(message)
         connection = self._connections.get(topic)
         if connection is None:
-            connection = self._writer.add_connection(topic, msgtype, typestore=TYPESTORE)
+            connection = self._writer.add_connection(topic, msgtype, typestore=_typestore())
             self._connections[topic] = connection
         elif connection.msgtype != msgtype:
             raise BagError(f"topic {topic} holds {connection.msgtype}, not {msgtype}")

@@ -10,9 +10,10 @@ import json
 import sys
 from pathlib import Path
 
-from ..matcher import BACKENDS
+from ..choices import BACKENDS
 from ..precision import PRECISIONS
 from . import parse_size
+from .signals import tool_main
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -231,6 +232,7 @@ def _emit(table: str, report: dict, json_path: Path | None) -> int:
     return 0
 
 
+@tool_main()
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     args.command_line = " ".join(["hsm_bench", *(sys.argv[1:] if argv is None else argv)])  # what a table records

@@ -6,19 +6,20 @@ import argparse
 import sys
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cv2
-import numpy as np
-import torch
-
-from ..checkpoint import CheckpointError
-from ..matcher import BACKENDS, DEFAULT_MAX_DISPARITY, SearchRangeWarning, StereoMatcher
-from ..model import STAGES, HSMNet
+from ..choices import BACKENDS, DEFAULT_MAX_DISPARITY
 from ..precision import PRECISIONS
-from ..visualize import colorize_disparity
+from . import check_precision
+from .signals import tool_main
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..model import STAGES
+
     parser = argparse.ArgumentParser(
         prog="hsm_disparity",
         description="Run HSM on a rectified stereo pair and write one disparity map per stage "
@@ -51,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def read_image(path: Path) -> np.ndarray:
     """An 8-bit image in BGR (or mono) order; 16-bit images keep their upper byte."""
+    import cv2
+    import numpy as np
+
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
     if image is None:
         raise ValueError(f"cannot read image '{path}' (missing, unreadable or not an image)")
@@ -63,8 +67,20 @@ def read_image(path: Path) -> np.ndarray:
     return image
 
 
+@tool_main()
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_precision(parser, args.precision, args.device)
+    import cv2
+    import numpy as np
+    import torch
+
+    from ..checkpoint import CheckpointError
+    from ..matcher import SearchRangeWarning, StereoMatcher
+    from ..model import HSMNet
+    from ..visualize import colorize_disparity
+
     try:
         left, right = read_image(args.left), read_image(args.right)
         if left.shape[:2] != right.shape[:2]:

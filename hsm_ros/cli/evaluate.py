@@ -14,6 +14,8 @@ from pathlib import Path
 
 from ..perturb import PERTURBATIONS
 from ..precision import PRECISIONS
+from . import check_precision
+from .signals import tool_main
 
 DEFAULT_MAX_DISPARITY = 128.0
 
@@ -45,8 +47,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@tool_main()
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_precision(parser, args.precision)
     import torch
 
     from ..checkpoint import CheckpointError

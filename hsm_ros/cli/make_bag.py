@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from . import parse_size
+from .signals import tool_main
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,6 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@tool_main()
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from ..bag.io import BagError

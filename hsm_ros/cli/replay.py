@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from .signals import tool_main
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsm_replay", description=__doc__)
@@ -36,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+@tool_main(interrupted_exit=0)
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     import rclpy
@@ -57,10 +60,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsm_replay: error: {error}", file=sys.stderr)
         return 1
     use_large_data_transport()
-    # Ctrl-C (SIGINT) raises KeyboardInterrupt, handled below, even where the parent left SIGINT
-    # ignored (a background job of a script); rclpy's own handler would shut the context down
-    # under the next publish instead.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # Ctrl-C and SIGTERM raise KeyboardInterrupt (tool_main), handled below; rclpy's own handler
+    # would shut the context down under the next publish instead.
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("hsm_replay")
     bar = tqdm(desc=f"replaying {args.bag.name}", unit="msg")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from . import parse_size
+from .signals import tool_main
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,6 +157,7 @@ def export(args: argparse.Namespace) -> int:
     return 0
 
 
+@tool_main()
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.export_weights is not None:

@@ -12,13 +12,15 @@ import array
 import math
 import sys
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
-from ..matcher import MatchResult
+if TYPE_CHECKING:  # the matcher brings torch, which converting messages needs not
+    from ..matcher import MatchResult
 
 
 def stamped_header(stamp_ns: int, frame_id: str = "camera") -> Header:

@@ -26,6 +26,18 @@
         <transport_id>hsm_ros_udp</transport_id>
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
+      <!-- A new participant announces itself 20 times in its first 2 s (Fast DDS: 5 in 0.5 s).
+           Measured on a loaded 2-core machine: with 5, a process started beside a running one on
+           these transports matched it only at the next periodic announcement (every 3 s) in 4 of
+           10 starts, which delayed hsm_replay's first message by 2-3 s; with 20, in none of 10. -->
+      <builtin>
+        <discovery_config>
+          <initialAnnouncements>
+            <count>20</count>
+            <period><sec>0</sec><nanosec>100000000</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
     </rtps>
   </participant>
 </profiles>

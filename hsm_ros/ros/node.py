@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import gc
 import math
-import signal
 import sys
 import threading
 import time
@@ -905,33 +904,11 @@ class HsmLifecycleNode(HsmBehaviour, LifecycleNode):
         super().destroy_node()
 
 
-def usage(program: str = NODE_NAME) -> str:
-    """``hsm_node --help``: how to run it, its topics and every parameter with its default."""
-    lines = [f"usage: {program} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]", "",
-             "Anytime HSM stereo: subscribes to left/image_rect, right/image_rect (or their /compressed",
-             "topics), left/camera_info and right/camera_info; publishes disparity/stage_1..3, disparity,",
-             "disparity/info, disparity/image, disparity/image_color, confidence, depth, depth/camera_info,",
-             "points2 and /diagnostics (see docs/ros.md).", "", "parameters:"]
-    for spec in PARAMETERS:
-        lines.append(f"  {spec.name} (default {spec.default!r}{', read-only' if spec.read_only else ''}): "
-                     f"{spec.description}")
-    lines.append("  qos_overrides.<topic>.<publisher|subscription>.<reliability|depth|history> (read-only)")
-    return "\n".join(lines)
-
-
 def _run(node_class: type, program: str, args: list[str] | None) -> int:
-    own = (sys.argv[1:] if args is None else args[1:])
-    own = own[: own.index("--ros-args")] if "--ros-args" in own else own
-    if "-h" in own or "--help" in own:
-        print(usage(program))
-        return 0
     use_large_data_transport()
     # rclpy's own SIGINT handler shuts the context down under the worker's feet (its next publish
-    # fails); a KeyboardInterrupt instead lets the node stop its worker first. Installed
-    # explicitly: a background job of a script starts with SIGINT ignored, and Python then keeps it
-    # ignored. SIGTERM (what a launch system sends after SIGINT) ends the node the same way.
-    signal.signal(signal.SIGINT, signal.default_int_handler)
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # fails); the KeyboardInterrupt that hsm_ros.cli.signals raises on SIGINT and SIGTERM instead
+    # lets the node stop its worker first.
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     node = None
     try:
@@ -950,7 +927,7 @@ def _run(node_class: type, program: str, args: list[str] | None) -> int:
 
 
 def main(args: list[str] | None = None) -> int:
-    """``hsm_node [--ros-args ...]``; ``--help`` before any ROS arguments prints :func:`usage`."""
+    """``hsm_node [--ros-args ...]`` (the console script is :func:`hsm_ros.cli.node.main`)."""
     return _run(HsmNode, NODE_NAME, args)
 
 

@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ..matcher import DEFAULT_MAX_DISPARITY
+from ..choices import DEFAULT_MAX_DISPARITY
 from ..precision import PRECISIONS
 from ..sizes import parse_size
 

@@ -1,0 +1,57 @@
+"""``hsm_node`` and ``hsm_lifecycle_node``: ``--help`` before any ROS arguments prints how to run
+the node and every parameter without loading rclpy or torch; anything else runs the node
+(:mod:`hsm_ros.ros.node`)."""
+
+from __future__ import annotations
+
+import sys
+
+from ..ros.parameters import PARAMETERS
+from .signals import tool_main
+
+
+def usage(program: str) -> str:
+    """``hsm_node --help``: how to run it, its topics and every parameter with its default."""
+    lines = [f"usage: {program} [--ros-args [-p NAME:=VALUE ...] [--params-file FILE] [-r FROM:=TO ...]]", "",
+             "Anytime HSM stereo: subscribes to left/image_rect, right/image_rect (or their /compressed",
+             "topics), left/camera_info and right/camera_info; publishes disparity/stage_1..3, disparity,",
+             "disparity/info, disparity/image, disparity/image_color, confidence, depth, depth/camera_info,",
+             "points2 and /diagnostics (see docs/ros.md).", "", "parameters:"]
+    for spec in PARAMETERS:
+        lines.append(f"  {spec.name} (default {spec.default!r}{', read-only' if spec.read_only else ''}): "
+                     f"{spec.description}")
+    lines.append("  qos_overrides.<topic>.<publisher|subscription>.<reliability|depth|history> (read-only)")
+    return "\n".join(lines)
+
+
+def _asks_for_help(args: list[str] | None) -> bool:
+    """``-h`` or ``--help`` among the arguments before ``--ros-args`` (``args`` includes the program)."""
+    own = sys.argv[1:] if args is None else args[1:]
+    own = own[: own.index("--ros-args")] if "--ros-args" in own else own
+    return "-h" in own or "--help" in own
+
+
+@tool_main(interrupted_exit=0)
+def main(args: list[str] | None = None) -> int:
+    """``hsm_node [--ros-args ...]``."""
+    if _asks_for_help(args):
+        print(usage("hsm_node"))
+        return 0
+    from ..ros import node
+
+    return node.main(args)
+
+
+@tool_main(interrupted_exit=0)
+def lifecycle_main(args: list[str] | None = None) -> int:
+    """``hsm_lifecycle_node [--ros-args ...]``: the managed node, driven by lifecycle_msgs services."""
+    if _asks_for_help(args):
+        print(usage("hsm_lifecycle_node"))
+        return 0
+    from ..ros import node
+
+    return node.lifecycle_main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
