@@ -16,8 +16,9 @@
     # max_disparity: Search range in input pixels (rounded up as the published code does: scaled, to
     #   a multiple of 64, at least 128). (range [1, 4096])
     max_disparity: 256
-    # input_scale: Scale the images by this before matching (paper: 1 = F, 0.5 = H, 0.25 = Q);
-    #   disparities are always published at full resolution. (range [0.05, 1.0])
+    # input_scale: Scale the images by this before matching (paper: 1 = F, 0.5 = H, 0.25 = Q; up to
+    #   2 upsamples them, at 4x the cost: see docs/training.md on when that helps); disparities are
+    #   always published at full resolution. (range [0.05, 2.0])
     input_scale: 1.0
     # scale_policy: 'auto': under a deadline, run each frame at the (input scale, last stage) with
     #   the lowest expected error that is predicted to fit, from the weights' accuracy table

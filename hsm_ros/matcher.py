@@ -32,6 +32,9 @@ IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
 #: Where the package keeps its shipped default weights.
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
+#: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
+#: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
+MAX_INPUT_SCALE = 2.0
 
 ChannelOrder = Literal["rgb", "bgr"]
 
@@ -152,7 +155,8 @@ class StereoMatcher:
 
     Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
     ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
-    "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= 1); ``confidence_threshold`` in [0, 1] (pixels
+    "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= :data:`MAX_INPUT_SCALE`;
+    above 1 the images are upsampled); ``confidence_threshold`` in [0, 1] (pixels
     whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel);
     ``precision`` (one of :data:`hsm_ros.precision.PRECISIONS`: "auto" = fp16 on CUDA, bf16 on CPUs with native bf16,
     fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
@@ -200,8 +204,8 @@ class StereoMatcher:
         self.network = network.to(self._dtype)
 
     def _set_search(self, max_disparity: float, scale: float, confidence_threshold: float) -> None:
-        if not 0 < scale <= 1:
-            raise ValueError(f"scale must be in (0, 1], got {scale}")
+        if not 0 < scale <= MAX_INPUT_SCALE:
+            raise ValueError(f"scale must be in (0, {MAX_INPUT_SCALE:g}], got {scale}")
         if not 0 <= confidence_threshold <= 1:
             raise ValueError(f"confidence_threshold must be in [0, 1], got {confidence_threshold}")
         self.network_max_disparity = network_max_disparity(max_disparity, scale)

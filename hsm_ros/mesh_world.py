@@ -109,8 +109,8 @@ class MeshScene:
 
     def render(self, *, width: int, height: int, focal_length: float, baseline: float, z: float = 0.0,
                exposure: tuple[float, float] = (1.0, 1.0), lambertian: bool = False) -> Frame:
-        """The pair (uint8 RGB ``(height, width, 3)``), disparity ``f B / z`` (float32 px, the sky
-        at :data:`~hsm_ros.synthetic.SKY_DEPTH_M`) and the mask of left pixels the right view sees.
+        """The pair (uint8 RGB ``(height, width, 3)``), disparity ``f B / z`` (float32 px; NaN =
+        unknown in the sky) and the mask of left pixels the right view sees (False in the sky).
         ``exposure``: each camera's gain; ``lambertian`` renders every material without specular
         and mirror terms (a pair that warps exactly, for checking the ground truth)."""
         if width < 16 or height < 16 or focal_length <= 0 or baseline <= 0:
@@ -120,6 +120,10 @@ class MeshScene:
         right, _ = self._render_view(width, height, focal_length, np.array([baseline, 0.0, z]), exposure[1],
                                      lambertian)
         disparity = (focal_length * baseline / depth).astype(np.float32)
+        # The sky has no ground truth (NaN), as in real datasets: supervised at ~0 px, its smooth
+        # gradient taught "textureless means far" (12 fine-tuning steps on sky-supervised mesh
+        # scenes took motorcycle's stage 2 from 26.6 to 47.6 % bad-4; unknown sky: 26.0 %).
+        disparity[depth >= SKY_DEPTH_M] = np.nan
         return Frame(name=f"mesh z={z:g}m", left=left, right=right, ground_truth=disparity,
                      nonoccluded=self._seen_from(np.array([baseline, 0.0, z]), depth, focal_length, disparity),
                      focal_length=focal_length, baseline=baseline)

@@ -53,14 +53,16 @@ def test_pad_and_crop_round_trip(random_network):
         assert result.max_disparity == 128 and result.compute_time_s <= result.latency_s
 
 
-def test_scale_returns_input_resolution_and_pixel_units(random_network):
-    """At scale 0.5 the result is the half-size image's result, upsampled and doubled."""
+@pytest.mark.parametrize("scale", [0.5, 2.0])
+def test_scale_returns_input_resolution_and_pixel_units(random_network, scale):
+    """At scale 0.5 the result is the half-size image's result, upsampled and doubled; at scale 2
+    (upsampled input, for sub-pixel precision) the double-size image's, shrunk and halved."""
     left, right = textured_pair(256, 320, shift=10, seed=4)
-    half = StereoMatcher(network=random_network, max_disparity=256, scale=0.5)
-    results = list(half.stages(left, right))
-
-    small_left, small_right = (
-        np.clip(cv2.resize(image.astype(np.float32), (160, 128), interpolation=cv2.INTER_CUBIC).round(), 0, 255)
+    scaled = StereoMatcher(network=random_network, max_disparity=256, scale=scale)
+    results = list(scaled.stages(left, right))
+    size = (round(320 * scale), round(256 * scale))
+    resized_left, resized_right = (
+        np.clip(cv2.resize(image.astype(np.float32), size, interpolation=cv2.INTER_CUBIC).round(), 0, 255)
         .astype(np.uint8)
         for image in (left, right)
     )
@@ -129,8 +131,8 @@ def test_bad_images_are_rejected(random_network, left, right, message):
 
 def test_bad_settings_are_rejected(random_network):
     image = np.zeros((64, 64, 3), np.uint8)
-    with pytest.raises(ValueError, match="scale"):
-        StereoMatcher(network=random_network, scale=2)
+    with pytest.raises(ValueError, match=r"scale must be in \(0, 2\], got 2.5"):
+        StereoMatcher(network=random_network, scale=2.5)
     for threshold in (-0.1, 1.5):
         with pytest.raises(ValueError, match="confidence_threshold"):
             StereoMatcher(network=random_network, confidence_threshold=threshold)

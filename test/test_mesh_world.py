@@ -71,6 +71,8 @@ def test_the_occlusion_mask_is_the_band_a_box_hides_from_the_right_camera(scenes
         frame = scene.render(**SIZE, focal_length=FOCAL, baseline=BASELINE)
         depth = FOCAL * BASELINE / frame.ground_truth
         assert 0.01 < 1 - frame.nonoccluded[depth < 1000].mean() < 0.5  # occlusions exist, but not everywhere
+        assert not frame.nonoccluded[np.isnan(frame.ground_truth)].any()  # the sky: unknown, never "seen"
+    assert np.isnan(frame.ground_truth[:20]).mean() > 0.5  # the street's sky has no ground truth
 
 
 def test_highlights_differ_between_the_views_and_lambertian_pixels_do_not():
@@ -96,7 +98,7 @@ def test_deterministic_given_a_seed_and_filled_to_the_asked_disparity():
     assert not np.array_equal(one.left, other.left)
     for frame in (one, other):
         assert frame.left.dtype == np.uint8 and frame.left.shape == (192, 256, 3)
-        assert 0.4 * 48 < np.percentile(frame.ground_truth, 99) and frame.ground_truth.max() <= 48 * 1.05
+        assert 0.4 * 48 < np.nanpercentile(frame.ground_truth, 99) and np.nanmax(frame.ground_truth) <= 48 * 1.05
 
 
 def test_bad_materials_and_rigs_are_refused():

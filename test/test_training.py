@@ -14,6 +14,7 @@ import pytest
 import torch
 
 from hsm_ros.checkpoint import load_checkpoint, load_training_state
+from hsm_ros.matcher import DEFAULT_WEIGHTS
 from hsm_ros.training.augment import (Augmentation, augment_pair, chromatic, draw_scale, mask_rectangle, rigid_jitter,
                                       sensor_effects)
 from hsm_ros.training.data import SMALLEST_SCENE_DISPARITY, render_pool, scene_max_disparity
@@ -584,3 +585,30 @@ def test_bad_dataset_options_are_refused_up_front(layouts, tmp_path, bad, named)
                            "1", "--crop", "128x128", *arguments], capture_output=True, text=True, timeout=300)
     assert done.returncode == 2 and named.format(**values) in done.stderr, done.stderr
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weights shipped")
+def test_a_short_fine_tune_from_the_shipped_weights_keeps_motorcycle_at_the_default_range(tmp_path):
+    """scripts/train_real.sh's fine-tune, shortened (12 steps of batch 2, a small mixed pool):
+    motorcycle at 256 px, what hsm_disparity searches by default, moves by at most a point at
+    stage 3. Batch-norm running statistics following small batches instead took it from 10.7 %
+    to 98 % in 30 steps with the weights themselves unchanged (learning rate 1e-12)."""
+    from hsm_ros.bench.accuracy import motorcycle, score
+    from hsm_ros.matcher import StereoMatcher
+
+    run = tmp_path / "run"
+    done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(run), "--pool", str(tmp_path / "pool"),
+                           "--render", "8", "--render-size", "448x320", "--init-weights", str(DEFAULT_WEIGHTS),
+                           "--iterations", "12", "--batch-size", "2", "--crop", "384x256",
+                           "--search-ranges", "128", "192", "256", "--validation-ranges", "256",
+                           "--learning-rate", "1e-4", "--validate-every", "12",
+                           "--validation-dataset", "skimage:motorcycle", "--validation-frames", "1"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    state = load_training_state(run / "last.pt")
+    (step, entries), = state["history"]["dataset_validation"]
+    tuned = entries["skimage:motorcycle"]["results"]["256"]["3"]["all"]["bad4"]
+    shipped = score([motorcycle()], StereoMatcher(max_disparity=256), benchmark="middlebury", sgbm=False)
+    assert step == 12 and abs(tuned - shipped["stage 3"]["bad4"]) <= 1.0, (tuned, shipped["stage 3"]["bad4"])
+    _, metadata = load_checkpoint(run / "last.pt")
+    assert metadata["batch_norm"] == "frozen"

@@ -70,6 +70,10 @@ def build_parser() -> argparse.ArgumentParser:
         parser.add_argument(f"--no-{name}", action="store_true", help=f"switch off the {name} augmentation")
     parser.add_argument("--init-weights", type=Path, metavar="FILE",
                         help="without RUN/last.pt: start from these weights (e.g. the shipped ones)")
+    parser.add_argument("--batch-norm", choices=("auto", "train", "frozen"), default="auto",
+                        help="train: batch statistics, running statistics updated (the paper's training); frozen: "
+                             "the weights' running statistics kept and used (fine-tuning with small batches); auto "
+                             "(default): frozen with --init-weights, train otherwise")
     parser.add_argument("--export-weights", type=Path, metavar="FILE",
                         help="write RUN/last.pt's weights and metadata (no training state) to FILE and stop")
     parser.add_argument("--snapshot", type=int, metavar="STEP",
@@ -202,7 +206,9 @@ def main(argv: list[str] | None = None) -> int:
                              learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
                              augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
                              validate_every=args.validate_every, seed=args.seed,
-                             rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights)
+                             rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights,
+                             batch_norm=(("frozen" if args.init_weights else "train") if args.batch_norm == "auto"
+                                         else args.batch_norm))
     except (argparse.ArgumentTypeError, ValueError) as error:
         print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2

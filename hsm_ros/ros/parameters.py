@@ -38,7 +38,8 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("max_disparity", DEFAULT_MAX_DISPARITY, "Search range in input pixels (rounded up as the published code does: "
                   "scaled, to a multiple of 64, at least 128).", 1, 4096),
     ParameterSpec("input_scale", 1.0, "Scale the images by this before matching (paper: 1 = F, 0.5 = H, "
-                  "0.25 = Q); disparities are always published at full resolution.", 0.05, 1.0),
+                  "0.25 = Q; up to 2 upsamples them, at 4x the cost: see docs/training.md on when that helps); "
+                  "disparities are always published at full resolution.", 0.05, 2.0),
     ParameterSpec("scale_policy", "auto", "'auto': under a deadline, run each frame at the (input scale, last "
                   "stage) with the lowest expected error that is predicted to fit, from the weights' accuracy table "
                   "(<weights stem>.accuracy.json, made by hsm_bench accuracy --calibrate; shipped for the default "

@@ -38,6 +38,8 @@ LAST = "last.pt"
 PRECISIONS = ("fp32", "bf16")
 #: Sub-directory of the run with a weights-only checkpoint per validation.
 SNAPSHOTS = "snapshots"
+#: What batch normalisation does while training (see :attr:`TrainConfig.batch_norm`).
+BATCH_NORM_MODES = ("train", "frozen")
 
 
 @dataclass(kw_only=True)
@@ -83,8 +85,16 @@ class TrainConfig:
     seed: int = 0
     rank_weights_dir: Path | None = None  # also save each rank's final weights (DDP check)
     init_weights: Path | None = None  # start a new run from these weights (fresh optimizer, step 0)
+    #: "train": batch statistics normalise each batch and the running statistics follow them (the
+    #: paper's training); "frozen": the running statistics the weights came with normalise every
+    #: batch and stay as they are (the affine parameters still learn). Fine-tuning wants
+    #: "frozen": 30 steps of batch 2 at a learning rate of 1e-12, the weights unchanged, took
+    #: motorcycle at 256 px from 10.7 % to 98.3 % stage-3 bad-4 through the running statistics alone.
+    batch_norm: str = "train"
 
     def __post_init__(self) -> None:
+        if self.batch_norm not in BATCH_NORM_MODES:
+            raise ValueError(f"batch_norm must be one of {', '.join(BATCH_NORM_MODES)}, got {self.batch_norm!r}")
         for name in ("search_ranges", "validation_ranges"):
             ranges = getattr(self, name)
             if not ranges or any(value < MIN_SIZE or value % SIZE_MULTIPLE for value in ranges):
@@ -139,6 +149,16 @@ def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *
     dataset.epoch = epoch
     return DataLoader(dataset, batch_sampler=CropBatchSampler(sampler, batch_size=batch_size, crops=crops, seed=seed,
                                                               search_ranges=search_ranges, epoch=epoch))
+
+
+def set_training_mode(network: nn.Module, *, batch_norm: str) -> None:
+    """``network`` in training mode, its batch-norm layers in eval mode where ``batch_norm`` is
+    "frozen" (see :attr:`TrainConfig.batch_norm`)."""
+    network.train()
+    if batch_norm == "frozen":
+        for module in network.modules():
+            if isinstance(module, nn.modules.batchnorm._BatchNorm):
+                module.eval()
 
 
 def recalibrate_batch_norm(network: HSMNet, dataset: StereoPool, *, crops: tuple[Crop, ...], batches: int,
@@ -373,7 +393,8 @@ class Trainer:
             "iterations": self.step, "batch_size": config.batch_size * self.world_size,
             "crops": [list(crop) for crop in config.crops],
             "search_ranges": list(config.search_ranges), "validation_ranges": list(config.validation_ranges),
-            "precision": config.precision, "initialised_from": history.get("initialised_from"),
+            "precision": config.precision, "batch_norm": config.batch_norm,
+            "initialised_from": history.get("initialised_from"),
             "learning_rate": config.learning_rate,
             "learning_rate_milestones": list(config.learning_rate_milestones),
             "learning_rate_decay": config.learning_rate_decay,
@@ -461,7 +482,7 @@ class Trainer:
     def run(self) -> Path:
         """Train to ``config.iterations`` (or a stop signal); returns ``out/last.pt``."""
         config = self.config
-        self.network.train()
+        set_training_mode(self.network, batch_norm=config.batch_norm)
         bar = tqdm(total=config.iterations, initial=self.step, desc="training", unit="step",
                    disable=not self.progress or self.rank != 0)
         last_saved = time.monotonic()
@@ -475,6 +496,7 @@ class Trainer:
                     bar.set_postfix(loss=f"{loss:.3f}")
                     if self.rank == 0 and (self.step % config.validate_every == 0 or self.step == config.iterations):
                         self._validate(bar)
+                        set_training_mode(self.network, batch_norm=config.batch_norm)
                     signalled = _on_any_rank(signals.requested, world_size=self.world_size, device=self.device)
                     stopping = signalled or self.step >= config.iterations
                     if self.rank == 0 and (time.monotonic() - last_saved > config.checkpoint_every_s or stopping):
