@@ -383,6 +383,13 @@ def floating_scene(*, rng: np.random.Generator, focal_length: float, baseline: f
     return MeshScene(bodies, _random_sky(rng))
 
 
+def _upright_cylinder(radius: float, height: float, foot: tuple[float, float, float]) -> trimesh.Trimesh:
+    """A vertical cylinder (a pole, a trunk) standing on ``foot`` (x, ground y, z)."""
+    cylinder = trimesh.creation.cylinder(radius=radius, height=height, sections=16)
+    cylinder.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))
+    return cylinder.apply_translation([foot[0], foot[1] - height / 2, foot[2]])
+
+
 def _vehicle(rng: np.random.Generator, x: float, z: float, ground: float) -> list[Body]:
     length, width_m, height = rng.uniform(3.6, 5.0), rng.uniform(1.6, 2.0), rng.uniform(1.3, 1.8)
     paint = Material(pattern="flat", tint=tuple(rng.uniform(0.1, 1.4, 3)), specular=float(rng.uniform(0.3, 1.0)),
@@ -441,9 +448,7 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
     for _ in range(num_poles):
         z, x = nearest_m + (length_m - nearest_m) * rng.uniform(), rng.choice([-1, 1]) * rng.uniform(6.3, 7.5)
         height = rng.uniform(2.5, 7.0)
-        pole = trimesh.creation.cylinder(radius=rng.uniform(0.03, 0.1), height=height, sections=16)
-        pole.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))
-        bodies.append(Body(pole.apply_translation([x, ground - height / 2, z]),
+        bodies.append(Body(_upright_cylinder(rng.uniform(0.03, 0.1), height, (x, ground, z)),
                            Material(pattern="flat", tint=tuple(rng.uniform(0.3, 0.9) * np.ones(3)), specular=0.5,
                                     shininess=60.0), smooth=True))
         if rng.uniform() < 0.5:
@@ -455,9 +460,7 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
     for _ in range(num_trees):
         z, x = nearest_m + (length_m - nearest_m) * rng.uniform(), rng.choice([-1, 1]) * rng.uniform(7.0, 11.0)
         height = rng.uniform(3.0, 8.0)
-        trunk = trimesh.creation.cylinder(radius=rng.uniform(0.1, 0.3), height=height, sections=16)
-        trunk.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]))
-        bodies.append(Body(trunk.apply_translation([x, ground - height / 2, z]),
+        bodies.append(Body(_upright_cylinder(rng.uniform(0.1, 0.3), height, (x, ground, z)),
                            Material(texture="brick.png", texel_m=0.01, tint=(0.45, 0.32, 0.22)), smooth=True))
         crown, _ = random_shape(np.random.default_rng(rng.integers(1 << 30)), height * 0.6)
         leaves = Material(texture="grass.png", texel_m=0.004, tint=tuple(rng.uniform(0.4, 0.9) * np.array([0.6, 1.0, 0.5])))

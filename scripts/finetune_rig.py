@@ -138,7 +138,8 @@ def experiment(name: str, *, work: Path, steps: int, batch_size: int, learning_r
     train_s = run([str(BIN / "hsm_train"), "--out", str(run_dir), *datasets, *validation,
                    "--init-weights", str(SHIPPED), "--iterations", str(steps), "--batch-size", str(batch_size),
                    "--crop", *crops, "--search-ranges", str(search_range), "--validation-ranges", str(search_range),
-                   "--learning-rate", str(learning_rate), "--validate-every", str(max(1, steps // 2))], log)
+                   "--learning-rate", str(learning_rate), "--validate-every", str(max(1, steps // 2)),
+                   "--batch-norm", "train"], log)
     run([str(BIN / "hsm_train"), "--out", str(run_dir), "--export-weights", str(exported), *datasets,
          "--recalibrate-batch-norm", "25", "--batch-size", "4", "--crop", crops[0], "--search-ranges",
          str(search_range), "--validated-ranges", str(search_range)], log)
