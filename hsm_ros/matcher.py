@@ -92,6 +92,19 @@ class SearchRangeWarning(UserWarning):
     """The matcher searches a range its weights were not validated at."""
 
 
+class SlowBackendWarning(UserWarning):
+    """The matcher runs a combination of backend and precision far slower than the default."""
+
+
+def backend_warning(backend: str, precision: str, device_type: str) -> str | None:
+    """Why ``backend`` in ``precision`` on ``device_type`` is far slower than the default, or None."""
+    if backend == "eager" and precision == "bf16" and device_type == "cpu":
+        return ("backend 'eager' in bf16 on the CPU can be over a hundred times slower than the default (one "
+                "hsm_disparity run took 343 s instead of 2.5 s on a 2-core AMD EPYC): for bf16 use backend 'fast' "
+                "(the default)")
+    return None
+
+
 def validated_search_ranges(metadata: Mapping[str, Any]) -> tuple[int, ...] | None:
     """The network search ranges (px) a checkpoint's weights are known to work at: the ranges its
     accuracy matrix validated, else the ranges it was trained at; None where it says neither
@@ -185,6 +198,10 @@ class StereoMatcher:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         self.device = parse_device(device)
         self.precision = resolve_precision(precision, self.device.type)
+        #: Why this backend and precision are far slower than the default, or None.
+        self.backend_warning = backend_warning(backend, self.precision, self.device.type)
+        if self.backend_warning is not None:
+            warnings.warn(self.backend_warning, SlowBackendWarning, stacklevel=2)
         if weights is not None and network is not None:
             raise ValueError("pass weights or network, not both")
         if metadata is not None and network is None:

@@ -9,6 +9,7 @@ import torch
 from conftest import requires_bf16, textured_pair
 
 from hsm_ros.checkpoint import load_network
+from hsm_ros.matcher import SlowBackendWarning, backend_warning
 from hsm_ros.matcher import (IMAGENET_MEAN, IMAGENET_STD, StereoMatcher, default_weights_path, network_max_disparity,
                              padded_size)
 from hsm_ros.precision import resolve_precision
@@ -215,3 +216,16 @@ def test_bf16_stays_close_to_fp32_and_leaves_the_callers_network_alone(backend):
         assert np.mean(difference) < 0.3 and np.percentile(difference, 99) < 2.0, (
             f"stage {a.stage}: mean {np.mean(difference):.3f}, p99 {np.percentile(difference, 99):.3f} px")
         assert 0 < np.mean(difference), "bf16 gave the fp32 result: it did not run in bf16"
+
+
+def test_the_eager_backend_in_bf16_on_the_cpu_is_named_slow():
+    assert "backend 'fast' (the default)" in backend_warning("eager", "bf16", "cpu")
+    assert all(backend_warning(backend, precision, device) is None for backend, precision, device in (
+        ("fast", "bf16", "cpu"), ("eager", "fp32", "cpu"), ("eager", "bf16", "cuda"), ("eager", "fp16", "cuda")))
+
+
+@requires_bf16
+def test_an_eager_bf16_matcher_warns_at_construction(random_network):
+    with pytest.warns(SlowBackendWarning, match="over a hundred times slower"):
+        matcher = StereoMatcher(network=random_network, precision="bf16", backend="eager")
+    assert matcher.backend_warning is not None
