@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -89,3 +90,23 @@ def test_calibrate_scores_each_scale_as_hsm_bench_accuracy_does(tmp_path, capsys
 def test_calibrate_needs_one_size(capsys):
     assert main(["accuracy", "--calibrate", "--sizes", "256x128", "320x192"]) == 1
     assert "one --sizes" in capsys.readouterr().err
+
+
+def test_calibrate_on_the_users_own_frames(tmp_path, capsys):
+    """--dataset: the table comes from the given pairs alone, each entry score() over them."""
+    frame = accuracy.scene_frames("driving", 256, 128, largest_disparity=50, count=1, seed=3)[0]
+    for folder, image in (("left", frame.left), ("right", frame.right)):
+        (tmp_path / "own" / folder).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / "own" / folder / "a.png"), image[:, :, ::-1])
+    (tmp_path / "own" / "disparity").mkdir()
+    np.save(tmp_path / "own" / "disparity" / "a.npy", frame.ground_truth)
+    output = tmp_path / "table.json"
+    assert main(["accuracy", "--calibrate", "--dataset", str(tmp_path / "own"), "--search-ranges", "64",
+                 "--sizes", "256x128", "--frames", "1", "--output", str(output)]) == 0  # sizes, frames: unused
+    table = AccuracyTable.load(output, weights=DEFAULT_WEIGHTS)
+    assert table.inputs.startswith(f"1 pairs of {tmp_path / 'own'} at every search range")
+    [(own, benchmark)] = accuracy.dataset_frames([str(tmp_path / "own")])
+    expected = accuracy.score([own], StereoMatcher(max_disparity=64, scale=0.5), benchmark=benchmark, sgbm=False)
+    assert table.errors[64][(0.5, 3)] == pytest.approx(expected["stage 3"]["bad4"])
+    assert main(["accuracy", "--calibrate", "--dataset", str(tmp_path / "nothing")]) == 1
+    assert "nothing" in capsys.readouterr().err

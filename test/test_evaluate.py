@@ -40,3 +40,12 @@ def test_sgbm_is_a_real_anchor_on_the_synthetic_scene():
 def test_bad_bag(tmp_path, capsys):
     assert main([str(tmp_path / "absent"), "--random-weights"]) == 1
     assert "no such bag" in capsys.readouterr().err
+
+
+def test_without_a_hint_the_search_range_is_the_products_default(tmp_path, capsys):
+    """A bag gives no search-range hint: hsm_eval then scores at what hsm_node runs by default."""
+    from hsm_ros.choices import DEFAULT_MAX_DISPARITY
+
+    out = tmp_path / "eval"
+    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1"]) == 0
+    assert json.loads((out / "report.json").read_text())["max_disparity"] == DEFAULT_MAX_DISPARITY == 256

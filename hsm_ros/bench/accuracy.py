@@ -328,12 +328,23 @@ def calibration_frames(*, size: tuple[int, int], search_range: int, frames: int,
     return pairs
 
 
+def dataset_frames(paths: Sequence[str]) -> list[tuple[Frame, Benchmark]]:
+    """Every frame of each dataset at ``paths`` (anything ``hsm_eval`` reads), with its
+    benchmark's scoring; a path that is no dataset fails before any frame is read."""
+    from ..datasets import open_dataset
+
+    opened = [open_dataset(path) for path in paths]
+    return [(frame, dataset.benchmark) for dataset in opened for frame in dataset.frames()]
+
+
 def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, int], frames: int,
               scales: Sequence[float] = CALIBRATION_SCALES, metric: str = "bad4", motorcycle_pair: bool = True,
-              command: str = "", progress: bool = True) -> AccuracyTable:
-    """The accuracy table of ``weights``: the mean ``metric`` of every (scale, stage) over
-    :func:`calibration_frames` at each search range, with the precision ``auto`` resolves to here
-    (what the node runs by default)."""
+              datasets: Sequence[str] = (), command: str = "", progress: bool = True) -> AccuracyTable:
+    """The accuracy table of ``weights``: the mean ``metric`` of every (scale, stage) at each
+    search range over the frames of ``datasets`` (the user's own pairs with ground truth, the same
+    frames at every range) or, without any, over :func:`calibration_frames` (``size``, ``frames``
+    and ``motorcycle_pair`` choose those), with the precision ``auto`` resolves to here (what the
+    node runs by default)."""
     from tqdm import tqdm
 
     if not search_ranges or min(search_ranges) < 1 or frames < 1 or not scales:
@@ -342,12 +353,15 @@ def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, in
     bad = [scale for scale in scales if not 0 < scale <= 1]
     if bad:
         raise ValueError(f"scales must be in (0, 1], got {bad}")
+    own = dataset_frames(datasets)
+    if datasets and not own:
+        raise ValueError(f"the datasets {list(datasets)} have no frames")
     base = StereoMatcher(weights=weights)
     errors: dict[int, dict[tuple[float, int], float]] = {}
     bar = tqdm(total=len(search_ranges) * len(scales), desc="calibration", unit="cell", disable=not progress)
     for search_range in sorted(search_ranges):
-        pairs = calibration_frames(size=size, search_range=search_range, frames=frames,
-                                   motorcycle_pair=motorcycle_pair)
+        pairs = own or calibration_frames(size=size, search_range=search_range, frames=frames,
+                                          motorcycle_pair=motorcycle_pair)
         errors[search_range] = {}
         for scale in scales:
             with warnings.catch_warnings():
@@ -360,10 +374,11 @@ def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, in
             bar.update(1)
     bar.close()
     width, height = size
-    inputs = (f"{frames} driving and {max(1, frames // 2)} layered synthetic scenes at {width}x{height} per search "
+    inputs = (f"{len(own)} pairs of {', '.join(datasets)} at every search range" if own else
+              f"{frames} driving and {max(1, frames // 2)} layered synthetic scenes at {width}x{height} per search "
               f"range, made for disparities to {SCENE_FILL:.0%} of it" + (", and Middlebury motorcycle" if
-                                                                          motorcycle_pair else "")
-              + f"; {base.precision}, every ground-truth pixel, mean over frames")
+                                                                          motorcycle_pair else ""))
+    inputs += f"; {base.precision}, every ground-truth pixel, mean over frames"
     return AccuracyTable(weights_sha256=file_sha256(weights), metric=metric, errors=errors, inputs=inputs,
                          command=command)
 

@@ -94,12 +94,15 @@ def build_parser() -> argparse.ArgumentParser:
                           help="with --search-ranges: scene sizes (default 768x512 1280x720 1536x1024; none: no "
                                "synthetic rows); with --calibrate: the one scene size (default 1280x720)")
     accuracy.add_argument("--dataset", action="append", default=[], metavar="PATH",
-                          help="with --search-ranges: a row for this dataset too (repeatable; anything hsm_eval "
-                               "reads, e.g. a folder of real pairs with ground truth), all its frames")
+                          help="your own pairs with ground truth (repeatable; anything hsm_eval reads, e.g. a folder "
+                               "of left/, right/, disparity/), all their frames: with --search-ranges a row for each; "
+                               "with --calibrate the table is measured on them alone instead of synthetic scenes "
+                               "and motorcycle, so that scale_policy auto ranks its choices by your camera's images")
     accuracy.add_argument("--calibrate", action="store_true",
                           help="measure the weights' accuracy table instead: bad-4 of every (input scale 1, 0.5, "
-                               "0.25; last stage) at each --search-ranges (default 128 256 512), which hsm_node's "
-                               "scale_policy auto ranks its choices by; written beside the weights (see --output)")
+                               "0.25; last stage) at each --search-ranges (default 128 256 512) on synthetic scenes "
+                               "and motorcycle, or on --dataset, which hsm_node's scale_policy auto ranks its choices "
+                               "by; written beside the weights (see --output)")
     accuracy.add_argument("--output", type=Path,
                           help="with --calibrate: where to write the table (default: beside the weights, "
                                "<stem>.accuracy.json, where hsm_node finds it)")
@@ -120,7 +123,7 @@ def accuracy_main(args: argparse.Namespace) -> int:
         if args.output:
             raise ValueError("--output goes with --calibrate")
         if args.dataset and not args.search_ranges:
-            raise ValueError("--dataset goes with --search-ranges")
+            raise ValueError("--dataset goes with --search-ranges or --calibrate")
         if args.search_ranges:
             args.sizes = [(768, 512), (1280, 720), (1536, 1024)] if args.sizes is None else args.sizes
             report = accuracy.range_matrix(weights, sizes=args.sizes, search_ranges=args.search_ranges,
@@ -143,7 +146,7 @@ def calibrate_main(args: argparse.Namespace, weights: str) -> int:
     if len(sizes) != 1:
         raise ValueError(f"--calibrate takes one --sizes, got {len(sizes)}")
     table = accuracy.calibrate(weights, search_ranges=args.search_ranges or [128, 256, 512], size=sizes[0],
-                               frames=args.frames, command=args.command_line)
+                               frames=args.frames, datasets=args.dataset, command=args.command_line)
     output = args.output or table_path(weights)
     table.save(output)
     print(accuracy.format_calibration(table))

@@ -12,12 +12,11 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..choices import DEFAULT_MAX_DISPARITY
 from ..perturb import PERTURBATIONS
 from ..precision import PRECISIONS
 from . import check_precision
 from .signals import tool_main
-
-DEFAULT_MAX_DISPARITY = 128.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     weights.add_argument("--random-weights", action="store_true", help="untrained network (pipeline check only)")
     parser.add_argument("--max-disparity", type=float,
                         help="search range in pixels (default: the first frame's hint, e.g. Middlebury's ndisp; "
-                             f"else {DEFAULT_MAX_DISPARITY:g})")
+                             f"else {DEFAULT_MAX_DISPARITY:g}, what hsm_node and hsm_disparity search by default)")
     parser.add_argument("--scale", type=float, default=1.0, help="input scale (default 1)")
     parser.add_argument("--frames", type=int, help="evaluate at most N frames")
     parser.add_argument("--precision", choices=PRECISIONS, default="auto",
