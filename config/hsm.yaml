@@ -79,6 +79,13 @@
     # publish_depth: Publish depth (32FC1, metres, NaN = invalid) and depth/camera_info (the left
     #   camera's) for the final stage; only while depth has a subscriber.
     publish_depth: true
+    # depth_min_disparity: Smallest disparity (px, after the principal-point offset) that depth,
+    #   points2 and points2/stage_<k> turn into a distance: a pixel below it is invalid there (NaN),
+    #   as the sky's near-zero disparities are, which would otherwise become finite points millions
+    #   of metres away. At 1 px a half-pixel error is half the depth, and the farthest point is f x
+    #   baseline (120 m at f = 1000 px, 0.12 m); 0 keeps every positive disparity. disparity itself
+    #   keeps every value. (range [0.0, 4096.0])
+    depth_min_disparity: 1.0
     # publish_points: Publish points2 (sensor_msgs/PointCloud2 as stereo_image_proc's
     #   point_cloud_node: x, y, z, rgb, left optical frame, NaN = invalid) for the final stage.
     publish_points: false

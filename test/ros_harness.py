@@ -29,6 +29,7 @@ class StubMatcher:
     (scale, stage) of every stage computed, by this matcher and the ones it made."""
 
     range_warning = None
+    backend_warning = None
     precision = "fp32"
 
     def __init__(self, durations_s: dict[int, float] | None = None, *,

@@ -206,11 +206,15 @@ def test_disparity_message_semantics():
 
 def test_depth_and_confidence():
     geometry = stereo_geometry(*camera_infos(3, 1))
-    metres = depth(_result(np.array([[12.0, 2.0, np.inf]], dtype=np.float32)), geometry)
+    metres = depth(_result(np.array([[12.0, 2.0, np.inf]], dtype=np.float32)), geometry, min_disparity=0.0)
     assert metres[0, 0] == pytest.approx(100.0 * 0.5 / 10.0)
     assert np.isnan(metres[0, 1:]).all()  # d' = 0 and invalid
-    tiny = depth(_result(np.array([[1e-38]], dtype=np.float32)), StereoGeometry(100.0, 0.5, 0.0))
+    tiny = depth(_result(np.array([[1e-38]], dtype=np.float32)), StereoGeometry(100.0, 0.5, 0.0), min_disparity=0.0)
     assert np.isnan(tiny[0, 0]), "f t / d' overflowed to inf"
+    # The range limit: a sky pixel (d' = 1e-5 px) is not 5e6 m away but invalid, as is anything below it.
+    limited = depth(_result(np.array([[1e-5, 0.99, 1.0]], dtype=np.float32)), StereoGeometry(100.0, 0.5, 0.0),
+                    min_disparity=1.0)
+    assert np.isnan(limited[0, :2]).all() and limited[0, 2] == pytest.approx(50.0)
     assert _result(np.zeros((1, 1), np.float32)).confidence[0, 0] == pytest.approx(1 - 0.5 / math.log(8))
 
 

@@ -7,7 +7,7 @@ import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.topic_endpoint_info import TopicEndpointInfo
 
-from hsm_ros.ros.health import ExpiringText, RecentEvents, input_problem
+from hsm_ros.ros.health import ExpiringText, LossReport, RecentEvents, input_problem
 
 
 class FakeClock:
@@ -77,3 +77,26 @@ def test_input_problem_names_an_incompatible_qos():
     assert input_problem("/left/image_rect", reliable, [_publisher(ReliabilityPolicy.BEST_EFFORT),
                                                         _publisher(ReliabilityPolicy.RELIABLE)],
                          relative_name="left/image_rect") is None
+
+
+def test_input_problem_names_the_other_transport_and_its_parameter():
+    subscription = QoSProfile(depth=5, reliability=ReliabilityPolicy.BEST_EFFORT)
+    problem = input_problem("/left/image_rect", subscription, [], relative_name="left/image_rect",
+                            other_transport=("/left/image_rect/compressed", "compressed"))
+    assert problem == ("no publisher on /left/image_rect; /left/image_rect/compressed has publishers: start the "
+                       "node with -p image_transport:=compressed")
+
+
+def test_a_loss_report_is_throttled_and_loses_no_count():
+    clock = FakeClock()
+    report = LossReport(every_s=5.0, clock=clock)
+    assert report.report({"pairs dropped": 0, "images never paired": 0}) is None, "nothing lost: no report"
+    assert report.report({"pairs dropped": 2, "images never paired": 0}) == "2 pairs dropped (total 2)"
+    clock.now += 1.0
+    assert report.report({"pairs dropped": 3, "images never paired": 1}) is None, "throttled"
+    clock.now += 4.0
+    # What came during the quiet period is in the next report.
+    assert report.report({"pairs dropped": 3, "images never paired": 1}) == (
+        "1 pairs dropped (total 3); 1 images never paired (total 1)")
+    clock.now += 10.0
+    assert report.report({"pairs dropped": 3, "images never paired": 1}) is None, "nothing new: no report"

@@ -17,6 +17,8 @@ from hsm_ros.matcher import StereoMatcher
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.convert import array_to_image, disparity_array, stamped_header
 from hsm_ros.ros.node import HsmNode
+from hsm_ros.ros.parameters import SPECS
+from hsm_ros.ros.pointcloud import point_cloud_array
 
 HEIGHT, WIDTH = 96, 160
 OFFSET = LEFT_CX - RIGHT_CX
@@ -81,8 +83,9 @@ def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference
     np.testing.assert_array_equal(_image(final), _image(client.messages("disparity/stage_3")[0]))
     metres = np.frombuffer(bytes(client.wait_for("depth", 1)[0].data), dtype=np.float32).reshape(HEIGHT, WIDTH)
     adjusted = expected[-1].disparity - OFFSET
-    positive = adjusted > 0
-    np.testing.assert_allclose(metres[positive], FOCAL * BASELINE / adjusted[positive], rtol=1e-5)
+    in_range = adjusted >= SPECS["depth_min_disparity"].default  # the default range limit
+    np.testing.assert_allclose(metres[in_range], FOCAL * BASELINE / adjusted[in_range], rtol=1e-5)
+    assert np.isnan(metres[~in_range]).all()
     [depth_info] = client.wait_for("depth/camera_info", 1)
     assert depth_info.header == final.header and list(depth_info.p) == list(camera_infos(WIDTH, HEIGHT)[0].p)
     confidence = np.frombuffer(bytes(client.wait_for("confidence", 1)[0].data), dtype=np.float32)
@@ -161,6 +164,47 @@ def test_bursts_drop_stale_pairs_and_queue_nothing(session):
     assert last.header.stamp.nanosec == 200_000_000, "the newest pair must win"
     values = {status.key: status.value for status in client.wait_for("/diagnostics", 1)[-1].status[0].values}
     assert int(values["frames dropped as stale"]) >= 1 and "stage 1 latency p95 ms" in values
+
+
+def test_dropped_and_unpaired_input_is_reported_with_counts(session):
+    node, client = _start(session, {"max_stage": 1}, durations_s={1: 0.3})
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(1)))
+    for frame in range(4):  # the first is taken, the rest overtake each other while the worker is busy
+        client.publish_pair(left, right, stamp_ns=(frame + 2) * 10_000_000)
+    statistics = node.statistics
+    _wait_until(lambda: statistics.frames_received == 4 and not node._pending and not node._busy,
+                f"the burst was not taken: {statistics}")
+    dropped, unpaired = statistics.frames_dropped_stale, statistics.images_unpaired
+    assert dropped >= 2 and unpaired == 1, "the lone left image left the queue when a later pair formed"
+    # The warning, and /diagnostics: the counts and a WARN level while the loss is recent.
+    expected = f"{dropped} pairs dropped unprocessed"
+
+    def reported():
+        status = client.messages("/diagnostics")[-1].status[0] if client.messages("/diagnostics") else None
+        return status is not None and expected in status.message and status.level == status.WARN
+
+    _wait_until(reported, f"no WARN with '{expected}': {client.messages('/diagnostics')[-1:]}")
+    values = {status.key: status.value for status in client.messages("/diagnostics")[-1].status[0].values}
+    assert values["images never paired"] == "1" and values["frames dropped as stale"] == str(dropped)
+    assert "1 images never paired" in values["recent input losses"]
+    assert not any("no pair has formed" in problem for problem in node.input_problems()), "pairs did form"
+
+
+def test_depth_and_points_beyond_the_range_limit_are_invalid(session):
+    # The stub's stage 3 is 30 px everywhere, d' = 28 px after the 2 px principal-point offset.
+    node, client = _start(session, {"depth_min_disparity": 28.5, "publish_points": True}, durations_s={})
+    left, right = textured_pair(HEIGHT, WIDTH, shift=4)
+    client.publish_pair(left, right, stamp_ns=1)
+    metres = np.frombuffer(bytes(client.wait_for("depth", 1)[0].data), np.float32)
+    xyz, _ = point_cloud_array(client.wait_for("points2", 1)[0])
+    assert np.isnan(metres).all() and np.isnan(xyz).all(), "d' = 28 px is below the limit of 28.5"
+    assert node.set_parameters([Parameter("depth_min_disparity", value=27.5)])[0].successful
+    client.publish_pair(left, right, stamp_ns=2)
+    metres = np.frombuffer(bytes(client.wait_for("depth", 2)[1].data), np.float32)
+    xyz, _ = point_cloud_array(client.wait_for("points2", 2)[1])
+    np.testing.assert_allclose(metres, FOCAL * BASELINE / 28.0, rtol=1e-6)
+    np.testing.assert_allclose(xyz[:, :, 2], FOCAL * BASELINE / 28.0, rtol=1e-6)
 
 
 def _bad_frame(client: StereoClient, case: str) -> None:

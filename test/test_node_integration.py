@@ -16,7 +16,7 @@ from conftest import REPO, textured_pair
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
-from rcl_interfaces.srv import GetParameters
+from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_harness import StubMatcher, camera_infos
@@ -30,6 +30,7 @@ from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.compressed import decode_compressed
 from hsm_ros.ros.convert import disparity_array, image_to_array
 from hsm_ros.ros.node import HsmLifecycleNode, HsmNode
+from hsm_ros.ros.parameters import SPECS
 from hsm_ros.ros.pointcloud import point_cloud_array
 
 HEIGHT, WIDTH = 96, 160
@@ -101,8 +102,8 @@ def test_points2_from_a_synthetic_bag_match_reprojection_and_ground_truth(sessio
                   [0, 0, 1 / baseline, (cx - right_info.p[2]) / baseline]], np.float64)
     raw = disparity_array(disparity)
     expected = cv2.reprojectImageTo3D(np.nan_to_num(raw, nan=-1).astype(np.float32), q)
-    valid = np.isfinite(raw) & (raw > 0)
-    assert valid.mean() > 0.9
+    valid = np.isfinite(raw) & (raw >= SPECS["depth_min_disparity"].default)  # within the default range limit
+    assert valid.mean() > 0.7  # the rest is mostly the sky (under 1 px), beyond the range limit
     np.testing.assert_allclose(xyz[valid], expected[valid], rtol=1e-4, atol=1e-4)
     assert np.isnan(xyz[~valid]).all()
     left_rgb, _ = image_to_array(messages["/left/image_rect"])
@@ -389,3 +390,74 @@ def test_ctrl_c_mid_frame_stops_quietly(parent, sent):
     assert code == 0, node.log
     assert "ERROR" not in node.log and "Traceback" not in node.log, node.log
     assert stopped_in < 10, f"took {stopped_in:.1f} s to stop"
+
+
+# --- the first hour ---------------------------------------------------------------------------
+def test_a_raw_node_fed_compressed_images_names_the_compressed_topics_and_the_parameter(session):
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher()))
+    camera = rclpy.create_node("camera", context=session.context)
+    session.add(camera)
+    for side in ("left", "right"):
+        camera.create_publisher(CompressedImage, f"/{side}/image_rect/compressed", 1)
+    hint = "/left/image_rect/compressed has publishers: start the node with -p image_transport:=compressed"
+    _wait_until(lambda: any(hint in problem for problem in node.input_problems()),
+                f"no hint at the compressed topics: {node.input_problems()}")
+
+
+def test_a_misspelt_parameter_is_named_accepted_changes_are_logged_and_silence_is_reported_within_5_s():
+    """-p deadline:=150 (for deadline_ms) names the parameter at start-up; a runtime set of an
+    undeclared one is refused naming it; an accepted change is logged old -> new; the start-up
+    log lists only the outputs published; with no input the warning comes 5 s after ready."""
+    session = RosSession()
+    node = NodeProcess(session, ["-p", "deadline:=150", "-p", "max_disparity:=128", "-p", "max_stage:=2"])
+    try:
+        listener = StereoClient(session, outputs={"/diagnostics": DiagnosticArray})
+        caller = listener.node
+        refused = _call(caller, SetParameters, "/hsm_node/set_parameters", SetParameters.Request(
+            parameters=[Parameter("deadlin_ms", value=150.0).to_parameter_msg()]), timeout_s=90).results[0]
+        accepted = _call(caller, SetParameters, "/hsm_node/set_parameters", SetParameters.Request(
+            parameters=[Parameter("max_stage", value=1).to_parameter_msg()])).results[0]
+        _wait_until(lambda: any("no stereo pair for" in message.status[0].message
+                                for message in listener.messages("/diagnostics")), "no WARN about missing input")
+        _wait_until(lambda: len([message for message in listener.messages("/diagnostics")
+                                 if "no stereo pair for" in message.status[0].message]) >= 2,
+                    "the log line comes with the first WARN; one more report lets it be flushed")
+    finally:
+        code = node.stop()
+        session.close()
+    assert code == 0, node.log
+    assert "ignoring unknown parameter 'deadline' (did you mean 'deadline_ms'?)" in node.log, node.log
+    assert not refused.successful and "'deadlin_ms' (did you mean 'deadline_ms'?)" in refused.reason
+    assert accepted.successful and "max_stage: 2 -> 1" in node.log, node.log
+    [ready] = [line for line in node.log.splitlines() if "ready:" in line]
+    outputs = ready.split("out: ")[1].split(", ")
+    assert "/disparity" in outputs and "/depth" in outputs and "/disparity/stage_2" in outputs
+    assert "/points2" not in outputs and "/points2/stage_1" not in outputs, "publish_points is off by default"
+    assert "/disparity/stage_3" not in outputs, "max_stage 2 publishes no stage 3"
+
+    def stamp(line: str) -> float:
+        return float(line.split("] [")[1].split("]")[0])
+
+    [warned, *_] = [line for line in node.log.splitlines() if "no stereo pair for" in line]
+    silence_s = stamp(warned) - stamp(ready)
+    assert 5.0 <= silence_s <= 5.5, f"the no-input warning came {silence_s:.1f} s after ready"
+
+
+def test_lifecycle_shutdown_ends_the_process_and_diagnostics_say_finalized():
+    session = RosSession()
+    node = NodeProcess(session, [], program="hsm_lifecycle_node")
+    try:
+        listener = StereoClient(session, outputs={"/diagnostics": DiagnosticArray})
+        response = _call(listener.node, ChangeState, "/hsm_node/change_state", ChangeState.Request(
+            transition=Transition(id=Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)), timeout_s=90)
+        assert response.success
+        code = node.process.wait(timeout=10)
+        node.log = node.process.stdout.read()
+        last = listener.messages("/diagnostics")[-1].status[0]
+    finally:
+        if node.process.poll() is None:
+            node.stop()
+        session.close()
+    assert code == 0, node.log
+    values = {value.key: value.value for value in last.values}
+    assert values["state"] == "finalized" and last.level == last.WARN and "shut down" in last.message

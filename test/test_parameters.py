@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hsm_ros.ros.parameters import NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, NodeSettings, parameters_yaml
+from hsm_ros.ros.parameters import (NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings,
+                                    parameters_yaml, unknown_parameter)
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "hsm.yaml"
 
@@ -55,3 +56,12 @@ def test_matcher_relevant_changes():
     assert not settings.with_changes({"max_disparity": 128}).differs(settings, NETWORK_PARAMETERS)
     assert settings.with_changes({"backend": "eager"}).differs(settings, NETWORK_PARAMETERS)
     assert not settings.with_changes({"deadline_ms": 50.0}).differs(settings, NETWORK_PARAMETERS + SEARCH_PARAMETERS)
+
+
+@pytest.mark.parametrize(("name", "text"), [
+    ("deadline", "'deadline' (did you mean 'deadline_ms'?)"),
+    ("publish_point", "'publish_point' (did you mean 'publish_points'?)"),
+    ("sideways", "'sideways' (hsm_node --help lists every parameter)"),
+])
+def test_an_unknown_parameter_is_named_with_the_closest_known_one(name, text):
+    assert unknown_parameter(name, SPECS) == text

@@ -138,3 +138,15 @@ def test_camera_infos_must_fit_the_disparity():
     with pytest.raises(ValueError, match=r"colour must be uint8 \(96, 160\).*got uint8 \(96, 160, 4\)"):
         point_cloud(np.ones((HEIGHT, WIDTH), np.float32), left, right, colour=np.zeros((HEIGHT, WIDTH, 4), np.uint8),
                     header=Header())
+
+
+def test_the_range_limit_makes_far_points_invalid():
+    """Sky pixels (d' ~ 1e-5 px) are not points 10^7 m away: below min_disparity they are NaN."""
+    left, right = camera_infos(4, 1)
+    offset = LEFT_CX - RIGHT_CX
+    disparity = np.array([[offset + 1e-5, offset + 0.999, offset + 1.0, offset + 40.0]], np.float32)
+    unlimited, _ = point_cloud_array(point_cloud(disparity, left, right, colour=None, header=Header()))
+    assert np.isfinite(unlimited).all() and unlimited[0, 0, 2] > 1e5, "without a limit every positive d' is a point"
+    xyz, _ = point_cloud_array(point_cloud(disparity, left, right, colour=None, header=Header(), min_disparity=1.0))
+    assert np.isnan(xyz[0, :2]).all()
+    np.testing.assert_allclose(xyz[0, 2:, 2], [FOCAL * BASELINE / 1.0, FOCAL * BASELINE / 40.0], rtol=1e-5)

@@ -293,10 +293,12 @@ def disparity_message(result: MatchResult, geometry: StereoGeometry, header: Hea
                            delta_d=float(np.spacing(np.float32(max_disparity))))
 
 
-def depth(result: MatchResult, geometry: StereoGeometry) -> np.ndarray:
-    """Depth in metres (``f * t / d'``), NaN where the disparity is invalid or not positive."""
+def depth(result: MatchResult, geometry: StereoGeometry, *, min_disparity: float) -> np.ndarray:
+    """Depth in metres (``f * t / d'``), NaN where the disparity is invalid, not positive or
+    below ``min_disparity`` px (farther than ``f * t / min_disparity``)."""
     adjusted = result.disparity - np.float32(geometry.principal_point_offset)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         metres = np.float32(geometry.focal_length * geometry.baseline) / adjusted
-    metres[~np.isfinite(adjusted) | (adjusted <= 0) | ~np.isfinite(metres)] = np.nan  # inf: d' underflowed
+        invalid = ~np.isfinite(adjusted) | (adjusted <= 0) | (adjusted < min_disparity) | ~np.isfinite(metres)
+    metres[invalid] = np.nan  # inf: d' underflowed
     return metres.astype(np.float32)

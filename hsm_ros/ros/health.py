@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from rclpy.qos import QoSCompatibility, QoSProfile, qos_check_compatible
@@ -65,6 +65,27 @@ class ExpiringText:
         return self._text if self._clock() - self._set_at <= self.keep_s else ""
 
 
+class LossReport:
+    """What was lost or dropped since the last report, at most one report per ``every_s``: fed
+    the running totals by kind, it returns the new counts as text (None when there is nothing new
+    or the last report is recent), so a throttled warning never swallows a count."""
+
+    def __init__(self, *, every_s: float, clock: Clock = time.monotonic) -> None:
+        self.every_s = every_s
+        self._clock = clock
+        self._reported: dict[str, int] = {}
+        self._reported_at = -float("inf")
+
+    def report(self, totals: Mapping[str, int]) -> str | None:
+        now = self._clock()
+        new = {kind: total - self._reported.get(kind, 0) for kind, total in totals.items()
+               if total > self._reported.get(kind, 0)}
+        if not new or now - self._reported_at < self.every_s:
+            return None
+        self._reported, self._reported_at = dict(totals), now
+        return "; ".join(f"{count} {kind} (total {totals[kind]})" for kind, count in new.items())
+
+
 @dataclass(frozen=True)
 class HealthLimits:
     """When /diagnostics turns WARN."""
@@ -81,14 +102,20 @@ class HealthLimits:
 
 
 def input_problem(topic: str, subscription_qos: QoSProfile, publishers: Sequence[TopicEndpointInfo],
-                  *, relative_name: str, same_name_elsewhere: Sequence[str] = ()) -> str | None:
+                  *, relative_name: str, same_name_elsewhere: Sequence[str] = (),
+                  other_transport: tuple[str, str] | None = None) -> str | None:
     """Why ``topic`` (fully qualified; the node subscribed to ``relative_name``) delivers nothing
     to a subscription with ``subscription_qos``, or None when a compatible publisher exists.
     ``same_name_elsewhere`` lists topics in the graph that end in the same relative name (e.g.
-    ``/left/image_rect`` for ``/stereo/left/image_rect``), named as the likely remap."""
+    ``/left/image_rect`` for ``/stereo/left/image_rect``), named as the likely remap;
+    ``other_transport`` is ``(topic, image_transport value)`` where the same images are published
+    in the other transport (``/left/image_rect/compressed`` beside ``/left/image_rect``)."""
     if not publishers:
         hint = ""
-        if same_name_elsewhere:
+        if other_transport is not None:
+            other_topic, transport = other_transport
+            hint = f"; {other_topic} has publishers: start the node with -p image_transport:={transport}"
+        elif same_name_elsewhere:
             hint = (f"; {', '.join(same_name_elsewhere)} has publishers: remap (-r {relative_name}:="
                     f"{same_name_elsewhere[0]}) or start the node in that namespace")
         return f"no publisher on {topic}{hint}"

@@ -26,7 +26,8 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import ParameterException, ParameterNotDeclaredException
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
@@ -34,6 +35,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
+from rclpy.task import Future as RosFuture
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
@@ -41,16 +43,16 @@ from ..calibration import LATE_ERRORS, find_table, table_path
 from ..checkpoint import CheckpointError, load_network
 from ..deadline import (FINISH, AnytimeRun, IdleMeasurement, Plan, ScaleStagePlanner, StageCostEstimator, Work,
                         idle_measurement)
-from ..matcher import (SearchRangeWarning, StereoMatcher, as_rgb, default_weights_path, network_max_disparity,
-                       stage_flops)
+from ..matcher import (SearchRangeWarning, SlowBackendWarning, StereoMatcher, as_rgb, default_weights_path,
+                       network_max_disparity, stage_flops)
 from ..model import MIN_SIZE, HSMNet
 from ..sizes import parse_size
 from .compressed import decode_image
 from .convert import InputError, camera_info_warnings, header_stamp_ns, stereo_geometry
-from .health import ExpiringText, HealthLimits, RecentEvents, input_problem
+from .health import ExpiringText, HealthLimits, LossReport, RecentEvents, input_problem
 from .outputs import FrameContext, Outputs
 from .parameters import (NETWORK_PARAMETERS, PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings,
-                         ParameterSpec, as_declared_type)
+                         ParameterSpec, as_declared_type, unknown_parameter)
 from .sync import StereoSynchronizer
 from .transport import use_large_data_transport
 
@@ -58,11 +60,17 @@ NODE_NAME = "hsm_node"
 LATENCY_WINDOW = 200  # per-stage latencies kept for the diagnostics percentiles
 THROTTLE_S = 5.0
 LIMITS = HealthLimits()
+#: How often the node checks for missing input: the warning comes this soon after silence_s.
+INPUT_CHECK_S = 0.25
+#: How long a shutting-down node waits for /diagnostics subscribers to receive its last report.
+LAST_REPORT_S = 1.0
 
 
 class Matcher(Protocol):
     #: Why the search range is one the weights were not validated at, or None.
     range_warning: str | None
+    #: Why the backend and precision are far slower than the default, or None.
+    backend_warning: str | None
     #: The precision the network runs in ("fp32", "bf16", "fp16").
     precision: str
 
@@ -101,8 +109,11 @@ class Statistics:
     frames_dropped_stale: int = 0
     frames_rejected: int = 0
     frames_held_for_camera_info: int = 0
+    #: Images that left the pairing queue without a partner (overflow, or overtaken by a pair).
+    images_unpaired: int = 0
     deadline_misses: int = 0
-    images_received: Counter = field(default_factory=Counter)
+    #: Images per side since the last pair formed.
+    images_since_pair: Counter = field(default_factory=Counter)
     rejections: Counter = field(default_factory=Counter)
     final_stage_counts: dict[int, int] = field(default_factory=dict)
     stage_latencies_s: dict[int, deque] = field(default_factory=dict)
@@ -115,6 +126,14 @@ class Statistics:
     recent_misses: RecentEvents = field(default_factory=lambda: RecentEvents(window_s=LIMITS.window_s))
     recent_rejections: RecentEvents = field(default_factory=lambda: RecentEvents(window_s=LIMITS.window_s))
     last_error: ExpiringText = field(default_factory=lambda: ExpiringText(keep_s=LIMITS.window_s))
+    #: The last warning about lost or dropped input.
+    last_loss: ExpiringText = field(default_factory=lambda: ExpiringText(keep_s=LIMITS.window_s))
+
+    def losses(self) -> dict[str, int]:
+        """Input lost or dropped so far, by what happened to it (:class:`LossReport`'s totals)."""
+        return {"pairs dropped unprocessed (a newer pair overtook them while the worker was busy)":
+                self.frames_dropped_stale,
+                "images never paired (none with the same stamp arrived on the other side)": self.images_unpaired}
 
 
 class NetworkMatcherFactory:
@@ -130,7 +149,9 @@ class NetworkMatcherFactory:
             loaded = load_network(settings.weights or default_weights_path(), device="cpu")
         network, metadata = loaded
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore", SearchRangeWarning)  # the node logs matcher.range_warning itself
+            # The node logs matcher.range_warning and matcher.backend_warning itself.
+            warnings.simplefilter("ignore", SearchRangeWarning)
+            warnings.simplefilter("ignore", SlowBackendWarning)
             matcher = StereoMatcher(
                 network=network,
                 metadata=metadata,
@@ -249,7 +270,7 @@ class HsmBehaviour:
     ``_deactivate``, ``_cleanup`` as the lifecycle transitions (a plain node runs the first two)."""
 
     def _declare(self: Any, matcher_factory: MatcherFactory | None) -> None:
-        self.add_pre_set_parameters_callback(_as_declared_types)  # runtime changes
+        self.add_pre_set_parameters_callback(self._before_set_parameters)  # runtime changes
         # Start-up values (-p, --params-file) are checked against the declared type without the
         # pre-set hook; rclpy keeps them in _parameter_overrides, its only view of them before
         # declaration, so the same conversion is applied there.
@@ -258,6 +279,11 @@ class HsmBehaviour:
             overrides[parameter.name] = parameter
         for spec in PARAMETERS:
             self.declare_parameter(spec.name, spec.default, _descriptor(spec))
+        # rclpy ignores a start-up value of a parameter nobody declares (the qos_overrides.* are
+        # declared with their topics, later).
+        for name in sorted(overrides):
+            if not self.has_parameter(name) and not name.startswith("qos_overrides."):
+                self.get_logger().warning(f"ignoring unknown parameter {unknown_parameter(name, SPECS)}")
         self._settings = NodeSettings.from_values({spec.name: self.get_parameter(spec.name).value
                                                    for spec in PARAMETERS})
         self._matcher_factory = matcher_factory or NetworkMatcherFactory()
@@ -283,13 +309,18 @@ class HsmBehaviour:
         self._stopping = False
         self._busy = False
         self._active = False
+        self._finalized = False
+        self._inputs_warned_at = -math.inf
+        #: Done when a lifecycle shutdown has ended the node: the process then exits.
+        self.finished = RosFuture()
         self.statistics = Statistics()
+        self._loss_report = LossReport(every_s=THROTTLE_S)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._diagnostics_publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
-        self.create_timer(LIMITS.silence_s, self._check_inputs, clock=steady)
+        self.create_timer(INPUT_CHECK_S, self._check_inputs, clock=steady)
 
     # --- lifecycle -------------------------------------------------------------------------
     def _configure(self: Any) -> None:
@@ -308,6 +339,8 @@ class HsmBehaviour:
         with self._lock:
             self._matcher, self._auto = matcher, auto
         self._warn_about_range(matcher)
+        if matcher.backend_warning is not None:
+            self.get_logger().warning(matcher.backend_warning)
         self._log_policy(auto, fixed_because)
 
     def _load(self: Any, settings: NodeSettings) -> tuple[Matcher, AutoScale | None, str | None]:
@@ -394,7 +427,7 @@ class HsmBehaviour:
             f"weights {settings.weights or 'shipped default'}, "
             f"{self._matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
             f"in: {', '.join(subscription.topic_name for _, subscription in subscriptions)}; "
-            f"out: {', '.join(outputs.topics())}"
+            f"out: {', '.join(outputs.topics(settings))}"
         )
 
     def _deactivate(self: Any) -> None:
@@ -443,6 +476,14 @@ class HsmBehaviour:
             self.get_logger().warning(matcher.range_warning)
 
     # --- parameters -------------------------------------------------------------------------
+    def _before_set_parameters(self: Any, parameters: list[Parameter]) -> list[Parameter]:
+        """rclpy's pre-set hook: a parameter the node does not have is refused by name (rclpy's own
+        refusal lists none), with the closest one the node has."""
+        unknown = [parameter.name for parameter in parameters if not self.has_parameter(parameter.name)]
+        if unknown:
+            raise ParameterNotDeclaredException(", ".join(unknown_parameter(name, SPECS) for name in unknown))
+        return _as_declared_types(parameters)
+
     def _on_set_parameters(self: Any, parameters: list[Parameter]) -> SetParametersResult:
         # Only the table's parameters; rclpy declares the read-only qos_overrides.* itself.
         changes = {parameter.name: parameter.value for parameter in parameters if parameter.name in SPECS}
@@ -478,6 +519,10 @@ class HsmBehaviour:
                 self._settings.approximate_sync, self._settings.sync_tolerance_s, self._settings.queue_size
             ):
                 self._synchronizer = self._new_synchronizer(candidate)
+            for name in changes:
+                old, new = getattr(self._settings, name), getattr(candidate, name)
+                if old != new:
+                    self.get_logger().info(f"{name}: {old!r} -> {new!r}")
             self._settings = candidate
         return SetParametersResult(successful=True)
 
@@ -494,10 +539,13 @@ class HsmBehaviour:
         with self._lock:
             if not self._active:
                 return
-            self.statistics.images_received[side] += 1
+            self.statistics.images_since_pair[side] += 1
+            unpaired = self._synchronizer.unpaired_dropped
             pair = self._synchronizer.add(side, header_stamp_ns(message.header), message)
+            self.statistics.images_unpaired += self._synchronizer.unpaired_dropped - unpaired
             if pair is None:
                 return
+            self.statistics.images_since_pair.clear()
             self.statistics.frames_received += 1
             self.statistics.input_rate.add()
             self.statistics.last_input_monotonic_s = time.monotonic()
@@ -748,15 +796,22 @@ class HsmBehaviour:
         """Why no stereo pairs arrive, topic by topic (empty if each input has a publisher)."""
         with self._lock:
             subscriptions = list(self._input_subscriptions)
-            images = dict(self.statistics.images_received)
+            images = dict(self.statistics.images_since_pair)
+            compressed = self._settings.image_transport == "compressed"
         known = [name for name, _ in self.get_topic_names_and_types()]
         problems = []
         for relative, subscription in subscriptions:
             topic = subscription.topic_name
             elsewhere = [name for name in known if name.endswith("/" + relative) and name != topic
                          and self.count_publishers(name) > 0]
+            other_transport = None
+            if relative.endswith("/image_rect") or relative.endswith("/image_rect/compressed"):
+                other = topic.removesuffix("/compressed") if compressed else topic + "/compressed"
+                if self.count_publishers(other) > 0:
+                    other_transport = (other, "raw" if compressed else "compressed")
             problem = input_problem(topic, subscription.qos_profile, self.get_publishers_info_by_topic(topic),
-                                    relative_name=relative, same_name_elsewhere=elsewhere)
+                                    relative_name=relative, same_name_elsewhere=elsewhere,
+                                    other_transport=other_transport)
             if problem is not None:
                 problems.append(problem)
         if not problems and images.get("left") and images.get("right"):
@@ -765,15 +820,17 @@ class HsmBehaviour:
         return problems
 
     def _check_inputs(self: Any) -> None:
-        """A throttled warning when no pair arrived for a while: which input lacks what."""
+        """A warning, at most every THROTTLE_S, when no pair arrived for LIMITS.silence_s: which
+        input lacks what."""
+        now = time.monotonic()
         with self._lock:
-            silent_s = time.monotonic() - self.statistics.last_input_monotonic_s
-            if not self._active or silent_s < LIMITS.silence_s:
+            silent_s = now - self.statistics.last_input_monotonic_s
+            if not self._active or silent_s < LIMITS.silence_s or now - self._inputs_warned_at < THROTTLE_S:
                 return
+            self._inputs_warned_at = now
         problems = self.input_problems()
         self.get_logger().warning(
-            f"no stereo pair for {silent_s:.0f} s: " + ("; ".join(problems) or "every input has a publisher"),
-            throttle_duration_sec=THROTTLE_S)
+            f"no stereo pair for {silent_s:.0f} s: " + ("; ".join(problems) or "every input has a publisher"))
 
     def diagnostic_values(self: Any) -> dict[str, str]:
         with self._lock:
@@ -781,10 +838,11 @@ class HsmBehaviour:
             miss_share, miss_count = statistics.recent_misses.share()
             rejection_share, rejection_count = statistics.recent_rejections.share()
             values = {
-                "state": "active" if self._active else ("inactive" if matcher is not None else "unconfigured"),
+                "state": self._state(),
                 "frames received": statistics.frames_received,
                 "frames processed": statistics.frames_processed,
                 "frames dropped as stale": statistics.frames_dropped_stale,
+                "images never paired": statistics.images_unpaired,
                 "frames rejected": statistics.frames_rejected,
                 "rejections by reason": ", ".join(f"{reason}: {count}"
                                                   for reason, count in sorted(statistics.rejections.items())),
@@ -801,6 +859,7 @@ class HsmBehaviour:
                 "search range": matcher.describe_search() if matcher is not None else "",
                 "search range warning": (matcher.range_warning or "") if matcher is not None else "",
                 "last error": statistics.last_error.get(),
+                "recent input losses": statistics.last_loss.get(),
             }
             for stage in (1, 2, 3):
                 values[f"stage {stage} final count"] = statistics.final_stage_counts.get(stage, 0)
@@ -810,15 +869,15 @@ class HsmBehaviour:
                     values[f"stage {stage} latency p{percentile} ms"] = f"{value:.1f}"
             problems = self._problems(statistics, settings, miss_share, miss_count, rejection_share, rejection_count)
         values = {key: str(value) for key, value in values.items()}
-        values["problems"] = "; ".join(problems + [values[key] for key in ("last error", "search range warning")
-                                                   if values[key]])
+        values["problems"] = "; ".join(problems + [values[key] for key in ("last error", "search range warning",
+                                                                          "recent input losses") if values[key]])
         return values
 
     def _problems(self: Any, statistics: Statistics, settings: NodeSettings, miss_share: float, miss_count: int,
                   rejection_share: float, rejection_count: int) -> list[str]:
         """What turns /diagnostics WARN, besides the last error and the search-range warning
         (called with the lock held)."""
-        problems = []
+        problems = ["shut down (lifecycle shutdown): the node publishes nothing more"] if self._finalized else []
         silent_s = time.monotonic() - statistics.last_input_monotonic_s
         if self._active and silent_s > LIMITS.silence_s:
             problems.append(f"no stereo pair for {silent_s:.0f} s")
@@ -833,7 +892,29 @@ class HsmBehaviour:
                             "'stamp' (set use_sim_time for a bag with /clock, or use deadline_reference 'arrival')")
         return problems
 
+    def _state(self: Any) -> str:
+        """The lifecycle state /diagnostics reports (called with the lock held)."""
+        if self._finalized:
+            return "finalized"
+        return "active" if self._active else ("inactive" if self._matcher is not None else "unconfigured")
+
+    def _warn_about_losses(self: Any) -> None:
+        """A warning, at most every THROTTLE_S, with what was lost or dropped since the last one."""
+        with self._lock:
+            text = self._loss_report.report(self.statistics.losses())
+            if text is None:
+                return
+            self.statistics.last_loss.set(text)
+            rates = (f"input {self.statistics.input_rate.rate_hz():.1f} pairs/s, output "
+                     f"{self.statistics.output_rate.rate_hz():.1f} frames/s over {LIMITS.window_s:g} s")
+        self.get_logger().warning(
+            f"input dropped: {text}; {rates}. The node matches one pair at a time and takes the newest: set "
+            "deadline_ms, a smaller input_scale or a lower camera rate. An image whose partner never came was lost "
+            "on the way or stamped differently: a reliable subscription "
+            "(qos_overrides.<topic>.subscription.reliability:=reliable) or approximate_sync")
+
     def _publish_diagnostics(self: Any) -> None:
+        self._warn_about_losses()
         values = self.diagnostic_values()
         problems = values.pop("problems")
         status = DiagnosticStatus(
@@ -897,7 +978,14 @@ class HsmLifecycleNode(HsmBehaviour, LifecycleNode):
         return self._transition("cleanup", self._cleanup)
 
     def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
-        return self._transition("shutdown", self._stop)
+        result = self._transition("shutdown", self._stop)
+        with self._lock:
+            self._finalized = True
+        # The last report says so; the process ends once this transition has answered.
+        self._publish_diagnostics()
+        self._diagnostics_publisher.wait_for_all_acked(Duration(seconds=LAST_REPORT_S))
+        self.finished.set_result(True)
+        return result
 
     def destroy_node(self) -> None:
         self._stop()
@@ -913,7 +1001,7 @@ def _run(node_class: type, program: str, args: list[str] | None) -> int:
     node = None
     try:
         node = node_class()
-        rclpy.spin(node)
+        rclpy.spin_until_future_complete(node, node.finished)  # a lifecycle shutdown completes it
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, FileNotFoundError, CheckpointError, ParameterException) as error:

@@ -45,6 +45,27 @@ OUTPUT_TYPES: dict[str, type] = {
     **{f"points2/stage_{stage}": PointCloud2 for stage in STAGES[1:]},
 }
 
+#: The parameter that switches each optional output on; the others are always published.
+OUTPUT_SWITCHES: dict[str, str] = {
+    "disparity/image": "publish_disparity_image",
+    "disparity/image_color": "publish_disparity_image",
+    "confidence": "publish_confidence",
+    "depth": "publish_depth",
+    "depth/camera_info": "publish_depth",
+    "points2": "publish_points",
+    **{f"disparity/stage_{stage}": "publish_stages" for stage in STAGES[1:]},
+    **{f"confidence/stage_{stage}": "publish_confidence" for stage in STAGES[1:]},
+    **{f"points2/stage_{stage}": "publish_stage_points" for stage in STAGES[1:]},
+}
+
+
+def published(topic: str, settings: NodeSettings) -> bool:
+    """Whether ``settings`` publish ``topic`` (relative name): its switch is on and, for a stage
+    topic, the stage is computed (up to ``max_stage``)."""
+    stage = topic.rsplit("/stage_", 1)[1] if "/stage_" in topic else None
+    switch = OUTPUT_SWITCHES.get(topic)
+    return (switch is None or getattr(settings, switch)) and (stage is None or int(stage) <= settings.max_stage)
+
 
 def output_qos() -> QoSProfile:
     """Publishers: reliable, keep last 1 (a subscriber wants the newest depth, not a backlog);
@@ -78,14 +99,15 @@ class Outputs:
             for topic, kind in OUTPUT_TYPES.items()
         }
 
-    def topics(self) -> list[str]:
-        """The fully qualified names of the topics published."""
-        return [publisher.topic_name for publisher in self._publishers.values()]
+    def topics(self, settings: NodeSettings) -> list[str]:
+        """The fully qualified names of the topics ``settings`` publish (:func:`published`)."""
+        return [publisher.topic_name for topic, publisher in self._publishers.items() if published(topic, settings)]
 
-    def _subscribed(self, topic: str, enabled: bool) -> Any:
-        """The publisher of ``topic`` if ``enabled`` and someone subscribes to it, else None."""
+    def _subscribed(self, topic: str, settings: NodeSettings) -> Any:
+        """The publisher of ``topic`` if its switch is on and someone subscribes to it, else None."""
         publisher = self._publishers[topic]
-        return publisher if enabled and publisher.get_subscription_count() > 0 else None
+        return publisher if getattr(settings, OUTPUT_SWITCHES[topic]) and publisher.get_subscription_count() > 0 \
+            else None
 
     def publish_disparity(self, result: MatchResult, frame: FrameContext, settings: NodeSettings, *,
                           final: bool) -> DisparityImage:
@@ -100,12 +122,12 @@ class Outputs:
 
     def publish_stage_extras(self, result: MatchResult, frame: FrameContext, settings: NodeSettings) -> None:
         """``confidence/stage_<k>`` and ``points2/stage_<k>``, for their subscribers."""
-        publisher = self._subscribed(f"confidence/stage_{result.stage}", settings.publish_confidence)
+        publisher = self._subscribed(f"confidence/stage_{result.stage}", settings)
         if publisher is not None:
             publisher.publish(float_image(result.confidence, frame.header))
-        publisher = self._subscribed(f"points2/stage_{result.stage}", settings.publish_stage_points)
+        publisher = self._subscribed(f"points2/stage_{result.stage}", settings)
         if publisher is not None:
-            publisher.publish(self._points(result, frame))
+            publisher.publish(self._points(result, frame, settings))
 
     def publish_companions(self, result: MatchResult, frame: FrameContext, message: DisparityImage,
                            info: dict[str, str], settings: NodeSettings) -> None:
@@ -115,30 +137,31 @@ class Outputs:
                                   message=f"stage {result.stage}",
                                   values=[KeyValue(key=key, value=value) for key, value in info.items()])
         self._publishers["disparity/info"].publish(DiagnosticArray(header=frame.header, status=[status]))
-        publisher = self._subscribed("disparity/image", settings.publish_disparity_image)
+        publisher = self._subscribed("disparity/image", settings)
         if publisher is not None:
             publisher.publish(message.image)
-        publisher = self._subscribed("disparity/image_color", settings.publish_disparity_image)
+        publisher = self._subscribed("disparity/image_color", settings)
         if publisher is not None:
             colour = colorize_disparity(result.disparity, result.max_disparity)[:, :, ::-1]
             publisher.publish(array_to_image(colour, encoding="rgb8", header=frame.header))
-        publisher = self._subscribed("confidence", settings.publish_confidence)
+        publisher = self._subscribed("confidence", settings)
         if publisher is not None:
             publisher.publish(float_image(result.confidence, frame.header))
-        publisher = self._subscribed("depth", settings.publish_depth)
+        publisher = self._subscribed("depth", settings)
         if publisher is not None:
-            publisher.publish(float_image(depth(result, frame.geometry), frame.header))
+            publisher.publish(float_image(depth(result, frame.geometry, min_disparity=settings.depth_min_disparity),
+                                          frame.header))
             info_message = copy.copy(frame.left_info)
             info_message.header = frame.header  # depth_image_proc pairs depth and info by stamp
             self._publishers["depth/camera_info"].publish(info_message)
-        publisher = self._subscribed("points2", settings.publish_points)
+        publisher = self._subscribed("points2", settings)
         if publisher is not None:
-            publisher.publish(self._points(result, frame))
+            publisher.publish(self._points(result, frame, settings))
 
     @staticmethod
-    def _points(result: MatchResult, frame: FrameContext) -> PointCloud2:
+    def _points(result: MatchResult, frame: FrameContext, settings: NodeSettings) -> PointCloud2:
         return point_cloud(result.disparity, frame.left_info, frame.right_info, colour=frame.left_rgb,
-                           header=frame.header)
+                           header=frame.header, min_disparity=settings.depth_min_disparity)
 
     def destroy(self) -> None:
         for publisher in self._publishers.values():

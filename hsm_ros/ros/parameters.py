@@ -4,9 +4,10 @@ validated settings snapshot built from them (no rclpy here, so it is testable on
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
 import textwrap
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -82,6 +83,12 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "confidence/stage_<k>; each only while it has a subscriber."),
     ParameterSpec("publish_depth", True, "Publish depth (32FC1, metres, NaN = invalid) and depth/camera_info "
                   "(the left camera's) for the final stage; only while depth has a subscriber."),
+    ParameterSpec("depth_min_disparity", 1.0, "Smallest disparity (px, after the principal-point offset) that "
+                  "depth, points2 and points2/stage_<k> turn into a distance: a pixel below it is invalid there (NaN), "
+                  "as the sky's near-zero disparities are, which would otherwise become finite points millions of "
+                  "metres away. At 1 px a half-pixel error is half the depth, and the farthest point is f x "
+                  "baseline (120 m at f = 1000 px, 0.12 m); 0 keeps every positive disparity. disparity itself "
+                  "keeps every value.", 0.0, 4096.0),
     ParameterSpec("publish_points", False, "Publish points2 (sensor_msgs/PointCloud2 as stereo_image_proc's "
                   "point_cloud_node: x, y, z, rgb, left optical frame, NaN = invalid) for the final stage."),
     ParameterSpec("publish_stage_points", False, "Also publish points2/stage_<k> as each stage finishes."),
@@ -95,6 +102,13 @@ NETWORK_PARAMETERS = ("weights", "device", "precision", "backend")
 SEARCH_PARAMETERS = ("max_disparity", "input_scale", "confidence_threshold")
 #: Parameters that set the scale policy's choices (with the network and search ones).
 POLICY_PARAMETERS = ("scale_policy",)
+
+
+def unknown_parameter(name: str, known: Iterable[str]) -> str:
+    """``name`` (a parameter the node does not have) and the closest of ``known``, for a warning
+    or a refusal: ``'deadline' (did you mean 'deadline_ms'?)``."""
+    closest = difflib.get_close_matches(name, list(known), n=1, cutoff=0.6)
+    return f"'{name}'" + (f" (did you mean '{closest[0]}'?)" if closest else " (hsm_node --help lists every parameter)")
 
 
 def as_declared_type(name: str, value: Any) -> Any:
@@ -164,6 +178,7 @@ class NodeSettings:
     publish_disparity_image: bool
     publish_confidence: bool
     publish_depth: bool
+    depth_min_disparity: float
     publish_points: bool
     publish_stage_points: bool
     max_image_pixels: int

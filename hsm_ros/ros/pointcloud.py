@@ -75,6 +75,7 @@ def point_cloud(
     colour: np.ndarray | None,
     header: Header,
     avoid_padding: bool = False,
+    min_disparity: float = 0.0,
 ) -> PointCloud2:
     """An organised PointCloud2 of ``disparity`` as point_cloud_node would publish it.
 
@@ -84,10 +85,11 @@ def point_cloud(
     r = g = b), or None for an xyz-only cloud, as point_cloud_node's ``use_color: false`` gives
     (rather than a made-up colour). ``header``: the left image's header (left optical frame).
     ``avoid_padding``: point_cloud_node's ``avoid_point_cloud_padding`` (16-byte instead of
-    32-byte points with colour, 12 instead of 16 without).
+    32-byte points with colour, 12 instead of 16 without). ``min_disparity``: the range limit, px.
 
     A point is invalid (NaN x, y, z) where the disparity is non-finite or ``d - (cx_left -
-    cx_right) <= 0`` (at or beyond infinity), or where its coordinates overflow float32.
+    cx_right) <= 0`` (at or beyond infinity), where ``d - (cx_left - cx_right) < min_disparity``
+    (farther than ``f * baseline / min_disparity``), or where its coordinates overflow float32.
     point_cloud_node instead drops the points OpenCV's missing-value rule sets to MISSING_Z (every
     pixel holding the map's smallest value) or to infinite z, and keeps points behind the camera;
     the explicit rule keeps the farthest points of a map without invalid pixels and drops the
@@ -112,7 +114,7 @@ def point_cloud(
     w = q[3, 2] * disparity.astype(np.float64) + q[3, 3]
     adjusted = w / q[3, 2]  # d - (cx_left - cx_right); NaN or inf where d is
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inverse_w = np.where(np.isfinite(adjusted) & (adjusted > 0), 1.0 / w, np.nan)  # NaN: invalid
+        inverse_w = np.where(np.isfinite(adjusted) & (adjusted > 0) & (adjusted >= min_disparity), 1.0 / w, np.nan)  # NaN: invalid
         x[...] = (q[0, 0] * np.arange(width, dtype=np.float64)[None, :] + q[0, 3]) * inverse_w
         y[...] = (q[1, 1] * np.arange(height, dtype=np.float64)[:, None] + q[1, 3]) * inverse_w
         z[...] = q[2, 3] * inverse_w
