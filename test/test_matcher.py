@@ -67,12 +67,12 @@ def test_scale_returns_input_resolution_and_pixel_units(random_network, scale):
         .astype(np.uint8)
         for image in (left, right)
     )
-    full = StereoMatcher(network=random_network, max_disparity=128)
-    for result, small in zip(results, full.stages(small_left, small_right)):
+    full = StereoMatcher(network=random_network, max_disparity=round(256 * scale))
+    for result, other in zip(results, full.stages(resized_left, resized_right)):
         assert result.disparity.shape == (256, 320)
-        assert result.max_disparity == 256 and result.bin_spacing == 2 * small.bin_spacing
-        expected = cv2.resize(small.disparity * 2, (320, 256), interpolation=cv2.INTER_LINEAR)
-        # Only rounding the half-size image to uint8 separates the two paths.
+        assert result.max_disparity == 256 and result.bin_spacing == pytest.approx(other.bin_spacing / scale)
+        expected = cv2.resize(other.disparity / scale, (320, 256), interpolation=cv2.INTER_LINEAR)
+        # Only rounding the resized image to uint8 separates the two paths.
         assert np.median(np.abs(result.disparity - expected)) < 0.5
 
 
