@@ -245,7 +245,7 @@ def test_the_prior_arithmetic_is_the_networks_own():
 
 
 def test_cold_starts_count_every_frame_from_a_fresh_node(tmp_path, reference_dir, capsys):
-    # Done-when of issue 25: deadline 1 ms from a cold node gives stage 1 only, the first frame
+    # Deadline 1 ms from a cold node gives stage 1 only, the first frame
     # included. Bugs caught: warm-up frames left out of a cold start, a stage past the budget.
     report_path = tmp_path / "cold.json"
     sample = Path(__file__).resolve().parents[1] / "bags" / "sample"

@@ -81,7 +81,7 @@ def test_stage_one_always_runs_and_a_late_one_is_a_miss():
 
 @pytest.mark.parametrize("work", [None, stub_work])
 def test_no_stage_starts_once_the_budget_is_spent_measured_or_not(work):
-    # Issue 25, item 1: a frame with no deadline (each stage's first call is not kept), then 1 ms.
+    # A frame with no deadline (each stage's first call is not kept), then 1 ms.
     # Bug caught: "a stage without a prediction is started (that is how it gets measured)".
     clock = FakeClock()
     estimator = StageCostEstimator(clock=clock, work=work)

@@ -489,7 +489,7 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
         chosen.append((values["input scale"], values["stage"], values["deadline missed"]))
         _learned(node)
     # The first frame, with nothing measured, gets stage 1 at the smallest scale and the stages
-    # whose priors fit; the node measures H between frames, and in time (issue 25, item 5).
+    # whose priors fit; the node measures H between frames, and in time.
     assert chosen[0][:2] == ("0.25", "3") and chosen[1:] == [("0.5", "3", "false")] * 5, chosen
     assert values["plan"].startswith("input scale 0.5 to stage 3: expected bad4 16.1, predicted")
     assert node.statistics.deadline_misses == 0, chosen
@@ -569,7 +569,7 @@ def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_
 
 
 def test_from_a_cold_start_no_stage_runs_past_the_budget_and_the_rest_is_learned_between_frames(session, tmp_path):
-    # Issue 25, item 5: a deadline from start-up, nothing measured, no warmup_size. Bug caught:
+    # A deadline from start-up, nothing measured, no warmup_size. Bug caught:
     # the first frame of a size measuring every scale first (3 s late at 1280x720).
     weights = _weights_with_table(tmp_path)
     stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
@@ -586,7 +586,7 @@ def test_from_a_cold_start_no_stage_runs_past_the_budget_and_the_rest_is_learned
 
 
 def test_a_budget_set_at_runtime_holds_from_the_next_frame(session):
-    # Issue 25, item 1, with the shipped weights: a frame without a deadline (every stage runs once,
+    # With the shipped weights: a frame without a deadline (every stage runs once,
     # first calls, not kept), then deadline_ms 1. Bug caught: the stages without a kept
     # measurement started anyway, and the frame published stage 3, 3.9 s late.
     node, client = _start(session, {})
