@@ -359,8 +359,13 @@ def test_init_weights_start_a_new_count_and_an_empty_request_is_refused(tiny_poo
     assert state["step"] == 1 and len(state["history"]["loss"]) == 1
     _, metadata = load_checkpoint(tmp_path / "tune" / "last.pt")
     assert metadata["iterations"] == 1 and metadata["initialised_from"]["iterations"] == 2
+    # A fine-tune freezes batch normalisation, a run from scratch trains it, and a resumed run
+    # keeps what it recorded, with or without --init-weights.
+    assert metadata["batch_norm"] == "frozen" and load_checkpoint(tmp_path / "base" / "last.pt")[1]["batch_norm"] == "train"
+    _train(tiny_pool, tmp_path / "tune", 2)
+    assert load_checkpoint(tmp_path / "tune" / "last.pt")[1]["batch_norm"] == "frozen"
     done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(tmp_path / "tune"), "--pool",
-                           str(tiny_pool), "--iterations", "1", "--crop", "128x128"], capture_output=True, text=True)
+                           str(tiny_pool), "--iterations", "2", "--crop", "128x128"], capture_output=True, text=True)
     assert done.returncode == 2 and "nothing to train" in done.stderr
 
 

@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch-norm", choices=("auto", "train", "frozen"), default="auto",
                         help="train: batch statistics, running statistics updated (the paper's training); frozen: "
                              "the weights' running statistics kept and used (fine-tuning with small batches); auto "
-                             "(default): frozen with --init-weights, train otherwise")
+                             "(default): what a resumed run recorded, else frozen with --init-weights and train "
+                             "otherwise")
     parser.add_argument("--export-weights", type=Path, metavar="FILE",
                         help="write RUN/last.pt's weights and metadata (no training state) to FILE and stop")
     parser.add_argument("--snapshot", type=int, metavar="STEP",
@@ -108,6 +109,19 @@ def crops_misfit(crops: tuple[tuple[int, int], ...], pair: Path) -> str | None:
         pool_height, pool_width = stored["disparity"].shape
     too_large = [f"{width}x{height}" for height, width in crops if width > pool_width or height > pool_height]
     return f"crops {too_large} do not fit in the pool's {pool_width}x{pool_height} pairs" if too_large else None
+
+
+def batch_norm_mode(args: argparse.Namespace) -> str:
+    """``--batch-norm`` resolved: "auto" is what a resumed run recorded, else "frozen" for a
+    fine-tune (``--init-weights``) and "train" for a run from scratch."""
+    if args.batch_norm != "auto":
+        return args.batch_norm
+    from ..checkpoint import load_checkpoint
+    from ..training.train import LAST
+
+    if (args.out / LAST).is_file() and "batch_norm" in (recorded := load_checkpoint(args.out / LAST)[1]):
+        return str(recorded["batch_norm"])
+    return "frozen" if args.init_weights is not None else "train"
 
 
 def export(args: argparse.Namespace) -> int:
@@ -207,8 +221,7 @@ def main(argv: list[str] | None = None) -> int:
                              augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
                              validate_every=args.validate_every, seed=args.seed,
                              rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights,
-                             batch_norm=(("frozen" if args.init_weights else "train") if args.batch_norm == "auto"
-                                         else args.batch_norm))
+                             batch_norm=batch_norm_mode(args))
     except (argparse.ArgumentTypeError, ValueError) as error:
         print(f"hsm_train: error: {error}", file=sys.stderr)
         return 2
