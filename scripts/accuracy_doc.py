@@ -97,8 +97,11 @@ def real_section(report: dict[str, Any], command: list[str]) -> list[str]:
         stage2, sgbm = cell["stage 2"][metric], cell["SGBM2"][metric]
         lines.append(f"| {name} stage 2 {METRIC_NAMES[metric]} <= half of SGBM ({sgbm / 2:.1f} %) | {stage2:.1f} % | "
                      f"{'yes' if stage2 <= sgbm / 2 else 'no'} |")
+    lines += ["", "Every miss is the weights': they have seen synthetic scenes only. What closes them is training "
+              "towards real images ([training.md](training.md#training-for-real-images): the recipe, what each of "
+              "its parts does to these folders, and where stage-3 precision is lost).", ""]
     ranges = [str(value) for value in report["search_ranges"]]
-    lines += ["", "Stage 3 by search range (the folder's metric):", "",
+    lines += ["Stage 3 by search range (the folder's metric):", "",
               "| input | metric | " + " | ".join(f"{value} px" for value in ranges) + " |",
               "|---|---|" + "---|" * len(ranges)]
     for row, metric, _ in real_rows(report):
