@@ -7,7 +7,8 @@
 #
 # RUN_DIR (default out/train_real) holds the pool and the run; running the script again resumes
 # the run from RUN_DIR/run/last.pt (a finished run asked for more steps needs a larger ITERATIONS).
-# LEARNING_RATE (default 1e-4) is Adam's rate. REAL (default ../shared/real) is the folder with the real validation pairs (middlebury/, eth3d/);
+# LEARNING_RATE (default 1e-5; 1e-4 cost more real-image accuracy, see docs/training.md) is
+# Adam's rate. REAL (default ../shared/real) is the folder with the real validation pairs (middlebury/, eth3d/);
 # validation only, never training data. Export the best snapshot afterwards with
 #   hsm_train --out RUN_DIR/run --export-weights FILE --snapshot STEP
 # (the run's best_snapshot in its metadata, picked on the real pairs).
@@ -17,7 +18,7 @@ RUN_DIR=${1:-out/train_real}
 ITERATIONS=${2:-2000}
 REAL=${REAL:-../shared/real}
 INIT=${INIT:-hsm_ros/weights/hsm_ros_default.pt}
-LEARNING_RATE=${LEARNING_RATE:-1e-4}
+LEARNING_RATE=${LEARNING_RATE:-1e-5}
 PYTHON=${PYTHON:-.venv/bin/python}
 validation=(--validation-dataset skimage:motorcycle)
 for folder in middlebury eth3d; do
