@@ -152,13 +152,11 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
     """
     from tqdm import tqdm
 
-    from ..datasets import open_dataset
-
     bad = [value for value in search_ranges if value < 1]
     if bad or not search_ranges or not (sizes or datasets or motorcycle_row) or frames < 1:
         raise ValueError(f"need positive search ranges, at least one row and frames >= 1, got "
                          f"{list(search_ranges)}, sizes {list(sizes)}, datasets {list(datasets)}, {frames}")
-    opened = {path: open_dataset(path) for path in datasets}  # a bad path fails before anything is scored
+    read = {path: dataset_frames([path]) for path in datasets}  # a bad path fails before anything is scored
     matchers = {str(value): StereoMatcher(weights=weights, max_disparity=value) for value in sorted(search_ranges)}
     default = StereoMatcher(weights=weights)  # the library's and CLI's default range and scale
     columns = [*matchers, "defaults"]
@@ -177,7 +175,7 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
     for index, row in enumerate(rows):
         spec, path = row.pop("frames", None), row.pop("dataset", None)
         if path is not None:
-            pairs, benchmark = list(opened[path].frames()), opened[path].benchmark
+            pairs, benchmark = [frame for frame, _ in read[path]], read[path][0][1]
             sizes_seen = sorted({pair.ground_truth.shape[::-1] for pair in pairs})
             row.update(dataset=path, benchmark=benchmark, pairs=len(pairs))
             row["name"] += f" ({len(pairs)} pairs, {'-'.join(f'{w}x{h}' for w, h in (sizes_seen[0], sizes_seen[-1]))})"

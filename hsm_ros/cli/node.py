@@ -31,26 +31,26 @@ def _asks_for_help(args: list[str] | None) -> bool:
     return "-h" in own or "--help" in own
 
 
-@tool_main(interrupted_exit=0)
-def main(args: list[str] | None = None) -> int:
-    """``hsm_node [--ros-args ...]``."""
+def _run(args: list[str] | None, program: str, entry: str) -> int:
+    """``program``'s usage for ``--help`` (no rclpy, no torch), else ``hsm_ros.ros.node``'s ``entry``."""
     if _asks_for_help(args):
-        print(usage("hsm_node"))
+        print(usage(program))
         return 0
     from ..ros import node
 
-    return node.main(args)
+    return getattr(node, entry)(args)
+
+
+@tool_main(interrupted_exit=0)
+def main(args: list[str] | None = None) -> int:
+    """``hsm_node [--ros-args ...]``."""
+    return _run(args, "hsm_node", "main")
 
 
 @tool_main(interrupted_exit=0)
 def lifecycle_main(args: list[str] | None = None) -> int:
     """``hsm_lifecycle_node [--ros-args ...]``: the managed node, driven by lifecycle_msgs services."""
-    if _asks_for_help(args):
-        print(usage("hsm_lifecycle_node"))
-        return 0
-    from ..ros import node
-
-    return node.lifecycle_main(args)
+    return _run(args, "hsm_lifecycle_node", "lifecycle_main")
 
 
 if __name__ == "__main__":
