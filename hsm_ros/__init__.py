@@ -1,9 +1,9 @@
 """hsm_ros: anytime Hierarchical Stereo Matching, coarse-to-fine disparity within a deadline.
 
 Library API (no ROS): :class:`StereoMatcher` for image pairs, :mod:`hsm_ros.model` for the
-network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.deadline` for the anytime rule
+network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.anytime.deadline` for the anytime rule
 (:class:`AnytimeRun`, :class:`StageCostEstimator`, :class:`ScaleStagePlanner`) and
-:mod:`hsm_ros.calibration` for a checkpoint's accuracy table.
+:mod:`hsm_ros.anytime.calibration` for a checkpoint's accuracy table.
 
 Each name loads its module on first use (PEP 562), so that a tool that builds no network never
 pays for importing torch.
@@ -20,15 +20,15 @@ set_spin_default()  # before anything loads torch, and libgomp with it
 
 #: Public name -> the module that defines it.
 _EXPORTS = {
-    "AccuracyTable": "calibration",
-    "AccuracyTableError": "calibration",
-    "AnytimeRun": "deadline",
+    "AccuracyTable": "anytime.calibration",
+    "AccuracyTableError": "anytime.calibration",
+    "AnytimeRun": "anytime.deadline",
     "CheckpointError": "checkpoint",
     "MatchResult": "matcher",
-    "ScaleStagePlanner": "deadline",
-    "StageCostEstimator": "deadline",
+    "ScaleStagePlanner": "anytime.deadline",
+    "StageCostEstimator": "anytime.deadline",
     "StereoMatcher": "matcher",
-    "find_table": "calibration",
+    "find_table": "anytime.calibration",
     "load_checkpoint": "checkpoint",
     "load_network": "checkpoint",
     "network_max_disparity": "matcher",

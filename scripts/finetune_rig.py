@@ -5,7 +5,7 @@ Middlebury-layout fixtures written from synthetic frames; score held-out frames 
     nice -n 19 .venv/bin/python scripts/finetune_rig.py --work /tmp/finetune --experiment rig
 
 Every step is a command a user would type (``hsm_make_bag``, ``hsm_train``, ``hsm_eval``), run
-as a subprocess and recorded with its wall time; the fixtures come from :mod:`hsm_ros.synthetic`
+as a subprocess and recorded with its wall time; the fixtures come from :mod:`hsm_ros.datasets.synthetic`
 (never the Motorcycle pair).
 """
 
@@ -26,7 +26,7 @@ import torch
 
 from hsm_ros.datasets.frame import Frame
 from hsm_ros.datasets.write import write_kitti, write_middlebury2014
-from hsm_ros.synthetic import drive, layered_scene
+from hsm_ros.datasets.synthetic import drive, layered_scene
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

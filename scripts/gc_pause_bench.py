@@ -38,7 +38,7 @@ def main() -> None:
     from hsm_ros.precision import cpu_model
     from hsm_ros.ros.node import freeze_heap
     from hsm_ros.sizes import parse_size
-    from hsm_ros.synthetic import textured_pair
+    from hsm_ros.datasets.synthetic import textured_pair
 
     width, height = parse_size(options.size, name="--size")
     matcher = StereoMatcher(max_disparity=options.max_disparity)

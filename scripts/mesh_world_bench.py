@@ -1,5 +1,5 @@
 """Pairs per second of each synthetic world, side by side in one run: the planar world
-(hsm_ros.synthetic: layered and driving scenes) and the mesh world (hsm_ros.mesh_world: floating
+(hsm_ros.datasets.synthetic: layered and driving scenes) and the mesh world (hsm_ros.datasets.mesh_world: floating
 solids and streets), the way hsm_train --render draws them (hsm_ros.training.data.render_scene).
 
     .venv/bin/python scripts/mesh_world_bench.py [--sizes 768x512 1280x720] [--pairs 4]

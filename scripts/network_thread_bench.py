@@ -33,7 +33,7 @@ def measure(where: str, width: int, height: int, max_disparity: int) -> list[flo
     import numpy as np
 
     from hsm_ros.matcher import StereoMatcher
-    from hsm_ros.synthetic import textured_pair
+    from hsm_ros.datasets.synthetic import textured_pair
 
     left, right = textured_pair(height, width, shift=16, seed=0)
     built: dict[str, StereoMatcher] = {}

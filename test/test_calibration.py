@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from hsm_ros.bench import accuracy
-from hsm_ros.calibration import AccuracyTable, AccuracyTableError, file_sha256, find_table, table_path
+from hsm_ros.anytime.calibration import AccuracyTable, AccuracyTableError, file_sha256, find_table, table_path
 from hsm_ros.cli.bench import main
 from hsm_ros.matcher import DEFAULT_MAX_DISPARITY, DEFAULT_WEIGHTS, StereoMatcher
 

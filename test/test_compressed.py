@@ -12,7 +12,7 @@ from sensor_msgs.msg import CompressedImage
 from hsm_ros.matcher import as_rgb
 from hsm_ros.ros.compressed import COMPRESSED_SUFFIX, decode_compressed, encode_compressed
 from hsm_ros.ros.convert import InputError, stamped_header
-from hsm_ros.synthetic import textured_pair
+from hsm_ros.datasets.synthetic import textured_pair
 
 HEIGHT, WIDTH = 48, 80
 #: JPEG at quality 95 on the synthetic texture, mean absolute error in grey levels: luma keeps

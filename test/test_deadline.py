@@ -6,7 +6,7 @@ from dataclasses import dataclass, replace
 
 import pytest
 
-from hsm_ros.deadline import FINISH, AnytimeRun, IdleMeasurement, ScaleStagePlanner, StageCostEstimator, idle_measurement
+from hsm_ros.anytime.deadline import FINISH, AnytimeRun, IdleMeasurement, ScaleStagePlanner, StageCostEstimator, idle_measurement
 
 
 class FakeClock:

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from hsm_ros.metrics import (depth_range_metrics, disparity_metrics, kitti_counts, kitti_interpolate_background,
+from hsm_ros.evaluation.metrics import (depth_range_metrics, disparity_metrics, kitti_counts, kitti_interpolate_background,
                              middlebury_metrics)
 
 

@@ -455,7 +455,7 @@ TABLE_ERRORS = {(1.0, 1): 63.0, (1.0, 2): 12.9, (1.0, 3): 5.6, (0.5, 1): 78.0, (
 
 
 def _weights_with_table(directory, errors=TABLE_ERRORS):
-    from hsm_ros.calibration import AccuracyTable, file_sha256, table_path
+    from hsm_ros.anytime.calibration import AccuracyTable, file_sha256, table_path
 
     weights = directory / "rig.pt"
     weights.write_bytes(b"stand-in weights: the stub matcher never reads them")

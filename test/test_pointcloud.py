@@ -13,7 +13,7 @@ from std_msgs.msg import Header
 
 from hsm_ros.ros.convert import InputError, stamped_header, stereo_camera_infos
 from hsm_ros.ros.pointcloud import point_cloud, point_cloud_array, reprojection_matrix
-from hsm_ros.synthetic import drive
+from hsm_ros.datasets.synthetic import drive
 
 WIDTH, HEIGHT = 160, 96
 

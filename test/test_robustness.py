@@ -11,7 +11,7 @@ import pytest
 
 from hsm_ros.cli.evaluate import main
 from hsm_ros.matcher import DEFAULT_WEIGHTS
-from hsm_ros.perturb import PERTURBATIONS, exposure, lighting, occlude, rotate, translate_y
+from hsm_ros.evaluation.perturb import PERTURBATIONS, exposure, lighting, occlude, rotate, translate_y
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
 

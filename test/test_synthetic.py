@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hsm_ros.synthetic import drive, stereo_rig, textured_pair
+from hsm_ros.datasets.synthetic import drive, stereo_rig, textured_pair
 
 
 def _warp_error(frame, extra_shift: float = 0.0) -> np.ndarray:

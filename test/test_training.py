@@ -396,7 +396,7 @@ def test_bf16_autocast_keeps_the_regression_in_float32_and_close_to_fp32():
 # Fine-tuning on datasets ------------------------------------------------------------------------------
 
 def _synthetic_frames(count: int, *, width: int = 256, height: int = 128, seed: int = 0):
-    from hsm_ros.synthetic import drive
+    from hsm_ros.datasets.synthetic import drive
 
     return list(drive(width=width, height=height, max_disparity=96, frames=count, seed=seed))
 

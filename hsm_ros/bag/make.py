@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from ..ros.compressed import COMPRESSED_SUFFIX, encode_compressed
 from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stamped_header, stereo_camera_infos
-from ..synthetic import drive, stereo_rig
+from ..datasets.synthetic import drive, stereo_rig
 from .io import BagWriter
 
 TOPICS = {
@@ -51,7 +51,7 @@ def make_bag(
     CompressedImage (jpeg at image_transport's default quality, 95) instead of raw Images.
 
     The rig: ``focal_length`` (px) and ``baseline`` (m), by default
-    :func:`~hsm_ros.synthetic.stereo_rig`'s for the size and ``max_disparity``; ``noise`` the
+    :func:`~hsm_ros.datasets.synthetic.stereo_rig`'s for the size and ``max_disparity``; ``noise`` the
     sensor noise's standard deviation in grey levels (default 1)."""
     if compressed is not None and compressed not in COMPRESSED_FORMATS:
         raise ValueError(f"compressed must be one of {', '.join(COMPRESSED_FORMATS)}, got '{compressed}'")

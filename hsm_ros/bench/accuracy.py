@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..calibration import AccuracyTable, file_sha256
+from ..anytime.calibration import AccuracyTable, file_sha256
 from ..datasets import Benchmark, Frame, Motorcycle
 from ..evaluation.report import SCORERS, predictions
 from ..matcher import SearchRangeWarning, StereoMatcher
@@ -115,7 +115,7 @@ def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float
     ``"layered"``, the training pool's generic scenes (other seeds), with dense near shapes and
     large occlusions. Driving scenes fall short of large ranges at small sizes: their baseline is
     capped at 0.54 m, which keeps the road's bottom row near 0.17 x the image height in pixels."""
-    from ..synthetic import drive, layered_scene
+    from ..datasets.synthetic import drive, layered_scene
 
     if kind not in SCENE_KINDS:
         raise ValueError(f"scene kind must be one of {', '.join(SCENE_KINDS)}, got {kind!r}")
@@ -281,7 +281,7 @@ def format_targets(report: dict[str, Any]) -> str:
 
 def plot_matrix(report: dict[str, Any], path: Path, *, method: str = "stage 3") -> None:
     """A heat map of ``method``'s bad-4 by row and search range, each cell labelled."""
-    from ..visualize import pyplot as load_pyplot
+    from ..evaluation.visualize import pyplot as load_pyplot
 
     pyplot = load_pyplot()
     columns = report["columns"]

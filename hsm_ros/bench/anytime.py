@@ -309,7 +309,7 @@ def format_table(report: dict[str, Any]) -> str:
 
 def plot(report: dict[str, Any], path: Path) -> None:
     """Error on time against the deadline, one line per policy."""
-    from ..visualize import pyplot as load_pyplot
+    from ..evaluation.visualize import pyplot as load_pyplot
 
     pyplot = load_pyplot()
     figure, axis = pyplot.subplots(figsize=(7, 4.2))

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from ..datasets.frame import Frame
 from ..matcher import StereoMatcher
-from ..metrics import disparity_metrics
+from ..evaluation.metrics import disparity_metrics
 from ..model import STAGES
 from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
 from ..ros.client import NodeProcess, RosSession, StereoClient

@@ -140,7 +140,7 @@ def accuracy_main(args: argparse.Namespace) -> int:
 
 def calibrate_main(args: argparse.Namespace, weights: str) -> int:
     from ..bench import accuracy
-    from ..calibration import table_path
+    from ..anytime.calibration import table_path
 
     sizes = args.sizes or [(1280, 720)]
     if len(sizes) != 1:
@@ -249,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from ..datasets.frame import Frame
-    from ..synthetic import textured_pair
+    from ..datasets.synthetic import textured_pair
 
     if args.frames < 1:
         print("hsm_bench: error: --frames must be at least 1", file=sys.stderr)

@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..checkpoint import CheckpointError
     from ..matcher import SearchRangeWarning, StereoMatcher
     from ..model import HSMNet
-    from ..visualize import colorize_disparity
+    from ..evaluation.visualize import colorize_disparity
 
     try:
         left, right = read_image(args.left), read_image(args.right)

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 from ..choices import DEFAULT_MAX_DISPARITY
-from ..perturb import PERTURBATIONS
+from ..evaluation.perturb import PERTURBATIONS
 from ..precision import PRECISIONS
 from . import check_precision
 from .signals import tool_main

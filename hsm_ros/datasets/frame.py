@@ -12,7 +12,7 @@ from typing import ClassVar, Literal
 import cv2
 import numpy as np
 
-#: Whose metric definitions a dataset is scored with (see :mod:`hsm_ros.metrics`).
+#: Whose metric definitions a dataset is scored with (see :mod:`hsm_ros.evaluation.metrics`).
 Benchmark = Literal["generic", "middlebury", "kitti"]
 
 

@@ -1,5 +1,5 @@
 """The paper's robustness study (§4.4) as sweeps: perturb the target (right) view level by level
-(:mod:`hsm_ros.perturb`) and score every stage and OpenCV SGBM on the same frames.
+(:mod:`hsm_ros.evaluation.perturb`) and score every stage and OpenCV SGBM on the same frames.
 
 Metrics per level are over every ground-truth pixel, averaged over frames: ``avgerr`` (px, over
 predicted pixels), ``bad4`` (%, a missing prediction is bad) and ``density`` (% predicted). The
@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from .. import visualize
+from . import visualize
 from ..datasets import Frame
 from ..matcher import StereoMatcher
-from ..metrics import kitti_interpolate_background
-from ..perturb import PERTURBATIONS
+from .metrics import kitti_interpolate_background
+from .perturb import PERTURBATIONS
 from .report import SCORERS, mean_per_key, predictions, sgbm_range
 
 METRICS = ("avgerr", "bad4", "density")
@@ -52,7 +52,7 @@ def relative_change(values: Sequence[float]) -> float:
 
 def sweep(frames: Sequence[Frame], *, matcher: StereoMatcher, kinds: Sequence[str], levels: int | None = None,
           progress: Callable[[str], None] = lambda message: None) -> dict[str, Any]:
-    """Each sweep in ``kinds`` (keys of :data:`~hsm_ros.perturb.PERTURBATIONS`) at ``levels``
+    """Each sweep in ``kinds`` (keys of :data:`~hsm_ros.evaluation.perturb.PERTURBATIONS`) at ``levels``
     levels (None = all; else spread over the range, first and last kept); the unperturbed
     level is scored once and shared. ``progress`` hears one line per level."""
     if not frames:

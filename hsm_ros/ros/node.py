@@ -39,9 +39,9 @@ from rclpy.task import Future as RosFuture
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from ..calibration import LATE_ERRORS, find_table, table_path
+from ..anytime.calibration import LATE_ERRORS, find_table, table_path
 from ..checkpoint import CheckpointError, load_network
-from ..deadline import (FINISH, AnytimeRun, IdleMeasurement, Plan, ScaleStagePlanner, StageCostEstimator, Work,
+from ..anytime.deadline import (FINISH, AnytimeRun, IdleMeasurement, Plan, ScaleStagePlanner, StageCostEstimator, Work,
                         idle_measurement)
 from ..matcher import (SearchRangeWarning, SlowBackendWarning, StereoMatcher, as_rgb, default_weights_path,
                        network_max_disparity, stage_flops)

@@ -25,7 +25,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ..matcher import MatchResult
 from ..model import STAGES
-from ..visualize import colorize_disparity
+from ..evaluation.visualize import colorize_disparity
 from .convert import StereoGeometry, array_to_image, depth, disparity_message, float_image
 from .parameters import NodeSettings
 from .pointcloud import point_cloud

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from ..datasets import Frame
 from ..matcher import normalise
-from ..synthetic import driving_scene, layered_scene, stereo_rig
+from ..datasets.synthetic import driving_scene, layered_scene, stereo_rig
 from .augment import Augmentation, augment_pair
 from .loss import valid_mask
 
@@ -42,14 +42,14 @@ def scene_max_disparity(rng: np.random.Generator, max_disparity: float) -> float
 def render_scene(rng: np.random.Generator, *, width: int, height: int, max_disparity: float,
                  driving_share: float = 0.2, mesh_share: float = 0.5) -> Frame:
     """One random training pair: from the mesh world (a ``mesh_share`` of draws; solids, shading,
-    shadows, highlights: :func:`~hsm_ros.mesh_world.render_mesh_pair`) or the planar world,
+    shadows, highlights: :func:`~hsm_ros.datasets.mesh_world.render_mesh_pair`) or the planar world,
     ``driving_share`` of either a street, with its largest disparity drawn by
     :func:`scene_max_disparity`."""
     if not 0 <= mesh_share <= 1 or not 0 <= driving_share <= 1:
         raise ValueError(f"mesh_share and driving_share must be in [0, 1], got {mesh_share}, {driving_share}")
     driving, largest = rng.uniform() < driving_share, scene_max_disparity(rng, max_disparity)
     if rng.uniform() < mesh_share:
-        from ..mesh_world import render_mesh_pair  # trimesh and Embree load only where they are used
+        from ..datasets.mesh_world import render_mesh_pair  # trimesh and Embree load only where they are used
 
         return render_mesh_pair(rng, width=width, height=height, max_disparity=largest, driving_share=float(driving))
     if driving:

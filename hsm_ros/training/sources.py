@@ -89,7 +89,7 @@ def dataset_sources(datasets: tuple[str, ...], weights: tuple[float, ...], *, ou
 
 def pool_source(pool: Path, *, weight: float) -> Source:
     """The rendered synthetic pairs in ``pool`` (``*.npz``)."""
-    return Source(label=POOL, format="hsm_ros.synthetic layered + driving", benchmark="generic", weight=weight,
+    return Source(label=POOL, format="hsm_ros.datasets.synthetic layered + driving", benchmark="generic", weight=weight,
                   paths=tuple(sorted(pool.glob("*.npz"))))
 
 

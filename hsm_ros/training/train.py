@@ -23,7 +23,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
-from .. import visualize
+from ..evaluation import visualize
 from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
 from ..model import MIN_SIZE, SIZE_MULTIPLE, HSMNet
 from .augment import Augmentation

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .datasets.frame import Frame
+from .frame import Frame
 
 #: scikit-image photographs used as textures (file names).
 OBJECT_TEXTURES = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "camera.png", "coins.png",

@@ -1,6 +1,6 @@
 """Synthetic rectified stereo from meshes, materials and lights, ray cast with Embree (no ROS, no model).
 
-Where :mod:`hsm_ros.synthetic` composes flat, matte, evenly lit planes, a mesh world has what
+Where :mod:`hsm_ros.datasets.synthetic` composes flat, matte, evenly lit planes, a mesh world has what
 real images have and those planes lack: solid shapes (boxes, cylinders, spheres, tori, cones,
 extruded prisms, lumpy blobs, vehicles, poles, fences, foliage-like clutter) at many depths;
 shading by a sun and fill lights with cast shadows; Lambertian and specular surfaces whose
@@ -24,7 +24,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import trimesh
 
-from .datasets.frame import Frame
+from .frame import Frame
 from .synthetic import OBJECT_TEXTURES, ROAD_TEXTURE, SKY_DEPTH_M, VERGE_TEXTURE, WALL_TEXTURE, sample_texture
 
 #: Material patterns: a photograph, one flat colour (textureless), stripes and a checkerboard (repetitive).
