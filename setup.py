@@ -25,7 +25,7 @@ setup(
         "rosbags",
         "mcap",
         "scikit-image",  # its photographs texture the synthetic scenes
-        "trimesh",  # meshes of the mesh world (hsm_ros.mesh_world), ray cast by Embree:
+        "trimesh",  # meshes of the mesh world (hsm_ros.datasets.mesh_world), ray cast by Embree:
         'embreex; platform_machine == "x86_64"',  # wheels exist for x86_64 only
         "matplotlib",
         # Capped so that a CPU machine never resolves to a newer multi-GB CUDA build; install the
