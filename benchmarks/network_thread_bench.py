@@ -3,7 +3,7 @@ it runs on the main thread, on a worker thread after the network was built on th
 (two threads have then run torch, as the node's constructor and worker once did), and on a
 worker thread that built the network itself (what the node does).
 
-    .venv/bin/python scripts/network_thread_bench.py [--rounds 4] [--size 640x480] [--max-disparity 128]
+    .venv/bin/python benchmarks/network_thread_bench.py [--rounds 4] [--size 640x480] [--max-disparity 128]
 
 Each run is a fresh process (the OpenMP thread teams are per process), the three alternating
 round by round; 2 warm-up frames, then the median of 10 frames 50 ms apart (as a node idles

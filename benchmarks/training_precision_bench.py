@@ -1,7 +1,7 @@
 """fp32 against bf16 autocast for one training step (HSMNet.forward + multi-scale smooth-L1 + Adam),
 side by side in one process: step time, and loss and gradient of the same batch.
 
-    .venv/bin/python scripts/training_precision_bench.py [--ranges 128 256 384 512] [--repeats 3]
+    .venv/bin/python benchmarks/training_precision_bench.py [--ranges 128 256 384 512] [--repeats 3]
 
 Prints a table; the numbers in docs/training.md come from it. Batch 4 of 256x512 random inputs,
 channels-last (as hsm_train runs on the CPU), shipped weights, the median of ``--repeats`` steps

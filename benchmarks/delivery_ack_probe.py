@@ -2,7 +2,7 @@
 publisher can see for itself: the reliable writer's acknowledgements (rclpy's
 ``Publisher.wait_for_all_acked``), against the subscriber's callback, on one clock.
 
-    .venv/bin/python scripts/delivery_ack_probe.py [--frames 30]
+    .venv/bin/python benchmarks/delivery_ack_probe.py [--frames 30]
 
 The subscriber runs in this process; the publisher in a child, as hsm_node would, publishing one
 message every 200 ms stamped with CLOCK_MONOTONIC, then waiting for its acknowledgement while

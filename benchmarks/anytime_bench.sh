@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The anytime profile (docs/performance.md): hsm_node's `disparity` error against the deadline at
 # 1280x720 with the node's default search range, for fixed F, H, Q and the default scale_policy
-# auto; then the weights' accuracy table it plans by. Writes benchmarks/results/anytime_*.
+# auto, and the figure docs/anytime_profile.png. Writes benchmarks/results/anytime_*.
 # About 35 minutes on a 2-core CPU.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -2,7 +2,7 @@
 (hsm_ros.datasets.synthetic: layered and driving scenes) and the mesh world (hsm_ros.datasets.mesh_world: floating
 solids and streets), the way hsm_train --render draws them (hsm_ros.training.data.render_scene).
 
-    .venv/bin/python scripts/mesh_world_bench.py [--sizes 768x512 1280x720] [--pairs 4]
+    .venv/bin/python benchmarks/mesh_world_bench.py [--sizes 768x512 1280x720] [--pairs 4]
         [--out benchmarks/results/mesh_world.md]
 
 Prints a markdown table (and writes it to --out) with the machine, its CPU model and flags, the
@@ -57,7 +57,7 @@ def main() -> int:
     lines = [
         "# Synthetic worlds: pairs per second",
         "",
-        f"`python scripts/mesh_world_bench.py --pairs {args.pairs}`: {args.pairs} pairs per kind and size (largest "
+        f"`python benchmarks/mesh_world_bench.py --pairs {args.pairs}`: {args.pairs} pairs per kind and size (largest "
         f"disparity up to {args.max_disparity:g} px, drawn as `hsm_train --render` draws it), the median. Machine: "
         f"{cpu_model() or platform.processor()}, {os.cpu_count()} CPUs, flags {flags}; load average "
         f"{load:.1f} at the start (other jobs slow every kind alike).",

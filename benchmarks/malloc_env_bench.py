@@ -5,7 +5,7 @@ defaults against ``MALLOC_MMAP_THRESHOLD_`` and ``MALLOC_TRIM_THRESHOLD_`` raise
 freed blocks are kept for reuse instead of unmapped). docs/research/malloc.md has the results
 and why hsm_ros does not set them itself.
 
-    .venv/bin/python scripts/malloc_env_bench.py [--rounds 4] [--frames 8]
+    .venv/bin/python benchmarks/malloc_env_bench.py [--rounds 4] [--frames 8]
 
 Each measurement runs in a fresh process, the two settings alternating round by round, so that
 both see the same machine; medians over the rounds. Prints Markdown tables.

@@ -2,7 +2,7 @@
 first message at a subscriber in this process, and ``hsm_make_bag`` (one small frame),
 ``hsm_eval --help`` and ``hsm_node --help`` from launch to exit.
 
-    .venv/bin/python scripts/startup_bench.py [--runs 5] [--json NOW.json] [--before BEFORE.json]
+    .venv/bin/python benchmarks/startup_bench.py [--runs 5] [--json NOW.json] [--before BEFORE.json]
 
 Each tool runs ``--runs`` times as a fresh process (the console scripts of the venv this Python
 belongs to); the table gives the median and the range in ms, and whether the tool's process

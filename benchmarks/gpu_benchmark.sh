@@ -1,9 +1,9 @@
 #!/bin/bash
 # The GPU latency tables of docs/performance.md, for a lent CUDA machine (one command, ~5 min):
 # 6 MP full resolution (F), half (H) and quarter (Q), per stage, fp32 and fp16, peak memory.
-# Usage: scripts/gpu_benchmark.sh OUT_DIR   (after `pip install -e .` with a CUDA build of torch)
+# Usage: benchmarks/gpu_benchmark.sh OUT_DIR   (after `pip install -e .` with a CUDA build of torch)
 set -euo pipefail
-out=${1:?usage: scripts/gpu_benchmark.sh OUT_DIR}
+out=${1:?usage: benchmarks/gpu_benchmark.sh OUT_DIR}
 mkdir -p "$out"
 nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv > "$out/gpu.csv"
 run() {  # name size max_disparity

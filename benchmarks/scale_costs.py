@@ -1,7 +1,7 @@
 """What each input scale costs, stage by stage, and what publishing a stage costs the node: the
 numbers behind docs/performance.md's anytime-profile and overhead sections.
 
-    .venv/bin/python scripts/scale_costs.py [--size 1280x720] [--max-disparity 256] [--repeats 5]
+    .venv/bin/python benchmarks/scale_costs.py [--size 1280x720] [--max-disparity 256] [--repeats 5]
 
 Prints two Markdown tables: the matcher's median latency per stage at input scales 1, 0.5 and
 0.25 (shipped weights, the default precision, a textured pair, after one warm-up run), and the

@@ -1,7 +1,7 @@
 """Why hsm_node freezes its heap after loading: how long a full garbage collection holds the GIL
 in a process that has hsm_node's imports and network, before and after ``freeze_heap()``.
 
-    .venv/bin/python scripts/gc_pause_bench.py [--size 640x480] [--max-disparity 128] [--repeats 5]
+    .venv/bin/python benchmarks/gc_pause_bench.py [--size 640x480] [--max-disparity 128] [--repeats 5]
 
 A full (generation 2) collection runs when enough objects have survived younger ones; while it
 runs no other Python thread of the process moves, so a stage in flight stalls for its duration.
