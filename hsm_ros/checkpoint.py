@@ -6,28 +6,49 @@ names; :data:`_PUBLISHED_RULES` is the one place that maps those names to ours. 
 own format is a dict ``{"format": FORMAT, "version": VERSION, "state_dict": ..., "metadata": ...}``
 with our names. Every load uses ``torch.load(..., weights_only=True)`` and checks every key and
 shape: a file that is not what it claims is a :class:`CheckpointError`, never a partial load.
+
+:class:`Weights` is one set of weights with everything that belongs to them: the file, the search
+ranges they were validated at, their accuracy table and the input normalisation they expect.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import pickle
 import re
 import tempfile
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
+from .anytime.calibration import AccuracyTable, file_sha256, find_table, table_path
 from .model import HSMNet
 
 FORMAT = "hsm_ros.checkpoint"
 VERSION = 1
 
 
+#: Where the package keeps its shipped default weights.
+DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
+
+
 class CheckpointError(ValueError):
     """A checkpoint file that is missing, unreadable, foreign or does not fit the network."""
+
+
+def default_weights_path() -> Path:
+    """The shipped weights file; a clear error where the installation lacks it."""
+    if not DEFAULT_WEIGHTS.is_file():
+        raise FileNotFoundError(
+            f"the shipped weights {DEFAULT_WEIGHTS} are missing from this installation: reinstall hsm_ros, or pass"
+            " a checkpoint (a published HSM .tar or an hsm_train checkpoint) as weights"
+        )
+    return DEFAULT_WEIGHTS
 
 
 # Published unit names -> ours. Each rule matches the module path of one conv(+BN) unit; the
@@ -156,26 +177,133 @@ def load_network(
     path: str | os.PathLike[str], *, device: str | torch.device = "cpu"
 ) -> tuple[HSMNet, dict[str, Any]]:
     """Build an :class:`HSMNet` in eval mode from a checkpoint file: ``(network, metadata)``."""
-    state_dict, metadata = load_checkpoint(path)
-    network = HSMNet()
-    check_state_dict(network, state_dict, source=str(path))
-    network.load_state_dict(state_dict, strict=True)
-    return network.to(device).eval(), metadata
+    weights = Weights.load(path)
+    return weights.network(device=device), dict(weights.metadata)
 
 
-def check_state_dict(network: HSMNet, state_dict: Mapping[str, torch.Tensor], *, source: str) -> None:
+@functools.cache
+def _expected_shapes() -> dict[str, tuple[int, ...]]:
+    """Every key of :class:`HSMNet`'s state dict and its shape (built on the meta device: no
+    memory, no draw from the random number generator)."""
+    with torch.device("meta"):
+        return {key: tuple(tensor.shape) for key, tensor in HSMNet().state_dict().items()}
+
+
+def check_state_dict(state_dict: Mapping[str, torch.Tensor], *, source: str) -> None:
     """Raise :class:`CheckpointError` at the first missing, extra or mis-shaped key."""
-    expected = network.state_dict()
-    for key, tensor in expected.items():
+    expected = _expected_shapes()
+    for key, shape in expected.items():
         if key not in state_dict:
             raise CheckpointError(f"{source}: missing key '{key}'")
-        if tuple(state_dict[key].shape) != tuple(tensor.shape):
+        if tuple(state_dict[key].shape) != shape:
             raise CheckpointError(
-                f"{source}: key '{key}' has shape {tuple(state_dict[key].shape)}, the network expects {tuple(tensor.shape)}"
+                f"{source}: key '{key}' has shape {tuple(state_dict[key].shape)}, the network expects {shape}"
             )
     for key in state_dict:
         if key not in expected:
             raise CheckpointError(f"{source}: unexpected key '{key}'")
+
+
+def validated_search_ranges(metadata: Mapping[str, Any]) -> tuple[int, ...] | None:
+    """The network search ranges (px) a checkpoint's weights are known to work at: the ranges its
+    accuracy matrix validated, else the ranges it was trained at; None where it says neither
+    (e.g. a published checkpoint)."""
+    for key in ("validated_search_ranges", "search_ranges"):
+        if metadata.get(key):
+            return tuple(sorted(int(value) for value in metadata[key]))
+    # hsm_train checkpoints from before search ranges were drawn per batch name one range.
+    if isinstance(metadata.get("max_disparity"), int) and "iterations" in metadata:
+        return (metadata["max_disparity"],)
+    return None
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """The per-channel RGB ``mean`` and ``std`` (of values in [0, 1]) that weights expect their
+    input normalised by."""
+
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+    def __call__(self, image: np.ndarray) -> torch.Tensor:
+        """uint8/float RGB ``(H, W, 3)`` in [0, 255] -> normalised ``(3, H, W)`` float32."""
+        mean, std = np.array(self.mean, np.float32), np.array(self.std, np.float32)
+        scaled = (np.asarray(image, np.float32) / 255.0 - mean) / std
+        return torch.from_numpy(np.ascontiguousarray(scaled.transpose(2, 0, 1)))
+
+
+#: ImageNet's statistics: what the published weights and the package's own were trained with.
+IMAGENET = Normalisation(mean=(0.485, 0.456, 0.406), std=(0.229, 0.224, 0.225))
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Weights:
+    """One set of HSMNet weights and what belongs to them.
+
+    ``path`` is the checkpoint file (None for weights made in memory, e.g. :meth:`random`);
+    ``state_dict`` has our key names, every key and shape checked; ``metadata`` is what the
+    checkpoint says about itself; ``normalisation`` is the input normalisation the weights expect.
+    Read with :meth:`load`; build networks with :meth:`network`.
+    """
+
+    path: Path | None
+    state_dict: Mapping[str, torch.Tensor]
+    metadata: Mapping[str, Any]
+    normalisation: Normalisation = IMAGENET
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str] | None = None) -> Weights:
+        """The weights in the checkpoint at ``path`` (None = the shipped ones, see
+        :func:`default_weights_path`); :class:`CheckpointError` naming the file for anything that
+        is not a readable checkpoint of this network."""
+        path = default_weights_path() if path is None else Path(path)
+        state_dict, metadata = load_checkpoint(path)
+        check_state_dict(state_dict, source=str(path))
+        return cls(path=path, state_dict=state_dict, metadata=metadata)
+
+    @classmethod
+    def of_network(cls, network: HSMNet, metadata: Mapping[str, Any] | None = None) -> Weights:
+        """``network``'s current weights (shared, not copied) with its checkpoint's ``metadata``,
+        if known; no file."""
+        return cls(path=None, state_dict=network.state_dict(), metadata=dict(metadata or {}))
+
+    @classmethod
+    def random(cls, *, seed: int = 0) -> Weights:
+        """An untrained network's weights, the same for the same ``seed`` (the global random
+        number generator is left as it was): exercises a pipeline, its disparities mean nothing."""
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return cls.of_network(HSMNet())
+
+    def network(self, *, device: str | torch.device = "cpu") -> HSMNet:
+        """A new :class:`HSMNet` with these weights, in eval mode on ``device``: the caller's to
+        move, cast or train."""
+        network = HSMNet()
+        network.load_state_dict(self.state_dict, strict=True)
+        return network.to(device).eval()
+
+    @property
+    def validated_ranges(self) -> tuple[int, ...] | None:
+        """The network search ranges (px) these weights are known to work at, or None (see
+        :func:`validated_search_ranges`)."""
+        return validated_search_ranges(self.metadata)
+
+    @property
+    def table_path(self) -> Path | None:
+        """Where the accuracy table of these weights lives (it may not exist); None without a file."""
+        return None if self.path is None else table_path(self.path)
+
+    @functools.cached_property
+    def accuracy_table(self) -> AccuracyTable | None:
+        """The accuracy table beside the file, read on first use; None where there is none (or no
+        file); :class:`~hsm_ros.anytime.calibration.AccuracyTableError` if the file there is broken
+        or was measured for other weights."""
+        return None if self.path is None else find_table(self.path)
+
+    @functools.cached_property
+    def sha256(self) -> str | None:
+        """The SHA-256 of the file (what an accuracy table names), None without a file."""
+        return None if self.path is None else file_sha256(self.path)
 
 
 def save_checkpoint(path: str | os.PathLike[str], network: HSMNet, *, metadata: Mapping[str, Any],

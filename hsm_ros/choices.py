@@ -1,10 +1,22 @@
 """The matcher's defaults and named choices that command lines and node parameters offer before
-any network is built: no torch here, so that ``--help`` and the ROS parameter table load fast."""
+any network is built: no torch here, so that ``--help`` and the ROS parameter table load fast.
+:class:`hsm_ros.StereoMatcher`, ``hsm_disparity`` and ``hsm_node``'s parameters all take their
+defaults from here."""
 
 #: The search range (input pixels) of the library, ``hsm_disparity`` and ``hsm_node`` when none is
 #: given: one the shipped weights are validated at (see docs/accuracy.md).
 DEFAULT_MAX_DISPARITY = 256
+#: The input scale (1 = the images as they come).
+DEFAULT_SCALE = 1.0
+#: The confidence below which a pixel is invalid (0 keeps every pixel).
+DEFAULT_CONFIDENCE_THRESHOLD = 0.0
+#: The torch device the network runs on.
+DEFAULT_DEVICE = "cpu"
+#: The network precision (one of :data:`hsm_ros.precision.PRECISIONS`; "auto" picks per device).
+DEFAULT_PRECISION = "auto"
 
 #: How the network is run: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
 #: folded, oneDNN 3D convolutions, channels-last on the CPU); "eager" = the network as trained.
 BACKENDS = ("fast", "eager")
+#: The backend the network runs on by default.
+DEFAULT_BACKEND = "fast"

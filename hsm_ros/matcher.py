@@ -1,7 +1,7 @@
 """StereoMatcher: rectified uint8 image pairs in, disparity stage by stage out (no ROS).
 
-It does what the published test script does around the network: RGB conversion, ImageNet
-normalisation, an input scale (the paper's F, H, Q: 1, 0.5, 0.25), zero padding on top and
+It does what the published test script does around the network: RGB conversion, the weights'
+input normalisation (ImageNet's), an input scale (the paper's F, H, Q: 1, 0.5, 0.25), zero padding on top and
 right to a multiple of 64, the max-disparity rounding, cropping back, and returning
 disparities at the input image's resolution and in its pixel units.
 """
@@ -15,7 +15,6 @@ import time
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Literal
 
 import cv2
@@ -23,15 +22,13 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .checkpoint import load_network
-from .choices import BACKENDS, DEFAULT_MAX_DISPARITY
+# DEFAULT_WEIGHTS and default_weights_path are the matcher's default; callers find them here too.
+from .checkpoint import DEFAULT_WEIGHTS, Weights, default_weights_path  # noqa: F401
+from .choices import (BACKENDS, DEFAULT_BACKEND, DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY,
+                      DEFAULT_PRECISION, DEFAULT_SCALE)
 from .precision import resolve_precision
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-#: Where the package keeps its shipped default weights.
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
 MAX_INPUT_SCALE = 2.0
@@ -105,23 +102,10 @@ def backend_warning(backend: str, precision: str, device_type: str) -> str | Non
     return None
 
 
-def validated_search_ranges(metadata: Mapping[str, Any]) -> tuple[int, ...] | None:
-    """The network search ranges (px) a checkpoint's weights are known to work at: the ranges its
-    accuracy matrix validated, else the ranges it was trained at; None where it says neither
-    (e.g. a published checkpoint)."""
-    for key in ("validated_search_ranges", "search_ranges"):
-        if metadata.get(key):
-            return tuple(sorted(int(value) for value in metadata[key]))
-    # hsm_train checkpoints from before search ranges were drawn per batch name one range.
-    if isinstance(metadata.get("max_disparity"), int) and "iterations" in metadata:
-        return (metadata["max_disparity"],)
-    return None
-
-
-def search_range_warning(metadata: Mapping[str, Any], *, max_disparity: float, scale: float) -> str | None:
-    """Why ``max_disparity`` input pixels at input ``scale`` is a search range the weights were not
-    validated at, with the way out; None if it is one of theirs (or they say nothing)."""
-    validated = validated_search_ranges(metadata)
+def search_range_warning(validated: tuple[int, ...] | None, *, max_disparity: float, scale: float) -> str | None:
+    """Why ``max_disparity`` input pixels at input ``scale`` is a search range outside the network
+    ranges ``validated`` (:attr:`Weights.validated_ranges`), with the way out; None if it is one of
+    them (or ``validated`` is None: the weights say nothing)."""
     network_range = network_max_disparity(max_disparity, scale)
     if validated is None or network_range in validated:
         return None
@@ -153,21 +137,12 @@ def stage_flops(height: int, width: int, *, max_disparity: float, scale: float) 
             for stage, (per_pixel, per_bin) in STAGE_FLOPS_PER_PIXEL.items()}
 
 
-def default_weights_path() -> Path:
-    """The shipped weights file; a clear error where the installation lacks it."""
-    if not DEFAULT_WEIGHTS.is_file():
-        raise FileNotFoundError(
-            f"the shipped weights {DEFAULT_WEIGHTS} are missing from this installation: reinstall hsm_ros, or pass"
-            " a checkpoint (a published HSM .tar or an hsm_train checkpoint) as weights"
-        )
-    return DEFAULT_WEIGHTS
-
-
 class StereoMatcher:
     """Stage-by-stage stereo matching on rectified images.
 
-    Keyword arguments: ``weights`` (a checkpoint path; None = the shipped default) or a ready
-    ``network`` (with its checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
+    Keyword arguments: ``weights`` (a :class:`~hsm_ros.checkpoint.Weights` or a checkpoint path;
+    None = the shipped default) or a ready ``network`` (with its checkpoint's ``metadata``, if
+    known); ``device`` ("cpu", "cuda",
     "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= :data:`MAX_INPUT_SCALE`;
     above 1 the images are upsampled); ``confidence_threshold`` in [0, 1] (pixels
     whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel);
@@ -175,24 +150,28 @@ class StereoMatcher:
     fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
     and entropy in float32; the resolved choice is in ``precision``); ``backend``
     (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
+    The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
-    A search range outside the ones the weights were validated at (see
-    :func:`validated_search_ranges`) raises one :class:`SearchRangeWarning` and is kept in
-    ``range_warning``.
+    A search range outside the ones the weights were validated at
+    (:attr:`~hsm_ros.checkpoint.Weights.validated_ranges`) is kept in ``range_warning`` and a far
+    slower backend and precision in ``backend_warning``; with ``warn`` (the default) each also
+    raises one :class:`SearchRangeWarning` / :class:`SlowBackendWarning`. A caller that words them
+    itself passes ``warn=False`` and reads the two attributes.
     """
 
     def __init__(
         self,
         *,
-        weights: str | os.PathLike[str] | None = None,
+        weights: Weights | str | os.PathLike[str] | None = None,
         network: HSMNet | None = None,
         metadata: Mapping[str, Any] | None = None,
-        device: str | torch.device = "cpu",
+        device: str | torch.device = DEFAULT_DEVICE,
         max_disparity: float = DEFAULT_MAX_DISPARITY,
-        scale: float = 1.0,
-        confidence_threshold: float = 0.0,
-        precision: str = "auto",
-        backend: str = "fast",
+        scale: float = DEFAULT_SCALE,
+        confidence_threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
+        precision: str = DEFAULT_PRECISION,
+        backend: str = DEFAULT_BACKEND,
+        warn: bool = True,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -200,17 +179,19 @@ class StereoMatcher:
         self.precision = resolve_precision(precision, self.device.type)
         #: Why this backend and precision are far slower than the default, or None.
         self.backend_warning = backend_warning(backend, self.precision, self.device.type)
-        if self.backend_warning is not None:
+        if self.backend_warning is not None and warn:
             warnings.warn(self.backend_warning, SlowBackendWarning, stacklevel=2)
         if weights is not None and network is not None:
             raise ValueError("pass weights or network, not both")
         if metadata is not None and network is None:
             raise ValueError("metadata goes with network; a weights file brings its own")
         if network is None:
-            network, self.metadata = load_network(weights or default_weights_path(), device=self.device)
+            #: The weights the network runs with (their file, validated ranges, accuracy table, normalisation).
+            self.weights = weights if isinstance(weights, Weights) else Weights.load(weights)
+            network = self.weights.network(device=self.device)
         else:
-            self.metadata = dict(metadata or {})
-        self._set_search(max_disparity, scale, confidence_threshold)
+            self.weights = Weights.of_network(network, metadata)
+        self._set_search(max_disparity, scale, confidence_threshold, warn=warn)
         network = network.to(self.device).eval()
         self.backend = backend
         if backend == "fast":
@@ -220,7 +201,12 @@ class StereoMatcher:
         self._dtype = DTYPES[self.precision]
         self.network = network.to(self._dtype)
 
-    def _set_search(self, max_disparity: float, scale: float, confidence_threshold: float) -> None:
+    @property
+    def metadata(self) -> Mapping[str, Any]:
+        """What the weights' checkpoint says about itself (empty where unknown)."""
+        return self.weights.metadata
+
+    def _set_search(self, max_disparity: float, scale: float, confidence_threshold: float, *, warn: bool) -> None:
         if not 0 < scale <= MAX_INPUT_SCALE:
             raise ValueError(f"scale must be in (0, {MAX_INPUT_SCALE:g}], got {scale}")
         if not 0 <= confidence_threshold <= 1:
@@ -229,15 +215,18 @@ class StereoMatcher:
         self.max_disparity = max_disparity
         self.scale = scale
         self.confidence_threshold = confidence_threshold
-        self.range_warning = search_range_warning(self.metadata, max_disparity=max_disparity, scale=scale)
-        if self.range_warning is not None:
+        self.range_warning = search_range_warning(self.weights.validated_ranges, max_disparity=max_disparity,
+                                                  scale=scale)
+        if self.range_warning is not None and warn:
             warnings.warn(self.range_warning, SearchRangeWarning, stacklevel=3)
 
-    def with_search(self, *, max_disparity: float, scale: float, confidence_threshold: float) -> StereoMatcher:
+    def with_search(self, *, max_disparity: float, scale: float, confidence_threshold: float,
+                    warn: bool = True) -> StereoMatcher:
         """A matcher sharing this one's network (no reload, no re-optimisation) with another search
-        range, input scale and confidence threshold; the same checks and warning as the constructor."""
+        range, input scale and confidence threshold; the same checks, ``range_warning`` and
+        ``warn`` as the constructor."""
         other = copy.copy(self)
-        other._set_search(max_disparity, scale, confidence_threshold)
+        other._set_search(max_disparity, scale, confidence_threshold, warn=warn)
         return other
 
     @property
@@ -307,7 +296,7 @@ class StereoMatcher:
         scaled_height, scaled_width = scaled.shape[:2]
         # Zero padding (of the normalised image) on top and right: the published script's layout,
         # so that row 0 of the image sits at row top_pad of the network input.
-        padded = F.pad(normalise(scaled), (0, padded_size(scaled_width) - scaled_width,
+        padded = F.pad(self.weights.normalisation(scaled), (0, padded_size(scaled_width) - scaled_width,
                                            padded_size(scaled_height) - scaled_height, 0))
         return padded[None].to(self.device, self._dtype)
 
@@ -322,13 +311,6 @@ class StereoMatcher:
             rejected = _resize((confidence < self.confidence_threshold).astype(np.uint8), size, cv2.INTER_NEAREST)
             disparity[rejected.astype(bool)] = np.inf
         return disparity
-
-
-def normalise(image: np.ndarray) -> torch.Tensor:
-    """uint8/float RGB ``(H, W, 3)`` in [0, 255] -> ImageNet-normalised ``(3, H, W)`` float32: the
-    one normalisation of the package (inference, training and benchmarks)."""
-    scaled = (np.asarray(image, np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
-    return torch.from_numpy(np.ascontiguousarray(scaled.transpose(2, 0, 1)))
 
 
 def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:

@@ -10,7 +10,9 @@ import torch
 
 from hsm_ros.checkpoint import (
     FORMAT,
+    IMAGENET,
     CheckpointError,
+    Weights,
     load_checkpoint,
     load_network,
     published_to_own_key,
@@ -164,3 +166,36 @@ def test_the_mapping_keeps_the_published_order_of_layers(reference_dir):
         # Its strided 1/8 block registers the shortcut (downsample) first.
         ("decoders.3.blocks.0.shortcut.bn.num_batches_tracked", "decoders.3.blocks.0.conv1.conv.weight"),
     ]
+
+
+def test_weights_carry_their_file_ranges_table_and_normalisation(tmp_path, random_network):
+    from hsm_ros.anytime.calibration import AccuracyTable, file_sha256, table_path
+
+    path = tmp_path / "rig.pt"
+    save_checkpoint(path, random_network, metadata={"validated_search_ranges": [256, 128]})
+    weights = Weights.load(path)
+    assert weights.path == path and weights.validated_ranges == (128, 256) and weights.normalisation is IMAGENET
+    assert weights.table_path == table_path(path) and weights.accuracy_table is None
+    network = weights.network()
+    assert not network.training
+    for key, tensor in random_network.state_dict().items():
+        assert torch.equal(network.state_dict()[key], tensor), key
+    table = AccuracyTable(weights_sha256=file_sha256(path), metric="bad4", errors={128: {(1.0, 3): 5.0}})
+    table.save(table_path(path))
+    assert Weights.load(path).accuracy_table == table and weights.sha256 == table.weights_sha256
+
+
+def test_weights_in_memory_have_no_file_and_random_ones_repeat_without_touching_the_generator(random_network):
+    assert Weights.of_network(random_network).path is None
+    assert Weights.of_network(random_network).accuracy_table is None
+    state = torch.random.get_rng_state()
+    first, second = Weights.random(seed=3), Weights.random(seed=3)
+    assert torch.equal(state, torch.random.get_rng_state()), "Weights.random moved the global generator"
+    assert all(torch.equal(first.state_dict[key], second.state_dict[key]) for key in first.state_dict)
+    assert first.validated_ranges is None
+
+
+def test_weights_load_refuses_a_file_that_is_not_a_checkpoint(tmp_path):
+    (tmp_path / "notes.pt").write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match="notes.pt"):
+        Weights.load(tmp_path / "notes.pt")

@@ -8,10 +8,9 @@ import pytest
 import torch
 from conftest import requires_bf16, textured_pair
 
-from hsm_ros.checkpoint import load_network
+from hsm_ros.checkpoint import IMAGENET, default_weights_path, load_network
 from hsm_ros.matcher import SlowBackendWarning, backend_warning
-from hsm_ros.matcher import (IMAGENET_MEAN, IMAGENET_STD, StereoMatcher, default_weights_path, network_max_disparity,
-                             padded_size)
+from hsm_ros.matcher import StereoMatcher, network_max_disparity, padded_size
 from hsm_ros.precision import resolve_precision
 
 
@@ -41,7 +40,7 @@ def test_pad_and_crop_round_trip(random_network):
     assert [result.stage for result in results] == [1, 2, 3]
 
     def padded(image):
-        normalised = (image.astype(np.float32) / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+        normalised = (image.astype(np.float32) / 255.0 - np.float32(IMAGENET.mean)) / np.float32(IMAGENET.std)
         canvas = np.zeros((128, 192, 3), dtype=np.float32)
         canvas[28:, :150] = normalised  # image rows start 28 rows down; columns from 0
         return torch.from_numpy(canvas.transpose(2, 0, 1).copy())[None]
@@ -181,11 +180,17 @@ def test_a_search_range_the_weights_were_not_validated_at_warns_once_with_the_wa
     assert len(record) == 1 and outside.range_warning == str(record[0].message)
     assert "384 px" in outside.range_warning and "128, 192, 256" in outside.range_warning
     assert "input_scale 0.667" in outside.range_warning  # the way out: 384 x 0.667 = 256
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        quiet = StereoMatcher(network=random_network, metadata=metadata, max_disparity=384, warn=False)
+        widened = inside.with_search(max_disparity=384, scale=1.0, confidence_threshold=0.0, warn=False)
+    assert not caught, "warn=False still raised a warning"
+    assert quiet.range_warning == widened.range_warning == outside.range_warning  # the verdict, for the caller
     assert halved.describe_search() == "searching disparities 0-512 input px (network range 256 px at input_scale 0.5)"
 
 
 def test_older_checkpoints_are_validated_at_the_range_they_were_trained_at():
-    from hsm_ros.matcher import validated_search_ranges
+    from hsm_ros.checkpoint import validated_search_ranges
 
     assert validated_search_ranges({"max_disparity": 128, "iterations": 4000}) == (128,)
     assert validated_search_ranges({"search_ranges": [256, 128]}) == (128, 256)

@@ -25,7 +25,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from ..matcher import BACKENDS, DTYPES, normalise
+from ..checkpoint import IMAGENET
+from ..matcher import BACKENDS, DTYPES
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
 from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model, resolve_precision
@@ -79,7 +80,7 @@ def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[
 
     pair = motorcycle()
     resized = [cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA) for image in (pair.left, pair.right)]
-    return normalise(resized[0])[None].to(device), normalise(resized[1])[None].to(device)
+    return IMAGENET(resized[0])[None].to(device), IMAGENET(resized[1])[None].to(device)
 
 
 def stage_flops(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> dict[int, int]:

@@ -11,7 +11,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ..choices import DEFAULT_MAX_DISPARITY
+from ..choices import (BACKENDS, DEFAULT_BACKEND, DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY,
+                       DEFAULT_PRECISION, DEFAULT_SCALE)
 from ..precision import PRECISIONS
 from ..sizes import parse_size
 
@@ -38,7 +39,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   choices=("arrival", "stamp")),
     ParameterSpec("max_disparity", DEFAULT_MAX_DISPARITY, "Search range in input pixels (rounded up as the published code does: "
                   "scaled, to a multiple of 64, at least 128).", 1, 4096),
-    ParameterSpec("input_scale", 1.0, "Scale the images by this before matching (paper: 1 = F, 0.5 = H, "
+    ParameterSpec("input_scale", DEFAULT_SCALE, "Scale the images by this before matching (paper: 1 = F, 0.5 = H, "
                   "0.25 = Q; up to 2 upsamples them, at 4x the cost: see docs/training.md on when that helps); "
                   "disparities are always published at full resolution.", 0.05, 2.0),
     ParameterSpec("scale_policy", "auto", "'auto': under a deadline, run each frame at the (input scale, last "
@@ -48,19 +49,23 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "deadline, or without a table (logged), it runs as 'fixed'. 'fixed': always input_scale.",
                   choices=("auto", "fixed")),
     ParameterSpec("max_stage", 3, "Finest stage to compute: 1 (1/32 volume), 2 (1/16) or 3 (1/8).", 1, 3),
-    ParameterSpec("confidence_threshold", 0.0, "Pixels whose confidence (1 - entropy / log(bins), the same "
+    ParameterSpec("confidence_threshold", DEFAULT_CONFIDENCE_THRESHOLD,
+                  "Pixels whose confidence (1 - entropy / log(bins), the same "
                   "scale for every stage) is below this are published as invalid; 0 keeps every pixel.", 0.0, 1.0),
-    ParameterSpec("device", "cpu", "Torch device: 'cpu', 'cuda' or 'cuda:N'. Changing it at runtime reloads "
+    ParameterSpec("device", DEFAULT_DEVICE,
+                  "Torch device: 'cpu', 'cuda' or 'cuda:N'. Changing it at runtime reloads "
                   "the network on the new device before the next frame, or is refused with the reason."),
     ParameterSpec("weights", "", "Checkpoint file (published HSM .tar or hsm_train output); empty = the "
                   "weights shipped with hsm_ros. A runtime change is loaded and checked first, then used "
                   "from the next frame; a file that does not load is refused with the reason."),
-    ParameterSpec("precision", "auto", "Network precision: 'auto' (fp16 on CUDA, bf16 on CPUs with native bf16 "
+    ParameterSpec("precision", DEFAULT_PRECISION,
+                  "Network precision: 'auto' (fp16 on CUDA, bf16 on CPUs with native bf16 "
                   "arithmetic (AMX, AVX-512 BF16), fp32 elsewhere), 'fp32', 'bf16' or 'fp16' (CUDA only). Softmax, "
                   "regression and confidence are computed in float32 in every case.", choices=PRECISIONS),
-    ParameterSpec("backend", "fast", "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
+    ParameterSpec("backend", DEFAULT_BACKEND,
+                  "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
                   "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
-                  choices=("fast", "eager")),
+                  choices=BACKENDS),
     ParameterSpec("warmup_size", "", "WxH: run three frames of this size through the network when the node "
                   "starts (or is configured), at every input scale scale_policy may choose, so that the first real "
                   "frame does not pay for first-call set-up and is planned on measured stage costs; empty = the "

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..matcher import IMAGENET_MEAN
+from ..checkpoint import IMAGENET
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ def pad_to_crop(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, c
     padded = []
     for view in (left, right):
         canvas = np.empty((*crop, view.shape[2]), np.float32)
-        canvas[:] = IMAGENET_MEAN * np.float32(255.0)
+        canvas[:] = np.array(IMAGENET.mean, np.float32) * np.float32(255.0)
         canvas[top:, :width] = view
         padded.append(canvas)
     truth = np.full(crop, np.nan, np.float32)

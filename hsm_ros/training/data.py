@@ -16,7 +16,7 @@ from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
 from ..datasets import Frame
-from ..matcher import normalise
+from ..checkpoint import IMAGENET
 from ..datasets.synthetic import driving_scene, layered_scene, stereo_rig
 from .augment import Augmentation, augment_pair
 from .loss import valid_mask
@@ -179,7 +179,7 @@ class StereoPool(Dataset):
             target = torch.from_numpy(target)
             known = float(valid_mask(target, max_disparity=search_range).float().mean())
             if known >= self.min_known_fraction:
-                return normalise(left), normalise(right), target, search_range
+                return IMAGENET(left), IMAGENET(right), target, search_range
             best = max(best, known)
         raise ValueError(
             f"{self.paths[index]} ({frame.name}): in {CROP_DRAWS} draws of a {crop[1]}x{crop[0]} crop at a "
