@@ -96,9 +96,8 @@ class SlowBackendWarning(UserWarning):
 def backend_warning(backend: str, precision: str, device_type: str) -> str | None:
     """Why ``backend`` in ``precision`` on ``device_type`` is far slower than the default, or None."""
     if backend == "eager" and precision == "bf16" and device_type == "cpu":
-        return ("backend 'eager' in bf16 on the CPU can be over a hundred times slower than the default (one "
-                "hsm_disparity run took 343 s instead of 2.5 s on a 2-core AMD EPYC): for bf16 use backend 'fast' "
-                "(the default)")
+        return ("backend 'eager' in bf16 on the CPU can be over a hundred times slower than the default (its "
+                "convolutions emulate bf16): for bf16 use backend 'fast' (the default)")
     return None
 
 

@@ -5,9 +5,8 @@ loaded. A thread that reaches the end of a parallel region spins that many times
 the next one before it sleeps. libgomp's default (300,000 spins, a few milliseconds) suits a
 machine with a core for every thread. On a computer whose other processes want the cores too, a
 spinning thread holds a core that the thread it waits for needs, and every parallel region waits
-for its slowest thread: with one competing busy process on 2 cores the network ran stage 3
-about 1.4x slower with the default than with :data:`SPIN_COUNT`, and as fast without one
-(docs/performance.md, "The node's overhead, and where it goes").
+for its slowest thread. :data:`SPIN_COUNT` is chosen from a sweep under one competing busy process
+on 2 cores (docs/performance.md, "The node's overhead, and where it goes").
 """
 
 from __future__ import annotations

@@ -121,8 +121,7 @@ class MeshScene:
                                      lambertian)
         disparity = (focal_length * baseline / depth).astype(np.float32)
         # The sky has no ground truth (NaN), as in real datasets: supervised at ~0 px, its smooth
-        # gradient taught "textureless means far" (12 fine-tuning steps on sky-supervised mesh
-        # scenes took motorcycle's stage 2 from 26.6 to 47.6 % bad-4; unknown sky: 26.0 %).
+        # gradient would teach "textureless means far", which costs real-image accuracy.
         disparity[depth >= SKY_DEPTH_M] = np.nan
         return Frame(name=f"mesh z={z:g}m", left=left, right=right, ground_truth=disparity,
                      nonoccluded=self._seen_from(np.array([baseline, 0.0, z]), depth, focal_length, disparity),

@@ -8,10 +8,10 @@
 * **oneDNN for every 3D convolution** on the CPU. PyTorch's dispatcher picks the oneDNN kernel
   for a batch-1 convolution only when ``N * C * D * H`` of the input exceeds 20480 (a rule meant
   for 2D inputs); the 1/8 decoder's strided 8-bin volume and the coarse volumes fall below it and
-  land on ``slow_conv3d``, a im2col reference kernel about 3x slower. We call oneDNN directly;
+  land on ``slow_conv3d``, an im2col reference kernel. The rewrite calls oneDNN directly;
 * **channels-last memory layout** (NHWC in the encoder, NDHWC in the decoders): oneDNN's native
   layout, so no reorder around each convolution, and max pooling and trilinear upsampling run
-  their vectorised channels-last kernels (5-10x faster than on NCDHW here).
+  their vectorised channels-last kernels.
 
 Each rewrite can be switched off, so that the benchmark measures what each one buys.
 """
@@ -39,8 +39,8 @@ class InferenceOptions:
 
     @classmethod
     def for_device(cls, device: torch.device | str) -> InferenceOptions:
-        """All rewrites on the CPU; on CUDA only the folding (the other two are CPU levers; see
-        docs/performance.md for what each bought)."""
+        """All rewrites on the CPU; on CUDA only the folding (the other two are CPU levers;
+        docs/performance.md, "The network alone", measures each)."""
         return cls() if torch.device(device).type == "cpu" else cls(onednn_conv3d=False, channels_last=False)
 
 

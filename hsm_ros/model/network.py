@@ -72,8 +72,7 @@ class HSMNet(nn.Module):
 
         Same function and parameters; on the CPU oneDNN's native layout, so convolutions skip a
         reorder and max pooling / trilinear upsampling run their vectorised channels-last
-        kernels (docs/performance.md: 5-10x faster for those two, inference 10 % and a training
-        step 19 % faster overall on a 2-core CPU).
+        kernels (docs/performance.md, "The network alone", measures what it buys in inference).
         """
         for module in self.modules():
             # Single-output-channel weights (the cost heads) stay as they are: their gradient
