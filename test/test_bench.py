@@ -126,8 +126,8 @@ def test_pooled_anytime_runs_keep_their_frame_pairs_and_must_match():
     assert pooled["cells"][0]["error_on_time"] == pytest.approx(27.5)
     assert paired_difference(pooled, 100)[:2] == ("H", pytest.approx(0.0))
     # Run 1's auto 3 points worse on every frame, run 2's 3 points better: the runs, not the frames,
-    # say how far the mean can be off. Bug caught: a pool's frames resampled as if from one run
-    # (about -1.5 .. +1.5 here).
+    # say how far the mean can be off: a pool resamples the runs, then their frames (frames resampled
+    # as if from one run would give about -1.5 .. +1.5 here).
     pooled = pool([report([10.0] * 8, [13.0] * 8), report([10.0] * 8, [7.0] * 8)])
     assert paired_difference(pooled, 100) == ("H", 0.0, -3.0, 3.0)
     with pytest.raises(ValueError, match="report 2 differs from report 1 in machine"):
@@ -153,7 +153,8 @@ def test_the_anytime_verdict_compares_auto_with_the_best_fixed_policy_at_each_de
 
 
 def test_the_anytime_comparison_pairs_the_frames():
-    # Bug caught: an unpaired difference (each cell's mean), or a late frame counted by its error.
+    # The difference is paired frame by frame (not cell mean against cell mean), and a late frame
+    # counts as every pixel wrong whatever its error.
     from hsm_ros.bench.anytime import paired_difference
 
     def cell(policy, errors, late=()):
@@ -175,8 +176,8 @@ def test_the_anytime_comparison_pairs_the_frames():
 
 
 def test_the_anytime_verdict_beyond_chance_tells_a_worse_auto_from_a_tie():
-    # Bug caught: the verdict taken from the mean (a tie whose noise came out +0.5 called worse)
-    # rather than from the whole interval being above 0.
+    # "Worse beyond chance" means the whole interval is above 0, not the mean: a tie whose noise
+    # came out +0.5 is not worse.
     from hsm_ros.bench.anytime import worse_beyond_chance
 
     def cells(deadline_ms, fixed, auto):
@@ -202,10 +203,10 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
     quarter, auto = report["cells"]
     assert set(quarter["choices"]) == {"Q3"}, "fixed Q runs every stage at input scale 0.25 within 2 s"
     assert auto["choices"] == {"F3": 2}, "2 s is plenty: auto publishes the lowest-error pair"
-    # Bug caught: the node's plan per frame not kept in the report.
+    # The report keeps the node's plan for every frame.
     assert [frame["plan"].split(":")[0] for frame in auto["frames"]] == ["input scale 1 to stage 3"] * 2
     assert [frame["plan"] for frame in quarter["frames"]] == ["", ""]  # fixed: nothing planned
-    # Bug caught: the frames' timelines not kept (where a late frame's time went).
+    # ... and every frame's timeline (where a late frame's time went).
     from hsm_ros.bench.node import TIMELINE
     assert all(set(frame["timeline_ms"]) == set(TIMELINE) for cell in report["cells"] for frame in cell["frames"])
     for cell in report["cells"]:
@@ -225,9 +226,9 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
 
 
 def test_the_prior_arithmetic_is_the_networks_own():
-    # The node predicts never-measured stages from hsm_ros.matcher.stage_flops. Bug caught: a
-    # coefficient that drifts from the network (checked at another size, scale and range than it
-    # was counted at, padding included).
+    # The node predicts never-measured stages from hsm_ros.matcher.stage_flops; its coefficients
+    # match the network's counted FLOPs at another size, scale and range than they were counted at,
+    # padding included.
     import torch
 
     from hsm_ros.bench.model import stage_flops as counted_flops

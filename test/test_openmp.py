@@ -39,13 +39,13 @@ def spin_count_when_torch_loads(module: str, **environment: str) -> str | None:
 @pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.matcher", "hsm_ros.checkpoint", "hsm_ros.model",
                                     "hsm_ros.bench.model", "hsm_ros.training.train"])
 def test_every_module_that_loads_torch_sets_the_spin_count_first(module):
-    # Bug caught: the default set after the package's imports have loaded torch (libgomp has read
-    # its environment by then), or not set at all. The tools import these inside main().
+    # The default is set before the package's imports load torch (libgomp reads its environment
+    # once, when it loads). The tools import these inside main().
     assert spin_count_when_torch_loads(module) == str(SPIN_COUNT)
 
 
 def test_a_users_choice_stands():
-    # Bug caught: overwriting the user's GOMP_SPINCOUNT, or setting one under OMP_WAIT_POLICY
-    # (GOMP_SPINCOUNT would override the policy's spinning).
+    # A user's GOMP_SPINCOUNT is kept, and none is set under a user's OMP_WAIT_POLICY (GOMP_SPINCOUNT
+    # would override the policy's spinning).
     assert spin_count_when_torch_loads("hsm_ros.ros.node", GOMP_SPINCOUNT="50") == "50"
     assert spin_count_when_torch_loads("hsm_ros.ros.node", OMP_WAIT_POLICY="passive") is None

@@ -61,8 +61,8 @@ def _executable(tool: str) -> str:
 
 @refuses_bf16
 def test_tools_refuse_bf16_at_start_up_in_one_sentence(tmp_path):
-    # Bug caught: the check left to the first convolution (a RuntimeError traceback from
-    # mkldnn_convolution), or made after loading the network.
+    # The refusal comes at start-up, before the network is loaded, as one sentence (not a
+    # RuntimeError traceback from the first mkldnn_convolution).
     left, right = textured_pair(64, 128, shift=4)
     cv2.imwrite(str(tmp_path / "left.png"), left)
     cv2.imwrite(str(tmp_path / "right.png"), right)
