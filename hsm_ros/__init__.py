@@ -28,6 +28,7 @@ _EXPORTS = {
     "ScaleStagePlanner": "anytime.deadline",
     "StageCostEstimator": "anytime.deadline",
     "StereoMatcher": "matcher",
+    "Weights": "checkpoint",
     "find_table": "anytime.calibration",
     "load_checkpoint": "checkpoint",
     "load_network": "checkpoint",

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from hsm_ros.bench import accuracy
-from hsm_ros.matcher import DEFAULT_WEIGHTS, StereoMatcher
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, Weights
+from hsm_ros.matcher import StereoMatcher
 
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weights shipped yet")
 
@@ -61,7 +62,7 @@ def test_hsm_bench_and_hsm_eval_give_a_pair_the_same_scores(crop, tmp_path):
 
 
 def test_the_range_matrix_scores_every_cell_whose_range_covers_the_row(tmp_path):
-    report = accuracy.range_matrix(str(DEFAULT_WEIGHTS), sizes=[(256, 128)], search_ranges=[128, 192], frames=1,
+    report = accuracy.range_matrix(Weights.load(DEFAULT_WEIGHTS), sizes=[(256, 128)], search_ranges=[128, 192], frames=1,
                                    motorcycle_row=False, progress=False)
     rows = report["rows"]
     assert [row["kind"] for row in rows] == ["driving", "driving", "layered", "layered"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import shutil
+import warnings
 import subprocess
 import sys
 from pathlib import Path
@@ -91,9 +92,9 @@ def test_bad_checkpoint(pair_files, tmp_path, capsys):
 
 
 def test_missing_shipped_weights_are_said_plainly(pair_files, tmp_path, capsys, monkeypatch):
-    import hsm_ros.matcher
+    import hsm_ros.checkpoint
 
-    monkeypatch.setattr(hsm_ros.matcher, "DEFAULT_WEIGHTS", tmp_path / "absent" / "hsm_ros_default.pt")
+    monkeypatch.setattr(hsm_ros.checkpoint, "DEFAULT_WEIGHTS", tmp_path / "absent" / "hsm_ros_default.pt")
     left, right = pair_files
     error = _fails([str(left), str(right), "--out", str(tmp_path / "o")], capsys)
     assert "shipped weights" in error and "missing from this installation" in error and "absent" in error
@@ -108,3 +109,17 @@ def test_installed_executable(pair_files, tmp_path):
     assert done.returncode == 0, done.stderr
     assert "random weights" in done.stderr
     assert np.load(tmp_path / "o" / "stage_1.npy").shape == (96, 160)
+
+
+def test_a_search_range_outside_the_validated_ones_is_said_once_in_the_tools_words(pair_files, tmp_path, capsys,
+                                                                                   random_network):
+    from hsm_ros.checkpoint import save_checkpoint
+
+    save_checkpoint(tmp_path / "rig.pt", random_network, metadata={"validated_search_ranges": [128]})
+    left, right = pair_files
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a Python warning fails the run
+        assert main([str(left), str(right), "--out", str(tmp_path / "o"), "--weights", str(tmp_path / "rig.pt"),
+                     "--max-disparity", "256", "--stages", "1"]) == 0
+    error = capsys.readouterr().err
+    assert error.count("hsm_disparity: warning: ") == 1 and "validated at 128 px only" in error

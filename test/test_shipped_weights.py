@@ -2,8 +2,8 @@
 
 import pytest
 
-from hsm_ros.checkpoint import load_checkpoint
-from hsm_ros.matcher import DEFAULT_WEIGHTS, StereoMatcher
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from hsm_ros.matcher import StereoMatcher
 
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weights shipped yet")
 

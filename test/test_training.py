@@ -13,8 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from hsm_ros.checkpoint import load_checkpoint, load_training_state
-from hsm_ros.matcher import DEFAULT_WEIGHTS
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint, load_training_state
 from hsm_ros.training.augment import (Augmentation, augment_pair, chromatic, draw_scale, mask_rectangle, rigid_jitter,
                                       sensor_effects)
 from hsm_ros.training.data import SMALLEST_SCENE_DISPARITY, render_pool, scene_max_disparity

@@ -4,17 +4,18 @@ scikit-image's Middlebury "motorcycle" pair (our real-image yardstick, never tra
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..anytime.calibration import AccuracyTable, file_sha256
+from ..anytime.calibration import AccuracyTable
+from ..checkpoint import Weights
 from ..datasets import Benchmark, Frame, Motorcycle
 from ..evaluation.report import SCORERS, predictions
-from ..matcher import SearchRangeWarning, StereoMatcher
+from ..matcher import StereoMatcher
+from ..model import STAGES
 
 COLUMNS = ("bad2", "bad4", "avgerr")
 
@@ -68,8 +69,8 @@ def strip_scores(frame: Frame, matcher: StereoMatcher, *, heights: Sequence[int]
     return report
 
 
-def run(weights: str, *, pool: Path | None, frames: int, strip_heights: Sequence[int] = ()) -> dict[str, Any]:
-    report: dict[str, Any] = {"weights": weights}
+def run(weights: Weights, *, pool: Path | None, frames: int, strip_heights: Sequence[int] = ()) -> dict[str, Any]:
+    report: dict[str, Any] = {"weights": str(weights.path)}
     pair = motorcycle()
     matcher = StereoMatcher(weights=weights, max_disparity=128)
     report["metadata"] = matcher.metadata
@@ -138,7 +139,7 @@ def scene_frames(kind: str, width: int, height: int, *, largest_disparity: float
     return frames
 
 
-def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_ranges: Sequence[int], frames: int,
+def range_matrix(weights: Weights, *, sizes: Sequence[tuple[int, int]], search_ranges: Sequence[int], frames: int,
                  datasets: Sequence[str] = (), motorcycle_row: bool = True, progress: bool = True
                  ) -> dict[str, Any]:
     """Per-stage and SGBM scores for every (input, search range) cell.
@@ -196,7 +197,7 @@ def range_matrix(weights: str, *, sizes: Sequence[tuple[int, int]], search_range
                 row["cells"][column] = score(pairs, matcher, benchmark=benchmark)
             bar.update(1)
     bar.close()
-    return {"weights": weights, "metadata": default.metadata, "search_ranges": sorted(search_ranges),
+    return {"weights": str(weights.path), "metadata": default.metadata, "search_ranges": sorted(search_ranges),
             "frames_per_row": frames, "columns": columns,
             "defaults": {"max_disparity": default.network_max_disparity / default.scale, "scale": default.scale},
             "rows": rows}
@@ -335,16 +336,18 @@ def dataset_frames(paths: Sequence[str]) -> list[tuple[Frame, Benchmark]]:
     return [(frame, dataset.benchmark) for dataset in opened for frame in dataset.frames()]
 
 
-def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, int], frames: int,
+def calibrate(weights: Weights, *, search_ranges: Sequence[int], size: tuple[int, int], frames: int,
               scales: Sequence[float] = CALIBRATION_SCALES, metric: str = "bad4", motorcycle_pair: bool = True,
               datasets: Sequence[str] = (), command: str = "", progress: bool = True) -> AccuracyTable:
-    """The accuracy table of ``weights``: the mean ``metric`` of every (scale, stage) at each
+    """The accuracy table of ``weights`` (read from a file): the mean ``metric`` of every (scale, stage) at each
     search range over the frames of ``datasets`` (the user's own pairs with ground truth, the same
     frames at every range) or, without any, over :func:`calibration_frames` (``size``, ``frames``
     and ``motorcycle_pair`` choose those), with the precision ``auto`` resolves to here (what the
     node runs by default)."""
     from tqdm import tqdm
 
+    if weights.sha256 is None:
+        raise ValueError("an accuracy table is measured for a weights file; these weights have none")
     if not search_ranges or min(search_ranges) < 1 or frames < 1 or not scales:
         raise ValueError(f"need positive search ranges, frames >= 1 and scales, got {list(search_ranges)}, "
                          f"{frames}, {list(scales)}")
@@ -362,11 +365,10 @@ def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, in
                                           motorcycle_pair=motorcycle_pair)
         errors[search_range] = {}
         for scale in scales:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", SearchRangeWarning)  # the table measures what a range costs
-                matcher = base.with_search(max_disparity=search_range, scale=scale, confidence_threshold=0.0)
+            # No warning: the table measures what a range costs, validated or not.
+            matcher = base.with_search(max_disparity=search_range, scale=scale, confidence_threshold=0.0, warn=False)
             per_frame = [score([frame], matcher, benchmark=benchmark, sgbm=False) for frame, benchmark in pairs]
-            for stage in (1, 2, 3):
+            for stage in STAGES[1:]:
                 errors[search_range][(scale, stage)] = float(np.mean([scores[f"stage {stage}"][metric]
                                                                       for scores in per_frame]))
             bar.update(1)
@@ -377,16 +379,17 @@ def calibrate(weights: str, *, search_ranges: Sequence[int], size: tuple[int, in
               f"range, made for disparities to {SCENE_FILL:.0%} of it" + (", and Middlebury motorcycle" if
                                                                           motorcycle_pair else ""))
     inputs += f"; {base.precision}, every ground-truth pixel, mean over frames"
-    return AccuracyTable(weights_sha256=file_sha256(weights), metric=metric, errors=errors, inputs=inputs,
+    return AccuracyTable(weights_sha256=weights.sha256, metric=metric, errors=errors, inputs=inputs,
                          command=command)
 
 
 def format_calibration(table: AccuracyTable) -> str:
     """The table as Markdown: one row per search range and scale, a column per stage."""
     lines = [f"{table.metric} per input scale and last stage ({table.inputs})", "",
-             "| search range px | input scale | stage 1 | stage 2 | stage 3 |", "|---|---|---|---|---|"]
+             "| search range px | input scale | " + " | ".join(f"stage {stage}" for stage in STAGES[1:]) + " |",
+             "|---|---|" + "---|" * len(STAGES[1:])]
     for search_range, entries in sorted(table.errors.items()):
         for scale in sorted({scale for scale, _ in entries}, reverse=True):
-            cells = [f"{entries[(scale, stage)]:.2f}" if (scale, stage) in entries else "-" for stage in (1, 2, 3)]
+            cells = [f"{entries[(scale, stage)]:.2f}" if (scale, stage) in entries else "-" for stage in STAGES[1:]]
             lines.append(f"| {search_range} | {scale:g} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -9,11 +9,15 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..choices import BACKENDS
 from ..precision import PRECISIONS
 from . import parse_size
 from .signals import tool_main
+
+if TYPE_CHECKING:
+    from ..checkpoint import Weights
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -113,11 +117,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def accuracy_main(args: argparse.Namespace) -> int:
     from ..bench import accuracy
-    from ..checkpoint import CheckpointError
-    from ..matcher import default_weights_path
+    from ..checkpoint import CheckpointError, Weights
 
     try:
-        weights = args.weights or str(default_weights_path())
+        weights = Weights.load(args.weights)
         if args.calibrate:
             return calibrate_main(args, weights)
         if args.output:
@@ -138,16 +141,15 @@ def accuracy_main(args: argparse.Namespace) -> int:
     return _emit(accuracy.format_table(report), report, args.json)
 
 
-def calibrate_main(args: argparse.Namespace, weights: str) -> int:
+def calibrate_main(args: argparse.Namespace, weights: Weights) -> int:
     from ..bench import accuracy
-    from ..anytime.calibration import table_path
 
     sizes = args.sizes or [(1280, 720)]
     if len(sizes) != 1:
         raise ValueError(f"--calibrate takes one --sizes, got {len(sizes)}")
     table = accuracy.calibrate(weights, search_ranges=args.search_ranges or [128, 256, 512], size=sizes[0],
                                frames=args.frames, datasets=args.dataset, command=args.command_line)
-    output = args.output or table_path(weights)
+    output = args.output or weights.table_path
     table.save(output)
     print(accuracy.format_calibration(table))
     print(f"\nwrote {output}")
@@ -156,7 +158,8 @@ def calibrate_main(args: argparse.Namespace, weights: str) -> int:
 
 def anytime_main(args: argparse.Namespace) -> int:
     from ..bench import anytime
-    from ..matcher import DEFAULT_MAX_DISPARITY, default_weights_path
+    from ..checkpoint import default_weights_path
+    from ..choices import DEFAULT_MAX_DISPARITY
 
     try:
         if args.pool:
@@ -201,8 +204,8 @@ def model_main(args: argparse.Namespace) -> int:
     import torch
 
     from ..bench import model as model_benchmark
-    from ..checkpoint import CheckpointError, load_network
-    from ..matcher import parse_device, default_weights_path
+    from ..checkpoint import CheckpointError, Weights
+    from ..matcher import parse_device
 
     try:
         if args.threads is not None:
@@ -213,7 +216,7 @@ def model_main(args: argparse.Namespace) -> int:
             if width % 64 or height % 64 or min(width, height) < 128:
                 raise ValueError(f"sizes must be multiples of 64 and at least 128, got {width}x{height}")
         device = parse_device(args.device)
-        network, _ = load_network(args.weights or default_weights_path(), device=device)
+        network = Weights.load(args.weights).network(device=device)
         report = model_benchmark.run(
             network, sizes=args.sizes, max_disparity=args.max_disparity,
             backends=args.backend + (list(model_benchmark.ABLATIONS) if args.ablation else []),
@@ -257,11 +260,11 @@ def main(argv: list[str] | None = None) -> int:
     warmup = 0 if args.cold_starts else 2
     try:
         if args.weights is None:
-            from ..matcher import default_weights_path
+            from ..checkpoint import default_weights_path
 
             args.weights = str(default_weights_path())
         if args.bag is not None:
-            from ..bag.evaluate import evaluation_frames
+            from ..datasets.bags import evaluation_frames
 
             recorded = list(evaluation_frames(args.bag, max_frames=args.frames + warmup))
             if not recorded:

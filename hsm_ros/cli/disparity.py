@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import warnings
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..choices import BACKENDS, DEFAULT_MAX_DISPARITY
+from ..choices import (BACKENDS, DEFAULT_BACKEND, DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY,
+                       DEFAULT_PRECISION, DEFAULT_SCALE)
 from ..precision import PRECISIONS
 from . import check_precision
 from .signals import tool_main
@@ -35,18 +35,20 @@ def build_parser() -> argparse.ArgumentParser:
                          help="untrained network: exercises the pipeline, the disparities mean nothing")
     parser.add_argument("--max-disparity", type=float, default=DEFAULT_MAX_DISPARITY,
                         help=f"search range in input pixels (default {DEFAULT_MAX_DISPARITY})")
-    parser.add_argument("--scale", type=float, default=1.0, help="input scale, e.g. 1, 0.5, 0.25 (default 1)")
+    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE,
+                        help=f"input scale, e.g. 1, 0.5, 0.25 (default {DEFAULT_SCALE:g})")
     parser.add_argument("--stages", type=int, default=STAGES[-1], choices=STAGES[1:],
                         help="compute stages 1 .. K (default 3)")
-    parser.add_argument("--confidence-threshold", type=float, default=0.0,
+    parser.add_argument("--confidence-threshold", type=float, default=DEFAULT_CONFIDENCE_THRESHOLD,
                         help="mark pixels whose confidence (1 - entropy / log(bins), in [0, 1]) is below this "
-                             "invalid (inf); default 0 keeps every pixel")
-    parser.add_argument("--device", default="cpu", help="cpu, cuda, cuda:1, ... (default cpu)")
-    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
-                        help="auto (default): fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, AVX-512 BF16), "
-                             "fp32 elsewhere")
-    parser.add_argument("--backend", default="fast", choices=BACKENDS,
-                        help="fast (batch norm folded, oneDNN, channels-last) or eager (as trained); default fast")
+                             f"invalid (inf); default {DEFAULT_CONFIDENCE_THRESHOLD:g} keeps every pixel")
+    parser.add_argument("--device", default=DEFAULT_DEVICE, help=f"cpu, cuda, cuda:1, ... (default {DEFAULT_DEVICE})")
+    parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
+                        help=f"default {DEFAULT_PRECISION}; auto: fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, "
+                             "AVX-512 BF16), fp32 elsewhere")
+    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=BACKENDS,
+                        help=f"fast (batch norm folded, oneDNN, channels-last) or eager (as trained); default "
+                             f"{DEFAULT_BACKEND}")
     return parser
 
 
@@ -74,36 +76,30 @@ def main(argv: list[str] | None = None) -> int:
     check_precision(parser, args.precision, args.device)
     import cv2
     import numpy as np
-    import torch
 
-    from ..checkpoint import CheckpointError
-    from ..matcher import SearchRangeWarning, StereoMatcher
-    from ..model import HSMNet
+    from ..checkpoint import CheckpointError, Weights
     from ..evaluation.visualize import colorize_disparity
+    from ..matcher import StereoMatcher
 
     try:
         left, right = read_image(args.left), read_image(args.right)
         if left.shape[:2] != right.shape[:2]:
             raise ValueError(f"left and right images differ in size: {left.shape[:2]} vs {right.shape[:2]}")
-        network = None
         if args.random_weights:
             print("hsm_disparity: warning: random weights, the disparities are meaningless", file=sys.stderr)
-            torch.manual_seed(0)
-            network = HSMNet()
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", SearchRangeWarning)  # said below, once, in this tool's words
-            matcher = StereoMatcher(
-                weights=args.weights,
-                network=network,
-                device=args.device,
-                max_disparity=args.max_disparity,
-                scale=args.scale,
-                confidence_threshold=args.confidence_threshold,
-                precision=args.precision,
-                backend=args.backend,
-            )
-        if matcher.range_warning is not None:
-            print(f"hsm_disparity: warning: {matcher.range_warning}", file=sys.stderr)
+        matcher = StereoMatcher(
+            weights=Weights.random() if args.random_weights else Weights.load(args.weights),
+            device=args.device,
+            max_disparity=args.max_disparity,
+            scale=args.scale,
+            confidence_threshold=args.confidence_threshold,
+            precision=args.precision,
+            backend=args.backend,
+            warn=False,  # said below, once each, in this tool's words
+        )
+        for warning in (matcher.backend_warning, matcher.range_warning):
+            if warning is not None:
+                print(f"hsm_disparity: warning: {warning}", file=sys.stderr)
         args.out.mkdir(parents=True, exist_ok=True)
         print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}, "
               f"precision {matcher.precision}")

@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..choices import DEFAULT_MAX_DISPARITY
+from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
 from ..evaluation.perturb import PERTURBATIONS
 from ..precision import PRECISIONS
 from . import check_precision
@@ -30,10 +30,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--max-disparity", type=float,
                         help="search range in pixels (default: the first frame's hint, e.g. Middlebury's ndisp; "
                              f"else {DEFAULT_MAX_DISPARITY:g}, what hsm_node and hsm_disparity search by default)")
-    parser.add_argument("--scale", type=float, default=1.0, help="input scale (default 1)")
+    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
     parser.add_argument("--frames", type=int, help="evaluate at most N frames")
-    parser.add_argument("--precision", choices=PRECISIONS, default="auto",
-                        help="network precision: auto (default; bf16 on CPUs with native bf16, fp16 on CUDA), "
+    parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
+                        help=f"network precision (default {DEFAULT_PRECISION}); auto: bf16 on CPUs with native bf16, fp16 on CUDA), "
                              "fp32, bf16, fp16")
     parser.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM (Middlebury's SGBM2 settings)")
     parser.add_argument("--gt-scale", type=float,
@@ -51,14 +51,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     check_precision(parser, args.precision)
-    import torch
-
-    from ..checkpoint import CheckpointError
+    from ..checkpoint import CheckpointError, Weights
     from ..datasets import open_dataset
     from ..evaluation.report import evaluate, format_report
     from ..evaluation.robustness import format_sweeps, sweep, write_sweeps
     from ..matcher import StereoMatcher
-    from ..model import HSMNet
 
     try:
         dataset = open_dataset(args.dataset, gt_scale=args.gt_scale)
@@ -67,12 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         if max_disparity is None:
             first = frames[0] if frames else next(iter(dataset.frames(max_frames=1)), None)
             max_disparity = first.max_disparity if first is not None and first.max_disparity else DEFAULT_MAX_DISPARITY
-        network = None
         if args.random_weights:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
-            torch.manual_seed(0)
-            network = HSMNet()
-        matcher = StereoMatcher(weights=args.weights, network=network, max_disparity=max_disparity, scale=args.scale,
+        weights = Weights.random() if args.random_weights else Weights.load(args.weights)
+        matcher = StereoMatcher(weights=weights, max_disparity=max_disparity, scale=args.scale,
                                 precision=args.precision)
         if args.perturb:
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
