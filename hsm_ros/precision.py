@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import platform
 from pathlib import Path
+from typing import Any
 
 #: CPU flags (``lscpu`` / /proc/cpuinfo) with native bf16 dot products that oneDNN uses.
 BF16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -34,6 +37,14 @@ def cpu_model(cpuinfo: Path = Path("/proc/cpuinfo")) -> str:
 #: The flags a benchmark records: what decides which kernels (and precisions) run fast.
 NOTABLE_CPU_FLAGS = frozenset({"avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16",
                                "amx_int8", "avx512_fp16"})
+
+
+def machine_report(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, Any]:
+    """What a benchmark report records of the machine it ran on: ``platform``, ``processor`` (the
+    CPU model, else the architecture), ``cpu_flags`` (its :data:`NOTABLE_CPU_FLAGS`, sorted) and
+    ``cpus`` (the CPU count); reports of one machine have equal records."""
+    return {"platform": platform.platform(), "processor": cpu_model(cpuinfo) or platform.machine(),
+            "cpu_flags": sorted(cpu_flags(cpuinfo) & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()}
 
 
 def cpu_has_fast_bf16(flags: frozenset[str] | None = None) -> bool:

@@ -13,7 +13,7 @@ import cv2
 import pytest
 from conftest import textured_pair
 
-from hsm_ros.precision import bf16_refusal, resolve_precision
+from hsm_ros.precision import bf16_refusal, machine_report, resolve_precision
 
 # /proc/cpuinfo flags (the ones that matter here) of the three kinds of machines the suite runs on.
 AVX2_EPYC = frozenset({"sse4_2", "avx", "avx2", "fma", "f16c"})
@@ -79,3 +79,14 @@ def test_tools_refuse_bf16_at_start_up_in_one_sentence(tmp_path):
         assert done.returncode == status and THIS_CPU_REFUSAL in output, f"{command[0]}: {done.returncode} {output}"
         assert "Traceback" not in output, output
     assert not (tmp_path / "out").exists()
+
+
+def test_the_machine_report_names_the_cpu_and_only_its_notable_flags(tmp_path):
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(f"processor\t: 0\nmodel name\t: {MODEL}\nflags\t\t: {' '.join(sorted(AMX_XEON))}\n")
+    report = machine_report(cpuinfo)
+    assert report["processor"] == MODEL and report["cpus"] == os.cpu_count() and report["platform"]
+    assert report["cpu_flags"] == ["amx_bf16", "amx_int8", "amx_tile", "avx2", "avx512_bf16", "avx512_fp16",
+                                   "avx512_vnni", "avx512f", "fma"]  # not sse4_2, avx512bw, ...
+    (tmp_path / "none").write_text("")
+    assert machine_report(tmp_path / "none")["processor"] and machine_report(tmp_path / "none")["cpu_flags"] == []

@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import os
-import platform
 import statistics
 import time
 from collections.abc import Iterator
@@ -29,7 +27,7 @@ from ..checkpoint import IMAGENET
 from ..matcher import BACKENDS, DTYPES
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
-from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model, resolve_precision
+from ..precision import machine_report, resolve_precision
 
 
 
@@ -142,9 +140,7 @@ def run(
     variants = [("baseline", "fp32")] if baseline else []
     variants += [(backend, precision) for backend in backends for precision in precisions]
     report: dict[str, Any] = {
-        "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
-                    "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS),
-                    "cpu_count": os.cpu_count(), "threads": torch.get_num_threads(), "torch": str(torch.__version__),
+        "machine": {**machine_report(), "threads": torch.get_num_threads(), "torch": str(torch.__version__),
                     "device": torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"},
         "matmul_gflops": {precision: matmul_rate(device=device, dtype=DTYPES[precision])
                           for precision in dict.fromkeys(["fp32", *precisions])},
