@@ -1,5 +1,5 @@
 """Bags hsm_make_bag writes (raw and compressed images), read back by rosbags AND by mcap's ROS 2 decoder;
-reader errors."""
+split bags read whole and in order; reader errors."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from hsm_ros.bag.evaluate import evaluation_frames
-from hsm_ros.bag.io import BagError, BagReader, BagWriter, message_class
-from hsm_ros.bag.make import COMPRESSED_TOPICS, FIRST_STAMP_NS, TOPICS, make_bag
+from hsm_ros.bag.make import FIRST_STAMP_NS, make_bag
+from hsm_ros.datasets.bags import evaluation_frames
 from hsm_ros.matcher import as_rgb
-from hsm_ros.ros.compressed import decode_compressed
-from hsm_ros.ros.convert import image_to_array
+from hsm_ros.messages import BagError, BagMessage, BagReader, BagWriter, decode_compressed, image_to_array, serialize
+from hsm_ros.topics import BAG_COMPRESSED_TOPICS as COMPRESSED_TOPICS
+from hsm_ros.topics import BAG_TOPICS as TOPICS
 
 FRAMES, WIDTH, HEIGHT, FPS = 3, 96, 64, 5.0
 TYPES = {
@@ -89,10 +89,8 @@ def test_reader_round_trip_and_raw_bytes(bag, tmp_path):
         for message in messages:
             copy.write(message.topic, message.decode(), message.log_time_ns)
     copied = list(BagReader(tmp_path / "copy").messages())
-    # Compare content, not bytes: rclpy leaves CDR alignment padding uninitialised.
-    assert [m.decode() for m in copied] == [m.decode() for m in messages]
-    assert [(m.topic, m.msgtype, m.log_time_ns) for m in copied] == [(m.topic, m.msgtype, m.log_time_ns)
-                                                                      for m in messages]
+    assert [(m.topic, m.msgtype, m.log_time_ns, m.data) for m in copied] == [
+        (m.topic, m.msgtype, m.log_time_ns, m.data) for m in messages]
 
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
@@ -157,8 +155,10 @@ def test_messages_come_in_time_order_across_topics(bag):
 
 
 def test_unknown_message_type():
-    with pytest.raises(BagError, match="cannot decode message type 'nonexistent_msgs/msg/Foo'"):
-        message_class("nonexistent_msgs/msg/Foo")
+    """A message of a type ROS 2 Jazzy does not define is a BagError naming the type and topic."""
+    message = BagMessage("/foo", "nonexistent_msgs/msg/Foo", 7, b"\x00\x01\x00\x00")
+    with pytest.raises(BagError, match="/foo at 7 ns: cannot decode message type 'nonexistent_msgs/msg/Foo'"):
+        message.decode()
 
 
 def _make_bag_cli(*arguments: str) -> subprocess.CompletedProcess:
@@ -192,7 +192,7 @@ def test_compressed_bag_holds_image_transports_streams(bag, tmp_path, codec):
     for message in compressed:
         side = next((key for key, topic in COMPRESSED_TOPICS.items() if topic == message.topic), None)
         if side is None:
-            assert message.decode() == raw[message.topic, message.log_time_ns]  # infos, ground truth unchanged
+            assert serialize(message.decode()) == serialize(raw[message.topic, message.log_time_ns])  # unchanged
             continue
         decoded = message.decode()
         original = raw[TOPICS[side], message.log_time_ns]
@@ -224,8 +224,9 @@ def test_the_default_bag_is_the_committed_sample(tmp_path):
     """hsm_make_bag's defaults (rig, noise) still write bags/sample exactly (bags/README.md's command)."""
     fresh = make_bag(tmp_path / "sample", frames=6, width=320, height=240, max_disparity=96, seed=1, progress=False)
     with BagReader(SAMPLE) as committed, BagReader(fresh) as written:
-        assert [(m.topic, m.log_time_ns, m.decode()) for m in written.messages()] == [
-            (m.topic, m.log_time_ns, m.decode()) for m in committed.messages()]
+        # Content, not stored bytes: the sample was written through rclpy, whose CDR padding is uninitialised.
+        assert [(m.topic, m.log_time_ns, serialize(m.decode())) for m in written.messages()] == [
+            (m.topic, m.log_time_ns, serialize(m.decode())) for m in committed.messages()]
 
 
 def test_rig_options_reach_the_camera_infos_ground_truth_and_images(tmp_path):
@@ -242,3 +243,50 @@ def test_rig_options_reach_the_camera_infos_ground_truth_and_images(tmp_path):
     assert 6.0 < np.std(frame.left.astype(np.float32) - clean.left) < 10.0  # sigma 8, clipped at 0 and 255
     done = _make_bag_cli(str(tmp_path / "bad"), "--baseline", "3", "--max-disparity", "48")
     assert done.returncode == 1 and "baseline 3 m puts the road" in done.stderr and not (tmp_path / "bad").exists()
+
+
+def _split(bag: Path, out: Path, *, at_ns: int) -> Path:
+    """``bag`` as rosbag2 writes it with ``--max-bag-size``: the messages before ``at_ns`` in
+    ``<name>_0.mcap``, the rest in ``<name>_1.mcap``, both listed in one metadata.yaml."""
+    from ruamel.yaml import YAML
+
+    with BagReader(bag) as reader:
+        messages = list(reader.messages())
+    out.mkdir()
+    parts = []
+    for index, part in enumerate(([m for m in messages if m.log_time_ns < at_ns],
+                                  [m for m in messages if m.log_time_ns >= at_ns])):
+        with BagWriter(out.parent / f"part_{index}") as writer:
+            for message in part:
+                writer.write(message.topic, message.decode(), message.log_time_ns)
+        name = f"{out.name}_{index}.mcap"
+        shutil.move(next((out.parent / f"part_{index}").glob("*.mcap")), out / name)
+        parts.append((name, part))
+    yaml = YAML(typ="safe")
+    metadata = yaml.load((bag / "metadata.yaml").read_text())
+    information = metadata["rosbag2_bagfile_information"]
+    information["relative_file_paths"] = [name for name, _ in parts]
+    information["files"] = [{"path": name, "message_count": len(part),
+                             "starting_time": {"nanoseconds_since_epoch": part[0].log_time_ns},
+                             "duration": {"nanoseconds": part[-1].log_time_ns - part[0].log_time_ns}}
+                            for name, part in parts]
+    with open(out / "metadata.yaml", "w") as stream:
+        yaml.dump(metadata, stream)
+    return out
+
+
+def test_a_split_bag_is_read_whole_in_time_order(tmp_path):
+    """Every file a split bag's metadata.yaml lists is read, and the messages of all of them come in
+    log-time order: the reader, the dataset and rosbags' own reader see the same messages."""
+    stamps = [FIRST_STAMP_NS + round(i * 1e9 / FPS) for i in range(4)]
+    whole = make_bag(tmp_path / "whole", frames=4, width=WIDTH, height=HEIGHT, max_disparity=48, fps=FPS, seed=3,
+                     progress=False)
+    split = _split(whole, tmp_path / "split", at_ns=stamps[2])
+    assert sorted(path.name for path in split.glob("*.mcap")) == ["split_0.mcap", "split_1.mcap"]
+    with AnyReader([split]) as reader:  # a valid rosbag2 split bag
+        assert sum(c.msgcount for c in reader.connections) == 4 * len(TYPES)
+    with BagReader(whole) as original, BagReader(split) as reader:
+        expected = [(m.topic, m.log_time_ns, m.data) for m in original.messages()]
+        assert [(m.topic, m.log_time_ns, m.data) for m in reader.messages()] == expected
+        assert reader.topics() == TYPES and reader.stopped_early is None
+    assert [frame.name for frame in evaluation_frames(split)] == [str(stamp) for stamp in stamps]

@@ -222,8 +222,7 @@ def test_folder_layout_every_ground_truth_encoding(tmp_path):
 
 
 def test_bag_frames_are_rgb_with_geometry(tmp_path):
-    from hsm_ros.bag.io import BagReader, BagWriter
-    from hsm_ros.ros.convert import array_to_image, image_to_array
+    from hsm_ros.messages import BagReader, BagWriter, image_to_array, rosbags_messages
 
     dataset = open_dataset(SAMPLE)
     assert isinstance(dataset, Bag)
@@ -236,8 +235,8 @@ def test_bag_frames_are_rgb_with_geometry(tmp_path):
             if message.topic == "/left/image_rect":
                 rgb, order = image_to_array(decoded)
                 assert order == "rgb"
-                decoded = array_to_image(np.ascontiguousarray(rgb[:, :, ::-1]), encoding="bgr8",
-                                         header=decoded.header)
+                decoded = rosbags_messages().image(np.ascontiguousarray(rgb[:, :, ::-1]), encoding="bgr8",
+                                                   header=decoded.header)
             writer.write(message.topic, decoded, message.log_time_ns)
     converted = next(open_dataset(tmp_path / "bgr").frames())
     assert frame.name == converted.name

@@ -22,7 +22,7 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_harness import StubMatcher, camera_infos
 from sensor_msgs.msg import CompressedImage, Image
 
-from hsm_ros.bag.io import BagReader
+from hsm_ros.messages import BagReader
 from hsm_ros.bag.make import make_bag
 from hsm_ros.bench.node import RELIABLE_INPUTS
 from hsm_ros.matcher import StereoMatcher
@@ -64,7 +64,7 @@ def _play(client: StereoClient, bag: Path, extra_topics: dict[str, type] | None 
     for message in BagReader(bag).messages():
         topic = message.topic.lstrip("/")
         if topic in publishers:
-            publishers[topic].publish(message.decode())
+            publishers[topic].publish(message.data)  # the stored CDR bytes, as hsm_replay publishes them
         if topic.startswith("right/image_rect"):
             frames += 1
             client.wait_for("disparity", frames, timeout_s=120)
@@ -131,11 +131,10 @@ def test_a_compressed_bag_plays_through_the_node(session, tmp_path, reference_di
     _play(client, bag, {"left/image_rect/compressed": CompressedImage, "right/image_rect/compressed": CompressedImage})
     received = client.wait_for("disparity", 2, timeout_s=60)
     # png is lossless: the node sees exactly the recorded frames.
-    messages = [message.decode() for message in BagReader(bag).messages()]
-    lefts = [decode_compressed(m) for m in messages if isinstance(m, CompressedImage) and
-             m.header.frame_id == "camera_left"]
-    rights = [decode_compressed(m) for m in messages if isinstance(m, CompressedImage) and
-              m.header.frame_id == "camera_right"]
+    messages = [message.decode() for message in BagReader(bag).messages()
+                if message.msgtype == "sensor_msgs/msg/CompressedImage"]
+    lefts = [decode_compressed(m) for m in messages if m.header.frame_id == "camera_left"]
+    rights = [decode_compressed(m) for m in messages if m.header.frame_id == "camera_right"]
     assert len(lefts) == len(rights) == 2
     matcher = StereoMatcher(weights=weights, max_disparity=128)
     for message, (left, order), (right, _) in zip(received, lefts, rights):

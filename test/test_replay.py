@@ -19,10 +19,11 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
-from hsm_ros.bag.io import BagReader
-from hsm_ros.bag.make import FIRST_STAMP_NS, TOPICS, make_bag
-from hsm_ros.bag.replay import Replayer, ReplayOptions, parse_remap
+from hsm_ros.bag.make import FIRST_STAMP_NS, make_bag
+from hsm_ros.bag.replay import Replayer, ReplayOptions, message_class, parse_remap
+from hsm_ros.messages import BagError, BagReader
 from hsm_ros.ros.client import RosSession
+from hsm_ros.topics import BAG_TOPICS as TOPICS
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
 FRAMES = 6
@@ -52,6 +53,17 @@ class Recorder:
         return self.received[topic]
 
 
+def _wait_for_match(node, recorder: Recorder, timeout_s: float = 10.0) -> None:
+    """Poll until each of ``node``'s publishers on a topic ``recorder`` subscribes to has matched
+    its subscription (a volatile publisher's messages reach only matched subscribers)."""
+    publishers = [publisher for publisher in node.publishers if publisher.topic_name in recorder.received]
+    assert publishers, f"{node.get_name()} publishes none of {sorted(recorder.received)}"
+    deadline = time.monotonic() + timeout_s
+    while unmatched := [publisher.topic_name for publisher in publishers if publisher.get_subscription_count() == 0]:
+        assert time.monotonic() < deadline, f"no subscriber matched {unmatched} within {timeout_s} s"
+        time.sleep(0.01)
+
+
 @pytest.fixture()
 def session():
     ros = RosSession()
@@ -59,11 +71,11 @@ def session():
     ros.close()
 
 
-def _replay(session, options: ReplayOptions, bag: Path = SAMPLE):
+def _replay(session, recorder: Recorder, options: ReplayOptions, bag: Path = SAMPLE):
     node = rclpy.create_node("replayer", context=session.context)
     session.add(node)
     replayer = Replayer(node, BagReader(bag), options)
-    time.sleep(0.5)  # discovery
+    _wait_for_match(node, recorder)
     started = time.monotonic()
     result = replayer.run()
     return result, time.monotonic() - started
@@ -71,7 +83,7 @@ def _replay(session, options: ReplayOptions, bag: Path = SAMPLE):
 
 def test_plays_every_message_at_the_recorded_pace(session):
     recorder = Recorder(session, {"/left/image_rect": Image, "/right/camera_info": CameraInfo})
-    result, duration = _replay(session, ReplayOptions(rate=2.0))
+    result, duration = _replay(session, recorder, ReplayOptions(rate=2.0))
     assert result.published == FRAMES * 5 and result.stopped_early is None
     left = recorder.wait("/left/image_rect", FRAMES)
     stamps = [m.header.stamp.nanosec for m, _ in left]
@@ -86,7 +98,7 @@ def test_topics_filter_remap_clock_and_restamp(session):
     options = ReplayOptions(rate=5.0, topics=["/left/image_rect", "/right/image_rect"], clock=True, restamp=True,
                             remaps=dict([parse_remap("/left/image_rect:=/stereo/left/image_rect")]))
     before_ns = time.time_ns()
-    result, _ = _replay(session, options)
+    result, _ = _replay(session, recorder, options)
     assert result.published == 2 * FRAMES
     left = recorder.wait("/stereo/left/image_rect", FRAMES)
     right = recorder.wait("/right/image_rect", FRAMES)
@@ -109,7 +121,7 @@ def test_waits_until_reliable_subscribers_acknowledge(session):
     session.add(node)
     options = ReplayOptions(rate=100.0, topics=["/left/image_rect"], wait_for_all_acked_ms=10_000)
     replayer = Replayer(node, BagReader(SAMPLE), options)
-    time.sleep(0.5)
+    _wait_for_match(node, recorder)
     replayer.run()
     assert replayer.wait_for_all_acked() == []
     assert len(recorder.wait("/left/image_rect", FRAMES, timeout_s=5.0)) == FRAMES
@@ -120,7 +132,7 @@ def test_loop_plays_again(session):
     node = rclpy.create_node("looper", context=session.context)
     session.add(node)
     replayer = Replayer(node, BagReader(SAMPLE), ReplayOptions(rate=10.0, loop=True, topics=["/left/camera_info"]))
-    time.sleep(0.5)
+    _wait_for_match(node, recorder)
     replayer.run(should_stop=lambda: replayer.result.published >= 2 * FRAMES + 1)
     assert len(recorder.wait("/left/camera_info", 2 * FRAMES)) >= 2 * FRAMES
 
@@ -143,10 +155,17 @@ def test_restamped_loops_keep_time_moving_forward(session):
 
 def test_start_offset_skips_the_beginning(session):
     recorder = Recorder(session, {"/left/camera_info": CameraInfo}, best_effort=False)
-    result, _ = _replay(session, ReplayOptions(rate=10.0, start_offset_s=0.25, topics=["/left/camera_info"]))
+    result, _ = _replay(session, recorder, ReplayOptions(rate=10.0, start_offset_s=0.25,
+                                                          topics=["/left/camera_info"]))
     assert result.published == 3  # frames at 0.3, 0.4, 0.5 s
     stamps = [m.header.stamp.nanosec for m, _ in recorder.wait("/left/camera_info", 3)]
     assert stamps == [300_000_000, 400_000_000, 500_000_000]
+
+
+def test_unknown_message_type():
+    """A type rclpy cannot import is a BagError naming it (the replay then skips its topic)."""
+    with pytest.raises(BagError, match="cannot decode message type 'nonexistent_msgs/msg/Foo'"):
+        message_class("nonexistent_msgs/msg/Foo")
 
 
 def test_bad_options():

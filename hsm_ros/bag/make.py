@@ -10,20 +10,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..ros.compressed import COMPRESSED_SUFFIX, encode_compressed
-from ..ros.convert import StereoGeometry, array_to_image, disparity_image, stamped_header, stereo_camera_infos
 from ..datasets.synthetic import drive, stereo_rig
-from .io import BagWriter
+from ..messages import BagWriter, StereoGeometry, rosbags_messages
+from ..topics import BAG_COMPRESSED_TOPICS, BAG_TOPICS
 
-TOPICS = {
-    "left_image": "/left/image_rect",
-    "right_image": "/right/image_rect",
-    "left_info": "/left/camera_info",
-    "right_info": "/right/camera_info",
-    "ground_truth": "/ground_truth/disparity",
-}
-#: The image topics of a bag written with ``compressed``.
-COMPRESSED_TOPICS = {key: f"{TOPICS[key]}/{COMPRESSED_SUFFIX}" for key in ("left_image", "right_image")}
 #: What ``compressed`` takes.
 COMPRESSED_FORMATS = ("jpeg", "png")
 #: Header stamp of the first frame (2023-11-14T22:13:20Z): far from zero, like a real recording.
@@ -47,7 +37,7 @@ def make_bag(
     noise: float = 1.0,
 ) -> Path:
     """Write ``frames`` synthetic stereo frames at ``fps`` to a rosbag2 MCAP bag at ``out``; with
-    ``compressed`` ("jpeg" or "png") the images go to :data:`COMPRESSED_TOPICS` as
+    ``compressed`` ("jpeg" or "png") the images go to :data:`~hsm_ros.topics.BAG_COMPRESSED_TOPICS` as
     CompressedImage (jpeg at image_transport's default quality, 95) instead of raw Images.
 
     The rig: ``focal_length`` (px) and ``baseline`` (m), by default
@@ -66,26 +56,27 @@ def make_bag(
                                            focal_length=focal_length, baseline=baseline)
     scenes = drive(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed,
                    noise=noise, focal_length=focal_length, baseline=baseline)
+    build = rosbags_messages()
     with BagWriter(out, overwrite=overwrite) as bag:
         for index, frame in enumerate(tqdm(scenes, total=frames, desc="frames", unit="frame", disable=not progress)):
             stamp_ns = FIRST_STAMP_NS + round(index * 1e9 / fps)
-            left_header, right_header = stamped_header(stamp_ns, "camera_left"), stamped_header(stamp_ns, "camera_right")
-            left_info, right_info = stereo_camera_infos(width=width, height=height, focal_length=frame.focal_length,
-                                                        baseline=frame.baseline)
-            left_info.header, right_info.header = left_header, right_header
+            left_header, right_header = build.header(stamp_ns, "camera_left"), build.header(stamp_ns, "camera_right")
+            left_info, right_info = build.stereo_camera_infos(width=width, height=height, focal_length=frame.focal_length,
+                                                              baseline=frame.baseline, header=left_header)
+            right_info.header = right_header
             geometry = StereoGeometry(frame.focal_length, frame.baseline, 0.0)
-            ground_truth = disparity_image(frame.ground_truth, geometry, left_header, max_disparity=float(max_disparity),
-                                           delta_d=1.0 / 16)
+            ground_truth = build.disparity_image(frame.ground_truth, geometry, left_header,
+                                                 max_disparity=float(max_disparity), delta_d=1.0 / 16)
             sides = (("left_image", frame.left, left_header), ("right_image", frame.right, right_header))
             if compressed is None:
-                images = [(TOPICS[key], array_to_image(pixels, encoding="rgb8", header=header))
+                images = [(BAG_TOPICS[key], build.image(pixels, encoding="rgb8", header=header))
                           for key, pixels, header in sides]
             else:
-                images = [(COMPRESSED_TOPICS[key], encode_compressed(pixels, encoding="rgb8", header=header,
-                                                                     format=compressed))
+                images = [(BAG_COMPRESSED_TOPICS[key], build.compressed_image(pixels, encoding="rgb8", header=header,
+                                                                              format=compressed))
                           for key, pixels, header in sides]
-            messages = ((TOPICS["left_info"], left_info), (TOPICS["right_info"], right_info), *images,
-                        (TOPICS["ground_truth"], ground_truth))
+            messages = ((BAG_TOPICS["left_info"], left_info), (BAG_TOPICS["right_info"], right_info), *images,
+                        (BAG_TOPICS["ground_truth"], ground_truth))
             for topic, message in messages:
                 bag.write(topic, message, stamp_ns)
     return Path(out)

@@ -6,20 +6,18 @@ running gets the first frame (a volatile publisher's messages reach only matched
 
 from __future__ import annotations
 
+import importlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from builtin_interfaces.msg import Time as TimeMessage
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
-from rclpy.serialization import serialize_message
-from rclpy.time import Time
 from rosgraph_msgs.msg import Clock
 
-from .io import BagError, BagMessage, BagReader, message_class
+from ..messages import BagError, BagMessage, BagReader, serialize
+from ..ros.qos import player_qos
 
 #: How many recent original stamps restamping remembers (messages of one stamp come close together).
 RESTAMP_MEMORY = 50
@@ -29,6 +27,15 @@ ACK_SLICE_S = 0.1
 
 #: How long the replay keeps waiting for more subscribers after the last topic matched one.
 SETTLE_S = 0.5
+
+
+def message_class(msgtype: str) -> type:
+    """The rclpy class of ``package/msg/Name`` (what a publisher of the topic needs)."""
+    package, _, name = msgtype.partition("/msg/")
+    try:
+        return getattr(importlib.import_module(f"{package}.msg"), name)
+    except (ImportError, AttributeError, ValueError) as error:
+        raise BagError(f"cannot decode message type '{msgtype}': {error}") from error
 
 
 @dataclass
@@ -84,7 +91,6 @@ class Replayer:
         self.result = ReplayResult()
         self._publishers: dict[str, Any] = {}
         self._classes: dict[str, type] = {}
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
         for topic, msgtype in reader.topics().items():
             if options.topics is not None and topic not in options.topics:
                 continue
@@ -94,13 +100,13 @@ class Replayer:
                 self.result.skipped_topics[topic] = str(error)
                 continue
             self._classes[topic] = kind
-            self._publishers[topic] = node.create_publisher(kind, options.remaps.get(topic, topic), qos)
+            self._publishers[topic] = node.create_publisher(kind, options.remaps.get(topic, topic), player_qos())
         if options.topics is not None:
             for topic in set(options.topics) - set(reader.topics()):
                 self.result.skipped_topics[topic] = "not in the bag"
         self._clock = node.create_publisher(Clock, "/clock", 10) if options.clock else None
-        #: This pass's original stamp -> new stamp (the most recent ones), and the last new stamp in ns.
-        self._stamps: dict[tuple[int, int], TimeMessage] = {}
+        #: This pass's original stamp -> new stamp in ns (the most recent ones), and the last new stamp.
+        self._stamps: dict[tuple[int, int], int] = {}
         self._last_stamp_ns = -1
 
     def topics(self) -> list[str]:
@@ -191,8 +197,8 @@ class Replayer:
         original = (header.stamp.sec, header.stamp.nanosec)
         if original not in self._stamps:
             self._last_stamp_ns = max(self.node.get_clock().now().nanoseconds, self._last_stamp_ns + 1)
-            self._stamps[original] = Time(nanoseconds=self._last_stamp_ns).to_msg()
+            self._stamps[original] = self._last_stamp_ns
             if len(self._stamps) > RESTAMP_MEMORY:
                 del self._stamps[next(iter(self._stamps))]
-        header.stamp = self._stamps[original]
-        return serialize_message(decoded)
+        header.stamp.sec, header.stamp.nanosec = divmod(self._stamps[original], 1_000_000_000)
+        return serialize(decoded)

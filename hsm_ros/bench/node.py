@@ -31,8 +31,10 @@ from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
 from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
+from ..topics import INPUTS
 
-RELIABLE_INPUTS = ("left/image_rect", "right/image_rect", "left/camera_info", "right/camera_info")
+#: The node's subscriptions a measurement makes reliable: every input.
+RELIABLE_INPUTS = INPUTS
 MEASURED = ("disparity", "disparity/info", *(f"disparity/stage_{stage}" for stage in STAGES[1:]))
 
 

@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
 @tool_main()
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ..bag.io import BagError
+    from ..messages import BagError
     from ..bag.make import make_bag
 
     width, height = args.size

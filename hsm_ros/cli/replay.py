@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from tqdm import tqdm
 
-    from ..bag.io import BagError, BagReader
+    from ..messages import BagError, BagReader
     from ..bag.replay import Replayer, ReplayOptions, parse_remap
     from ..ros.transport import use_large_data_transport
 

@@ -20,12 +20,13 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
+from ..topics import LEFT_IMAGE, LEFT_INFO, RIGHT_IMAGE, RIGHT_INFO, SIDES
 from .convert import array_to_image, stamped_header
 from .outputs import OUTPUT_TYPES
+from .qos import player_qos
 from .transport import use_large_data_transport
 
 #: What hsm_node publishes (relative names) and the message types.
@@ -79,21 +80,20 @@ class RosSession:
 
 
 class StereoClient:
-    """Publishes a node's inputs (reliable, so best-effort and reliable subscribers both get
-    them) and records every output message with its receipt time (``time.monotonic()``)."""
+    """Publishes a node's inputs (:func:`~hsm_ros.ros.qos.player_qos`: best-effort and reliable
+    subscribers both get them) and records every output message with its receipt time
+    (``time.monotonic()``)."""
 
-    INPUTS = (("left/image_rect", Image), ("right/image_rect", Image),
-              ("left/camera_info", CameraInfo), ("right/camera_info", CameraInfo))
+    INPUTS = ((LEFT_IMAGE, Image), (RIGHT_IMAGE, Image), (LEFT_INFO, CameraInfo), (RIGHT_INFO, CameraInfo))
 
     def __init__(self, session: RosSession, *, namespace: str = "", outputs: dict[str, type] = OUTPUTS) -> None:
         self.node = rclpy.create_node("hsm_client", context=session.context, namespace=namespace)
-        reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
-        self.publishers = {topic: self.node.create_publisher(kind, topic, reliable) for topic, kind in self.INPUTS}
+        self.publishers = {topic: self.node.create_publisher(kind, topic, player_qos()) for topic, kind in self.INPUTS}
         self.received: dict[str, list[tuple[Any, float]]] = defaultdict(list)
         self.lock = threading.Lock()
         self.subscriptions = {
             topic: self.node.create_subscription(kind, topic, lambda message, t=topic: self._record(t, message),
-                                                 reliable)
+                                                 player_qos())
             for topic, kind in outputs.items()
         }
         session.add(self.node)
@@ -127,10 +127,10 @@ class StereoClient:
         return self.messages(topic)
 
     def publish_infos(self, infos: tuple[CameraInfo, CameraInfo], header: Header | None = None) -> None:
-        for side, info in zip(("left", "right"), infos):
+        for (_, info_topic), info in zip(SIDES.values(), infos):
             if header is not None:
                 info.header = header
-            self.publishers[f"{side}/camera_info"].publish(info)
+            self.publishers[info_topic].publish(info)
 
     def publish_pair(self, left: np.ndarray, right: np.ndarray, stamp_ns: int, *, encoding: str = "rgb8",
                      right_encoding: str | None = None, frame_id: str = "camera",
@@ -141,8 +141,8 @@ class StereoClient:
         if infos is not None:
             self.publish_infos(infos, header)
         published_at = time.monotonic()
-        self.publishers["left/image_rect"].publish(array_to_image(left, encoding=encoding, header=header))
-        self.publishers["right/image_rect"].publish(
+        self.publishers[LEFT_IMAGE].publish(array_to_image(left, encoding=encoding, header=header))
+        self.publishers[RIGHT_IMAGE].publish(
             array_to_image(right, encoding=right_encoding or encoding, header=header))
         return published_at
 

@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_msgs.msg import Header
@@ -29,6 +28,7 @@ from ..evaluation.visualize import colorize_disparity
 from .convert import StereoGeometry, array_to_image, depth, disparity_message, float_image
 from .parameters import NodeSettings
 from .pointcloud import point_cloud
+from .qos import output_qos
 
 #: Every topic hsm_node publishes (relative names) and its message type.
 OUTPUT_TYPES: dict[str, type] = {
@@ -67,12 +67,6 @@ def published(topic: str, settings: NodeSettings) -> bool:
     return (switch is None or getattr(settings, switch)) and (stage is None or int(stage) <= settings.max_stage)
 
 
-def output_qos() -> QoSProfile:
-    """Publishers: reliable, keep last 1 (a subscriber wants the newest depth, not a backlog);
-    overridable through the standard ``qos_overrides.<topic>.publisher.<policy>`` parameters."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE)
-
-
 @dataclass(frozen=True)
 class FrameContext:
     """What every output of one frame shares: the left image's header (stamp and optical frame),
@@ -88,7 +82,7 @@ class FrameContext:
 
 class Outputs:
     """The publishers of one active node: one per topic of :data:`OUTPUT_TYPES`, with QoS from
-    :func:`output_qos` and the node's ``qos_overrides`` parameters. Which outputs a frame gets
+    :func:`~hsm_ros.ros.qos.output_qos` and the node's ``qos_overrides`` parameters. Which outputs a frame gets
     is the frame's settings' choice (``publish_*``), so those can change at runtime."""
 
     def __init__(self, node: Node) -> None:

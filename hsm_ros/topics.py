@@ -1,0 +1,41 @@
+"""The topic names hsm_node reads, as relative names (namespaces and remaps apply), and the
+absolute names our bags record them under. No ROS here: names only; the QoS profiles are
+:mod:`hsm_ros.ros.qos`'s, the output topics and their types :mod:`hsm_ros.ros.outputs`'."""
+
+from __future__ import annotations
+
+#: ``<image topic>/compressed`` carries image_transport's compressed stream of ``<image topic>``.
+COMPRESSED_SUFFIX = "compressed"
+#: The stereo inputs, stereo_image_proc's names.
+LEFT_IMAGE = "left/image_rect"
+RIGHT_IMAGE = "right/image_rect"
+LEFT_INFO = "left/camera_info"
+RIGHT_INFO = "right/camera_info"
+#: Each side's (image, camera_info) topic.
+SIDES = {"left": (LEFT_IMAGE, LEFT_INFO), "right": (RIGHT_IMAGE, RIGHT_INFO)}
+#: The raw images and camera infos, in the order a camera driver publishes a frame's.
+INPUTS = (LEFT_IMAGE, RIGHT_IMAGE, LEFT_INFO, RIGHT_INFO)
+#: Ground truth in our bags: a DisparityImage with the node's output semantics.
+GROUND_TRUTH = "ground_truth/disparity"
+
+
+def compressed(image_topic: str) -> str:
+    """The compressed stream's topic of ``image_topic``: ``left/image_rect`` -> ``left/image_rect/compressed``."""
+    return f"{image_topic}/{COMPRESSED_SUFFIX}"
+
+
+def absolute(topic: str) -> str:
+    """``topic`` under the root namespace, as a bag records it: ``left/image_rect`` -> ``/left/image_rect``."""
+    return topic if topic.startswith("/") else f"/{topic}"
+
+
+#: The topics of a bag hsm_make_bag writes, by role.
+BAG_TOPICS = {
+    "left_image": absolute(LEFT_IMAGE),
+    "right_image": absolute(RIGHT_IMAGE),
+    "left_info": absolute(LEFT_INFO),
+    "right_info": absolute(RIGHT_INFO),
+    "ground_truth": absolute(GROUND_TRUTH),
+}
+#: The image topics of a bag written with compressed images.
+BAG_COMPRESSED_TOPICS = {key: compressed(BAG_TOPICS[key]) for key in ("left_image", "right_image")}
