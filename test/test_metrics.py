@@ -53,6 +53,7 @@ def test_kitti_outlier_needs_3px_and_5_percent():
     assert rates["D1-all"] == 25.0 and rates["D1-fg"] == 50.0 and rates["D1-bg"] == 0.0
     assert rates["Out-3"] == 50.0 and rates["avgerr"] == pytest.approx(11 / 4) and rates["density"] == 100
     assert np.isnan(kitti_counts(prediction, truth).rates()["D1-fg"])
+    assert disparity_metrics(prediction, truth)["D1"] == rates["D1-all"]  # one rule for both
 
 
 def test_kitti_pools_pixels_over_images():

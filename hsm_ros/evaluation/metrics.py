@@ -18,8 +18,16 @@ MIDDLEBURY_THRESHOLDS = (0.5, 1.0, 2.0, 4.0)
 #: KITTI 2015's outlier rule: error above 3 px AND above 5 % of the ground truth.
 KITTI_OUTLIER_PX, KITTI_OUTLIER_FRACTION = 3.0, 0.05
 QUANTILES = (50, 90, 95, 99)
+
+
 #: The paper's depth ranges (metres) for long-range evaluation.
 DEPTH_RANGES_M = ((0.0, 25.0), (25.0, 60.0), (60.0, 115.0))
+
+
+def kitti_outliers(error: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """KITTI 2015's outlier rule per pixel (bool): ``error`` above :data:`KITTI_OUTLIER_PX` and
+    above :data:`KITTI_OUTLIER_FRACTION` of ``|truth|`` (same-shaped arrays, px)."""
+    return (error > KITTI_OUTLIER_PX) & (error > KITTI_OUTLIER_FRACTION * np.abs(truth))
 
 
 def disparity_metrics(prediction: np.ndarray, ground_truth: np.ndarray, mask: np.ndarray | None = None
@@ -30,7 +38,7 @@ def disparity_metrics(prediction: np.ndarray, ground_truth: np.ndarray, mask: np
         return {"pixels": 0}
     truth, error, has_prediction = evaluated
     metrics = _error_summary(error, has_prediction, BAD_THRESHOLDS)
-    metrics["D1"] = 100.0 * float(np.mean((error > 3.0) & (error > 0.05 * truth)))
+    metrics["D1"] = 100.0 * float(np.mean(kitti_outliers(error, truth)))
     metrics["density"] = 100.0 * float(has_prediction.mean())
     return metrics
 
@@ -159,7 +167,7 @@ def kitti_counts(prediction: np.ndarray, ground_truth: np.ndarray, mask: np.ndar
         return KittiCounts(0, 0, 0, 0.0, 0, None if foreground is None else 0, None if foreground is None else 0)
     truth, error, _ = evaluated
     has_truth = np.isfinite(ground_truth) if mask is None else np.isfinite(ground_truth) & mask
-    outlier = (error > KITTI_OUTLIER_PX) & (error > KITTI_OUTLIER_FRACTION * np.abs(truth))
+    outlier = kitti_outliers(error, truth)
     pixels_fg = outliers_fg = None
     if foreground is not None:
         in_foreground = foreground[has_truth]
