@@ -1,9 +1,10 @@
 """hsm_ros: anytime Hierarchical Stereo Matching, coarse-to-fine disparity within a deadline.
 
 Library API (no ROS): :class:`StereoMatcher` for image pairs, :mod:`hsm_ros.model` for the
-network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.anytime.deadline` for the anytime rule
-(:class:`AnytimeRun`, :class:`StageCostEstimator`, :class:`ScaleStagePlanner`) and
-:mod:`hsm_ros.anytime.calibration` for a checkpoint's accuracy table.
+network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.anytime` for the anytime rule
+(:class:`AnytimeController`, :class:`AnytimeSettings`, :class:`AnytimeRun`,
+:class:`StageCostEstimator`, :class:`ScaleStagePlanner`) and a checkpoint's accuracy table
+(:class:`AccuracyTable`).
 
 Each name loads its module on first use (PEP 562), so that a tool that builds no network never
 pays for importing torch.
@@ -20,16 +21,18 @@ set_spin_default()  # before anything loads torch, and libgomp with it
 
 #: Public name -> the module that defines it.
 _EXPORTS = {
-    "AccuracyTable": "anytime.calibration",
-    "AccuracyTableError": "anytime.calibration",
-    "AnytimeRun": "anytime.deadline",
+    "AccuracyTable": "anytime",
+    "AccuracyTableError": "anytime",
+    "AnytimeController": "anytime",
+    "AnytimeRun": "anytime",
+    "AnytimeSettings": "anytime",
     "CheckpointError": "checkpoint",
     "MatchResult": "matcher",
-    "ScaleStagePlanner": "anytime.deadline",
-    "StageCostEstimator": "anytime.deadline",
+    "ScaleStagePlanner": "anytime",
+    "StageCostEstimator": "anytime",
     "StereoMatcher": "matcher",
     "Weights": "checkpoint",
-    "find_table": "anytime.calibration",
+    "find_table": "anytime",
     "load_checkpoint": "checkpoint",
     "load_network": "checkpoint",
     "network_max_disparity": "matcher",

@@ -1,4 +1,5 @@
-"""The stop-or-go rule, driven by a stub stage iterator on a fake clock (deterministic timing)."""
+"""The stop-or-go rule, the estimator and the planner, driven through the anytime controller by a
+stub stage iterator on a fake clock (deterministic timing)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,8 @@ from dataclasses import dataclass, replace
 
 import pytest
 
-from hsm_ros.anytime.deadline import FINISH, AnytimeRun, IdleMeasurement, ScaleStagePlanner, StageCostEstimator, idle_measurement
+from hsm_ros.anytime import (FINISH, AnytimeController, AnytimeRun, AnytimeSettings, IdleMeasurement, ScaleStagePlanner,
+                             StageCostEstimator, idle_measurement)
 
 
 class FakeClock:
@@ -40,19 +42,39 @@ def stub_work(workload, stage):
     return None if stage == FINISH else ("cpu", WORK[stage])
 
 
+class Publisher:
+    """The controller's publisher: publishing the answer takes ``finish_s`` on the fake clock."""
+
+    def __init__(self, clock: FakeClock, finish_s: float = 0.0) -> None:
+        self.clock, self.finish_s = clock, finish_s
+
+    def publish(self, result, *, final):
+        if final:
+            self.clock.now += self.finish_s
+
+    def follow_up(self, result):
+        pass
+
+
+def estimator_for(clock=None, *, work=None, **knobs):
+    """A StageCostEstimator on ``clock`` with the ``knobs`` of AnytimeSettings."""
+    return StageCostEstimator(settings=AnytimeSettings(**knobs), work=work,
+                              **({} if clock is None else {"clock": clock}))
+
+
 def _run(estimator, clock, deadline_s, durations=DURATIONS, *, finish_s=0.0, workload="640x480"):
-    """One frame: iterate, then 'publish' for ``finish_s`` and call finish(), as the node does."""
+    """One frame through the controller at the fixed scale 1: the stages it produced, those that
+    began, and its record."""
     started: list[int] = []
-    run = AnytimeRun(stub_stages(clock, durations, started), estimator=estimator, workload=workload,
-                     deadline_s=deadline_s, last_stage=max(durations), clock=clock)
-    produced = [result.stage for result in run]
-    clock.now += finish_s
-    run.finish()
-    return produced, started, run
+    record = AnytimeController(estimator, clock=clock).run_frame(
+        lambda scale, last: stub_stages(clock, {stage: durations[stage] for stage in range(1, last + 1)}, started),
+        workload=lambda scale: workload, scale=1.0, deadline_s=deadline_s, max_stage=max(durations),
+        publisher=Publisher(clock, finish_s))
+    return [stage for _, stage in record.computed], started, record
 
 
 def _trained_estimator(clock, **options):
-    estimator = StageCostEstimator(clock=clock, **options)
+    estimator = estimator_for(clock, **options)
     for _ in range(2):  # unconstrained frames measure every stage (the first is a warm-up, not kept)
         _run(estimator, clock, None)
     return estimator
@@ -84,12 +106,12 @@ def test_no_stage_starts_once_the_budget_is_spent_measured_or_not(work):
     # A frame with no deadline (each stage's first call is not kept), then 1 ms.
     # Bug caught: "a stage without a prediction is started (that is how it gets measured)".
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock, work=work)
+    estimator = estimator_for(clock, work=work)
     assert _run(estimator, clock, None)[0] == [1, 2, 3]
     produced, started, run = _run(estimator, clock, clock.now + 0.001)
     assert produced == started == [1] and run.skipped_stage == 2
     # A cold estimator, the first frame: the same.
-    produced, started, _ = _run(StageCostEstimator(clock=clock, work=work), clock, clock.now + 0.001)
+    produced, started, _ = _run(estimator_for(clock, work=work), clock, clock.now + 0.001)
     assert produced == started == [1]
 
 
@@ -104,7 +126,7 @@ def test_a_never_measured_stage_starts_only_when_its_highest_plausible_end_is_in
     # stage) ends in time at its highest. Bugs caught: deciding on the prior's lowest or central
     # value (stage 2 would start at 39 ms), or carrying from stage 1 rather than the stage that ran last.
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock, work=stub_work)
+    estimator = estimator_for(clock, work=stub_work)
     produced, started, run = _run(estimator, clock, clock.now + budget_s)
     assert produced == started == (expected if budget_s != 0.130 else [1, 2, 3])
     assert not run.missed_deadline
@@ -113,7 +135,7 @@ def test_a_never_measured_stage_starts_only_when_its_highest_plausible_end_is_in
 def test_the_prior_carries_the_arithmetic_within_a_rate_class():
     # Bugs caught: a smaller workload predicted cheaper than its measured larger one in proportion
     # (fixed overheads do not shrink), and a cost carried from another device or precision.
-    estimator = StageCostEstimator(work=lambda workload, stage: (workload[0], workload[1] * WORK[stage]))
+    estimator = estimator_for(work=lambda workload, stage: (workload[0], workload[1] * WORK[stage]))
     assert estimator.prior(("cpu", 4.0), 1) is None, "nothing of the rate class measured"
     estimator.record(("gpu", 1.0), 1, 0.001)
     assert estimator.prior(("cpu", 4.0), 1) is None, "another rate class teaches nothing"
@@ -129,7 +151,7 @@ def test_the_prior_carries_the_arithmetic_within_a_rate_class():
     with pytest.raises(ValueError, match=r"work must be positive, got 0.0 for stage 1 at \('cpu', 0.0\)"):
         estimator.prior(("cpu", 0.0), 1)
     with pytest.raises(ValueError, match=r"prior_band must be .* got \(2.0, 1.0\)"):
-        StageCostEstimator(prior_band=(2.0, 1.0))
+        AnytimeSettings(prior_band=(2.0, 1.0))
 
 
 def test_no_deadline_runs_everything():
@@ -139,7 +161,7 @@ def test_no_deadline_runs_everything():
 
 
 def test_estimates_follow_the_measurements_per_workload():
-    estimator = StageCostEstimator(window=4, quantile=0.75, warmup_samples=0)
+    estimator = estimator_for(window=4, quantile=0.75, warmup_samples=0)
     for duration in (0.1, 0.2, 0.3, 0.4, 0.5):  # the window keeps the last four
         estimator.record("a", 2, duration)
     assert estimator.predict("a", 2) == 0.4
@@ -150,7 +172,7 @@ def test_estimates_follow_the_measurements_per_workload():
 
 def test_slower_stage_cuts_later_frames():
     clock = FakeClock()
-    estimator = StageCostEstimator(window=1, clock=clock)
+    estimator = estimator_for(clock, window=1)
     _run(estimator, clock, None)
     _run(estimator, clock, None, durations={1: 0.010, 2: 0.020, 3: 0.200})  # stage 3 got slower
     produced, _, _ = _run(estimator, clock, clock.now + 0.1)
@@ -158,14 +180,16 @@ def test_slower_stage_cuts_later_frames():
 
 
 def test_bad_settings():
-    with pytest.raises(ValueError, match="window"):
-        StageCostEstimator(window=0)
-    with pytest.raises(ValueError, match="quantile"):
-        StageCostEstimator(quantile=1.5)
+    with pytest.raises(ValueError, match="window must be at least 1, got 0"):
+        AnytimeSettings(window=0)
+    with pytest.raises(ValueError, match="quantile must be in"):
+        AnytimeSettings(quantile=1.5)
     with pytest.raises(ValueError, match="duration_s"):
         StageCostEstimator().record("a", 1, -1.0)
-    with pytest.raises(ValueError, match="max_age_s"):
-        StageCostEstimator(max_age_s=0)
+    with pytest.raises(ValueError, match="max_age_s must be positive, got 0"):
+        AnytimeSettings(max_age_s=0)
+    with pytest.raises(ValueError, match="probe_every must be at least 1, got 0"):
+        AnytimeSettings(probe_every=0)
     with pytest.raises(ValueError, match="error_s"):
         StageCostEstimator().record_error(float("nan"))
 
@@ -174,7 +198,7 @@ def test_bad_settings():
 def test_a_slow_first_call_does_not_switch_a_stage_off():
     # The first frame's stage 3 takes 3 s (first-call set-up); every later one 50 ms.
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock, work=stub_work)
+    estimator = estimator_for(clock, work=stub_work)
     _run(estimator, clock, clock.now + 0.5, durations={1: 0.010, 2: 0.020, 3: 3.0})
     for frame in range(5):
         produced, _, _ = _run(estimator, clock, clock.now + 0.5)
@@ -199,7 +223,7 @@ def test_a_stage_that_does_not_fit_is_not_probed_when_its_measurements_expire():
     # Stage 3 takes 1.4 s on a 0.7 s budget, frame after frame: a probe would only miss.
     clock = FakeClock()
     slow = {1: 0.25, 2: 0.30, 3: 1.40}
-    estimator = StageCostEstimator(clock=clock, max_age_s=30.0)
+    estimator = estimator_for(clock, max_age_s=30.0)
     for _ in range(3):
         _run(estimator, clock, None, durations=slow)
     for _ in range(100):  # 100 s of frames, far past max_age_s
@@ -246,7 +270,7 @@ def test_estimates_are_kept_per_workload():
 
 def test_the_finishing_work_counts_against_the_deadline():
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock)
+    estimator = estimator_for(clock)
     for _ in range(3):
         _run(estimator, clock, None, finish_s=0.030)
     assert estimator.predict("640x480", FINISH) == pytest.approx(0.030)
@@ -262,7 +286,7 @@ def test_the_finishing_work_counts_against_the_deadline():
 
 def test_the_margin_is_learned_from_late_ends():
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock, margin_min_samples=2)
+    estimator = estimator_for(clock, margin_min_samples=2)
     for _ in range(21):  # stage 3 at 50 ms, twenty times: one slower run does not move its q90
         _run(estimator, clock, None)
     # Stage 3 (predicted 50 ms) takes 70 ms: the run ends 20 ms later than predicted.
@@ -298,30 +322,27 @@ SCALE_DURATIONS = {1.0: {1: 0.180, 2: 0.300, 3: 0.770}, 0.5: {1: 0.044, 2: 0.028
                    0.25: {1: 0.017, 2: 0.009, 3: 0.019}}
 
 
-def _planned_frame(planner, estimator, clock, budget_s, durations=SCALE_DURATIONS, max_stage=3):
-    """One frame as the node runs it under scale_policy auto: plan, then the anytime run at the
-    plan's scale up to ``max_stage``."""
+def _planned_frame(planner, estimator, clock, budget_s, durations=SCALE_DURATIONS, max_stage=3, *, scale=1.0):
+    """One frame under scale_policy auto through the controller: planned under a deadline, else at
+    ``scale``; its record."""
     deadline_s = None if budget_s is None else clock.now + budget_s
-    plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=budget_s,
-                        max_stage=max_stage)
-    started: list[int] = []
-    run = AnytimeRun(stub_stages(clock, {stage: durations[plan.scale][stage] for stage in range(1, max_stage + 1)},
-                                 started),
-                     estimator=estimator, workload=("1280x720", plan.scale), deadline_s=deadline_s,
-                     last_stage=max_stage, planned_stage=plan.last_stage, clock=clock)
-    produced = [result.stage for result in run]
-    run.finish()
-    planner.observe(plan, stage=produced[-1], published_s=clock.now)
-    return plan, produced, run
+    return AnytimeController(estimator, clock=clock).run_frame(
+        lambda each, last: stub_stages(clock, {stage: durations[each][stage] for stage in range(1, last + 1)}, []),
+        workload=lambda each: ("1280x720", each), scale=scale, deadline_s=deadline_s, max_stage=max_stage,
+        publisher=Publisher(clock), planner=planner)
+
+
+def _stages(record):
+    """The stages a frame's answer run produced."""
+    return [stage for scale, stage in record.computed if scale == record.scale]
 
 
 def _measured(clock, **options):
     """An estimator that has measured every stage at every scale (two unconstrained frames each)."""
-    estimator = StageCostEstimator(clock=clock, **options)
+    estimator = estimator_for(clock, **options)
     for scale in SCALE_DURATIONS:
         for _ in range(2):
-            planner = ScaleStagePlanner({(scale, 3): 0.0}, network_ranges=NETWORK_RANGES)
-            _planned_frame(planner, estimator, clock, None)
+            _planned_frame(None, estimator, clock, None, scale=scale)
     return estimator
 
 
@@ -335,11 +356,13 @@ def test_the_plan_is_the_lowest_error_that_fits(budget_s, expected):
     clock = FakeClock()
     planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     estimator = _measured(clock)
-    plan, produced, run = _planned_frame(planner, estimator, clock, budget_s)
+    record = _planned_frame(planner, estimator, clock, budget_s)
+    plan = record.plan or planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=None,
+                                       max_stage=3)
     assert (plan.scale, plan.last_stage) == expected
-    assert produced == list(range(1, expected[1] + 1))
+    assert record.scale == expected[0] and _stages(record) == list(range(1, expected[1] + 1))
     if budget_s is not None and budget_s >= 0.030:
-        assert not run.missed_deadline
+        assert not record.missed_deadline
 
 
 @pytest.mark.parametrize(("late_share", "outcomes", "expected"), [
@@ -393,8 +416,8 @@ def test_the_risk_of_a_scale_is_taken_from_its_own_outcomes():
 def test_probes_and_unpredicted_stages_teach_no_risk():
     clock = FakeClock()
     estimator = _measured(clock)
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=100.0, outcome_min_samples=1,
-                                clock=clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, miss_error=100.0,
+                                settings=AnytimeSettings(outcome_min_samples=1), clock=clock)
     plan = planner.plan(estimator, workload=lambda scale: ("1280x720", scale), budget_s=0.080, max_stage=3)
     late = plan.made_s + 2 * plan.stage_predictions_s[plan.last_stage - 1]
     planner.observe(replace(plan, probe=True), stage=plan.last_stage, published_s=late)
@@ -413,7 +436,7 @@ def test_the_plan_respects_max_stage():
 
 def test_a_cost_carries_over_to_other_scales_by_the_larger_of_pixel_and_volume_ratio():
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock, warmup_samples=0)
+    estimator = estimator_for(clock, warmup_samples=0)
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
     estimator.record(workload(0.25), 3, 0.020)
     planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
@@ -433,23 +456,26 @@ def test_a_scale_not_run_lately_keeps_its_measured_cost():
     clock = FakeClock()
     estimator = _measured(clock, max_age_s=30.0)
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
-    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, probe_every=20, clock=clock)
+    planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, settings=AnytimeSettings(probe_every=20), clock=clock)
     plans = []
     for _ in range(60):  # a minute of frames on a budget that only H3 fits
         clock.now += 1.0
-        plan, produced, run = _planned_frame(planner, estimator, clock, 0.300)
-        plans.append((plan.scale, plan.last_stage, plan.probe, produced))
-        assert not run.missed_deadline
+        record = _planned_frame(planner, estimator, clock, 0.300)
+        first = (record.given_up or (record.plan,))[0]
+        plans.append((first.scale, first.last_stage, first.probe, record.computed))
+        assert not record.missed_deadline
     # Once F's measurements are stale (30 s), it is probed once per 30 s and 20 plans: stage 1 runs,
-    # F2 does not fit.
+    # F2 does not fit, and the 120 ms left give H2, the best plan for the time left.
     probes = [index for index, plan in enumerate(plans) if plan[2]]
     assert len(probes) == 2 and probes[0] >= 19 and probes[1] - probes[0] >= 25, plans
-    assert all(plans[index] == (1.0, 3, True, [1]) for index in probes), plans
-    assert all(plan == (0.5, 3, False, [1, 2, 3]) for index, plan in enumerate(plans) if index not in probes)
+    assert all(plans[index] == (1.0, 3, True, ((1.0, 1), (0.5, 1), (0.5, 2))) for index in probes), plans
+    assert all(plan == (0.5, 3, False, ((0.5, 1), (0.5, 2), (0.5, 3)))
+               for index, plan in enumerate(plans) if index not in probes)
     assert estimator.predict(workload(1.0), 3) is None, "F3's measurements are stale"
     assert planner.stage_cost(estimator, workload, 1.0, 3) == pytest.approx(0.770)
-    plan, produced, run = _planned_frame(planner, estimator, clock, 0.485)
-    assert (plan.scale, plan.last_stage, produced) == (1.0, 2, [1, 2]) and not run.missed_deadline
+    record = _planned_frame(planner, estimator, clock, 0.485)
+    assert (record.plan.scale, record.plan.last_stage, _stages(record)) == (1.0, 2, [1, 2])
+    assert not record.missed_deadline
 
 
 #: HSM's arithmetic at 1280x720 (FLOPs per padded pixel a + b x network range, as hsm_ros.matcher).
@@ -466,19 +492,18 @@ def hsm_work(workload, stage):
 
 
 def _learn_between_frames(estimator, clock, budget_s, durations=SCALE_DURATIONS):
-    """What the node does while no frame waits: measuring runs until nothing is worth one; the
+    """The controller's measuring runs while no frame waits, until nothing is worth one; the
     (scale, stages) each measured."""
+    controller = AnytimeController(estimator, clock=clock)
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
     measured = []
-    while (measurement := idle_measurement(estimator, workload=workload, scales=durations, budget_s=budget_s,
-                                           max_stage=3)) is not None:
+    while (measurement := controller.idle_measurement(workload=workload, scales=durations, budget_s=budget_s,
+                                                      max_stage=3)) is not None:
         started: list[int] = []
-        run = AnytimeRun(stub_stages(clock, durations[measurement.scale], started), estimator=estimator,
-                         workload=workload(measurement.scale), deadline_s=None, last_stage=3,
-                         slot_s=measurement.slot_s, clock=clock)
-        produced = [result.stage for result in run]
-        assert all(durations[measurement.scale][stage] <= measurement.slot_s for stage in produced)
-        measured.append((measurement.scale, produced))
+        controller.measure(lambda scale, last: stub_stages(clock, durations[scale], started), workload=workload,
+                           measurement=measurement, max_stage=3)
+        assert all(durations[measurement.scale][stage] <= measurement.slot_s for stage in started)
+        measured.append((measurement.scale, started))
         assert len(measured) < 20, measured
     return measured
 
@@ -490,12 +515,12 @@ def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing
     # and ending late (the first frame measured every scale first: 3 s at 1280x720).
     clock = FakeClock()
     planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
-    estimator = StageCostEstimator(clock=clock, work=hsm_work)
+    estimator = estimator_for(clock, work=hsm_work)
     plans, misses, learned = [], [], []
     for _ in range(12):
-        plan, produced, run = _planned_frame(planner, estimator, clock, 0.200)
-        plans.append((plan.scale, produced[-1]))
-        misses.append(run.missed_deadline)
+        record = _planned_frame(planner, estimator, clock, 0.200)
+        plans.append((record.scale, record.answer.stage))
+        misses.append(record.missed_deadline)
         if quiet:
             learned += _learn_between_frames(estimator, clock, 0.200)
     assert plans[0] == (0.25, 3), "nothing known: stage 1 at the smallest scale, and the stages whose prior fits"
@@ -516,7 +541,7 @@ def test_between_frames_only_what_is_worth_it_and_safe_is_measured():
     clock = FakeClock()
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
     options = {"workload": workload, "scales": SCALE_DURATIONS, "max_stage": 3}
-    estimator = StageCostEstimator(clock=clock, work=hsm_work)
+    estimator = estimator_for(clock, work=hsm_work)
     assert idle_measurement(estimator, budget_s=0.2, **options) is None, "no rate known: nothing is safe"
     _planned_frame(ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock), estimator, clock, 0.018)
     for _ in range(20):
@@ -536,7 +561,7 @@ def test_a_pair_that_cannot_be_an_answer_in_time_is_not_measured():
     # Stage 3 fits the slot by itself (55 ms at the highest, 60 ms slot) but 10 + 55 + 27.5 ms, its
     # lowest plausible answer, overruns 70 ms. Bug caught: measuring what no frame could publish.
     clock = FakeClock()
-    estimator = StageCostEstimator(clock=clock, work=lambda workload, stage: ("cpu", 1.0), prior_band=(0.5, 1.0))
+    estimator = estimator_for(clock, work=lambda workload, stage: ("cpu", 1.0), prior_band=(0.5, 1.0))
     durations = {1: 0.010, 2: 0.055, 3: 0.055}
     for _ in range(2):
         _run(estimator, clock, None, durations={1: 0.010, 2: 0.055})

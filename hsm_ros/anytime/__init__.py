@@ -1,4 +1,45 @@
-"""The anytime rule, free of ROS: what each stage costs (:class:`StageCostEstimator`), which
-scale and last stage a deadline allows (:class:`ScaleStagePlanner`), one frame's run stage by
-stage (:class:`AnytimeRun`), and a checkpoint's accuracy table that the scale policy plans by
-(:mod:`.calibration`)."""
+"""The anytime rule, free of ROS and torch: predict each stage's duration and do not start one
+that would end late.
+
+- :class:`AnytimeSettings`: every knob, documented once.
+- :class:`StageCostEstimator` (:mod:`.estimator`): what each stage costs, per workload.
+- :class:`AnytimeRun` (:mod:`.run`): one run's stages under the stop-or-go rule.
+- :class:`ScaleStagePlanner`, :class:`Plan`, :func:`idle_measurement` (:mod:`.planner`): which
+  input scale and last stage a deadline allows, and what to measure between frames.
+- :class:`AnytimeController` (:mod:`.controller`): one frame end to end (plan, run, fall back,
+  observe) and the measuring runs off the critical path.
+- :class:`AutoScale`, :func:`auto_scale` (:mod:`.scale_policy`) and :mod:`.calibration`: a
+  checkpoint's accuracy table that ``scale_policy: auto`` plans by.
+
+What a subscriber sees is the moment the answer is *published*, so a run's end is the end of the
+caller's publishing (:meth:`AnytimeRun.finish`), not the end of the last stage's compute. The
+rule therefore adds, to a stage's predicted duration, the predicted cost of finishing (what the
+caller does after its final stage: conversion, serialisation, publishing) and a margin learned
+from how much later than predicted recent runs ended.
+
+A stage never measured is not a stage without a cost: it is predicted from its arithmetic (the
+caller's ``work``, e.g. FLOPs) and the measured time of a stage that ran, as a range from its
+lowest to its highest plausible duration (:meth:`StageCostEstimator.prior`). Under a deadline a
+stage starts only when its highest plausible end is in time, so a stage whose lowest plausible
+cost already overruns never starts, measured or not. Real costs are learned off the critical
+path, between frames (:func:`idle_measurement`, :meth:`AnytimeController.measure`).
+
+What a first frame gets, with nothing measured: stage 1 (always; under a planner, at the smallest
+scale), then each further stage whose prior's highest plausible end, from this frame's measured
+previous stage, is before the deadline.
+"""
+
+from .calibration import LATE_ERRORS, LATE_SHARE_ERROR, AccuracyTable, AccuracyTableError, find_table, table_path
+from .controller import AnytimeController, FrameRecord, StagePublisher, StageSource, frame_deadline_s
+from .estimator import FINISH, Clock, StageCostEstimator, Work, WorkFunction
+from .planner import IdleMeasurement, Plan, ScaleStagePlanner, idle_measurement
+from .run import AnytimeRun, StageResultLike
+from .scale_policy import AutoScale, auto_scale
+from .settings import AnytimeSettings
+
+__all__ = [
+    "FINISH", "LATE_ERRORS", "LATE_SHARE_ERROR", "AccuracyTable", "AccuracyTableError", "AnytimeController",
+    "AnytimeRun", "AnytimeSettings", "AutoScale", "Clock", "FrameRecord", "IdleMeasurement", "Plan",
+    "ScaleStagePlanner", "StageCostEstimator", "StagePublisher", "StageResultLike", "StageSource", "Work",
+    "WorkFunction", "auto_scale", "find_table", "frame_deadline_s", "idle_measurement", "table_path",
+]

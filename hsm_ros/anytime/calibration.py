@@ -24,10 +24,12 @@ TABLE_SUFFIX = ".accuracy.json"
 FORMAT = "hsm_ros accuracy table 1"
 #: The metrics a table may rank by (lower is better for each).
 METRICS = ("bad2", "bad4", "avgerr")
+#: What an answer published after its deadline is worth as a bad-N share (%): every pixel wrong.
+LATE_SHARE_ERROR = 100.0
 #: What an answer published after the deadline is worth in each metric, to weigh a plan's risk of
-#: being late: every pixel wrong for a bad-N share; an average error has no worst value (None: the
-#: planner ranks by the table's error alone).
-LATE_ERRORS: dict[str, float | None] = {"bad2": 100.0, "bad4": 100.0, "avgerr": None}
+#: being late: :data:`LATE_SHARE_ERROR` for a bad-N share; an average error has no worst value
+#: (None: the planner ranks by the table's error alone).
+LATE_ERRORS: dict[str, float | None] = {"bad2": LATE_SHARE_ERROR, "bad4": LATE_SHARE_ERROR, "avgerr": None}
 
 
 class AccuracyTableError(ValueError):

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from ..anytime.calibration import LATE_SHARE_ERROR
 from ..datasets.frame import Frame
 from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
 from .accuracy import SCENE_FILL, scene_frames
@@ -115,7 +116,7 @@ def summarise(frames: Sequence[dict[str, Any]]) -> dict[str, Any]:
     for frame in frames:
         choices[frame["published"]] = choices.get(frame["published"], 0) + 1
     return {
-        "error_on_time": float(np.mean([100.0 if miss else error for miss, error in zip(late, errors)])),
+        "error_on_time": float(np.mean([LATE_SHARE_ERROR if miss else error for miss, error in zip(late, errors)])),
         "error_received": float(np.mean(errors)),
         "miss_share": float(np.mean(late)),
         "lateness_p99_ms": float(np.percentile([frame["lateness_ms"] for frame in frames], 99)),
@@ -211,7 +212,7 @@ def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: 
         frames = cell.get("frames", [])
         if not frames or any(METRIC not in frame for frame in frames):
             return None
-        return np.array([100.0 if frame["lateness_ms"] > 0 else frame[METRIC] for frame in frames])
+        return np.array([LATE_SHARE_ERROR if frame["lateness_ms"] > 0 else frame[METRIC] for frame in frames])
 
     auto, other = on_time(cells["auto"]), on_time(cells[best])
     if auto is None or other is None or len(auto) != len(other):
