@@ -11,6 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
@@ -248,8 +249,6 @@ def test_rig_options_reach_the_camera_infos_ground_truth_and_images(tmp_path):
 def _split(bag: Path, out: Path, *, at_ns: int) -> Path:
     """``bag`` as rosbag2 writes it with ``--max-bag-size``: the messages before ``at_ns`` in
     ``<name>_0.mcap``, the rest in ``<name>_1.mcap``, both listed in one metadata.yaml."""
-    from ruamel.yaml import YAML
-
     with BagReader(bag) as reader:
         messages = list(reader.messages())
     out.mkdir()
@@ -262,16 +261,14 @@ def _split(bag: Path, out: Path, *, at_ns: int) -> Path:
         name = f"{out.name}_{index}.mcap"
         shutil.move(next((out.parent / f"part_{index}").glob("*.mcap")), out / name)
         parts.append((name, part))
-    yaml = YAML(typ="safe")
-    metadata = yaml.load((bag / "metadata.yaml").read_text())
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())
     information = metadata["rosbag2_bagfile_information"]
     information["relative_file_paths"] = [name for name, _ in parts]
     information["files"] = [{"path": name, "message_count": len(part),
                              "starting_time": {"nanoseconds_since_epoch": part[0].log_time_ns},
                              "duration": {"nanoseconds": part[-1].log_time_ns - part[0].log_time_ns}}
                             for name, part in parts]
-    with open(out / "metadata.yaml", "w") as stream:
-        yaml.dump(metadata, stream)
+    (out / "metadata.yaml").write_text(yaml.safe_dump(metadata))
     return out
 
 

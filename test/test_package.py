@@ -13,6 +13,7 @@ import pytest
 import setuptools  # noqa: F401 -- first: it decides which distutils (its own or Python's) setup() runs on
 
 from hsm_ros.ros.parameters import SPECS
+from hsm_ros.topics import INPUTS, LEFT_IMAGE, RIGHT_IMAGE, compressed
 
 REPO = Path(__file__).resolve().parents[1]
 LAUNCH_FILE = REPO / "launch" / "hsm.launch.py"
@@ -24,9 +25,8 @@ LAUNCH_ARGUMENTS = {
     "left_info", "right_info", "lifecycle", "point_cloud", "point_cloud_queue_size",
 }
 #: hsm_node's input topics (what a camera driver's topics are remapped onto), with the
-#: image_transport compressed streams of the images.
-NODE_INPUTS = {"left/image_rect", "right/image_rect", "left/camera_info", "right/camera_info",
-               "left/image_rect/compressed", "right/image_rect/compressed"}
+#: image_transport compressed streams of the images: the launch file spells what hsm_ros.topics names.
+NODE_INPUTS = {*INPUTS, compressed(LEFT_IMAGE), compressed(RIGHT_IMAGE)}
 
 #: Top-level module -> the package.xml key that provides it.
 MODULE_KEYS = {
@@ -51,6 +51,8 @@ MODULE_KEYS = {
     "pytest": "python3-pytest",
     "setuptools": "python3-setuptools",
     "rosbags": "python3-rosbags-pip",
+    # ruamel.yaml comes with rosbags (its YAML reader); the bag reader reads metadata.yaml with it.
+    "ruamel": "python3-rosbags-pip",
     # rosdep has no key for mcap alone; mcap-ros2-support (pip) depends on it.
     "mcap": "mcap-ros2-support",
     "mcap_ros2": "mcap-ros2-support",

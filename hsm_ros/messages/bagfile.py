@@ -139,7 +139,7 @@ def bag_files(path: Path) -> list[Path]:
 def _listed_files(path: Path) -> list[Path]:
     """The storage files of a rosbag2 directory's metadata.yaml; BagError for metadata that is
     unreadable, names no files, files that are missing, or storage other than plain MCAP."""
-    from ruamel.yaml import YAML, YAMLError
+    from ruamel.yaml import YAML, YAMLError  # rosbags' own YAML reader
 
     metadata_path = path / "metadata.yaml"
     try:
