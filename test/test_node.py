@@ -6,6 +6,7 @@ import contextlib
 import threading
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -46,15 +47,29 @@ def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, floa
     client = StereoClient(session)
     client.wait_for_subscribers()
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    _wait_until(lambda: len(node._pairing.camera_infos) == 2, "the node never got both camera infos")
     return node, client
 
 
-def _wait_until(condition, message: str, timeout_s: float = 20.0) -> None:
+def _poll(condition, timeout_s: float) -> bool:
+    """Poll ``condition`` until it holds (True) or ``timeout_s`` has passed (False)."""
     deadline = time.monotonic() + timeout_s
     while not condition():
-        assert time.monotonic() < deadline, message
-        time.sleep(0.01)
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def _wait_until(condition, message: str, timeout_s: float = 20.0) -> None:
+    """Poll ``condition`` until it holds; fail with ``message`` after ``timeout_s``."""
+    assert _poll(condition, timeout_s), message
+
+
+def _replaced(node, side: str):
+    """A condition: the node's camera info of ``side`` is another message than it is now."""
+    before = node._pairing.camera_infos.get(side)
+    return lambda: node._pairing.camera_infos.get(side) is not before
 
 
 def _image(message) -> np.ndarray:
@@ -147,15 +162,17 @@ def test_a_late_stage_one_counts_as_a_miss(session):
 def test_bursts_drop_stale_pairs_and_queue_nothing(session):
     node, client = _start(session, {"max_stage": 1}, durations_s={1: 0.25})
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
-    for frame in range(20):
-        client.publish_pair(left, right, stamp_ns=(frame + 1) * 10_000_000)
-        time.sleep(0.01)
-    deadline = time.monotonic() + 20
     statistics = node.statistics
-    while statistics.frames_processed + statistics.frames_dropped_stale < statistics.frames_received or node._pending:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    time.sleep(0.3)
+    for frame in range(20):
+        received = statistics.frames_received
+        client.publish_pair(left, right, stamp_ns=(frame + 1) * 10_000_000)
+        _poll(lambda: statistics.frames_received > received, timeout_s=0.5)  # best effort may lose a pair
+    newest = lambda: client.messages("disparity")[-1:] and client.messages("disparity")[-1].header.stamp  # noqa: E731
+    _wait_until(lambda: newest() and newest().nanosec == 200_000_000, f"the newest pair won no answer: {statistics}")
+    _wait_until(lambda: statistics.frames_processed + statistics.frames_dropped_stale == statistics.frames_received
+                and node._worker.pending is None and not node._worker.busy
+                and len(client.messages("disparity")) == statistics.frames_processed,
+                f"the burst was not worked off: {statistics}")
     assert statistics.frames_received >= 15  # best effort on loopback: nearly all arrive
     assert statistics.frames_processed <= 4 and statistics.frames_dropped_stale >= statistics.frames_received - 4
     assert statistics.frames_processed + statistics.frames_dropped_stale == statistics.frames_received
@@ -173,7 +190,7 @@ def test_dropped_and_unpaired_input_is_reported_with_counts(session):
     for frame in range(4):  # the first is taken, the rest overtake each other while the worker is busy
         client.publish_pair(left, right, stamp_ns=(frame + 2) * 10_000_000)
     statistics = node.statistics
-    _wait_until(lambda: statistics.frames_received == 4 and not node._pending and not node._busy,
+    _wait_until(lambda: statistics.frames_received == 4 and node._worker.pending is None and not node._worker.busy,
                 f"the burst was not taken: {statistics}")
     dropped, unpaired = statistics.frames_dropped_stale, statistics.images_unpaired
     assert dropped >= 2 and unpaired == 1, "the lone left image left the queue when a later pair formed"
@@ -207,7 +224,7 @@ def test_depth_and_points_beyond_the_range_limit_are_invalid(session):
     np.testing.assert_allclose(xyz[:, :, 2], FOCAL * BASELINE / 28.0, rtol=1e-6)
 
 
-def _bad_frame(client: StereoClient, case: str) -> None:
+def _bad_frame(node, client: StereoClient, case: str) -> None:
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     if case == "sizes":
         client.publish_pair(left, right[:, :150].copy(), stamp_ns=5)
@@ -221,8 +238,9 @@ def _bad_frame(client: StereoClient, case: str) -> None:
     elif case in ("zero focal", "nan focal", "zero baseline"):
         focal = {"zero focal": 0.0, "nan focal": float("nan")}.get(case, FOCAL)
         baseline = 0.0 if case == "zero baseline" else BASELINE
+        arrived = _replaced(node, "right")
         client.publishers["right/camera_info"].publish(camera_infos(WIDTH, HEIGHT, focal=focal, baseline=baseline)[1])
-        time.sleep(0.2)
+        _wait_until(arrived, "the bad camera_info never arrived")
         client.publish_pair(left, right, stamp_ns=5)
     elif case == "too large":
         big = np.zeros((200, 200, 3), np.uint8)
@@ -236,15 +254,13 @@ def _bad_frame(client: StereoClient, case: str) -> None:
 ])
 def test_bad_input_is_skipped_counted_and_the_node_goes_on(session, case, reason):
     node, client = _start(session, {"max_image_pixels": 30_000}, durations_s={})
-    _bad_frame(client, case)
-    deadline = time.monotonic() + 10
-    while node.statistics.frames_rejected == 0:
-        assert time.monotonic() < deadline, "the bad frame was not rejected"
-        time.sleep(0.02)
+    _bad_frame(node, client, case)
+    _wait_until(lambda: node.statistics.frames_rejected > 0, "the bad frame was not rejected", timeout_s=10)
     assert reason in node.statistics.last_error.get()
     assert client.messages("disparity") == []
+    arrived = [_replaced(node, side) for side in ("left", "right")]
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    time.sleep(0.2)
+    _wait_until(lambda: all(each() for each in arrived), "the good camera infos never arrived")
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=6)
     assert _final_stage(client, 1) == 3
@@ -269,8 +285,9 @@ def test_approximate_sync(session):
     client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(1_000_000_000)))
     client.publishers["right/image_rect"].publish(
         array_to_image(right, encoding="rgb8", header=stamped_header(1_003_000_000)))
-    time.sleep(0.5)
-    assert client.messages("disparity") == [], "exact sync paired different stamps"
+    since = node.statistics.images_since_pair
+    _wait_until(lambda: since["left"] == 1 and since["right"] == 1, "the node did not get both images")
+    assert node.statistics.frames_received == 0, "exact sync paired different stamps"
     changes = [Parameter("approximate_sync", value=True), Parameter("sync_tolerance_s", value=0.005)]
     assert all(result.successful for result in node.set_parameters(changes))
     client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(2_000_000_000)))
@@ -390,10 +407,10 @@ def test_search_parameters_keep_the_network_and_network_parameters_replace_it(se
 
 
 def test_every_network_call_runs_on_the_worker_thread(session):
-    # Bug caught: loading the weights, warming up or building a new network on the calling
-    # thread (the constructor's, the executor's for a parameter change). A second thread that
-    # runs torch keeps an OpenMP team of its own, and with more OpenMP threads than cores
-    # libgomp stops spinning between parallel regions: the network ran 13-38 % slower.
+    # Loading the weights, warming up, matching and building a new network all run on the one
+    # worker thread, never on the constructor's or the executor's (a second thread that runs
+    # torch keeps an OpenMP team of its own, and with more OpenMP threads than cores libgomp
+    # stops spinning between parallel regions).
     threads = []
 
     class RecordingMatcher(StubMatcher):
@@ -410,19 +427,18 @@ def test_every_network_call_runs_on_the_worker_thread(session):
     client = StereoClient(session)
     client.wait_for_subscribers()
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._camera_infos) == 2, "the node never got both camera infos")
+    _wait_until(lambda: len(node._pairing.camera_infos) == 2, "the node never got both camera infos")
     client.publish_pair(*textured_pair(HEIGHT, WIDTH, shift=4), stamp_ns=1_000_000_000)
     client.wait_for("disparity", 1)
     assert node.set_parameters([Parameter("backend", value="eager")])[0].successful
     calls = [call for call, _ in threads]
     assert calls.count("load") == 2 and "stages" in calls, calls  # start-up, the change; warm-up and the frame
-    assert {thread for _, thread in threads} == {node._worker}, [(call, thread.name) for call, thread in threads]
+    assert {thread for _, thread in threads} == {node._worker.thread}, [(call, thread.name) for call, thread in threads]
 
 
 def test_the_loaded_node_leaves_full_collections_nothing_to_walk(session):
-    # Bug caught: not freezing the heap after loading. A full garbage collection then walks every
-    # object of torch, rclpy and the network with the GIL held (~90 ms on a 2-core EPYC), in the
-    # middle of whatever stage is running.
+    # After loading, the heap is frozen: a full garbage collection walks only what was created
+    # since, not every object of torch, rclpy and the network with the GIL held mid-stage.
     import gc
 
     gc.unfreeze()
@@ -472,7 +488,7 @@ def _learned(node) -> None:
     """Wait until the node, idle, has nothing left to measure between frames."""
     def done():
         with node._lock:
-            return not node._busy and node._pending is None and node._idle_measurement() is None
+            return not node._worker.busy and node._worker.pending is None and node._idle_task() is None
     _wait_until(done, "the node kept measuring between frames")
 
 
@@ -507,7 +523,7 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
 def test_a_run_that_stops_short_of_its_plan_gives_way_to_the_best_plan_for_the_time_left(session, tmp_path):
     # At 300 ms, H3 (90 ms) is the plan; F2 (360 ms) does not fit, F1 (160 ms) does. With F's
     # measurements stale, a probe runs F1, finds F2 still too slow, and the 140 ms left still fit
-    # H3: the frame publishes H3, in time. Bug caught: publishing the probe's F1 (63 % bad-4).
+    # H3: the frame publishes H3, in time, not the probe's F1 (63 % bad-4).
     weights = _weights_with_table(tmp_path)
     stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
     node, client = _start(session, {"weights": str(weights), "deadline_ms": 300.0}, matcher=stub)
@@ -517,11 +533,11 @@ def test_a_run_that_stops_short_of_its_plan_gives_way_to_the_best_plan_for_the_t
         values = _info(client, frame)
         _learned(node)
     assert (values["input scale"], values["stage"]) == ("0.5", "3")
-    durations = node._estimator._durations  # per (workload, stage); the workload's scale is its 4th item
+    durations = node._anytime.estimator._durations  # per (workload, stage); the workload's scale is its 4th item
     for key in [key for key in durations if key[0][3] == 1.0]:  # F's measurements made stale
         durations[key] = deque(((0.0, duration, reference) for _, duration, reference in durations[key]),
                                maxlen=durations[key].maxlen)
-    node._auto.planner.probe_every = 1
+    node._auto.planner.settings = replace(node._auto.planner.settings, probe_every=1)
     del stub.produced[:]
     client.publish_pair(left, right, stamp_ns=3_000_000_000)
     values = _info(client, 3)
@@ -555,22 +571,25 @@ def test_a_warm_up_lets_the_first_frame_be_planned_on_measurements(session, tmp_
 
 
 def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_path):
-    from hsm_ros.ros.node import auto_scale
+    from hsm_ros.anytime import AnytimeController, StageCostEstimator
+    from hsm_ros.ros.matching import scale_policy
     from hsm_ros.ros.parameters import NodeSettings
 
     weights = _weights_with_table(tmp_path)
     stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
-    auto, why = auto_scale(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.5}), stub)
+    controller = AnytimeController(StageCostEstimator())
+    auto, why = scale_policy(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.5}), stub, controller)
     assert why is None and sorted(auto.matchers) == [0.25, 0.5]
     assert auto.matchers[0.25].durations_s == SCALE_DURATIONS[0.25]
-    auto, why = auto_scale(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.2}), stub)
+    auto, why = scale_policy(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.2}), stub, controller)
     assert auto is None and "no scale at or below input_scale 0.2" in why
-    assert auto_scale(NodeSettings.from_values({"weights": str(weights), "scale_policy": "fixed"}), stub) == (None, None)
+    assert scale_policy(NodeSettings.from_values({"weights": str(weights), "scale_policy": "fixed"}), stub,
+                        controller) == (None, None)
 
 
 def test_from_a_cold_start_no_stage_runs_past_the_budget_and_the_rest_is_learned_between_frames(session, tmp_path):
-    # A deadline from start-up, nothing measured, no warmup_size. Bug caught:
-    # the first frame of a size measuring every scale first (3 s late at 1280x720).
+    # A deadline from start-up, nothing measured, no warmup_size: the first frame of a size runs
+    # only what fits its budget; the other scales are measured between frames.
     weights = _weights_with_table(tmp_path)
     stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
     node, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0}, matcher=stub)
@@ -586,9 +605,9 @@ def test_from_a_cold_start_no_stage_runs_past_the_budget_and_the_rest_is_learned
 
 
 def test_a_budget_set_at_runtime_holds_from_the_next_frame(session):
-    # With the shipped weights: a frame without a deadline (every stage runs once,
-    # first calls, not kept), then deadline_ms 1. Bug caught: the stages without a kept
-    # measurement started anyway, and the frame published stage 3, 3.9 s late.
+    # With the shipped weights: a frame without a deadline (every stage runs once, first calls,
+    # not kept), then deadline_ms 1: a stage without a kept measurement does not start once the
+    # budget is spent, so frames give stage 1 alone.
     node, client = _start(session, {})
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1_000_000_000)

@@ -345,9 +345,9 @@ def test_camera_info_problems_skip_the_frame_counted_by_reason(session, case):
     # A good camera_info (once the node has it: topics are not ordered): the next frame goes through.
     good = camera_infos(WIDTH, HEIGHT)
     client.publish_infos(good)
-    _wait_until(lambda: list(node._camera_infos["right"].p) == list(good[1].p) and
-                list(node._camera_infos["left"].p) == list(good[0].p) and
-                node._camera_infos["left"].width == WIDTH and node._camera_infos["left"].binning_x == 0,
+    _wait_until(lambda: list(node._pairing.camera_infos["right"].p) == list(good[1].p) and
+                list(node._pairing.camera_infos["left"].p) == list(good[0].p) and
+                node._pairing.camera_infos["left"].width == WIDTH and node._pairing.camera_infos["left"].binning_x == 0,
                 "the good camera_info never arrived")
     client.publish_pair(left, right, stamp_ns=2)
     assert client.wait_for("disparity", 1)[0].header.stamp.nanosec == 2

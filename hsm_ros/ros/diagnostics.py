@@ -1,0 +1,261 @@
+"""What the node reports about itself: its counters (:class:`Statistics`) and
+:class:`NodeDiagnostics`, the part of the node that publishes ``/diagnostics``, warns about
+missing or lost input and says why an input delivers nothing."""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.publisher import Publisher
+from std_msgs.msg import Header
+
+from .health import ExpiringText, HealthLimits, LossReport, RecentEvents, input_problem
+from .matching import Matcher
+from .parameters import NodeSettings
+
+LATENCY_WINDOW = 200  # per-stage latencies kept for the diagnostics percentiles
+THROTTLE_S = 5.0
+LIMITS = HealthLimits()
+#: How often the node checks for missing input: the warning comes this soon after silence_s.
+INPUT_CHECK_S = 0.25
+
+
+def _recent() -> RecentEvents:
+    return RecentEvents(window_s=LIMITS.window_s)
+
+
+def _expiring() -> ExpiringText:
+    return ExpiringText(keep_s=LIMITS.window_s)
+
+
+@dataclass
+class Statistics:
+    """Counters and latencies reported on /diagnostics (updated under the node's lock)."""
+
+    frames_received: int = 0
+    frames_processed: int = 0
+    frames_dropped_stale: int = 0
+    frames_rejected: int = 0
+    frames_held_for_camera_info: int = 0
+    #: Images that left the pairing queue without a partner (overflow, or overtaken by a pair).
+    images_unpaired: int = 0
+    deadline_misses: int = 0
+    #: Images per side since the last pair formed.
+    images_since_pair: Counter[str] = field(default_factory=Counter)
+    rejections: Counter[str] = field(default_factory=Counter)
+    final_stage_counts: dict[int, int] = field(default_factory=dict)
+    stage_latencies_s: dict[int, deque[float]] = field(default_factory=dict)
+    #: time.monotonic() of the newest pair, or of the activation before the first one.
+    last_input_monotonic_s: float = 0.0
+    #: Node clock minus the newest pair's stamp, seconds (None before the first pair).
+    stamp_offset_s: float | None = None
+    input_rate: RecentEvents = field(default_factory=_recent)
+    output_rate: RecentEvents = field(default_factory=_recent)
+    recent_misses: RecentEvents = field(default_factory=_recent)
+    recent_rejections: RecentEvents = field(default_factory=_recent)
+    last_error: ExpiringText = field(default_factory=_expiring)
+    #: The last warning about lost or dropped input.
+    last_loss: ExpiringText = field(default_factory=_expiring)
+
+    def losses(self) -> dict[str, int]:
+        """Input lost or dropped so far, by what happened to it (:class:`LossReport`'s totals)."""
+        return {"pairs dropped unprocessed (a newer pair overtook them while the worker was busy)":
+                self.frames_dropped_stale,
+                "images never paired (none with the same stamp arrived on the other side)": self.images_unpaired}
+
+    def add_latency(self, stage: int, latency_s: float) -> None:
+        self.stage_latencies_s.setdefault(stage, deque(maxlen=LATENCY_WINDOW)).append(latency_s)
+
+    def add_answer(self, stage: int, *, missed_deadline: bool, under_deadline: bool) -> None:
+        """A frame answered with ``stage``; ``under_deadline``: it had a deadline."""
+        self.frames_processed += 1
+        self.output_rate.add()
+        self.recent_rejections.add(False)
+        self.deadline_misses += missed_deadline
+        if under_deadline:
+            self.recent_misses.add(missed_deadline)
+        self.final_stage_counts[stage] = self.final_stage_counts.get(stage, 0) + 1
+
+
+class NodeDiagnostics(Node):
+    """The node's health (a part of :class:`~hsm_ros.ros.node.HsmBehaviour`): ``/diagnostics``
+    once a second, a warning about missing input every :data:`INPUT_CHECK_S` check and about
+    lost input at most every :data:`THROTTLE_S`. :meth:`_start_diagnostics` sets it up; the
+    attributes below are the node's, read under ``_lock``."""
+
+    _lock: threading.Condition
+    _settings: NodeSettings
+    _matcher: Matcher | None
+    #: The scale policy in force, in words.
+    _policy_note: str
+    _active: bool
+    _finalized: bool
+    #: (relative topic name, subscription) of each input.
+    _input_subscriptions: list[tuple[str, Any]]
+    statistics: Statistics
+
+    def _start_diagnostics(self) -> None:
+        self.statistics = Statistics()
+        self._loss_report = LossReport(every_s=THROTTLE_S)
+        self._inputs_warned_at = -math.inf
+        self._diagnostics_publisher: Publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.create_timer(INPUT_CHECK_S, self._check_inputs, clock=steady)
+
+    def _count_error(self, text: str) -> None:
+        with self._lock:
+            self.statistics.last_error.set(text)
+        self.get_logger().error(text, throttle_duration_sec=THROTTLE_S)
+
+    def input_problems(self) -> list[str]:
+        """Why no stereo pairs arrive, topic by topic (empty if each input has a publisher)."""
+        with self._lock:
+            subscriptions = list(self._input_subscriptions)
+            images = dict(self.statistics.images_since_pair)
+            compressed = self._settings.image_transport == "compressed"
+        known = [name for name, _ in self.get_topic_names_and_types()]
+        problems = []
+        for relative, subscription in subscriptions:
+            topic = subscription.topic_name
+            elsewhere = [name for name in known if name.endswith("/" + relative) and name != topic
+                         and self.count_publishers(name) > 0]
+            other_transport = None
+            if relative.endswith("/image_rect") or relative.endswith("/image_rect/compressed"):
+                other = topic.removesuffix("/compressed") if compressed else topic + "/compressed"
+                if self.count_publishers(other) > 0:
+                    other_transport = (other, "raw" if compressed else "compressed")
+            problem = input_problem(topic, subscription.qos_profile, self.get_publishers_info_by_topic(topic),
+                                    relative_name=relative, same_name_elsewhere=elsewhere,
+                                    other_transport=other_transport)
+            if problem is not None:
+                problems.append(problem)
+        if not problems and images.get("left") and images.get("right"):
+            problems.append(f"images arrive ({images['left']} left, {images['right']} right) but no pair has "
+                            "formed: left and right stamps differ; set approximate_sync (and sync_tolerance_s)")
+        return problems
+
+    def _check_inputs(self) -> None:
+        """A warning, at most every THROTTLE_S, when no pair arrived for LIMITS.silence_s: which
+        input lacks what."""
+        now = time.monotonic()
+        with self._lock:
+            silent_s = now - self.statistics.last_input_monotonic_s
+            if not self._active or silent_s < LIMITS.silence_s or now - self._inputs_warned_at < THROTTLE_S:
+                return
+            self._inputs_warned_at = now
+        problems = self.input_problems()
+        self.get_logger().warning(
+            f"no stereo pair for {silent_s:.0f} s: " + ("; ".join(problems) or "every input has a publisher"))
+
+    def diagnostic_values(self) -> dict[str, str]:
+        """``/diagnostics``' key-value pairs, ``problems`` among them (empty when all is well)."""
+        with self._lock:
+            statistics, settings, matcher = self.statistics, self._settings, self._matcher
+            miss_share, miss_count = statistics.recent_misses.share()
+            rejection_share, rejection_count = statistics.recent_rejections.share()
+            values: dict[str, object] = {
+                "state": self._state(),
+                "frames received": statistics.frames_received,
+                "frames processed": statistics.frames_processed,
+                "frames dropped as stale": statistics.frames_dropped_stale,
+                "images never paired": statistics.images_unpaired,
+                "frames rejected": statistics.frames_rejected,
+                "rejections by reason": ", ".join(f"{reason}: {count}"
+                                                  for reason, count in sorted(statistics.rejections.items())),
+                "frames held for camera_info": statistics.frames_held_for_camera_info,
+                "deadline misses": statistics.deadline_misses,
+                "input rate hz": f"{statistics.input_rate.rate_hz():.2f}",
+                "output rate hz": f"{statistics.output_rate.rate_hz():.2f}",
+                f"recent deadline-miss share ({LIMITS.window_s:g} s)": f"{miss_share:.2f} of {miss_count}",
+                f"recent rejection share ({LIMITS.window_s:g} s)": f"{rejection_share:.2f} of {rejection_count}",
+                "stamp offset s": "" if statistics.stamp_offset_s is None else f"{statistics.stamp_offset_s:.3f}",
+                "device": settings.device,
+                "scale policy": self._policy_note,
+                "deadline ms": settings.deadline_ms,
+                "search range": matcher.describe_search() if matcher is not None else "",
+                "search range warning": (matcher.range_warning or "") if matcher is not None else "",
+                "last error": statistics.last_error.get(),
+                "recent input losses": statistics.last_loss.get(),
+                **self._latency_values(statistics),
+            }
+            problems = self._problems(statistics, settings, miss_share, miss_count, rejection_share, rejection_count)
+        text = {key: str(value) for key, value in values.items()}
+        text["problems"] = "; ".join(problems + [text[key] for key in ("last error", "search range warning",
+                                                                      "recent input losses") if text[key]])
+        return text
+
+    @staticmethod
+    def _latency_values(statistics: Statistics) -> dict[str, object]:
+        values: dict[str, object] = {}
+        for stage in (1, 2, 3):
+            values[f"stage {stage} final count"] = statistics.final_stage_counts.get(stage, 0)
+            latencies = statistics.stage_latencies_s.get(stage)
+            for percentile in (50, 95):
+                value = np.percentile(latencies, percentile) * 1e3 if latencies else math.nan
+                values[f"stage {stage} latency p{percentile} ms"] = f"{value:.1f}"
+        return values
+
+    def _problems(self, statistics: Statistics, settings: NodeSettings, miss_share: float, miss_count: int,
+                  rejection_share: float, rejection_count: int) -> list[str]:
+        """What turns /diagnostics WARN, besides the last error and the search-range warning
+        (called with the lock held)."""
+        problems = ["shut down (lifecycle shutdown): the node publishes nothing more"] if self._finalized else []
+        silent_s = time.monotonic() - statistics.last_input_monotonic_s
+        if self._active and silent_s > LIMITS.silence_s:
+            problems.append(f"no stereo pair for {silent_s:.0f} s")
+        if miss_count and miss_share > LIMITS.miss_share:
+            problems.append(f"{miss_share:.0%} of the last {miss_count} frames missed the deadline")
+        if rejection_count and rejection_share > LIMITS.rejection_share:
+            problems.append(f"{rejection_share:.0%} of the last {rejection_count} frames were rejected")
+        offset = statistics.stamp_offset_s
+        if (settings.deadline_reference == "stamp" and settings.deadline_ms > 0 and offset is not None
+                and abs(offset) > LIMITS.stamp_offset_s):
+            problems.append(f"image stamps are {offset:.2f} s from the node's clock under deadline_reference "
+                            "'stamp' (set use_sim_time for a bag with /clock, or use deadline_reference 'arrival')")
+        return problems
+
+    def _state(self) -> str:
+        """The lifecycle state /diagnostics reports (called with the lock held)."""
+        if self._finalized:
+            return "finalized"
+        return "active" if self._active else ("inactive" if self._matcher is not None else "unconfigured")
+
+    def _warn_about_losses(self) -> None:
+        """A warning, at most every THROTTLE_S, with what was lost or dropped since the last one."""
+        with self._lock:
+            text = self._loss_report.report(self.statistics.losses())
+            if text is None:
+                return
+            self.statistics.last_loss.set(text)
+            rates = (f"input {self.statistics.input_rate.rate_hz():.1f} pairs/s, output "
+                     f"{self.statistics.output_rate.rate_hz():.1f} frames/s over {LIMITS.window_s:g} s")
+        self.get_logger().warning(
+            f"input dropped: {text}; {rates}. The node matches one pair at a time and takes the newest: set "
+            "deadline_ms, a smaller input_scale or a lower camera rate. An image whose partner never came was lost "
+            "on the way or stamped differently: a reliable subscription "
+            "(qos_overrides.<topic>.subscription.reliability:=reliable) or approximate_sync")
+
+    def _publish_diagnostics(self) -> None:
+        self._warn_about_losses()
+        values = self.diagnostic_values()
+        problems = values.pop("problems")
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
+            name=f"{self.get_fully_qualified_name()}: stereo matching",
+            message=problems or "ok",
+            hardware_id=values["device"],
+            values=[KeyValue(key=key, value=value) for key, value in values.items()],
+        )
+        self._diagnostics_publisher.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()),
+                                                            status=[status]))
