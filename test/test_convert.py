@@ -222,3 +222,41 @@ def test_float_image_round_trip():
     array = np.arange(6, dtype=np.float32).reshape(2, 3)
     message = float_image(array, Header())
     np.testing.assert_array_equal(np.frombuffer(bytes(message.data), dtype=np.float32).reshape(2, 3), array)
+
+
+def _rosbags_content(message) -> bytes:
+    """An rclpy message's content as rosbags re-serialises it (rclpy leaves CDR padding uninitialised)."""
+    from rclpy.serialization import serialize_message
+
+    from hsm_ros.messages import deserialize, serialize
+
+    kind = type(message)
+    return serialize(deserialize(serialize_message(message), f"{kind.__module__.split('.')[0]}/msg/{kind.__name__}"))
+
+
+def test_rclpy_and_rosbags_factories_build_the_same_messages():
+    """Each builder makes the same message, field for field, from rclpy's classes (the node) and from
+    rosbags' (the bags), and the readers read the rosbags ones as they read rclpy's."""
+    from hsm_ros.messages import rosbags_messages, serialize
+    from hsm_ros.ros.convert import RCLPY_MESSAGES
+
+    truth = np.linspace(1, 40, 12, dtype=np.float32).reshape(3, 4)
+    truth[0, 0] = np.nan
+    geometry = StereoGeometry(100.0, 0.5, 2.0)
+    built = {}
+    for name, factory in (("rclpy", RCLPY_MESSAGES), ("rosbags", rosbags_messages())):
+        header = factory.header(1_700_000_000_123_456_789, "camera_left")
+        built[name] = [
+            header,
+            factory.image(RGB, encoding="rgb8", header=header),
+            factory.image(RGB[:, :, 0].astype(np.uint16) * 257, encoding="mono16", header=header),
+            *factory.stereo_camera_infos(width=4, height=3, focal_length=100.0, baseline=0.5, left_cx=1.5,
+                                         right_cx=-0.5, header=header),
+            factory.disparity_image(truth, geometry, header, max_disparity=64.0, delta_d=0.0625),
+            factory.compressed_image(RGB, encoding="rgb8", header=header, format="png"),
+        ]
+    assert [_rosbags_content(message) for message in built["rclpy"]] == [serialize(m) for m in built["rosbags"]]
+    image, disparity = built["rosbags"][1], built["rosbags"][5]
+    np.testing.assert_array_equal(image_to_array(image)[0], RGB)
+    np.testing.assert_array_equal(disparity_array(disparity, principal_point_offset=2.0), truth)
+    assert stereo_geometry(*built["rosbags"][3:5]) == stereo_geometry(*built["rclpy"][3:5])

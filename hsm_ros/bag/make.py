@@ -61,8 +61,8 @@ def make_bag(
         for index, frame in enumerate(tqdm(scenes, total=frames, desc="frames", unit="frame", disable=not progress)):
             stamp_ns = FIRST_STAMP_NS + round(index * 1e9 / fps)
             left_header, right_header = build.header(stamp_ns, "camera_left"), build.header(stamp_ns, "camera_right")
-            left_info, right_info = build.stereo_camera_infos(width=width, height=height, focal_length=frame.focal_length,
-                                                              baseline=frame.baseline, header=left_header)
+            left_info, right_info = build.stereo_camera_infos(width=width, height=height, header=left_header,
+                                                              focal_length=frame.focal_length, baseline=frame.baseline)
             right_info.header = right_header
             geometry = StereoGeometry(frame.focal_length, frame.baseline, 0.0)
             ground_truth = build.disparity_image(frame.ground_truth, geometry, left_header,

@@ -106,7 +106,8 @@ def decode_compressed(message: Any, *, max_pixels: int | None = None) -> tuple[n
     return np.ascontiguousarray(pixels), "rgb" if pixels.ndim == 2 or target.startswith("rgb") else "bgr"
 
 
-def compress(array: np.ndarray, *, encoding: str, format: str = "jpeg", jpeg_quality: int = 95) -> tuple[str, np.ndarray]:
+def compress(array: np.ndarray, *, encoding: str, format: str = "jpeg", jpeg_quality: int = 95
+             ) -> tuple[str, np.ndarray]:
     """A uint8 ``(H, W, 3)`` rgb8 / bgr8 or ``(H, W)`` mono8 array as image_transport's
     ``compressed`` plugin stores an Image of ``encoding``: colour as bgr8, ``format`` "jpeg" (at
     ``jpeg_quality``, 1-100) or "png" (lossless). Returns the message's format string (e.g. "rgb8;

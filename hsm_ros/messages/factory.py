@@ -41,10 +41,11 @@ class MessageFactory:
         self.byte_array = byte_array
 
     def header(self, stamp_ns: int, frame_id: str = "camera") -> Any:
-        """A header stamped ``stamp_ns`` nanoseconds (the inverse of :func:`~hsm_ros.messages.convert.header_stamp_ns`)."""
+        """A header stamped ``stamp_ns`` nanoseconds (the inverse of
+        :func:`~hsm_ros.messages.convert.header_stamp_ns`)."""
         sec, nanosec = divmod(stamp_ns, 1_000_000_000)
-        return self.types["std_msgs/msg/Header"](stamp=self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
-                                                 frame_id=frame_id)
+        stamp = self.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+        return self.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
 
     def image(self, pixels: np.ndarray, *, encoding: str, header: Any) -> Any:
         """The inverse of :func:`~hsm_ros.messages.convert.image_to_array` for uint8 encodings, and
