@@ -37,7 +37,7 @@ def measure(width: int, height: int, frames: int) -> dict:
     from stereo_msgs.msg import DisparityImage
 
     from hsm_ros.ros.convert import header_stamp_ns
-    from hsm_ros.ros.outputs import output_qos
+    from hsm_ros.ros.qos import output_qos
 
     rclpy.init()
     node = rclpy.create_node("delivery_ack_probe_subscriber")
@@ -79,7 +79,7 @@ def publish(width: int, height: int, frames: int) -> None:
     from stereo_msgs.msg import DisparityImage
 
     from hsm_ros.ros.convert import float_image, stamped_header
-    from hsm_ros.ros.outputs import output_qos
+    from hsm_ros.ros.qos import output_qos
 
     rclpy.init()
     node = rclpy.create_node("delivery_ack_probe_publisher")

@@ -75,7 +75,8 @@ class FirstMessage:
         use_large_data_transport()  # the transport hsm_node and hsm_replay use
         import rclpy
 
-        from hsm_ros.bag.io import BagReader, message_class
+        from hsm_ros.bag.replay import message_class
+        from hsm_ros.messages import BagReader
 
         self._rclpy = rclpy
         rclpy.init()
