@@ -104,7 +104,7 @@ def test_stage_one_always_runs_and_a_late_one_is_a_miss():
 @pytest.mark.parametrize("work", [None, stub_work])
 def test_no_stage_starts_once_the_budget_is_spent_measured_or_not(work):
     # A frame with no deadline (each stage's first call is not kept), then 1 ms.
-    # Bug caught: "a stage without a prediction is started (that is how it gets measured)".
+    # A stage without a prediction is not started to measure it once the budget is spent.
     clock = FakeClock()
     estimator = estimator_for(clock, work=work)
     assert _run(estimator, clock, None)[0] == [1, 2, 3]
@@ -123,8 +123,8 @@ def test_no_stage_starts_once_the_budget_is_spent_measured_or_not(work):
 ])
 def test_a_never_measured_stage_starts_only_when_its_highest_plausible_end_is_in_time(budget_s, expected):
     # What the first frame gets: stage 1, then each stage whose prior (from this frame's previous
-    # stage) ends in time at its highest. Bugs caught: deciding on the prior's lowest or central
-    # value (stage 2 would start at 39 ms), or carrying from stage 1 rather than the stage that ran last.
+    # stage) ends in time at its highest, not its lowest or central value, carried from the stage
+    # that ran last rather than from stage 1.
     clock = FakeClock()
     estimator = estimator_for(clock, work=stub_work)
     produced, started, run = _run(estimator, clock, clock.now + budget_s)
@@ -133,8 +133,8 @@ def test_a_never_measured_stage_starts_only_when_its_highest_plausible_end_is_in
 
 
 def test_the_prior_carries_the_arithmetic_within_a_rate_class():
-    # Bugs caught: a smaller workload predicted cheaper than its measured larger one in proportion
-    # (fixed overheads do not shrink), and a cost carried from another device or precision.
+    # A smaller workload is never predicted cheaper than its measured larger one in proportion
+    # (fixed overheads do not shrink), and no cost carries from another device or precision.
     estimator = estimator_for(work=lambda workload, stage: (workload[0], workload[1] * WORK[stage]))
     assert estimator.prior(("cpu", 4.0), 1) is None, "nothing of the rate class measured"
     estimator.record(("gpu", 1.0), 1, 0.001)
@@ -237,9 +237,8 @@ def test_a_stage_that_does_not_fit_is_not_probed_when_its_measurements_expire():
 
 
 def test_past_the_planned_stage_only_a_fresh_prediction_starts_a_stage():
-    # Bug caught: a run going past its plan on stale measurements rescaled by this frame's stage 1
-    # (their median): the planner had found that stage not to fit on the same measurements, and
-    # at 1280x720 / 250 ms such runs published H3 late.
+    # A run goes past its plan only on a fresh prediction, never on stale measurements rescaled by
+    # this frame's stage 1: the planner found that stage not to fit on the same measurements.
     clock = FakeClock()
     estimator = _trained_estimator(clock, max_age_s=30.0)
     clock.now += 60.0  # every measurement stale
@@ -394,7 +393,7 @@ def test_a_pair_that_would_often_end_late_gives_way_to_a_safer_one(late_share, o
 
 
 def test_the_risk_of_a_scale_is_taken_from_its_own_outcomes():
-    # Bug caught: one pool for every scale. Q's answers, small and jittery, ran 1.5x their
+    # Each scale's risk comes from its own outcomes, not one pool: Q's answers ran 1.5x their
     # predictions; F's ran at 0.7x. F2 predicted at 480 ms for a 500 ms budget is safe by F's own
     # outcomes, and would look late every time by Q's.
     clock = FakeClock()
@@ -511,8 +510,8 @@ def _learn_between_frames(estimator, clock, budget_s, durations=SCALE_DURATIONS)
 @pytest.mark.parametrize("quiet", [True, False])
 def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing(quiet):
     # Frames back to back (no time between them) or with the node idle between frames, which it
-    # spends measuring. Bug caught: a never-measured stage or scale started on the critical path
-    # and ending late (the first frame measured every scale first: 3 s at 1280x720).
+    # spends measuring. No never-measured stage or scale is started on the critical path to end
+    # late: the plan climbs to the best pair that fits without a miss.
     clock = FakeClock()
     planner = ScaleStagePlanner(ERRORS, network_ranges=NETWORK_RANGES, clock=clock)
     estimator = estimator_for(clock, work=hsm_work)
@@ -536,8 +535,8 @@ def test_from_a_cold_start_the_plan_climbs_to_the_best_that_fits_without_missing
 
 
 def test_between_frames_only_what_is_worth_it_and_safe_is_measured():
-    # Bugs caught: a slot of the whole budget (a frame arriving as a long measurement starts would
-    # miss), measuring on and on once every useful stage is kept.
+    # The slot leaves room for a frame arriving as a measurement starts (it is not the whole
+    # budget), and measuring ends once every useful stage is kept.
     clock = FakeClock()
     workload = lambda scale: ("1280x720", scale)  # noqa: E731
     options = {"workload": workload, "scales": SCALE_DURATIONS, "max_stage": 3}
@@ -559,7 +558,7 @@ def test_between_frames_only_what_is_worth_it_and_safe_is_measured():
 
 def test_a_pair_that_cannot_be_an_answer_in_time_is_not_measured():
     # Stage 3 fits the slot by itself (55 ms at the highest, 60 ms slot) but 10 + 55 + 27.5 ms, its
-    # lowest plausible answer, overruns 70 ms. Bug caught: measuring what no frame could publish.
+    # lowest plausible answer, overruns 70 ms: what no frame could publish is not measured.
     clock = FakeClock()
     estimator = estimator_for(clock, work=lambda workload, stage: ("cpu", 1.0), prior_band=(0.5, 1.0))
     durations = {1: 0.010, 2: 0.055, 3: 0.055}
