@@ -84,11 +84,11 @@ class FirstMessage:
 
     def measure(self, command: list[str]) -> float:
         """Seconds from launching ``command`` to the first message here; the replay is then stopped."""
-        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        from hsm_ros.ros.qos import input_qos
 
         node = self._rclpy.create_node("startup_bench")
         received: list[float] = []
-        qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        qos = input_qos(10)  # listens as hsm_node does
         for topic, kind in self._types.items():
             node.create_subscription(kind, topic, lambda message: received.append(time.monotonic()), qos)
         started = time.monotonic()
