@@ -616,3 +616,22 @@ def test_a_short_fine_tune_from_the_shipped_weights_keeps_motorcycle_at_the_defa
     assert step == 12 and abs(tuned - shipped["stage 3"]["bad4"]) <= 1.0, (tuned, shipped["stage 3"]["bad4"])
     _, metadata = load_checkpoint(run / "last.pt")
     assert metadata["batch_norm"] == "frozen"
+
+
+def test_hsm_train_without_options_trains_with_the_library_defaults(tmp_path, monkeypatch):
+    """Every option's default is TrainConfig's: the run the command line starts is the run
+    ``TrainConfig`` describes with only the data given."""
+    import cv2
+
+    import hsm_ros.training.train as training
+    from hsm_ros.cli.train import main
+
+    for folder in ("left", "right"):
+        (tmp_path / "own" / folder).mkdir(parents=True)
+        cv2.imwrite(str(tmp_path / "own" / folder / "a.png"), np.zeros((64, 64, 3), np.uint8))
+    (tmp_path / "own" / "disparity").mkdir()
+    np.save(tmp_path / "own" / "disparity" / "a.npy", np.ones((64, 64), np.float32))
+    started = []
+    monkeypatch.setattr(training, "train", lambda config: started.append(config) or tmp_path / "last.pt")
+    assert main(["--out", str(tmp_path / "run"), "--dataset", str(tmp_path / "own")]) == 0
+    assert started == [TrainConfig(out=tmp_path / "run", datasets=(str(tmp_path / "own"),))]

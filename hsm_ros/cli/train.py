@@ -7,11 +7,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from ..choices import DEFAULT_MAX_DISPARITY
 from . import parse_size
 from .signals import tool_main
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from ..training.train import PRECISIONS, TrainConfig as Config  # the defaults of every training option
+
     parser = argparse.ArgumentParser(prog="hsm_train", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="run directory: last.pt, curves.png")
     parser.add_argument("--pool", type=Path, help="directory of rendered pairs (train/ and validation/)")
@@ -22,17 +25,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset-weight", type=float, nargs="+", default=[], metavar="W",
                         help="sampling weight of each --dataset, in their order (default 1 each); a source's share of "
                              "every epoch is its weight over the sum of all weights")
-    parser.add_argument("--pool-weight", type=float, default=1.0, metavar="W",
-                        help="sampling weight of the synthetic pool beside --dataset (default 1)")
-    parser.add_argument("--validation-split", type=float, default=0.0, metavar="FRACTION",
+    parser.add_argument("--pool-weight", type=float, default=Config.pool_weight, metavar="W",
+                        help=f"sampling weight of the synthetic pool beside --dataset (default {Config.pool_weight:g})")
+    parser.add_argument("--validation-split", type=float, default=Config.validation_split, metavar="FRACTION",
                         help="hold this share of each --dataset's frames out for validation (drawn by --seed)")
     parser.add_argument("--validation-dataset", action="append", default=[], metavar="PATH",
                         help="validate on this dataset too (repeatable), scored with its benchmark's metrics")
-    parser.add_argument("--validation-frames", type=int, default=8, metavar="N",
-                        help="frames of each validation set scored (default 8)")
-    parser.add_argument("--min-known-fraction", type=float, default=0.02, metavar="F",
+    parser.add_argument("--validation-frames", type=int, default=Config.validation_frames, metavar="N",
+                        help=f"frames of each validation set scored (default {Config.validation_frames})")
+    parser.add_argument("--min-known-fraction", type=float, default=Config.min_known_fraction, metavar="F",
                         help="a crop with ground truth inside the search range at fewer than this share of its "
-                             "pixels is drawn again (default 0.02)")
+                             f"pixels is drawn again (default {Config.min_known_fraction:g})")
     parser.add_argument("--exclude-occluded", action="store_true",
                         help="leave the pixels a dataset marks occluded (KITTI disp_noc, Middlebury mask0nocc) out "
                              "of the loss")
@@ -42,30 +45,35 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--render-mesh-share", type=float, default=0.5, metavar="F",
                         help="with --render: the share of scenes from the mesh world (solids, shading, shadows, "
                              "highlights; needs embreex), the rest planar (default 0.5)")
-    parser.add_argument("--iterations", type=int, default=3400)
-    parser.add_argument("--batch-size", type=int, default=4, help="per process")
-    parser.add_argument("--crop", nargs="+", default=["384x192"], metavar="WxH",
-                        help="training crop(s), multiples of 64 (default 384x192); with several, one is drawn per "
-                             "batch, so the network sees several extents")
-    parser.add_argument("--search-ranges", type=int, nargs="+", default=[128], metavar="PX",
-                        help="network search ranges, multiples of 64 (default 128); one is drawn per batch and the "
-                             "scaling augmentation fits each scene's disparities to it")
-    parser.add_argument("--validation-ranges", type=int, nargs="+", metavar="PX",
-                        help="search ranges each validation scores (default: the smallest and largest of "
-                             "--search-ranges and 256, the range hsm_disparity and hsm_node search by default)")
-    parser.add_argument("--precision", choices=("auto", "fp32", "bf16"), default="auto",
-                        help="bf16 autocast for the network (softmax, regression and loss in fp32); auto = bf16 on "
-                             "CPUs with AMX or AVX-512 BF16, fp32 elsewhere")
+    parser.add_argument("--iterations", type=int, default=Config.iterations)
+    parser.add_argument("--batch-size", type=int, default=Config.batch_size, help="per process")
+    crops = [f"{width}x{height}" for height, width in Config.crops]
+    parser.add_argument("--crop", nargs="+", default=crops, metavar="WxH",
+                        help=f"training crop(s), multiples of 64 (default {' '.join(crops)}); with several, one is "
+                             "drawn per batch, so the network sees several extents")
+    ranges = " ".join(map(str, Config.search_ranges))
+    parser.add_argument("--search-ranges", type=int, nargs="+", default=list(Config.search_ranges), metavar="PX",
+                        help=f"network search ranges, multiples of 64 (default {ranges}); one is drawn per batch and "
+                             "the scaling augmentation fits each scene's disparities to it")
+    parser.add_argument("--validation-ranges", type=int, nargs="+", default=list(Config.validation_ranges),
+                        metavar="PX", help="search ranges each validation scores (default: the smallest and largest of "
+                                           f"--search-ranges and {DEFAULT_MAX_DISPARITY}, the range hsm_disparity and "
+                                           "hsm_node search by default)")
+    parser.add_argument("--precision", choices=PRECISIONS, default=Config.precision,
+                        help=f"bf16 autocast for the network (softmax, regression and loss in fp32); auto = bf16 on "
+                             f"CPUs with AMX or AVX-512 BF16, fp32 elsewhere (default {Config.precision})")
     parser.add_argument("--render-max-disparity", type=float, metavar="PX",
                         help="with --render: the largest disparity of rendered scenes (default: the largest search "
                              "range)")
-    parser.add_argument("--learning-rate", type=float, default=1e-3)
-    parser.add_argument("--lr-milestones", type=int, nargs="*", default=[], metavar="STEP",
-                        help="steps at which the learning rate is multiplied by --lr-decay")
-    parser.add_argument("--lr-decay", type=float, default=0.1, help="factor applied at each milestone (default 0.1)")
-    parser.add_argument("--validate-every", type=int, default=500)
-    parser.add_argument("--checkpoint-every", type=float, default=180.0, help="seconds between checkpoints")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--learning-rate", type=float, default=Config.learning_rate)
+    parser.add_argument("--lr-milestones", type=int, nargs="*", default=list(Config.learning_rate_milestones),
+                        metavar="STEP", help="steps at which the learning rate is multiplied by --lr-decay")
+    parser.add_argument("--lr-decay", type=float, default=Config.learning_rate_decay,
+                        help=f"factor applied at each milestone (default {Config.learning_rate_decay:g})")
+    parser.add_argument("--validate-every", type=int, default=Config.validate_every)
+    parser.add_argument("--checkpoint-every", type=float, default=Config.checkpoint_every_s,
+                        help="seconds between checkpoints")
+    parser.add_argument("--seed", type=int, default=Config.seed)
     for name in ("chromatic", "y-disparity", "masking", "scaling", "sensor"):
         parser.add_argument(f"--no-{name}", action="store_true", help=f"switch off the {name} augmentation")
     parser.add_argument("--init-weights", type=Path, metavar="FILE",
@@ -183,8 +191,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.pool is None and not args.dataset:
         print("hsm_train: error: --pool or --dataset is required for training", file=sys.stderr)
         return 2
-    from ..matcher import DEFAULT_MAX_DISPARITY
-    from ..precision import cpu_has_fast_bf16
     from ..training.augment import Augmentation
     from ..training.data import render_pool
     from ..training.sources import check_dataset_path
@@ -193,18 +199,12 @@ def main(argv: list[str] | None = None) -> int:
     train_pool, validation_pool = (args.pool / "train", args.pool / "validation") if args.pool else (None, None)
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
-    precision = args.precision
-    if precision == "auto":
-        import torch
-        precision = "bf16" if not torch.cuda.is_available() and cpu_has_fast_bf16() else "fp32"
     # Every option is checked here, before any pool is rendered.
     try:
         crops = parse_crops(args.crop)
         render_w, render_h = parse_size(args.render_size)
         if not 0 <= args.render_mesh_share <= 1:
             raise ValueError(f"--render-mesh-share must be in [0, 1], got {args.render_mesh_share:g}")
-        validation_ranges = args.validation_ranges or sorted({min(args.search_ranges), max(args.search_ranges),
-                                                              DEFAULT_MAX_DISPARITY})
         for option, paths in (("--dataset", args.dataset), ("--validation-dataset", args.validation_dataset)):
             for path in paths:
                 check_dataset_path(path, option=option)
@@ -215,8 +215,8 @@ def main(argv: list[str] | None = None) -> int:
                              validation_frames=args.validation_frames, min_known_fraction=args.min_known_fraction,
                              exclude_occluded=args.exclude_occluded,
                              iterations=args.iterations, batch_size=args.batch_size, crops=crops,
-                             search_ranges=tuple(args.search_ranges), validation_ranges=tuple(validation_ranges),
-                             precision=precision, learning_rate=args.learning_rate,
+                             search_ranges=tuple(args.search_ranges), validation_ranges=tuple(args.validation_ranges),
+                             precision=args.precision, learning_rate=args.learning_rate,
                              learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
                              augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
                              validate_every=args.validate_every, seed=args.seed,

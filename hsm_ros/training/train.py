@@ -23,9 +23,11 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
-from ..evaluation import visualize
 from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
+from ..choices import DEFAULT_MAX_DISPARITY
+from ..evaluation import visualize
 from ..model import MIN_SIZE, SIZE_MULTIPLE, HSMNet
+from ..precision import cpu_has_fast_bf16
 from .augment import Augmentation
 from .data import Crop, CropBatchSampler, SourceSampler, StereoPool
 from .loss import multiscale_loss
@@ -35,7 +37,7 @@ from .validation import (HEADLINE, SNAPSHOT_RULE, ValidationSet, dataset_series,
 
 LAST = "last.pt"
 #: Training precisions (see :attr:`TrainConfig.precision`).
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("auto", "fp32", "bf16")
 #: Sub-directory of the run with a weights-only checkpoint per validation.
 SNAPSHOTS = "snapshots"
 #: What batch normalisation does while training (see :attr:`TrainConfig.batch_norm`).
@@ -44,6 +46,8 @@ BATCH_NORM_MODES = ("train", "frozen")
 
 @dataclass(kw_only=True)
 class TrainConfig:
+    """One training run's settings; ``hsm_train``'s options default to these."""
+
     out: Path
     #: Rendered synthetic pairs (``*.npz``) to train on, and held-out ones to validate on; None = none.
     train_pool: Path | None = None
@@ -70,10 +74,12 @@ class TrainConfig:
     #: Network search ranges (pixels, multiples of 64); one is drawn per batch and the scaling
     #: augmentation fits the scene's disparities to it (see :class:`CropBatchSampler`).
     search_ranges: tuple[int, ...] = (128,)
-    #: Search ranges every validation scores (the snapshot rule averages over them).
-    validation_ranges: tuple[int, ...] = (128,)
-    #: "fp32", or "bf16": autocast for the network (softmax, regression and loss stay float32).
-    precision: str = "fp32"
+    #: Search ranges every validation scores (the snapshot rule averages over them); empty = the
+    #: smallest and largest of ``search_ranges`` and :data:`~hsm_ros.choices.DEFAULT_MAX_DISPARITY`.
+    validation_ranges: tuple[int, ...] = ()
+    #: "fp32", or "bf16": autocast for the network (softmax, regression and loss stay float32);
+    #: "auto" becomes bf16 on a CPU with native bf16 (no CUDA), fp32 elsewhere.
+    precision: str = "auto"
     learning_rate: float = 1e-3
     #: Steps at which the learning rate is multiplied by ``learning_rate_decay`` (a step schedule).
     learning_rate_milestones: tuple[int, ...] = ()
@@ -95,12 +101,17 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.batch_norm not in BATCH_NORM_MODES:
             raise ValueError(f"batch_norm must be one of {', '.join(BATCH_NORM_MODES)}, got {self.batch_norm!r}")
+        if not self.validation_ranges and self.search_ranges:
+            self.validation_ranges = tuple(sorted({min(self.search_ranges), max(self.search_ranges),
+                                                   DEFAULT_MAX_DISPARITY}))
         for name in ("search_ranges", "validation_ranges"):
             ranges = getattr(self, name)
             if not ranges or any(value < MIN_SIZE or value % SIZE_MULTIPLE for value in ranges):
                 raise ValueError(f"{name} must be multiples of {SIZE_MULTIPLE}, at least {MIN_SIZE}, got {list(ranges)}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+        if self.precision == "auto":
+            self.precision = "bf16" if not torch.cuda.is_available() and cpu_has_fast_bf16() else "fp32"
         if self.iterations < 1 or self.batch_size < 1 or self.validate_every < 1:
             raise ValueError(f"iterations, batch_size and validate_every must be >= 1, got {self.iterations}, "
                              f"{self.batch_size}, {self.validate_every}")
