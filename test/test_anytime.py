@@ -245,6 +245,17 @@ def test_a_warm_up_measures_every_stage_and_stops_runs_past_its_limit():
     assert controller.estimator.predict(workload(1.0), 2) == pytest.approx(0.20)
 
 
+def test_after_a_warm_up_run_stops_early_the_later_runs_stop_there_too():
+    # The first run's stage 1 (first-call set-up) alone overruns the limit; the later ones are fast.
+    clock = FakeClock()
+    controller = _controller(clock)
+    first, later = Stages(clock, {1.0: {**DURATIONS[1.0], 1: 0.35}}), Stages(clock)
+    sources = iter([first, later, later])
+    controller.warm_up(lambda scale, last: next(sources)(scale, last), workload=workload, scale=1.0, max_stage=3,
+                       runs=3, limit_s=0.30)
+    assert first.computed == [(1.0, 1)] and later.computed == [(1.0, 1)] * 2
+
+
 @pytest.mark.parametrize(("reference", "expected"), [("arrival", 10.15), ("stamp", 11.15 - 0.4)])
 def test_the_deadline_counts_from_arrival_or_from_the_stamp(reference, expected):
     assert frame_deadline_s(budget_ms=150.0, reference=reference, arrival_s=10.0, stamp_age_s=0.4,
