@@ -12,8 +12,6 @@ whether a deadline holds before the node has measured anything.
 
 from __future__ import annotations
 
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -27,7 +25,7 @@ from ..datasets.frame import Frame
 from ..matcher import StereoMatcher
 from ..evaluation.metrics import disparity_metrics
 from ..model import STAGES
-from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
+from ..precision import machine_report
 from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
@@ -212,12 +210,6 @@ def node_latencies(
     return {**node.results(), "matcher": alone}
 
 
-def machine() -> dict[str, Any]:
-    """What a report records of the machine it was measured on."""
-    return {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
-            "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()}
-
-
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
         loads: list[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
     """The whole benchmark: the node once per (load, deadline), with further node ``parameters``
@@ -225,7 +217,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
     frame."""
     matcher = StereoMatcher(weights=weights, **({} if max_disparity is None else {"max_disparity": max_disparity}))
     report: dict[str, Any] = {
-        "machine": machine(),
+        "machine": machine_report(),
         "frames": len(frames) - warmup,
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
@@ -335,7 +327,7 @@ def cold_starts(frames: list[Frame], *, weights: str, max_disparity: int | None,
     if runs < 1 or not all(deadline > 0 for deadline in deadlines_ms):
         raise ValueError(f"cold starts need runs >= 1 and positive deadlines, got {runs} runs, {deadlines_ms} ms")
     report: dict[str, Any] = {
-        "machine": machine(), "mode": "cold start", "frames": len(frames), "size": list(frames[0].left.shape[:2]),
+        "machine": machine_report(), "mode": "cold start", "frames": len(frames), "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
         "parameters": dict(parameters or {}), "runs_per_deadline": runs, "runs": []}
     for deadline_ms in deadlines_ms:
