@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from dataclasses import dataclass
 
 import pytest
+from anytime_harness import FakeClock, Publisher, Stage
 
 from hsm_ros.anytime import (LATE_ERRORS, LATE_SHARE_ERROR, AccuracyTable, AnytimeController, AnytimeSettings,
                              IdleMeasurement, StageCostEstimator, auto_scale, frame_deadline_s, table_path)
@@ -18,19 +18,6 @@ DURATIONS = {1.0: {1: 0.16, 2: 0.20, 3: 0.40}, 0.5: {1: 0.02, 2: 0.02, 3: 0.05},
 ERRORS = {(1.0, 1): 63.0, (1.0, 2): 12.9, (1.0, 3): 5.6, (0.5, 1): 78.0, (0.5, 2): 34.8, (0.5, 3): 16.1,
           (0.25, 1): 85.6, (0.25, 2): 67.6, (0.25, 3): 44.5}
 RANGES = {1.0: 256, 0.5: 128, 0.25: 128}
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-@dataclass
-class Stage:
-    stage: int
 
 
 class Stages:
@@ -45,21 +32,6 @@ class Stages:
             self.clock.now += self.durations[scale][stage]
             self.computed.append((scale, stage))
             yield Stage(stage)
-
-
-class Publisher:
-    """Records (stage, final) per publish; publishing the answer takes ``finish_s``."""
-
-    def __init__(self, clock: FakeClock, finish_s: float = 0.0) -> None:
-        self.clock, self.finish_s, self.published, self.followed = clock, finish_s, [], []
-
-    def publish(self, result, *, final):
-        self.published.append((result.stage, final))
-        if final:
-            self.clock.now += self.finish_s
-
-    def follow_up(self, result):
-        self.followed.append(result.stage)
 
 
 def workload(scale: float) -> tuple[str, float]:

@@ -3,25 +3,13 @@ stub stage iterator on a fake clock (deterministic timing)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import pytest
+from anytime_harness import FakeClock, Publisher, Stage
 
 from hsm_ros.anytime import (FINISH, AnytimeController, AnytimeRun, AnytimeSettings, IdleMeasurement, ScaleStagePlanner,
                              StageCostEstimator, idle_measurement)
-
-
-class FakeClock:
-    def __init__(self) -> None:
-        self.now = 0.0
-
-    def __call__(self) -> float:
-        return self.now
-
-
-@dataclass
-class Stage:
-    stage: int
 
 
 def stub_stages(clock: FakeClock, durations: dict[int, float], started: list[int]):
@@ -40,20 +28,6 @@ WORK = {1: 1.0, 2: 2.0, 3: 5.0}
 def stub_work(workload, stage):
     """The prior's arithmetic for the stub stages: one rate class, ``WORK`` per stage."""
     return None if stage == FINISH else ("cpu", WORK[stage])
-
-
-class Publisher:
-    """The controller's publisher: publishing the answer takes ``finish_s`` on the fake clock."""
-
-    def __init__(self, clock: FakeClock, finish_s: float = 0.0) -> None:
-        self.clock, self.finish_s = clock, finish_s
-
-    def publish(self, result, *, final):
-        if final:
-            self.clock.now += self.finish_s
-
-    def follow_up(self, result):
-        pass
 
 
 def estimator_for(clock=None, *, work=None, **knobs):
