@@ -8,8 +8,6 @@ counts as every pixel wrong in the profile's error (and is reported as a miss be
 
 from __future__ import annotations
 
-import os
-import platform
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -18,7 +16,7 @@ import numpy as np
 
 from ..anytime.calibration import LATE_SHARE_ERROR
 from ..datasets.frame import Frame
-from ..precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
+from ..precision import machine_report
 from .accuracy import SCENE_FILL, scene_frames
 
 #: The policies a profile can compare: name -> node parameters.
@@ -60,8 +58,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
     if bad or not deadlines_ms:
         raise ValueError(f"deadlines must be positive (ms), got {list(deadlines_ms)}")
     report: dict[str, Any] = {
-        "machine": {"platform": platform.platform(), "processor": cpu_model() or platform.machine(),
-                    "cpu_flags": sorted(cpu_flags() & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()},
+        "machine": machine_report(),
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
         "frames": len(frames) - warmup,
@@ -199,8 +196,8 @@ def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: 
 
     Within one run the bootstrap resamples the frames. That leaves out what differs between runs:
     each run starts its own node processes, and two nodes running the same plan differ by a few ms
-    per frame for as long as they run (at 50 ms, where Q1 ends at the deadline, by 10-15 points of
-    misses; docs/performance.md). For a :func:`pool` of runs the bootstrap therefore resamples the
+    per frame for as long as they run, which near a deadline moves frames between on time and
+    late (docs/performance.md). For a :func:`pool` of runs the bootstrap therefore resamples the
     runs, then the frames within each."""
     cells = {cell["policy"]: cell for cell in report["cells"] if cell["deadline_ms"] == deadline_ms}
     fixed = [policy for policy in ("F", "H", "Q") if policy in cells]
