@@ -9,10 +9,11 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CompressedImage
 
-from hsm_ros.matcher import as_rgb
-from hsm_ros.ros.compressed import COMPRESSED_SUFFIX, decode_compressed, encode_compressed
-from hsm_ros.ros.convert import InputError, stamped_header
 from hsm_ros.datasets.synthetic import textured_pair
+from hsm_ros.matcher import as_rgb
+from hsm_ros.messages import decode_compressed
+from hsm_ros.ros.convert import InputError, encode_compressed, stamped_header
+from hsm_ros.topics import compressed
 
 HEIGHT, WIDTH = 48, 80
 #: JPEG at quality 95 on the synthetic texture, mean absolute error in grey levels: luma keeps
@@ -38,8 +39,8 @@ def _encoded(pixels: np.ndarray, extension: str) -> bytes:
     return data.tobytes()
 
 
-def test_suffix_is_image_transports():
-    assert f"/left/image_rect/{COMPRESSED_SUFFIX}" == "/left/image_rect/compressed"
+def test_topic_is_image_transports():
+    assert compressed("/left/image_rect") == "/left/image_rect/compressed"
 
 
 @pytest.mark.parametrize("encoding, format_string", [("rgb8", "rgb8; png compressed bgr8"),

@@ -25,12 +25,13 @@ from std_msgs.msg import Header
 
 from ..topics import LEFT_IMAGE, LEFT_INFO, RIGHT_IMAGE, RIGHT_INFO, SIDES
 from .convert import array_to_image, stamped_header
+from .diagnostics import DIAGNOSTICS_TOPIC
 from .outputs import OUTPUT_TYPES
 from .qos import player_qos
 from .transport import use_large_data_transport
 
 #: What hsm_node publishes (relative names) and the message types.
-OUTPUTS: dict[str, type] = {**OUTPUT_TYPES, "/diagnostics": DiagnosticArray}
+OUTPUTS: dict[str, type] = {**OUTPUT_TYPES, DIAGNOSTICS_TOPIC: DiagnosticArray}
 #: ROS advises domain ids 0-101 on Linux (higher ones reach into the ephemeral port range).
 MAX_DOMAIN_ID = 101
 _DOMAINS = itertools.count(os.getpid() % MAX_DOMAIN_ID)

@@ -18,6 +18,7 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from std_msgs.msg import Header
 
+from ..topics import COMPRESSED_SUFFIX, SIDES, compressed
 from .health import ExpiringText, HealthLimits, LossReport, RecentEvents, input_problem
 from .matching import Matcher
 from .parameters import NodeSettings
@@ -27,6 +28,10 @@ THROTTLE_S = 5.0
 LIMITS = HealthLimits()
 #: How often the node checks for missing input: the warning comes this soon after silence_s.
 INPUT_CHECK_S = 0.25
+#: Where the node publishes its health (the ROS convention: one topic for every node).
+DIAGNOSTICS_TOPIC = "/diagnostics"
+#: The input images' relative names, in either transport.
+_IMAGE_INPUTS = frozenset(name for image, _ in SIDES.values() for name in (image, compressed(image)))
 
 
 def _recent() -> RecentEvents:
@@ -107,7 +112,7 @@ class NodeDiagnostics(Node):
         self.statistics = Statistics()
         self._loss_report = LossReport(every_s=THROTTLE_S)
         self._inputs_warned_at = -math.inf
-        self._diagnostics_publisher: Publisher = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self._diagnostics_publisher: Publisher = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=steady)
@@ -123,7 +128,7 @@ class NodeDiagnostics(Node):
         with self._lock:
             subscriptions = list(self._input_subscriptions)
             images = dict(self.statistics.images_since_pair)
-            compressed = self._settings.image_transport == "compressed"
+            on_compressed = self._settings.image_transport == "compressed"
         known = [name for name, _ in self.get_topic_names_and_types()]
         problems = []
         for relative, subscription in subscriptions:
@@ -131,10 +136,10 @@ class NodeDiagnostics(Node):
             elsewhere = [name for name in known if name.endswith("/" + relative) and name != topic
                          and self.count_publishers(name) > 0]
             other_transport = None
-            if relative.endswith("/image_rect") or relative.endswith("/image_rect/compressed"):
-                other = topic.removesuffix("/compressed") if compressed else topic + "/compressed"
+            if relative in _IMAGE_INPUTS:
+                other = topic.removesuffix("/" + COMPRESSED_SUFFIX) if on_compressed else compressed(topic)
                 if self.count_publishers(other) > 0:
-                    other_transport = (other, "raw" if compressed else "compressed")
+                    other_transport = (other, "raw" if on_compressed else "compressed")
             problem = input_problem(topic, subscription.qos_profile, self.get_publishers_info_by_topic(topic),
                                     relative_name=relative, same_name_elsewhere=elsewhere,
                                     other_transport=other_transport)

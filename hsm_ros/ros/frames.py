@@ -11,7 +11,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ..anytime import FrameRecord
 from ..matcher import MatchResult, as_rgb
-from .compressed import decode_image
+from ..messages import decode_image
 from .convert import InputError, camera_info_warnings, stereo_geometry
 from .outputs import FrameContext, Outputs
 from .pairing import Frame
