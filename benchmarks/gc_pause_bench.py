@@ -34,11 +34,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5, help="collections timed per row (default 5)")
     options = parser.parse_args()
 
+    from hsm_ros.datasets.synthetic import textured_pair
     from hsm_ros.matcher import StereoMatcher
     from hsm_ros.precision import cpu_model
     from hsm_ros.ros.node import freeze_heap
     from hsm_ros.sizes import parse_size
-    from hsm_ros.datasets.synthetic import textured_pair
 
     width, height = parse_size(options.size, name="--size")
     matcher = StereoMatcher(max_disparity=options.max_disparity)

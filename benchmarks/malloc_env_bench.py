@@ -36,8 +36,8 @@ def measure_matcher(width: int, height: int, max_disparity: int, frames: int) ->
     default matcher, in this process (started with the setting's environment)."""
     import numpy as np
 
-    from hsm_ros.matcher import StereoMatcher
     from hsm_ros.datasets.synthetic import textured_pair
+    from hsm_ros.matcher import StereoMatcher
 
     left, right = textured_pair(height, width, shift=16, seed=0)
     matcher = StereoMatcher(max_disparity=max_disparity)

@@ -32,8 +32,8 @@ WHERE = {
 def measure(where: str, width: int, height: int, max_disparity: int) -> list[float]:
     import numpy as np
 
-    from hsm_ros.matcher import StereoMatcher
     from hsm_ros.datasets.synthetic import textured_pair
+    from hsm_ros.matcher import StereoMatcher
 
     left, right = textured_pair(height, width, shift=16, seed=0)
     built: dict[str, StereoMatcher] = {}

@@ -19,10 +19,10 @@ from rclpy.serialization import serialize_message
 
 from hsm_ros.bench.accuracy import CALIBRATION_SCALES
 from hsm_ros.cli import parse_size
+from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.matcher import StereoMatcher
 from hsm_ros.precision import cpu_model
 from hsm_ros.ros.convert import disparity_message, stamped_header, stereo_camera_infos, stereo_geometry
-from hsm_ros.datasets.synthetic import textured_pair
 
 
 def median_ms(action, repeats: int) -> float:

@@ -24,10 +24,17 @@ from torch.nn import functional as F
 
 # DEFAULT_WEIGHTS and default_weights_path are the matcher's default; callers find them here too.
 from .checkpoint import DEFAULT_WEIGHTS, Weights, default_weights_path  # noqa: F401
-from .choices import (BACKENDS, DEFAULT_BACKEND, DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY,
-                      DEFAULT_PRECISION, DEFAULT_SCALE)
-from .precision import resolve_precision
+from .choices import (
+    BACKENDS,
+    DEFAULT_BACKEND,
+    DEFAULT_CONFIDENCE_THRESHOLD,
+    DEFAULT_DEVICE,
+    DEFAULT_MAX_DISPARITY,
+    DEFAULT_PRECISION,
+    DEFAULT_SCALE,
+)
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
+from .precision import resolve_precision
 
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).

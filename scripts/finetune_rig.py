@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from hsm_ros.datasets.frame import Frame
-from hsm_ros.datasets.write import write_kitti, write_middlebury2014
 from hsm_ros.datasets.synthetic import drive, layered_scene
+from hsm_ros.datasets.write import write_kitti, write_middlebury2014
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent

@@ -10,9 +10,9 @@ import pytest
 import torch
 
 from hsm_ros.checkpoint import load_network
+from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.model import HSMNet
 from hsm_ros.precision import bf16_refusal
-from hsm_ros.datasets.synthetic import textured_pair
 
 __all__ = ["requires_bf16", "textured_pair"]  # the tests import them from here
 

@@ -10,11 +10,23 @@ import cv2
 import numpy as np
 import pytest
 
-from hsm_ros.evaluation.sgbm import sgbm_disparity
 from hsm_ros.cli.evaluate import main
-from hsm_ros.datasets import (Bag, DatasetError, Folder, Kitti, Middlebury2003, Middlebury2014, Motorcycle, PfmError,
-                              open_dataset, parse_calibration, read_pfm, write_pfm)
+from hsm_ros.datasets import (
+    Bag,
+    DatasetError,
+    Folder,
+    Kitti,
+    Middlebury2003,
+    Middlebury2014,
+    Motorcycle,
+    PfmError,
+    open_dataset,
+    parse_calibration,
+    read_pfm,
+    write_pfm,
+)
 from hsm_ros.evaluation.metrics import middlebury_metrics
+from hsm_ros.evaluation.sgbm import sgbm_disparity
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
 CALIBRATION = """cam0=[3997.684 0 1176.728; 0 3997.684 1011.728; 0 0 1]
@@ -315,8 +327,8 @@ def test_hsm_eval_on_kitti_reports_d1(tmp_path):
 # Writers -------------------------------------------------------------------------------------------
 
 def test_kitti_and_middlebury_writers_round_trip_through_the_readers(tmp_path):
-    from hsm_ros.datasets.write import write_kitti, write_middlebury2014
     from hsm_ros.datasets.synthetic import drive
+    from hsm_ros.datasets.write import write_kitti, write_middlebury2014
 
     frames = list(drive(width=96, height=64, max_disparity=48, frames=2, seed=4))
     kitti = open_dataset(write_kitti(frames, tmp_path / "kitti", keep=0.2, seed=0))

@@ -5,10 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hsm_ros.datasets.bags import evaluation_frames
-from hsm_ros.evaluation.sgbm import sgbm_disparity
 from hsm_ros.cli.evaluate import main
+from hsm_ros.datasets.bags import evaluation_frames
 from hsm_ros.evaluation.metrics import disparity_metrics
+from hsm_ros.evaluation.sgbm import sgbm_disparity
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
 

@@ -9,8 +9,7 @@ import torch
 from conftest import requires_bf16, textured_pair
 
 from hsm_ros.checkpoint import IMAGENET, default_weights_path, load_network
-from hsm_ros.matcher import SlowBackendWarning, backend_warning
-from hsm_ros.matcher import StereoMatcher, network_max_disparity, padded_size
+from hsm_ros.matcher import SlowBackendWarning, StereoMatcher, backend_warning, network_max_disparity, padded_size
 from hsm_ros.precision import resolve_precision
 
 

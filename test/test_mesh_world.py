@@ -7,7 +7,15 @@ import numpy as np
 import pytest
 import trimesh
 
-from hsm_ros.datasets.mesh_world import Body, Material, MeshScene, Sky, driving_mesh_scene, floating_scene, render_mesh_pair
+from hsm_ros.datasets.mesh_world import (
+    Body,
+    Material,
+    MeshScene,
+    Sky,
+    driving_mesh_scene,
+    floating_scene,
+    render_mesh_pair,
+)
 
 pytestmark = pytest.mark.skipif(not trimesh.ray.has_embree, reason="embreex (Embree ray casting) is not installed; "
                                 "its wheels are for x86_64")

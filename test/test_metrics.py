@@ -3,8 +3,13 @@
 import numpy as np
 import pytest
 
-from hsm_ros.evaluation.metrics import (depth_range_metrics, disparity_metrics, kitti_counts, kitti_interpolate_background,
-                             middlebury_metrics)
+from hsm_ros.evaluation.metrics import (
+    depth_range_metrics,
+    disparity_metrics,
+    kitti_counts,
+    kitti_interpolate_background,
+    middlebury_metrics,
+)
 
 
 def test_known_errors():

@@ -22,8 +22,8 @@ import numpy as np
 from tqdm import tqdm
 
 from ..datasets.frame import Frame
-from ..matcher import StereoMatcher
 from ..evaluation.metrics import disparity_metrics
+from ..matcher import StereoMatcher
 from ..model import STAGES
 from ..precision import machine_report
 from ..ros.client import NodeProcess, RosSession, StereoClient

@@ -248,9 +248,9 @@ def main(argv: list[str] | None = None) -> int:
         return model_main(args)
     if args.command == "anytime":
         return anytime_main(args)
-    from ..bench import node as node_benchmark  # imports rclpy: only when asked for
     import numpy as np
 
+    from ..bench import node as node_benchmark  # imports rclpy: only when asked for
     from ..datasets.frame import Frame
     from ..datasets.synthetic import textured_pair
 

@@ -7,8 +7,15 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..choices import (BACKENDS, DEFAULT_BACKEND, DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY,
-                       DEFAULT_PRECISION, DEFAULT_SCALE)
+from ..choices import (
+    BACKENDS,
+    DEFAULT_BACKEND,
+    DEFAULT_CONFIDENCE_THRESHOLD,
+    DEFAULT_DEVICE,
+    DEFAULT_MAX_DISPARITY,
+    DEFAULT_PRECISION,
+    DEFAULT_SCALE,
+)
 from ..precision import PRECISIONS
 from . import check_precision
 from .signals import tool_main

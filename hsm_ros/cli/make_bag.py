@@ -36,8 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
 @tool_main()
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ..messages import BagError
     from ..bag.make import make_bag
+    from ..messages import BagError
 
     width, height = args.size
     try:

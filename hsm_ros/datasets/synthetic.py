@@ -123,7 +123,7 @@ def _inside(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray) -> np.nd
     raise ValueError(f"unknown shape {surface.shape!r}")
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mip_map(name: str) -> tuple[np.ndarray, ...]:
     """A texture's mip-map pyramid, float32 RGB, finest first."""
     import skimage

@@ -14,11 +14,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from . import visualize
-from .sgbm import sgbm_disparity
 from ..datasets import Dataset, Frame
 from ..matcher import StereoMatcher
+from . import visualize
 from .metrics import depth_range_metrics, disparity_metrics, kitti_counts, middlebury_metrics
+from .sgbm import sgbm_disparity
 
 
 @dataclass(frozen=True)

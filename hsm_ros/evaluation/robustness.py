@@ -16,11 +16,11 @@ from typing import Any
 
 import numpy as np
 
-from . import visualize
 from ..datasets import Frame
 from ..matcher import StereoMatcher
+from . import visualize
 from .metrics import kitti_interpolate_background
-from .perturb import PERTURBATIONS
+from .perturb import PERTURBATIONS, Perturbation
 from .report import SCORERS, mean_per_key, predictions, sgbm_range
 
 METRICS = ("avgerr", "bad4", "density")
@@ -42,6 +42,11 @@ def _score(frames: Sequence[Frame], matcher: StereoMatcher, perturb: Callable[[n
             records.setdefault(name, []).append(SCORERS["generic"].score(disparity, frame, None))
     return {name: {key: value for key, value in mean_per_key(runs).items() if key in METRICS}
             for name, runs in records.items()}
+
+
+def _at_level(perturbation: Perturbation, level: float) -> Callable[[np.ndarray], np.ndarray]:
+    """``perturbation`` at ``level``: a function of the image alone."""
+    return lambda image: perturbation.apply(image, level)
 
 
 def relative_change(values: Sequence[float]) -> float:
@@ -69,7 +74,7 @@ def sweep(frames: Sequence[Frame], *, matcher: StereoMatcher, kinds: Sequence[st
         scores = [baseline]
         for level in chosen[1:]:
             progress(f"{kind} {perturbation.label(level)}")
-            scores.append(_score(frames, matcher, lambda image, level=level: perturbation.apply(image, level)))
+            scores.append(_score(frames, matcher, _at_level(perturbation, level)))
         methods = {name: {metric: [score[name][metric] for score in scores] for metric in METRICS}
                    for name in baseline}
         sweeps[kind] = {

@@ -8,8 +8,18 @@ The offline layers (datasets, evaluation, tools that write bags) use this packag
 from .bagfile import BagError, BagMessage, BagReader, BagWriter, bag_files
 from .compressed import compress, decode_compressed, decode_image
 from .convert import (
-    ENCODINGS, FOCAL_TOLERANCE, ROW_TOLERANCE_PX, InputError, StereoGeometry, camera_info_warnings, depth,
-    disparity_array, header_stamp_ns, image_to_array, invalid_disparity, stereo_geometry,
+    ENCODINGS,
+    FOCAL_TOLERANCE,
+    ROW_TOLERANCE_PX,
+    InputError,
+    StereoGeometry,
+    camera_info_warnings,
+    depth,
+    disparity_array,
+    header_stamp_ns,
+    image_to_array,
+    invalid_disparity,
+    stereo_geometry,
 )
 from .factory import BUILT_TYPES, MessageFactory
 from .typestore import MessageTypeError, deserialize, message_type, msgtype_of, rosbags_messages, serialize, typestore

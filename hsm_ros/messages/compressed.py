@@ -11,9 +11,10 @@ write the bare codec (``"jpeg"``, ``"png"``). OpenCV encodes and decodes the str
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
-from typing import Any
 
 from .convert import InputError, image_to_array
 
