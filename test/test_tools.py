@@ -41,7 +41,14 @@ assert not heavy, "torch imported; hsm_ros modules loaded: " + ", ".join(
 """
 
 
-@pytest.mark.parametrize("tool", ["hsm_replay", "hsm_make_bag", "hsm_eval --help", "hsm_node --help"])
+def _argparse_help(module: str) -> str:
+    """Code that runs ``hsm_ros.cli.<module>``'s ``main(["--help"])``, which exits 0 as argparse does."""
+    return (f"from hsm_ros.cli.{module} import main\n"
+            "try:\n    main(['--help'])\nexcept SystemExit as done:\n    assert done.code == 0")
+
+
+@pytest.mark.parametrize("tool", ["hsm_replay", "hsm_make_bag", "hsm_eval --help", "hsm_node --help",
+                                  "hsm_train --help"])
 def test_tools_that_build_no_network_never_import_torch(tool, tmp_path):
     """Each tool's whole run (its imports inside main() included), then the check."""
     runs = {
@@ -49,9 +56,9 @@ def test_tools_that_build_no_network_never_import_torch(tool, tmp_path):
                       f"assert main([{str(SAMPLE)!r}, '--rate', '100', '--wait-for-subscribers', '0']) == 0",
         "hsm_make_bag": "from hsm_ros.cli.make_bag import main\n"
                         f"assert main([{str(tmp_path / 'bag')!r}, '--frames', '1', '--size', '64x48']) == 0",
-        "hsm_eval --help": "from hsm_ros.cli.evaluate import main\n"
-                           "try:\n    main(['--help'])\nexcept SystemExit as done:\n    assert done.code == 0",
+        "hsm_eval --help": _argparse_help("evaluate"),
         "hsm_node --help": "from hsm_ros.cli.node import main\nassert main(['hsm_node', '--help']) == 0",
+        "hsm_train --help": _argparse_help("train"),
     }
     done = _run_python(runs[tool] + TORCH_CHECK, env={"ROS_DOMAIN_ID": str(os.getpid() % 100 + 1)})
     assert done.returncode == 0, done.stderr

@@ -14,11 +14,11 @@ import pytest
 import torch
 
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint, load_training_state
-from hsm_ros.training.augment import (Augmentation, augment_pair, chromatic, draw_scale, mask_rectangle, rigid_jitter,
-                                      sensor_effects)
+from hsm_ros.training.augment import augment_pair, chromatic, draw_scale, mask_rectangle, rigid_jitter, sensor_effects
+from hsm_ros.training.config import Augmentation, TrainConfig, learning_rate_at
 from hsm_ros.training.data import SMALLEST_SCENE_DISPARITY, render_pool, scene_max_disparity
 from hsm_ros.training.loss import SCALE_WEIGHTS, multiscale_loss
-from hsm_ros.training.train import TrainConfig, learning_rate_at, recalibrate_batch_norm
+from hsm_ros.training.train import recalibrate_batch_norm
 
 NONE = Augmentation(chromatic=False, y_disparity=False, masking=False, scaling=False, sensor=False)
 

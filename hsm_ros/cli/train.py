@@ -8,13 +8,13 @@ import sys
 from pathlib import Path
 
 from ..choices import DEFAULT_MAX_DISPARITY
+from ..training.config import PRECISIONS, Augmentation, TrainConfig
 from . import parse_size
 from .signals import tool_main
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..training.train import PRECISIONS, TrainConfig as Config  # the defaults of every training option
-
+    """hsm_train's options; every training option defaults to :class:`TrainConfig`'s value."""
     parser = argparse.ArgumentParser(prog="hsm_train", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="run directory: last.pt, curves.png")
     parser.add_argument("--pool", type=Path, help="directory of rendered pairs (train/ and validation/)")
@@ -25,17 +25,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset-weight", type=float, nargs="+", default=[], metavar="W",
                         help="sampling weight of each --dataset, in their order (default 1 each); a source's share of "
                              "every epoch is its weight over the sum of all weights")
-    parser.add_argument("--pool-weight", type=float, default=Config.pool_weight, metavar="W",
-                        help=f"sampling weight of the synthetic pool beside --dataset (default {Config.pool_weight:g})")
-    parser.add_argument("--validation-split", type=float, default=Config.validation_split, metavar="FRACTION",
+    parser.add_argument("--pool-weight", type=float, default=TrainConfig.pool_weight, metavar="W",
+                        help="sampling weight of the synthetic pool beside --dataset "
+                             f"(default {TrainConfig.pool_weight:g})")
+    parser.add_argument("--validation-split", type=float, default=TrainConfig.validation_split, metavar="FRACTION",
                         help="hold this share of each --dataset's frames out for validation (drawn by --seed)")
     parser.add_argument("--validation-dataset", action="append", default=[], metavar="PATH",
                         help="validate on this dataset too (repeatable), scored with its benchmark's metrics")
-    parser.add_argument("--validation-frames", type=int, default=Config.validation_frames, metavar="N",
-                        help=f"frames of each validation set scored (default {Config.validation_frames})")
-    parser.add_argument("--min-known-fraction", type=float, default=Config.min_known_fraction, metavar="F",
+    parser.add_argument("--validation-frames", type=int, default=TrainConfig.validation_frames, metavar="N",
+                        help=f"frames of each validation set scored (default {TrainConfig.validation_frames})")
+    parser.add_argument("--min-known-fraction", type=float, default=TrainConfig.min_known_fraction, metavar="F",
                         help="a crop with ground truth inside the search range at fewer than this share of its "
-                             f"pixels is drawn again (default {Config.min_known_fraction:g})")
+                             f"pixels is drawn again (default {TrainConfig.min_known_fraction:g})")
     parser.add_argument("--exclude-occluded", action="store_true",
                         help="leave the pixels a dataset marks occluded (KITTI disp_noc, Middlebury mask0nocc) out "
                              "of the loss")
@@ -45,35 +46,35 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--render-mesh-share", type=float, default=0.5, metavar="F",
                         help="with --render: the share of scenes from the mesh world (solids, shading, shadows, "
                              "highlights; needs embreex), the rest planar (default 0.5)")
-    parser.add_argument("--iterations", type=int, default=Config.iterations)
-    parser.add_argument("--batch-size", type=int, default=Config.batch_size, help="per process")
-    crops = [f"{width}x{height}" for height, width in Config.crops]
+    parser.add_argument("--iterations", type=int, default=TrainConfig.iterations)
+    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size, help="per process")
+    crops = [f"{width}x{height}" for height, width in TrainConfig.crops]
     parser.add_argument("--crop", nargs="+", default=crops, metavar="WxH",
                         help=f"training crop(s), multiples of 64 (default {' '.join(crops)}); with several, one is "
                              "drawn per batch, so the network sees several extents")
-    ranges = " ".join(map(str, Config.search_ranges))
-    parser.add_argument("--search-ranges", type=int, nargs="+", default=list(Config.search_ranges), metavar="PX",
+    ranges = " ".join(map(str, TrainConfig.search_ranges))
+    parser.add_argument("--search-ranges", type=int, nargs="+", default=list(TrainConfig.search_ranges), metavar="PX",
                         help=f"network search ranges, multiples of 64 (default {ranges}); one is drawn per batch and "
                              "the scaling augmentation fits each scene's disparities to it")
-    parser.add_argument("--validation-ranges", type=int, nargs="+", default=list(Config.validation_ranges),
+    parser.add_argument("--validation-ranges", type=int, nargs="+", default=list(TrainConfig.validation_ranges),
                         metavar="PX", help="search ranges each validation scores (default: the smallest and largest of "
                                            f"--search-ranges and {DEFAULT_MAX_DISPARITY}, the range hsm_disparity and "
                                            "hsm_node search by default)")
-    parser.add_argument("--precision", choices=PRECISIONS, default=Config.precision,
+    parser.add_argument("--precision", choices=PRECISIONS, default=TrainConfig.precision,
                         help=f"bf16 autocast for the network (softmax, regression and loss in fp32); auto = bf16 on "
-                             f"CPUs with AMX or AVX-512 BF16, fp32 elsewhere (default {Config.precision})")
+                             f"CPUs with AMX or AVX-512 BF16, fp32 elsewhere (default {TrainConfig.precision})")
     parser.add_argument("--render-max-disparity", type=float, metavar="PX",
                         help="with --render: the largest disparity of rendered scenes (default: the largest search "
                              "range)")
-    parser.add_argument("--learning-rate", type=float, default=Config.learning_rate)
-    parser.add_argument("--lr-milestones", type=int, nargs="*", default=list(Config.learning_rate_milestones),
+    parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
+    parser.add_argument("--lr-milestones", type=int, nargs="*", default=list(TrainConfig.learning_rate_milestones),
                         metavar="STEP", help="steps at which the learning rate is multiplied by --lr-decay")
-    parser.add_argument("--lr-decay", type=float, default=Config.learning_rate_decay,
-                        help=f"factor applied at each milestone (default {Config.learning_rate_decay:g})")
-    parser.add_argument("--validate-every", type=int, default=Config.validate_every)
-    parser.add_argument("--checkpoint-every", type=float, default=Config.checkpoint_every_s,
+    parser.add_argument("--lr-decay", type=float, default=TrainConfig.learning_rate_decay,
+                        help=f"factor applied at each milestone (default {TrainConfig.learning_rate_decay:g})")
+    parser.add_argument("--validate-every", type=int, default=TrainConfig.validate_every)
+    parser.add_argument("--checkpoint-every", type=float, default=TrainConfig.checkpoint_every_s,
                         help="seconds between checkpoints")
-    parser.add_argument("--seed", type=int, default=Config.seed)
+    parser.add_argument("--seed", type=int, default=TrainConfig.seed)
     for name in ("chromatic", "y-disparity", "masking", "scaling", "sensor"):
         parser.add_argument(f"--no-{name}", action="store_true", help=f"switch off the {name} augmentation")
     parser.add_argument("--init-weights", type=Path, metavar="FILE",
@@ -119,6 +120,12 @@ def crops_misfit(crops: tuple[tuple[int, int], ...], pair: Path) -> str | None:
     return f"crops {too_large} do not fit in the pool's {pool_width}x{pool_height} pairs" if too_large else None
 
 
+def _error(message: str, status: int = 2) -> int:
+    """Print ``message`` as hsm_train's error; returns the exit ``status``."""
+    print(f"hsm_train: error: {message}", file=sys.stderr)
+    return status
+
+
 def batch_norm_mode(args: argparse.Namespace) -> str:
     """``--batch-norm`` resolved: "auto" is what a resumed run recorded, else "frozen" for a
     fine-tune (``--init-weights``) and "train" for a run from scratch."""
@@ -136,29 +143,24 @@ def export(args: argparse.Namespace) -> int:
     """``--export-weights``: RUN/last.pt's (or a snapshot's) weights and metadata, without the
     training state."""
     from ..checkpoint import CheckpointError, load_network, save_checkpoint
-    from ..training.augment import Augmentation
     from ..training.data import StereoPool
     from ..training.sources import dataset_sources
     from ..training.train import LAST, SNAPSHOTS, recalibrate_batch_norm
     source = args.out / LAST if args.snapshot is None else args.out / SNAPSHOTS / f"step_{args.snapshot:06d}.pt"
     if args.validated_ranges and any(value < 128 or value % 64 for value in args.validated_ranges):
-        print(f"hsm_train: error: --validated-ranges must be multiples of 64, at least 128, got "
-              f"{args.validated_ranges}", file=sys.stderr)
-        return 2
+        return _error(f"--validated-ranges must be multiples of 64, at least 128, got {args.validated_ranges}")
     try:
         network, metadata = load_network(source)
     except CheckpointError as error:
-        print(f"hsm_train: error: {error}", file=sys.stderr)
-        return 1
+        return _error(str(error), 1)
     metadata = {**metadata, "exported_from": str(source)}
     if args.validated_ranges:
         metadata["validated_search_ranges"] = sorted(args.validated_ranges)
     if args.recalibrate_batch_norm:
         paths = sorted((args.pool / "train").glob("*.npz")) if args.pool else []
         if not paths and not args.dataset:
-            print("hsm_train: error: --recalibrate-batch-norm needs --pool with rendered pairs in POOL/train or "
-                  "the run's --dataset paths", file=sys.stderr)
-            return 2
+            return _error("--recalibrate-batch-norm needs --pool with rendered pairs in POOL/train or the run's "
+                          "--dataset paths")
         try:
             crops = parse_crops(args.crop)
             if paths and (misfit := crops_misfit(crops, paths[0])) is not None:
@@ -167,8 +169,7 @@ def export(args: argparse.Namespace) -> int:
             sources = dataset_sources(tuple(args.dataset), (1.0,) * len(args.dataset), out=args.out,
                                       validation_split=args.validation_split, seed=args.seed, min_known_fraction=0.0)
         except (argparse.ArgumentTypeError, ValueError) as error:
-            print(f"hsm_train: error: {error}", file=sys.stderr)
-            return 2
+            return _error(str(error))
         paths += [path for source in sources for path in source.paths]
         dataset = StereoPool(paths, augmentation=Augmentation(), seed=args.seed,
                              min_known_fraction=args.min_known_fraction)
@@ -183,75 +184,98 @@ def export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pool_folders(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
+    """``--pool``'s training and validation folders, (None, None) without a pool."""
+    return (args.pool / "train", args.pool / "validation") if args.pool else (None, None)
+
+
+def training_config(args: argparse.Namespace) -> TrainConfig:
+    """The run the options ask for; ArgumentTypeError or ValueError names a bad option. The
+    render options are checked too, so that nothing is rendered for a run that cannot start."""
+    from ..training.sources import check_dataset_path
+
+    crops = parse_crops(args.crop)
+    parse_size(args.render_size)
+    if not 0 <= args.render_mesh_share <= 1:
+        raise ValueError(f"--render-mesh-share must be in [0, 1], got {args.render_mesh_share:g}")
+    for option, paths in (("--dataset", args.dataset), ("--validation-dataset", args.validation_dataset)):
+        for path in paths:
+            check_dataset_path(path, option=option)
+    train_pool, validation_pool = _pool_folders(args)
+    augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
+                                masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
+    return TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
+                       datasets=tuple(args.dataset), dataset_weights=tuple(args.dataset_weight),
+                       pool_weight=args.pool_weight, validation_split=args.validation_split,
+                       validation_datasets=tuple(args.validation_dataset),
+                       validation_frames=args.validation_frames, min_known_fraction=args.min_known_fraction,
+                       exclude_occluded=args.exclude_occluded,
+                       iterations=args.iterations, batch_size=args.batch_size, crops=crops,
+                       search_ranges=tuple(args.search_ranges), validation_ranges=tuple(args.validation_ranges),
+                       precision=args.precision, learning_rate=args.learning_rate,
+                       learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
+                       augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
+                       validate_every=args.validate_every, seed=args.seed,
+                       rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights,
+                       batch_norm=batch_norm_mode(args))
+
+
+def render(args: argparse.Namespace) -> None:
+    """``--render``: the pool's 16 validation scenes and ``--render`` training scenes, where missing."""
+    from ..training.data import render_pool
+
+    train_pool, validation_pool = _pool_folders(args)
+    width, height = parse_size(args.render_size)
+    render_max = args.render_max_disparity or max(args.search_ranges)
+    render_pool(validation_pool, count=16, width=width, height=height, max_disparity=render_max, seed=1000,
+                mesh_share=args.render_mesh_share)
+    render_pool(train_pool, count=args.render, width=width, height=height, max_disparity=render_max,
+                seed=args.seed, mesh_share=args.render_mesh_share)
+
+
+def pool_error(config: TrainConfig) -> tuple[str, int] | None:
+    """Why ``config``'s training pool cannot be trained on, with the exit status (1: no rendered
+    pairs, 2: the crops do not fit them); None where it can or no pool is given."""
+    if config.train_pool is None:
+        return None
+    pairs = sorted(config.train_pool.glob("*.npz"))
+    if not pairs:
+        return f"no rendered pairs in {config.train_pool} (use --render N)", 1
+    misfit = crops_misfit(config.crops, pairs[0])
+    return None if misfit is None else (misfit, 2)
+
+
 @tool_main()
 def main(argv: list[str] | None = None) -> int:
+    """``hsm_train``: export a run's weights, or check every option, render the pool if asked and
+    train; the exit status is 2 for a bad option, 1 for missing data."""
     args = build_parser().parse_args(argv)
     if args.export_weights is not None:
         return export(args)
     if args.pool is None and not args.dataset:
-        print("hsm_train: error: --pool or --dataset is required for training", file=sys.stderr)
-        return 2
-    from ..training.augment import Augmentation
-    from ..training.data import render_pool
-    from ..training.sources import check_dataset_path
-    from ..training.train import TrainConfig, train
+        return _error("--pool or --dataset is required for training")
+    from ..training.train import train
 
-    train_pool, validation_pool = (args.pool / "train", args.pool / "validation") if args.pool else (None, None)
-    augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
-                                masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
-    # Every option is checked here, before any pool is rendered.
     try:
-        crops = parse_crops(args.crop)
-        render_w, render_h = parse_size(args.render_size)
-        if not 0 <= args.render_mesh_share <= 1:
-            raise ValueError(f"--render-mesh-share must be in [0, 1], got {args.render_mesh_share:g}")
-        for option, paths in (("--dataset", args.dataset), ("--validation-dataset", args.validation_dataset)):
-            for path in paths:
-                check_dataset_path(path, option=option)
-        config = TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
-                             datasets=tuple(args.dataset), dataset_weights=tuple(args.dataset_weight),
-                             pool_weight=args.pool_weight, validation_split=args.validation_split,
-                             validation_datasets=tuple(args.validation_dataset),
-                             validation_frames=args.validation_frames, min_known_fraction=args.min_known_fraction,
-                             exclude_occluded=args.exclude_occluded,
-                             iterations=args.iterations, batch_size=args.batch_size, crops=crops,
-                             search_ranges=tuple(args.search_ranges), validation_ranges=tuple(args.validation_ranges),
-                             precision=args.precision, learning_rate=args.learning_rate,
-                             learning_rate_milestones=tuple(args.lr_milestones), learning_rate_decay=args.lr_decay,
-                             augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
-                             validate_every=args.validate_every, seed=args.seed,
-                             rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights,
-                             batch_norm=batch_norm_mode(args))
+        config = training_config(args)
     except (argparse.ArgumentTypeError, ValueError) as error:
-        print(f"hsm_train: error: {error}", file=sys.stderr)
-        return 2
+        return _error(str(error))
     if args.init_weights is not None and not args.init_weights.is_file():
-        print(f"hsm_train: error: --init-weights {args.init_weights} is not a file", file=sys.stderr)
-        return 2
+        return _error(f"--init-weights {args.init_weights} is not a file")
     if not args.validation_dataset:
         print("hsm_train: warning: no --validation-dataset: synthetic validation cannot see what a recipe does to "
               "real images; add real pairs with ground truth (at least --validation-dataset skimage:motorcycle)",
               file=sys.stderr)
     if args.render and args.pool is None:
-        print("hsm_train: error: --render needs --pool", file=sys.stderr)
-        return 2
+        return _error("--render needs --pool")
     if args.render:
-        render_max = args.render_max_disparity or max(args.search_ranges)
-        render_pool(validation_pool, count=16, width=render_w, height=render_h, max_disparity=render_max, seed=1000,
-                    mesh_share=args.render_mesh_share)
-        render_pool(train_pool, count=args.render, width=render_w, height=render_h, max_disparity=render_max,
-                    seed=args.seed, mesh_share=args.render_mesh_share)
-    if train_pool is not None and not any(train_pool.glob("*.npz")):
-        print(f"hsm_train: error: no rendered pairs in {train_pool} (use --render N)", file=sys.stderr)
-        return 1
-    if train_pool is not None and (error := crops_misfit(crops, min(train_pool.glob("*.npz")))) is not None:
-        print(f"hsm_train: error: {error}", file=sys.stderr)
-        return 2
+        render(args)
+    if (problem := pool_error(config)) is not None:
+        return _error(*problem)
     try:
         path = train(config)
     except ValueError as error:
-        print(f"hsm_train: error: {error}", file=sys.stderr)
-        return 2
+        return _error(str(error))
     print(f"checkpoint: {path}")
     return 0
 

@@ -1,5 +1,5 @@
 """The paper's training augmentations (Yang et al. 2019, Sec. 4) and a camera model, each
-switchable for ablations.
+switchable for ablations (:class:`~hsm_ros.training.config.Augmentation`).
 
 Asymmetric ones touch the two views independently or only the target (right) view, so the
 network learns to match despite real-world calibration and exposure differences. The camera
@@ -11,49 +11,12 @@ truth is only changed by the symmetric scaling and cropping.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from ..checkpoint import IMAGENET
-
-
-@dataclass(frozen=True)
-class Augmentation:
-    """Switches and ranges; the defaults are the paper's."""
-
-    chromatic: bool = True  # per view: brightness [0.5, 2], gamma [0.8, 1.2], contrast [0.8, 1.2]
-    y_disparity: bool = True  # p 0.5: target view moved by up to 2 px and rotated by up to 0.1 degree
-    masking: bool = True  # p 0.5: a 50-150 x 50-150 px rectangle of the target view set to its mean colour
-    scaling: bool = True  # both views and the ground truth scaled (see augment_pair)
-    sensor: bool = True  # per view: white balance, blur, vignetting, noise, JPEG (see sensor_effects)
-    brightness: tuple[float, float] = (0.5, 2.0)
-    gamma: tuple[float, float] = (0.8, 1.2)
-    contrast: tuple[float, float] = (0.8, 1.2)
-    max_shift_px: float = 2.0
-    max_rotation_deg: float = 0.1
-    mask_size: tuple[int, int] = (50, 150)
-    min_scale: float = 0.9
-    max_scale: float = 1.1
-    #: With a search range: the scene's largest disparity (99th percentile) is scaled to this
-    #: share of the range, drawn log-uniformly (as many scenes fill 2-14 % as 14-95 %: real scenes
-    #: at the default 256 px fill little of it, motorcycle 23 %, driving mostly under 20 %, ETH3D
-    #: under 10 %); scales stay in [widest_scales] and fit the crop.
-    range_fill: tuple[float, float] = (0.02, 0.95)
-    #: The paper's scaling range for high-resolution sets.
-    widest_scales: tuple[float, float] = (0.225, 1.2)
-    #: Camera model, each effect drawn per view: gain per channel (white balance), Gaussian blur
-    #: (probability, sigma px), vignetting (probability, darkening at the corners), Gaussian noise
-    #: (probability, sigma in 8-bit levels), JPEG (probability, quality).
-    white_balance: tuple[float, float] = (0.85, 1.15)
-    blur: tuple[float, float, float] = (0.4, 0.3, 1.5)
-    vignetting: tuple[float, float, float] = (0.3, 0.1, 0.5)
-    noise: tuple[float, float, float] = (0.7, 1.0, 8.0)
-    jpeg: tuple[float, float, float] = (0.4, 30.0, 90.0)
-
-    def describe(self) -> dict:
-        return {key: getattr(self, key) for key in self.__dataclass_fields__}
+from .config import Augmentation
 
 
 def chromatic(image: np.ndarray, rng: np.random.Generator, augmentation: Augmentation) -> np.ndarray:

@@ -15,10 +15,11 @@ import torch
 from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
-from ..datasets import Frame
 from ..checkpoint import IMAGENET
+from ..datasets import Frame
 from ..datasets.synthetic import driving_scene, layered_scene, stereo_rig
-from .augment import Augmentation, augment_pair
+from .augment import augment_pair
+from .config import Augmentation, Crop
 from .loss import valid_mask
 
 POOL_BASELINE_M = 0.5
@@ -82,8 +83,6 @@ def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, he
     return paths
 
 
-#: One training crop, ``(height, width)`` pixels.
-Crop = tuple[int, int]
 #: Draws of crop and augmentation for one item before a frame is given up (see :class:`StereoPool`).
 CROP_DRAWS = 20
 #: Frame fields stored as scalars (NaN = None) in a frame file.

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -11,7 +10,6 @@ import signal
 import subprocess
 import threading
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -24,134 +22,26 @@ from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
 from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
-from ..choices import DEFAULT_MAX_DISPARITY
 from ..evaluation import visualize
-from ..model import MIN_SIZE, SIZE_MULTIPLE, HSMNet
-from ..precision import cpu_has_fast_bf16
-from .augment import Augmentation
-from .data import Crop, CropBatchSampler, SourceSampler, StereoPool
+from ..model import HSMNet
+from .config import Crop, TrainConfig, learning_rate_at
+from .data import CropBatchSampler, SourceSampler, StereoPool
 from .loss import multiscale_loss
 from .sources import dataset_sources, pool_source, validation_sets
-from .validation import (HEADLINE, SNAPSHOT_RULE, ValidationSet, dataset_series, pool_summary, score_stages,
-                         snapshot_score, validation_series)
+from .validation import (
+    HEADLINE,
+    SNAPSHOT_RULE,
+    ValidationSet,
+    dataset_series,
+    pool_summary,
+    score_stages,
+    snapshot_score,
+    validation_series,
+)
 
 LAST = "last.pt"
-#: Training precisions (see :attr:`TrainConfig.precision`).
-PRECISIONS = ("auto", "fp32", "bf16")
 #: Sub-directory of the run with a weights-only checkpoint per validation.
 SNAPSHOTS = "snapshots"
-#: What batch normalisation does while training (see :attr:`TrainConfig.batch_norm`).
-BATCH_NORM_MODES = ("train", "frozen")
-
-
-@dataclass(kw_only=True)
-class TrainConfig:
-    """One training run's settings; ``hsm_train``'s options default to these."""
-
-    out: Path
-    #: Rendered synthetic pairs (``*.npz``) to train on, and held-out ones to validate on; None = none.
-    train_pool: Path | None = None
-    validation_pool: Path | None = None
-    #: Datasets to train on (any path :func:`hsm_ros.datasets.open_dataset` reads, bags included).
-    datasets: tuple[str, ...] = ()
-    #: Sampling weight per dataset (same order; empty = 1 each) and of the pool: a source's share
-    #: of every epoch is its weight over the sum (see :class:`SourceSampler`).
-    dataset_weights: tuple[float, ...] = ()
-    pool_weight: float = 1.0
-    #: Share of each dataset's frames held out for validation (0 = none), drawn by ``seed``.
-    validation_split: float = 0.0
-    #: Datasets to validate on only (at most ``validation_frames`` frames of each).
-    validation_datasets: tuple[str, ...] = ()
-    #: A training crop needs ground truth inside the search range at this share of its pixels.
-    min_known_fraction: float = 0.02
-    #: Leave the pixels a dataset marks occluded out of the loss (KITTI disp_noc, Middlebury mask0nocc).
-    exclude_occluded: bool = False
-    iterations: int = 3400
-    batch_size: int = 4
-    #: Training crops ``(height, width)``; with several, one is drawn per batch (see
-    #: :class:`CropBatchSampler`).
-    crops: tuple[Crop, ...] = ((192, 384),)
-    #: Network search ranges (pixels, multiples of 64); one is drawn per batch and the scaling
-    #: augmentation fits the scene's disparities to it (see :class:`CropBatchSampler`).
-    search_ranges: tuple[int, ...] = (128,)
-    #: Search ranges every validation scores (the snapshot rule averages over them); empty = the
-    #: smallest and largest of ``search_ranges`` and :data:`~hsm_ros.choices.DEFAULT_MAX_DISPARITY`.
-    validation_ranges: tuple[int, ...] = ()
-    #: "fp32", or "bf16": autocast for the network (softmax, regression and loss stay float32);
-    #: "auto" becomes bf16 on a CPU with native bf16 (no CUDA), fp32 elsewhere.
-    precision: str = "auto"
-    learning_rate: float = 1e-3
-    #: Steps at which the learning rate is multiplied by ``learning_rate_decay`` (a step schedule).
-    learning_rate_milestones: tuple[int, ...] = ()
-    learning_rate_decay: float = 0.1
-    augmentation: Augmentation = field(default_factory=Augmentation)
-    checkpoint_every_s: float = 180.0
-    validate_every: int = 500
-    validation_frames: int = 8
-    seed: int = 0
-    rank_weights_dir: Path | None = None  # also save each rank's final weights (DDP check)
-    init_weights: Path | None = None  # start a new run from these weights (fresh optimizer, step 0)
-    #: "train": batch statistics normalise each batch and the running statistics follow them (the
-    #: paper's training); "frozen": the running statistics the weights came with normalise every
-    #: batch and stay as they are (the affine parameters still learn). Fine-tuning wants
-    #: "frozen": 30 steps of batch 2 at a learning rate of 1e-12, the weights unchanged, took
-    #: motorcycle at 256 px from 10.7 % to 98.3 % stage-3 bad-4 through the running statistics alone.
-    batch_norm: str = "train"
-
-    def __post_init__(self) -> None:
-        if self.batch_norm not in BATCH_NORM_MODES:
-            raise ValueError(f"batch_norm must be one of {', '.join(BATCH_NORM_MODES)}, got {self.batch_norm!r}")
-        if not self.validation_ranges and self.search_ranges:
-            self.validation_ranges = tuple(sorted({min(self.search_ranges), max(self.search_ranges),
-                                                   DEFAULT_MAX_DISPARITY}))
-        for name in ("search_ranges", "validation_ranges"):
-            ranges = getattr(self, name)
-            if not ranges or any(value < MIN_SIZE or value % SIZE_MULTIPLE for value in ranges):
-                raise ValueError(f"{name} must be multiples of {SIZE_MULTIPLE}, at least {MIN_SIZE}, got {list(ranges)}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.precision == "auto":
-            self.precision = "bf16" if not torch.cuda.is_available() and cpu_has_fast_bf16() else "fp32"
-        if self.iterations < 1 or self.batch_size < 1 or self.validate_every < 1:
-            raise ValueError(f"iterations, batch_size and validate_every must be >= 1, got {self.iterations}, "
-                             f"{self.batch_size}, {self.validate_every}")
-        if self.learning_rate <= 0 or self.learning_rate_decay <= 0 or any(
-                milestone < 1 for milestone in self.learning_rate_milestones):
-            raise ValueError(f"learning_rate and learning_rate_decay must be > 0 and milestones >= 1, got "
-                             f"{self.learning_rate}, {self.learning_rate_decay}, {list(self.learning_rate_milestones)}")
-        if self.train_pool is None and not self.datasets:
-            raise ValueError("nothing to train on: give a pool or at least one dataset")
-        if not self.dataset_weights:
-            self.dataset_weights = (1.0,) * len(self.datasets)
-        if len(self.dataset_weights) != len(self.datasets):
-            raise ValueError(f"need one dataset weight per dataset, got {len(self.dataset_weights)} weights "
-                             f"{list(self.dataset_weights)} for {len(self.datasets)} datasets {list(self.datasets)}")
-        weights = (*self.dataset_weights, self.pool_weight)
-        if not all(math.isfinite(weight) and weight > 0 for weight in weights):
-            raise ValueError(f"dataset and pool weights must be positive, got {list(weights)}")
-        if not 0 <= self.validation_split < 1:
-            raise ValueError(f"validation_split must be in [0, 1), got {self.validation_split}")
-        if self.validation_split and not self.datasets:
-            raise ValueError(f"validation_split {self.validation_split:g} splits datasets, but none is given")
-        if both := sorted({str(Path(p).resolve()) for p in self.datasets}
-                          & {str(Path(p).resolve()) for p in self.validation_datasets}):
-            raise ValueError(f"{', '.join(both)}: both a training and a validation dataset (its frames would be in "
-                             "both); use validation_split to hold frames of it out")
-        if not 0 <= self.min_known_fraction <= 1 or self.validation_frames < 1:
-            raise ValueError(f"min_known_fraction must be in [0, 1] and validation_frames >= 1, got "
-                             f"{self.min_known_fraction}, {self.validation_frames}")
-
-    def describe(self) -> dict[str, Any]:
-        described = {key: (str(value) if isinstance(value, Path) else value)
-                     for key, value in dataclasses.asdict(self).items()}
-        described["augmentation"] = self.augmentation.describe()
-        return described
-
-
-def learning_rate_at(config: TrainConfig, step: int) -> float:
-    """The step schedule: the base rate times ``decay`` for every milestone at or below ``step``."""
-    passed = sum(1 for milestone in config.learning_rate_milestones if step >= milestone)
-    return config.learning_rate * config.learning_rate_decay ** passed
 
 
 def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int,
