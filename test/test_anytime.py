@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 from anytime_harness import FakeClock, Publisher, Stage
 
 from hsm_ros.anytime import (LATE_ERRORS, LATE_SHARE_ERROR, AccuracyTable, AnytimeController, AnytimeSettings,
                              IdleMeasurement, StageCostEstimator, auto_scale, frame_deadline_s, table_path)
-from hsm_ros.anytime.calibration import file_sha256
+from hsm_ros.anytime.calibration import file_sha256, find_table
 
 #: Per input scale, each stage's duration (s): F1 alone is 160 ms, H3 90 ms, Q3 30 ms.
 DURATIONS = {1.0: {1: 0.16, 2: 0.20, 3: 0.40}, 0.5: {1: 0.02, 2: 0.02, 3: 0.05}, 0.25: {1: 0.01, 2: 0.01, 3: 0.01}}
@@ -237,6 +239,21 @@ def test_the_deadline_counts_from_arrival_or_from_the_stamp(reference, expected)
         frame_deadline_s(budget_ms=1.0, reference="soon", arrival_s=0.0, stamp_age_s=0.0, now_s=0.0)
 
 
+@dataclass(frozen=True)
+class FileWeights:
+    """Weights known by their file alone, without torch: what auto_scale reads of weights."""
+
+    path: Path | None
+
+    @property
+    def table_path(self) -> Path | None:
+        return None if self.path is None else table_path(self.path)
+
+    @property
+    def accuracy_table(self) -> AccuracyTable | None:
+        return None if self.path is None else find_table(self.path)
+
+
 def test_auto_scale_plans_over_the_table_scales_up_to_input_scale(tmp_path):
     weights = tmp_path / "rig.pt"
     weights.write_bytes(b"stand-in weights")
@@ -244,14 +261,18 @@ def test_auto_scale_plans_over_the_table_scales_up_to_input_scale(tmp_path):
     controller = _controller(FakeClock())
     options = {"max_disparity": 256, "matcher_at": lambda scale: f"matcher {scale:g}",
                "network_range": lambda scale: RANGES[scale]}
-    auto, why = auto_scale(controller, weights=str(weights), input_scale=0.5, **options)
+    auto, why = auto_scale(controller, weights=FileWeights(weights), input_scale=0.5, **options)
     assert why is None and dict(auto.matchers) == {0.25: "matcher 0.25", 0.5: "matcher 0.5"}
     assert auto.planner.miss_error == LATE_ERRORS["bad4"] == LATE_SHARE_ERROR and auto.metric == "bad4"
     assert auto.describe() == f"auto: under a deadline, input scales 0.25, 0.5 ranked by {table_path(weights)}"
-    auto, why = auto_scale(controller, weights=str(weights), input_scale=0.2, **options)
+    auto, why = auto_scale(controller, weights=FileWeights(weights), input_scale=0.2, **options)
     assert auto is None and "has no scale at or below input_scale 0.2" in why
-    auto, why = auto_scale(controller, weights=str(tmp_path / "other.pt"), input_scale=1.0, **options)
-    assert auto is None and "no accuracy table" in why and "hsm_bench accuracy --calibrate" in why
+    other = tmp_path / "other.pt"
+    auto, why = auto_scale(controller, weights=FileWeights(other), input_scale=1.0, **options)
+    assert auto is None and f"no accuracy table {table_path(other)}" in why
+    assert f"hsm_bench accuracy --calibrate --weights {other})" in why
+    auto, why = auto_scale(controller, weights=FileWeights(None), input_scale=1.0, **options)
+    assert auto is None and "runs input_scale 1 fixed: these weights have no file" in why
 
 
 def test_a_stage_one_measured_at_zero_seconds_is_known_and_lets_a_probe_run():

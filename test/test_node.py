@@ -35,14 +35,15 @@ def session():
 def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, float] | None = None,
            matcher: StubMatcher | None = None):
     """The node in this process with ``parameters``: the real matcher, a stub taking
-    ``durations_s`` at every stage, or the given stub ``matcher``; its client; both camera infos."""
+    ``durations_s`` at every stage, or the given stub ``matcher`` (with the ``weights`` the node is
+    given); its client; both camera infos."""
     if durations_s is not None:
         # A stub takes the same time at every input scale: scale_policy auto would be planning on
         # costs the stub does not have (its own tests give the stub per-scale times).
         parameters = {"scale_policy": "fixed", **parameters}
         matcher = StubMatcher(durations_s)
     overrides = [Parameter(name, value=value) for name, value in parameters.items()]
-    factory = None if matcher is None else (lambda settings: matcher)
+    factory = None if matcher is None else (lambda settings: matcher.with_weights(settings.weights))
     node = session.add(HsmNode(context=session.context, parameter_overrides=overrides, matcher_factory=factory))
     client = StereoClient(session)
     client.wait_for_subscribers()
@@ -576,7 +577,7 @@ def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_
     from hsm_ros.ros.parameters import NodeSettings
 
     weights = _weights_with_table(tmp_path)
-    stub = StubMatcher(scale_durations_s=SCALE_DURATIONS)
+    stub = StubMatcher(scale_durations_s=SCALE_DURATIONS).with_weights(weights)
     controller = AnytimeController(StageCostEstimator())
     auto, why = scale_policy(NodeSettings.from_values({"weights": str(weights), "input_scale": 0.5}), stub, controller)
     assert why is None and sorted(auto.matchers) == [0.25, 0.5]

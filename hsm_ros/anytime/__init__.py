@@ -8,8 +8,8 @@ that would end late.
   input scale and last stage a deadline allows, and what to measure between frames.
 - :class:`AnytimeController` (:mod:`.controller`): one frame end to end (plan, run, fall back,
   observe) and the measuring runs off the critical path.
-- :class:`AutoScale`, :func:`auto_scale` (:mod:`.scale_policy`) and :mod:`.calibration`: a
-  checkpoint's accuracy table that ``scale_policy: auto`` plans by.
+- :class:`AutoScale`, :func:`auto_scale`, :class:`CalibratedWeights` (:mod:`.scale_policy`) and
+  :mod:`.calibration`: a checkpoint's accuracy table that ``scale_policy: auto`` plans by.
 
 What a subscriber sees is the moment the answer is *published*, so a run's end is the end of the
 caller's publishing (:meth:`AnytimeRun.finish`), not the end of the last stage's compute. The
@@ -34,12 +34,12 @@ from .controller import AnytimeController, FrameRecord, StagePublisher, StageSou
 from .estimator import FINISH, Clock, StageCostEstimator, Work, WorkFunction
 from .planner import IdleMeasurement, Plan, ScaleStagePlanner, idle_measurement
 from .run import AnytimeRun, StageResultLike
-from .scale_policy import AutoScale, auto_scale
+from .scale_policy import AutoScale, CalibratedWeights, auto_scale
 from .settings import AnytimeSettings
 
 __all__ = [
     "FINISH", "LATE_ERRORS", "LATE_SHARE_ERROR", "AccuracyTable", "AccuracyTableError", "AnytimeController",
-    "AnytimeRun", "AnytimeSettings", "AutoScale", "Clock", "FrameRecord", "IdleMeasurement", "Plan",
-    "ScaleStagePlanner", "StageCostEstimator", "StagePublisher", "StageResultLike", "StageSource", "Work",
+    "AnytimeRun", "AnytimeSettings", "AutoScale", "CalibratedWeights", "Clock", "FrameRecord", "IdleMeasurement",
+    "Plan", "ScaleStagePlanner", "StageCostEstimator", "StagePublisher", "StageResultLike", "StageSource", "Work",
     "WorkFunction", "auto_scale", "find_table", "frame_deadline_s", "idle_measurement", "table_path",
 ]

@@ -11,8 +11,8 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 from collections import defaultdict
+from pathlib import Path
 from typing import Any
 
 import numpy as np

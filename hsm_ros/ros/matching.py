@@ -1,21 +1,18 @@
 """The node's matchers and what the anytime controller needs from them: a matcher per
-(weights, device) loaded once (:class:`NetworkMatcherFactory`), the estimator's workload key and
+weights file read once (:class:`NetworkMatcherFactory`), the estimator's workload key and
 arithmetic (:func:`workload`, :func:`stage_work`), and ``scale_policy`` for
 :class:`~hsm_ros.ros.parameters.NodeSettings` (:func:`scale_policy`)."""
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Callable, Hashable, Iterator
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from ..anytime import FINISH, AnytimeController, AutoScale, Work, auto_scale
-from ..checkpoint import load_network
-from ..matcher import (MatchResult, SearchRangeWarning, SlowBackendWarning, StereoMatcher, default_weights_path,
-                       network_max_disparity, stage_flops)
-from ..model import HSMNet
+from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
+from ..checkpoint import Weights
+from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .parameters import NodeSettings
 
 
@@ -29,12 +26,17 @@ class Matcher(Protocol):
     #: The precision the network runs in ("fp32", "bf16", "fp16").
     precision: str
 
+    @property
+    def weights(self) -> CalibratedWeights:
+        """The weights the network runs with: ``scale_policy: auto`` reads their accuracy table."""
+
     def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: str,
                max_stage: int) -> Iterator[MatchResult]: ...
 
     def describe_search(self) -> str: ...
 
-    def with_search(self, *, max_disparity: float, scale: float, confidence_threshold: float) -> Matcher: ...
+    def with_search(self, *, max_disparity: float, scale: float, confidence_threshold: float,
+                    warn: bool = True) -> Matcher: ...
 
 
 MatcherFactory = Callable[[NodeSettings], Matcher]
@@ -43,32 +45,24 @@ NodeAutoScale = AutoScale[Matcher]
 
 
 class NetworkMatcherFactory:
-    """Builds StereoMatchers, loading each (weights, device) network once."""
+    """Builds StereoMatchers, reading each weights file once (and its accuracy table with it)."""
 
     def __init__(self) -> None:
-        self._networks: dict[tuple[str, str], tuple[HSMNet, dict[str, Any]]] = {}
+        self._weights: dict[str, Weights] = {}
 
     def __call__(self, settings: NodeSettings) -> StereoMatcher:
-        key = (settings.weights, settings.device)
-        loaded = self._networks.get(key)
-        if loaded is None:
-            loaded = load_network(settings.weights or default_weights_path(), device="cpu")
-        network, metadata = loaded
-        with warnings.catch_warnings():
-            # The node logs matcher.range_warning and matcher.backend_warning itself.
-            warnings.simplefilter("ignore", SearchRangeWarning)
-            warnings.simplefilter("ignore", SlowBackendWarning)
-            matcher = StereoMatcher(
-                network=network,
-                metadata=metadata,
-                device=settings.device,
-                max_disparity=settings.max_disparity,
-                scale=settings.input_scale,
-                confidence_threshold=settings.confidence_threshold,
-                precision=settings.precision,
-                backend=settings.backend,
-            )
-        self._networks = {key: loaded}  # keep only the network in use
+        weights = self._weights.get(settings.weights) or Weights.load(settings.weights or None)
+        matcher = StereoMatcher(
+            weights=weights,
+            device=settings.device,
+            max_disparity=settings.max_disparity,
+            scale=settings.input_scale,
+            confidence_threshold=settings.confidence_threshold,
+            precision=settings.precision,
+            backend=settings.backend,
+            warn=False,  # the node logs range_warning and backend_warning itself
+        )
+        self._weights = {settings.weights: weights}  # keep only the weights in use
         return matcher
 
 
@@ -96,11 +90,10 @@ def scale_policy(settings: NodeSettings, matcher: Matcher,
         return None, None
 
     def matcher_at(scale: float) -> Matcher:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", SearchRangeWarning)  # the fixed matcher's warning is the one logged
-            return matcher.with_search(max_disparity=settings.max_disparity, scale=scale,
-                                       confidence_threshold=settings.confidence_threshold)
+        # The fixed matcher's range_warning is the one logged.
+        return matcher.with_search(max_disparity=settings.max_disparity, scale=scale,
+                                   confidence_threshold=settings.confidence_threshold, warn=False)
 
-    return auto_scale(controller, weights=settings.weights or str(default_weights_path()),
+    return auto_scale(controller, weights=matcher.weights,
                       max_disparity=settings.max_disparity, input_scale=settings.input_scale, matcher_at=matcher_at,
                       network_range=lambda scale: network_max_disparity(settings.max_disparity, scale))

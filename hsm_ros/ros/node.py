@@ -17,7 +17,6 @@ import math
 import sys
 import threading
 import time
-import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -30,7 +29,6 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future as RosFuture
@@ -38,18 +36,18 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from ..anytime import AnytimeController, IdleMeasurement, StageCostEstimator, frame_deadline_s
 from ..checkpoint import CheckpointError
-from ..matcher import SearchRangeWarning
 from ..model import MIN_SIZE
 from ..sizes import parse_size
+from ..topics import SIDES, compressed
 from .convert import InputError
 from .declaration import DeclaredParameters
 from .diagnostics import THROTTLE_S, NodeDiagnostics
 from .frames import FramePublisher, decode, frame_info
-from .matching import (Matcher, MatcherFactory, NetworkMatcherFactory, NodeAutoScale, scale_policy, stage_work,
-                       workload)
+from .matching import Matcher, MatcherFactory, NetworkMatcherFactory, NodeAutoScale, scale_policy, stage_work, workload
 from .outputs import Outputs
 from .pairing import Frame, InputImage, Pairing
 from .parameters import NETWORK_PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings
+from .qos import input_qos
 from .sync import Side
 from .transport import use_large_data_transport
 from .worker import Task, Worker
@@ -59,16 +57,11 @@ NODE_NAME = "hsm_node"
 LAST_REPORT_S = 1.0
 
 
-def _input_qos(depth: int) -> QoSProfile:
-    """Subscriptions: best effort (receives from best-effort and reliable publishers alike)."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
-
-
 def freeze_heap() -> None:
     """Take every object alive now (the imports, rclpy, torch, the network) out of the garbage
     collector's full collections, which walk every tracked object while they hold the GIL: a
     stall of the stage in flight that no cost estimate foresees. Frozen, a collection walks only
-    what was created since (docs/performance.md; ``python scripts/gc_pause_bench.py``). Frozen
+    what was created since (docs/performance.md; ``python benchmarks/gc_pause_bench.py``). Frozen
     objects are still freed by reference counting (a network replaced at runtime is); only
     reference cycles among them are never collected."""
     gc.collect()
@@ -165,16 +158,18 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         if matcher is None:
             raise RuntimeError("activate needs a configured node (no matcher loaded)")
         outputs = Outputs(self)
-        compressed = settings.image_transport == "compressed"
-        image_type, suffix = (CompressedImage, "/compressed") if compressed else (Image, "")
+        on_compressed = settings.image_transport == "compressed"
+        image_type = CompressedImage if on_compressed else Image
         options = QoSOverridingOptions.with_default_policies()
         subscriptions = []
-        for side in ("left", "right"):
-            for kind, topic, callback in ((image_type, f"{side}/image_rect{suffix}", self._on_image),
-                                          (CameraInfo, f"{side}/camera_info", self._on_info)):
+        for side, (image_topic, info_topic) in SIDES.items():
+            if on_compressed:
+                image_topic = compressed(image_topic)
+            for kind, topic, callback in ((image_type, image_topic, self._on_image),
+                                          (CameraInfo, info_topic, self._on_info)):
                 # A profile each: rclpy applies a topic's qos_overrides to the profile object in place.
                 subscriptions.append((topic, self.create_subscription(
-                    kind, topic, lambda message, s=side, c=callback: c(s, message), _input_qos(settings.queue_size),
+                    kind, topic, lambda message, s=side, c=callback: c(s, message), input_qos(settings.queue_size),
                     qos_overriding_options=options)))
         with self._lock:
             self._outputs, self._input_subscriptions, self._active = outputs, subscriptions, True
@@ -267,10 +262,9 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             # so that a bad file is refused.
             matcher = self._worker.call(lambda: self._matcher_factory(candidate))
         elif candidate.differs(self._settings, SEARCH_PARAMETERS):
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", SearchRangeWarning)  # logged when applied
-                matcher = present.with_search(max_disparity=candidate.max_disparity, scale=candidate.input_scale,
-                                              confidence_threshold=candidate.confidence_threshold)
+            # Its range_warning is logged when it is applied.
+            matcher = present.with_search(max_disparity=candidate.max_disparity, scale=candidate.input_scale,
+                                          confidence_threshold=candidate.confidence_threshold, warn=False)
         policy = None
         if matcher is not None or candidate.differs(self._settings, POLICY_PARAMETERS):
             policy = scale_policy(candidate, matcher or present, self._anytime)
