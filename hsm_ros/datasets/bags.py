@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from dataclasses import dataclass
+from itertools import islice
 from pathlib import Path
 from typing import Any
 
-from ..messages import BagError, BagReader, decode_image, disparity_array, header_stamp_ns, stereo_geometry
+import numpy as np
+
+from ..messages import (BagError, BagReader, StereoGeometry, decode_image, disparity_array, header_stamp_ns,
+                        stereo_geometry)
 from ..topics import BAG_COMPRESSED_TOPICS, BAG_TOPICS
 from .frame import Dataset, Frame
 
@@ -33,37 +38,52 @@ def evaluation_frames(path: str | os.PathLike[str], *, max_frames: int | None = 
     """Frames (RGB, named by their stamp in ns) of a bag that has both images (raw or
     compressed), both camera infos and ground truth for a stamp, the camera infos being the
     latest before it; BagError where the bag is damaged."""
-    with BagReader(path) as reader:
-        yield from _frames(reader, max_frames=max_frames)
-        if reader.stopped_early:
-            raise BagError(reader.stopped_early)
+    for pair in islice(stamped_pairs(path, ground_truth=True), max_frames):
+        truth = disparity_array(pair.ground_truth, principal_point_offset=pair.geometry.principal_point_offset)
+        yield Frame(name=str(pair.stamp), left=pair.left, right=pair.right, ground_truth=truth,
+                    focal_length=pair.geometry.focal_length, baseline=pair.geometry.baseline)
 
 
-def _frames(reader: BagReader, *, max_frames: int | None) -> Iterator[Frame]:
+@dataclass(frozen=True)
+class StampedPair:
+    """Both views of one stamp (ns) as uint8 RGB ``(H, W, 3)``, the geometry of the latest camera
+    infos before it, and its decoded ground-truth DisparityImage (None unless asked for)."""
+
+    stamp: int
+    left: np.ndarray
+    right: np.ndarray
+    geometry: StereoGeometry
+    ground_truth: Any | None
+
+
+def stamped_pairs(path: str | os.PathLike[str], *, ground_truth: bool) -> Iterator[StampedPair]:
+    """The stamps of a bag that have both images (raw or compressed) after both camera infos,
+    and with ``ground_truth`` a ground-truth message too; without it the ground-truth topic is
+    never decoded. BagError where the bag is damaged."""
     from ..matcher import as_rgb  # torch: only a reader of frames pays it
 
     pending: dict[int, dict[str, Any]] = {}
     infos: dict[str, Any] = {}
-    produced = 0
     info_sides = {BAG_TOPICS["left_info"]: "left", BAG_TOPICS["right_info"]: "right"}
-    wanted = {BAG_TOPICS["left_image"]: "left", BAG_TOPICS["right_image"]: "right", BAG_TOPICS["ground_truth"]: "truth",
+    wanted = {BAG_TOPICS["left_image"]: "left", BAG_TOPICS["right_image"]: "right",
               BAG_COMPRESSED_TOPICS["left_image"]: "left", BAG_COMPRESSED_TOPICS["right_image"]: "right"}
-    for message in reader.messages([*wanted, *info_sides]):
-        decoded = message.decode()
-        if message.topic in info_sides:
-            infos[info_sides[message.topic]] = decoded
-            continue
-        stamp = header_stamp_ns(decoded.header)
-        parts = pending.setdefault(stamp, {})
-        parts[wanted[message.topic]] = decoded
-        if len(parts) < 3 or len(infos) < 2:
-            continue
-        del pending[stamp]
-        left, right = (as_rgb(*decode_image(parts[side]), side) for side in ("left", "right"))
-        geometry = stereo_geometry(infos["left"], infos["right"])
-        truth = disparity_array(parts["truth"], principal_point_offset=geometry.principal_point_offset)
-        yield Frame(name=str(stamp), left=left, right=right, ground_truth=truth, focal_length=geometry.focal_length,
-                    baseline=geometry.baseline)
-        produced += 1
-        if max_frames is not None and produced >= max_frames:
-            return
+    if ground_truth:
+        wanted[BAG_TOPICS["ground_truth"]] = "truth"
+    parts_needed = len(set(wanted.values()))
+    with BagReader(path) as reader:
+        for message in reader.messages([*wanted, *info_sides]):
+            decoded = message.decode()
+            if message.topic in info_sides:
+                infos[info_sides[message.topic]] = decoded
+                continue
+            stamp = header_stamp_ns(decoded.header)
+            parts = pending.setdefault(stamp, {})
+            parts[wanted[message.topic]] = decoded
+            if len(parts) < parts_needed or len(infos) < 2:
+                continue
+            del pending[stamp]
+            left, right = (as_rgb(*decode_image(parts[side]), side) for side in ("left", "right"))
+            yield StampedPair(stamp=stamp, left=left, right=right,
+                              geometry=stereo_geometry(infos["left"], infos["right"]), ground_truth=parts.get("truth"))
+        if reader.stopped_early:
+            raise BagError(reader.stopped_early)

@@ -43,13 +43,8 @@ class Frame:
     baseline: float | None = None
 
     def __post_init__(self) -> None:
-        for view in ("left", "right"):
-            image = getattr(self, view)
-            if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-                raise DatasetError(f"{self.name}: {view} must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
+        check_views(self.name, self.left, self.right)
         size = self.left.shape[:2]
-        if self.right.shape[:2] != size:
-            raise DatasetError(f"{self.name}: left {self.left.shape} and right {self.right.shape} differ in size")
         if self.ground_truth.dtype != np.float32 or self.ground_truth.shape != size:
             raise DatasetError(f"{self.name}: ground truth must be float32 {size}, got "
                                f"{self.ground_truth.dtype} {self.ground_truth.shape}")
@@ -59,6 +54,15 @@ class Frame:
                 raise DatasetError(f"{self.name}: {mask} must be bool {size}, got {value.dtype} {value.shape}")
         if self.max_disparity is not None and not self.max_disparity > 0:
             raise DatasetError(f"{self.name}: max_disparity hint must be positive, got {self.max_disparity}")
+
+
+def check_views(name: str, left: np.ndarray, right: np.ndarray) -> None:
+    """DatasetError unless ``left`` and ``right`` are uint8 RGB ``(H, W, 3)`` of one size."""
+    for view, image in (("left", left), ("right", right)):
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+            raise DatasetError(f"{name}: {view} must be uint8 (H, W, 3), got {image.dtype} {image.shape}")
+    if right.shape[:2] != left.shape[:2]:
+        raise DatasetError(f"{name}: left {left.shape} and right {right.shape} differ in size")
 
 
 class Dataset(ABC):
