@@ -1,6 +1,7 @@
 """Stereo datasets with ground truth, read into one :class:`Frame` type (no ROS below the bag
 reader, no model): Middlebury 2014/v3 and 2001/2003, KITTI 2012/2015, a plain folder, our bags,
-and scikit-image's Middlebury Motorcycle pair. :func:`open_dataset` tells the format by layout.
+and scikit-image's Middlebury Motorcycle pair. :func:`open_dataset` tells the format by layout;
+:func:`unlabeled_pairs` reads the views alone (and plain left/right folders), never the ground truth.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from .folder import Folder, read_disparity_file
 from .frame import Benchmark, Dataset, DatasetError, Frame
 from .kitti import Kitti, read_kitti_disparity
 from .middlebury import Middlebury2003, Middlebury2014, MiddleburyCalibration, Motorcycle, parse_calibration
+from .pairs import Pair, unlabeled_pairs
 from .pfm import PfmError, read_pfm, write_pfm
 
 #: Tried in this order; the first whose layout matches reads the path.
@@ -20,8 +22,8 @@ FORMATS: tuple[type[Dataset], ...] = (Motorcycle, Bag, Middlebury2014, Kitti, Mi
 
 __all__ = [
     "FORMATS", "Bag", "Benchmark", "Dataset", "DatasetError", "Folder", "Frame", "Kitti", "Middlebury2003",
-    "Middlebury2014", "MiddleburyCalibration", "Motorcycle", "PfmError", "open_dataset", "parse_calibration",
-    "read_disparity_file", "read_kitti_disparity", "read_pfm", "write_pfm",
+    "Middlebury2014", "MiddleburyCalibration", "Motorcycle", "Pair", "PfmError", "open_dataset", "parse_calibration",
+    "read_disparity_file", "read_kitti_disparity", "read_pfm", "unlabeled_pairs", "write_pfm",
 ]
 
 
