@@ -3,6 +3,11 @@ any network is built: no torch here, so that ``--help`` and the ROS parameter ta
 :class:`hsm_ros.StereoMatcher`, ``hsm_disparity`` and ``hsm_node``'s parameters all take their
 defaults from here."""
 
+from typing import Literal
+
+#: The colour order of a three-channel image: how the matcher is told what it gets.
+ChannelOrder = Literal["rgb", "bgr"]
+
 #: The search range (input pixels) of the library, ``hsm_disparity`` and ``hsm_node`` when none is
 #: given: one the shipped weights are validated at (see docs/accuracy.md).
 DEFAULT_MAX_DISPARITY = 256

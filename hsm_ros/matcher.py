@@ -15,7 +15,7 @@ import time
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
@@ -32,6 +32,7 @@ from .choices import (
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
+    ChannelOrder,
 )
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from .precision import resolve_precision
@@ -39,8 +40,6 @@ from .precision import resolve_precision
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
 MAX_INPUT_SCALE = 2.0
-
-ChannelOrder = Literal["rgb", "bgr"]
 
 
 @dataclass(frozen=True)
@@ -294,7 +293,7 @@ class StereoMatcher:
     def _prepare(self, image: np.ndarray) -> torch.Tensor:
         """uint8 RGB ``(H, W, 3)`` -> normalised, scaled, padded ``(1, 3, H', W')`` on the device."""
         height, width = image.shape[:2]
-        scaled = image.astype(np.float32)
+        scaled: np.ndarray = image.astype(np.float32)
         if self.scale != 1:
             scaled_height, scaled_width = _scaled_size(height, width, self.scale)
             # Cubic resampling of the float image, as the published test script does.

@@ -62,9 +62,9 @@ def make_bag(
             stamp_ns = FIRST_STAMP_NS + round(index * 1e9 / fps)
             left_header, right_header = build.header(stamp_ns, "camera_left"), build.header(stamp_ns, "camera_right")
             left_info, right_info = build.stereo_camera_infos(width=width, height=height, header=left_header,
-                                                              focal_length=frame.focal_length, baseline=frame.baseline)
+                                                              focal_length=focal_length, baseline=baseline)
             right_info.header = right_header
-            geometry = StereoGeometry(frame.focal_length, frame.baseline, 0.0)
+            geometry = StereoGeometry(focal_length, baseline, 0.0)
             ground_truth = build.disparity_image(frame.ground_truth, geometry, left_header,
                                                  max_disparity=float(max_disparity), delta_d=1.0 / 16)
             sides = (("left_image", frame.left, left_header), ("right_image", frame.right, right_header))

@@ -83,7 +83,7 @@ class Replayer:
     """Publishes a bag's messages from ``node``; ``run`` returns when the bag (or a loop) ends."""
 
     def __init__(self, node: Node, reader: BagReader, options: ReplayOptions,
-                 *, progress: Callable[[int], None] | None = None) -> None:
+                 *, progress: Callable[[int], object] | None = None) -> None:
         self.node = node
         self.reader = reader
         self.options = options

@@ -15,7 +15,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -211,11 +211,12 @@ def node_latencies(
 
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
-        loads: list[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
+        loads: Sequence[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
     """The whole benchmark: the node once per (load, deadline), with further node ``parameters``
     if given (``stage_topics``: as :func:`node_latencies`), the matcher alone beside it frame by
     frame."""
-    matcher = StereoMatcher(weights=weights, **({} if max_disparity is None else {"max_disparity": max_disparity}))
+    matcher = (StereoMatcher(weights=weights) if max_disparity is None
+               else StereoMatcher(weights=weights, max_disparity=max_disparity))
     report: dict[str, Any] = {
         "machine": machine_report(),
         "frames": len(frames) - warmup,

@@ -147,9 +147,11 @@ def calibrate_main(args: argparse.Namespace, weights: Weights) -> int:
     sizes = args.sizes or [(1280, 720)]
     if len(sizes) != 1:
         raise ValueError(f"--calibrate takes one --sizes, got {len(sizes)}")
+    output = args.output or weights.table_path
+    if output is None:
+        raise ValueError("--calibrate of weights that are not read from a file needs --output")
     table = accuracy.calibrate(weights, search_ranges=args.search_ranges or [128, 256, 512], size=sizes[0],
                                frames=args.frames, datasets=args.dataset, command=args.command_line)
-    output = args.output or weights.table_path
     table.save(output)
     print(accuracy.format_calibration(table))
     print(f"\nwrote {output}")

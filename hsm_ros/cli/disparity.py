@@ -68,7 +68,7 @@ def read_image(path: Path) -> np.ndarray:
     if image is None:
         raise ValueError(f"cannot read image '{path}' (missing, unreadable or not an image)")
     if image.dtype == np.uint16:
-        image = (image >> 8).astype(np.uint8)
+        image = (np.asarray(image, dtype=np.uint16) >> 8).astype(np.uint8)
     if image.dtype != np.uint8:
         raise ValueError(f"image '{path}' has unsupported pixel type {image.dtype}")
     if image.ndim == 3 and image.shape[2] == 4:

@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
         weights = Weights.random() if args.random_weights else Weights.load(args.weights)
         matcher = StereoMatcher(weights=weights, max_disparity=max_disparity, scale=args.scale,
                                 precision=args.precision)
-        if args.perturb:
+        if frames is not None:  # --perturb: its frames were read above
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
             report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,
                            progress=lambda message: print(f"hsm_eval: {message}", file=sys.stderr))

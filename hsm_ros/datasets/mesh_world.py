@@ -101,7 +101,7 @@ class MeshScene:
     def __post_init__(self) -> None:
         if not self.bodies:
             raise ValueError("a mesh scene needs at least one body")
-        self._mesh = trimesh.util.concatenate([body.mesh for body in self.bodies])
+        self._mesh = _concatenate([body.mesh for body in self.bodies])
         self._body_of_face = np.repeat(np.arange(len(self.bodies)), [len(body.mesh.faces) for body in self.bodies])
         if not trimesh.ray.has_embree:
             raise RuntimeError("the mesh world casts rays with Embree: pip install embreex (wheels for x86_64)")
@@ -299,12 +299,12 @@ def random_shape(rng: np.random.Generator, size_m: float) -> tuple[trimesh.Trime
         return trimesh.creation.capsule(height=size_m * rng.uniform(0.2, 0.8), radius=half * rng.uniform(0.2, 0.5),
                                         count=[24, 24]), True
     if kind == "prism":  # an extruded star-shaped polygon
-        corners = int(rng.integers(3, 9))
-        angles = np.sort(rng.uniform(0, 2 * math.pi, corners))
-        radii = half * rng.uniform(0.4, 1.0, corners)
+        sides = int(rng.integers(3, 9))
+        angles = np.sort(rng.uniform(0, 2 * math.pi, sides))
+        radii = half * rng.uniform(0.4, 1.0, sides)
         outline = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
         vertices = np.vstack([[0.0, 0.0], outline])
-        triangles = np.array([[0, 1 + i, 1 + (i + 1) % corners] for i in range(corners)])
+        triangles = np.array([[0, 1 + i, 1 + (i + 1) % sides] for i in range(sides)])
         return trimesh.creation.extrude_triangulation(vertices, triangles, height=size_m * rng.uniform(0.05, 0.8)), \
             False
     if kind == "blob":
@@ -326,12 +326,20 @@ def random_shape(rng: np.random.Generator, size_m: float) -> tuple[trimesh.Trime
         for height in (-0.3, 0.3):
             bars.append(trimesh.creation.box(extents=[size_m, thickness, thickness])
                         .apply_translation([0, height * size_m, 0]))
-        return trimesh.util.concatenate(bars), False
+        return _concatenate(bars), False
     # Foliage-like clutter: many small leaves (thin triangles) about a centre.
     leaves = int(rng.integers(60, 250))
     centres = rng.normal(0, half / 2, (leaves, 1, 3))
     corners = centres + rng.normal(0, size_m * 0.06, (leaves, 3, 3))
     return trimesh.Trimesh(corners.reshape(-1, 3), np.arange(leaves * 3).reshape(-1, 3)), False
+
+
+def _concatenate(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
+    """``trimesh.util.concatenate`` of triangle meshes: one triangle mesh (trimesh annotates the
+    result as any Geometry)."""
+    merged = trimesh.util.concatenate(meshes)
+    assert isinstance(merged, trimesh.Trimesh)
+    return merged
 
 
 def _flat_box(centre: tuple[float, float, float], extents: tuple[float, float, float]) -> trimesh.Trimesh:
@@ -407,7 +415,7 @@ def _vehicle(rng: np.random.Generator, x: float, z: float, ground: float) -> lis
             cylinder.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 0, 1]))
             wheels.append(cylinder.apply_translation([x + side * (width_m / 2 - 0.1), ground - wheel,
                                                       z + end * length * 0.32]))
-    return [Body(body, paint), Body(cabin, glass), Body(trimesh.util.concatenate(wheels), tyre, smooth=True)]
+    return [Body(body, paint), Body(cabin, glass), Body(_concatenate(wheels), tyre, smooth=True)]
 
 
 def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: float = 120.0,
@@ -420,7 +428,7 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
     marking = Material(pattern="flat", tint=(1.5, 1.5, 1.45))
     dashes = [_flat_box((lane, ground - 0.002, z0 + 1.5), (0.15, 0.004, 3.0))
               for lane in (-1.75, 1.75) for z0 in np.arange(0, length_m, 9.0)]
-    bodies.append(Body(trimesh.util.concatenate(dashes), marking))
+    bodies.append(Body(_concatenate(dashes), marking))
     for side in (-1, 1):
         bodies.append(Body(_flat_box((side * 9.0, ground - 0.07, length_m / 2), (6.0, 0.24, length_m * 1.5)),
                            Material(texture=VERGE_TEXTURE if rng.uniform() < 0.4 else ROAD_TEXTURE, texel_m=0.008,
@@ -437,7 +445,7 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
             windows = [_flat_box((x - side * (depth_m / 2 + 0.03), ground - level, z + along), (0.05, 1.2, 1.4))
                        for level in np.arange(2.5, storey - 1, 3.0) for along in np.arange(1.5, front - 1, 3.0)]
             if windows:
-                bodies.append(Body(trimesh.util.concatenate(windows),
+                bodies.append(Body(_concatenate(windows),
                                    Material(pattern="flat", tint=(0.15, 0.15, 0.18), reflective=0.7, specular=1.0,
                                             shininess=300.0)))
             z += front + rng.uniform(0, 6)

@@ -137,10 +137,10 @@ class Middlebury2003(Dataset):
     @staticmethod
     def _files(scene: Path) -> tuple[Path, Path, Path] | None:
         for names in NAMES_2003:
-            found = [first_existing(scene, tuple(name + extension for extension in EXTENSIONS_2003))
-                     for name in names]
-            if all(found):
-                return found[0], found[1], found[2]
+            left, right, truth = (first_existing(scene, tuple(name + extension for extension in EXTENSIONS_2003))
+                                  for name in names)
+            if left and right and truth:
+                return left, right, truth
         return None
 
     @classmethod
@@ -149,7 +149,9 @@ class Middlebury2003(Dataset):
 
     def frames(self, *, max_frames: int | None = None) -> Iterator[Frame]:
         for scene in _scenes(self.path, lambda scene: self._files(scene) is not None)[:max_frames]:
-            left, right, truth_path = self._files(scene)
+            files = self._files(scene)
+            assert files is not None  # _scenes kept only the scenes that have all three files
+            left, right, truth_path = files
             scale = self.gt_scale or SCALE_2003.get(scene.name.lower())
             if scale is None:
                 raise DatasetError(f"{scene}: unknown scene {scene.name!r}, so its ground-truth scale factor is "

@@ -17,6 +17,7 @@ import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -116,6 +117,8 @@ def _inside(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray) -> np.nd
     if surface.shape == "polygon":
         inside = np.ones(plane_u.shape, bool)
         corners = surface.polygon
+        if corners is None:
+            raise ValueError("a polygon surface needs its corners (polygon)")
         for start, end in zip(corners, np.roll(corners, -1, axis=0)):
             edge = end - start
             inside &= edge[0] * (plane_v - start[1]) - edge[1] * (plane_u - start[0]) >= 0
@@ -131,7 +134,7 @@ def _mip_map(name: str) -> tuple[np.ndarray, ...]:
     image = cv2.imread(str(Path(skimage.__file__).parent / "data" / name), cv2.IMREAD_COLOR)
     if image is None:
         raise FileNotFoundError(f"texture {name} is missing from scikit-image's data")
-    levels = [cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32)]
+    levels: list[np.ndarray] = [cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32)]
     for _ in range(MIP_LEVELS - 1):
         levels.append(cv2.pyrDown(levels[-1]))
     return tuple(levels)
@@ -190,7 +193,7 @@ def driving_scene(*, rng: np.random.Generator, nearest_m: float, length_m: float
                   num_objects: int = 18, num_poles: int = 8) -> Scene:
     """A road between verges and house walls, a far sky, objects from ``nearest_m`` on."""
     ground = CAMERA_HEIGHT_M
-    flat = dict(axis_u=_unit(1, 0, 0), axis_v=_unit(0, 0, 1))
+    flat: dict[str, Any] = dict(axis_u=_unit(1, 0, 0), axis_v=_unit(0, 0, 1))
     surfaces = [
         Surface(origin=np.array([0.0, 0.0, SKY_DEPTH_M]), axis_u=_unit(1, 0, 0), axis_v=_unit(0, 1, 0),
                 texture="hubble_deep_field.jpg", texel_m=12.0, tint=(0.35, 0.55, 1.3)),

@@ -137,12 +137,15 @@ class KittiCounts:
     outliers_fg: int | None
 
     def __add__(self, other: KittiCounts) -> KittiCounts:
-        with_fg = self.pixels_fg is not None and other.pixels_fg is not None
+        def both(mine: int | None, theirs: int | None) -> int | None:
+            # The foreground tallies add where both images have an object map (pixels_fg and
+            # outliers_fg are None together).
+            return mine + theirs if mine is not None and theirs is not None else None
+
         return KittiCounts(
             self.pixels + other.pixels, self.outliers + other.outliers, self.outliers_3px + other.outliers_3px,
             self.error_sum + other.error_sum, self.predicted + other.predicted,
-            self.pixels_fg + other.pixels_fg if with_fg else None,
-            self.outliers_fg + other.outliers_fg if with_fg else None)
+            both(self.pixels_fg, other.pixels_fg), both(self.outliers_fg, other.outliers_fg))
 
     def rates(self) -> dict[str, float]:
         """D1-bg, D1-fg, D1-all, Out-3 (%), avgerr (px), density (% predicted before interpolation)."""

@@ -122,7 +122,7 @@ def evaluate(dataset: Dataset, *, matcher: StereoMatcher, out: str | Path, sgbm:
             methods[name]["ranges"] = _summarise_ranges(ranges[name])
         methods[name]["latency_s"] = {"p50": float(np.percentile(latencies[name], 50)),
                                       "max": float(np.max(latencies[name]))}
-    report = {
+    report: dict[str, Any] = {
         "dataset": str(dataset.path), "format": dataset.format, "benchmark": dataset.benchmark, "frames": count,
         "max_disparity": matcher.network_max_disparity / matcher.scale, "scale": matcher.scale,
         "precision": matcher.precision, "methods": methods,

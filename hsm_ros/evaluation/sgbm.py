@@ -17,7 +17,7 @@ def sgbm_disparity(left: np.ndarray, right: np.ndarray, *, max_disparity: int, c
     if width <= 16:
         raise ValueError(f"SGBM needs images wider than 16 px, got {width}")
     disparities = min(16 * math.ceil(max_disparity / 16), 16 * ((width - 1) // 16))
-    matcher = cv2.StereoSGBM_create(
+    matcher = cv2.StereoSGBM.create(
         minDisparity=0, numDisparities=disparities, blockSize=block,
         P1=8 * 3 * block**2, P2=32 * 3 * block**2, disp12MaxDiff=1, uniquenessRatio=10,
         speckleWindowSize=100, speckleRange=2, mode=cv2.STEREO_SGBM_MODE_HH,

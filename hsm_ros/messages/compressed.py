@@ -16,6 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..choices import ChannelOrder
 from .convert import InputError, image_to_array
 
 #: codec -> the extension cv2.imencode takes and the stream's first bytes
@@ -67,7 +68,7 @@ def _declared_size(data: bytes, codec: str) -> tuple[int, int] | None:
     return None
 
 
-def decode_compressed(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, str]:
+def decode_compressed(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """A CompressedImage as uint8 ``(H, W)`` or ``(H, W, 3)`` and its channel order ("rgb" or
     "bgr"), the contract of :func:`hsm_ros.messages.convert.image_to_array`.
 
@@ -101,7 +102,7 @@ def decode_compressed(message: Any, *, max_pixels: int | None = None) -> tuple[n
         raise InputError(f"CompressedImage '{message.format}' ({width}x{height}): OpenCV cannot decode its "
                          f"{len(data)} bytes", reason="compressed data")
     if pixels.dtype == np.uint16:
-        pixels = (pixels >> 8).astype(np.uint8)
+        pixels = (np.asarray(pixels, dtype=np.uint16) >> 8).astype(np.uint8)
     if pixels.ndim == 3:
         pixels = pixels[:, :, 0] if pixels.shape[2] == 1 else pixels[:, :, :3]
     return np.ascontiguousarray(pixels), "rgb" if pixels.ndim == 2 or target.startswith("rgb") else "bgr"
@@ -136,7 +137,7 @@ def compress(array: np.ndarray, *, encoding: str, format: str = "jpeg", jpeg_qua
     return f"{encoding}; {format} compressed {target}", data.reshape(-1)
 
 
-def decode_image(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, str]:
+def decode_image(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """Pixels and channel order of a raw Image or an image_transport CompressedImage (told apart
     by CompressedImage's ``format`` field; the contract of :func:`hsm_ros.messages.convert.image_to_array`)."""
     if hasattr(message, "format"):

@@ -16,6 +16,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..choices import ChannelOrder
+
 if TYPE_CHECKING:  # the matcher brings torch, which converting messages needs not
     from ..matcher import MatchResult
 
@@ -25,7 +27,7 @@ def header_stamp_ns(header: Any) -> int:
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
 #: encoding -> (channels, bytes per channel, channel order handed to the matcher)
-ENCODINGS = {
+ENCODINGS: dict[str, tuple[int, int, ChannelOrder]] = {
     "rgb8": (3, 1, "rgb"),
     "bgr8": (3, 1, "bgr"),
     "rgba8": (4, 1, "rgb"),
@@ -56,7 +58,7 @@ class StereoGeometry:
     principal_point_offset: float  # cx_left - cx_right, pixels
 
 
-def image_to_array(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, str]:
+def image_to_array(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """An Image as uint8 ``(H, W)`` or ``(H, W, 3)`` and its channel order ("rgb" or "bgr")."""
     if message.encoding not in ENCODINGS:
         raise InputError(f"unsupported encoding '{message.encoding}' (expected one of {', '.join(ENCODINGS)})",
@@ -75,6 +77,7 @@ def image_to_array(message: Any, *, max_pixels: int | None = None) -> tuple[np.n
         raise InputError(f"data holds {len(message.data)} bytes, step x height = {step} x {height} = {step * height}",
                          reason="image layout")
     rows = np.frombuffer(message.data, dtype=np.uint8).reshape(height, step)[:, : width * channels * depth]
+    pixels: np.ndarray
     if depth == 2:
         order = ">" if message.is_bigendian else "<"
         # 16-bit mono: keep the upper byte, the network sees 8-bit images.

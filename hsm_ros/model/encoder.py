@@ -86,7 +86,8 @@ class FeaturePyramidEncoder(nn.Module):
         )
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        return tuple(self.levels(image))
+        coarsest, coarse, fine, finest = self.levels(image)
+        return coarsest, coarse, fine, finest
 
     def levels(self, image: torch.Tensor) -> Iterator[torch.Tensor]:
         """Yield the four descriptors coarsest first, each computed only when asked for.

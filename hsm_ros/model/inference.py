@@ -44,6 +44,12 @@ class InferenceOptions:
         return cls() if torch.device(device).type == "cpu" else cls(onednn_conv3d=False, channels_last=False)
 
 
+def _triple(values: tuple[int, ...]) -> tuple[int, int, int]:
+    """A 3D convolution's per-axis setting (``nn.Conv3d`` stores it as a 3-tuple)."""
+    depth, height, width = values
+    return depth, height, width
+
+
 class OneDnnConv3d(nn.Conv3d):
     """``nn.Conv3d`` that always runs oneDNN for float32 and bfloat16 CPU tensors (any batch or
     volume size; bfloat16 where the weights are bfloat16 too).
@@ -54,7 +60,7 @@ class OneDnnConv3d(nn.Conv3d):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if (x.device.type != "cpu" or x.dtype not in (torch.float32, torch.bfloat16) or x.dtype != self.weight.dtype
-                or self.padding_mode != "zeros"):
+                or self.padding_mode != "zeros" or isinstance(self.padding, str)):
             return super().forward(x)
         if not (x.is_contiguous() or x.is_contiguous(memory_format=torch.channels_last_3d)):
             x = x.contiguous()
@@ -64,9 +70,10 @@ class OneDnnConv3d(nn.Conv3d):
 
     @classmethod
     def from_conv(cls, conv: nn.Conv3d) -> OneDnnConv3d:
+        padding = conv.padding if isinstance(conv.padding, str) else _triple(conv.padding)
         replacement = cls(
-            conv.in_channels, conv.out_channels, conv.kernel_size, stride=conv.stride, padding=conv.padding,
-            dilation=conv.dilation, groups=conv.groups, bias=conv.bias is not None, padding_mode=conv.padding_mode,
+            conv.in_channels, conv.out_channels, _triple(conv.kernel_size), stride=_triple(conv.stride),
+            padding=padding, dilation=_triple(conv.dilation), groups=conv.groups, bias=conv.bias is not None, padding_mode=conv.padding_mode,
             device=conv.weight.device, dtype=conv.weight.dtype,
         )
         replacement.load_state_dict(conv.state_dict())
@@ -82,7 +89,8 @@ def optimise_for_inference(network: HSMNet, options: InferenceOptions = Inferenc
     optimised = copy.deepcopy(network).eval()
     if options.fold_batch_norm:
         for unit in optimised.modules():
-            if isinstance(unit, (Conv2dBN, Conv3dBN, DisparityStridedProjection)):
+            if (isinstance(unit, (Conv2dBN, Conv3dBN, DisparityStridedProjection))
+                    and not isinstance(unit.bn, nn.Identity)):
                 # Folded in float64 and rounded once: folding in float32 alone moved a few
                 # stage-2 pixels by 1e-3 px (measured against a float64 run).
                 dtype = unit.conv.weight.dtype

@@ -33,7 +33,7 @@ class Conv2dBN(nn.Module):
         self.conv = nn.Conv2d(
             in_channels, out_channels, kernel_size, stride=stride, padding=kernel_size // 2, bias=False
         )
-        self.bn = nn.BatchNorm2d(out_channels)
+        self.bn: nn.BatchNorm2d | nn.Identity = nn.BatchNorm2d(out_channels)  # Identity once folded (optimise_for_inference)
         self.activation = activation
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -59,7 +59,7 @@ class Conv3dBN(nn.Module):
         self.conv = nn.Conv3d(
             in_channels, out_channels, kernel_size, stride=stride, padding=kernel_size // 2, bias=False
         )
-        self.bn = nn.BatchNorm3d(out_channels)
+        self.bn: nn.BatchNorm3d | nn.Identity = nn.BatchNorm3d(out_channels)  # Identity once folded (optimise_for_inference)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.bn(self.conv(x))
@@ -99,7 +99,7 @@ class DisparityStridedProjection(nn.Module):
         # A 2D convolution over (D, H*W) rather than a 3D one: the published checkpoints store
         # this projection as Conv2d + BatchNorm2d weights, so we keep their shapes.
         self.conv = nn.Conv2d(in_channels, out_channels, 1, stride=(disparity_stride, 1), bias=False)
-        self.bn = nn.BatchNorm2d(out_channels)
+        self.bn: nn.BatchNorm2d | nn.Identity = nn.BatchNorm2d(out_channels)  # Identity once folded (optimise_for_inference)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         batch, channels, bins, height, width = x.shape
