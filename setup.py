@@ -33,7 +33,8 @@ setup(
         "torch>=2.1,<=2.13.0",
     ],
     extras_require={
-        "test": ["pytest", "pyyaml", "mcap-ros2-support"],
+        # ruff and mypy: the static checks of .ci/run (ruff.toml, setup.cfg's [mypy]); types-tqdm: tqdm's stubs.
+        "test": ["pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm"],
         # A ROS installation already provides these; the PyPI wheels are for a ROS-less venv.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
     },
