@@ -31,6 +31,8 @@ RECIPES = (
     ("planar world only (--render-mesh-share 0)", "0", []),
     ("learning rate 1e-5", "0.5", ["--learning-rate", "1e-5"]),
     ("batch norm trained (--batch-norm train)", "0.5", ["--batch-norm", "train"]),
+    # The statistics alone: at this rate the weights stay as they were, the running statistics move.
+    ("batch norm trained, weights held (lr 1e-12)", "0.5", ["--batch-norm", "train", "--learning-rate", "1e-12"]),
 )
 #: Validation label (the folder's name) -> the metrics shown.
 COLUMNS = (("motorcycle", "bad4"), ("middlebury", "bad4"), ("eth3d", "bad2"), ("eth3d", "bad4"))
