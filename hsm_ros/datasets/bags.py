@@ -11,8 +11,15 @@ from typing import Any
 
 import numpy as np
 
-from ..messages import (BagError, BagReader, StereoGeometry, decode_image, disparity_array, header_stamp_ns,
-                        stereo_geometry)
+from ..messages import (
+    BagError,
+    BagReader,
+    StereoGeometry,
+    decode_image,
+    disparity_array,
+    header_stamp_ns,
+    stereo_geometry,
+)
 from ..topics import BAG_COMPRESSED_TOPICS, BAG_TOPICS
 from .frame import Dataset, Frame
 
