@@ -14,6 +14,7 @@ from hsm_ros.datasets import FORMATS, DatasetError, unlabeled_pairs
 from hsm_ros.datasets.pairs import READERS
 from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.model.network import HSMNet
+from hsm_ros.training.loss import SCALE_WEIGHTS
 from hsm_ros.training.photometric import (SelfSupervisedLoss, TeacherAnswer, distillation_loss, left_right_consistent,
                                           photometric_loss, smoothness_loss, teacher_answer, visible_in_right,
                                           warp_right_to_left)
@@ -93,7 +94,7 @@ def test_automask_drops_pixels_the_unwarped_right_view_explains():
     # Identical views: the identity explains every pixel, so no warp error counts.
     result = photometric_loss(left, left, _constant(1.0))
     assert not result.mask.any()
-    assert not photometric_loss(left, left, _constant(1.0), automask=False).mask.logical_not().all()
+    assert photometric_loss(left, left, _constant(1.0), automask=False).mask.any()
 
 
 # Smoothness --------------------------------------------------------------------------------------
@@ -125,7 +126,12 @@ def test_distillation_is_zero_at_the_teacher_and_counts_confident_pixels_only():
     moved = teacher.disparity.clone()
     moved[..., : WIDTH // 2] += 5  # only where the teacher is unconfident
     assert float(distillation_loss(moved, teacher, max_entropy=1.0)) == 0
-    assert float(distillation_loss(moved, teacher, max_entropy=3.0)) > 0
+    everywhere = distillation_loss(moved, teacher, max_entropy=3.0)
+    assert float(everywhere) > 0
+    # Across the network's outputs, with the supervised loss's weights: here the finest is off.
+    _, terms = SelfSupervisedLoss(photometric=0.0, smoothness=0.0, max_entropy=3.0)(
+        [teacher.disparity] * 3 + [moved], moved, moved, teacher=teacher)
+    assert terms.distillation == pytest.approx(SCALE_WEIGHTS[-1] * float(everywhere))
 
 
 def test_distillation_steps_pin_the_student_to_the_teachers_confident_answer():
