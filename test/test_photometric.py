@@ -15,9 +15,17 @@ from hsm_ros.datasets.pairs import READERS
 from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.model.network import HSMNet
 from hsm_ros.training.loss import SCALE_WEIGHTS
-from hsm_ros.training.photometric import (SelfSupervisedLoss, TeacherAnswer, distillation_loss, left_right_consistent,
-                                          photometric_loss, smoothness_loss, teacher_answer, visible_in_right,
-                                          warp_right_to_left)
+from hsm_ros.training.photometric import (
+    SelfSupervisedLoss,
+    TeacherAnswer,
+    distillation_loss,
+    left_right_consistent,
+    photometric_loss,
+    smoothness_loss,
+    teacher_answer,
+    visible_in_right,
+    warp_right_to_left,
+)
 
 HEIGHT, WIDTH, SHIFT = 24, 48, 6
 

@@ -250,13 +250,17 @@ class SelfSupervisedLoss:
 
     P is :func:`photometric_loss` (with ``automask``), S :func:`smoothness_loss` against the left
     image, D :func:`distillation_loss` against a teacher's answer with ``max_entropy`` nats.
-    ``smoothness`` defaults to Monodepth2's 1e-3.
+    ``smoothness`` defaults to Monodepth2's 1e-3. ``max_entropy``'s default, 0.25 nats, comes
+    from the shipped weights' stage 3 at a 128 px range (8 bins, at most log 8 = 2.08 nats) on two
+    rendered driving frames: it kept 14-23 % of the pixels, 3 % of those more than 2 px off; at 1
+    nat 98-99 % passed and the mask selected nothing. Entropy grows with the bin count (the
+    range / 16): other ranges want their own threshold.
     """
 
     photometric: float = 1.0
     smoothness: float = 1e-3
     distillation: float = 1.0
-    max_entropy: float = 1.0
+    max_entropy: float = 0.25
     automask: bool = True
 
     def __post_init__(self) -> None:
