@@ -161,30 +161,10 @@ def range_matrix(weights: Weights, *, sizes: Sequence[tuple[int, int]], search_r
     matchers = {str(value): StereoMatcher(weights=weights, max_disparity=value) for value in sorted(search_ranges)}
     default = StereoMatcher(weights=weights)  # the library's and CLI's default range and scale
     columns = [*matchers, "defaults"]
-    rows: list[dict[str, Any]] = []
-    for kind, kind_sizes in (("driving", sizes), ("layered", sizes[:1])):
-        for width, height in kind_sizes:
-            for value in sorted(search_ranges):
-                rows.append({"name": f"{kind} {width}x{height}", "kind": kind, "size": [width, height],
-                             "frames": (kind, width, height, SCENE_FILL * value)})
-    for path in datasets:
-        rows.append({"name": f"{Path(path).name}", "kind": "dataset", "size": None, "dataset": path})
-    if motorcycle_row:
-        rows.append({"name": "motorcycle 741x500", "kind": "middlebury", "size": None, "frames": None})
-    cells = sum(1 for row in rows for _ in columns)
-    bar = tqdm(total=cells, desc="accuracy matrix", unit="cell", disable=not progress)
+    rows = matrix_rows(sizes=sizes, search_ranges=search_ranges, datasets=datasets, motorcycle_row=motorcycle_row)
+    bar = tqdm(total=len(rows) * len(columns), desc="accuracy matrix", unit="cell", disable=not progress)
     for index, row in enumerate(rows):
-        spec, path = row.pop("frames", None), row.pop("dataset", None)
-        if path is not None:
-            pairs, benchmark = [frame for frame, _ in read[path]], read[path][0][1]
-            sizes_seen = sorted({pair.ground_truth.shape[::-1] for pair in pairs})
-            row.update(dataset=path, benchmark=benchmark, pairs=len(pairs))
-            row["name"] += f" ({len(pairs)} pairs, {'-'.join(f'{w}x{h}' for w, h in (sizes_seen[0], sizes_seen[-1]))})"
-        elif spec is None:
-            pairs, benchmark = [motorcycle()], "middlebury"
-        else:
-            pairs, benchmark = scene_frames(spec[0], spec[1], spec[2], largest_disparity=spec[3], count=frames,
-                                            seed=MATRIX_SEED + 100 * index), "generic"
+        pairs, benchmark = row_pairs(row, index=index, read=read, frames=frames)
         largest = max(float(np.nanmax(pair.ground_truth)) for pair in pairs)
         row["largest_disparity"] = largest
         row["name"] += f", disparities to {largest:.0f} px"
@@ -201,6 +181,43 @@ def range_matrix(weights: Weights, *, sizes: Sequence[tuple[int, int]], search_r
             "frames_per_row": frames, "columns": columns,
             "defaults": {"max_disparity": default.network_max_disparity / default.scale, "scale": default.scale},
             "rows": rows}
+
+
+def matrix_rows(*, sizes: Sequence[tuple[int, int]], search_ranges: Sequence[int], datasets: Sequence[str],
+                motorcycle_row: bool) -> list[dict[str, Any]]:
+    """:func:`range_matrix`'s rows in order, each ``{"name", "kind", "size"}`` and what makes its
+    frames (see :func:`row_pairs`): ``"frames"``, (kind, width, height, largest disparity) of a
+    synthetic row or None for motorcycle, or ``"dataset"``, a dataset row's path."""
+    rows: list[dict[str, Any]] = []
+    for kind, kind_sizes in (("driving", sizes), ("layered", sizes[:1])):
+        for width, height in kind_sizes:
+            for value in sorted(search_ranges):
+                rows.append({"name": f"{kind} {width}x{height}", "kind": kind, "size": [width, height],
+                             "frames": (kind, width, height, SCENE_FILL * value)})
+    for path in datasets:
+        rows.append({"name": f"{Path(path).name}", "kind": "dataset", "size": None, "dataset": path})
+    if motorcycle_row:
+        rows.append({"name": "motorcycle 741x500", "kind": "middlebury", "size": None, "frames": None})
+    return rows
+
+
+def row_pairs(row: dict[str, Any], *, index: int, read: dict[str, list[tuple[Frame, Benchmark]]], frames: int
+              ) -> tuple[list[Frame], Benchmark]:
+    """The frames of the matrix's row number ``index`` and the benchmark that scores them; takes
+    the row's ``"frames"`` or ``"dataset"`` key out. A synthetic row makes ``frames`` scenes
+    (seeded by ``index``); a dataset row, all its frames in ``read``, gains ``"dataset"``,
+    ``"benchmark"`` and ``"pairs"``, and its name the pair count and the smallest and largest size."""
+    spec, path = row.pop("frames", None), row.pop("dataset", None)
+    if path is not None:
+        pairs, benchmark = [frame for frame, _ in read[path]], read[path][0][1]
+        sizes_seen = sorted({pair.ground_truth.shape[::-1] for pair in pairs})
+        row.update(dataset=path, benchmark=benchmark, pairs=len(pairs))
+        row["name"] += f" ({len(pairs)} pairs, {'-'.join(f'{w}x{h}' for w, h in (sizes_seen[0], sizes_seen[-1]))})"
+        return pairs, benchmark
+    if spec is None:
+        return [motorcycle()], "middlebury"
+    return scene_frames(spec[0], spec[1], spec[2], largest_disparity=spec[3], count=frames,
+                        seed=MATRIX_SEED + 100 * index), "generic"
 
 
 def format_matrix(report: dict[str, Any], *, method: str = "stage 3", column: str = "bad4") -> str:
