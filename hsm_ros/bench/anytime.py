@@ -8,7 +8,7 @@ counts as every pixel wrong in the profile's error (and is reported as a miss be
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -236,55 +236,82 @@ def paired_difference(report: dict[str, Any], deadline_ms: float, *, resamples: 
 
 
 def format_table(report: dict[str, Any]) -> str:
+    """The profile as markdown: its heading; per deadline and policy the error on time and what
+    was published; where a frame's time went (where the node's timeline was recorded); and auto
+    against the best fixed policy."""
+    lines = [_profile_heading(report), "",
+             f"{report['metric']} % of `disparity` at the subscriber, a frame later than the deadline counting as "
+             "every pixel wrong (miss share in brackets):", "",
+             *_policy_grid(report, _on_time_text),
+             "", "What each run published (input scale F/H/Q and last stage: frames) and its p99 lateness "
+             "(ms past the deadline, negative = early):", "",
+             *_policy_grid(report, _published_text),
+             *_timeline_table(report), *_auto_against_fixed(report)]
+    return "\n".join(lines)
+
+
+def _profile_heading(report: dict[str, Any]) -> str:
+    """The profile's first line: the scenes, the runs and frames measured, and the machine."""
     height, width = report["size"]
     machine = report["machine"]
+    return (f"Anytime profile of hsm_node through DDS: {width}x{height} driving scenes, D={report['max_disparity']}, "
+            + (f"{report['runs']} runs pooled, {report['frames']} frames per cell, each run " if report.get("runs")
+               else f"{report['frames']} frames per run ")
+            + f"after {report['warmup']} warm-up frames, {machine['processor']} "
+            f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}")
+
+
+def _on_time_text(cell: dict[str, Any]) -> str:
+    """A cell's error on time and, in brackets, its miss share."""
+    return f"{cell['error_on_time']:.1f} ({cell['miss_share']:.0%})"
+
+
+def _published_text(cell: dict[str, Any]) -> str:
+    """What a cell's run published (frames per input scale and last stage) and its p99 lateness."""
+    choices = " ".join(f"{name}: {count}" for name, count in cell["choices"].items())
+    return f"{choices}; p99 {cell['lateness_p99_ms']:+.0f}"
+
+
+def _policy_grid(report: dict[str, Any], text: Callable[[dict[str, Any]], str]) -> list[str]:
+    """A markdown table of ``text(cell)`` per deadline (rows, ascending) and policy (columns, in
+    the order of the report's cells); "-" where the report has no such cell."""
     policies = list(dict.fromkeys(cell["policy"] for cell in report["cells"]))
-    deadlines = sorted({cell["deadline_ms"] for cell in report["cells"]})
     cells = {(cell["policy"], cell["deadline_ms"]): cell for cell in report["cells"]}
-    metric = report["metric"]
-    lines = [
-        f"Anytime profile of hsm_node through DDS: {width}x{height} driving scenes, D={report['max_disparity']}, "
-        + (f"{report['runs']} runs pooled, {report['frames']} frames per cell, each run " if report.get("runs")
-           else f"{report['frames']} frames per run ")
-        + f"after {report['warmup']} warm-up frames, {machine['processor']} "
-        f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}",
-        "",
-        f"{metric} % of `disparity` at the subscriber, a frame later than the deadline counting as every pixel "
-        "wrong (miss share in brackets):",
-        "",
-        "| deadline ms | " + " | ".join(policies) + " |",
-        "|---|" + "---|" * len(policies),
-    ]
-    for deadline_ms in deadlines:
-        row = []
-        for policy in policies:
-            cell = cells.get((policy, deadline_ms))
-            row.append("-" if cell is None else f"{cell['error_on_time']:.1f} ({cell['miss_share']:.0%})")
+    lines = ["| deadline ms | " + " | ".join(policies) + " |", "|---|" + "---|" * len(policies)]
+    for deadline_ms in sorted({cell["deadline_ms"] for cell in report["cells"]}):
+        row = [text(cells[policy, deadline_ms]) if (policy, deadline_ms) in cells else "-" for policy in policies]
         lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
-    lines += ["", "What each run published (input scale F/H/Q and last stage: frames) and its p99 lateness "
-              "(ms past the deadline, negative = early):", "",
-              "| deadline ms | " + " | ".join(policies) + " |", "|---|" + "---|" * len(policies)]
-    for deadline_ms in deadlines:
-        row = []
-        for policy in policies:
-            cell = cells.get((policy, deadline_ms))
-            row.append("-" if cell is None else
-                       " ".join(f"{name}: {count}" for name, count in cell["choices"].items())
-                       + f"; p99 {cell['lateness_p99_ms']:+.0f}")
-        lines.append(f"| {deadline_ms:g} | " + " | ".join(row) + " |")
+    return lines
+
+
+def _timeline_table(report: dict[str, Any]) -> list[str]:
+    """The median of each step of the node's timeline per cell, by deadline (a blank line and a
+    title first); empty where a cell's frames lack the timeline."""
     timed = [cell for cell in report["cells"]
              if cell.get("frames") and all("timeline_ms" in frame for frame in cell["frames"])]
-    if timed:
-        steps = list(timed[0]["frames"][0]["timeline_ms"])
-        lines += ["", "Where a frame's time went (p50 over the frames of the node's timeline in `disparity/info`, ms; "
-                  "computed = decoded to the answer's stage, planning included):", "",
-                  "| deadline ms | policy | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
-        for cell in sorted(timed, key=lambda cell: cell["deadline_ms"]):
-            medians = [np.median([frame["timeline_ms"][step] for frame in cell["frames"]]) for step in steps]
-            lines.append(f"| {cell['deadline_ms']:g} | {cell['policy']} | " + " | ".join(f"{value:.1f}" for value in medians)
-                         + " |")
+    if not timed:
+        return []
+    steps = list(timed[0]["frames"][0]["timeline_ms"])
+    lines = ["", "Where a frame's time went (p50 over the frames of the node's timeline in `disparity/info`, ms; "
+             "computed = decoded to the answer's stage, planning included):", "",
+             "| deadline ms | policy | " + " | ".join(steps) + " |", "|---|---|" + "---|" * len(steps)]
+    for cell in sorted(timed, key=lambda cell: cell["deadline_ms"]):
+        medians = [np.median([frame["timeline_ms"][step] for frame in cell["frames"]]) for step in steps]
+        lines.append(f"| {cell['deadline_ms']:g} | {cell['policy']} | "
+                     + " | ".join(f"{value:.1f}" for value in medians) + " |")
+    return lines
+
+
+def _auto_against_fixed(report: dict[str, Any]) -> list[str]:
+    """Auto against the best fixed policy, each part after a blank line: the paired difference
+    per deadline with its bootstrap interval, the verdict, and whether auto is worse beyond
+    chance; empty where neither the differences nor the verdict can be had."""
+    metric = report["metric"]
+    lines: list[str] = []
+    deadlines = sorted({cell["deadline_ms"] for cell in report["cells"]})
     differences = {deadline_ms: paired_difference(report, deadline_ms) for deadline_ms in deadlines}
-    if any(difference is not None for difference in differences.values()):
+    compared = any(difference is not None for difference in differences.values())
+    if compared:
         resampled = "the runs and their frames" if report.get("runs") else "the frames (within this run)"
         lines += ["", f"auto minus the best fixed policy, frame by frame ({metric} points on time; the 95 % "
                   f"interval of the mean from 10,000 bootstrap resamples of {resampled}; an interval across 0 "
@@ -298,11 +325,11 @@ def format_table(report: dict[str, Any]) -> str:
     if met is not None:
         lines += ["", f"auto at or below the best fixed policy at every deadline: {'yes' if met else 'no'}"
                   + ("" if met else f" ({'; '.join(worse)})")]
-    if any(difference is not None for difference in differences.values()):
+    if compared:
         beyond = worse_beyond_chance(report)
         lines += ["", "auto worse than the best fixed policy beyond chance (the 95 % interval above 0) at any "
                   f"deadline: {'yes (' + '; '.join(beyond) + ')' if beyond else 'no'}"]
-    return "\n".join(lines)
+    return lines
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
