@@ -30,7 +30,6 @@ from ..model.network import device_clock
 from ..precision import machine_report, resolve_precision
 
 
-
 class PublishedStyleHSMNet(HSMNet):
     """The published implementation's way of computing the same network, kept as the yardstick.
 
@@ -150,42 +149,61 @@ def run(
     bar = tqdm(total=len(sizes) * len(variants) * (repeats + warmup), desc="hsm_bench model", unit="run",
                disable=not progress)
     for width, height in sizes:
-        inputs = benchmark_inputs(width, height, device=device)
-        flops = stage_flops(network, *inputs, max_disparity=max_disparity)
-        reference: dict[int, torch.Tensor] = {}
-        first_latency: dict[int, float] = {}
-        for backend, precision in variants:
-            model = build_backend(network, backend)
-            if precision != "fp32":
-                model = (copy.deepcopy(model) if model is network else model).to(DTYPES[precision])
-            left, right = (tensor.to(DTYPES[precision]) for tensor in inputs)
-            latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
-            peaks: dict[int, int] = {}
-            disparities: dict[int, torch.Tensor] = {}
-            for repeat in range(warmup + repeats):
-                for stage, latency, disparity, peak in _timed_run(model, left, right, max_disparity=max_disparity):
-                    if repeat >= warmup:
-                        latencies[stage].append(latency)
-                    peaks[stage], disparities[stage] = max(peak, peaks.get(stage, 0)), disparity
-                bar.update(1)
-            previous = 0.0
-            for stage in STAGES[1:]:
-                latency = statistics.median(latencies[stage])
-                reference.setdefault(stage, disparities[stage])
-                first_latency.setdefault(stage, latency)
-                stage_time = latency - previous
-                previous = latency
-                report["rows"].append({
-                    "size": f"{width}x{height}", "backend": backend, "precision": precision, "stage": stage,
-                    "latency_ms": latency * 1e3, "stage_ms": stage_time * 1e3, "gflop": flops[stage] / 1e9,
-                    "gflops_per_s": flops[stage] / 1e9 / stage_time if stage_time > 0 else float("nan"),
-                    "speedup": first_latency[stage] / latency,
-                    "max_abs_difference_px": float((disparities[stage] - reference[stage]).abs().max()),
-                    "peak_memory_mib": peaks[stage] / 2**20 if device.type == "cuda" else None,
-                })
+        report["rows"] += _size_rows(network, width, height, variants=variants, max_disparity=max_disparity,
+                                     device=device, repeats=repeats, warmup=warmup, bar=bar)
     bar.close()
     report["reference_row"] = f"{variants[0][0]} {variants[0][1]}"
     return report
+
+
+def _size_rows(network: HSMNet, width: int, height: int, *, variants: list[tuple[str, str]], max_disparity: int,
+               device: torch.device, repeats: int, warmup: int, bar: tqdm) -> list[dict[str, Any]]:
+    """:func:`run`'s rows of one input size: per (backend, precision) of ``variants`` and stage,
+    latency, own time, FLOPs and rate, speedup over and largest disparity difference from the
+    first variant, and (CUDA) peak memory."""
+    inputs = benchmark_inputs(width, height, device=device)
+    flops = stage_flops(network, *inputs, max_disparity=max_disparity)
+    reference: dict[int, torch.Tensor] = {}
+    first_latency: dict[int, float] = {}
+    rows = []
+    for backend, precision in variants:
+        model = build_backend(network, backend)
+        if precision != "fp32":
+            model = (copy.deepcopy(model) if model is network else model).to(DTYPES[precision])
+        left, right = (tensor.to(DTYPES[precision]) for tensor in inputs)
+        measured = _measure(model, left, right, max_disparity=max_disparity, repeats=repeats, warmup=warmup, bar=bar)
+        previous = 0.0
+        for stage, (latency, peak, disparity) in measured.items():
+            reference.setdefault(stage, disparity)
+            first_latency.setdefault(stage, latency)
+            stage_time = latency - previous
+            previous = latency
+            rows.append({
+                "size": f"{width}x{height}", "backend": backend, "precision": precision, "stage": stage,
+                "latency_ms": latency * 1e3, "stage_ms": stage_time * 1e3, "gflop": flops[stage] / 1e9,
+                "gflops_per_s": flops[stage] / 1e9 / stage_time if stage_time > 0 else float("nan"),
+                "speedup": first_latency[stage] / latency,
+                "max_abs_difference_px": float((disparity - reference[stage]).abs().max()),
+                "peak_memory_mib": peak / 2**20 if device.type == "cuda" else None,
+            })
+    return rows
+
+
+def _measure(model: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, repeats: int,
+             warmup: int, bar: tqdm) -> dict[int, tuple[float, int, torch.Tensor]]:
+    """Per stage from 1 on, in order: the median latency (s) of ``repeats`` timed calls after
+    ``warmup`` untimed ones, the peak memory (bytes) of all calls and the last call's disparity;
+    ``bar`` advances once per call."""
+    latencies: dict[int, list[float]] = {stage: [] for stage in STAGES[1:]}
+    peaks: dict[int, int] = {}
+    disparities: dict[int, torch.Tensor] = {}
+    for repeat in range(warmup + repeats):
+        for stage, latency, disparity, peak in _timed_run(model, left, right, max_disparity=max_disparity):
+            if repeat >= warmup:
+                latencies[stage].append(latency)
+            peaks[stage], disparities[stage] = max(peak, peaks.get(stage, 0)), disparity
+        bar.update(1)
+    return {stage: (statistics.median(latencies[stage]), peaks[stage], disparities[stage]) for stage in STAGES[1:]}
 
 
 def format_table(report: dict[str, Any]) -> str:
