@@ -97,38 +97,50 @@ def point_cloud(
     Raises :class:`~hsm_ros.ros.convert.InputError` for camera infos that do not fit the pair or
     the disparity's size, ``ValueError`` for arrays of the wrong type or shape.
     """
-    if disparity.dtype != np.float32 or disparity.ndim != 2:
-        raise ValueError(f"disparity must be float32 (H, W), got {disparity.dtype} {disparity.shape}")
+    _check_arrays(disparity, colour)
     height, width = disparity.shape
-    if colour is not None and (colour.dtype != np.uint8 or colour.shape not in ((height, width), (height, width, 3))):
-        raise ValueError(f"colour must be uint8 ({height}, {width}) or ({height}, {width}, 3) like the disparity, "
-                         f"got {colour.dtype} {colour.shape}")
     stereo_geometry(left_info, right_info, image_size=(width, height))
-    q = reprojection_matrix(left_info, right_info)
-
     offsets, point_step = _layout(colour=colour is not None, avoid_padding=avoid_padding)
     words = np.zeros((height, width, point_step // _FLOAT32_SIZE), "<f4")
-    x, y, z = (words[:, :, index] for index in range(3))
-
-    # image_geometry's projectDisparityTo3d with Q's non-zero entries, in float64 like OpenCV.
-    w = q[3, 2] * disparity.astype(np.float64) + q[3, 3]
-    adjusted = w / q[3, 2]  # d - (cx_left - cx_right); NaN or inf where d is
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        inverse_w = np.where(np.isfinite(adjusted) & (adjusted > 0) & (adjusted >= min_disparity), 1.0 / w, np.nan)  # NaN: invalid
-        x[...] = (q[0, 0] * np.arange(width, dtype=np.float64)[None, :] + q[0, 3]) * inverse_w
-        y[...] = (q[1, 1] * np.arange(height, dtype=np.float64)[:, None] + q[1, 3]) * inverse_w
-        z[...] = q[2, 3] * inverse_w
-    overflow = np.isinf(x) | np.isinf(y) | np.isinf(z)  # beyond float32's range
-    words[overflow, :3] = np.nan
+    words[:, :, :3] = _points(disparity, reprojection_matrix(left_info, right_info), min_disparity=min_disparity)
     if colour is not None:
         words.view("<u4")[:, :, offsets["rgb"] // _FLOAT32_SIZE] = _packed_rgb(colour)
-
     cloud = PointCloud2(header=header, height=height, width=width, is_bigendian=False, is_dense=False,
                         point_step=point_step, row_step=point_step * width)
     cloud.fields = [PointField(name=name, offset=offset, datatype=PointField.FLOAT32, count=1)
                     for name, offset in offsets.items()]
     cloud.data = words.tobytes()
     return cloud
+
+
+def _check_arrays(disparity: np.ndarray, colour: np.ndarray | None) -> None:
+    """ValueError unless ``disparity`` is float32 ``(H, W)`` and ``colour`` None or uint8
+    ``(H, W)`` or ``(H, W, 3)`` of the same size."""
+    if disparity.dtype != np.float32 or disparity.ndim != 2:
+        raise ValueError(f"disparity must be float32 (H, W), got {disparity.dtype} {disparity.shape}")
+    height, width = disparity.shape
+    if colour is not None and (colour.dtype != np.uint8 or colour.shape not in ((height, width), (height, width, 3))):
+        raise ValueError(f"colour must be uint8 ({height}, {width}) or ({height}, {width}, 3) like the disparity, "
+                         f"got {colour.dtype} {colour.shape}")
+
+
+def _points(disparity: np.ndarray, q: np.ndarray, *, min_disparity: float) -> np.ndarray:
+    """float32 ``(H, W, 3)`` x, y, z of every pixel of the raw ``disparity`` through the
+    reprojection matrix ``q``, NaN where :func:`point_cloud` calls the point invalid."""
+    height, width = disparity.shape
+    xyz = np.empty((height, width, 3), "<f4")
+    x, y, z = (xyz[:, :, index] for index in range(3))
+    # image_geometry's projectDisparityTo3d with Q's non-zero entries, in float64 like OpenCV.
+    w = q[3, 2] * disparity.astype(np.float64) + q[3, 3]
+    adjusted = w / q[3, 2]  # d - (cx_left - cx_right); NaN or inf where d is
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        valid = np.isfinite(adjusted) & (adjusted > 0) & (adjusted >= min_disparity)
+        inverse_w = np.where(valid, 1.0 / w, np.nan)  # NaN: invalid
+        x[...] = (q[0, 0] * np.arange(width, dtype=np.float64)[None, :] + q[0, 3]) * inverse_w
+        y[...] = (q[1, 1] * np.arange(height, dtype=np.float64)[:, None] + q[1, 3]) * inverse_w
+        z[...] = q[2, 3] * inverse_w
+    xyz[np.isinf(xyz).any(axis=2)] = np.nan  # beyond float32's range
+    return xyz
 
 
 def point_cloud_array(cloud: PointCloud2) -> tuple[np.ndarray, np.ndarray | None]:
