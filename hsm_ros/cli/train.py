@@ -184,9 +184,9 @@ def export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _pool_folders(args: argparse.Namespace) -> tuple[Path | None, Path | None]:
-    """``--pool``'s training and validation folders, (None, None) without a pool."""
-    return (args.pool / "train", args.pool / "validation") if args.pool else (None, None)
+def _pool_folders(pool: Path) -> tuple[Path, Path]:
+    """The training and validation folders of the rendered pool ``pool``."""
+    return pool / "train", pool / "validation"
 
 
 def training_config(args: argparse.Namespace) -> TrainConfig:
@@ -201,7 +201,7 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
     for option, paths in (("--dataset", args.dataset), ("--validation-dataset", args.validation_dataset)):
         for path in paths:
             check_dataset_path(path, option=option)
-    train_pool, validation_pool = _pool_folders(args)
+    train_pool, validation_pool = _pool_folders(args.pool) if args.pool else (None, None)
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
     return TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
@@ -221,10 +221,10 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
 
 
 def render(args: argparse.Namespace) -> None:
-    """``--render``: the pool's 16 validation scenes and ``--render`` training scenes, where missing."""
+    """``--render``: the 16 validation scenes and ``--render`` training scenes of ``--pool``, where missing."""
     from ..training.data import render_pool
 
-    train_pool, validation_pool = _pool_folders(args)
+    train_pool, validation_pool = _pool_folders(args.pool)
     width, height = parse_size(args.render_size)
     render_max = args.render_max_disparity or max(args.search_ranges)
     render_pool(validation_pool, count=16, width=width, height=height, max_disparity=render_max, seed=1000,
