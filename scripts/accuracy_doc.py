@@ -38,6 +38,28 @@ SIZES = ("768x512", "1280x720", "1536x1024")
 #: Real rows by the start of their name: (the metric their benchmarks report, the stage-3 target %).
 REAL_TARGETS = {"middlebury": ("bad4", 7.0), "eth3d": ("bad2", 6.0), "motorcycle": ("bad4", 8.0)}
 METRIC_NAMES = {"bad2": "bad-2", "bad4": "bad-4", "avgerr": "avgerr"}
+#: What a missed real-image target is made of and what would close it, by (row name start, stage),
+#: from the shipped weights' error analysis (scripts/subpixel_analysis.py: pixels pooled over a
+#: folder's pairs, so its numbers differ a little from the per-pair means above).
+CLOSING = {
+    ("middlebury", 3): "A perfect 1/8 map would still be at 3.5 % bad-4 (29 % near depth edges, 8 % of the pixels), "
+                       "stage 3 is at 45 % near edges and 6.8 % inside surfaces. Closing it takes both halves: "
+                       "training on real indoor scenes with ground truth, as the paper's Middlebury training set, "
+                       "for the surfaces, and a finer output than 1/8 near edges (`--scale 2` takes it to 8.9 %, "
+                       "but costs the other folders; weights trained for 2x input would not).",
+    ("eth3d", 3): "Resolution is not the cause (a perfect 1/8 map: 0.7 % bad-2): the 1/8 volume's regression is "
+                  "off by 2-4 px inside smooth, weakly textured real surfaces (13.3 % bad-2 there). Fine-tunes on "
+                  "the synthetic worlds have not bought it back (recipe_ablation.md); real surfaces in training "
+                  "would: ETH3D/Middlebury-like pairs with ground truth, or self-supervised fine-tuning on "
+                  "unlabeled real pairs.",
+    ("eth3d", 2): "The same regression at 1/16, with a bias: stage 2 reads a median 0.8 px short inside surfaces "
+                  "(a perfect 1/16 map: 1.2 % bad-2, stage 2: 25.5 %). It closes with stage 3's cause.",
+    ("motorcycle", 3): "A perfect 1/8 map is already at 7.4 % bad-4 here (24.9 % near the many thin edges, 24 % of "
+                       "the pixels), so 8 % needs near-perfect 1/8 answers and a finer output near edges than the "
+                       "paper's network has; inside surfaces stage 3 is at 6.4 % against a 1.8 % floor.",
+    ("motorcycle", 2): "A perfect 1/16 map: 13.2 % bad-4; stage 2 is at 26.6 %, 24.4 % inside surfaces where the "
+                       "floor is 7.0 %, reading a median 1.4 px short there: the 1/16 regression, as on ETH3D.",
+}
 
 
 def measured(command: list[str], path: Path, *, reuse: bool) -> dict[str, Any]:
@@ -87,19 +109,22 @@ def real_section(report: dict[str, Any], command: list[str]) -> list[str]:
             lines.append(f"| {row['name']} | {method} | {values['bad2']:.1f} | {values['bad4']:.1f} | "
                          f"{values['avgerr']:.2f} |")
     lines += ["", "Targets (stage 3 at the defaults; stage 2 against SGBM in the folder's metric):", "",
-              "| target | measured | met |", "|---|---|---|"]
+              "| target | measured | met | what the miss is made of, and what would close it |", "|---|---|---|---|"]
     for row, metric, target in real_rows(report):
         cell = row["cells"]["defaults"]
         name = row["name"].split(" (")[0].split(",")[0]
-        value = cell["stage 3"][metric]
-        lines.append(f"| {name} stage 3 {METRIC_NAMES[metric]} <= {target:g} % | {value:.1f} % | "
-                     f"{'yes' if value <= target else 'no'} |")
+        key = next(key for key in REAL_TARGETS if name.startswith(key))
         stage2, sgbm = cell["stage 2"][metric], cell["SGBM2"][metric]
-        lines.append(f"| {name} stage 2 {METRIC_NAMES[metric]} <= half of SGBM ({sgbm / 2:.1f} %) | {stage2:.1f} % | "
-                     f"{'yes' if stage2 <= sgbm / 2 else 'no'} |")
-    lines += ["", "Every miss is the weights': they have seen synthetic scenes only. What closes them is training "
-              "towards real images ([training.md](training.md#training-for-real-images): the recipe, what each of "
-              "its parts does to these folders, and where stage-3 precision is lost).", ""]
+        for stage, goal, value in ((3, f"<= {target:g} %", cell["stage 3"][metric]),
+                                   (2, f"<= half of SGBM ({sgbm / 2:.1f} %)", stage2)):
+            met = value <= (target if stage == 3 else sgbm / 2)
+            lines.append(f"| {name} stage {stage} {METRIC_NAMES[metric]} {goal} | {value:.1f} % | "
+                         f"{'yes' if met else 'no'} | {'' if met else CLOSING.get((key, stage), '')} |")
+    lines += ["", "Every miss is the weights': they have seen synthetic scenes only. The error analysis behind the "
+              "last column is `python scripts/subpixel_analysis.py` (`benchmarks/results/subpixel_analysis.md`); "
+              "the training recipe towards real images, what each of its parts does to these folders, and why "
+              "fine-tunes on this CPU have not closed them are in "
+              "[training.md](training.md#training-for-real-images).", ""]
     ranges = [str(value) for value in report["search_ranges"]]
     lines += ["Stage 3 by search range (the folder's metric):", "",
               "| input | metric | " + " | ".join(f"{value} px" for value in ranges) + " |",

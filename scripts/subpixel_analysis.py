@@ -1,7 +1,8 @@
 """Where stage-3 precision is lost on real pairs: bad-1/2/4 split by region (near depth edges or
 inside surfaces), the signed error inside surfaces, the floor that the 1/8 output resolution
-alone sets (ground truth taken to 1/8 and bilinearly back, as the network's output is), and the
-same weights at input scale 2 (the paper ran KITTI at 1.8x).
+alone sets (ground truth taken to 1/8 and bilinearly back, as the network's output is; stage 2's
+1/16 likewise), stage 2 beside stage 3, and the same weights at input scale 2 (the paper ran KITTI
+at 1.8x).
 
     .venv/bin/python scripts/subpixel_analysis.py [--dataset PATH ...] [--scales 1 2]
         [--out benchmarks/results/subpixel_analysis.md]
@@ -41,13 +42,13 @@ def edge_mask(truth: np.ndarray) -> np.ndarray:
     return (spread > EDGE_PX) | unknown_near
 
 
-def resolution_floor(truth: np.ndarray) -> np.ndarray:
-    """The ground truth at 1/8 resolution (area mean of the known pixels) and bilinearly back:
-    what a perfect 1/8 disparity map gives after the network's upsampling."""
+def resolution_floor(truth: np.ndarray, factor: int) -> np.ndarray:
+    """The ground truth at 1/``factor`` resolution (area mean of the known pixels) and bilinearly
+    back: what a perfect 1/``factor`` disparity map gives after the network's upsampling."""
     height, width = truth.shape
     known = np.isfinite(truth).astype(np.float32)
     filled = np.where(np.isfinite(truth), truth, 0).astype(np.float32)
-    small = (width // 8, height // 8)
+    small = (width // factor, height // factor)
     mean = cv2.resize(filled, small, interpolation=cv2.INTER_AREA) / np.maximum(
         cv2.resize(known, small, interpolation=cv2.INTER_AREA), 1e-6)
     return cv2.resize(mean, (width, height), interpolation=cv2.INTER_LINEAR)
@@ -78,11 +79,15 @@ def main() -> int:
             known = np.isfinite(truth)
             edges = edge_mask(truth) & known
             inside = known & ~edges
-            records.setdefault("floor", []).append(np.abs(resolution_floor(truth) - truth))
+            for factor in (8, 16):
+                records.setdefault(f"1/{factor} resolution floor", []).append(resolution_floor(truth, factor) - truth)
             records.setdefault("masks", []).append(np.stack([known, edges, inside]))
             for scale, matcher in matchers.items():
-                result = list(matcher.stages(frame.left, frame.right))[-1]
-                records.setdefault(f"scale {scale:g}", []).append(result.disparity - truth)
+                results = list(matcher.stages(frame.left, frame.right))
+                shown = results[-2:] if scale == 1 else results[-1:]  # stage 2 at the default scale only
+                for result in shown:
+                    records.setdefault(f"stage {result.stage} at input scale {scale:g}", []).append(
+                        result.disparity - truth)
         masks = np.concatenate([m.reshape(3, -1) for m in records.pop("masks")], axis=1)
         name = Path(path).name if not path.startswith("skimage:") else path
         for what, values in records.items():
@@ -90,14 +95,14 @@ def main() -> int:
             error = np.abs(signed)
             for region, mask in zip(("all", "near edges", "inside surfaces"), masks):
                 share = 100.0 * mask.sum() / masks[0].sum()
-                label = ("1/8 resolution floor" if what == "floor" else f"stage 3 at input {what}") + f", {region}"
-                median = f"{float(np.median(signed[mask])):+.2f}" if what != "floor" else "-"
+                label = f"{what}, {region}"
+                median = "-" if "floor" in what else f"{float(np.median(signed[mask])):+.2f}"
                 lines.append(f"| {name} ({len(frames)} pairs) | {label} | {share:.0f} | "
                              + " | ".join(f"{v:.1f}" for v in bad(error, mask)) + f" | {median} |")
                 print(lines[-1], flush=True)
     flags = " ".join(sorted(cpu_flags() & NOTABLE_CPU_FLAGS))
     text = "\n".join([
-        "# Where stage-3 precision is lost on real pairs",
+        "# Where stage-2 and stage-3 precision is lost on real pairs",
         "",
         f"`python scripts/subpixel_analysis.py` ({(time.monotonic() - started) / 60:.0f} min on {cpu_model()}, "
         f"{os.cpu_count()} CPUs, flags {flags}, {platform.platform()}): the shipped weights at max_disparity "
@@ -105,7 +110,7 @@ def main() -> int:
         f"averages per pair instead). Near edges: the ground truth varies by more than "
         f"{EDGE_PX:g} px within 5x5 px (or borders unknown pixels). The 1/8 resolution floor is the ground truth "
         "averaged to 1/8 and bilinearly upsampled, as the network's 1/8 output is: the error a perfect 1/8 "
-        "disparity map would still make.",
+        "disparity map would still make; the 1/16 floor likewise for stage 2's 1/16 output.",
         "",
         *lines,
         "",
