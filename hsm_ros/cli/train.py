@@ -6,15 +6,17 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from ..choices import DEFAULT_MAX_DISPARITY
-from ..training.config import PRECISIONS, Augmentation, TrainConfig
+from ..training.config import PRECISIONS, AdaptConfig, Augmentation, TrainConfig
 from . import parse_size
 from .signals import tool_main
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """hsm_train's options; every training option defaults to :class:`TrainConfig`'s value."""
+def build_parser(defaults: type[TrainConfig] = TrainConfig) -> argparse.ArgumentParser:
+    """hsm_train's options; every training option defaults to ``defaults``' value
+    (:class:`AdaptConfig`'s where the command line adapts, see :func:`adapting`)."""
     parser = argparse.ArgumentParser(prog="hsm_train", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="run directory: last.pt, curves.png")
     parser.add_argument("--pool", type=Path, help="directory of rendered pairs (train/ and validation/)")
@@ -25,56 +27,77 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset-weight", type=float, nargs="+", default=[], metavar="W",
                         help="sampling weight of each --dataset, in their order (default 1 each); a source's share of "
                              "every epoch is its weight over the sum of all weights")
-    parser.add_argument("--pool-weight", type=float, default=TrainConfig.pool_weight, metavar="W",
+    parser.add_argument("--pool-weight", type=float, default=defaults.pool_weight, metavar="W",
                         help="sampling weight of the synthetic pool beside --dataset "
-                             f"(default {TrainConfig.pool_weight:g})")
-    parser.add_argument("--validation-split", type=float, default=TrainConfig.validation_split, metavar="FRACTION",
+                             f"(default {defaults.pool_weight:g})")
+    parser.add_argument("--validation-split", type=float, default=defaults.validation_split, metavar="FRACTION",
                         help="hold this share of each --dataset's frames out for validation (drawn by --seed)")
     parser.add_argument("--validation-dataset", action="append", default=[], metavar="PATH",
                         help="validate on this dataset too (repeatable), scored with its benchmark's metrics")
-    parser.add_argument("--validation-frames", type=int, default=TrainConfig.validation_frames, metavar="N",
-                        help=f"frames of each validation set scored (default {TrainConfig.validation_frames})")
-    parser.add_argument("--min-known-fraction", type=float, default=TrainConfig.min_known_fraction, metavar="F",
+    parser.add_argument("--validation-frames", type=int, default=defaults.validation_frames, metavar="N",
+                        help=f"frames of each validation set scored (default {defaults.validation_frames})")
+    parser.add_argument("--min-known-fraction", type=float, default=defaults.min_known_fraction, metavar="F",
                         help="a crop with ground truth inside the search range at fewer than this share of its "
-                             f"pixels is drawn again (default {TrainConfig.min_known_fraction:g})")
+                             f"pixels is drawn again (default {defaults.min_known_fraction:g})")
     parser.add_argument("--exclude-occluded", action="store_true",
                         help="leave the pixels a dataset marks occluded (KITTI disp_noc, Middlebury mask0nocc) out "
                              "of the loss")
+    parser.add_argument("--adapt", nargs="+", metavar="PATH",
+                        help="self-supervised fine-tuning on the unlabeled stereo pairs at these paths (a bag, a "
+                             "left/right folder, a KITTI or Middlebury layout; ground truth is never read) instead "
+                             "of --pool/--dataset; with it the defaults below become --adapt's "
+                             f"(crop {AdaptConfig.crops[0][1]}x{AdaptConfig.crops[0][0]}, search range "
+                             f"{AdaptConfig.search_ranges[0]}, {AdaptConfig.iterations} iterations, batch "
+                             f"{AdaptConfig.batch_size}, learning rate {AdaptConfig.learning_rate:g}, validation split "
+                             f"{AdaptConfig.validation_split:g}, validate every {AdaptConfig.validate_every}); "
+                             "--init-weights defaults to the shipped weights")
+    parser.add_argument("--photometric-weight", type=float, default=AdaptConfig.photometric_weight, metavar="W",
+                        help="with --adapt: weight of the SSIM + L1 error of the right view warped onto the left "
+                             f"(default {AdaptConfig.photometric_weight:g})")
+    parser.add_argument("--smoothness-weight", type=float, default=AdaptConfig.smoothness_weight, metavar="W",
+                        help="with --adapt: weight of the edge-aware disparity smoothness "
+                             f"(default {AdaptConfig.smoothness_weight:g})")
+    parser.add_argument("--distillation-weight", type=float, default=AdaptConfig.distillation_weight, metavar="W",
+                        help="with --adapt: weight of the smooth-L1 towards the starting weights' confident stage-3 "
+                             f"answers (default {AdaptConfig.distillation_weight:g}; 0 switches the teacher off)")
+    parser.add_argument("--max-entropy", type=float, default=AdaptConfig.max_entropy, metavar="NATS",
+                        help="with --adapt: the teacher's pixels below this stage-3 entropy are distilled "
+                             f"(default {AdaptConfig.max_entropy:g})")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="first render N training scenes (and 16 validation scenes) into the pool if missing")
     parser.add_argument("--render-size", default="576x288", help="WxH of rendered scenes (default 576x288)")
     parser.add_argument("--render-mesh-share", type=float, default=0.5, metavar="F",
                         help="with --render: the share of scenes from the mesh world (solids, shading, shadows, "
                              "highlights; needs embreex), the rest planar (default 0.5)")
-    parser.add_argument("--iterations", type=int, default=TrainConfig.iterations)
-    parser.add_argument("--batch-size", type=int, default=TrainConfig.batch_size, help="per process")
-    crops = [f"{width}x{height}" for height, width in TrainConfig.crops]
+    parser.add_argument("--iterations", type=int, default=defaults.iterations)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="per process")
+    crops = [f"{width}x{height}" for height, width in defaults.crops]
     parser.add_argument("--crop", nargs="+", default=crops, metavar="WxH",
                         help=f"training crop(s), multiples of 64 (default {' '.join(crops)}); with several, one is "
                              "drawn per batch, so the network sees several extents")
-    ranges = " ".join(map(str, TrainConfig.search_ranges))
-    parser.add_argument("--search-ranges", type=int, nargs="+", default=list(TrainConfig.search_ranges), metavar="PX",
+    ranges = " ".join(map(str, defaults.search_ranges))
+    parser.add_argument("--search-ranges", type=int, nargs="+", default=list(defaults.search_ranges), metavar="PX",
                         help=f"network search ranges, multiples of 64 (default {ranges}); one is drawn per batch and "
                              "the scaling augmentation fits each scene's disparities to it")
-    parser.add_argument("--validation-ranges", type=int, nargs="+", default=list(TrainConfig.validation_ranges),
+    parser.add_argument("--validation-ranges", type=int, nargs="+", default=list(defaults.validation_ranges),
                         metavar="PX", help="search ranges each validation scores (default: the smallest and largest of "
                                            f"--search-ranges and {DEFAULT_MAX_DISPARITY}, the range hsm_disparity and "
                                            "hsm_node search by default)")
-    parser.add_argument("--precision", choices=PRECISIONS, default=TrainConfig.precision,
+    parser.add_argument("--precision", choices=PRECISIONS, default=defaults.precision,
                         help=f"bf16 autocast for the network (softmax, regression and loss in fp32); auto = bf16 on "
-                             f"CPUs with AMX or AVX-512 BF16, fp32 elsewhere (default {TrainConfig.precision})")
+                             f"CPUs with AMX or AVX-512 BF16, fp32 elsewhere (default {defaults.precision})")
     parser.add_argument("--render-max-disparity", type=float, metavar="PX",
                         help="with --render: the largest disparity of rendered scenes (default: the largest search "
                              "range)")
-    parser.add_argument("--learning-rate", type=float, default=TrainConfig.learning_rate)
-    parser.add_argument("--lr-milestones", type=int, nargs="*", default=list(TrainConfig.learning_rate_milestones),
+    parser.add_argument("--learning-rate", type=float, default=defaults.learning_rate)
+    parser.add_argument("--lr-milestones", type=int, nargs="*", default=list(defaults.learning_rate_milestones),
                         metavar="STEP", help="steps at which the learning rate is multiplied by --lr-decay")
-    parser.add_argument("--lr-decay", type=float, default=TrainConfig.learning_rate_decay,
-                        help=f"factor applied at each milestone (default {TrainConfig.learning_rate_decay:g})")
-    parser.add_argument("--validate-every", type=int, default=TrainConfig.validate_every)
-    parser.add_argument("--checkpoint-every", type=float, default=TrainConfig.checkpoint_every_s,
+    parser.add_argument("--lr-decay", type=float, default=defaults.learning_rate_decay,
+                        help=f"factor applied at each milestone (default {defaults.learning_rate_decay:g})")
+    parser.add_argument("--validate-every", type=int, default=defaults.validate_every)
+    parser.add_argument("--checkpoint-every", type=float, default=defaults.checkpoint_every_s,
                         help="seconds between checkpoints")
-    parser.add_argument("--seed", type=int, default=TrainConfig.seed)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
     for name in ("chromatic", "y-disparity", "masking", "scaling", "sensor"):
         parser.add_argument(f"--no-{name}", action="store_true", help=f"switch off the {name} augmentation")
     parser.add_argument("--init-weights", type=Path, metavar="FILE",
@@ -82,8 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--batch-norm", choices=("auto", "train", "frozen"), default="auto",
                         help="train: batch statistics, running statistics updated (the paper's training); frozen: "
                              "the weights' running statistics kept and used (fine-tuning with small batches); auto "
-                             "(default): what a resumed run recorded, else frozen with --init-weights and train "
-                             "otherwise")
+                             "(default): what a resumed run recorded, else frozen with --init-weights or --adapt and "
+                             "train otherwise")
     parser.add_argument("--export-weights", type=Path, metavar="FILE",
                         help="write RUN/last.pt's weights and metadata (no training state) to FILE and stop")
     parser.add_argument("--snapshot", type=int, metavar="STEP",
@@ -136,7 +159,7 @@ def batch_norm_mode(args: argparse.Namespace) -> str:
 
     if (args.out / LAST).is_file() and "batch_norm" in (recorded := load_checkpoint(args.out / LAST)[1]):
         return str(recorded["batch_norm"])
-    return "frozen" if args.init_weights is not None else "train"
+    return "frozen" if args.init_weights is not None or args.adapt else "train"
 
 
 def export(args: argparse.Namespace) -> int:
@@ -204,7 +227,8 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
     train_pool, validation_pool = _pool_folders(args.pool) if args.pool else (None, None)
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
-    return TrainConfig(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
+    config_type, adapt_options = (AdaptConfig, adaptation_options(args)) if args.adapt else (TrainConfig, {})
+    return config_type(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
                        datasets=tuple(args.dataset), dataset_weights=tuple(args.dataset_weight),
                        pool_weight=args.pool_weight, validation_split=args.validation_split,
                        validation_datasets=tuple(args.validation_dataset),
@@ -217,7 +241,36 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
                        augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
                        validate_every=args.validate_every, seed=args.seed,
                        rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights,
-                       batch_norm=batch_norm_mode(args))
+                       batch_norm=batch_norm_mode(args), **adapt_options)
+
+
+def adapting(argv: list[str] | None) -> bool:
+    """Whether the command line ``argv`` (None = this process's) asks for ``--adapt``."""
+    parser = argparse.ArgumentParser(add_help=False)
+    parser.add_argument("--adapt", nargs="*")
+    return parser.parse_known_args(argv)[0].adapt is not None
+
+
+def adaptation_options(args: argparse.Namespace) -> dict[str, Any]:
+    """:class:`AdaptConfig`'s own settings from ``--adapt`` and the loss options; ValueError naming
+    an option given beside ``--adapt`` that has no meaning there or a path without stereo pairs
+    (the layout only: nothing is read)."""
+    from ..datasets import DatasetError, Motorcycle, unlabeled_pairs
+
+    given = {"--pool": args.pool, "--dataset": args.dataset, "--render": args.render,
+             "--dataset-weight": args.dataset_weight, "--exclude-occluded": args.exclude_occluded}
+    if clashes := [f"{option} {value}" for option, value in given.items() if value]:
+        raise ValueError(f"--adapt trains on unlabeled pairs alone; drop {', '.join(clashes)}")
+    for path in args.adapt:
+        if Motorcycle.recognises(Path(path)):
+            raise ValueError(f"--adapt {path}: the Motorcycle pair is the accuracy yardstick, never training data")
+        try:
+            unlabeled_pairs(path)
+        except DatasetError as error:
+            raise ValueError(f"--adapt {error}") from None
+    return {"adapt": tuple(args.adapt), "photometric_weight": args.photometric_weight,
+            "smoothness_weight": args.smoothness_weight, "distillation_weight": args.distillation_weight,
+            "max_entropy": args.max_entropy}
 
 
 def render(args: argparse.Namespace) -> None:
@@ -249,11 +302,15 @@ def pool_error(config: TrainConfig) -> tuple[str, int] | None:
 def main(argv: list[str] | None = None) -> int:
     """``hsm_train``: export a run's weights, or check every option, render the pool if asked and
     train; the exit status is 2 for a bad option, 1 for missing data."""
-    args = build_parser().parse_args(argv)
+    args = build_parser(AdaptConfig if adapting(argv) else TrainConfig).parse_args(argv)
     if args.export_weights is not None:
+        if args.adapt is not None:
+            return _error(f"--export-weights {args.export_weights} exports RUN's weights; --adapt {' '.join(args.adapt)} "
+                          "trains: give one of them")
         return export(args)
-    if args.pool is None and not args.dataset:
+    if args.pool is None and not args.dataset and args.adapt is None:
         return _error("--pool or --dataset is required for training")
+    from ..training.adapt import adapt
     from ..training.train import train
 
     try:
@@ -262,7 +319,11 @@ def main(argv: list[str] | None = None) -> int:
         return _error(str(error))
     if args.init_weights is not None and not args.init_weights.is_file():
         return _error(f"--init-weights {args.init_weights} is not a file")
-    if not args.validation_dataset:
+    if not args.validation_dataset and args.adapt is not None:
+        print("hsm_train: warning: no --validation-dataset: only the held-out pairs' photometric score validates the "
+              "run; a few frames with ground truth (at least --validation-dataset skimage:motorcycle) show what it "
+              "does to accuracy", file=sys.stderr)
+    elif not args.validation_dataset:
         print("hsm_train: warning: no --validation-dataset: synthetic validation cannot see what a recipe does to "
               "real images; add real pairs with ground truth (at least --validation-dataset skimage:motorcycle)",
               file=sys.stderr)
@@ -273,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     if (problem := pool_error(config)) is not None:
         return _error(*problem)
     try:
-        path = train(config)
+        path = adapt(config) if isinstance(config, AdaptConfig) else train(config)
     except ValueError as error:
         return _error(str(error))
     print(f"checkpoint: {path}")

@@ -25,8 +25,23 @@ def chromatic(image: np.ndarray, rng: np.random.Generator, augmentation: Augment
     values = values ** rng.uniform(*augmentation.gamma)
     values = values * rng.uniform(*augmentation.brightness)
     mean = values.mean()
-    values = (values - mean) * rng.uniform(*augmentation.contrast) + mean
-    return np.clip(values * 255.0, 0.0, 255.0)
+    return _contrast(values, mean, rng.uniform(*augmentation.contrast))
+
+
+def shared_chromatic(left: np.ndarray, right: np.ndarray, rng: np.random.Generator, augmentation: Augmentation
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Brightness, gamma and contrast drawn once and applied to both views alike (contrast about
+    their common mean): one pointwise intensity map for both, so a pixel and its match keep equal
+    values, as the photometric loss assumes; float32 in [0, 255]."""
+    gamma, brightness = rng.uniform(*augmentation.gamma), rng.uniform(*augmentation.brightness)
+    left, right = ((view.astype(np.float32) / 255.0) ** gamma * brightness for view in (left, right))
+    mean, contrast = (left.mean() + right.mean()) / 2, rng.uniform(*augmentation.contrast)
+    return _contrast(left, mean, contrast), _contrast(right, mean, contrast)
+
+
+def _contrast(values: np.ndarray, mean: float, contrast: float) -> np.ndarray:
+    """``values`` in [0, 1] scaled by ``contrast`` about ``mean``, back to [0, 255] and clipped."""
+    return np.clip(((values - mean) * contrast + mean) * 255.0, 0.0, 255.0)
 
 
 def sensor_effects(image: np.ndarray, rng: np.random.Generator, augmentation: Augmentation) -> np.ndarray:

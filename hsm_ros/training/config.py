@@ -8,10 +8,13 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..choices import DEFAULT_MAX_DISPARITY
 from ..precision import cpu_has_fast_bf16
+
+if TYPE_CHECKING:
+    from .photometric import SelfSupervisedLoss
 
 #: Training precisions (see :attr:`TrainConfig.precision`).
 PRECISIONS = ("auto", "fp32", "bf16")
@@ -198,3 +201,53 @@ def learning_rate_at(config: TrainConfig, step: int) -> float:
     """The step schedule: the base rate times ``decay`` for every milestone at or below ``step``."""
     passed = sum(1 for milestone in config.learning_rate_milestones if step >= milestone)
     return config.learning_rate * config.learning_rate_decay ** passed
+
+
+@dataclass(kw_only=True)
+class AdaptConfig(TrainConfig):
+    """A self-supervised fine-tune (``hsm_train --adapt``): the unlabeled pairs at ``adapt`` (any
+    path :func:`hsm_ros.datasets.unlabeled_pairs` reads; ground truth is never opened), from
+    ``init_weights`` (None = the shipped weights), towards :class:`~hsm_ros.training.photometric.SelfSupervisedLoss`
+    with these weights and a frozen copy of the starting weights as the distillation teacher.
+    ``validation_split`` of the pairs (at least one per path) is held out and scored
+    photometrically at every validation; ``validation_datasets`` (with ground truth) are scored as
+    in supervised runs. Pools and labelled ``datasets`` are refused; of the augmentations only
+    ``augmentation.chromatic`` applies, drawn once per pair for both views (the photometric model holds)."""
+
+    adapt: tuple[str, ...] = ()
+    photometric_weight: float = 1.0
+    smoothness_weight: float = 1e-3
+    distillation_weight: float = 1.0
+    #: Distillation keeps the teacher's pixels below this entropy (nats) at stage 3.
+    max_entropy: float = 0.25
+    validation_split: float = 0.2
+    iterations: int = 200
+    batch_size: int = 2
+    crops: tuple[Crop, ...] = ((384, 640),)
+    search_ranges: tuple[int, ...] = (DEFAULT_MAX_DISPARITY,)
+    learning_rate: float = 1e-5
+    validate_every: int = 50
+    batch_norm: str = "frozen"
+
+    def _resolve_sources(self) -> None:
+        """Unlabeled paths and nothing labelled to train on, a held-out share in (0, 1) and loss
+        weights :class:`~hsm_ros.training.photometric.SelfSupervisedLoss` accepts."""
+        if not self.adapt:
+            raise ValueError("nothing to adapt on: give at least one path of unlabeled pairs")
+        if self.train_pool is not None or self.datasets:
+            raise ValueError(f"adapting trains on unlabeled pairs only, got a pool {self.train_pool} and datasets "
+                             f"{list(self.datasets)}")
+        if not 0 < self.validation_split < 1:
+            raise ValueError(f"validation_split must be in (0, 1) when adapting (held-out pairs score every "
+                             f"validation), got {self.validation_split}")
+        if self.validation_frames < 1:
+            raise ValueError(f"validation_frames must be >= 1, got {self.validation_frames}")
+        self.loss()
+
+    def loss(self) -> SelfSupervisedLoss:
+        """The :class:`~hsm_ros.training.photometric.SelfSupervisedLoss` of these weights (loads
+        torch; ValueError naming a negative weight or a non-positive ``max_entropy``)."""
+        from .photometric import SelfSupervisedLoss
+
+        return SelfSupervisedLoss(photometric=self.photometric_weight, smoothness=self.smoothness_weight,
+                                  distillation=self.distillation_weight, max_entropy=self.max_entropy)

@@ -7,8 +7,9 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -16,9 +17,9 @@ from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
 from ..checkpoint import IMAGENET
-from ..datasets import Frame
+from ..datasets import Frame, Pair
 from ..datasets.synthetic import driving_scene, layered_scene, stereo_rig
-from .augment import augment_pair
+from .augment import augment_pair, shared_chromatic
 from .config import Augmentation, Crop
 from .loss import valid_mask
 
@@ -114,10 +115,14 @@ def load_frame(path: Path) -> Frame:
                      **{field: float(data[field]) for field in SCALAR_FIELDS if field in data})
 
 
-def store_frames(frames: Iterable[Frame], directory: Path, *, source: str, progress: bool = True) -> list[Path]:
-    """Frames of ``source`` (a dataset path, for the record) saved once to ``directory`` as
-    ``frame_NNNNN.npz`` in their order, so training can draw any frame at any step (a bag is read
-    from start to end only); a complete store of the same source is reused as it is."""
+def store_frames(frames: Iterable[Any], directory: Path, *, source: str, progress: bool = True,
+                 save: Callable[[Path, Any], None] = save_frame,
+                 nothing: str = "no frame with both images and ground truth") -> list[Path]:
+    """Frames of ``source`` (a dataset path, for the record; :class:`Frame` objects saved by
+    :func:`save_frame`, or :class:`Pair` objects by :func:`save_pair`) saved once by ``save`` to
+    ``directory`` as ``frame_NNNNN.npz`` in their order, so training can draw any frame at any
+    step (a bag is read from start to end only); a complete store of the same source is reused as
+    it is. None at all: a ValueError, ``source: nothing``."""
     index = directory / STORE_INDEX
     if index.is_file():
         stored = json.loads(index.read_text())
@@ -127,9 +132,9 @@ def store_frames(frames: Iterable[Frame], directory: Path, *, source: str, progr
     files = []
     for number, frame in enumerate(tqdm(frames, desc=f"reading {source}", unit="frame", disable=not progress)):
         files.append(f"frame_{number:05d}.npz")
-        save_frame(directory / files[-1], frame)
+        save(directory / files[-1], frame)
     if not files:
-        raise ValueError(f"{source}: no frame with both images and ground truth")
+        raise ValueError(f"{source}: {nothing}")
     index.write_text(json.dumps({"source": source, "files": files}, indent=1) + "\n")
     return [directory / name for name in files]
 
@@ -184,6 +189,51 @@ class StereoPool(Dataset):
             f"{self.paths[index]} ({frame.name}): in {CROP_DRAWS} draws of a {crop[1]}x{crop[0]} crop at a "
             f"{search_range} px range at most {100 * best:.2f} % of the pixels had ground truth, below "
             f"--min-known-fraction {self.min_known_fraction:g}; lower it, use larger crops or leave the frame out")
+
+
+def save_pair(path: Path, pair: Pair) -> None:
+    """Write the unlabeled ``pair`` to ``path`` (.npz: ``left``, ``right``, ``name``), atomically."""
+    temporary = path.with_suffix(".tmp.npz")
+    np.savez(temporary, left=pair.left, right=pair.right, name=np.array(pair.name))
+    os.replace(temporary, path)
+
+
+def load_pair(path: Path) -> Pair:
+    """A pair file of :func:`save_pair`."""
+    with np.load(path) as data:
+        return Pair(name=str(data["name"]), left=data["left"], right=data["right"])
+
+
+class PairPool(Dataset):
+    """Random crops of unlabeled pairs on disk (:func:`save_pair`) for self-supervised training,
+    keyed as :class:`StereoPool` is (see :class:`CropBatchSampler`); items are ``(left, right,
+    search range)``, normalised views ``(3, *crop)``. Both views are cut by the same window (a
+    frame smaller than the crop is padded as :func:`~hsm_ros.training.augment.pad_to_crop` pads)
+    and, with ``augmentation.chromatic``, toned by the same brightness, gamma and contrast
+    (:func:`~hsm_ros.training.augment.shared_chromatic`); nothing else changes either view, so
+    a pixel and its match keep equal values (the photometric loss's model). Draws depend on
+    ``(seed, epoch, index)``."""
+
+    def __init__(self, paths: list[Path], *, augmentation: Augmentation, seed: int = 0) -> None:
+        if not paths:
+            raise ValueError("no unlabeled pairs to train on")
+        self.paths = paths
+        self.augmentation = augmentation
+        self.seed = seed
+        self.epoch = 0
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def __getitem__(self, key: tuple[int, Crop, int]) -> tuple[torch.Tensor, torch.Tensor, int]:
+        index, crop, search_range = key
+        pair = load_pair(self.paths[index])
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        unknown = np.full(pair.left.shape[:2], np.nan, np.float32)
+        left, right, _ = augment_pair(pair.left, pair.right, unknown, crop=crop, augmentation=None, rng=rng)
+        if self.augmentation.chromatic:
+            left, right = shared_chromatic(left, right, rng, self.augmentation)
+        return IMAGENET(left), IMAGENET(right), search_range
 
 
 class SourceSampler(Sampler[int]):

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..datasets import Benchmark, DatasetError, Motorcycle, open_dataset
-from .data import load_frame, store_frames
+from ..datasets import Benchmark, DatasetError, Motorcycle, open_dataset, unlabeled_pairs
+from .data import load_frame, save_pair, store_frames
 from .validation import ValidationSet
 
 #: The label of the synthetic pool among the sources.
@@ -84,6 +84,22 @@ def dataset_sources(datasets: tuple[str, ...], weights: tuple[float, ...], *, ou
         check_known(paths, min_known_fraction=min_known_fraction, label=path)
         sources.append(Source(label=path, format=dataset.format, benchmark=dataset.benchmark, weight=weight,
                               paths=tuple(paths), held_out=tuple(stored[n] for n in held_out)))
+    return sources
+
+
+def pair_sources(paths: tuple[str, ...], *, out: Path, validation_split: float, seed: int,
+                 progress: bool = True) -> list[Source]:
+    """One :class:`Source` of unlabeled pairs per path (:func:`~hsm_ros.datasets.unlabeled_pairs`:
+    the views only, ground truth never opened), stored under ``out/frames/aNN`` as
+    :func:`~hsm_ros.training.data.save_pair` files (reused when a run resumes), weight 1 each,
+    ``validation_split`` of each path's pairs (at least one) held out."""
+    sources = []
+    for number, path in enumerate(paths):
+        stored = store_frames(unlabeled_pairs(path), out / FRAMES / f"a{number:02d}", source=str(path),
+                              progress=progress, save=save_pair, nothing="no stereo pair with both views")
+        training, held_out = split_frames(len(stored), fraction=validation_split, seed=seed, label=path)
+        sources.append(Source(label=path, format="unlabeled pairs", benchmark="generic", weight=1.0,
+                              paths=tuple(stored[n] for n in training), held_out=tuple(stored[n] for n in held_out)))
     return sources
 
 

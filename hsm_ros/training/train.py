@@ -25,7 +25,7 @@ from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
 from ..evaluation import visualize
 from ..model import HSMNet
 from .config import Crop, TrainConfig, learning_rate_at
-from .data import CropBatchSampler, SourceSampler, StereoPool
+from .data import CropBatchSampler, PairPool, SourceSampler, StereoPool
 from .loss import multiscale_loss
 from .sources import dataset_sources, pool_source, validation_sets
 from .validation import (
@@ -44,7 +44,7 @@ LAST = "last.pt"
 SNAPSHOTS = "snapshots"
 
 
-def epoch_batches(dataset: StereoPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int,
+def epoch_batches(dataset: StereoPool | PairPool, sampler: torch.utils.data.Sampler[int], *, batch_size: int,
                   crops: tuple[Crop, ...], search_ranges: tuple[int, ...], seed: int, epoch: int) -> DataLoader:
     """One epoch of ``dataset`` in ``sampler``'s order, a crop and a search range drawn per batch."""
     dataset.epoch = epoch
@@ -221,13 +221,17 @@ class Trainer:
         if self.rank != 0:
             self._read_data()
         self.train_paths = [path for source in self.sources for path in source.paths]
-        self.dataset = StereoPool(self.train_paths, augmentation=config.augmentation, seed=config.seed,
-                                  min_known_fraction=config.min_known_fraction,
-                                  exclude_occluded=config.exclude_occluded)
+        self.dataset = self._training_dataset()
         self.sampler = SourceSampler([len(source.paths) for source in self.sources],
                                      [source.weight for source in self.sources], seed=config.seed, rank=self.rank,
                                      world_size=self.world_size, min_draws=config.batch_size * self.world_size)
         self._record_segment()
+
+    def _training_dataset(self) -> StereoPool | PairPool:
+        """What the batches draw from: augmented crops of the training frames (``train_paths``)."""
+        config = self.config
+        return StereoPool(self.train_paths, augmentation=config.augmentation, seed=config.seed,
+                          min_known_fraction=config.min_known_fraction, exclude_occluded=config.exclude_occluded)
 
     def _read_data(self) -> None:
         """The training sources (pool first, then the datasets, their frames stored in the run) and,
@@ -318,17 +322,24 @@ class Trainer:
         return epoch_batches(self.dataset, self.sampler, batch_size=self.config.batch_size, crops=self.config.crops,
                              search_ranges=self.config.search_ranges, seed=self.config.seed, epoch=epoch)
 
-    def _train_step(self, left: torch.Tensor, right: torch.Tensor, target: torch.Tensor, search_range: int,
-                    bar: tqdm) -> float:
-        """One optimiser step; returns the loss."""
+    def _loss(self, predictions: list[torch.Tensor], batch: list[torch.Tensor], search_range: int) -> torch.Tensor:
+        """The loss of the network's ``predictions`` for ``batch`` (the dataset's tensors on the
+        device: left, right, ground truth) at ``search_range``: the multi-scale smooth-L1."""
+        loss, _ = multiscale_loss(predictions, batch[2], max_disparity=search_range)
+        return loss
+
+    def _train_step(self, batch: list[torch.Tensor], bar: tqdm) -> float:
+        """One optimiser step on ``batch`` (the dataset's tensors, the search range last); returns the loss."""
         started = time.monotonic()
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate_at(self.config, self.step)
-        left, right, target = left.to(self.device), right.to(self.device), target.to(self.device)
+        *tensors, ranges = batch
+        search_range = int(ranges[0])
+        tensors = [tensor.to(self.device) for tensor in tensors]
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
                             enabled=self.config.precision == "bf16"):
-            predictions = self.model(left, right, max_disparity=search_range)
-        loss, _ = multiscale_loss(predictions, target, max_disparity=search_range)
+            predictions = self.model(tensors[0], tensors[1], max_disparity=search_range)
+        loss = self._loss(predictions, tensors, search_range)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         # A step whose gradient is not finite is dropped (as AMP's gradient scaler does), and
@@ -346,8 +357,16 @@ class Trainer:
         return value
 
     def _validate(self, bar: tqdm) -> None:
-        """Validation of every set (see :func:`score_stages`), its snapshot-rule score, curves, and
-        a weights-only snapshot per validation (so the best can ship)."""
+        """Validation (:meth:`_score`), its snapshot-rule score, curves, and a weights-only
+        snapshot per validation (so the best can ship)."""
+        if (score := self._score(bar)) is not None:
+            self.history.setdefault("snapshot_scores", []).append((self.step, score))
+            plot_curves(self.history, self.config.out / "curves.png")
+        self.save(self.config.out / SNAPSHOTS / f"step_{self.step:06d}.pt", with_training_state=False)
+
+    def _score(self, bar: tqdm) -> float | None:
+        """Every validation set scored (see :func:`score_stages`) into the history; returns the
+        snapshot rule's score, None where nothing was validated."""
         pool, datasets = None, {}
         for validation in self.validation_sets:
             results = score_stages(self.network, validation, search_ranges=self.config.validation_ranges,
@@ -366,11 +385,7 @@ class Trainer:
                 scores = ", ".join(f"{search_range} px {by_stage['3']['all'][headline]:.2f}"
                                    for search_range, by_stage in entry["results"].items())
                 bar.write(f"step {self.step}: {label}: stage-3 {headline} % {scores}")
-        if pool is not None or datasets:
-            self.history.setdefault("snapshot_scores", []).append(
-                (self.step, snapshot_score(pool=pool, datasets=datasets)))
-            plot_curves(self.history, self.config.out / "curves.png")
-        self.save(self.config.out / SNAPSHOTS / f"step_{self.step:06d}.pt", with_training_state=False)
+        return snapshot_score(pool=pool, datasets=datasets) if pool is not None or datasets else None
 
     def best_snapshot(self) -> dict[str, float] | None:
         """``{"step", "score"}`` of the validation the snapshot rule scores best, or None."""
@@ -391,8 +406,8 @@ class Trainer:
         signalled = False
         with _StopSignals() as signals:
             while self.step < config.iterations and not signalled:
-                for left, right, target, search_range in self._batches(epoch):
-                    loss = self._train_step(left, right, target, int(search_range[0]), bar)
+                for batch in self._batches(epoch):
+                    loss = self._train_step(batch, bar)
                     bar.update(1)
                     bar.set_postfix(loss=f"{loss:.3f}")
                     if self.rank == 0 and (self.step % config.validate_every == 0 or self.step == config.iterations):
