@@ -158,7 +158,8 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     for milestone in milestones:
         for axis in (loss_axis, validation_axis):
             axis.axvline(milestone, color="red", linestyle="--", linewidth=1)
-    validation_axis.legend(fontsize=7)
+    if validation_axis.get_legend_handles_labels()[0]:  # an adapt run without ground truth has no series
+        validation_axis.legend(fontsize=7)
     figure.tight_layout()
     figure.savefig(path, dpi=80)
     pyplot.close(figure)
