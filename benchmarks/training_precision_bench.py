@@ -18,8 +18,7 @@ import time
 
 import torch
 
-from hsm_ros.checkpoint import load_network
-from hsm_ros.matcher import DEFAULT_WEIGHTS
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_network
 from hsm_ros.precision import cpu_flags
 from hsm_ros.training.loss import multiscale_loss
 

@@ -22,8 +22,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-# DEFAULT_WEIGHTS and default_weights_path are the matcher's default; callers find them here too.
-from .checkpoint import DEFAULT_WEIGHTS, Weights, default_weights_path  # noqa: F401
+from .checkpoint import Weights
 from .choices import (
     BACKENDS,
     DEFAULT_BACKEND,

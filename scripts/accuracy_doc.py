@@ -23,8 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from hsm_ros.bench import accuracy
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.bench import main as hsm_bench
-from hsm_ros.matcher import DEFAULT_WEIGHTS
 from hsm_ros.precision import cpu_flags, cpu_model
 
 REPO = Path(__file__).resolve().parents[1]

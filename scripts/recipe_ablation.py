@@ -19,8 +19,7 @@ import sys
 import time
 from pathlib import Path
 
-from hsm_ros.checkpoint import load_training_state
-from hsm_ros.matcher import DEFAULT_WEIGHTS
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_training_state
 from hsm_ros.precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
 
 REPO = Path(__file__).resolve().parents[1]
