@@ -1,0 +1,142 @@
+"""Before/after table of ``hsm_train --adapt`` (self-supervised fine-tuning from the shipped weights).
+
+    .venv/bin/python scripts/adaptation_table.py [--steps 200] [--frames 16] [--real ../shared/real]
+        [--work out/adaptation] [--out benchmarks/results/adaptation.md]
+
+(a) Synthetic shift: an ``hsm_make_bag`` drive (640x384) given a camera look unlike the training
+world (gamma 1.5, the right view 25 % darker than the left, vignetting, blur, noise, JPEG);
+adapted on its first half, scored on the second half with ground truth. (b) Real: adapted on the
+left/right images of the real ETH3D and Middlebury folders (ground truth unused: test-time
+adaptation; ``--validation-split`` holds one pair of each out for the photometric score), scored
+with their ground truth on all their pairs. Motorcycle before/after beside both: the distillation
+towards the shipped weights should keep it within a point. Stages 1-3 at 256 px, every pixel with
+ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hsm_ros.bag.make import make_bag
+from hsm_ros.bench.accuracy import motorcycle, score
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from hsm_ros.cli.train import main as hsm_train
+from hsm_ros.datasets import Frame, open_dataset
+from hsm_ros.matcher import StereoMatcher
+from hsm_ros.precision import machine_report
+from hsm_ros.training.augment import sensor_effects
+from hsm_ros.training.config import Augmentation
+
+REPO = Path(__file__).resolve().parents[1]
+RANGE = 256
+#: The shifted camera: every effect of the camera model on, stronger than training draws them.
+LOOK = Augmentation(white_balance=(0.9, 1.1), blur=(1.0, 1.0, 1.4), vignetting=(1.0, 0.35, 0.45),
+                    noise=(1.0, 5.0, 7.0), jpeg=(1.0, 35.0, 45.0))
+GAMMA, RIGHT_EXPOSURE = 1.5, 0.75
+
+
+def camera_look(image: np.ndarray, rng: np.random.Generator, *, exposure: float) -> np.ndarray:
+    """uint8 RGB through the shifted camera: gamma, ``exposure`` gain, then :data:`LOOK`'s effects."""
+    values = 255.0 * (image.astype(np.float32) / 255.0) ** GAMMA * exposure
+    return np.rint(sensor_effects(values, rng, LOOK)).astype(np.uint8)
+
+
+def write_folder(frames: list[Frame], root: Path, *, ground_truth: bool) -> None:
+    """``root/left``, ``root/right`` PNGs (and ``root/disparity`` .npy with ``ground_truth``)."""
+    for folder in ("left", "right", *(("disparity",) if ground_truth else ())):
+        (root / folder).mkdir(parents=True, exist_ok=True)
+    for frame in frames:
+        for folder, view in (("left", frame.left), ("right", frame.right)):
+            cv2.imwrite(str(root / folder / f"{frame.name}.png"), np.ascontiguousarray(view[:, :, ::-1]))
+        if ground_truth:
+            np.save(root / "disparity" / f"{frame.name}.npy", frame.ground_truth)
+
+
+def shifted_sets(work: Path, *, frames: int) -> tuple[Path, Path]:
+    """The shifted drive's first half as unlabeled pairs and second half with ground truth."""
+    bag = make_bag(work / "drive", frames=frames, width=640, height=384, max_disparity=192, seed=7,
+                   overwrite=True, progress=False)
+    rng = np.random.default_rng(7)
+    shifted = [Frame(name=f"{index:03d}", left=camera_look(frame.left, rng, exposure=1.0),
+                     right=camera_look(frame.right, rng, exposure=RIGHT_EXPOSURE), ground_truth=frame.ground_truth)
+               for index, frame in enumerate(open_dataset(bag).frames())]
+    half = len(shifted) // 2
+    write_folder(shifted[:half], work / "shift_adapt", ground_truth=False)
+    write_folder(shifted[half:], work / "shift_test", ground_truth=True)
+    return work / "shift_adapt", work / "shift_test"
+
+
+def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path) -> float:
+    """``hsm_train --adapt`` for ``steps`` from the shipped weights, exported to ``weights``;
+    returns the seconds per step."""
+    arguments = ["--out", str(run), "--adapt", *map(str, paths), "--iterations", str(steps),
+                 "--validate-every", str(steps), "--validation-ranges", str(RANGE)]
+    if hsm_train(arguments) != 0 or hsm_train(["--out", str(run), "--export-weights", str(weights)]) != 0:
+        raise SystemExit(f"hsm_train failed for {run}")
+    metadata = load_checkpoint(weights)[1]
+    return metadata["training_seconds"] / metadata["iterations"]
+
+
+def stage_scores(weights: Path, frames: list[Frame], *, benchmark: str) -> dict[str, dict[str, float]]:
+    """Stages 1-3 of ``weights`` at :data:`RANGE` px over ``frames``."""
+    return score(frames, StereoMatcher(weights=weights, max_disparity=RANGE), benchmark=benchmark, sgbm=False)
+
+
+def table_rows(label: str, frames: list[Frame], *, benchmark: str, metrics: tuple[str, ...],
+               after: Path) -> list[str]:
+    """One row per stage and metric: the shipped weights and ``after``."""
+    before, adapted = (stage_scores(weights, frames, benchmark=benchmark) for weights in (DEFAULT_WEIGHTS, after))
+    return [f"| {label} | {stage} | {metric.replace('bad', 'bad-')} | {before[stage][metric]:.2f} | "
+            f"{adapted[stage][metric]:.2f} |" for stage in ("stage 1", "stage 2", "stage 3") for metric in metrics]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=200, help="adapt steps per stage (default 200)")
+    parser.add_argument("--frames", type=int, default=16, help="frames of the shifted drive, half adapted on")
+    parser.add_argument("--real", type=Path, default=REPO.parent / "shared" / "real")
+    parser.add_argument("--work", type=Path, default=REPO / "out" / "adaptation")
+    parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "adaptation.md")
+    args = parser.parse_args()
+    real = [args.real / name for name in ("eth3d", "middlebury")]
+    if args.steps < 1 or args.frames < 4 or not all(folder.is_dir() for folder in real):
+        parser.error(f"need --steps >= 1, --frames >= 4 and --real holding eth3d/ and middlebury/, got {args.steps}, "
+                     f"{args.frames}, {args.real}")
+    started = time.monotonic()
+    adapt_folder, test_folder = shifted_sets(args.work, frames=args.frames)
+    shift_weights, real_weights = args.work / "shift.pt", args.work / "real.pt"
+    step_s = {"shift": adapt(args.work / "run_shift", [adapt_folder], steps=args.steps, weights=shift_weights),
+              "real": adapt(args.work / "run_real", real, steps=args.steps, weights=real_weights)}
+    yardstick = [motorcycle()]
+    rows = [*table_rows("synthetic shift, held-out half", list(open_dataset(test_folder).frames()),
+                        benchmark="generic", metrics=("bad4",), after=shift_weights),
+            *table_rows("motorcycle (shift run)", yardstick, benchmark="middlebury", metrics=("bad4",),
+                        after=shift_weights)]
+    for folder, metrics in zip(real, (("bad2", "bad4"), ("bad4",))):
+        rows += table_rows(f"{folder.name} (test-time)", list(open_dataset(folder).frames()), benchmark="generic",
+                           metrics=metrics, after=real_weights)
+    rows += table_rows("motorcycle (real run)", yardstick, benchmark="middlebury", metrics=("bad4",),
+                       after=real_weights)
+    machine = machine_report()
+    lines = ["# Self-supervised adaptation (hsm_train --adapt) before and after", "",
+             f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}` "
+             f"({(time.monotonic() - started) / 60:.1f} min on {machine['processor']}, {machine['cpus']} CPUs, "
+             f"flags {' '.join(machine['cpu_flags']) or 'none notable'}, {machine['platform']}). "
+             f"{args.steps} steps of `hsm_train --adapt` from the shipped weights per run with its defaults (batch "
+             f"2, 640x384 crops, {RANGE} px, lr 1e-5, batch norm frozen); {step_s['shift']:.1f} s a step (shift "
+             f"run), {step_s['real']:.1f} s (real run). Scores at {RANGE} px, every pixel with ground truth, %; "
+             "one seed.", "",
+             "| set | stage | metric | shipped | adapted |", "|---|---|---|---|---|", *rows]
+    args.out.write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
