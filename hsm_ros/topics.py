@@ -4,6 +4,8 @@ absolute names our bags record them under. No ROS here: names only; the QoS prof
 
 from __future__ import annotations
 
+from typing import Literal
+
 #: ``<image topic>/compressed`` carries image_transport's compressed stream of ``<image topic>``.
 COMPRESSED_SUFFIX = "compressed"
 #: The stereo inputs, stereo_image_proc's names.
@@ -12,7 +14,8 @@ RIGHT_IMAGE = "right/image_rect"
 LEFT_INFO = "left/camera_info"
 RIGHT_INFO = "right/camera_info"
 #: Each side's (image, camera_info) topic.
-SIDES = {"left": (LEFT_IMAGE, LEFT_INFO), "right": (RIGHT_IMAGE, RIGHT_INFO)}
+SIDES: dict[Literal["left", "right"], tuple[str, str]] = {"left": (LEFT_IMAGE, LEFT_INFO),
+                                                       "right": (RIGHT_IMAGE, RIGHT_INFO)}
 #: The raw images and camera infos, in the order a camera driver publishes a frame's.
 INPUTS = (LEFT_IMAGE, RIGHT_IMAGE, LEFT_INFO, RIGHT_INFO)
 #: Ground truth in our bags: a DisparityImage with the node's output semantics.
