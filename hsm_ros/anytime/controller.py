@@ -132,7 +132,7 @@ class AnytimeController:
                                 max_stage=max_stage)
             scale = plan.scale
         frame = _Frame(stages, workload, deadline_s, max_stage, publisher, planner, cancelled)
-        given_up = []
+        given_up: list[Plan] = []
         while True:
             run = AnytimeRun(stages(scale, max_stage), estimator=self.estimator, workload=workload(scale),
                              deadline_s=deadline_s, last_stage=max_stage,

@@ -115,19 +115,20 @@ class StageCostEstimator:
         workload is never predicted cheaper than ``highest`` times the measured larger one, since
         fixed overheads do not shrink with the arithmetic. None without ``work``, for a stage
         whose arithmetic is unknown, or where nothing of its rate class was measured."""
-        target = None if self.work is None else self.work(workload, stage)
-        if target is None:
+        work = self.work
+        target = None if work is None else work(workload, stage)
+        if work is None or target is None:
             return None
         kind, amount = target
         if not amount > 0:
             raise ValueError(f"work must be positive, got {amount} for stage {stage} at {workload!r}")
         sources = []
-        previous = self.work(workload, stage - 1) if stage > 1 else None
+        previous = work(workload, stage - 1) if stage > 1 else None
         duration = previous_s if previous_s is not None else self._latest.get((workload, stage - 1))
         if previous is not None and duration is not None:
             sources.append((duration, previous[1]))
-        measured = [(duration, work[1]) for (other, each), duration in self._latest.items() if each == stage
-                    for work in (self.work(other, each),) if work is not None and work[0] == kind]
+        measured = [(duration, known[1]) for (other, each), duration in self._latest.items() if each == stage
+                    for known in (work(other, each),) if known is not None and known[0] == kind]
         if measured:
             sources.append(min(measured, key=lambda source: abs(math.log(amount / source[1]))))
         if not sources:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from .estimator import FINISH, Clock, StageCostEstimator
 from .settings import AnytimeSettings
 
+
 @dataclass(frozen=True)
 class Plan:
     """One frame's choice: input ``scale`` and the ``last_stage`` predicted to fit there (the node
@@ -204,9 +205,9 @@ class ScaleStagePlanner:
         costs = {(scale, stage): cost for scale in self.scales
                  for stage, cost in enumerate(predictions[scale], start=1) if (scale, stage) in candidates}
         margin = estimator.margin()
-        fitting = [pair for pair, cost in costs.items() if cost is not None and cost + margin <= budget_s]
-        risks = {pair: 0.0 if self.miss_error is None else self.miss_risk(costs[pair], budget_s, scale=pair[0])
-                 for pair in fitting}
+        fitting = {pair: cost for pair, cost in costs.items() if cost is not None and cost + margin <= budget_s}
+        risks = {pair: 0.0 if self.miss_error is None else self.miss_risk(cost, budget_s, scale=pair[0])
+                 for pair, cost in fitting.items()}
         if fitting:
             chosen = min(fitting, key=lambda pair: (self._with_risk(candidates[pair], risks[pair]), costs[pair]))
         else:
@@ -281,8 +282,8 @@ def idle_measurement(estimator: StageCostEstimator, *, workload: Callable[[float
     (scale, stage) is measured until the estimator keeps it (its first call is not kept), then
     never again here."""
     scales = sorted(scales)
-    finish = {scale: estimator.plausible(workload(scale), FINISH) for scale in scales}
-    finish = {scale: 0.0 if known is None else known[1] for scale, known in finish.items()}
+    finish_bounds = {scale: estimator.plausible(workload(scale), FINISH) for scale in scales}
+    finish = {scale: 0.0 if known is None else known[1] for scale, known in finish_bounds.items()}
     answers = [known[1] + finish[scale] for scale in scales
                for known in (estimator.plausible(workload(scale), 1),) if known is not None]
     if not answers:
@@ -295,8 +296,9 @@ def idle_measurement(estimator: StageCostEstimator, *, workload: Callable[[float
                            if estimator.last_known(workload(scale), stage) is None), None)
         if unmeasured is None:
             continue
-        bounds = [estimator.plausible(workload(scale), stage) for stage in range(1, unmeasured + 1)]
-        if any(known is None for known in bounds):
+        plausible = [estimator.plausible(workload(scale), stage) for stage in range(1, unmeasured + 1)]
+        bounds = [known for known in plausible if known is not None]
+        if len(bounds) < len(plausible):
             continue
         if (sum(lowest for lowest, _ in bounds) + finish[scale] <= budget_s
                 and all(highest <= slot_s for _, highest in bounds)):

@@ -10,7 +10,8 @@ from .estimator import FINISH, Clock, StageCostEstimator
 
 
 class StageResultLike(Protocol):
-    stage: int
+    @property
+    def stage(self) -> int: ...  # read-only: frozen dataclasses (MatchResult) satisfy it
 
 
 Result = TypeVar("Result", bound=StageResultLike)
