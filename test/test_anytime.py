@@ -11,8 +11,18 @@ from pathlib import Path
 import pytest
 from anytime_harness import FakeClock, Publisher, Stage
 
-from hsm_ros.anytime import (LATE_ERRORS, LATE_SHARE_ERROR, AccuracyTable, AnytimeController, AnytimeSettings,
-                             IdleMeasurement, StageCostEstimator, auto_scale, frame_deadline_s, table_path)
+from hsm_ros.anytime import (
+    LATE_ERRORS,
+    LATE_SHARE_ERROR,
+    AccuracyTable,
+    AnytimeController,
+    AnytimeSettings,
+    IdleMeasurement,
+    StageCostEstimator,
+    auto_scale,
+    frame_deadline_s,
+    table_path,
+)
 from hsm_ros.anytime.calibration import file_sha256, find_table
 
 #: Per input scale, each stage's duration (s): F1 alone is 160 ms, H3 90 ms, Q3 30 ms.

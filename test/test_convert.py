@@ -12,15 +12,15 @@ from std_msgs.msg import Header
 
 from hsm_ros.matcher import MatchResult
 from hsm_ros.ros.convert import (
-    array_to_image,
     InputError,
     StereoGeometry,
+    array_to_image,
     camera_info_warnings,
     depth,
+    disparity_array,
     disparity_message,
     float_image,
     image_to_array,
-    disparity_array,
     invalid_disparity,
     stereo_geometry,
 )

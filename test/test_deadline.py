@@ -8,8 +8,16 @@ from dataclasses import replace
 import pytest
 from anytime_harness import FakeClock, Publisher, Stage
 
-from hsm_ros.anytime import (FINISH, AnytimeController, AnytimeRun, AnytimeSettings, IdleMeasurement, ScaleStagePlanner,
-                             StageCostEstimator, idle_measurement)
+from hsm_ros.anytime import (
+    FINISH,
+    AnytimeController,
+    AnytimeRun,
+    AnytimeSettings,
+    IdleMeasurement,
+    ScaleStagePlanner,
+    StageCostEstimator,
+    idle_measurement,
+)
 
 
 def stub_stages(clock: FakeClock, durations: dict[int, float], started: list[int]):
@@ -473,7 +481,8 @@ def _learn_between_frames(estimator, clock, budget_s, durations=SCALE_DURATIONS)
     while (measurement := controller.idle_measurement(workload=workload, scales=durations, budget_s=budget_s,
                                                       max_stage=3)) is not None:
         started: list[int] = []
-        controller.measure(lambda scale, last: stub_stages(clock, durations[scale], started), workload=workload,
+        controller.measure(lambda scale, last, started=started: stub_stages(clock, durations[scale], started),
+                           workload=workload,
                            measurement=measurement, max_stage=3)
         assert all(durations[measurement.scale][stage] <= measurement.slot_s for stage in started)
         measured.append((measurement.scale, started))

@@ -167,7 +167,8 @@ def test_bursts_drop_stale_pairs_and_queue_nothing(session):
     for frame in range(20):
         received = statistics.frames_received
         client.publish_pair(left, right, stamp_ns=(frame + 1) * 10_000_000)
-        _poll(lambda: statistics.frames_received > received, timeout_s=0.5)  # best effort may lose a pair
+        # best effort may lose a pair
+        _poll(lambda received=received: statistics.frames_received > received, timeout_s=0.5)
     newest = lambda: client.messages("disparity")[-1:] and client.messages("disparity")[-1].header.stamp  # noqa: E731
     _wait_until(lambda: newest() and newest().nanosec == 200_000_000, f"the newest pair won no answer: {statistics}")
     _wait_until(lambda: statistics.frames_processed + statistics.frames_dropped_stale == statistics.frames_received

@@ -8,8 +8,15 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hsm_ros.ros.parameters import (NETWORK_PARAMETERS, PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings,
-                                    parameters_yaml, unknown_parameter)
+from hsm_ros.ros.parameters import (
+    NETWORK_PARAMETERS,
+    PARAMETERS,
+    SEARCH_PARAMETERS,
+    SPECS,
+    NodeSettings,
+    parameters_yaml,
+    unknown_parameter,
+)
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "hsm.yaml"
 

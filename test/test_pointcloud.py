@@ -11,9 +11,9 @@ from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, camera_infos
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
+from hsm_ros.datasets.synthetic import drive
 from hsm_ros.ros.convert import InputError, stamped_header, stereo_camera_infos
 from hsm_ros.ros.pointcloud import point_cloud, point_cloud_array, reprojection_matrix
-from hsm_ros.datasets.synthetic import drive
 
 WIDTH, HEIGHT = 160, 96
 

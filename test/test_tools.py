@@ -16,10 +16,10 @@ from pathlib import Path
 import cv2
 import pytest
 import rclpy
+from conftest import textured_pair
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
-from conftest import textured_pair
 from hsm_ros.ros.client import RosSession
 
 REPO = Path(__file__).resolve().parents[1]
