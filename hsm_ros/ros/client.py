@@ -3,6 +3,7 @@ the background, and a client that publishes stereo frames and records what the n
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 import shutil
@@ -93,8 +94,7 @@ class StereoClient:
         self.received: dict[str, list[tuple[Any, float]]] = defaultdict(list)
         self.lock = threading.Lock()
         self.subscriptions = {
-            topic: self.node.create_subscription(kind, topic, lambda message, t=topic: self._record(t, message),
-                                                 player_qos())
+            topic: self.node.create_subscription(kind, topic, functools.partial(self._record, topic), player_qos())
             for topic, kind in outputs.items()
         }
         session.add(self.node)

@@ -14,8 +14,18 @@ from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
 from ..messages.convert import (
-    ENCODINGS, FOCAL_TOLERANCE, ROW_TOLERANCE_PX, InputError, StereoGeometry, camera_info_warnings, depth,
-    disparity_array, header_stamp_ns, image_to_array, invalid_disparity, stereo_geometry,
+    ENCODINGS,
+    FOCAL_TOLERANCE,
+    ROW_TOLERANCE_PX,
+    InputError,
+    StereoGeometry,
+    camera_info_warnings,
+    depth,
+    disparity_array,
+    header_stamp_ns,
+    image_to_array,
+    invalid_disparity,
+    stereo_geometry,
 )
 from ..messages.factory import MessageFactory
 
@@ -23,7 +33,7 @@ from ..messages.factory import MessageFactory
 def _byte_array(data: np.ndarray) -> array.array:
     """A flat uint8 array as rclpy's uint8[] storage, in one copy (numpy would go element by element)."""
     buffer = array.array("B")
-    buffer.frombytes(memoryview(data))
+    buffer.frombytes(data.data)
     return buffer
 
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
 from ..checkpoint import Weights
+from ..choices import ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .parameters import NodeSettings
 
@@ -30,7 +31,7 @@ class Matcher(Protocol):
     def weights(self) -> CalibratedWeights:
         """The weights the network runs with: ``scale_policy: auto`` reads their accuracy table."""
 
-    def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: str,
+    def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: ChannelOrder,
                max_stage: int) -> Iterator[MatchResult]: ...
 
     def describe_search(self) -> str: ...

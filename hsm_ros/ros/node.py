@@ -12,6 +12,7 @@ warm up, activate = subscribe and publish, deactivate, cleanup, shutdown).
 
 from __future__ import annotations
 
+import functools
 import gc
 import math
 import sys
@@ -169,7 +170,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
                                           (CameraInfo, info_topic, self._on_info)):
                 # A profile each: rclpy applies a topic's qos_overrides to the profile object in place.
                 subscriptions.append((topic, self.create_subscription(
-                    kind, topic, lambda message, s=side, c=callback: c(s, message), input_qos(settings.queue_size),
+                    kind, topic, functools.partial(callback, side), input_qos(settings.queue_size),
                     qos_overriding_options=options)))
         with self._lock:
             self._outputs, self._input_subscriptions, self._active = outputs, subscriptions, True
@@ -461,7 +462,7 @@ class HsmLifecycleNode(HsmBehaviour, LifecycleNode):
         super().destroy_node()
 
 
-def _run(node_class: type[HsmBehaviour], program: str, args: list[str] | None) -> int:
+def _run(node_class: Callable[[], HsmBehaviour], program: str, args: list[str] | None) -> int:
     use_large_data_transport()
     # rclpy's own SIGINT handler shuts the context down under the worker's feet (its next publish
     # fails); the KeyboardInterrupt that hsm_ros.cli.signals raises on SIGINT and SIGTERM instead

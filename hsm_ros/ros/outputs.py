@@ -22,9 +22,9 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
+from ..evaluation.visualize import colorize_disparity
 from ..matcher import MatchResult
 from ..model import STAGES
-from ..evaluation.visualize import colorize_disparity
 from .convert import StereoGeometry, array_to_image, depth, disparity_message, float_image
 from .parameters import NodeSettings
 from .pointcloud import point_cloud

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TypeAlias
 
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
@@ -13,7 +14,7 @@ from .diagnostics import Statistics
 from .parameters import NodeSettings
 from .sync import Side, StereoSynchronizer
 
-InputImage = Image | CompressedImage
+InputImage: TypeAlias = Image | CompressedImage
 
 
 @dataclass

@@ -11,8 +11,15 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ..choices import (BACKENDS, DEFAULT_BACKEND, DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY,
-                       DEFAULT_PRECISION, DEFAULT_SCALE)
+from ..choices import (
+    BACKENDS,
+    DEFAULT_BACKEND,
+    DEFAULT_CONFIDENCE_THRESHOLD,
+    DEFAULT_DEVICE,
+    DEFAULT_MAX_DISPARITY,
+    DEFAULT_PRECISION,
+    DEFAULT_SCALE,
+)
 from ..precision import PRECISIONS
 from ..sizes import parse_size
 
