@@ -60,13 +60,17 @@ def strip_scores(frame: Frame, matcher: StereoMatcher, *, heights: Sequence[int]
         raise ValueError(f"strip heights must lie in [1, {image_height}] (the image's height), got {bad}")
     report = {}
     for height in heights:
-        strips = [dataclasses.replace(frame, name=f"{frame.name} rows {top}-{top + height}",
-                                      **{key: np.ascontiguousarray(getattr(frame, key)[top:top + height])
-                                         for key in ("left", "right", "ground_truth", "nonoccluded", "foreground")
-                                         if getattr(frame, key) is not None})
-                  for top in sorted({0, image_height - height})]
+        strips = [_strip(frame, top, height) for top in sorted({0, image_height - height})]
         report[str(height)] = score(strips, matcher, benchmark=benchmark)
     return report
+
+
+def _strip(frame: Frame, top: int, height: int) -> Frame:
+    """Rows ``top`` to ``top + height`` of ``frame``: its views, ground truth and masks."""
+    rows: dict[str, Any] = {key: np.ascontiguousarray(getattr(frame, key)[top:top + height])
+                            for key in ("left", "right", "ground_truth", "nonoccluded", "foreground")
+                            if getattr(frame, key) is not None}
+    return dataclasses.replace(frame, name=f"{frame.name} rows {top}-{top + height}", **rows)
 
 
 def run(weights: Weights, *, pool: Path | None, frames: int, strip_heights: Sequence[int] = ()) -> dict[str, Any]:
@@ -250,7 +254,8 @@ def matrix_targets(report: dict[str, Any]) -> list[tuple[str, bool | None, str]]
     ranges = [str(value) for value in report["search_ranges"]]
     caps = {"driving": 6.0, "middlebury": 10.0}
     misses: dict[str, list[str]] = {key: [] for key in ("cap", "row", "motorcycle128", "sgbm", "large")}
-    for row in report["rows"]:
+    rows: list[dict[str, Any]] = report["rows"]
+    for row in rows:
         kind = row.get("kind", "driving")
         if kind not in caps:
             continue

@@ -68,7 +68,9 @@ def sensor_effects(image: np.ndarray, rng: np.random.Generator, augmentation: Au
     if rng.uniform() < chance:
         quality = int(rng.integers(round(low), round(high) + 1))
         _, encoded = cv2.imencode(".jpg", np.rint(values).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, quality])
-        values = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED).astype(np.float32)
+        decoded = cv2.imdecode(encoded, cv2.IMREAD_UNCHANGED)
+        assert decoded is not None  # what imencode has just written decodes
+        values = decoded.astype(np.float32)
     return values.astype(np.float32)
 
 
@@ -76,7 +78,7 @@ def rigid_jitter(image: np.ndarray, rng: np.random.Generator, augmentation: Augm
     """A small rotation about the centre and a translation (both axes): imperfect rectification."""
     height, width = image.shape[:2]
     angle = rng.uniform(-augmentation.max_rotation_deg, augmentation.max_rotation_deg)
-    matrix = cv2.getRotationMatrix2D(((width - 1) / 2, (height - 1) / 2), angle, 1.0)
+    matrix = np.asarray(cv2.getRotationMatrix2D(((width - 1) / 2, (height - 1) / 2), angle, 1.0), dtype=np.float64)
     matrix[:, 2] += rng.uniform(-augmentation.max_shift_px, augmentation.max_shift_px, 2)
     return cv2.warpAffine(image, matrix, (width, height), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 

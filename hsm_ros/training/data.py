@@ -102,17 +102,17 @@ def save_frame(path: Path, frame: Frame) -> None:
     arrays.update({field: np.array(getattr(frame, field)) for field in SCALAR_FIELDS
                    if getattr(frame, field) is not None})
     temporary = path.with_suffix(".tmp.npz")
-    np.savez(temporary, **arrays)
+    np.savez(temporary, **arrays)  # type: ignore[arg-type]  # numpy's stub: **kwds might bind allow_pickle
     os.replace(temporary, path)
 
 
 def load_frame(path: Path) -> Frame:
     """A frame file of :func:`save_frame` or a rendered pool's pair (named by its file stem)."""
     with np.load(path) as data:
+        optional: dict[str, Any] = {mask: data[mask] for mask in ("nonoccluded", "foreground") if mask in data}
+        optional.update({field: float(data[field]) for field in SCALAR_FIELDS if field in data})
         return Frame(name=str(data["name"]) if "name" in data else path.stem, left=data["left"], right=data["right"],
-                     ground_truth=data["disparity"].astype(np.float32),
-                     **{mask: data[mask] for mask in ("nonoccluded", "foreground") if mask in data},
-                     **{field: float(data[field]) for field in SCALAR_FIELDS if field in data})
+                     ground_truth=data["disparity"].astype(np.float32), **optional)
 
 
 def store_frames(frames: Iterable[Any], directory: Path, *, source: str, progress: bool = True,
@@ -178,9 +178,9 @@ class StereoPool(Dataset):
         best = 0.0
         for draw in range(CROP_DRAWS):
             rng = np.random.default_rng([self.seed, self.epoch, index] + ([draw] if draw else []))
-            left, right, target = augment_pair(frame.left, frame.right, disparity, crop=crop,
-                                               augmentation=self.augmentation, rng=rng, search_range=search_range)
-            target = torch.from_numpy(target)
+            left, right, target_array = augment_pair(frame.left, frame.right, disparity, crop=crop,
+                                                     augmentation=self.augmentation, rng=rng, search_range=search_range)
+            target = torch.from_numpy(target_array)
             known = float(valid_mask(target, max_disparity=search_range).float().mean())
             if known >= self.min_known_fraction:
                 return IMAGENET(left), IMAGENET(right), target, search_range
@@ -281,7 +281,8 @@ class SourceSampler(Sampler[int]):
         offsets = np.cumsum([0, *self.sizes[:-1]])
         chosen = []
         for offset, size, count in zip(offsets, self.sizes, self.draws()):
-            cycles = np.concatenate([rng.permutation(size) for _ in range(-(-count // size))]) if count else []
+            cycles: np.ndarray | list[int] = (
+                np.concatenate([rng.permutation(size) for _ in range(-(-count // size))]) if count else [])
             chosen.append(offset + np.asarray(cycles[:count], dtype=np.int64))
         order = rng.permutation(np.concatenate(chosen))
         yield from (int(index) for index in order[self.rank::self.world_size][: len(self)])

@@ -25,8 +25,10 @@ def multiscale_loss(predictions: list[torch.Tensor], target: torch.Tensor, *, ma
         raise ValueError(f"expected {len(SCALE_WEIGHTS)} predictions, got {len(predictions)}")
     mask = valid_mask(target, max_disparity=max_disparity)
     if not mask.any():
-        zero = sum(prediction.sum() for prediction in predictions) * 0.0
+        sums = [prediction.sum() for prediction in predictions]
+        zero = sum(sums[1:], sums[0]) * 0.0  # a tensor start: sum()'s own start is the int 0
         return zero, [0.0] * len(predictions)
     terms = [F.smooth_l1_loss(prediction[mask], target[mask]) for prediction in predictions]
-    loss = sum(weight * term for weight, term in zip(SCALE_WEIGHTS, terms))
+    weighted = [weight * term for weight, term in zip(SCALE_WEIGHTS, terms)]
+    loss = sum(weighted[1:], weighted[0])  # a tensor start: sum()'s own start is the int 0
     return loss, [float(term.detach()) for term in terms]

@@ -368,7 +368,8 @@ class Trainer:
     def _score(self, bar: tqdm) -> float | None:
         """Every validation set scored (see :func:`score_stages`) into the history; returns the
         snapshot rule's score, None where nothing was validated."""
-        pool, datasets = None, {}
+        pool = None
+        datasets: dict[str, dict[str, Any]] = {}
         for validation in self.validation_sets:
             results = score_stages(self.network, validation, search_ranges=self.config.validation_ranges,
                                    device=self.device)

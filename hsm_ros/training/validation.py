@@ -55,7 +55,9 @@ def score_stages(network: HSMNet, validation: ValidationSet, *, search_ranges: t
             inside = frame.ground_truth < search_range if validation.within_range else None
             regions = {"all": inside}
             if with_masks:
-                regions["nonocc"] = frame.nonoccluded if inside is None else frame.nonoccluded & inside
+                nonoccluded = frame.nonoccluded
+                assert nonoccluded is not None  # with_masks: every frame has its mask
+                regions["nonocc"] = nonoccluded if inside is None else nonoccluded & inside
             for method, disparity, _ in predictions(frame.left, frame.right, matcher=matcher, sgbm=False):
                 stage = method.removeprefix("stage ")
                 for region, mask in regions.items():
