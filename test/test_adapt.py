@@ -46,7 +46,7 @@ def folder(tmp_path) -> Path:
     return root
 
 
-def test_a_short_adapt_run_checkpoints_resumes_and_exports_weights_the_matcher_loads(folder, tmp_path):
+def test_a_short_adapt_run_checkpoints_resumes_and_exports_weights_the_matcher_loads(folder, tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["--out", str(run), "--adapt", str(folder), *TINY]) == 0
     state = load_training_state(run / "last.pt")
@@ -60,6 +60,11 @@ def test_a_short_adapt_run_checkpoints_resumes_and_exports_weights_the_matcher_l
     assert state["step"] == 3 and [segment["from_step"] for segment in state["history"]["segments"]] == [0, 2]
     _, metadata = load_checkpoint(run / "last.pt")
     assert metadata["batch_norm"] == "frozen" and metadata["adaptation"]["held_out_pairs"] == 1
+    # A supervised run into the same directory is refused, naming what the directory holds.
+    capsys.readouterr()
+    assert main(["--out", str(run), "--dataset", str(folder), *TINY, "--iterations", "4"]) == 2
+    assert "holds a self-supervised run, not a supervised one" in capsys.readouterr().err
+    assert load_training_state(run / "last.pt")["step"] == 3
     assert main(["--out", str(run), "--export-weights", str(tmp_path / "adapted.pt")]) == 0
     left, right = textured_pair(128, 192, shift=4)
     *_, final = StereoMatcher(weights=tmp_path / "adapted.pt", max_disparity=128).stages(left, right)

@@ -23,10 +23,9 @@ from .config import AdaptConfig
 from .data import PairPool, StereoPool, load_pair
 from .photometric import photometric_loss, teacher_answer, to_unit_range
 from .sources import pair_sources, validation_sets
-from .train import Trainer
+from .train import PHOTOMETRIC_VALIDATION, Trainer
 
 #: The history's record of each validation's photometric score, ``(step, {range: score})``.
-PHOTOMETRIC_VALIDATION = "photometric_validation"
 PHOTOMETRIC_SNAPSHOT_RULE = ("without validation datasets: the lowest photometric score of the held-out unlabeled "
                              "pairs (stage 3, mean SSIM + L1 error of the right view warped onto the left) averaged "
                              "over the validation ranges")
@@ -60,6 +59,7 @@ class Adapter(Trainer):
     their ground truth; the snapshot rule follows the latter where there are any, else the former."""
 
     config: AdaptConfig
+    kind = "self-supervised"
 
     def __init__(self, config: AdaptConfig, *, progress: bool = True) -> None:
         if config.init_weights is None:
@@ -73,12 +73,8 @@ class Adapter(Trainer):
             self.teacher.use_channels_last()
 
     def _start(self) -> None:
-        """As :meth:`Trainer._start`; a run directory holding a supervised run is refused."""
-        resuming = self.last.exists()
+        """As :meth:`Trainer._start`, with the photometric validation's history."""
         super()._start()
-        if resuming and PHOTOMETRIC_VALIDATION not in self.history:
-            raise ValueError(f"{self.last} holds a supervised run (no {PHOTOMETRIC_VALIDATION} in its history); "
-                             "adapt into another --out")
         self.history.setdefault(PHOTOMETRIC_VALIDATION, [])
 
     def _read_data(self) -> None:

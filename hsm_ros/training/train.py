@@ -11,7 +11,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -40,6 +40,8 @@ from .validation import (
 )
 
 LAST = "last.pt"
+#: The history entry of a self-supervised run (``hsm_train --adapt``): its photometric validation scores.
+PHOTOMETRIC_VALIDATION = "photometric_validation"
 #: Sub-directory of the run with a weights-only checkpoint per validation.
 SNAPSHOTS = "snapshots"
 
@@ -192,6 +194,9 @@ class Trainer:
     and checkpointing on the way. Stopping by a signal finishes the step and saves: nothing is lost.
     """
 
+    #: What the run's loss learns from; a resumed run must be of the same kind.
+    kind: ClassVar[str] = "supervised"
+
     def __init__(self, config: TrainConfig, *, progress: bool = True) -> None:
         self.config = config
         self.progress = progress
@@ -255,10 +260,15 @@ class Trainer:
 
     def _start(self) -> None:
         """Resume the run, or begin a new one from ``init_weights`` (a fine-tune: its own step
-        count from 0, Adam's moments afresh, the weights' own history kept in the metadata)."""
+        count from 0, Adam's moments afresh, the weights' own history kept in the metadata). A
+        run directory holding the other kind of run (:attr:`kind`) is refused."""
         config = self.config
         if self.last.exists():
             state_dict, _, training_state = load_resumable(self.last)
+            recorded = "self-supervised" if PHOTOMETRIC_VALIDATION in training_state["history"] else "supervised"
+            if recorded != self.kind:
+                raise ValueError(f"{self.last} holds a {recorded} run, not a {self.kind} one: "
+                                 "give this run another --out")
             self.network.load_state_dict(state_dict)
             self.optimizer.load_state_dict(training_state["optimizer"])
             self.step, self.history, self.seconds = (training_state["step"], training_state["history"],
