@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import statistics
 import subprocess
 import sys
@@ -140,11 +139,11 @@ def main() -> None:
         else:
             print(json.dumps(measure(width, height, args.frames)))
         return
-    from hsm_ros.precision import cpu_model
+    from hsm_ros.precision import machine_text
 
     print(f"One DisparityImage from publish() to a subscriber in another process (Fast DDS, reliable, keep last 1; "
           f"hsm_ros's large-data profile), stamped on CLOCK_MONOTONIC; medians of {args.frames} messages; "
-          f"{cpu_model() or platform.machine()}, {platform.platform()}\n")
+          f"{machine_text()}\n")
     print("| size | publish() ms | stamp to acknowledged ms | stamp to subscriber callback ms | acknowledged / callback "
           "| other thread's pace during the wait |")
     print("|---|---|---|---|---|---|")

@@ -36,7 +36,7 @@ def main() -> None:
 
     from hsm_ros.datasets.synthetic import textured_pair
     from hsm_ros.matcher import StereoMatcher
-    from hsm_ros.precision import cpu_model
+    from hsm_ros.precision import machine_text
     from hsm_ros.ros.node import freeze_heap
     from hsm_ros.sizes import parse_size
 
@@ -49,8 +49,8 @@ def main() -> None:
     freeze_heap()
     rows.append(("after freeze_heap()", len(gc.get_objects()), _pauses_ms(options.repeats)))
     print(f"Full garbage collection in a process with hsm_node's imports and the shipped network after one "
-          f"{width}x{height} frame: {cpu_model() or platform.machine()}, Python {platform.python_version()}, "
-          f"{platform.platform()}, {options.repeats} collections per row")
+          f"{width}x{height} frame: {machine_text()}, Python {platform.python_version()}, "
+          f"{options.repeats} collections per row")
     print()
     print("| heap | objects a full collection walks | pause median ms | pause max ms |")
     print("|---|---|---|---|")

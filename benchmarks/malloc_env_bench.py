@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -150,7 +149,7 @@ def main() -> None:
         return None
     from tqdm import tqdm
 
-    from hsm_ros.precision import cpu_model
+    from hsm_ros.precision import machine_text
 
     cases = [("matcher", case) for case in MATCHER_CASES] + [("delivery", size) for size in DELIVERY_SIZES]
     results: dict = {}
@@ -164,7 +163,7 @@ def main() -> None:
                         _child(setting, ["--child", what, "--case", ",".join(map(str, case)), "--frames",
                                 str(args.frames)]))
                     progress.update()
-    print(f"{cpu_model() or platform.machine()}, {os.cpu_count()} CPUs, {platform.platform()}; "
+    print(f"{machine_text()}; "
           f"median over {args.rounds} rounds of fresh processes, the settings alternating", "",
           "The matcher alone (the default precision; median of "
           f"{args.frames} frames after 2 warm-ups, per process):", "",

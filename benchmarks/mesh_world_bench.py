@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from hsm_ros.cli import parse_size
-from hsm_ros.precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
+from hsm_ros.precision import machine_text
 from hsm_ros.training.data import render_scene
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,13 +52,12 @@ def main() -> int:
             median = statistics.median(seconds)
             rows.append(f"| {width}x{height} | {label} | {median:.2f} | {1 / median:.2f} |")
             print(rows[-1], flush=True)
-    flags = " ".join(sorted(cpu_flags() & NOTABLE_CPU_FLAGS)) or "none of the notable ones"
     lines = [
         "# Synthetic worlds: pairs per second",
         "",
         f"`python benchmarks/mesh_world_bench.py --pairs {args.pairs}`: {args.pairs} pairs per kind and size (largest "
         f"disparity up to {args.max_disparity:g} px, drawn as `hsm_train --render` draws it), the median. Machine: "
-        f"{cpu_model() or platform.processor()}, {os.cpu_count()} CPUs, flags {flags}; load average "
+        f"{machine_text()}; load average "
         f"{load:.1f} at the start (other jobs slow every kind alike).",
         "",
         "| size | kind | s per pair | pairs per s |",

@@ -14,8 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -71,7 +69,7 @@ def main() -> None:
         return
     from tqdm import tqdm
 
-    from hsm_ros.precision import cpu_model
+    from hsm_ros.precision import machine_text
 
     runs: dict[str, list[list[float]]] = {where: [] for where in WHERE}
     order = list(WHERE)
@@ -84,8 +82,8 @@ def main() -> None:
                 runs[where].append(json.loads(output.strip().splitlines()[-1]))
                 progress.update()
             order = order[1:] + order[:1]  # each setting runs first in turn
-    print(f"{width}x{height}, max_disparity {args.max_disparity}, the default precision; {cpu_model() or platform.machine()}, "
-          f"{os.cpu_count()} CPUs; median over {args.rounds} fresh processes each", "",
+    print(f"{width}x{height}, max_disparity {args.max_disparity}, the default precision; {machine_text()}; "
+          f"median over {args.rounds} fresh processes each", "",
           "| where the network runs | stage 1 ms | stage 2 ms | stage 3 ms | stage 3 vs hsm_node's way |",
           "|---|---|---|---|---|", sep="\n")
     medians = {where: [statistics.median(run[stage] for run in runs[where]) for stage in range(3)] for where in WHERE}

@@ -21,7 +21,7 @@ from hsm_ros.bench.accuracy import CALIBRATION_SCALES
 from hsm_ros.cli import parse_size
 from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.matcher import StereoMatcher
-from hsm_ros.precision import cpu_model
+from hsm_ros.precision import machine_text
 from hsm_ros.ros.convert import disparity_message, stamped_header, stereo_camera_infos, stereo_geometry
 
 
@@ -44,7 +44,7 @@ def main() -> None:
     width, height = args.size
     left, right = textured_pair(height, width, shift=16, seed=0)
     base = StereoMatcher(max_disparity=args.max_disparity)
-    print(f"{width}x{height}, max_disparity {args.max_disparity}, {base.precision}, {cpu_model()}, "
+    print(f"{width}x{height}, max_disparity {args.max_disparity}, {base.precision}, {machine_text()}, "
           f"median of {args.repeats} after one warm-up", "", "| input scale | stage 1 ms | stage 2 ms | stage 3 ms |",
           "|---|---|---|---|", sep="\n")
     for scale in CALIBRATION_SCALES:

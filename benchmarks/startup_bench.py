@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -30,12 +29,6 @@ BIN = Path(sys.executable).parent
 BAG = REPO / "bags" / "sample"
 #: A domain of its own, so that no other process's topics reach the subscriber.
 DOMAIN_ID = "77"
-
-
-def _cpu_model() -> str:
-    from hsm_ros.precision import cpu_model
-
-    return cpu_model() or platform.machine()
 
 
 def _commit() -> str:
@@ -132,7 +125,9 @@ def measure(runs: int) -> dict:
                                  "imports_torch": _imports_torch(exiting)}
         finally:
             subscriber.close()
-    return {"cpu": _cpu_model(), "cpus": os.cpu_count(), "platform": platform.platform(), "commit": _commit(),
+    from hsm_ros.precision import machine_report
+
+    return {"machine": machine_report(), "commit": _commit(),
             "load_average_1min": round(os.getloadavg()[0], 2), "runs": runs, "tools": results}
 
 
@@ -146,7 +141,9 @@ def _cell(result: dict | None) -> str:
 
 def format_table(now: dict, before: dict | None) -> str:
     reports = [("before", before), ("after", now)] if before else [("now", now)]
-    lines = [f"Start-up of the tools that build no network: {now['cpu']}, {now['cpus']} CPUs, {now['platform']}; "
+    from hsm_ros.precision import machine_text
+
+    lines = [f"Start-up of the tools that build no network: {machine_text(now['machine'])}; "
              f"median (range) of {now['runs']} fresh processes in ms after one uncounted run, and whether the "
              "process imports torch.", ""]
     for label, report in reports:

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import argparse
 import copy
-import platform
 import statistics
 import time
 
 import torch
 
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_network
-from hsm_ros.precision import cpu_flags
+from hsm_ros.precision import machine_text
 from hsm_ros.training.loss import multiscale_loss
 
 
@@ -42,9 +41,7 @@ def main() -> int:
     args = parser.parse_args()
     base, _ = load_network(DEFAULT_WEIGHTS)
     base.use_channels_last().train()
-    flags = " ".join(sorted(f for f in cpu_flags() if f.startswith(("amx", "avx512_bf16"))))
-    print(f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} threads, bf16 flags: "
-          f"{flags or 'none'}, torch {torch.__version__}\n")
+    print(f"{machine_text()}, {torch.get_num_threads()} threads, torch {torch.__version__}\n")
     print("| range px | fp32 step s | bf16 step s | speed-up | fp32 loss | bf16 loss | gradient cosine |")
     print("|---|---|---|---|---|---|---|")
     for search_range in args.ranges:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +46,14 @@ def machine_report(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict[str, Any]:
     ``cpus`` (the CPU count); reports of one machine have equal records."""
     return {"platform": platform.platform(), "processor": cpu_model(cpuinfo) or platform.machine(),
             "cpu_flags": sorted(cpu_flags(cpuinfo) & NOTABLE_CPU_FLAGS), "cpus": os.cpu_count()}
+
+
+def machine_text(report: Mapping[str, Any] | None = None) -> str:
+    """A :func:`machine_report` (this machine's by default) as a results file names it:
+    ``"AMD EPYC, 2 CPUs, flags avx2 fma, Linux-..."``."""
+    report = machine_report() if report is None else report
+    flags = " ".join(report["cpu_flags"]) or "none of the notable ones"
+    return f"{report['processor']}, {report['cpus']} CPUs, flags {flags}, {report['platform']}"
 
 
 def cpu_has_fast_bf16(flags: frozenset[str] | None = None) -> bool:

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import shlex
 import sys
 import time
@@ -25,7 +24,7 @@ from typing import Any
 from hsm_ros.bench import accuracy
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.bench import main as hsm_bench
-from hsm_ros.precision import cpu_flags, cpu_model
+from hsm_ros.precision import machine_text
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "accuracy.md"
@@ -70,10 +69,8 @@ def measured(command: list[str], path: Path, *, reuse: bool) -> dict[str, Any]:
         if hsm_bench(command) != 0:
             raise SystemExit(1)
         report = json.loads(path.read_text())
-        flags = sorted(flag for flag in cpu_flags() if flag.startswith(("avx", "amx")))
         report["minutes"] = (time.monotonic() - started) / 60
-        report["machine"] = (f"{cpu_model() or platform.processor()}, {platform.platform()}, CPU flags "
-                             f"{' '.join(flags) or 'none of avx/amx'}")
+        report["machine"] = machine_text()
         path.write_text(json.dumps(report, indent=2) + "\n")
     return json.loads(path.read_text())
 

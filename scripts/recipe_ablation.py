@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_training_state
-from hsm_ros.precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
+from hsm_ros.precision import machine_text
 
 REPO = Path(__file__).resolve().parents[1]
 #: (row, mesh share of the pool, extra hsm_train arguments)
@@ -85,7 +84,7 @@ def main() -> int:
     head = " | ".join(f"{name} {metric.replace('bad', 'bad-')} %" for name, metric in COLUMNS)
     lines = ["# Recipe ablation: short fine-tunes scored on real pairs", "",
              f"`python scripts/recipe_ablation.py --steps {args.steps}` ({(time.monotonic() - started) / 60:.0f} min "
-             f"on {cpu_model()}, {os.cpu_count()} CPUs, flags {' '.join(sorted(cpu_flags() & NOTABLE_CPU_FLAGS))}): "
+             f"on {machine_text()}): "
              f"{args.steps} steps of batch 2 from the shipped weights per row, stage 3 at 256 px, every pixel "
              "with ground truth (means over each folder's pairs). One run per row, one seed: "
              "how much another seed moves a row is not measured here.", "",

@@ -14,8 +14,6 @@ Defaults: ../shared/real/eth3d, ../shared/real/middlebury and skimage:motorcycle
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -25,7 +23,7 @@ import numpy as np
 
 from hsm_ros import StereoMatcher
 from hsm_ros.datasets import open_dataset
-from hsm_ros.precision import NOTABLE_CPU_FLAGS, cpu_flags, cpu_model
+from hsm_ros.precision import machine_text
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "real"
@@ -100,12 +98,11 @@ def main() -> int:
                 lines.append(f"| {name} ({len(frames)} pairs) | {label} | {share:.0f} | "
                              + " | ".join(f"{v:.1f}" for v in bad(error, mask)) + f" | {median} |")
                 print(lines[-1], flush=True)
-    flags = " ".join(sorted(cpu_flags() & NOTABLE_CPU_FLAGS))
     text = "\n".join([
         "# Where stage-2 and stage-3 precision is lost on real pairs",
         "",
-        f"`python scripts/subpixel_analysis.py` ({(time.monotonic() - started) / 60:.0f} min on {cpu_model()}, "
-        f"{os.cpu_count()} CPUs, flags {flags}, {platform.platform()}): the shipped weights at max_disparity "
+        f"`python scripts/subpixel_analysis.py` ({(time.monotonic() - started) / 60:.0f} min on {machine_text()}): "
+        f"the shipped weights at max_disparity "
         f"{args.max_disparity:g}, every pixel with ground truth, pooled over each dataset's pairs (hsm_eval "
         f"averages per pair instead). Near edges: the ground truth varies by more than "
         f"{EDGE_PX:g} px within 5x5 px (or borders unknown pixels). The 1/8 resolution floor is the ground truth "

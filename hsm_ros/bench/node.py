@@ -25,7 +25,7 @@ from ..datasets.frame import Frame
 from ..evaluation.metrics import disparity_metrics
 from ..matcher import StereoMatcher
 from ..model import STAGES
-from ..precision import machine_report
+from ..precision import machine_report, machine_text
 from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
@@ -263,11 +263,9 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
 def format_table(report: dict) -> str:
     """The report as Markdown tables (milliseconds)."""
     height, width = report["size"]
-    machine = report["machine"]
     lines = [
         f"hsm_node end to end through DDS vs the matcher alone: {width}x{height}, D={report['max_disparity']}, "
-        f"{report['frames']} frames per run, {machine['processor']} ({' '.join(machine['cpu_flags'])}), "
-        f"{machine['cpus']} CPUs, {machine['platform']}"
+        f"{report['frames']} frames per run, {machine_text(report['machine'])}"
         + "".join(f", {name}:={value}" for name, value in report.get("parameters", {}).items())
         + ("" if report.get("stage_topics", True) else
            "; the subscriber takes disparity and disparity/info only (the final stage's latency is disparity's)"),
@@ -348,10 +346,8 @@ def format_cold_starts(report: dict) -> str:
     """A cold-start report as a Markdown table (milliseconds; lateness: received minus published
     minus the deadline, negative = early)."""
     height, width = report["size"]
-    machine = report["machine"]
     lines = [f"hsm_node from a cold start through DDS: {width}x{height}, D={report['max_disparity']}, a fresh node per "
-             f"run, {report['frames']} frames per run counted from the first, {machine['processor']} "
-             f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}"
+             f"run, {report['frames']} frames per run counted from the first, {machine_text(report['machine'])}"
              + "".join(f", {name}:={value}" for name, value in report["parameters"].items()), "",
              "| deadline ms | run | first frame lateness | p50 | p99 | worst | p99 within +10 % | late frames |"
              " frames lost | answers (input scale/stage) |", "|---|---|---|---|---|---|---|---|---|---|"]
