@@ -55,6 +55,7 @@ def test_a_short_adapt_run_checkpoints_resumes_and_exports_weights_the_matcher_l
     assert step == 2 and set(scores) == {"128"} and 0 < scores["128"] < 1
     # Without ground truth the snapshot rule follows the photometric score.
     assert state["history"]["snapshot_scores"] == [(2, pytest.approx(scores["128"]))]
+    assert (run / "curves.png").is_file()
     assert main(["--out", str(run), "--adapt", str(folder), *TINY, "--iterations", "3"]) == 0
     state = load_training_state(run / "last.pt")
     assert state["step"] == 3 and [segment["from_step"] for segment in state["history"]["segments"]] == [0, 2]

@@ -126,7 +126,22 @@ def _on_any_rank(flag: bool, *, world_size: int, device: torch.device) -> bool:
     return bool(vote.item() > 0)
 
 
+def _plot_photometric(axis: Any, history: dict[str, Any]) -> None:
+    """A self-supervised run's held-out photometric error per search range, on ``axis``'s second y axis."""
+    entries = history.get(PHOTOMETRIC_VALIDATION, [])
+    if not entries:
+        return
+    twin = axis.twinx()
+    for search_range in sorted({key for _, scores in entries for key in scores}, key=float):
+        points = [(step, scores[search_range]) for step, scores in entries if search_range in scores]
+        twin.plot(*zip(*points), marker="s", linestyle="--", label=f"held-out photometric, {search_range} px")
+    twin.set_ylabel("held-out photometric error (SSIM + L1)")
+    twin.legend(fontsize=7, loc="upper right")
+
+
 def plot_curves(history: dict[str, Any], path: Path) -> None:
+    """``path``: the training loss and every validation series per step (a self-supervised run's
+    photometric score on a second axis), with resumed segments and learning-rate steps marked."""
     pyplot = visualize.pyplot()
 
     figure, (loss_axis, validation_axis) = pyplot.subplots(1, 2, figsize=(11, 4))
@@ -137,7 +152,7 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
         loss_axis.plot(steps, losses, alpha=0.25, label="loss")
         loss_axis.plot(steps[window - 1:], smoothed, label=f"mean of {window}")
     loss_axis.set_xlabel("step")
-    loss_axis.set_ylabel("multi-scale smooth-L1")
+    loss_axis.set_ylabel("training loss (over the four decoder outputs)")
     loss_axis.set_yscale("log")
     loss_axis.legend()
     series = {**validation_series(history["validation"]), **dataset_series(history.get("dataset_validation", []))}
@@ -162,6 +177,7 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
             axis.axvline(milestone, color="red", linestyle="--", linewidth=1)
     if validation_axis.get_legend_handles_labels()[0]:  # an adapt run without ground truth has no series
         validation_axis.legend(fontsize=7)
+    _plot_photometric(validation_axis, history)
     figure.tight_layout()
     figure.savefig(path, dpi=80)
     pyplot.close(figure)
