@@ -35,7 +35,7 @@ def measure(width: int, height: int, frames: int) -> dict:
     import rclpy
     from stereo_msgs.msg import DisparityImage
 
-    from hsm_ros.ros.convert import header_stamp_ns
+    from hsm_ros.messages import header_stamp_ns
     from hsm_ros.ros.qos import output_qos
 
     rclpy.init()

@@ -65,7 +65,7 @@ def measure_delivery(width: int, height: int, frames: int) -> dict:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from stereo_msgs.msg import DisparityImage
 
-    from hsm_ros.ros.convert import header_stamp_ns
+    from hsm_ros.messages import header_stamp_ns
 
     rclpy.init()
     node = rclpy.create_node("malloc_env_bench_subscriber")

@@ -11,8 +11,8 @@ from sensor_msgs.msg import CompressedImage
 
 from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.matcher import as_rgb
-from hsm_ros.messages import decode_compressed
-from hsm_ros.ros.convert import InputError, encode_compressed, stamped_header
+from hsm_ros.messages import InputError, decode_compressed
+from hsm_ros.ros.convert import encode_compressed, stamped_header
 from hsm_ros.topics import compressed
 
 HEIGHT, WIDTH = 48, 80

@@ -11,19 +11,17 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from hsm_ros.matcher import MatchResult
-from hsm_ros.ros.convert import (
+from hsm_ros.messages import (
     InputError,
     StereoGeometry,
-    array_to_image,
     camera_info_warnings,
     depth,
     disparity_array,
-    disparity_message,
-    float_image,
     image_to_array,
     invalid_disparity,
     stereo_geometry,
 )
+from hsm_ros.ros.convert import array_to_image, disparity_message, float_image
 
 RGB = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3)
 

@@ -24,10 +24,11 @@ from tqdm import tqdm
 from ..datasets.frame import Frame
 from ..evaluation.metrics import disparity_metrics
 from ..matcher import StereoMatcher
+from ..messages import disparity_array, header_stamp_ns
 from ..model import STAGES
 from ..precision import machine_report, machine_text
 from ..ros.client import NodeProcess, RosSession, StereoClient
-from ..ros.convert import disparity_array, header_stamp_ns, stereo_camera_infos
+from ..ros.convert import stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
 from ..topics import INPUTS
 

@@ -1,6 +1,7 @@
-"""Message conversion at the ROS edge: :mod:`hsm_ros.messages`' readers and builders, the builders
-bound to rclpy's classes (what the node, its client and the benchmarks publish). The readers work on
-any message implementation; see :mod:`hsm_ros.messages.convert` for the DisparityImage semantics.
+"""Message builders at the ROS edge: :mod:`hsm_ros.messages`' builders bound to rclpy's classes
+(what the node, its client and the benchmarks publish). The readers work on any message
+implementation and live in :mod:`hsm_ros.messages` (see :mod:`hsm_ros.messages.convert` for the
+DisparityImage semantics).
 """
 
 from __future__ import annotations
@@ -13,20 +14,6 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, RegionOfInterest
 from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
-from ..messages.convert import (
-    ENCODINGS,
-    FOCAL_TOLERANCE,
-    ROW_TOLERANCE_PX,
-    InputError,
-    StereoGeometry,
-    camera_info_warnings,
-    depth,
-    disparity_array,
-    header_stamp_ns,
-    image_to_array,
-    invalid_disparity,
-    stereo_geometry,
-)
 from ..messages.factory import MessageFactory
 
 
@@ -53,8 +40,6 @@ disparity_message = RCLPY_MESSAGES.disparity_message
 encode_compressed = RCLPY_MESSAGES.compressed_image
 
 __all__ = [
-    "ENCODINGS", "FOCAL_TOLERANCE", "RCLPY_MESSAGES", "ROW_TOLERANCE_PX", "InputError", "StereoGeometry",
-    "array_to_image", "camera_info_warnings", "depth", "disparity_array", "disparity_image", "disparity_message",
-    "encode_compressed", "float_image", "header_stamp_ns", "image_to_array", "invalid_disparity", "stereo_camera_infos",
-    "stamped_header", "stereo_geometry",
+    "RCLPY_MESSAGES", "array_to_image", "disparity_image", "disparity_message", "encode_compressed", "float_image",
+    "stereo_camera_infos", "stamped_header",
 ]

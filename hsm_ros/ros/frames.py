@@ -11,8 +11,7 @@ from stereo_msgs.msg import DisparityImage
 
 from ..anytime import FrameRecord
 from ..matcher import MatchResult, as_rgb
-from ..messages import decode_image
-from .convert import InputError, camera_info_warnings, stereo_geometry
+from ..messages import InputError, camera_info_warnings, decode_image, stereo_geometry
 from .outputs import FrameContext, Outputs
 from .pairing import Frame
 from .parameters import NodeSettings

@@ -37,10 +37,10 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
 from ..anytime import AnytimeController, IdleMeasurement, StageCostEstimator, frame_deadline_s
 from ..checkpoint import CheckpointError
+from ..messages import InputError
 from ..model import MIN_SIZE
 from ..sizes import parse_size
 from ..topics import SIDES, compressed
-from .convert import InputError
 from .declaration import DeclaredParameters
 from .diagnostics import THROTTLE_S, NodeDiagnostics
 from .frames import FramePublisher, decode, frame_info

@@ -24,8 +24,9 @@ from stereo_msgs.msg import DisparityImage
 
 from ..evaluation.visualize import colorize_disparity
 from ..matcher import MatchResult
+from ..messages import StereoGeometry, depth
 from ..model import STAGES
-from .convert import StereoGeometry, array_to_image, depth, disparity_message, float_image
+from .convert import array_to_image, disparity_message, float_image
 from .parameters import NodeSettings
 from .pointcloud import point_cloud
 from .qos import output_qos

@@ -9,7 +9,7 @@ from typing import TypeAlias
 
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-from .convert import header_stamp_ns
+from ..messages import header_stamp_ns
 from .diagnostics import Statistics
 from .parameters import NodeSettings
 from .sync import Side, StereoSynchronizer

@@ -21,7 +21,7 @@ import numpy as np
 from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
 from std_msgs.msg import Header
 
-from .convert import stereo_geometry
+from ..messages import stereo_geometry
 
 _FLOAT32_SIZE = 4
 
@@ -42,8 +42,8 @@ def reprojection_matrix(left_info: CameraInfo, right_info: CameraInfo) -> np.nda
     for a left pixel ``(u, v)`` and raw disparity ``d = x_left - x_right`` in pixels; the point
     ``(X, Y, Z) / W`` is in metres in the left optical frame. Unlike OpenCV's stereoRectify Q it
     keeps fx and fy apart (a scalar multiple of it where they are equal). The principal-point
-    offset ``cx_left - cx_right`` sits in ``Q[3, 3]``. Raises :class:`~hsm_ros.ros.convert.InputError`
-    for camera infos :func:`~hsm_ros.ros.convert.stereo_geometry` rejects."""
+    offset ``cx_left - cx_right`` sits in ``Q[3, 3]``. Raises :class:`~hsm_ros.messages.InputError`
+    for camera infos :func:`~hsm_ros.messages.stereo_geometry` rejects."""
     stereo_geometry(left_info, right_info)
     fx, fy, cx, cy = (float(left_info.p[index]) for index in (0, 5, 2, 6))
     tx = float(right_info.p[3]) / float(right_info.p[0])  # -baseline
@@ -94,7 +94,7 @@ def point_cloud(
     pixel holding the map's smallest value) or to infinite z, and keeps points behind the camera;
     the explicit rule keeps the farthest points of a map without invalid pixels and drops the
     impossible ones.
-    Raises :class:`~hsm_ros.ros.convert.InputError` for camera infos that do not fit the pair or
+    Raises :class:`~hsm_ros.messages.InputError` for camera infos that do not fit the pair or
     the disparity's size, ``ValueError`` for arrays of the wrong type or shape.
     """
     _check_arrays(disparity, colour)
