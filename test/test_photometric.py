@@ -63,6 +63,19 @@ def test_photometric_loss_is_least_at_the_true_disparity_and_grows_with_the_erro
     assert losses[0] < losses[-0.5] < losses[-1] < losses[-3], losses
 
 
+def test_an_exposure_ratio_between_the_cameras_is_not_blamed_on_the_disparity():
+    """The right camera 30 % darker: with exposure matching the true disparity rebuilds the left
+    view as well as with equal exposures and stays the least; without it the ratio is an error
+    at every pixel."""
+    left, right = _shifted_pair()
+    equal = float(photometric_loss(left, right, _constant(SHIFT)).loss)
+    darker = right * 0.7
+    matched = {error: float(photometric_loss(left, darker, _constant(SHIFT + error)).loss) for error in (-1, 0, 1)}
+    unmatched = float(photometric_loss(left, darker, _constant(SHIFT), exposure=False).loss)
+    assert matched[0] < 1.1 * equal + 1e-6 and matched[0] < 0.1 * min(matched[-1], matched[1]), (equal, matched)
+    assert unmatched > 10 * matched[0], (unmatched, matched)
+
+
 def _occluding_scene() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, slice]:
     """A background at disparity 2 behind a foreground band at disparity 8 (columns 24..35 of
     the left view): left and right views, both views' true disparities, and the band of left

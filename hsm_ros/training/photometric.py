@@ -146,8 +146,22 @@ class Photometric:
     mask: torch.Tensor
 
 
+def match_exposure(image: torch.Tensor, reconstruction: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``reconstruction`` ``(B, 3, H, W)`` times the gain per image and channel that brings its
+    mean over ``mask`` ``(B, 1, H, W)`` to ``image``'s there (detached: a gain, not a disparity,
+    to learn; 1 where the mask is empty). Two cameras of a rig expose independently; the warp
+    must not be blamed for a brightness ratio."""
+    with torch.no_grad():
+        weights = mask.to(image.dtype)
+        gain = (image * weights).sum(dim=(2, 3), keepdim=True) / (reconstruction * weights).sum(
+            dim=(2, 3), keepdim=True).clamp(min=1e-6)
+        gain = torch.where(weights.sum(dim=(2, 3), keepdim=True) > 0, gain, torch.ones_like(gain))
+    return reconstruction * gain
+
+
 def photometric_loss(left: torch.Tensor, right: torch.Tensor, disparity: torch.Tensor, *, automask: bool = True,
-                     right_disparity: torch.Tensor | None = None, consistency_threshold: float = 1.0) -> Photometric:
+                     exposure: bool = True, right_disparity: torch.Tensor | None = None,
+                     consistency_threshold: float = 1.0) -> Photometric:
     """How well ``right`` warped by the left ``disparity`` rebuilds ``left`` (images in [0, 1]).
 
     Pixels counted: those whose sample falls inside the right image (:func:`warp_right_to_left`)
@@ -157,18 +171,22 @@ def photometric_loss(left: torch.Tensor, right: torch.Tensor, disparity: torch.T
     the minimum of the warp's error and the identity's (``right`` itself, unwarped): where the
     unwarped right image explains left as well as the warp (textureless areas, the far
     distance, a static rig filming nothing), the identity's error stands, with no gradient, and
-    the pixel is out of ``mask``.
+    the pixel is out of ``mask``. With ``exposure`` the warp (and the identity) is first brought
+    to the left view's exposure (:func:`match_exposure` over the counted pixels): a deviation from
+    Monodepth, whose views share one camera's exposure.
     """
     warped, inside = warp_right_to_left(right, disparity)
-    error = photometric_error(left, warped)
     with torch.no_grad():
         counted = inside & visible_in_right(disparity)
         if right_disparity is not None:
             counted &= left_right_consistent(disparity, right_disparity, threshold=consistency_threshold)
+    if exposure:
+        warped = match_exposure(left, warped, counted)
+    error = photometric_error(left, warped)
     mask = counted
     if automask:
         with torch.no_grad():
-            identity = photometric_error(left, right)
+            identity = photometric_error(left, match_exposure(left, right, counted) if exposure else right)
         mask = counted & (error < identity)
         error = torch.where(mask, error, identity)
     loss = (error * counted).sum() / counted.sum().clamp(min=1)
