@@ -34,7 +34,10 @@ setup(
     ],
     extras_require={
         # ruff and mypy: the static checks of .ci/run (ruff.toml, setup.cfg's [mypy]); types-tqdm: tqdm's stubs.
-        "test": ["pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm"],
+        # ray: the cluster extra's engine, which the tests run on a local instance.
+        "test": ["pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm", "ray>=2.40"],
+        # hsm_process --ray: one task per bag on a Ray cluster.
+        "cluster": ["ray>=2.40"],
         # A ROS installation already provides these; the PyPI wheels are for a ROS-less venv.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
     },
@@ -47,6 +50,7 @@ setup(
             "hsm_make_bag = hsm_ros.cli.make_bag:main",
             "hsm_replay = hsm_ros.cli.replay:main",
             "hsm_eval = hsm_ros.cli.evaluate:main",
+            "hsm_process = hsm_ros.cli.process:main",
             "hsm_train = hsm_ros.cli.train:main",
         ],
     },

@@ -42,3 +42,18 @@ BAG_TOPICS = {
 }
 #: The image topics of a bag written with compressed images.
 BAG_COMPRESSED_TOPICS = {key: compressed(BAG_TOPICS[key]) for key in ("left_image", "right_image")}
+
+#: hsm_node's outputs as a depth bag (``hsm_process``) records them, by role; per-stage disparities
+#: are :func:`stage_disparity`'s.
+DEPTH_BAG_TOPICS = {
+    "disparity": "/disparity",
+    "depth": "/depth",
+    "depth_info": "/depth/camera_info",
+    "confidence": "/confidence",
+    "points": "/points2",
+}
+
+
+def stage_disparity(stage: int) -> str:
+    """The recorded per-stage disparity topic of ``stage``: ``/disparity/stage_<k>`` (hsm_node's)."""
+    return f"{DEPTH_BAG_TOPICS['disparity']}/stage_{stage}"

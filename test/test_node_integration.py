@@ -25,11 +25,10 @@ from sensor_msgs.msg import CompressedImage, Image
 from hsm_ros.bag.make import make_bag
 from hsm_ros.bench.node import RELIABLE_INPUTS
 from hsm_ros.matcher import StereoMatcher
-from hsm_ros.messages import BagReader, decode_compressed, disparity_array, image_to_array
+from hsm_ros.messages import BagReader, decode_compressed, disparity_array, image_to_array, point_cloud_array
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.node import HsmLifecycleNode, HsmNode
 from hsm_ros.ros.parameters import SPECS
-from hsm_ros.ros.pointcloud import point_cloud_array
 
 HEIGHT, WIDTH = 96, 160
 

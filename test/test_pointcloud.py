@@ -12,9 +12,8 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from hsm_ros.datasets.synthetic import drive
-from hsm_ros.messages import InputError
-from hsm_ros.ros.convert import stamped_header, stereo_camera_infos
-from hsm_ros.ros.pointcloud import point_cloud, point_cloud_array, reprojection_matrix
+from hsm_ros.messages import InputError, point_cloud_array, reprojection_matrix
+from hsm_ros.ros.convert import point_cloud, stamped_header, stereo_camera_infos
 
 WIDTH, HEIGHT = 160, 96
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
 from ..evaluation.perturb import PERTURBATIONS
@@ -23,6 +24,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="hsm_eval", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("dataset", help="bag, Middlebury/KITTI/plain folder, or skimage:motorcycle")
+    parser.add_argument("--recorded", action="store_true",
+                        help="score the disparities the bag records (an hsm_process depth bag with the inputs copied: "
+                             "/disparity/stage_<k>, else /disparity) instead of running the network")
     parser.add_argument("--out", type=Path, default=Path("out/eval"), help="report directory (default out/eval)")
     weights = parser.add_mutually_exclusive_group()
     weights.add_argument("--weights", type=Path, help="checkpoint (default: the shipped weights)")
@@ -51,6 +55,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     check_precision(parser, args.precision)
+    if args.recorded and (args.weights or args.random_weights or args.perturb or args.sgbm):
+        parser.error("--recorded scores what the bag holds: --weights, --random-weights, --perturb and --sgbm "
+                     "run the network or SGBM")
     from ..checkpoint import CheckpointError, Weights
     from ..datasets import open_dataset
     from ..evaluation.report import evaluate, format_report
@@ -59,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         dataset = open_dataset(args.dataset, gt_scale=args.gt_scale)
+        if args.recorded:
+            return _score_recorded(dataset, args)
         frames = list(dataset.frames(max_frames=args.frames)) if args.perturb else None
         max_disparity = args.max_disparity
         if max_disparity is None:
@@ -83,6 +92,23 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, FileNotFoundError, ValueError) as error:
         print(f"hsm_eval: error: {error}", file=sys.stderr)
         return 1
+    print(format_report(report))
+    print(f"\nwrote {args.out}/report.json, report.md, first_frame.png"
+          + (", errors_by_range.png" if "ranges" in next(iter(report["methods"].values())) else ""))
+    return 0
+
+
+def _score_recorded(dataset: Any, args: argparse.Namespace) -> int:
+    """``--recorded``: the bag's own disparities against its ground truth."""
+    from ..evaluation.recorded import RecordedStages
+    from ..evaluation.report import evaluate, format_report
+    from ..messages import BagError
+
+    try:
+        recorded = RecordedStages(args.dataset)
+    except BagError as error:
+        raise ValueError(str(error)) from error
+    report = evaluate(dataset, recorded=recorded, out=args.out, max_frames=args.frames)
     print(format_report(report))
     print(f"\nwrote {args.out}/report.json, report.md, first_frame.png"
           + (", errors_by_range.png" if "ranges" in next(iter(report["methods"].values())) else ""))

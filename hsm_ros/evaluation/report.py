@@ -18,6 +18,7 @@ from ..datasets import Dataset, Frame
 from ..matcher import StereoMatcher
 from . import visualize
 from .metrics import depth_range_metrics, disparity_metrics, kitti_counts, middlebury_metrics
+from .recorded import RecordedStages
 from .sgbm import sgbm_disparity
 
 
@@ -84,11 +85,23 @@ def predictions(left: np.ndarray, right: np.ndarray, *, matcher: StereoMatcher, 
     return found
 
 
-def evaluate(dataset: Dataset, *, matcher: StereoMatcher, out: str | Path, sgbm: bool = False,
-             max_frames: int | None = None) -> dict[str, Any]:
-    """Score every stage on every frame with ``dataset.benchmark``'s metrics, over all pixels and,
-    where frames have a mask, non-occluded ones (plus depth ranges where frames have camera
-    geometry); write report.json, report.md, first_frame.png (and errors_by_range.png) to ``out``."""
+def evaluate(dataset: Dataset, *, matcher: StereoMatcher | None = None, recorded: RecordedStages | None = None,
+             out: str | Path, sgbm: bool = False, max_frames: int | None = None) -> dict[str, Any]:
+    """Score every stage of ``matcher`` (or every disparity a bag has ``recorded``: give one) on
+    every frame with ``dataset.benchmark``'s metrics, over all pixels and, where frames have a
+    mask, non-occluded ones (plus depth ranges where frames have camera geometry); write
+    report.json, report.md, first_frame.png (and errors_by_range.png) to ``out``."""
+    if (matcher is None) == (recorded is None):
+        raise ValueError("evaluate needs a matcher or recorded disparities, one of the two")
+    if recorded is not None and sgbm:
+        raise ValueError("SGBM is scored beside a matcher's stages, not beside recorded disparities")
+
+    def predict(frame: Frame) -> list[tuple[str, np.ndarray, float]]:
+        if recorded is not None:
+            return recorded(frame)
+        assert matcher is not None  # one of the two, checked above
+        return predictions(frame.left, frame.right, matcher=matcher, sgbm=sgbm)
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scorer = SCORERS[dataset.benchmark]
@@ -98,7 +111,7 @@ def evaluate(dataset: Dataset, *, matcher: StereoMatcher, out: str | Path, sgbm:
     first_frame: dict[str, np.ndarray] = {}
     count = 0
     for frame in tqdm(dataset.frames(max_frames=max_frames), desc="frames", unit="frame"):
-        for name, disparity, latency in predictions(frame.left, frame.right, matcher=matcher, sgbm=sgbm):
+        for name, disparity, latency in predict(frame):
             regions = records.setdefault(name, {})
             regions.setdefault("all", []).append(scorer.score(disparity, frame, None))
             if frame.nonoccluded is not None:
@@ -124,8 +137,7 @@ def evaluate(dataset: Dataset, *, matcher: StereoMatcher, out: str | Path, sgbm:
                                       "max": float(np.max(latencies[name]))}
     report: dict[str, Any] = {
         "dataset": str(dataset.path), "format": dataset.format, "benchmark": dataset.benchmark, "frames": count,
-        "max_disparity": matcher.network_max_disparity / matcher.scale, "scale": matcher.scale,
-        "precision": matcher.precision, "methods": methods,
+        "methods": methods, **_source(matcher, recorded),
     }
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
     (out / "report.md").write_text(format_report(report) + "\n")
@@ -135,16 +147,32 @@ def evaluate(dataset: Dataset, *, matcher: StereoMatcher, out: str | Path, sgbm:
     return report
 
 
+def _source(matcher: StereoMatcher | None, recorded: RecordedStages | None) -> dict[str, Any]:
+    """What the report's disparities come from: the matcher's range, scale and precision, or the recording."""
+    if recorded is not None:
+        return {"recorded": str(recorded.path), "max_disparity": recorded.max_disparity}
+    assert matcher is not None
+    return {"max_disparity": matcher.network_max_disparity / matcher.scale, "scale": matcher.scale,
+            "precision": matcher.precision}
+
+
 def _summarise_ranges(frames: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
     """Per depth range, the metrics averaged over the frames with pixels in it ({} if none)."""
     return {bin_name: mean_per_key([frame[bin_name] for frame in frames]) for bin_name in frames[0]}
 
 
+def _milliseconds(seconds: float) -> str:
+    """A latency cell: milliseconds, or - where none was measured (recorded disparities)."""
+    return "-" if math.isnan(seconds) else f"{seconds * 1e3:.0f}"
+
+
 def format_report(report: dict[str, Any]) -> str:
     columns = SCORERS[report["benchmark"]].columns
+    source = (f"the disparities recorded in {report['recorded']} (largest bin {report['max_disparity']:g} px)"
+              if "recorded" in report else f"search range {report['max_disparity']:g} px, input scale "
+              f"{report['scale']:g}, precision {report['precision']}")
     lines = [f"# Evaluation of {report['dataset']} ({report['format']})", "",
-             f"{report['frames']} frames, search range {report['max_disparity']:g} px, input scale {report['scale']:g}, "
-             f"precision {report['precision']}, "
+             f"{report['frames']} frames, {source}, "
              f"{report['benchmark']} metrics. A missing prediction counts as wrong"
              + (" (after KITTI's background interpolation)." if report["benchmark"] == "kitti" else ".")]
     first = next(iter(report["methods"].values()))
@@ -155,7 +183,7 @@ def format_report(report: dict[str, Any]) -> str:
         for name, method in report["methods"].items():
             metrics = method[region]
             lines.append(f"| {name} | " + " | ".join(f"{metrics.get(key, float('nan')):.2f}" for key in columns)
-                         + f" | {method['latency_s']['p50'] * 1e3:.0f} |")
+                         + f" | {_milliseconds(method['latency_s']['p50'])} |")
     if "ranges" in first:
         lines += ["", "By ground-truth depth (bad-4 % / avgerr px):", "",
                   "| method | " + " | ".join(first["ranges"]) + " |", "|---|" + "---|" * len(first["ranges"])]

@@ -22,12 +22,14 @@ from .convert import (
     stereo_geometry,
 )
 from .factory import BUILT_TYPES, MessageFactory
+from .pointcloud import CloudLayout, point_cloud_array, point_cloud_layout, reprojection_matrix
 from .typestore import MessageTypeError, deserialize, message_type, msgtype_of, rosbags_messages, serialize, typestore
 
 __all__ = [
     "BUILT_TYPES", "ENCODINGS", "FOCAL_TOLERANCE", "ROW_TOLERANCE_PX", "BagError", "BagMessage", "BagReader",
-    "BagWriter", "InputError", "MessageFactory", "MessageTypeError", "StereoGeometry", "bag_files",
+    "BagWriter", "CloudLayout", "InputError", "MessageFactory", "MessageTypeError", "StereoGeometry", "bag_files",
     "camera_info_warnings", "compress", "decode_compressed", "decode_image", "depth", "deserialize",
     "disparity_array", "header_stamp_ns", "image_to_array", "invalid_disparity", "message_type", "msgtype_of",
-    "rosbags_messages", "serialize", "stereo_geometry", "typestore",
+    "point_cloud_array", "point_cloud_layout", "reprojection_matrix", "rosbags_messages", "serialize",
+    "stereo_geometry", "typestore",
 ]

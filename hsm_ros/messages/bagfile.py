@@ -104,13 +104,26 @@ class BagWriter:
             msgtype = msgtype_of(message)
         except MessageTypeError as error:
             raise BagError(f"{topic}: {error}") from error
+        self._write(topic, msgtype, log_time_ns, serialize(message))
+
+    def copy(self, message: BagMessage) -> None:
+        """Append a message read by :class:`BagReader` as it is stored (same topic, type, log
+        time and bytes): the reader's inverse."""
+        if self._writer is None:
+            raise BagError("BagWriter.copy outside its with block")
+        self._write(message.topic, message.msgtype, message.log_time_ns, message.data)
+
+    def _write(self, topic: str, msgtype: str, log_time_ns: int, data: bytes) -> None:
+        assert self._writer is not None
         connection = self._connections.get(topic)
         if connection is None:
+            if msgtype not in typestore().types:
+                raise BagError(f"{topic}: cannot record type {msgtype}: not a ROS 2 Jazzy message type")
             connection = self._writer.add_connection(topic, msgtype, typestore=typestore())
             self._connections[topic] = connection
         elif connection.msgtype != msgtype:
             raise BagError(f"topic {topic} holds {connection.msgtype}, not {msgtype}")
-        self._writer.write(connection, log_time_ns, serialize(message))
+        self._writer.write(connection, log_time_ns, data)
         self.count += 1
 
 

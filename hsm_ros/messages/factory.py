@@ -16,6 +16,7 @@ import numpy as np
 
 from .compressed import compress
 from .convert import StereoGeometry, invalid_disparity
+from .pointcloud import POINT_FIELD_FLOAT32, point_cloud_layout
 
 if TYPE_CHECKING:  # the matcher brings torch, which building messages needs not
     from ..matcher import MatchResult
@@ -23,7 +24,7 @@ if TYPE_CHECKING:  # the matcher brings torch, which building messages needs not
 #: The message types a factory builds (``package/msg/Name``).
 BUILT_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "sensor_msgs/msg/Image",
                "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/RegionOfInterest",
-               "stereo_msgs/msg/DisparityImage")
+               "stereo_msgs/msg/DisparityImage", "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/PointField")
 
 
 class MessageFactory:
@@ -115,3 +116,17 @@ class MessageFactory:
         # range where float32 is coarsest; the bin spacing stays on the MatchResult.
         return self.disparity_image(result.disparity, geometry, header, max_disparity=max_disparity,
                                     delta_d=float(np.spacing(np.float32(max_disparity))))
+
+    def point_cloud(self, disparity: np.ndarray, left_info: Any, right_info: Any, *, colour: np.ndarray | None,
+                    header: Any, avoid_padding: bool = False, min_disparity: float = 0.0) -> Any:
+        """An organised PointCloud2 of ``disparity`` as point_cloud_node would publish it, with
+        ``header`` (the left image's: left optical frame); the arguments and the invalid points
+        are :func:`~hsm_ros.messages.pointcloud.point_cloud_layout`'s."""
+        layout = point_cloud_layout(disparity, left_info, right_info, colour=colour, avoid_padding=avoid_padding,
+                                    min_disparity=min_disparity)
+        fields = [self.types["sensor_msgs/msg/PointField"](name=name, offset=offset, datatype=POINT_FIELD_FLOAT32,
+                                                            count=1) for name, offset in layout.offsets.items()]
+        return self.types["sensor_msgs/msg/PointCloud2"](
+            header=header, height=layout.height, width=layout.width, fields=fields, is_bigendian=False,
+            point_step=layout.point_step, row_step=layout.point_step * layout.width,
+            data=self.byte_array(np.frombuffer(layout.data, np.uint8)), is_dense=False)

@@ -10,7 +10,7 @@ import array
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image, RegionOfInterest
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField, RegionOfInterest
 from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
@@ -29,6 +29,7 @@ RCLPY_MESSAGES = MessageFactory(types={
     "builtin_interfaces/msg/Time": Time, "std_msgs/msg/Header": Header, "sensor_msgs/msg/Image": Image,
     "sensor_msgs/msg/CompressedImage": CompressedImage, "sensor_msgs/msg/CameraInfo": CameraInfo,
     "sensor_msgs/msg/RegionOfInterest": RegionOfInterest, "stereo_msgs/msg/DisparityImage": DisparityImage,
+    "sensor_msgs/msg/PointCloud2": PointCloud2, "sensor_msgs/msg/PointField": PointField,
 }, byte_array=_byte_array)
 
 stamped_header = RCLPY_MESSAGES.header
@@ -38,8 +39,9 @@ stereo_camera_infos = RCLPY_MESSAGES.stereo_camera_infos
 disparity_image = RCLPY_MESSAGES.disparity_image
 disparity_message = RCLPY_MESSAGES.disparity_message
 encode_compressed = RCLPY_MESSAGES.compressed_image
+point_cloud = RCLPY_MESSAGES.point_cloud
 
 __all__ = [
     "RCLPY_MESSAGES", "array_to_image", "disparity_image", "disparity_message", "encode_compressed", "float_image",
-    "stereo_camera_infos", "stamped_header",
+    "point_cloud", "stereo_camera_infos", "stamped_header",
 ]

@@ -26,9 +26,8 @@ from ..evaluation.visualize import colorize_disparity
 from ..matcher import MatchResult
 from ..messages import StereoGeometry, depth
 from ..model import STAGES
-from .convert import array_to_image, disparity_message, float_image
+from .convert import array_to_image, disparity_message, float_image, point_cloud
 from .parameters import NodeSettings
-from .pointcloud import point_cloud
 from .qos import output_qos
 
 #: Every topic hsm_node publishes (relative names) and its message type.

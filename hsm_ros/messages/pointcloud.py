@@ -1,4 +1,6 @@
-"""Disparity -> sensor_msgs/PointCloud2 as stereo_image_proc's point_cloud_node builds it, and back.
+"""Disparity -> sensor_msgs/PointCloud2 as stereo_image_proc's point_cloud_node builds it, and back,
+on any message implementation (the layout here; :meth:`~hsm_ros.messages.factory.MessageFactory.point_cloud`
+builds the message with rclpy's or rosbags' classes).
 
 The 3D maths is image_geometry's StereoCameraModel: the 4x4 reprojection matrix ``Q`` from the
 left and right projection matrices, ``[X Y Z W] = Q [u v d 1]`` for the left pixel ``(u, v)``
@@ -11,19 +13,22 @@ little-endian float32 fields ``x, y, z`` and, with colour, ``rgb`` holding ``0x0
 
 point_cloud_node applies that ``Q`` to the values of a DisparityImage, which are pre-adjusted by
 ``cx_left - cx_right`` (DisparityImage.msg), so where the principal points differ it counts the
-offset twice (image_pipeline pull request 349). :func:`point_cloud` takes the raw disparities
+offset twice (image_pipeline pull request 349). :func:`point_cloud_layout` takes the raw disparities
 and so gives the points the two projection matrices define.
 """
 
 from __future__ import annotations
 
-import numpy as np
-from sensor_msgs.msg import CameraInfo, PointCloud2, PointField
-from std_msgs.msg import Header
+from dataclasses import dataclass
+from typing import Any
 
-from ..messages import stereo_geometry
+import numpy as np
+
+from .convert import stereo_geometry
 
 _FLOAT32_SIZE = 4
+#: sensor_msgs/PointField's FLOAT32 datatype.
+POINT_FIELD_FLOAT32 = 7
 
 
 def _layout(*, colour: bool, avoid_padding: bool) -> tuple[dict[str, int], int]:
@@ -37,7 +42,7 @@ def _layout(*, colour: bool, avoid_padding: bool) -> tuple[dict[str, int], int]:
     return offsets | {"rgb": xyz_step}, xyz_step + rgb_step
 
 
-def reprojection_matrix(left_info: CameraInfo, right_info: CameraInfo) -> np.ndarray:
+def reprojection_matrix(left_info: Any, right_info: Any) -> np.ndarray:
     """image_geometry's 4x4 float64 ``Q`` (StereoCameraModel::updateQ): ``[X Y Z W]^T = Q [u v d 1]^T``
     for a left pixel ``(u, v)`` and raw disparity ``d = x_left - x_right`` in pixels; the point
     ``(X, Y, Z) / W`` is in metres in the left optical frame. Unlike OpenCV's stereoRectify Q it
@@ -67,25 +72,38 @@ def _packed_rgb(colour: np.ndarray) -> np.ndarray:
     return bgr0.view("<u4")[:, :, 0]
 
 
-def point_cloud(
+@dataclass(frozen=True)
+class CloudLayout:
+    """A PointCloud2's content: organised ``height x width``, little-endian float32 fields at
+    ``offsets`` (name -> byte offset, ``x, y, z`` then ``rgb``), ``point_step`` bytes a point, and
+    the ``data``."""
+
+    height: int
+    width: int
+    offsets: dict[str, int]
+    point_step: int
+    data: bytes
+
+
+def point_cloud_layout(
     disparity: np.ndarray,
-    left_info: CameraInfo,
-    right_info: CameraInfo,
+    left_info: Any,
+    right_info: Any,
     *,
     colour: np.ndarray | None,
-    header: Header,
     avoid_padding: bool = False,
     min_disparity: float = 0.0,
-) -> PointCloud2:
-    """An organised PointCloud2 of ``disparity`` as point_cloud_node would publish it.
+) -> CloudLayout:
+    """The organised cloud of ``disparity`` as point_cloud_node would publish it.
 
     ``disparity``: float32 ``(H, W)`` raw disparities ``x_left - x_right`` in pixels at the left
     image's resolution (not pre-adjusted by the principal-point offset), non-finite = invalid.
+    ``left_info``, ``right_info``: the pair's CameraInfos (any implementation).
     ``colour``: the left image, uint8 RGB ``(H, W, 3)`` or mono ``(H, W)`` (mono is replicated to
     r = g = b), or None for an xyz-only cloud, as point_cloud_node's ``use_color: false`` gives
-    (rather than a made-up colour). ``header``: the left image's header (left optical frame).
-    ``avoid_padding``: point_cloud_node's ``avoid_point_cloud_padding`` (16-byte instead of
-    32-byte points with colour, 12 instead of 16 without). ``min_disparity``: the range limit, px.
+    (rather than a made-up colour). ``avoid_padding``: point_cloud_node's
+    ``avoid_point_cloud_padding`` (16-byte instead of 32-byte points with colour, 12 instead of 16
+    without). ``min_disparity``: the range limit, px.
 
     A point is invalid (NaN x, y, z) where the disparity is non-finite or ``d - (cx_left -
     cx_right) <= 0`` (at or beyond infinity), where ``d - (cx_left - cx_right) < min_disparity``
@@ -105,12 +123,7 @@ def point_cloud(
     words[:, :, :3] = _points(disparity, reprojection_matrix(left_info, right_info), min_disparity=min_disparity)
     if colour is not None:
         words.view("<u4")[:, :, offsets["rgb"] // _FLOAT32_SIZE] = _packed_rgb(colour)
-    cloud = PointCloud2(header=header, height=height, width=width, is_bigendian=False, is_dense=False,
-                        point_step=point_step, row_step=point_step * width)
-    cloud.fields = [PointField(name=name, offset=offset, datatype=PointField.FLOAT32, count=1)
-                    for name, offset in offsets.items()]
-    cloud.data = words.tobytes()
-    return cloud
+    return CloudLayout(height=height, width=width, offsets=offsets, point_step=point_step, data=words.tobytes())
 
 
 def _check_arrays(disparity: np.ndarray, colour: np.ndarray | None) -> None:
@@ -126,7 +139,7 @@ def _check_arrays(disparity: np.ndarray, colour: np.ndarray | None) -> None:
 
 def _points(disparity: np.ndarray, q: np.ndarray, *, min_disparity: float) -> np.ndarray:
     """float32 ``(H, W, 3)`` x, y, z of every pixel of the raw ``disparity`` through the
-    reprojection matrix ``q``, NaN where :func:`point_cloud` calls the point invalid."""
+    reprojection matrix ``q``, NaN where :func:`point_cloud_layout` calls the point invalid."""
     height, width = disparity.shape
     xyz = np.empty((height, width, 3), "<f4")
     x, y, z = (xyz[:, :, index] for index in range(3))
@@ -143,8 +156,8 @@ def _points(disparity: np.ndarray, q: np.ndarray, *, min_disparity: float) -> np
     return xyz
 
 
-def point_cloud_array(cloud: PointCloud2) -> tuple[np.ndarray, np.ndarray | None]:
-    """The inverse of :func:`point_cloud`: float32 ``(H, W, 3)`` x, y, z (NaN where invalid) and
+def point_cloud_array(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
+    """The inverse of :func:`point_cloud_layout` (a PointCloud2 of any implementation): float32 ``(H, W, 3)`` x, y, z (NaN where invalid) and
     uint8 ``(H, W, 3)`` RGB decoded from ``rgb`` (None without that field). Reads any organised
     cloud with float32 x, y, z (and rgb) fields at any offsets, step and byte order."""
     fields = {field.name: field for field in cloud.fields}
@@ -152,8 +165,8 @@ def point_cloud_array(cloud: PointCloud2) -> tuple[np.ndarray, np.ndarray | None
         field = fields.get(name)
         if field is None and name != "rgb":
             raise ValueError(f"cloud has no '{name}' field (fields: {', '.join(fields) or 'none'})")
-        if field is not None and (field.datatype != PointField.FLOAT32 or field.count != 1):
-            raise ValueError(f"field '{name}' must be one FLOAT32 ({PointField.FLOAT32}), got datatype "
+        if field is not None and (field.datatype != POINT_FIELD_FLOAT32 or field.count != 1):
+            raise ValueError(f"field '{name}' must be one FLOAT32 ({POINT_FIELD_FLOAT32}), got datatype "
                              f"{field.datatype} x {field.count}")
     height, width, point_step, row_step = cloud.height, cloud.width, cloud.point_step, cloud.row_step
     if row_step < width * point_step or len(cloud.data) != row_step * height:
