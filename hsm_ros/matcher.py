@@ -15,7 +15,7 @@ import time
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -31,10 +31,14 @@ from .choices import (
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
+    EXPORTED_BACKENDS,
     ChannelOrder,
 )
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from .precision import resolve_precision
+
+if TYPE_CHECKING:  # onnxruntime: only the exported backend pays it
+    from .export.runtime import OnnxStages
 
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
@@ -125,6 +129,17 @@ def padded_size(extent: int) -> int:
     return max(MIN_SIZE, SIZE_MULTIPLE * math.ceil(extent / SIZE_MULTIPLE))
 
 
+def network_input_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """The network input (H, W) of ``height x width`` images at input ``scale``: scaled as
+    cv2.resize does, then padded (:func:`padded_size`)."""
+    if not 0 < scale <= MAX_INPUT_SCALE:
+        raise ValueError(f"scale must be in (0, {MAX_INPUT_SCALE:g}], got {scale}")
+    if height < 1 or width < 1:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    scaled_height, scaled_width = _scaled_size(height, width, scale)
+    return padded_size(scaled_height), padded_size(scaled_width)
+
+
 #: FLOPs per network-input pixel (padded) of each stage alone, ``a + b x network range`` in px:
 #: the encoder and the 2D layers grow with the pixels, the cost volumes with pixels x bins. Counted
 #: by torch's FlopCounterMode on HSMNet (test_bench checks them at another size and range).
@@ -153,7 +168,9 @@ class StereoMatcher:
     ``precision`` (one of :data:`hsm_ros.precision.PRECISIONS`: "auto" = fp16 on CUDA, bf16 on CPUs with native bf16,
     fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
     and entropy in float32; the resolved choice is in ``precision``); ``backend``
-    (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding).
+    (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding; or
+    "onnxruntime" with ``exported``, an ``hsm_export`` directory of these weights at the matcher's
+    network range, in fp32 on the CPU).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
     A search range outside the ones the weights were validated at
@@ -162,6 +179,9 @@ class StereoMatcher:
     raises one :class:`SearchRangeWarning` / :class:`SlowBackendWarning`. A caller that words them
     itself passes ``warn=False`` and reads the two attributes.
     """
+
+    #: What runs the stages: the torch network (as the backend prepared it) or the exported graphs.
+    network: HSMNet | OnnxStages
 
     def __init__(
         self,
@@ -175,11 +195,20 @@ class StereoMatcher:
         confidence_threshold: float = DEFAULT_CONFIDENCE_THRESHOLD,
         precision: str = DEFAULT_PRECISION,
         backend: str = DEFAULT_BACKEND,
+        exported: str | os.PathLike[str] | None = None,
         warn: bool = True,
     ) -> None:
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+        if backend not in (*BACKENDS, *EXPORTED_BACKENDS):
+            raise ValueError(f"backend must be one of {', '.join((*BACKENDS, *EXPORTED_BACKENDS))}, got {backend!r}")
+        if (backend in EXPORTED_BACKENDS) != (exported is not None):
+            raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
+                             f"directory) go with backend {', '.join(EXPORTED_BACKENDS)} and only with it")
         self.device = parse_device(device)
+        if backend in EXPORTED_BACKENDS:
+            if self.device.type != "cpu" or precision not in ("auto", "fp32"):
+                raise ValueError(f"backend {backend!r} runs fp32 on the CPU, got device {self.device} and precision "
+                                 f"{precision!r}")
+            precision = "fp32"
         self.precision = resolve_precision(precision, self.device.type)
         #: Why this backend and precision are far slower than the default, or None.
         self.backend_warning = backend_warning(backend, self.precision, self.device.type)
@@ -196,14 +225,28 @@ class StereoMatcher:
         else:
             self.weights = Weights.of_network(network, metadata)
         self._set_search(max_disparity, scale, confidence_threshold, warn=warn)
-        network = network.to(self.device).eval()
         self.backend = backend
+        self._dtype = DTYPES[self.precision]
+        if exported is not None:
+            self.network = self._exported_stages(exported)
+            return
+        network = network.to(self.device).eval()
         if backend == "fast":
             network = optimise_for_inference(network, InferenceOptions.for_device(self.device))  # a copy
         elif self.precision != "fp32":
             network = copy.deepcopy(network)  # the caller's network stays in float32
-        self._dtype = DTYPES[self.precision]
         self.network = network.to(self._dtype)
+
+    def _exported_stages(self, directory: str | os.PathLike[str]) -> OnnxStages:
+        """The ONNX Runtime stages of ``directory``, which must come from these weights."""
+        from .export.runtime import OnnxStages
+
+        stages = OnnxStages(directory)
+        if stages.weights_sha256 != self.weights.sha256:
+            raise ValueError(f"{directory} was exported from other weights (SHA-256 {stages.weights_sha256}) than "
+                             f"{self.weights.path or 'the network given'} ({self.weights.sha256}): pass the weights it "
+                             "was exported from, or export these")
+        return stages
 
     @property
     def metadata(self) -> Mapping[str, Any]:

@@ -57,7 +57,11 @@ MODULE_KEYS = {
     "mcap": "mcap-ros2-support",
     "mcap_ros2": "mcap-ros2-support",
     "trimesh": "python3-trimesh",
+    "onnxruntime": "python3-onnxruntime-pip",
 }
+#: Imports of optional features that rosdep has no key for: each must come with an extra of
+#: setup.py (the distribution named here), and package.xml says so in a comment.
+PIP_EXTRAS = {"onnx": "onnx", "onnxscript": "onnxscript", "ray": "ray"}
 RUN_TAGS = ("exec_depend", "depend")
 TEST_TAGS = ("test_depend", "exec_depend", "depend")
 
@@ -222,11 +226,19 @@ def test_launch_file_and_parameter_file_are_installed(monkeypatch):
 # --- package.xml, LICENSE ----------------------------------------------------------------------
 
 @pytest.mark.parametrize(("root", "tags"), [("hsm_ros", RUN_TAGS), ("launch", RUN_TAGS), ("test", TEST_TAGS)])
-def test_package_xml_declares_every_import(root, tags):
+def test_package_xml_declares_every_import(root, tags, monkeypatch):
     declared = _declared(*tags)
     # The tests import their helper modules (conftest, ros_harness) by top-level name.
     local = {path.stem for path in (REPO / root).glob("*.py")} if root == "test" else set()
+    extras = {requirement for requirements in _distribution(monkeypatch).extras_require.values()
+              for requirement in requirements}
     for module, first_file in _third_party_imports(REPO / root, local).items():
+        if module in PIP_EXTRAS:
+            assert any(requirement.startswith(PIP_EXTRAS[module]) for requirement in extras), (
+                f"{first_file} imports {module}, which no extra of setup.py installs")
+            assert f"pip: {PIP_EXTRAS[module]}" in (REPO / "package.xml").read_text(), (
+                f"package.xml does not say that {PIP_EXTRAS[module]} comes from pip")
+            continue
         assert module in MODULE_KEYS, (f"{first_file} imports {module}: add its rosdep key to MODULE_KEYS "
                                        f"in {Path(__file__).name} and to package.xml")
         assert MODULE_KEYS[module] in declared, (

@@ -15,6 +15,7 @@ from ..choices import (
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
+    EXPORTED_BACKENDS,
 )
 from ..precision import PRECISIONS
 from . import check_precision
@@ -53,9 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                         help=f"default {DEFAULT_PRECISION}; auto: fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, "
                              "AVX-512 BF16), fp32 elsewhere")
-    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=BACKENDS,
-                        help=f"fast (batch norm folded, oneDNN, channels-last) or eager (as trained); default "
-                             f"{DEFAULT_BACKEND}")
+    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=(*BACKENDS, *EXPORTED_BACKENDS),
+                        help=f"fast (batch norm folded, oneDNN, channels-last), eager (as trained) or onnxruntime "
+                             f"(the graphs of --exported in ONNX Runtime); default {DEFAULT_BACKEND}")
+    parser.add_argument("--exported", type=Path, metavar="DIR",
+                        help="with --backend onnxruntime: the stages hsm_export wrote (for these weights and "
+                             "this search range)")
     return parser
 
 
@@ -81,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     check_precision(parser, args.precision, args.device)
+    if (args.backend in EXPORTED_BACKENDS) != (args.exported is not None):
+        parser.error("--exported DIR goes with --backend onnxruntime, and --backend onnxruntime needs it")
     import cv2
     import numpy as np
 
@@ -102,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
             confidence_threshold=args.confidence_threshold,
             precision=args.precision,
             backend=args.backend,
+            exported=args.exported,
             warn=False,  # said below, once each, in this tool's words
         )
         for warning in (matcher.backend_warning, matcher.range_warning):
@@ -109,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"hsm_disparity: warning: {warning}", file=sys.stderr)
         args.out.mkdir(parents=True, exist_ok=True)
         print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}, "
-              f"precision {matcher.precision}")
+              f"precision {matcher.precision}, backend {matcher.backend}")
         print(f"{'stage':>5} {'volume':>7} {'stage ms':>9} {'total ms':>9}  file")
         for result in matcher.stages(left, right, channel_order="bgr", max_stage=args.stages):
             stem = args.out / f"stage_{result.stage}"

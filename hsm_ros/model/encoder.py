@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -54,6 +55,16 @@ class UpsampleConv(nn.Module):
         return self.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
 
 
+@dataclass(frozen=True)
+class EncoderState:
+    """The encoder between two levels, for a batch of images: ``path``, the upward path's map
+    at the level just described (128 or 64 channels), and ``skips``, the backbone maps the finer
+    levels still fuse, finest first (1/8, 1/16, 1/32 after the 1/64 level; one fewer per level)."""
+
+    path: torch.Tensor
+    skips: tuple[torch.Tensor, ...]
+
+
 class FeaturePyramidEncoder(nn.Module):
     """Image ``(B, 3, H, W)`` (H, W multiples of 64) -> descriptors at 1/64, 1/32, 1/16, 1/8.
 
@@ -92,17 +103,32 @@ class FeaturePyramidEncoder(nn.Module):
     def levels(self, image: torch.Tensor) -> Iterator[torch.Tensor]:
         """Yield the four descriptors coarsest first, each computed only when asked for.
 
-        The backbone and SPP run before the 1/64 descriptor; each step of the upward path (and
-        its projection) runs when the next finer descriptor is requested, so a caller that stops
-        after the 1/32 level never pays for the 1/16 and 1/8 maps.
+        The backbone and SPP run before the 1/64 descriptor (:meth:`begin`); each step of the
+        upward path (and its projection) runs when the next finer descriptor is requested
+        (:meth:`advance`), so a caller that stops after the 1/32 level never pays for the 1/16
+        and 1/8 maps.
         """
+        descriptor, state = self.begin(image)
+        yield descriptor
+        for level in range(1, len(self.projections)):
+            descriptor, state = self.advance(level, state)
+            yield descriptor
+
+    def begin(self, image: torch.Tensor) -> tuple[torch.Tensor, EncoderState]:
+        """The backbone and SPP: the 1/64 descriptor and the state the finer levels start from."""
         x = F.max_pool2d(self.stem(image), 3, stride=2, padding=1)
         skips = []
         for block in self.residual_blocks:
             x = block(x)
             skips.append(x)
         x = self.spatial_pyramid_pooling(skips.pop())
-        yield self.projections[0](x)
-        for up_conv, fuse_conv, projection in zip(self.up_convs, self.fuse_convs, self.projections[1:]):
-            x = fuse_conv(torch.cat((skips.pop(), up_conv(x)), dim=1))
-            yield projection(x)
+        return self.projections[0](x), EncoderState(path=x, skips=tuple(skips))
+
+    def advance(self, level: int, state: EncoderState) -> tuple[torch.Tensor, EncoderState]:
+        """One step of the upward path: the descriptor of ``level`` (1, 2, 3: 1/32, 1/16, 1/8)
+        from the state after ``level - 1``, and the state after it."""
+        if not 1 <= level < len(self.projections) or len(state.skips) != len(self.projections) - level:
+            raise ValueError(f"level {level} needs the state after level {level - 1}, got one with "
+                             f"{len(state.skips)} skips")
+        x = self.fuse_convs[level - 1](torch.cat((state.skips[-1], self.up_convs[level - 1](state.path)), dim=1))
+        return self.projections[level](x), EncoderState(path=x, skips=state.skips[:-1])

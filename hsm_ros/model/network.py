@@ -11,7 +11,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .decoder import DecoderBlock
-from .encoder import DESCRIPTOR_SCALES, FeaturePyramidEncoder
+from .encoder import DESCRIPTOR_SCALES, EncoderState, FeaturePyramidEncoder
 from .regression import distribution_entropy, expected_disparity
 from .volume import difference_volume
 
@@ -41,6 +41,22 @@ class StageOutput:
     entropy: torch.Tensor
     bin_spacing: float
     compute_time_s: float
+
+
+@dataclass(frozen=True)
+class LevelState:
+    """The network after one level, what the next level needs: the encoder's state and the
+    level's aggregated decoder features ``(B, 32, D / scale, H / scale, W / scale)``."""
+
+    encoder: EncoderState
+    features: torch.Tensor
+
+
+def stage_bin_spacing(stage: int, max_disparity: int) -> float:
+    """The disparity step (pixels) between the bins stage ``stage`` regresses over."""
+    # Stage 1 regresses over the 1/32 volume's own bins, as the published test path does; the
+    # 1/64 head (stage 0) goes through D/16 bins, as it is supervised.
+    return max_disparity / (max_disparity // 32 if stage == 1 else max_disparity // 16)
 
 
 class HSMNet(nn.Module):
@@ -109,26 +125,29 @@ class HSMNet(nn.Module):
         for stage, features in self._features(left, right, max_disparity=max_disparity, last_level=last_stage):
             if stage < first_stage:
                 continue
-            cost = self._decoder(stage, "cost", features)
-            # Stage 1 regresses over the 1/32 volume's own bins, as the published test path
-            # does; the 1/64 head (stage 0) goes through D/16 bins, as it is supervised.
-            num_bins = max_disparity // 32 if stage == 1 else max_disparity // 16
-            # Softmax, regression and entropy in float32 whatever the network's precision: a
-            # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
-            probabilities = F.softmax(_upsample_cost(cost.float(), num_bins=num_bins, size=size), dim=1)
-            bin_spacing = max_disparity / num_bins
-            disparity = expected_disparity(probabilities, bin_spacing=bin_spacing)
-            entropy = distribution_entropy(probabilities)
+            disparity, entropy = self.answer(stage, features, size=size, max_disparity=max_disparity)
             finished = device_clock(left.device)
             yield StageOutput(
                 stage=stage,
                 scale=STAGE_SCALES[stage],
                 disparity=disparity,
                 entropy=entropy,
-                bin_spacing=bin_spacing,
+                bin_spacing=stage_bin_spacing(stage, max_disparity),
                 compute_time_s=finished - started,
             )
             started = device_clock(left.device)
+
+    def answer(self, stage: int, features: torch.Tensor, *, size: tuple[int, int] | torch.Size,
+               max_disparity: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stage ``stage``'s test-time answer from its level's aggregated ``features``:
+        disparity and entropy ``(B, H, W)`` (pixels, nats) at the input ``size``."""
+        cost = self._decoder(stage, "cost", features)
+        num_bins = round(max_disparity / stage_bin_spacing(stage, max_disparity))
+        # Softmax, regression and entropy in float32 whatever the network's precision: a
+        # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
+        probabilities = F.softmax(_upsample_cost(cost.float(), num_bins=num_bins, size=size), dim=1)
+        disparity = expected_disparity(probabilities, bin_spacing=stage_bin_spacing(stage, max_disparity))
+        return disparity, distribution_entropy(probabilities)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> list[torch.Tensor]:
         """Training path: expected disparity ``(B, H, W)`` of all four decoders, coarsest first.
@@ -157,22 +176,39 @@ class HSMNet(nn.Module):
         self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, last_level: int
     ) -> Iterator[tuple[int, torch.Tensor]]:
         """Lazily yield ``(level, aggregated decoder features)`` for levels 0 .. ``last_level``."""
+        state = self.first_level(left, right, max_disparity=max_disparity)
+        yield 0, state.features
+        for level in range(1, last_level + 1):
+            state = self.next_level(level, state, max_disparity=max_disparity)
+            yield level, state.features
+
+    def first_level(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> LevelState:
+        """The encoder's backbone and the 1/64 level: the state the finer levels start from."""
         _check_inputs(left, right, max_disparity)
-        batch = left.shape[0]
         # Both views go through the encoder as one batch, as in the published network.
         images = torch.cat((left, right), dim=0)
         if self.channels_last:
             images = images.contiguous(memory_format=torch.channels_last)
-        # The encoder is lazy too: the 1/16 and 1/8 descriptors are computed with their level.
-        descriptors = self.encoder.levels(images)
-        features = None
-        for level, descriptor in zip(range(last_level + 1), descriptors):
-            num_bins = max_disparity // DESCRIPTOR_SCALES[level]
-            volume = self.build_volume(descriptor[:batch], descriptor[batch:], num_bins)
-            if features is not None:
-                volume = torch.cat((self._decoder(level - 1, "upsample", features), volume), dim=1)
-            features = self._decoder(level, "aggregate", volume)
-            yield level, features
+        descriptor, encoder = self.encoder.begin(images)
+        return LevelState(encoder=encoder, features=self._aggregate(0, descriptor, None, max_disparity=max_disparity))
+
+    def next_level(self, level: int, state: LevelState, *, max_disparity: int) -> LevelState:
+        """Level ``level`` (1, 2, 3) from the state after ``level - 1``: the encoder's next
+        descriptor (computed only now: the encoder is lazy too), its volume, aggregated with the
+        coarser level's upsampled features."""
+        descriptor, encoder = self.encoder.advance(level, state.encoder)
+        return LevelState(encoder=encoder, features=self._aggregate(level, descriptor, state.features,
+                                                                    max_disparity=max_disparity))
+
+    def _aggregate(self, level: int, descriptor: torch.Tensor, coarser: torch.Tensor | None, *,
+                   max_disparity: int) -> torch.Tensor:
+        """Decoder ``level``'s features from the pair's ``descriptor`` (left and right stacked on
+        the batch) and the coarser level's features (None at level 0)."""
+        batch = descriptor.shape[0] // 2
+        volume = self.build_volume(descriptor[:batch], descriptor[batch:], max_disparity // DESCRIPTOR_SCALES[level])
+        if coarser is not None:
+            volume = torch.cat((self._decoder(level - 1, "upsample", coarser), volume), dim=1)
+        return self._decoder(level, "aggregate", volume)
 
     def _decoder(self, level: int, method: str, tensor: torch.Tensor) -> torch.Tensor:
         """``decoders[level].<method>(tensor)``, the 1/64 decoder in float32 under autocast.
@@ -187,7 +223,7 @@ class HSMNet(nn.Module):
             return call(tensor.float())
 
 
-def _upsample_cost(cost: torch.Tensor, *, num_bins: int, size: torch.Size) -> torch.Tensor:
+def _upsample_cost(cost: torch.Tensor, *, num_bins: int, size: tuple[int, int] | torch.Size) -> torch.Tensor:
     """Cost ``(B, D, h, w)`` -> ``(B, num_bins, H, W)``: bilinear in space, linear in bins."""
     if cost.shape[1] == num_bins:
         # Same as the published trilinear call when the bin count does not change.

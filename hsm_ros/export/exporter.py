@@ -1,0 +1,96 @@
+"""Weights -> one ONNX graph per stage (``hsm_export``): ``DIR/stage_1.onnx`` .. ``stage_3.onnx``,
+each checked by ``onnx.checker`` with its shapes inferred, and carrying in its metadata what a
+runtime needs to feed and trust it (:data:`METADATA_KEYS`).
+
+The graphs are static: one network input size (the padded image size, multiples of 64) and one
+search range per export. The search range sets the number of disparity bins, and the size the
+windows of the pyramid pooling (a fraction of each map's extent, as the published network
+computes them), which ONNX's AveragePool takes as constants. The graphs are the eager network
+with batch norm folded (the fast CPU backend's oneDNN convolutions and memory layouts are torch's
+own, not operators of a graph).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..checkpoint import Weights
+from ..model import MIN_SIZE, SIZE_MULTIPLE, STAGES, InferenceOptions, optimise_for_inference
+from .graphs import StageGraph, stage_inputs, stage_outputs
+
+#: The ONNX opset of the graphs (ONNX Runtime 1.16+, TensorRT 8.6+).
+OPSET = 18
+#: What every graph's metadata holds (``metadata_props``, JSON values).
+METADATA_KEYS = ("hsm_ros.format", "hsm_ros.stage", "hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.bin_spacing",
+                 "hsm_ros.normalisation", "hsm_ros.validated_ranges", "hsm_ros.weights", "hsm_ros.weights_sha256",
+                 "hsm_ros.inputs", "hsm_ros.outputs")
+#: ``hsm_ros.format``'s value: the layout of the graphs' inputs and outputs.
+FORMAT = "hsm_ros-stages-1"
+
+
+def stage_file(directory: str | os.PathLike[str], stage: int) -> Path:
+    """Where stage ``stage``'s graph lives in an export directory."""
+    return Path(directory) / f"stage_{stage}.onnx"
+
+
+def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_disparity: int,
+                  input_size: tuple[int, int]) -> list[Path]:
+    """Write the three stage graphs of ``weights`` for network inputs of ``input_size`` (H, W)
+    at ``max_disparity`` network pixels to ``directory``; returns their paths. All three must be
+    multiples of 64, at least 128 (ValueError naming the one that is not)."""
+    try:
+        import onnx
+        import onnxscript  # noqa: F401  (torch's exporter needs it)
+    except ImportError as error:
+        raise ValueError(f"exporting needs onnx and onnxscript ({error}): pip install 'hsm_ros[export]'") from error
+
+    for name, value in (("height", input_size[0]), ("width", input_size[1]), ("max_disparity", max_disparity)):
+        if value % SIZE_MULTIPLE or value < MIN_SIZE:
+            raise ValueError(f"{name} must be a multiple of {SIZE_MULTIPLE} and at least {MIN_SIZE}, got {value}")
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    network = optimise_for_inference(weights.network(), InferenceOptions(onednn_conv3d=False, channels_last=False))
+    carried: dict[str, torch.Tensor] = {name: torch.zeros(1, 3, *input_size) for name in stage_inputs(1)}
+    written = []
+    for stage in STAGES[1:]:
+        graph = StageGraph(network, stage=stage, max_disparity=max_disparity).eval()
+        example = tuple(carried[name] for name in stage_inputs(stage))
+        with torch.no_grad():
+            outputs = graph(*example)
+            program = torch.onnx.export(graph, example, dynamo=True, opset_version=OPSET, verbose=False,
+                                        input_names=list(stage_inputs(stage)),
+                                        output_names=list(stage_outputs(stage)))
+        carried.update(zip(stage_outputs(stage), outputs))
+        assert program is not None
+        model = program.model_proto
+        metadata = _metadata(weights, stage=stage, max_disparity=max_disparity, input_size=input_size)
+        for key, text in metadata.items():
+            model.metadata_props.add(key=key, value=text)
+        path = stage_file(directory, stage)
+        onnx.save(model, path)
+        onnx.checker.check_model(str(path), full_check=True)  # opset, types and inferred shapes
+        written.append(path)
+    return written
+
+
+def _metadata(weights: Weights, *, stage: int, max_disparity: int, input_size: tuple[int, int]) -> dict[str, str]:
+    """A graph's ``metadata_props`` (:data:`METADATA_KEYS`), every value JSON."""
+    from ..model.network import stage_bin_spacing
+
+    values: dict[str, Any] = {
+        "hsm_ros.format": FORMAT, "hsm_ros.stage": stage, "hsm_ros.max_disparity": max_disparity,
+        "hsm_ros.input_size": list(input_size),
+        "hsm_ros.bin_spacing": stage_bin_spacing(stage, max_disparity),
+        "hsm_ros.normalisation": {"mean": list(weights.normalisation.mean), "std": list(weights.normalisation.std)},
+        "hsm_ros.validated_ranges": None if weights.validated_ranges is None else list(weights.validated_ranges),
+        "hsm_ros.weights": None if weights.path is None else weights.path.name,
+        "hsm_ros.weights_sha256": weights.sha256,
+        "hsm_ros.inputs": list(stage_inputs(stage)), "hsm_ros.outputs": list(stage_outputs(stage)),
+    }
+    assert tuple(values) == METADATA_KEYS
+    return {key: json.dumps(value) for key, value in values.items()}

@@ -1,0 +1,125 @@
+"""hsm_export and backend onnxruntime: each exported stage answers as the torch fast backend does,
+on motorcycle and a synthetic pair; the graphs are checked and carry their metadata; graphs that
+do not fit the matcher (range, size, weights) or are not ours are refused by name."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from hsm_ros.bench.accuracy import motorcycle
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS, Weights
+from hsm_ros.cli.disparity import main as hsm_disparity
+from hsm_ros.cli.export import main as hsm_export
+from hsm_ros.datasets.synthetic import drive
+from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs
+from hsm_ros.export.runtime import ExportError, OnnxStages
+from hsm_ros.matcher import StereoMatcher
+
+#: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
+#: (384x256 network inputs, a 128 px network range) serves both.
+SIZE, RANGE, SCALE = (370, 250), 256, 0.5
+#: The targets: stage 1 within 1e-2 px of torch, stage 3 within 1e-3 px.
+TOLERANCE_PX = {1: 1e-2, 2: 1e-2, 3: 1e-3}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> Path:
+    """The shipped weights' stages for 370x250 images at 128 px, written by hsm_export."""
+    directory = tmp_path_factory.mktemp("exported")
+    assert hsm_export(["--out", str(directory), "--size", "x".join(map(str, SIZE)), "--max-disparity",
+                       str(RANGE * SCALE)]) == 0
+    return directory
+
+
+def _pairs() -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
+    """name -> (left, right, scale): motorcycle at half size, a synthetic drive frame at 370x250."""
+    frame = next(drive(width=SIZE[0], height=SIZE[1], max_disparity=100, frames=1, seed=4))
+    pair = motorcycle()
+    return {"motorcycle": (pair.left, pair.right, SCALE), "synthetic": (frame.left, frame.right, 1.0)}
+
+
+@pytest.mark.parametrize("name", ["motorcycle", "synthetic"])
+def test_every_exported_stage_answers_as_the_torch_fast_backend(exported, name):
+    left, right, scale = _pairs()[name]
+    max_disparity = RANGE if scale != 1 else RANGE * SCALE
+    torch_stages = list(StereoMatcher(max_disparity=max_disparity, scale=scale, warn=False).stages(left, right))
+    onnx_matcher = StereoMatcher(max_disparity=max_disparity, scale=scale, backend="onnxruntime", exported=exported,
+                                 warn=False)
+    onnx_stages = list(onnx_matcher.stages(left, right))
+    assert [result.stage for result in onnx_stages] == [1, 2, 3]
+    for expected, found in zip(torch_stages, onnx_stages):
+        error = np.abs(found.disparity - expected.disparity).max()
+        assert error <= TOLERANCE_PX[found.stage], (name, found.stage, error)
+        np.testing.assert_allclose(found.entropy, expected.entropy, atol=1e-3)
+        assert (found.bin_spacing, found.max_disparity) == (expected.bin_spacing, expected.max_disparity)
+    assert [result.stage for result in onnx_matcher.stages(left, right, max_stage=1)] == [1]
+
+
+def test_the_graphs_pass_the_checker_and_say_what_they_are(exported):
+    weights = Weights.load(DEFAULT_WEIGHTS)
+    for stage in (1, 2, 3):
+        model = onnx.load(stage_file(exported, stage))
+        onnx.checker.check_model(model, full_check=True)
+        metadata = {entry.key: json.loads(entry.value) for entry in model.metadata_props}
+        assert tuple(key for key in metadata if key.startswith("hsm_ros.")) == METADATA_KEYS
+        assert metadata["hsm_ros.stage"] == stage and metadata["hsm_ros.max_disparity"] == RANGE * SCALE
+        assert metadata["hsm_ros.input_size"] == [256, 384]
+        assert metadata["hsm_ros.weights_sha256"] == weights.sha256
+        assert metadata["hsm_ros.normalisation"] == {"mean": list(weights.normalisation.mean),
+                                                     "std": list(weights.normalisation.std)}
+        assert [node.name for node in model.graph.input] == list(stage_inputs(stage))
+        assert [node.name for node in model.graph.output] == list(stage_outputs(stage))
+
+
+def test_hsm_disparity_on_the_exported_stages_writes_torchs_answers(exported, tmp_path):
+    """The command-line path: hsm_export -> hsm_disparity --backend onnxruntime."""
+    left, right, _ = _pairs()["synthetic"]
+    import cv2
+
+    for side, image in (("left", left), ("right", right)):
+        cv2.imwrite(str(tmp_path / f"{side}.png"), image[:, :, ::-1])
+    common = [str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--max-disparity", str(RANGE * SCALE)]
+    assert hsm_disparity([*common, "--out", str(tmp_path / "torch")]) == 0
+    assert hsm_disparity([*common, "--out", str(tmp_path / "onnx"), "--backend", "onnxruntime", "--exported",
+                          str(exported)]) == 0
+    for stage in (1, 2, 3):
+        found, expected = (np.load(tmp_path / run / f"stage_{stage}.npy") for run in ("onnx", "torch"))
+        assert np.abs(found - expected).max() <= TOLERANCE_PX[stage]
+
+
+def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_path):
+    left, right, _ = _pairs()["synthetic"]
+    other_range = StereoMatcher(max_disparity=256, backend="onnxruntime", exported=exported, warn=False)
+    with pytest.raises(ValueError, match="exported at a 128 px network range, asked for 256 px"):
+        next(other_range.stages(left, right))
+    other_size = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, warn=False)
+    with pytest.raises(ValueError, match="exported for 384x256 network inputs"):
+        next(other_size.stages(left[:, :300], right[:, :300]))
+    with pytest.raises(ValueError, match="exported from other weights"):
+        StereoMatcher(weights=Weights.random(), max_disparity=128, backend="onnxruntime", exported=exported)
+    with pytest.raises(ValueError, match="go with backend onnxruntime"):
+        StereoMatcher(max_disparity=128, exported=exported)
+
+
+def test_directories_that_are_not_a_set_of_our_stages_are_refused(exported, tmp_path):
+    missing = tmp_path / "missing"
+    shutil.copytree(exported, missing)
+    stage_file(missing, 3).unlink()
+    with pytest.raises(ExportError, match="no stage_3.onnx"):
+        OnnxStages(missing)
+    swapped = tmp_path / "swapped"
+    shutil.copytree(exported, swapped)
+    shutil.copy(stage_file(exported, 2), stage_file(swapped, 1))
+    with pytest.raises(ExportError, match="not hsm_ros stage 1"):
+        OnnxStages(swapped)
+    garbage = tmp_path / "garbage"
+    shutil.copytree(exported, garbage)
+    stage_file(garbage, 2).write_bytes(b"not a graph")
+    with pytest.raises(ExportError, match="stage_2.onnx: not a graph ONNX Runtime loads"):
+        OnnxStages(garbage)
