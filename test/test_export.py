@@ -15,8 +15,10 @@ import pytest
 from hsm_ros.bench.accuracy import motorcycle
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS, Weights
 from hsm_ros.cli.disparity import main as hsm_disparity
+from hsm_ros.cli.evaluate import main as hsm_eval
 from hsm_ros.cli.export import main as hsm_export
 from hsm_ros.datasets.synthetic import drive
+from hsm_ros.datasets.write import write_kitti
 from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs
 from hsm_ros.export.runtime import ExportError, OnnxStages
 from hsm_ros.matcher import StereoMatcher
@@ -77,7 +79,7 @@ def test_the_graphs_pass_the_checker_and_say_what_they_are(exported):
         assert [node.name for node in model.graph.output] == list(stage_outputs(stage))
 
 
-def test_hsm_disparity_on_the_exported_stages_writes_torchs_answers(exported, tmp_path):
+def test_hsm_disparity_on_the_exported_stages_writes_torchs_answers(exported, tmp_path, capsys):
     """The command-line path: hsm_export -> hsm_disparity --backend onnxruntime."""
     left, right, _ = _pairs()["synthetic"]
     import cv2
@@ -88,9 +90,25 @@ def test_hsm_disparity_on_the_exported_stages_writes_torchs_answers(exported, tm
     assert hsm_disparity([*common, "--out", str(tmp_path / "torch")]) == 0
     assert hsm_disparity([*common, "--out", str(tmp_path / "onnx"), "--backend", "onnxruntime", "--exported",
                           str(exported)]) == 0
+    assert "backend onnxruntime" in capsys.readouterr().out
     for stage in (1, 2, 3):
         found, expected = (np.load(tmp_path / run / f"stage_{stage}.npy") for run in ("onnx", "torch"))
         assert np.abs(found - expected).max() <= TOLERANCE_PX[stage]
+
+
+def test_hsm_eval_on_the_exported_stages_scores_as_on_torch(exported, tmp_path):
+    """hsm_eval --backend onnxruntime: the report of the torch backend, to 0.01 points."""
+    frame = next(drive(width=SIZE[0], height=SIZE[1], max_disparity=100, frames=2, seed=4))
+    dataset = write_kitti([frame], tmp_path / "kitti")
+    common = [str(dataset), "--max-disparity", str(RANGE * SCALE)]
+    assert hsm_eval([*common, "--out", str(tmp_path / "torch")]) == 0
+    assert hsm_eval([*common, "--out", str(tmp_path / "onnx"), "--backend", "onnxruntime", "--exported",
+                     str(exported)]) == 0
+    torch_report, onnx_report = (json.loads((tmp_path / run / "report.json").read_text()) for run in ("torch", "onnx"))
+    assert (torch_report["backend"], onnx_report["backend"]) == ("fast", "onnxruntime")
+    torch_report, onnx_report = torch_report["methods"], onnx_report["methods"]
+    for stage in ("stage 1", "stage 2", "stage 3"):
+        assert onnx_report[stage]["all"] == pytest.approx(torch_report[stage]["all"], abs=0.01, nan_ok=True), stage
 
 
 def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_path):

@@ -14,20 +14,26 @@ from __future__ import annotations
 import copy
 import dataclasses
 import statistics
+import tempfile
 import time
 from collections.abc import Iterator
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from ..checkpoint import IMAGENET
+from ..checkpoint import IMAGENET, Weights
+from ..choices import EXPORTED_BACKENDS
 from ..matcher import BACKENDS, DTYPES
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
 from ..precision import machine_report, resolve_precision
+
+if TYPE_CHECKING:
+    from ..export.runtime import OnnxStages
 
 
 class PublishedStyleHSMNet(HSMNet):
@@ -71,6 +77,16 @@ def build_backend(network: HSMNet, backend: str) -> HSMNet:
     raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS + ABLATIONS)}")
 
 
+def exported_backend(network: HSMNet, directory: Path, *, width: int, height: int, max_disparity: int) -> OnnxStages:
+    """``network``'s stages exported to ``directory`` for ``width x height`` inputs at
+    ``max_disparity``, in ONNX Runtime sessions with torch's thread count (backend "onnxruntime")."""
+    from ..export import export_stages
+    from ..export.runtime import OnnxStages
+
+    export_stages(Weights.of_network(network), directory, max_disparity=max_disparity, input_size=(height, width))
+    return OnnxStages(directory)
+
+
 def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
     """The motorcycle pair resized to ``width x height``, ImageNet-normalised ``(1, 3, H, W)`` tensors."""
     from .accuracy import motorcycle
@@ -103,7 +119,7 @@ def matmul_rate(*, device: torch.device, dtype: torch.dtype = torch.float32, rep
     return 2 * size**3 / best / 1e9
 
 
-def _timed_run(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int
+def _timed_run(network: HSMNet | OnnxStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int
                ) -> Iterator[tuple[int, float, torch.Tensor, int]]:
     """Yield (stage, latency s, disparity, peak bytes) for one pass; peak memory on CUDA only."""
     device = left.device
@@ -167,9 +183,17 @@ def _size_rows(network: HSMNet, width: int, height: int, *, variants: list[tuple
     first_latency: dict[int, float] = {}
     rows = []
     for backend, precision in variants:
-        model = build_backend(network, backend)
-        if precision != "fp32":
-            model = (copy.deepcopy(model) if model is network else model).to(DTYPES[precision])
+        if backend in EXPORTED_BACKENDS:
+            if precision != "fp32":  # the exported graphs are fp32
+                bar.update(repeats + warmup)
+                continue
+            with tempfile.TemporaryDirectory() as directory:
+                model: HSMNet | OnnxStages = exported_backend(network, Path(directory), width=width, height=height,
+                                                              max_disparity=max_disparity)
+        else:
+            model = build_backend(network, backend)
+            if precision != "fp32":
+                model = (copy.deepcopy(model) if model is network else model).to(DTYPES[precision])
         left, right = (tensor.to(DTYPES[precision]) for tensor in inputs)
         measured = _measure(model, left, right, max_disparity=max_disparity, repeats=repeats, warmup=warmup, bar=bar)
         previous = 0.0
@@ -189,7 +213,7 @@ def _size_rows(network: HSMNet, width: int, height: int, *, variants: list[tuple
     return rows
 
 
-def _measure(model: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, repeats: int,
+def _measure(model: HSMNet | OnnxStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, repeats: int,
              warmup: int, bar: tqdm) -> dict[int, tuple[float, int, torch.Tensor]]:
     """Per stage from 1 on, in order: the median latency (s) of ``repeats`` timed calls after
     ``warmup`` untimed ones, the peak memory (bytes) of all calls and the last call's disparity;

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..choices import BACKENDS
+from ..choices import BACKENDS, EXPORTED_BACKENDS
 from ..precision import PRECISIONS
 from . import parse_size
 from .signals import tool_main
@@ -69,8 +69,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="input sizes WxH, multiples of 64 (default 640x384)")
     model.add_argument("--max-disparity", type=int, default=128, help="search range in pixels (default 128)")
     model.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
-    model.add_argument("--backend", nargs="+", default=["fast"], choices=BACKENDS,
-                       help="backends to time (default fast)")
+    model.add_argument("--backend", nargs="+", default=["fast"], choices=(*BACKENDS, *EXPORTED_BACKENDS),
+                       help="backends to time (default fast); onnxruntime exports the stages for each size first "
+                            "and runs them in fp32 with torch's thread count")
     model.add_argument("--baseline", action="store_true",
                        help="also time the published way (loop-built volume, unfused batch norm) as the first row")
     model.add_argument("--ablation", action="store_true",

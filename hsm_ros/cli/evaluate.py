@@ -13,7 +13,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
+from ..choices import (
+    BACKENDS,
+    DEFAULT_BACKEND,
+    DEFAULT_MAX_DISPARITY,
+    DEFAULT_PRECISION,
+    DEFAULT_SCALE,
+    EXPORTED_BACKENDS,
+)
 from ..evaluation.perturb import PERTURBATIONS
 from ..precision import PRECISIONS
 from . import check_precision
@@ -39,6 +46,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                         help=f"network precision (default {DEFAULT_PRECISION}); auto: bf16 on CPUs with native bf16, fp16 on CUDA), "
                              "fp32, bf16, fp16")
+    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=(*BACKENDS, *EXPORTED_BACKENDS),
+                        help=f"network backend (default {DEFAULT_BACKEND}); onnxruntime runs the stages of --exported")
+    parser.add_argument("--exported", type=Path, metavar="DIR",
+                        help="with --backend onnxruntime: the stages hsm_export wrote for the dataset's image size")
     parser.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM (Middlebury's SGBM2 settings)")
     parser.add_argument("--gt-scale", type=float,
                         help="Middlebury 2001/2003 ground-truth factor for scenes it does not know by name")
@@ -55,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     check_precision(parser, args.precision)
+    if (args.backend in EXPORTED_BACKENDS) != (args.exported is not None):
+        parser.error("--exported DIR goes with --backend onnxruntime, and --backend onnxruntime needs it")
     if args.recorded and (args.weights or args.random_weights or args.perturb or args.sgbm):
         parser.error("--recorded scores what the bag holds: --weights, --random-weights, --perturb and --sgbm "
                      "run the network or SGBM")
@@ -77,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
         weights = Weights.random() if args.random_weights else Weights.load(args.weights)
         matcher = StereoMatcher(weights=weights, max_disparity=max_disparity, scale=args.scale,
-                                precision=args.precision)
+                                precision=args.precision, backend=args.backend, exported=args.exported)
         if frames is not None:  # --perturb: its frames were read above
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
             report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,

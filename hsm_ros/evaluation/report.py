@@ -153,7 +153,7 @@ def _source(matcher: StereoMatcher | None, recorded: RecordedStages | None) -> d
         return {"recorded": str(recorded.path), "max_disparity": recorded.max_disparity}
     assert matcher is not None
     return {"max_disparity": matcher.network_max_disparity / matcher.scale, "scale": matcher.scale,
-            "precision": matcher.precision}
+            "precision": matcher.precision, "backend": matcher.backend}
 
 
 def _summarise_ranges(frames: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
@@ -170,7 +170,7 @@ def format_report(report: dict[str, Any]) -> str:
     columns = SCORERS[report["benchmark"]].columns
     source = (f"the disparities recorded in {report['recorded']} (largest bin {report['max_disparity']:g} px)"
               if "recorded" in report else f"search range {report['max_disparity']:g} px, input scale "
-              f"{report['scale']:g}, precision {report['precision']}")
+              f"{report['scale']:g}, precision {report['precision']}, backend {report['backend']}")
     lines = [f"# Evaluation of {report['dataset']} ({report['format']})", "",
              f"{report['frames']} frames, {source}, "
              f"{report['benchmark']} metrics. A missing prediction counts as wrong"
