@@ -229,3 +229,16 @@ def test_outputs_already_there_are_kept_only_when_asked(bags, one_process, tmp_p
     assert redone.kept == [] and redone.outcomes[0].frames == 2
     with pytest.raises(ValueError, match="share an output name"):
         run([bags[0], tmp_path / "elsewhere" / "first"], tmp_path / "other", SETTINGS, progress=False)
+
+
+def test_bad_settings_and_a_foreign_manifest_are_refused_by_name(bags, tmp_path):
+    for field, value, message in (("stage", 4, "stage must be one of"), ("max_disparity", 0, "max_disparity"),
+                                  ("precision", "int8", "precision must be one of"), ("threads", 0, "threads")):
+        with pytest.raises(ValueError, match=message):
+            ProcessSettings(**{field: value})
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / MANIFEST_NAME).write_text('{"version": 99}')
+    with pytest.raises(ValueError, match="is not an hsm_process manifest: version 99"):
+        run(bags[:1], tmp_path / "out", SETTINGS, progress=False)
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        run(bags[:1], tmp_path / "other", SETTINGS, workers=0, progress=False)
