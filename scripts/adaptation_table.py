@@ -1,11 +1,12 @@
 """Before/after table of ``hsm_train --adapt`` (self-supervised fine-tuning from the shipped weights).
 
     .venv/bin/python scripts/adaptation_table.py [--steps 200] [--frames 16] [--real ../shared/real]
-        [--work out/adaptation] [--out benchmarks/results/adaptation.md]
+        [--work out/adaptation] [--out benchmarks/results/adaptation.md] [--reuse]
 
 (a) Synthetic shift: an ``hsm_make_bag`` drive (640x384) given a camera look unlike the training
 world (gamma 1.5, the right view 25 % darker than the left, vignetting, blur, noise, JPEG);
-adapted on its first half, scored on the second half with ground truth. (b) Real: adapted on the
+adapted on its first half, scored on the second half with ground truth (and on that half as
+rendered, without the look: what the look costs the shipped weights). (b) Real: adapted on the
 left/right images of the real ETH3D and Middlebury folders (ground truth unused: test-time
 adaptation; ``--validation-split`` holds one pair of each out for the photometric score), scored
 with their ground truth on all their pairs. Motorcycle before/after beside both: the distillation
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import cv2
@@ -58,27 +58,31 @@ def write_folder(frames: list[Frame], root: Path, *, ground_truth: bool) -> None
             np.save(root / "disparity" / f"{frame.name}.npy", frame.ground_truth)
 
 
-def shifted_sets(work: Path, *, frames: int) -> tuple[Path, Path]:
-    """The shifted drive's first half as unlabeled pairs and second half with ground truth."""
+def shifted_sets(work: Path, *, frames: int) -> tuple[Path, Path, list[Frame]]:
+    """The shifted drive's first half as unlabeled pairs and second half with ground truth, and
+    the second half as rendered (before the camera look)."""
     bag = make_bag(work / "drive", frames=frames, width=640, height=384, max_disparity=192, seed=7,
                    overwrite=True, progress=False)
     rng = np.random.default_rng(7)
+    rendered = list(open_dataset(bag).frames())
     shifted = [Frame(name=f"{index:03d}", left=camera_look(frame.left, rng, exposure=1.0),
                      right=camera_look(frame.right, rng, exposure=RIGHT_EXPOSURE), ground_truth=frame.ground_truth)
-               for index, frame in enumerate(open_dataset(bag).frames())]
+               for index, frame in enumerate(rendered)]
     half = len(shifted) // 2
     write_folder(shifted[:half], work / "shift_adapt", ground_truth=False)
     write_folder(shifted[half:], work / "shift_test", ground_truth=True)
-    return work / "shift_adapt", work / "shift_test"
+    return work / "shift_adapt", work / "shift_test", rendered[half:]
 
 
-def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path) -> float:
-    """``hsm_train --adapt`` for ``steps`` from the shipped weights, exported to ``weights``;
-    returns the seconds per step."""
-    arguments = ["--out", str(run), "--adapt", *map(str, paths), "--iterations", str(steps),
-                 "--validate-every", str(steps), "--validation-ranges", str(RANGE)]
-    if hsm_train(arguments) != 0 or hsm_train(["--out", str(run), "--export-weights", str(weights)]) != 0:
-        raise SystemExit(f"hsm_train failed for {run}")
+def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path, reuse: bool) -> float:
+    """``hsm_train --adapt`` for ``steps`` from the shipped weights, exported to ``weights``
+    (with ``reuse``, weights of that many steps already there are scored as they are); returns
+    the seconds per step."""
+    if not (reuse and weights.is_file() and load_checkpoint(weights)[1]["iterations"] == steps):
+        arguments = ["--out", str(run), "--adapt", *map(str, paths), "--iterations", str(steps),
+                     "--validate-every", str(steps), "--validation-ranges", str(RANGE)]
+        if hsm_train(arguments) != 0 or hsm_train(["--out", str(run), "--export-weights", str(weights)]) != 0:
+            raise SystemExit(f"hsm_train failed for {run}")
     metadata = load_checkpoint(weights)[1]
     return metadata["training_seconds"] / metadata["iterations"]
 
@@ -103,19 +107,23 @@ def main() -> int:
     parser.add_argument("--real", type=Path, default=REPO.parent / "shared" / "real")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "adaptation")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "adaptation.md")
+    parser.add_argument("--reuse", action="store_true",
+                        help="score the adapted weights already in --work (of --steps steps) instead of adapting again")
     args = parser.parse_args()
     real = [args.real / name for name in ("eth3d", "middlebury")]
     if args.steps < 1 or args.frames < 4 or not all(folder.is_dir() for folder in real):
         parser.error(f"need --steps >= 1, --frames >= 4 and --real holding eth3d/ and middlebury/, got {args.steps}, "
                      f"{args.frames}, {args.real}")
-    started = time.monotonic()
-    adapt_folder, test_folder = shifted_sets(args.work, frames=args.frames)
+    adapt_folder, test_folder, unshifted = shifted_sets(args.work, frames=args.frames)
     shift_weights, real_weights = args.work / "shift.pt", args.work / "real.pt"
-    step_s = {"shift": adapt(args.work / "run_shift", [adapt_folder], steps=args.steps, weights=shift_weights),
-              "real": adapt(args.work / "run_real", real, steps=args.steps, weights=real_weights)}
+    step_s = {"shift": adapt(args.work / "run_shift", [adapt_folder], steps=args.steps, weights=shift_weights,
+                             reuse=args.reuse),
+              "real": adapt(args.work / "run_real", real, steps=args.steps, weights=real_weights, reuse=args.reuse)}
     yardstick = [motorcycle()]
     rows = [*table_rows("synthetic shift, held-out half", list(open_dataset(test_folder).frames()),
                         benchmark="generic", metrics=("bad4",), after=shift_weights),
+            *table_rows("same half without the camera look", unshifted, benchmark="generic", metrics=("bad4",),
+                        after=shift_weights),
             *table_rows("motorcycle (shift run)", yardstick, benchmark="middlebury", metrics=("bad4",),
                         after=shift_weights)]
     for folder, metrics in zip(real, (("bad2", "bad4"), ("bad4",))):
@@ -125,13 +133,14 @@ def main() -> int:
                        after=real_weights)
     machine = machine_report()
     lines = ["# Self-supervised adaptation (hsm_train --adapt) before and after", "",
-             f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}` "
-             f"({(time.monotonic() - started) / 60:.1f} min on {machine['processor']}, {machine['cpus']} CPUs, "
-             f"flags {' '.join(machine['cpu_flags']) or 'none notable'}, {machine['platform']}). "
-             f"{args.steps} steps of `hsm_train --adapt` from the shipped weights per run with its defaults (batch "
-             f"2, 640x384 crops, {RANGE} px, lr 1e-5, batch norm frozen); {step_s['shift']:.1f} s a step (shift "
-             f"run), {step_s['real']:.1f} s (real run). Scores at {RANGE} px, every pixel with ground truth, %; "
-             "one seed.", "",
+             f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}` on "
+             f"{machine['processor']}, {machine['cpus']} CPUs, flags {' '.join(machine['cpu_flags']) or 'none notable'}, "
+             f"{machine['platform']}. {args.steps} steps of `hsm_train --adapt` from the shipped weights per run with "
+             f"its defaults (batch 2, 640x384 crops, {RANGE} px, lr 1e-5, batch norm frozen, exposure-matched SSIM + "
+             f"L1 with automask and occlusion mask, smoothness 1e-3, distillation 1 below 0.25 nats); "
+             f"{step_s['shift']:.1f} s a step in the shift run ({args.steps * step_s['shift'] / 60:.0f} min), "
+             f"{step_s['real']:.1f} s in the real run ({args.steps * step_s['real'] / 60:.0f} min). Scores at "
+             f"{RANGE} px, every pixel with ground truth, %; one seed.", "",
              "| set | stage | metric | shipped | adapted |", "|---|---|---|---|---|", *rows]
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
