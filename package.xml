@@ -34,10 +34,12 @@
   <exec_depend>mcap-ros2-support</exec_depend>
   <!-- training data only (hsm_ros.mesh_world): trimesh, and embreex from pip (x86_64 wheels) -->
   <exec_depend>python3-trimesh</exec_depend>
-  <!-- backend onnxruntime (the runtime extra) -->
+  <!-- backend onnxruntime (the runtime extra); protobuf reads the stage graphs' metadata (with onnx) -->
   <exec_depend>python3-onnxruntime-pip</exec_depend>
+  <exec_depend>python3-protobuf</exec_depend>
   <!-- Optional features without a rosdep key, from pip through setup.py's extras:
-       pip: onnx and pip: onnxscript (hsm_export, the export extra), pip: ray (hsm_process on Ray, the cluster extra) -->
+       pip: onnx and pip: onnxscript (hsm_export, the export extra; onnx reads the graphs for the runtime extra too),
+       pip: openvino (backend openvino, the openvino extra), pip: ray (hsm_process on Ray, the cluster extra) -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-yaml</test_depend>

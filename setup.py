@@ -36,13 +36,15 @@ setup(
         # ruff and mypy: the static checks of .ci/run (ruff.toml, setup.cfg's [mypy]); types-tqdm: tqdm's stubs.
         # ray: the cluster extra's engine, which the tests run on a local instance.
         "test": ["pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm", "ray>=2.40",
-                 "onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20"],
+                 "onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20", "openvino>=2024.4"],
         # hsm_process --ray: one task per bag on a Ray cluster.
         "cluster": ["ray>=2.40"],
         # hsm_export: the stages as ONNX graphs (torch's exporter writes them with onnxscript).
         "export": ["onnx>=1.17", "onnxscript>=0.5"],
-        # backend onnxruntime: the exported stages in ONNX Runtime.
-        "runtime": ["onnxruntime>=1.20"],
+        # backend onnxruntime: the exported stages in ONNX Runtime (onnx reads their metadata).
+        "runtime": ["onnxruntime>=1.20", "onnx>=1.17"],
+        # backend openvino: the exported stages in OpenVINO.
+        "openvino": ["openvino>=2024.4", "onnx>=1.17"],
         # A ROS installation already provides these; the PyPI wheels are for a ROS-less venv.
         "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
     },

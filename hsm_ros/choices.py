@@ -25,6 +25,6 @@ DEFAULT_PRECISION = "auto"
 BACKENDS = ("fast", "eager")
 #: The backend the network runs on by default.
 DEFAULT_BACKEND = "fast"
-#: Backends that run graphs ``hsm_export`` wrote instead of the torch network: "onnxruntime" runs
-#: them in ONNX Runtime on the CPU (the matcher's ``exported`` directory).
-EXPORTED_BACKENDS = ("onnxruntime",)
+#: Backends that run the graphs ``hsm_export`` wrote (the matcher's ``exported`` directory) instead
+#: of the torch network, on the CPU in fp32: "onnxruntime" in ONNX Runtime, "openvino" in OpenVINO.
+EXPORTED_BACKENDS = ("onnxruntime", "openvino")

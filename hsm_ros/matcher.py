@@ -38,7 +38,7 @@ from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, op
 from .precision import resolve_precision
 
 if TYPE_CHECKING:  # onnxruntime: only the exported backend pays it
-    from .export.runtime import OnnxStages
+    from .export.runtime import ExportedStages
 
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
@@ -169,8 +169,8 @@ class StereoMatcher:
     fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
     and entropy in float32; the resolved choice is in ``precision``); ``backend``
     (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding; or
-    "onnxruntime" with ``exported``, an ``hsm_export`` directory of these weights at the matcher's
-    network range, in fp32 on the CPU).
+    "onnxruntime" or "openvino" with ``exported``, an ``hsm_export`` directory of these weights at
+    the matcher's network range and padded input size, in fp32 on the CPU).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
     A search range outside the ones the weights were validated at
@@ -181,7 +181,7 @@ class StereoMatcher:
     """
 
     #: What runs the stages: the torch network (as the backend prepared it) or the exported graphs.
-    network: HSMNet | OnnxStages
+    network: HSMNet | ExportedStages
 
     def __init__(
         self,
@@ -202,7 +202,7 @@ class StereoMatcher:
             raise ValueError(f"backend must be one of {', '.join((*BACKENDS, *EXPORTED_BACKENDS))}, got {backend!r}")
         if (backend in EXPORTED_BACKENDS) != (exported is not None):
             raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
-                             f"directory) go with backend {', '.join(EXPORTED_BACKENDS)} and only with it")
+                             f"directory) go with backend {' or '.join(EXPORTED_BACKENDS)} and only with them")
         self.device = parse_device(device)
         if backend in EXPORTED_BACKENDS:
             if self.device.type != "cpu" or precision not in ("auto", "fp32"):
@@ -237,11 +237,11 @@ class StereoMatcher:
             network = copy.deepcopy(network)  # the caller's network stays in float32
         self.network = network.to(self._dtype)
 
-    def _exported_stages(self, directory: str | os.PathLike[str]) -> OnnxStages:
-        """The ONNX Runtime stages of ``directory``, which must come from these weights."""
-        from .export.runtime import OnnxStages
+    def _exported_stages(self, directory: str | os.PathLike[str]) -> ExportedStages:
+        """The stages of ``directory`` in this backend's runtime; they must come from these weights."""
+        from .export.runtime import ExportedStages
 
-        stages = OnnxStages(directory)
+        stages = ExportedStages(directory, runtime=self.backend)
         if stages.weights_sha256 != self.weights.sha256:
             raise ValueError(f"{directory} was exported from other weights (SHA-256 {stages.weights_sha256}) than "
                              f"{self.weights.path or 'the network given'} ({self.weights.sha256}): pass the weights it "

@@ -1,6 +1,7 @@
-"""hsm_export and backend onnxruntime: each exported stage answers as the torch fast backend does,
-on motorcycle and a synthetic pair; the graphs are checked and carry their metadata; graphs that
-do not fit the matcher (range, size, weights) or are not ours are refused by name."""
+"""hsm_export and the backends onnxruntime and openvino: each exported stage answers as the torch
+fast backend does, on motorcycle and a synthetic pair; the graphs are checked and carry their
+metadata; graphs that do not fit the matcher (range, size, weights) or are not ours are refused
+by name."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ from hsm_ros.cli.export import main as hsm_export
 from hsm_ros.datasets.synthetic import drive
 from hsm_ros.datasets.write import write_kitti
 from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs
-from hsm_ros.export.runtime import ExportError, OnnxStages
+from hsm_ros.export.runtime import ExportedStages, ExportError
 from hsm_ros.matcher import StereoMatcher
 
 #: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
@@ -46,13 +47,15 @@ def _pairs() -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
     return {"motorcycle": (pair.left, pair.right, SCALE), "synthetic": (frame.left, frame.right, 1.0)}
 
 
+@pytest.mark.parametrize("backend", ["onnxruntime", "openvino"])
 @pytest.mark.parametrize("name", ["motorcycle", "synthetic"])
-def test_every_exported_stage_answers_as_the_torch_fast_backend(exported, name):
+def test_every_exported_stage_answers_as_the_torch_fast_backend(exported, name, backend):
     left, right, scale = _pairs()[name]
     max_disparity = RANGE if scale != 1 else RANGE * SCALE
     torch_stages = list(StereoMatcher(max_disparity=max_disparity, scale=scale, warn=False).stages(left, right))
-    onnx_matcher = StereoMatcher(max_disparity=max_disparity, scale=scale, backend="onnxruntime", exported=exported,
+    onnx_matcher = StereoMatcher(max_disparity=max_disparity, scale=scale, backend=backend, exported=exported,
                                  warn=False)
+    assert onnx_matcher.network.runtime == backend
     onnx_stages = list(onnx_matcher.stages(left, right))
     assert [result.stage for result in onnx_stages] == [1, 2, 3]
     for expected, found in zip(torch_stages, onnx_stages):
@@ -121,7 +124,7 @@ def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_pa
         next(other_size.stages(left[:, :300], right[:, :300]))
     with pytest.raises(ValueError, match="exported from other weights"):
         StereoMatcher(weights=Weights.random(), max_disparity=128, backend="onnxruntime", exported=exported)
-    with pytest.raises(ValueError, match="go with backend onnxruntime"):
+    with pytest.raises(ValueError, match="go with backend onnxruntime or openvino"):
         StereoMatcher(max_disparity=128, exported=exported)
 
 
@@ -130,14 +133,14 @@ def test_directories_that_are_not_a_set_of_our_stages_are_refused(exported, tmp_
     shutil.copytree(exported, missing)
     stage_file(missing, 3).unlink()
     with pytest.raises(ExportError, match="no stage_3.onnx"):
-        OnnxStages(missing)
+        ExportedStages(missing)
     swapped = tmp_path / "swapped"
     shutil.copytree(exported, swapped)
     shutil.copy(stage_file(exported, 2), stage_file(swapped, 1))
     with pytest.raises(ExportError, match="not hsm_ros stage 1"):
-        OnnxStages(swapped)
+        ExportedStages(swapped)
     garbage = tmp_path / "garbage"
     shutil.copytree(exported, garbage)
     stage_file(garbage, 2).write_bytes(b"not a graph")
-    with pytest.raises(ExportError, match="stage_2.onnx: not a graph ONNX Runtime loads"):
-        OnnxStages(garbage)
+    with pytest.raises(ExportError, match="stage_2.onnx: not an ONNX graph"):
+        ExportedStages(garbage)

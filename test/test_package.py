@@ -58,10 +58,12 @@ MODULE_KEYS = {
     "mcap_ros2": "mcap-ros2-support",
     "trimesh": "python3-trimesh",
     "onnxruntime": "python3-onnxruntime-pip",
+    # protobuf comes with onnx; the stage graphs' reader names its decoding error.
+    "google": "python3-protobuf",
 }
 #: Imports of optional features that rosdep has no key for: each must come with an extra of
 #: setup.py (the distribution named here), and package.xml says so in a comment.
-PIP_EXTRAS = {"onnx": "onnx", "onnxscript": "onnxscript", "ray": "ray"}
+PIP_EXTRAS = {"onnx": "onnx", "onnxscript": "onnxscript", "ray": "ray", "openvino": "openvino"}
 RUN_TAGS = ("exec_depend", "depend")
 TEST_TAGS = ("test_depend", "exec_depend", "depend")
 

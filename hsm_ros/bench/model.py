@@ -33,7 +33,7 @@ from ..model.network import device_clock
 from ..precision import machine_report, resolve_precision
 
 if TYPE_CHECKING:
-    from ..export.runtime import OnnxStages
+    from ..export.runtime import ExportedStages
 
 
 class PublishedStyleHSMNet(HSMNet):
@@ -77,14 +77,15 @@ def build_backend(network: HSMNet, backend: str) -> HSMNet:
     raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS + ABLATIONS)}")
 
 
-def exported_backend(network: HSMNet, directory: Path, *, width: int, height: int, max_disparity: int) -> OnnxStages:
+def exported_backend(network: HSMNet, directory: Path, *, runtime: str, width: int, height: int,
+                     max_disparity: int) -> ExportedStages:
     """``network``'s stages exported to ``directory`` for ``width x height`` inputs at
-    ``max_disparity``, in ONNX Runtime sessions with torch's thread count (backend "onnxruntime")."""
+    ``max_disparity``, loaded by ``runtime`` with torch's thread count (an exported backend)."""
     from ..export import export_stages
-    from ..export.runtime import OnnxStages
+    from ..export.runtime import ExportedStages
 
     export_stages(Weights.of_network(network), directory, max_disparity=max_disparity, input_size=(height, width))
-    return OnnxStages(directory)
+    return ExportedStages(directory, runtime=runtime)
 
 
 def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -119,7 +120,7 @@ def matmul_rate(*, device: torch.device, dtype: torch.dtype = torch.float32, rep
     return 2 * size**3 / best / 1e9
 
 
-def _timed_run(network: HSMNet | OnnxStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int
+def _timed_run(network: HSMNet | ExportedStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int
                ) -> Iterator[tuple[int, float, torch.Tensor, int]]:
     """Yield (stage, latency s, disparity, peak bytes) for one pass; peak memory on CUDA only."""
     device = left.device
@@ -188,8 +189,9 @@ def _size_rows(network: HSMNet, width: int, height: int, *, variants: list[tuple
                 bar.update(repeats + warmup)
                 continue
             with tempfile.TemporaryDirectory() as directory:
-                model: HSMNet | OnnxStages = exported_backend(network, Path(directory), width=width, height=height,
-                                                              max_disparity=max_disparity)
+                model: HSMNet | ExportedStages = exported_backend(network, Path(directory), runtime=backend,
+                                                                  width=width, height=height,
+                                                                  max_disparity=max_disparity)
         else:
             model = build_backend(network, backend)
             if precision != "fp32":
@@ -213,7 +215,7 @@ def _size_rows(network: HSMNet, width: int, height: int, *, variants: list[tuple
     return rows
 
 
-def _measure(model: HSMNet | OnnxStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, repeats: int,
+def _measure(model: HSMNet | ExportedStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, repeats: int,
              warmup: int, bar: tqdm) -> dict[int, tuple[float, int, torch.Tensor]]:
     """Per stage from 1 on, in order: the median latency (s) of ``repeats`` timed calls after
     ``warmup`` untimed ones, the peak memory (bytes) of all calls and the last call's disparity;

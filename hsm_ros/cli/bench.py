@@ -70,8 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--max-disparity", type=int, default=128, help="search range in pixels (default 128)")
     model.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     model.add_argument("--backend", nargs="+", default=["fast"], choices=(*BACKENDS, *EXPORTED_BACKENDS),
-                       help="backends to time (default fast); onnxruntime exports the stages for each size first "
-                            "and runs them in fp32 with torch's thread count")
+                       help="backends to time (default fast); onnxruntime and openvino export the stages for each "
+                            "size first and run them in fp32 with torch's thread count")
     model.add_argument("--baseline", action="store_true",
                        help="also time the published way (loop-built volume, unfused batch norm) as the first row")
     model.add_argument("--ablation", action="store_true",

@@ -55,10 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
                         help=f"default {DEFAULT_PRECISION}; auto: fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, "
                              "AVX-512 BF16), fp32 elsewhere")
     parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=(*BACKENDS, *EXPORTED_BACKENDS),
-                        help=f"fast (batch norm folded, oneDNN, channels-last), eager (as trained) or onnxruntime "
-                             f"(the graphs of --exported in ONNX Runtime); default {DEFAULT_BACKEND}")
+                        help=f"fast (batch norm folded, oneDNN, channels-last), eager (as trained), onnxruntime or "
+                             f"openvino (the graphs of --exported in that runtime); default {DEFAULT_BACKEND}")
     parser.add_argument("--exported", type=Path, metavar="DIR",
-                        help="with --backend onnxruntime: the stages hsm_export wrote (for these weights and "
+                        help="with --backend onnxruntime or openvino: the stages hsm_export wrote (for these weights and "
                              "this search range)")
     return parser
 
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     check_precision(parser, args.precision, args.device)
     if (args.backend in EXPORTED_BACKENDS) != (args.exported is not None):
-        parser.error("--exported DIR goes with --backend onnxruntime, and --backend onnxruntime needs it")
+        parser.error("--exported DIR goes with --backend onnxruntime or openvino, and they need it")
     import cv2
     import numpy as np
 

@@ -6,7 +6,7 @@ static: the pyramid pooling's windows follow the size). Stage 1 takes the two no
 images (``(1, 3, H, W)``) and returns its disparity and entropy and the tensors stage 2 takes,
 and so on. Each graph is checked by onnx.checker and carries the search range, input size, bin
 spacing, input normalisation, validated ranges and the weights' SHA-256 in its metadata. Run them
-with ``hsm_disparity --backend onnxruntime --exported DIR`` (same size, range and scale).
+with ``hsm_disparity --backend onnxruntime|openvino --exported DIR`` (same size, range and scale).
 """
 
 from __future__ import annotations

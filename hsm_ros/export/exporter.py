@@ -12,8 +12,12 @@ own, not operators of a graph).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
+import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +64,7 @@ def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_di
     for stage in STAGES[1:]:
         graph = StageGraph(network, stage=stage, max_disparity=max_disparity).eval()
         example = tuple(carried[name] for name in stage_inputs(stage))
-        with torch.no_grad():
+        with torch.no_grad(), _quiet_exporter():
             outputs = graph(*example)
             program = torch.onnx.export(graph, example, dynamo=True, opset_version=OPSET, verbose=False,
                                         input_names=list(stage_inputs(stage)),
@@ -76,6 +80,22 @@ def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_di
         onnx.checker.check_model(str(path), full_check=True)  # opset, types and inferred shapes
         written.append(path)
     return written
+
+
+@contextlib.contextmanager
+def _quiet_exporter() -> Iterator[None]:
+    """torch's exporter without its chatter: its log (operators of packages we do not use, such as
+    torchvision's) below errors, and its deprecation warnings about its own internals."""
+    logger = logging.getLogger("torch.onnx")
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            yield
+    finally:
+        logger.setLevel(level)
 
 
 def _metadata(weights: Weights, *, stage: int, max_disparity: int, input_size: tuple[int, int]) -> dict[str, str]:

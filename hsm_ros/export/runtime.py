@@ -1,13 +1,13 @@
-"""The exported stages run by ONNX Runtime one after another (``backend: onnxruntime``), behind
-:meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and the scale policy
-run them unchanged: each stage is computed only when the caller asks for it."""
+"""The exported stages run one after another by ONNX Runtime or OpenVINO (``backend: onnxruntime``,
+``openvino``), behind :meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and
+the scale policy run them unchanged: each stage is computed only when the caller asks for it."""
 
 from __future__ import annotations
 
 import json
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -19,41 +19,59 @@ from ..model.network import STAGE_SCALES
 from .exporter import FORMAT, stage_file
 from .graphs import stage_inputs, stage_outputs
 
+#: A loaded stage: named input arrays -> named output arrays.
+Runner = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
+
 
 class ExportError(ValueError):
     """An export directory that is not a complete, consistent set of hsm_ros stage graphs."""
 
 
-class OnnxStages:
-    """The graphs of an ``hsm_export`` directory in ONNX Runtime sessions (CPU; ``threads``
-    intra-op threads, default torch's count). The metadata of every graph is checked: format,
-    stage, inputs and outputs, and one search range and one weights checksum for all three
-    (:class:`ExportError` naming the file otherwise)."""
+def _onnxruntime_runner(path: Path, threads: int) -> Runner:
+    """Stage graph ``path`` in an ONNX Runtime CPU session of ``threads`` intra-op threads."""
+    try:
+        import onnxruntime
+    except ImportError as error:
+        raise ExportError(f"backend onnxruntime needs ONNX Runtime ({error}): pip install 'hsm_ros[runtime]'") \
+            from error
+    options = onnxruntime.SessionOptions()
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    names = [node.name for node in session.get_outputs()]
+    return lambda inputs: dict(zip(names, session.run(names, inputs)))
 
-    def __init__(self, directory: str | os.PathLike[str], *, threads: int | None = None) -> None:
-        try:
-            import onnxruntime
-            from onnxruntime.capi.onnxruntime_pybind11_state import Fail, InvalidArgument, InvalidGraph, InvalidProtobuf
-        except ImportError as error:
-            raise ExportError(f"backend onnxruntime needs ONNX Runtime ({error}): pip install 'hsm_ros[runtime]'") \
-                from error
 
+def _openvino_runner(path: Path, threads: int) -> Runner:
+    """Stage graph ``path`` compiled by OpenVINO for the CPU, fp32, ``threads`` threads."""
+    try:
+        import openvino
+    except ImportError as error:
+        raise ExportError(f"backend openvino needs OpenVINO ({error}): pip install 'hsm_ros[openvino]'") from error
+    core = openvino.Core()
+    compiled = core.compile_model(core.read_model(str(path)), "CPU",
+                                  {"INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32"})
+    return lambda inputs: {port.get_any_name(): value for port, value in compiled(inputs).items()}
+
+
+#: How each exported backend loads a stage graph.
+RUNNERS: dict[str, Callable[[Path, int], Runner]] = {"onnxruntime": _onnxruntime_runner,
+                                                      "openvino": _openvino_runner}
+
+
+class ExportedStages:
+    """The graphs of an ``hsm_export`` directory, loaded by ``runtime`` (a key of
+    :data:`RUNNERS`) for the CPU with ``threads`` threads (default torch's count). The metadata
+    of every graph is checked first: format, stage, inputs and outputs, and one search range,
+    input size and weights checksum for all three (:class:`ExportError` naming the file otherwise)."""
+
+    def __init__(self, directory: str | os.PathLike[str], *, runtime: str = "onnxruntime",
+                 threads: int | None = None) -> None:
+        if runtime not in RUNNERS:
+            raise ValueError(f"runtime must be one of {', '.join(RUNNERS)}, got {runtime!r}")
         self.directory = Path(directory)
-        options = onnxruntime.SessionOptions()
-        options.intra_op_num_threads = threads if threads is not None else torch.get_num_threads()
-        options.inter_op_num_threads = 1
-        self.sessions: dict[int, Any] = {}
-        metadata: dict[int, dict[str, Any]] = {}
-        for stage in STAGES[1:]:
-            path = stage_file(self.directory, stage)
-            if not path.is_file():
-                raise ExportError(f"{self.directory}: no {path.name} (write the stages with hsm_export)")
-            try:
-                session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-            except (Fail, InvalidArgument, InvalidGraph, InvalidProtobuf) as error:
-                raise ExportError(f"{path}: not a graph ONNX Runtime loads: {error}") from error
-            metadata[stage] = _check_graph(path, session, stage)
-            self.sessions[stage] = session
+        self.runtime = runtime
+        metadata = {stage: _checked_metadata(self.directory, stage) for stage in STAGES[1:]}
         for key in ("hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.weights_sha256", "hsm_ros.normalisation"):
             if len({json.dumps(values[key]) for values in metadata.values()}) != 1:
                 raise ExportError(f"{self.directory}: the stages disagree on {key}: "
@@ -67,6 +85,9 @@ class OnnxStages:
         #: The SHA-256 of the weights file they were exported from (None: weights without a file).
         self.weights_sha256: str | None = first["hsm_ros.weights_sha256"]
         self.bin_spacing = {stage: float(values["hsm_ros.bin_spacing"]) for stage, values in metadata.items()}
+        load = RUNNERS[runtime]
+        self.runners = {stage: load(stage_file(self.directory, stage), threads or torch.get_num_threads())
+                        for stage in STAGES[1:]}
 
     def stages(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, first_stage: int = 1,
                last_stage: int = 3) -> Iterator[StageOutput]:
@@ -87,8 +108,8 @@ class OnnxStages:
         for stage in range(STAGES[1], last_stage + 1):
             started = time.perf_counter()
             names = stage_outputs(stage)
-            results = self.sessions[stage].run(list(names), {name: carried.pop(name) for name in stage_inputs(stage)})
-            carried.update(zip(names, results))
+            results = self.runners[stage]({name: carried.pop(name) for name in stage_inputs(stage)})
+            carried.update((name, np.ascontiguousarray(results[name])) for name in names)
             disparity, entropy = carried.pop("disparity"), carried.pop("entropy")
             if stage >= first_stage:
                 yield StageOutput(stage=stage, scale=STAGE_SCALES[stage], disparity=torch.from_numpy(disparity),
@@ -102,19 +123,30 @@ def _array(view: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(view.cpu().numpy())
 
 
-def _check_graph(path: Path, session: Any, stage: int) -> dict[str, Any]:
-    """The decoded metadata of stage ``stage``'s graph; ExportError where it, or the graph's
-    inputs and outputs, are not what :func:`~hsm_ros.export.export_stages` writes for that stage."""
-    raw = session.get_modelmeta().custom_metadata_map
+def _checked_metadata(directory: Path, stage: int) -> dict[str, Any]:
+    """The decoded ``hsm_ros.*`` metadata of stage ``stage``'s graph in ``directory``;
+    ExportError where the file is missing or not an ONNX graph, or where it or the graph's
+    inputs and outputs are not what :func:`~hsm_ros.export.export_stages` writes for that stage."""
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    path = stage_file(directory, stage)
+    if not path.is_file():
+        raise ExportError(f"{directory}: no {path.name} (write the stages with hsm_export)")
     try:
-        metadata = {key: json.loads(value) for key, value in raw.items() if key.startswith("hsm_ros.")}
+        model = onnx.load(str(path), load_external_data=False)
+    except (DecodeError, ValueError) as error:
+        raise ExportError(f"{path}: not an ONNX graph: {error}") from error
+    try:
+        metadata = {entry.key: json.loads(entry.value) for entry in model.metadata_props
+                    if entry.key.startswith("hsm_ros.")}
     except json.JSONDecodeError as error:
         raise ExportError(f"{path}: unreadable hsm_ros metadata: {error}") from error
     if metadata.get("hsm_ros.format") != FORMAT or metadata.get("hsm_ros.stage") != stage:
         raise ExportError(f"{path}: not hsm_ros stage {stage} ({FORMAT}): format {metadata.get('hsm_ros.format')!r}, "
                           f"stage {metadata.get('hsm_ros.stage')!r}")
-    inputs = tuple(node.name for node in session.get_inputs())
-    outputs = tuple(node.name for node in session.get_outputs())
+    inputs = tuple(node.name for node in model.graph.input)
+    outputs = tuple(node.name for node in model.graph.output)
     if inputs != stage_inputs(stage) or outputs != stage_outputs(stage):
         raise ExportError(f"{path}: inputs {inputs} and outputs {outputs}, expected {stage_inputs(stage)} and "
                           f"{stage_outputs(stage)}")
