@@ -127,9 +127,11 @@ def _checked_metadata(directory: Path, stage: int) -> dict[str, Any]:
     """The decoded ``hsm_ros.*`` metadata of stage ``stage``'s graph in ``directory``;
     ExportError where the file is missing or not an ONNX graph, or where it or the graph's
     inputs and outputs are not what :func:`~hsm_ros.export.export_stages` writes for that stage."""
-    import onnx
-    from google.protobuf.message import DecodeError
-
+    try:
+        import onnx
+        from google.protobuf.message import DecodeError
+    except ImportError as error:
+        raise ExportError(f"reading the stage graphs needs onnx ({error}): pip install 'hsm_ros[runtime]'") from error
     path = stage_file(directory, stage)
     if not path.is_file():
         raise ExportError(f"{directory}: no {path.name} (write the stages with hsm_export)")
