@@ -21,7 +21,6 @@ import os
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -74,8 +73,8 @@ def main() -> int:
             pass
         rows = [("matcher alone, in memory", f"{torch.get_num_threads()}", *matcher_alone(bags, settings)),
                 ("hsm_process (defaults)", f"{torch.get_num_threads()}", *processed(bags, settings))]
-        one_each = replace(settings, threads=max(1, cores // 2))
-        rows.append(("hsm_process --workers 2", f"2 x {one_each.threads}", *processed(bags, settings, workers=2)))
+        # --workers 2 shares the cores out: cores // 2 threads each (hsm_ros.processing.run).
+        rows.append(("hsm_process --workers 2", f"2 x {max(1, cores // 2)}", *processed(bags, settings, workers=2)))
         rows.append(("hsm_process --ray local", f"{cores} x 1", *processed(bags, settings, ray_address="local")))
     baseline = rows[0][2] / rows[0][3]
     lines = [f"# hsm_process throughput, {args.size}, stage 3, 256 px", "",

@@ -25,6 +25,7 @@ import torch
 
 from ..checkpoint import Weights
 from ..model import MIN_SIZE, SIZE_MULTIPLE, STAGES, InferenceOptions, optimise_for_inference
+from ..model.network import stage_num_bins
 from .graphs import StageGraph, stage_inputs, stage_outputs
 
 #: The ONNX opset of the graphs (ONNX Runtime 1.16+, TensorRT 8.6+).
@@ -100,12 +101,10 @@ def _quiet_exporter() -> Iterator[None]:
 
 def _metadata(weights: Weights, *, stage: int, max_disparity: int, input_size: tuple[int, int]) -> dict[str, str]:
     """A graph's ``metadata_props`` (:data:`METADATA_KEYS`), every value JSON."""
-    from ..model.network import stage_bin_spacing
-
     values: dict[str, Any] = {
         "hsm_ros.format": FORMAT, "hsm_ros.stage": stage, "hsm_ros.max_disparity": max_disparity,
         "hsm_ros.input_size": list(input_size),
-        "hsm_ros.bin_spacing": stage_bin_spacing(stage, max_disparity),
+        "hsm_ros.bin_spacing": max_disparity / stage_num_bins(stage, max_disparity),
         "hsm_ros.normalisation": {"mean": list(weights.normalisation.mean), "std": list(weights.normalisation.std)},
         "hsm_ros.validated_ranges": None if weights.validated_ranges is None else list(weights.validated_ranges),
         "hsm_ros.weights": None if weights.path is None else weights.path.name,

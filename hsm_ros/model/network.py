@@ -52,11 +52,12 @@ class LevelState:
     features: torch.Tensor
 
 
-def stage_bin_spacing(stage: int, max_disparity: int) -> float:
-    """The disparity step (pixels) between the bins stage ``stage`` regresses over."""
+def stage_num_bins(stage: int, max_disparity: int) -> int:
+    """The number of disparity bins stage ``stage`` regresses over (their step is
+    ``max_disparity / stage_num_bins``)."""
     # Stage 1 regresses over the 1/32 volume's own bins, as the published test path does; the
     # 1/64 head (stage 0) goes through D/16 bins, as it is supervised.
-    return max_disparity / (max_disparity // 32 if stage == 1 else max_disparity // 16)
+    return max_disparity // 32 if stage == 1 else max_disparity // 16
 
 
 class HSMNet(nn.Module):
@@ -132,7 +133,7 @@ class HSMNet(nn.Module):
                 scale=STAGE_SCALES[stage],
                 disparity=disparity,
                 entropy=entropy,
-                bin_spacing=stage_bin_spacing(stage, max_disparity),
+                bin_spacing=max_disparity / stage_num_bins(stage, max_disparity),
                 compute_time_s=finished - started,
             )
             started = device_clock(left.device)
@@ -142,11 +143,11 @@ class HSMNet(nn.Module):
         """Stage ``stage``'s test-time answer from its level's aggregated ``features``:
         disparity and entropy ``(B, H, W)`` (pixels, nats) at the input ``size``."""
         cost = self._decoder(stage, "cost", features)
-        num_bins = round(max_disparity / stage_bin_spacing(stage, max_disparity))
+        num_bins = stage_num_bins(stage, max_disparity)
         # Softmax, regression and entropy in float32 whatever the network's precision: a
         # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
         probabilities = F.softmax(_upsample_cost(cost.float(), num_bins=num_bins, size=size), dim=1)
-        disparity = expected_disparity(probabilities, bin_spacing=stage_bin_spacing(stage, max_disparity))
+        disparity = expected_disparity(probabilities, bin_spacing=max_disparity / num_bins)
         return disparity, distribution_entropy(probabilities)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> list[torch.Tensor]:
