@@ -138,53 +138,74 @@ def _teacher() -> TeacherAnswer:
     disparity = torch.linspace(0, 30, HEIGHT * WIDTH).view(1, HEIGHT, WIDTH)
     entropy = torch.full((1, HEIGHT, WIDTH), 0.2)
     entropy[..., : WIDTH // 2] = 2.0  # the left half unconfident
-    return TeacherAnswer(disparity=disparity, entropy=entropy)
+    # Each scale its own answer, as a network's coarse outputs differ from its finest.
+    return TeacherAnswer(disparities=tuple(disparity + offset for offset in (3.0, 2.0, 1.0, 0.0)), entropy=entropy)
 
 
 def test_distillation_is_zero_at_the_teacher_and_counts_confident_pixels_only():
     teacher = _teacher()
-    assert float(distillation_loss(teacher.disparity, teacher, max_entropy=1.0)) == 0
-    moved = teacher.disparity.clone()
+    finest = teacher.disparities[-1]
+    confident = teacher.confident(max_entropy=1.0)
+    assert float(distillation_loss(finest, finest, confident)) == 0
+    moved = finest.clone()
     moved[..., : WIDTH // 2] += 5  # only where the teacher is unconfident
-    assert float(distillation_loss(moved, teacher, max_entropy=1.0)) == 0
-    everywhere = distillation_loss(moved, teacher, max_entropy=3.0)
+    assert float(distillation_loss(moved, finest, confident)) == 0
+    everywhere = distillation_loss(moved, finest, teacher.confident(max_entropy=3.0))
     assert float(everywhere) > 0
-    # Across the network's outputs, with the supervised loss's weights: here the finest is off.
+    # Across the network's outputs, with the supervised loss's weights, each output against the
+    # teacher's at its scale: here only the finest is off.
     _, terms = SelfSupervisedLoss(photometric=0.0, smoothness=0.0, max_entropy=3.0)(
-        [teacher.disparity] * 3 + [moved], moved, moved, teacher=teacher)
+        [*teacher.disparities[:3], moved], moved, moved, teacher=teacher)
     assert terms.distillation == pytest.approx(SCALE_WEIGHTS[-1] * float(everywhere))
 
 
 def test_distillation_steps_pin_the_student_to_the_teachers_confident_answer():
     teacher = _teacher()
-    start = teacher.disparity + torch.randn(teacher.disparity.shape, generator=torch.Generator().manual_seed(0))
-    student = torch.nn.Parameter(start.clone())
-    # Smooth-L1 is a mean over the confident half: this rate halves the error each step.
-    optimiser = torch.optim.SGD([student], lr=HEIGHT * WIDTH / 4)
+    noise = torch.randn(teacher.entropy.shape, generator=torch.Generator().manual_seed(0))
+    starts = [target + noise for target in teacher.disparities]
+    students = [torch.nn.Parameter(start.clone()) for start in starts]
+    # Smooth-L1 is a mean over the confident half: these rates halve each scale's error each step.
+    optimiser = torch.optim.SGD([{"params": [student], "lr": HEIGHT * WIDTH / 4 / weight}
+                                 for student, weight in zip(students, SCALE_WEIGHTS)])
     loss_fn = SelfSupervisedLoss(photometric=0.0, smoothness=0.0, distillation=1.0, max_entropy=1.0)
     images = torch.rand(1, 3, HEIGHT, WIDTH, generator=torch.Generator().manual_seed(1))
     for _ in range(25):
         optimiser.zero_grad()
-        total, terms = loss_fn([student] * 4, images, images, teacher=teacher)
+        total, terms = loss_fn(students, images, images, teacher=teacher)
         total.backward()
         optimiser.step()
     confident = slice(WIDTH // 2, None)
-    torch.testing.assert_close(student.detach()[..., confident], teacher.disparity[..., confident], atol=1e-3, rtol=0)
-    torch.testing.assert_close(student.detach()[..., : WIDTH // 2], start[..., : WIDTH // 2])
+    for student, start, target in zip(students, starts, teacher.disparities):
+        torch.testing.assert_close(student.detach()[..., confident], target[..., confident], atol=1e-3, rtol=0)
+        torch.testing.assert_close(student.detach()[..., : WIDTH // 2], start[..., : WIDTH // 2])
     assert terms.distillation < 1e-6 and terms.total == pytest.approx(terms.distillation)
     # Started at the teacher, the student does not move.
-    at_teacher = torch.nn.Parameter(teacher.disparity.clone())
-    total, _ = loss_fn([at_teacher] * 4, images, images, teacher=teacher)
+    at_teacher = [torch.nn.Parameter(target.clone()) for target in teacher.disparities]
+    total, _ = loss_fn(at_teacher, images, images, teacher=teacher)
     total.backward()
-    assert total.item() == 0 and (at_teacher.grad == 0).all()
+    assert total.item() == 0 and all((student.grad == 0).all() for student in at_teacher)
 
 
-def test_loss_on_the_network_outputs_backpropagates_with_every_term():
+def test_a_student_equal_to_its_teacher_is_at_zero_distillation_at_every_scale():
     torch.manual_seed(0)
     network = HSMNet().eval()
     left, right = (_tensor(view) for view in textured_pair(128, 128, shift=10, seed=2))
     teacher = teacher_answer(network, left, right, max_disparity=128)
-    assert teacher.disparity.shape == teacher.entropy.shape == (1, 128, 128)
+    assert len(teacher.disparities) == len(SCALE_WEIGHTS)
+    predictions = network(left, right, max_disparity=128)
+    for prediction, target in zip(predictions, teacher.disparities):
+        torch.testing.assert_close(prediction, target, atol=0, rtol=0)
+    _, terms = SelfSupervisedLoss(photometric=0.0, smoothness=0.0, max_entropy=10.0)(predictions, left, right,
+                                                                                     teacher=teacher)
+    assert terms.distillation == 0
+
+
+def test_loss_on_the_network_outputs_backpropagates_with_every_term():
+    torch.manual_seed(0)
+    network, teacher_network = HSMNet().eval(), HSMNet().eval()  # two draws of the weights
+    left, right = (_tensor(view) for view in textured_pair(128, 128, shift=10, seed=2))
+    teacher = teacher_answer(teacher_network, left, right, max_disparity=128)
+    assert all(disparity.shape == teacher.entropy.shape == (1, 128, 128) for disparity in teacher.disparities)
     predictions = network(left, right, max_disparity=128)
     total, terms = SelfSupervisedLoss(max_entropy=10.0)(predictions, left, right, teacher=teacher)
     total.backward()

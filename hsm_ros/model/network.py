@@ -23,6 +23,8 @@ STAGE_SCALES = dict(zip(STAGES, DESCRIPTOR_SCALES))
 SIZE_MULTIPLE = 64
 #: ... and at least this large, so that every pyramid pooling window is well defined.
 MIN_SIZE = 128
+#: The training path's bins, pixels apart, at every level (``max_disparity / 16`` of them).
+TRAINING_BIN_SPACING = 16
 
 
 @dataclass(frozen=True)
@@ -151,22 +153,27 @@ class HSMNet(nn.Module):
         return disparity, distribution_entropy(probabilities)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> list[torch.Tensor]:
-        """Training path: expected disparity ``(B, H, W)`` of all four decoders, coarsest first.
+        """Training path: expected disparity ``(B, H, W)`` of all four decoders, coarsest first
+        (the expectations of :meth:`training_distributions`)."""
+        return [expected_disparity(probabilities, bin_spacing=TRAINING_BIN_SPACING)
+                for probabilities in self.training_distributions(left, right, max_disparity=max_disparity)]
+
+    def training_distributions(self, left: torch.Tensor, right: torch.Tensor, *,
+                               max_disparity: int) -> Iterator[torch.Tensor]:
+        """Lazily yield each decoder's probabilities ``(B, max_disparity / 16, H, W)`` (float32,
+        bins :data:`TRAINING_BIN_SPACING` px apart) at the input resolution, coarsest first.
 
         Every cost volume is upsampled to ``max_disparity / 16`` bins at full resolution before
         the softmax, as the published training code does for its multi-scale loss.
         """
         size = left.shape[-2:]
-        num_bins = max_disparity // 16
-        predictions = []
+        num_bins = max_disparity // TRAINING_BIN_SPACING
         for level, features in self._features(left, right, max_disparity=max_disparity, last_level=STAGES[-1]):
             cost = self._decoder(level, "cost", features)
             # Under bf16/fp16 autocast the softmax and the regression still run in float32: a
             # 16-bit softmax over up to 32 bins loses the sub-pixel part of the expectation.
             with torch.autocast(device_type=cost.device.type, enabled=False):
-                cost = _upsample_cost(cost.float(), num_bins=num_bins, size=size)
-                predictions.append(expected_disparity(F.softmax(cost, dim=1), bin_spacing=16.0))
-        return predictions
+                yield F.softmax(_upsample_cost(cost.float(), num_bins=num_bins, size=size), dim=1)
 
     def build_volume(self, left: torch.Tensor, right: torch.Tensor, num_bins: int) -> torch.Tensor:
         """The feature volume of one level (see :func:`difference_volume`); a seam for benchmarks."""

@@ -20,7 +20,8 @@ import torch
 from torch.nn import functional as F
 
 from ..checkpoint import Normalisation
-from ..model.network import HSMNet
+from ..model.network import TRAINING_BIN_SPACING, HSMNet
+from ..model.regression import distribution_entropy, expected_disparity
 from .loss import SCALE_WEIGHTS
 
 #: SSIM's stabilising constants for images in [0, 1]: (0.01 L)^2 and (0.03 L)^2 with L = 1.
@@ -210,37 +211,42 @@ def smoothness_loss(disparity: torch.Tensor, image: torch.Tensor) -> torch.Tenso
 
 @dataclass(frozen=True)
 class TeacherAnswer:
-    """A frozen network's answer for a batch: ``disparity`` and ``entropy`` ``(B, H, W)`` (pixels,
-    nats) of one test-time stage (:meth:`HSMNet.stages`), computed without gradient."""
+    """A frozen network's answer for a batch, computed without gradient: ``disparities``, one
+    ``(B, H, W)`` per training output (pixels, coarsest first, as :meth:`HSMNet.forward` returns
+    them), and ``entropy`` ``(B, H, W)`` (nats) of the finest one's distribution, which says
+    where the teacher is confident."""
 
-    disparity: torch.Tensor
+    disparities: tuple[torch.Tensor, ...]
     entropy: torch.Tensor
 
     def confident(self, *, max_entropy: float) -> torch.Tensor:
-        """``(B, 1, H, W)`` bool: finite answers whose entropy is below ``max_entropy`` nats
-        (0 = all probability on one bin; a uniform distribution over ``n`` bins has ``log n``)."""
+        """``(B, 1, H, W)`` bool: pixels whose finest answer is finite with an entropy below
+        ``max_entropy`` nats (0 = all probability on one bin; a uniform distribution over ``n``
+        bins has ``log n``)."""
         if not max_entropy > 0:
             raise ValueError(f"max_entropy must be positive (nats), got {max_entropy}")
-        return ((self.entropy < max_entropy) & torch.isfinite(self.disparity)).unsqueeze(1)
+        return ((self.entropy < max_entropy) & torch.isfinite(self.disparities[-1])).unsqueeze(1)
 
 
 @torch.no_grad()
-def teacher_answer(teacher: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int,
-                   stage: int = 3) -> TeacherAnswer:
-    """``teacher``'s (in eval mode) ``stage`` answer for normalised inputs ``(B, 3, H, W)``."""
-    output = next(teacher.stages(left, right, max_disparity=max_disparity, first_stage=stage, last_stage=stage))
-    return TeacherAnswer(disparity=output.disparity, entropy=output.entropy)
+def teacher_answer(teacher: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> TeacherAnswer:
+    """``teacher``'s (in eval mode) training outputs for normalised inputs ``(B, 3, H, W)``: the
+    very quantities the student's outputs are (:meth:`HSMNet.training_distributions`), so that a
+    student equal to the teacher is at zero distillation at every scale."""
+    disparities = []
+    for probabilities in teacher.training_distributions(left, right, max_disparity=max_disparity):
+        disparities.append(expected_disparity(probabilities, bin_spacing=TRAINING_BIN_SPACING))
+    return TeacherAnswer(disparities=tuple(disparities), entropy=distribution_entropy(probabilities))
 
 
-def distillation_loss(disparity: torch.Tensor, teacher: TeacherAnswer, *, max_entropy: float) -> torch.Tensor:
-    """Smooth-L1 (pixels, as the supervised loss) between ``disparity`` and the teacher's answer
-    over the teacher's confident pixels (:meth:`TeacherAnswer.confident`), 0-dim; 0 when none
-    is confident or the two agree there."""
-    disparity = as_disparity_map(disparity)
-    target = as_disparity_map(teacher.disparity)
+def distillation_loss(disparity: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 (pixels, as the supervised loss) between ``disparity`` and the teacher's
+    ``target`` (both ``(B, H, W)`` or ``(B, 1, H, W)``) over ``mask`` ``(B, 1, H, W)`` (the
+    teacher's confident pixels, :meth:`TeacherAnswer.confident`), 0-dim; 0 when the mask is
+    empty or the two agree on it."""
+    disparity, target = as_disparity_map(disparity), as_disparity_map(target)
     if target.shape != disparity.shape:
         raise ValueError(f"teacher disparity {tuple(target.shape)} does not match {tuple(disparity.shape)}")
-    mask = teacher.confident(max_entropy=max_entropy)
     if not mask.any():
         return disparity.sum() * 0.0
     return F.smooth_l1_loss(disparity[mask], target[mask].to(disparity.dtype))
@@ -267,7 +273,8 @@ class SelfSupervisedLoss:
     loss's :data:`~hsm_ros.training.loss.SCALE_WEIGHTS`.
 
     P is :func:`photometric_loss` (with ``automask``), S :func:`smoothness_loss` against the left
-    image, D :func:`distillation_loss` against a teacher's answer with ``max_entropy`` nats.
+    image, D :func:`distillation_loss` of each output against the teacher's output at the same
+    scale, over the pixels where the teacher's finest answer is below ``max_entropy`` nats.
     ``smoothness`` defaults to Monodepth2's 1e-3. ``max_entropy``'s default, 0.25 nats, comes
     from the shipped weights' stage 3 at a 128 px range (8 bins, at most log 8 = 2.08 nats) on two
     rendered driving frames: it kept 14-23 % of the pixels, 3 % of those more than 2 px off; at 1
@@ -300,16 +307,20 @@ class SelfSupervisedLoss:
             raise ValueError(f"distillation weight {self.distillation} needs a teacher answer")
         photometric = smoothness = distillation = left.new_zeros(())
         counted = left.new_zeros(())
-        for weight, prediction in zip(SCALE_WEIGHTS, predictions):
+        targets: tuple[torch.Tensor, ...] = ()
+        if teacher is not None and self.distillation > 0:
+            targets, confident = teacher.disparities, teacher.confident(max_entropy=self.max_entropy)
+            if len(targets) != len(predictions):
+                raise ValueError(f"teacher has {len(targets)} outputs for {len(predictions)} predictions")
+        for level, (weight, prediction) in enumerate(zip(SCALE_WEIGHTS, predictions)):
             if self.photometric > 0:
                 reconstruction = photometric_loss(left, right, prediction, automask=self.automask)
                 photometric = photometric + weight * reconstruction.loss
                 counted = reconstruction.mask.float().mean()
             if self.smoothness > 0:
                 smoothness = smoothness + weight * smoothness_loss(prediction, left)
-            if teacher is not None and self.distillation > 0:
-                distillation = distillation + weight * distillation_loss(prediction, teacher,
-                                                                         max_entropy=self.max_entropy)
+            if targets:
+                distillation = distillation + weight * distillation_loss(prediction, targets[level], confident)
         total = self.photometric * photometric + self.smoothness * smoothness + self.distillation * distillation
         terms = SelfSupervisedTerms(
             total=float(total.detach()), photometric=float(photometric.detach()),
