@@ -310,7 +310,7 @@ def random_shape(rng: np.random.Generator, size_m: float) -> tuple[trimesh.Trime
     if kind == "blob":
         blob = trimesh.creation.icosphere(subdivisions=3, radius=half)
         lumps = rng.normal(size=(4, 3))
-        bump = sum(np.sin(blob.vertices @ lump / half * 2 + rng.uniform(0, 6)) for lump in lumps)
+        bump = np.sum([np.sin(blob.vertices @ lump / half * 2 + rng.uniform(0, 6)) for lump in lumps], axis=0)
         blob.vertices *= (1 + 0.12 * bump)[:, None]
         return trimesh.Trimesh(blob.vertices, blob.faces), True
     if kind == "pole":  # thin structures

@@ -52,6 +52,7 @@ class RosSession:
         rclpy.init(context=self.context, domain_id=self.domain_id)
         self.executor = SingleThreadedExecutor(context=self.context)
         self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
         self.nodes: list[Node] = []
 
     def add(self, node: Node) -> Node:
@@ -63,7 +64,7 @@ class RosSession:
         return node
 
     def _spin(self) -> None:
-        while self.context.ok():
+        while not self._stopping.is_set() and self.context.ok():
             try:
                 self.executor.spin_once(timeout_sec=0.05)
             except Exception:
@@ -72,12 +73,15 @@ class RosSession:
                 return
 
     def close(self) -> None:
+        # The spinning thread stops first: a node destroyed while the executor waits on its
+        # entities raises InvalidHandle in that thread.
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
         for node in self.nodes:
             self.executor.remove_node(node)
             node.destroy_node()
         rclpy.try_shutdown(context=self.context)
-        if self._thread is not None:
-            self._thread.join(timeout=10)
         self.executor.shutdown()
 
 
