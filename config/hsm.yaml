@@ -45,9 +45,17 @@
     #   fp16)
     precision: "auto"
     # backend: How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, channels-
-    #   last on the CPU; same results within float32 rounding) or 'eager' (as trained). (one of
-    #   fast, eager)
+    #   last on the CPU; same results within float32 rounding), 'eager' (as trained), the stages
+    #   hsm_export wrote (the exported parameter) in 'onnxruntime' or 'openvino' (fp32, CPU) or
+    #   'tensorrt' (device cuda[:N], fp16 engines; fp32 with precision fp32), or 'auto': the fastest
+    #   of them for the device and exported (docs/export.md). (one of fast, eager, onnxruntime,
+    #   openvino, tensorrt, auto)
     backend: "fast"
+    # exported: The hsm_export directory backends onnxruntime, openvino, tensorrt and auto run
+    #   (exported for the camera's image size, max_disparity and input_scale; hsm_export's default
+    #   scales serve scale_policy auto); unused by fast and eager (so a runtime switch can set it
+    #   first).
+    exported: ""
     # warmup_size: WxH: run three frames of this size through the network when the node starts (or
     #   is configured), at every input scale scale_policy may choose, so that the first real frame
     #   does not pay for first-call set-up and is planned on measured stage costs; empty = the costs

@@ -26,5 +26,11 @@ BACKENDS = ("fast", "eager")
 #: The backend the network runs on by default.
 DEFAULT_BACKEND = "fast"
 #: Backends that run the graphs ``hsm_export`` wrote (the matcher's ``exported`` directory) instead
-#: of the torch network, on the CPU in fp32: "onnxruntime" in ONNX Runtime, "openvino" in OpenVINO.
-EXPORTED_BACKENDS = ("onnxruntime", "openvino")
+#: of the torch network: "onnxruntime" in ONNX Runtime and "openvino" in OpenVINO, on the CPU in
+#: fp32; "tensorrt" as TensorRT engines (ONNX Runtime's TensorRT provider) on a CUDA GPU, fp16 by default.
+EXPORTED_BACKENDS = ("onnxruntime", "openvino", "tensorrt")
+#: The fastest backend measured for the device, precision and exported stages at hand
+#: (:func:`hsm_ros.matcher.resolve_backend`).
+AUTO_BACKEND = "auto"
+#: Every backend the matcher, ``hsm_disparity``, ``hsm_eval`` and ``hsm_node`` take.
+MATCHER_BACKENDS = (*BACKENDS, *EXPORTED_BACKENDS, AUTO_BACKEND)

@@ -9,6 +9,7 @@ disparities at the input image's resolution and in its pixel units.
 from __future__ import annotations
 
 import copy
+import importlib.util
 import math
 import os
 import time
@@ -24,7 +25,7 @@ from torch.nn import functional as F
 
 from .checkpoint import Weights
 from .choices import (
-    BACKENDS,
+    AUTO_BACKEND,
     DEFAULT_BACKEND,
     DEFAULT_CONFIDENCE_THRESHOLD,
     DEFAULT_DEVICE,
@@ -32,13 +33,14 @@ from .choices import (
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
     EXPORTED_BACKENDS,
+    MATCHER_BACKENDS,
     ChannelOrder,
 )
 from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from .precision import resolve_precision
 
-if TYPE_CHECKING:  # onnxruntime: only the exported backend pays it
-    from .export.runtime import ExportedStages
+if TYPE_CHECKING:  # onnxruntime: only the exported backends pay it
+    from .export.runtime import ExportedNetwork, RuntimeOptions
 
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
@@ -168,9 +170,11 @@ class StereoMatcher:
     ``precision`` (one of :data:`hsm_ros.precision.PRECISIONS`: "auto" = fp16 on CUDA, bf16 on CPUs with native bf16,
     fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
     and entropy in float32; the resolved choice is in ``precision``); ``backend``
-    (one of ``BACKENDS``; the default "fast" gives the eager results within float32 rounding; or
-    "onnxruntime" or "openvino" with ``exported``, an ``hsm_export`` directory of these weights at
-    the matcher's network range and padded input size, in fp32 on the CPU).
+    (one of :data:`~hsm_ros.choices.MATCHER_BACKENDS`; the default "fast" gives the eager results
+    within float32 rounding; "onnxruntime" or "openvino" with ``exported``, an ``hsm_export``
+    directory of these weights at the matcher's network range and padded input size, in fp32 on
+    the CPU; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" the fastest of these
+    for what is given, :func:`resolve_backend`).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
     A search range outside the ones the weights were validated at
@@ -181,7 +185,7 @@ class StereoMatcher:
     """
 
     #: What runs the stages: the torch network (as the backend prepared it) or the exported graphs.
-    network: HSMNet | ExportedStages
+    network: HSMNet | ExportedNetwork
 
     def __init__(
         self,
@@ -198,18 +202,10 @@ class StereoMatcher:
         exported: str | os.PathLike[str] | None = None,
         warn: bool = True,
     ) -> None:
-        if backend not in (*BACKENDS, *EXPORTED_BACKENDS):
-            raise ValueError(f"backend must be one of {', '.join((*BACKENDS, *EXPORTED_BACKENDS))}, got {backend!r}")
-        if (backend in EXPORTED_BACKENDS) != (exported is not None):
-            raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
-                             f"directory) go with backend {' or '.join(EXPORTED_BACKENDS)} and only with them")
-        self.device = parse_device(device)
-        if backend in EXPORTED_BACKENDS:
-            if self.device.type != "cpu" or precision not in ("auto", "fp32"):
-                raise ValueError(f"backend {backend!r} runs fp32 on the CPU, got device {self.device} and precision "
-                                 f"{precision!r}")
-            precision = "fp32"
-        self.precision = resolve_precision(precision, self.device.type)
+        choice = choose_backend(backend, exported=exported, device=device, precision=precision)
+        backend, exported, self._runtime = choice.backend, choice.exported, choice.runtime
+        self.device = parse_device(choice.device)
+        self.precision = resolve_precision(choice.precision, "cuda" if backend == "tensorrt" else self.device.type)
         #: Why this backend and precision are far slower than the default, or None.
         self.backend_warning = backend_warning(backend, self.precision, self.device.type)
         if self.backend_warning is not None and warn:
@@ -226,9 +222,13 @@ class StereoMatcher:
             self.weights = Weights.of_network(network, metadata)
         self._set_search(max_disparity, scale, confidence_threshold, warn=warn)
         self.backend = backend
-        self._dtype = DTYPES[self.precision]
-        if exported is not None:
-            self.network = self._exported_stages(exported)
+        self._dtype = DTYPES["fp32" if self._runtime is not None else self.precision]
+        #: The image size (H, W) to warm up on where the backend has one (the camera size of the
+        #: exported stages); None: any size does.
+        self.warm_up_size: tuple[int, int] | None = None
+        if exported is not None and self._runtime is not None:
+            self.network = self._exported_stages(exported, self._runtime)
+            self.warm_up_size = self.network.image_size
             return
         network = network.to(self.device).eval()
         if backend == "fast":
@@ -237,11 +237,11 @@ class StereoMatcher:
             network = copy.deepcopy(network)  # the caller's network stays in float32
         self.network = network.to(self._dtype)
 
-    def _exported_stages(self, directory: str | os.PathLike[str]) -> ExportedStages:
+    def _exported_stages(self, directory: str | os.PathLike[str], options: RuntimeOptions) -> ExportedNetwork:
         """The stages of ``directory`` in this backend's runtime; they must come from these weights."""
-        from .export.runtime import ExportedStages
+        from .export.runtime import ExportedNetwork
 
-        stages = ExportedStages(directory, runtime=self.backend)
+        stages = ExportedNetwork(directory, runtime=self.backend, options=options)
         if stages.weights_sha256 != self.weights.sha256:
             raise ValueError(f"{directory} was exported from other weights (SHA-256 {stages.weights_sha256}) than "
                              f"{self.weights.path or 'the network given'} ({self.weights.sha256}): pass the weights it "
@@ -388,6 +388,70 @@ def as_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str = "image") 
     if image.ndim == 2:
         return np.repeat(image[:, :, None], 3, axis=2)
     return np.ascontiguousarray(image[:, :, ::-1]) if channel_order == "bgr" else image
+
+
+@dataclass(frozen=True)
+class BackendChoice:
+    """What a matcher runs: ``backend`` ("auto" resolved), the ``exported`` directory (None: the
+    torch network), the torch ``device`` and ``precision`` asked for (an exported backend
+    prepares its views on the CPU in float32), and the exported runtime's ``runtime`` options."""
+
+    backend: str
+    exported: str | os.PathLike[str] | None
+    device: str | torch.device
+    precision: str
+    runtime: RuntimeOptions | None
+
+
+def choose_backend(backend: str, *, exported: str | os.PathLike[str] | None, device: str | torch.device,
+                   precision: str) -> BackendChoice:
+    """:class:`BackendChoice` of the matcher's arguments; ValueError for an unknown backend, or
+    exported stages without an exported backend or the other way round."""
+    if backend not in MATCHER_BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(MATCHER_BACKENDS)}, got {backend!r}")
+    if backend == AUTO_BACKEND:
+        device_type = str(device).partition(":")[0]
+        backend = resolve_backend(exported=exported is not None, device_type=device_type,
+                                  precision=resolve_precision(precision, device_type))
+        exported = exported if backend in EXPORTED_BACKENDS else None
+    if (backend in EXPORTED_BACKENDS) != (exported is not None):
+        raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
+                         f"directory) go with backend {', '.join(EXPORTED_BACKENDS)} or auto, and only with them")
+    if backend not in EXPORTED_BACKENDS:
+        return BackendChoice(backend, None, device, precision, None)
+    runtime = exported_runtime_options(backend, device, precision)
+    return BackendChoice(backend, exported, "cpu", "fp16" if runtime.fp16 else "fp32", runtime)
+
+
+def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:
+    """What ``backend: auto`` runs, by the measurements of docs/performance.md: with ``exported``
+    stages, "tensorrt" on CUDA, and on the CPU "openvino" where it is installed and the network
+    would run in fp32 (1.4-1.8x the fast backend's speed on a 2-core AVX2 EPYC; ONNX Runtime ran
+    at 0.56-0.91x, so it is never the pick); "fast" otherwise (``precision``, resolved: on CPUs
+    with native bf16 the fast backend runs bf16, which OpenVINO's fp32 graphs were not measured against)."""
+    if exported and device_type == "cuda":
+        return "tensorrt"
+    if exported and device_type == "cpu" and precision == "fp32" and importlib.util.find_spec("openvino") is not None:
+        return "openvino"
+    return "fast"
+
+
+def exported_runtime_options(backend: str, device: str | torch.device, precision: str) -> RuntimeOptions:
+    """How exported ``backend`` runs on ``device`` in ``precision``: onnxruntime and openvino on
+    the CPU in fp32 ("auto" or "fp32"); tensorrt on "cuda[:N]" in fp16 ("auto" or "fp16") or fp32.
+    The device is not torch's: a CPU-only torch serves a GPU runtime. ValueError otherwise."""
+    from .export.runtime import RuntimeOptions
+
+    kind, _, index = str(device).partition(":")
+    if backend != "tensorrt":
+        if kind != "cpu" or precision not in ("auto", "fp32"):
+            raise ValueError(f"backend {backend!r} runs fp32 on the CPU, got device {device} and precision "
+                             f"{precision!r}")
+        return RuntimeOptions()
+    if kind != "cuda" or not (index == "" or index.isdigit()) or precision not in ("auto", "fp16", "fp32"):
+        raise ValueError(f"backend 'tensorrt' runs on a CUDA device ('cuda' or 'cuda:N') in fp16 (auto) or fp32, got "
+                         f"device {device} and precision {precision!r}")
+    return RuntimeOptions(device_index=int(index or 0), fp16=precision != "fp32")
 
 
 def parse_device(device: str | torch.device) -> torch.device:

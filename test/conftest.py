@@ -14,7 +14,7 @@ from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.model import HSMNet
 from hsm_ros.precision import bf16_refusal
 
-__all__ = ["requires_bf16", "textured_pair"]  # the tests import them from here
+__all__ = ["EXPORTED_IMAGE_SIZE", "requires_bf16", "textured_pair"]  # the tests import them from here
 
 #: For a test that runs the network in bf16 on the CPU: skipped, with the flags it lacks, on a CPU
 #: that cannot (e.g. an AVX2-only EPYC), run on one that can (AVX-512, AMX).
@@ -45,6 +45,21 @@ def reference_network(reference_dir: Path) -> HSMNet:
     """The published-format random checkpoint: random weights AND random batch-norm statistics."""
     network, _ = load_network(reference_dir / "random_official.tar")
     return network
+
+
+#: The camera size of :func:`exported_stages` (the node tests' images).
+EXPORTED_IMAGE_SIZE = (96, 160)
+
+
+@pytest.fixture(scope="session")
+def exported_stages(tmp_path_factory) -> Path:
+    """``hsm_export`` as a user runs it (shipped weights, default range and scales) for 160x96 images."""
+    from hsm_ros.cli.export import main as hsm_export
+
+    directory = tmp_path_factory.mktemp("exported_160x96")
+    height, width = EXPORTED_IMAGE_SIZE
+    assert hsm_export(["--out", str(directory), "--size", f"{width}x{height}"]) == 0
+    return directory
 
 
 @pytest.fixture()

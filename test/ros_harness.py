@@ -41,6 +41,8 @@ class StubMatcher:
     range_warning = None
     backend_warning = None
     precision = "fp32"
+    backend = "stub"
+    warm_up_size = None
 
     def __init__(self, durations_s: dict[int, float] | None = None, *,
                  scale_durations_s: dict[float, dict[int, float]] | None = None, scale: float = 1.0,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnxruntime
 import pytest
 
 from hsm_ros.bench.accuracy import motorcycle
@@ -20,9 +21,10 @@ from hsm_ros.cli.evaluate import main as hsm_eval
 from hsm_ros.cli.export import main as hsm_export
 from hsm_ros.datasets.synthetic import drive
 from hsm_ros.datasets.write import write_kitti
-from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs
-from hsm_ros.export.runtime import ExportedStages, ExportError
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
+from hsm_ros.export.runtime import ExportedNetwork, ExportedStages, ExportError
+from hsm_ros.matcher import StereoMatcher, resolve_backend
+from hsm_ros.precision import resolve_precision
 
 #: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
 #: (384x256 network inputs, a 128 px network range) serves both.
@@ -36,8 +38,13 @@ def exported(tmp_path_factory) -> Path:
     """The shipped weights' stages for 370x250 images at 128 px, written by hsm_export."""
     directory = tmp_path_factory.mktemp("exported")
     assert hsm_export(["--out", str(directory), "--size", "x".join(map(str, SIZE)), "--max-disparity",
-                       str(RANGE * SCALE)]) == 0
+                       str(RANGE * SCALE), "--scale", "1"]) == 0
     return directory
+
+
+#: The one set of stages in :func:`exported`.
+def _variant(directory: Path) -> Path:
+    return variant_directory(directory, input_size=(256, 384), max_disparity=int(RANGE * SCALE))
 
 
 def _pairs() -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
@@ -69,12 +76,12 @@ def test_every_exported_stage_answers_as_the_torch_fast_backend(exported, name, 
 def test_the_graphs_pass_the_checker_and_say_what_they_are(exported):
     weights = Weights.load(DEFAULT_WEIGHTS)
     for stage in (1, 2, 3):
-        model = onnx.load(stage_file(exported, stage))
+        model = onnx.load(stage_file(_variant(exported), stage))
         onnx.checker.check_model(model, full_check=True)
         metadata = {entry.key: json.loads(entry.value) for entry in model.metadata_props}
         assert tuple(key for key in metadata if key.startswith("hsm_ros.")) == METADATA_KEYS
         assert metadata["hsm_ros.stage"] == stage and metadata["hsm_ros.max_disparity"] == RANGE * SCALE
-        assert metadata["hsm_ros.input_size"] == [256, 384]
+        assert metadata["hsm_ros.input_size"] == [256, 384] and metadata["hsm_ros.image_size"] == [SIZE[1], SIZE[0]]
         assert metadata["hsm_ros.weights_sha256"] == weights.sha256
         assert metadata["hsm_ros.normalisation"] == {"mean": list(weights.normalisation.mean),
                                                      "std": list(weights.normalisation.std)}
@@ -117,30 +124,95 @@ def test_hsm_eval_on_the_exported_stages_scores_as_on_torch(exported, tmp_path):
 def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_path):
     left, right, _ = _pairs()["synthetic"]
     other_range = StereoMatcher(max_disparity=256, backend="onnxruntime", exported=exported, warn=False)
-    with pytest.raises(ValueError, match="exported at a 128 px network range, asked for 256 px"):
+    with pytest.raises(ValueError, match="no stages for 384x256 network inputs at a 256 px network range "
+                                         r"\(it has 384x256 at 128 px\)"):
         next(other_range.stages(left, right))
     other_size = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, warn=False)
-    with pytest.raises(ValueError, match="exported for 384x256 network inputs"):
+    with pytest.raises(ValueError, match="no stages for 320x256 network inputs"):
         next(other_size.stages(left[:, :300], right[:, :300]))
     with pytest.raises(ValueError, match="exported from other weights"):
         StereoMatcher(weights=Weights.random(), max_disparity=128, backend="onnxruntime", exported=exported)
-    with pytest.raises(ValueError, match="go with backend onnxruntime or openvino"):
+    with pytest.raises(ValueError, match="go with backend onnxruntime, openvino, tensorrt or auto"):
         StereoMatcher(max_disparity=128, exported=exported)
+    common = ["left.png", "right.png", "--out", str(tmp_path / "run")]
+    for wrong in (["--backend", "onnxruntime"], ["--backend", "fast", "--exported", str(exported)]):
+        with pytest.raises(SystemExit) as exit_status:
+            hsm_disparity([*common, *wrong])
+        assert exit_status.value.code == 2, wrong
+
+
+def test_backend_auto_picks_the_backend_measured_fastest_for_what_it_is_given(exported):
+    """With exported stages on the CPU in fp32, OpenVINO (installed with the test extra); the
+    fast backend without them, or where the CPU runs the network in bf16; TensorRT on CUDA."""
+    assert StereoMatcher(max_disparity=128, backend="auto", exported=exported, precision="fp32",
+                         warn=False).backend == "openvino"
+    default = StereoMatcher(max_disparity=128, backend="auto", exported=exported, warn=False)
+    assert default.backend == ("openvino" if resolve_precision("auto", "cpu") == "fp32" else "fast")
+    assert StereoMatcher(max_disparity=128, backend="auto", warn=False).backend == "fast"
+    assert resolve_backend(exported=True, device_type="cuda", precision="fp16") == "tensorrt"
+    assert resolve_backend(exported=True, device_type="cpu", precision="bf16") == "fast"
+    assert resolve_backend(exported=False, device_type="cuda", precision="fp16") == "fast"
+
+
+@pytest.mark.skipif("TensorrtExecutionProvider" in onnxruntime.get_available_providers(),
+                    reason="this ONNX Runtime has TensorRT: test_tensorrt_engines_answer_as_torch runs instead")
+def test_backend_tensorrt_says_what_it_needs_where_it_cannot_run(exported):
+    with pytest.raises(ValueError, match=r"runs on a CUDA device \('cuda' or 'cuda:N'\) in fp16 \(auto\) or fp32, "
+                                         "got device cpu"):
+        StereoMatcher(max_disparity=128, backend="tensorrt", exported=exported)
+    with pytest.raises(ExportError, match="needs ONNX Runtime's TensorRT execution provider .* this ONNX Runtime has .*"
+                                          "CPUExecutionProvider"):
+        ExportedStages(_variant(exported), runtime="tensorrt")
+
+
+@pytest.mark.skipif("TensorrtExecutionProvider" not in onnxruntime.get_available_providers(),
+                    reason="needs onnxruntime-gpu with TensorRT and a CUDA GPU")
+@pytest.mark.parametrize("precision", ["fp16", "fp32"])
+def test_tensorrt_engines_answer_as_torch(exported, precision):
+    """fp32 engines to the CPU targets; fp16 engines to within 1 px where the torch answer is confident."""
+    left, right, scale = _pairs()["motorcycle"]
+    torch_stages = list(StereoMatcher(max_disparity=RANGE, scale=scale, warn=False).stages(left, right))
+    engines = StereoMatcher(max_disparity=RANGE, scale=scale, backend="tensorrt", device="cuda", precision=precision,
+                            exported=exported, warn=False)
+    for expected, found in zip(torch_stages, engines.stages(left, right)):
+        error = np.abs(found.disparity - expected.disparity)
+        assert error.max() <= TOLERANCE_PX[found.stage] if precision == "fp32" else np.median(error) <= 1.0
 
 
 def test_directories_that_are_not_a_set_of_our_stages_are_refused(exported, tmp_path):
+    variant = _variant(exported)
     missing = tmp_path / "missing"
-    shutil.copytree(exported, missing)
+    shutil.copytree(variant, missing)
     stage_file(missing, 3).unlink()
     with pytest.raises(ExportError, match="no stage_3.onnx"):
         ExportedStages(missing)
     swapped = tmp_path / "swapped"
-    shutil.copytree(exported, swapped)
-    shutil.copy(stage_file(exported, 2), stage_file(swapped, 1))
+    shutil.copytree(variant, swapped)
+    shutil.copy(stage_file(variant, 2), stage_file(swapped, 1))
     with pytest.raises(ExportError, match="not hsm_ros stage 1"):
         ExportedStages(swapped)
     garbage = tmp_path / "garbage"
-    shutil.copytree(exported, garbage)
+    shutil.copytree(variant, garbage)
     stage_file(garbage, 2).write_bytes(b"not a graph")
     with pytest.raises(ExportError, match="stage_2.onnx: not an ONNX graph"):
         ExportedStages(garbage)
+    with pytest.raises(ExportError, match="no exported stages in it"):
+        ExportedNetwork(tmp_path / "missing")  # a set's own directory is not an export directory
+    with pytest.raises(ExportError, match="no such directory"):
+        ExportedNetwork(tmp_path / "absent")
+
+
+def test_the_default_export_serves_every_scale_the_node_policy_may_choose(exported_stages):
+    """hsm_export without --scale: input scale 1 and the shipped table's 0.5 and 0.25, one set
+    per network input size and range (0.5 and 0.25 of 160x96 images share 128x128 at 128 px)."""
+    network = ExportedNetwork(exported_stages)
+    assert sorted(network.variants) == [((128, 128), 128), ((128, 192), 256)]
+    assert network.image_size == (96, 160)
+    left, right, _ = _pairs()["synthetic"]
+    small_left, small_right = (np.ascontiguousarray(view[:96, :160]) for view in (left, right))
+    for scale in (1.0, 0.5, 0.25):
+        torch_stages = StereoMatcher(scale=scale, warn=False).stages(small_left, small_right)
+        onnx_stages = StereoMatcher(scale=scale, backend="onnxruntime", exported=exported_stages,
+                                    warn=False).stages(small_left, small_right)
+        for expected, found in zip(torch_stages, onnx_stages, strict=True):
+            assert np.abs(found.disparity - expected.disparity).max() <= TOLERANCE_PX[found.stage], (scale, found.stage)

@@ -143,7 +143,7 @@ def test_bad_settings_are_rejected(random_network):
         StereoMatcher(network=random_network, device="tpu")
     with pytest.raises(ValueError, match="not both"):
         StereoMatcher(network=random_network, weights="x.pt")
-    with pytest.raises(ValueError, match="backend must be one of fast, eager, onnxruntime, openvino, got 'onnx'"):
+    with pytest.raises(ValueError, match="backend must be one of fast, eager, onnxruntime, openvino, tensorrt, auto, got 'onnx'"):
         StereoMatcher(network=random_network, backend="onnx")
     with pytest.raises(ValueError, match="channel_order"):
         next(StereoMatcher(network=random_network).stages(image, image, channel_order="yuv"))

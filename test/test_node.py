@@ -10,7 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from conftest import REPO, textured_pair
+from conftest import EXPORTED_IMAGE_SIZE, REPO, textured_pair
 from rclpy.parameter import Parameter
 from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, StubMatcher, camera_infos
 
@@ -21,7 +21,7 @@ from hsm_ros.ros.convert import array_to_image, stamped_header
 from hsm_ros.ros.node import HsmNode
 from hsm_ros.ros.parameters import SPECS
 
-HEIGHT, WIDTH = 96, 160
+HEIGHT, WIDTH = EXPORTED_IMAGE_SIZE
 OFFSET = LEFT_CX - RIGHT_CX
 
 
@@ -77,20 +77,26 @@ def _image(message) -> np.ndarray:
     return np.frombuffer(bytes(message.image.data), dtype=np.float32).reshape(message.image.height, message.image.width)
 
 
-def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference_dir):
-    weights = str(reference_dir / "random_official.tar")
-    node, client = _start(session, {"weights": weights, "max_disparity": 128})
+@pytest.mark.parametrize("backend", ["fast", "onnxruntime"])
+def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference_dir, exported_stages, backend):
+    # The torch backend with the published-layout random weights; the exported stages (the
+    # shipped weights', hsm_export's defaults) behind the same contract.
+    parameters = ({"weights": str(reference_dir / "random_official.tar"), "max_disparity": 128} if backend == "fast"
+                  else {"backend": backend, "exported": str(exported_stages)})
+    node, client = _start(session, parameters)
     left, right = textured_pair(HEIGHT, WIDTH, shift=6)
     client.publish_pair(left, right, stamp_ns=1_500_000_123)
     final = client.wait_for("disparity", 1)[0]
-    expected = list(StereoMatcher(weights=weights, max_disparity=128).stages(left, right))
+    matcher = StereoMatcher(weights=parameters.get("weights") or None, max_disparity=parameters.get("max_disparity", 256),
+                            backend=backend, exported=parameters.get("exported"))
+    expected = list(matcher.stages(left, right))
     arrival = []
     for result in expected:
         [(message, received_at)] = client.received[f"disparity/stage_{result.stage}"]
         arrival.append(received_at)
         np.testing.assert_allclose(_image(message), result.disparity - OFFSET, atol=1e-4)
         assert message.f == FOCAL and message.t == pytest.approx(BASELINE)
-        assert (message.min_disparity, message.max_disparity) == (0.0, 128.0 - result.bin_spacing)
+        assert (message.min_disparity, message.max_disparity) == (0.0, matcher.searched_range - result.bin_spacing)
         # delta_d is the output's resolution (continuous regression, float32), not the bin spacing.
         assert 0 < message.delta_d == float(np.spacing(np.float32(message.max_disparity))) < 1e-4
         assert message.header.stamp.sec == 1 and message.header.stamp.nanosec == 500_000_123
@@ -310,6 +316,7 @@ def test_invalid_parameters_are_refused_with_a_reason(session, reference_dir, tm
         (Parameter("weights", value=str(tmp_path / "absent.pt")), "no such checkpoint file"),
         (Parameter("precision", value="fp16"), "CUDA"),
         (Parameter("device", value="cuda:3"), "CUDA is not available"),
+        (Parameter("backend", value="onnxruntime"), "an hsm_export directory"),  # exported unset
     ]
     for parameter, reason in cases:
         [result] = node.set_parameters([parameter])
@@ -606,11 +613,12 @@ def test_from_a_cold_start_no_stage_runs_past_the_budget_and_the_rest_is_learned
     assert (values["input scale"], values["stage"], values["deadline missed"]) == ("0.5", "3", "false"), values
 
 
-def test_a_budget_set_at_runtime_holds_from_the_next_frame(session):
+@pytest.mark.parametrize("backend", ["fast", "onnxruntime"])
+def test_a_budget_set_at_runtime_holds_from_the_next_frame(session, exported_stages, backend):
     # With the shipped weights: a frame without a deadline (every stage runs once, first calls,
     # not kept), then deadline_ms 1: a stage without a kept measurement does not start once the
-    # budget is spent, so frames give stage 1 alone.
-    node, client = _start(session, {})
+    # budget is spent, so frames give stage 1 alone. The exported stages behind the same rule.
+    node, client = _start(session, {} if backend == "fast" else {"backend": backend, "exported": str(exported_stages)})
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1_000_000_000)
     assert _info(client, 1)["stage"] == "3"
@@ -620,3 +628,16 @@ def test_a_budget_set_at_runtime_holds_from_the_next_frame(session):
         values = _info(client, frame)
         assert (values["stage"], values["skipped stage"], values["deadline missed"]) == ("1", "2", "true"), values
     assert [len(client.messages(f"disparity/stage_{stage}")) for stage in (1, 2, 3)] == [3, 1, 1]
+
+
+def test_exported_stages_are_warmed_up_at_their_camera_size_at_every_scale_the_policy_may_choose(
+        session, exported_stages):
+    # No warmup_size: exported stages take only the size they were exported for, so the node
+    # measures that size at start-up, at every scale of the shipped table: the first frame is
+    # planned on measurements.
+    node, _ = _start(session, {"backend": "onnxruntime", "exported": str(exported_stages), "deadline_ms": 500.0})
+    from hsm_ros.ros.matching import workload
+
+    for scale in (1.0, 0.5, 0.25):
+        key = workload(EXPORTED_IMAGE_SIZE, node._settings, scale)
+        assert all(node._anytime.estimator.last_known(key, stage) is not None for stage in (1, 2, 3)), scale

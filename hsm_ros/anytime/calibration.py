@@ -86,6 +86,11 @@ class AccuracyTable:
         nearest = min(self.errors, key=lambda value: (abs(math.log(value / max_disparity)), value))
         return dict(self.errors[nearest])
 
+    def scales_for(self, max_disparity: float, *, input_scale: float) -> list[float]:
+        """The input scales ``scale_policy: auto`` may choose at ``input_scale``: the table's at the
+        search range nearest ``max_disparity``, at or below ``input_scale``, ascending."""
+        return sorted({scale for scale, _ in self.errors_for(max_disparity) if scale <= input_scale})
+
     def to_json(self) -> dict[str, Any]:
         return {
             "format": FORMAT,

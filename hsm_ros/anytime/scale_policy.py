@@ -64,10 +64,10 @@ def auto_scale(controller: AnytimeController, *, weights: CalibratedWeights, max
     if table is None:
         return None, (f"{fixed}: no accuracy table {path} for these weights (measure one with "
                       f"hsm_bench accuracy --calibrate --weights {weights.path})")
-    errors = {pair: error for pair, error in table.errors_for(max_disparity).items() if pair[0] <= input_scale}
-    if not errors:
+    scales = table.scales_for(max_disparity, input_scale=input_scale)
+    if not scales:
         return None, f"{fixed}: {path} has no scale at or below input_scale {input_scale:g}"
-    scales = sorted({scale for scale, _ in errors})
+    errors = {pair: error for pair, error in table.errors_for(max_disparity).items() if pair[0] in scales}
     planner = controller.planner(errors, network_ranges={scale: network_range(scale) for scale in scales},
                                  miss_error=LATE_ERRORS[table.metric])
     return AutoScale(planner, {scale: matcher_at(scale) for scale in scales}, table.metric, str(path)), None

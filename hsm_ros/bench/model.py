@@ -26,8 +26,8 @@ from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from ..checkpoint import IMAGENET, Weights
-from ..choices import EXPORTED_BACKENDS
-from ..matcher import BACKENDS, DTYPES
+from ..choices import BACKENDS, EXPORTED_BACKENDS
+from ..matcher import DTYPES
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.network import device_clock
 from ..precision import machine_report, resolve_precision
@@ -77,15 +77,22 @@ def build_backend(network: HSMNet, backend: str) -> HSMNet:
     raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS + ABLATIONS)}")
 
 
-def exported_backend(network: HSMNet, directory: Path, *, runtime: str, width: int, height: int,
-                     max_disparity: int) -> ExportedStages:
-    """``network``'s stages exported to ``directory`` for ``width x height`` inputs at
-    ``max_disparity``, loaded by ``runtime`` with torch's thread count (an exported backend)."""
-    from ..export import export_stages
-    from ..export.runtime import ExportedStages
+#: The precisions each exported backend runs in (the graphs are fp32; TensorRT builds fp16 engines of them).
+EXPORTED_PRECISIONS = {"onnxruntime": ("fp32",), "openvino": ("fp32",), "tensorrt": ("fp16", "fp32")}
 
-    export_stages(Weights.of_network(network), directory, max_disparity=max_disparity, input_size=(height, width))
-    return ExportedStages(directory, runtime=runtime)
+
+def exported_backend(network: HSMNet, directory: Path, *, runtime: str, width: int, height: int,
+                     max_disparity: int, precision: str, device: torch.device) -> ExportedStages:
+    """``network``'s stages exported to ``directory`` for ``width x height`` inputs at
+    ``max_disparity``, loaded by ``runtime`` (an exported backend) with torch's thread count, in
+    ``precision`` (fp16: tensorrt's fp16 engines) on ``device`` (tensorrt: its CUDA index)."""
+    from ..export import export_stages
+    from ..export.runtime import ExportedStages, RuntimeOptions
+
+    written = export_stages(Weights.of_network(network), directory, max_disparity=max_disparity,
+                            input_size=(height, width))
+    options = RuntimeOptions(device_index=device.index or 0, fp16=precision == "fp16")
+    return ExportedStages(written[0].parent, runtime=runtime, options=options)
 
 
 def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -185,18 +192,20 @@ def _size_rows(network: HSMNet, width: int, height: int, *, variants: list[tuple
     rows = []
     for backend, precision in variants:
         if backend in EXPORTED_BACKENDS:
-            if precision != "fp32":  # the exported graphs are fp32
+            if precision not in EXPORTED_PRECISIONS[backend]:
                 bar.update(repeats + warmup)
                 continue
             with tempfile.TemporaryDirectory() as directory:
                 model: HSMNet | ExportedStages = exported_backend(network, Path(directory), runtime=backend,
                                                                   width=width, height=height,
-                                                                  max_disparity=max_disparity)
+                                                                  max_disparity=max_disparity, precision=precision,
+                                                                  device=device)
         else:
             model = build_backend(network, backend)
             if precision != "fp32":
                 model = (copy.deepcopy(model) if model is network else model).to(DTYPES[precision])
-        left, right = (tensor.to(DTYPES[precision]) for tensor in inputs)
+        # The exported graphs take float32 views at every precision.
+        left, right = (tensor.to(DTYPES["fp32" if backend in EXPORTED_BACKENDS else precision]) for tensor in inputs)
         measured = _measure(model, left, right, max_disparity=max_disparity, repeats=repeats, warmup=warmup, bar=bar)
         previous = 0.0
         for stage, (latency, peak, disparity) in measured.items():

@@ -1,8 +1,10 @@
 """Command-line entry points: argument parsing only, the work lives in the library."""
 
 import argparse
+from pathlib import Path
 
 from .. import sizes
+from ..choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, MATCHER_BACKENDS
 from ..precision import resolve_precision
 
 
@@ -21,3 +23,23 @@ def check_precision(parser: argparse.ArgumentParser, precision: str, device: str
         resolve_precision(precision, device.partition(":")[0])
     except ValueError as error:
         parser.error(str(error))
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--backend`` and ``--exported DIR``, as ``hsm_disparity`` and ``hsm_eval`` take them."""
+    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=MATCHER_BACKENDS,
+                        help="fast (batch norm folded, oneDNN, channels-last), eager (as trained), onnxruntime or "
+                             "openvino (the CPU) or tensorrt (--device cuda[:N]): the graphs of --exported in that "
+                             "runtime; auto: the fastest of them for the device and --exported (docs/export.md); "
+                             f"default {DEFAULT_BACKEND}")
+    parser.add_argument("--exported", type=Path, metavar="DIR",
+                        help=f"with --backend {', '.join(EXPORTED_BACKENDS)} or auto: the stages hsm_export wrote "
+                             "(for these weights, the images' size and this search range)")
+
+
+def check_backend(parser: argparse.ArgumentParser, backend: str, exported: Path | None) -> None:
+    """An argparse error where ``--exported`` and ``--backend`` do not go together."""
+    if backend in EXPORTED_BACKENDS and exported is None:
+        parser.error(f"--backend {backend} runs the stages of --exported DIR (write them with hsm_export)")
+    if backend not in (*EXPORTED_BACKENDS, AUTO_BACKEND) and exported is not None:
+        parser.error(f"--exported goes with --backend {', '.join(EXPORTED_BACKENDS)} or {AUTO_BACKEND}, not {backend}")

@@ -71,7 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     model.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
     model.add_argument("--backend", nargs="+", default=["fast"], choices=(*BACKENDS, *EXPORTED_BACKENDS),
                        help="backends to time (default fast); onnxruntime and openvino export the stages for each "
-                            "size first and run them in fp32 with torch's thread count")
+                            "size first and run them in fp32 with torch's thread count, tensorrt (--device cuda) "
+                            "as fp16 and fp32 engines")
     model.add_argument("--baseline", action="store_true",
                        help="also time the published way (loop-built volume, unfused batch norm) as the first row")
     model.add_argument("--ablation", action="store_true",

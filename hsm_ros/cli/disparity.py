@@ -8,17 +8,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..choices import (
-    BACKENDS,
-    DEFAULT_BACKEND,
     DEFAULT_CONFIDENCE_THRESHOLD,
     DEFAULT_DEVICE,
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
-    EXPORTED_BACKENDS,
 )
 from ..precision import PRECISIONS
-from . import check_precision
+from . import add_backend_arguments, check_backend, check_precision
 from .signals import tool_main
 
 if TYPE_CHECKING:
@@ -54,12 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                         help=f"default {DEFAULT_PRECISION}; auto: fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, "
                              "AVX-512 BF16), fp32 elsewhere")
-    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=(*BACKENDS, *EXPORTED_BACKENDS),
-                        help=f"fast (batch norm folded, oneDNN, channels-last), eager (as trained), onnxruntime or "
-                             f"openvino (the graphs of --exported in that runtime); default {DEFAULT_BACKEND}")
-    parser.add_argument("--exported", type=Path, metavar="DIR",
-                        help="with --backend onnxruntime or openvino: the stages hsm_export wrote (for these weights and "
-                             "this search range)")
+    add_backend_arguments(parser)
     return parser
 
 
@@ -85,8 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     check_precision(parser, args.precision, args.device)
-    if (args.backend in EXPORTED_BACKENDS) != (args.exported is not None):
-        parser.error("--exported DIR goes with --backend onnxruntime or openvino, and they need it")
+    check_backend(parser, args.backend, args.exported)
     import cv2
     import numpy as np
 

@@ -14,16 +14,13 @@ from pathlib import Path
 from typing import Any
 
 from ..choices import (
-    BACKENDS,
-    DEFAULT_BACKEND,
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
-    EXPORTED_BACKENDS,
 )
 from ..evaluation.perturb import PERTURBATIONS
 from ..precision import PRECISIONS
-from . import check_precision
+from . import add_backend_arguments, check_backend, check_precision
 from .signals import tool_main
 
 
@@ -46,12 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                         help=f"network precision (default {DEFAULT_PRECISION}); auto: bf16 on CPUs with native bf16, fp16 on CUDA), "
                              "fp32, bf16, fp16")
-    parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=(*BACKENDS, *EXPORTED_BACKENDS),
-                        help=f"network backend (default {DEFAULT_BACKEND}); onnxruntime and openvino run the stages of "
-                             "--exported")
-    parser.add_argument("--exported", type=Path, metavar="DIR",
-                        help="with --backend onnxruntime or openvino: the stages hsm_export wrote for the dataset's "
-                             "image size")
+    add_backend_arguments(parser)
     parser.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM (Middlebury's SGBM2 settings)")
     parser.add_argument("--gt-scale", type=float,
                         help="Middlebury 2001/2003 ground-truth factor for scenes it does not know by name")
@@ -68,8 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     check_precision(parser, args.precision)
-    if (args.backend in EXPORTED_BACKENDS) != (args.exported is not None):
-        parser.error("--exported DIR goes with --backend onnxruntime or openvino, and they need it")
+    check_backend(parser, args.backend, args.exported)
     if args.recorded and (args.weights or args.random_weights or args.perturb or args.sgbm):
         parser.error("--recorded scores what the bag holds: --weights, --random-weights, --perturb and --sgbm "
                      "run the network or SGBM")

@@ -1,9 +1,10 @@
-"""Weights -> one ONNX graph per stage (``hsm_export``): ``DIR/stage_1.onnx`` .. ``stage_3.onnx``,
-each checked by ``onnx.checker`` with its shapes inferred, and carrying in its metadata what a
-runtime needs to feed and trust it (:data:`METADATA_KEYS`).
+"""Weights -> one ONNX graph per stage (``hsm_export``): ``stage_1.onnx`` .. ``stage_3.onnx`` in
+a directory per network input size and search range (:func:`variant_directory`) under the export
+directory, each checked by ``onnx.checker`` with its shapes inferred, and carrying in its metadata
+what a runtime needs to feed and trust it (:data:`METADATA_KEYS`).
 
 The graphs are static: one network input size (the padded image size, multiples of 64) and one
-search range per export. The search range sets the number of disparity bins, and the size the
+search range per set. The search range sets the number of disparity bins, and the size the
 windows of the pyramid pooling (a fraction of each map's extent, as the published network
 computes them), which ONNX's AveragePool takes as constants. The graphs are the eager network
 with batch norm folded (the fast CPU backend's oneDNN convolutions and memory layouts are torch's
@@ -31,7 +32,8 @@ from .graphs import StageGraph, stage_inputs, stage_outputs
 #: The ONNX opset of the graphs (ONNX Runtime 1.16+, TensorRT 8.6+).
 OPSET = 18
 #: What every graph's metadata holds (``metadata_props``, JSON values).
-METADATA_KEYS = ("hsm_ros.format", "hsm_ros.stage", "hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.bin_spacing",
+METADATA_KEYS = ("hsm_ros.format", "hsm_ros.stage", "hsm_ros.max_disparity", "hsm_ros.input_size",
+                 "hsm_ros.image_size", "hsm_ros.bin_spacing",
                  "hsm_ros.normalisation", "hsm_ros.validated_ranges", "hsm_ros.weights", "hsm_ros.weights_sha256",
                  "hsm_ros.inputs", "hsm_ros.outputs")
 #: ``hsm_ros.format``'s value: the layout of the graphs' inputs and outputs.
@@ -43,11 +45,19 @@ def stage_file(directory: str | os.PathLike[str], stage: int) -> Path:
     return Path(directory) / f"stage_{stage}.onnx"
 
 
+def variant_directory(directory: str | os.PathLike[str], *, input_size: tuple[int, int], max_disparity: int) -> Path:
+    """Where an export directory keeps the stages for network inputs of ``input_size`` (H, W) at
+    ``max_disparity`` network pixels: ``DIR/<W>x<H>_<max_disparity>px``."""
+    return Path(directory) / f"{input_size[1]}x{input_size[0]}_{max_disparity}px"
+
+
 def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_disparity: int,
-                  input_size: tuple[int, int]) -> list[Path]:
+                  input_size: tuple[int, int], image_size: tuple[int, int] | None = None) -> list[Path]:
     """Write the three stage graphs of ``weights`` for network inputs of ``input_size`` (H, W)
-    at ``max_disparity`` network pixels to ``directory``; returns their paths. All three must be
-    multiples of 64, at least 128 (ValueError naming the one that is not)."""
+    at ``max_disparity`` network pixels to their :func:`variant_directory` under ``directory``;
+    returns their paths. All three must be multiples of 64, at least 128 (ValueError naming the
+    one that is not). ``image_size`` (H, W), the camera images they are for, goes into the
+    metadata (what a node warms up on)."""
     try:
         import onnx
         import onnxscript  # noqa: F401  (torch's exporter needs it)
@@ -57,7 +67,7 @@ def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_di
     for name, value in (("height", input_size[0]), ("width", input_size[1]), ("max_disparity", max_disparity)):
         if value % SIZE_MULTIPLE or value < MIN_SIZE:
             raise ValueError(f"{name} must be a multiple of {SIZE_MULTIPLE} and at least {MIN_SIZE}, got {value}")
-    directory = Path(directory)
+    directory = variant_directory(directory, input_size=input_size, max_disparity=max_disparity)
     directory.mkdir(parents=True, exist_ok=True)
     network = optimise_for_inference(weights.network(), InferenceOptions(onednn_conv3d=False, channels_last=False))
     carried: dict[str, torch.Tensor] = {name: torch.zeros(1, 3, *input_size) for name in stage_inputs(1)}
@@ -73,7 +83,8 @@ def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_di
         carried.update(zip(stage_outputs(stage), outputs))
         assert program is not None
         model = program.model_proto
-        metadata = _metadata(weights, stage=stage, max_disparity=max_disparity, input_size=input_size)
+        metadata = _metadata(weights, stage=stage, max_disparity=max_disparity, input_size=input_size,
+                             image_size=image_size)
         for key, text in metadata.items():
             model.metadata_props.add(key=key, value=text)
         path = stage_file(directory, stage)
@@ -99,11 +110,12 @@ def _quiet_exporter() -> Iterator[None]:
         logger.setLevel(level)
 
 
-def _metadata(weights: Weights, *, stage: int, max_disparity: int, input_size: tuple[int, int]) -> dict[str, str]:
+def _metadata(weights: Weights, *, stage: int, max_disparity: int, input_size: tuple[int, int],
+              image_size: tuple[int, int] | None) -> dict[str, str]:
     """A graph's ``metadata_props`` (:data:`METADATA_KEYS`), every value JSON."""
     values: dict[str, Any] = {
         "hsm_ros.format": FORMAT, "hsm_ros.stage": stage, "hsm_ros.max_disparity": max_disparity,
-        "hsm_ros.input_size": list(input_size),
+        "hsm_ros.input_size": list(input_size), "hsm_ros.image_size": None if image_size is None else list(image_size),
         "hsm_ros.bin_spacing": max_disparity / stage_num_bins(stage, max_disparity),
         "hsm_ros.normalisation": {"mean": list(weights.normalisation.mean), "std": list(weights.normalisation.std)},
         "hsm_ros.validated_ranges": None if weights.validated_ranges is None else list(weights.validated_ranges),

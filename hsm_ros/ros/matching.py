@@ -12,7 +12,7 @@ import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
 from ..checkpoint import Weights
-from ..choices import ChannelOrder
+from ..choices import BACKENDS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .parameters import NodeSettings
 
@@ -26,6 +26,10 @@ class Matcher(Protocol):
     backend_warning: str | None
     #: The precision the network runs in ("fp32", "bf16", "fp16").
     precision: str
+    #: What runs the network ("auto" resolved).
+    backend: str
+    #: The image size (H, W) the network must be warmed up on (exported stages), or None: any.
+    warm_up_size: tuple[int, int] | None
 
     @property
     def weights(self) -> CalibratedWeights:
@@ -61,6 +65,8 @@ class NetworkMatcherFactory:
             confidence_threshold=settings.confidence_threshold,
             precision=settings.precision,
             backend=settings.backend,
+            # Unused by the torch backends, so that a runtime switch can set it before the backend.
+            exported=(settings.exported or None) if settings.backend not in BACKENDS else None,
             warn=False,  # the node logs range_warning and backend_warning itself
         )
         self._weights = {settings.weights: weights}  # keep only the weights in use

@@ -122,7 +122,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         matcher = self._matcher_factory(settings)
         auto, fixed_because = scale_policy(settings, matcher, self._anytime)
         scales = dict(auto.matchers) if auto is not None else {settings.input_scale: matcher}
-        if not settings.warmup_size:
+        if not settings.warmup_size and matcher.warm_up_size is None:
             # The smallest pair the network takes, once, at the smallest scale: the process's
             # first-call set-up (thread pool, oneDNN) is paid here rather than by the first frame,
             # and the priors get a first measured rate. The camera's size is learned between frames.
@@ -130,7 +130,12 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             self._warm_up(scales[smallest], np.zeros((MIN_SIZE, MIN_SIZE, 3), np.uint8), settings, smallest, runs=1)
         else:
             # Under auto, every scale it may choose: each size pays its own first-call set-up.
-            width, height = parse_size(settings.warmup_size, name="warmup_size")
+            # Exported stages take the camera size they were exported for and no other.
+            if settings.warmup_size:
+                width, height = parse_size(settings.warmup_size, name="warmup_size")
+            else:
+                assert matcher.warm_up_size is not None
+                height, width = matcher.warm_up_size
             image = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
             started = time.monotonic()
             for scale, each in scales.items():
@@ -176,7 +181,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             self._outputs, self._input_subscriptions, self._active = outputs, subscriptions, True
             self.statistics.last_input_monotonic_s = time.monotonic()
         self.get_logger().info(
-            f"ready: device {settings.device}, precision {matcher.precision}, "
+            f"ready: backend {matcher.backend}, device {settings.device}, precision {matcher.precision}, "
             f"weights {settings.weights or 'shipped default'}, "
             f"{matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
             f"in: {', '.join(subscription.topic_name for _, subscription in subscriptions)}; "

@@ -12,13 +12,13 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..choices import (
-    BACKENDS,
     DEFAULT_BACKEND,
     DEFAULT_CONFIDENCE_THRESHOLD,
     DEFAULT_DEVICE,
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
+    MATCHER_BACKENDS,
 )
 from ..precision import PRECISIONS
 from ..sizes import parse_size
@@ -71,8 +71,13 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "regression and confidence are computed in float32 in every case.", choices=PRECISIONS),
     ParameterSpec("backend", DEFAULT_BACKEND,
                   "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
-                  "channels-last on the CPU; same results within float32 rounding) or 'eager' (as trained).",
-                  choices=BACKENDS),
+                  "channels-last on the CPU; same results within float32 rounding), 'eager' (as trained), the "
+                  "stages hsm_export wrote (the exported parameter) in 'onnxruntime' or 'openvino' (fp32, CPU) or "
+                  "'tensorrt' (device cuda[:N], fp16 engines; fp32 with precision fp32), or 'auto': the fastest of "
+                  "them for the device and exported (docs/export.md).", choices=MATCHER_BACKENDS),
+    ParameterSpec("exported", "", "The hsm_export directory backends onnxruntime, openvino, tensorrt and auto run "
+                  "(exported for the camera's image size, max_disparity and input_scale; hsm_export's default "
+                  "scales serve scale_policy auto); unused by fast and eager (so a runtime switch can set it first)."),
     ParameterSpec("warmup_size", "", "WxH: run three frames of this size through the network when the node "
                   "starts (or is configured), at every input scale scale_policy may choose, so that the first real "
                   "frame does not pay for first-call set-up and is planned on measured stage costs; empty = the "
@@ -109,7 +114,7 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
 #: Parameters that need another network (a load, and the inference rewrites): a new matcher.
-NETWORK_PARAMETERS = ("weights", "device", "precision", "backend")
+NETWORK_PARAMETERS = ("weights", "device", "precision", "backend", "exported")
 #: Parameters of the search alone: the matcher keeps its network (``StereoMatcher.with_search``).
 SEARCH_PARAMETERS = ("max_disparity", "input_scale", "confidence_threshold")
 #: Parameters that set the scale policy's choices (with the network and search ones).
@@ -181,6 +186,7 @@ class NodeSettings:
     weights: str
     precision: str
     backend: str
+    exported: str
     warmup_size: str
     approximate_sync: bool
     sync_tolerance_s: float
