@@ -6,6 +6,8 @@ from pathlib import Path
 import pytest
 from conftest import requires_bf16
 
+from hsm_ros.bench.node import matcher_alone
+from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.bench import main
 
 
@@ -259,3 +261,13 @@ def test_cold_starts_count_every_frame_from_a_fresh_node(tmp_path, reference_dir
         (1, 2, ["1/1", "1/1"]), (2, 2, ["1/1", "1/1"])]
     assert "| 1 | all |" in capsys.readouterr().out
     assert main(["node", str(sample), "--cold-starts", "1"]) == 1, "a cold start needs a deadline"
+
+
+def test_the_matcher_beside_the_node_runs_the_nodes_backend(exported_stages):
+    """The overhead column compares like with like: backend, exported and precision go to both."""
+    beside = matcher_alone(weights=str(DEFAULT_WEIGHTS), max_disparity=None,
+                           parameters={"backend": "onnxruntime", "exported": str(exported_stages), "precision": "fp32"})
+    assert (beside.backend, beside.precision) == ("onnxruntime", "fp32")
+    # As in the node, the torch backends do not read exported.
+    assert matcher_alone(weights=str(DEFAULT_WEIGHTS), max_disparity=None,
+                         parameters={"backend": "fast", "exported": str(exported_stages)}).backend == "fast"

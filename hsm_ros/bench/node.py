@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from ..choices import BACKENDS, DEFAULT_BACKEND
 from ..datasets.frame import Frame
 from ..evaluation.metrics import disparity_metrics
 from ..matcher import StereoMatcher
@@ -211,13 +212,24 @@ def node_latencies(
     return {**node.results(), "matcher": alone}
 
 
+def matcher_alone(*, weights: str, max_disparity: int | None, parameters: Mapping[str, str]) -> StereoMatcher:
+    """The network the node runs with these node ``parameters`` (backend, exported, precision,
+    device; the rest at the defaults), as a matcher at input scale 1."""
+    backend = parameters.get("backend", DEFAULT_BACKEND)
+    options: dict[str, Any] = {name: parameters[name] for name in ("precision", "device") if name in parameters}
+    if max_disparity is not None:
+        options["max_disparity"] = max_disparity
+    # As the node: exported is read by the exported backends and auto alone.
+    exported = (parameters.get("exported") or None) if backend not in BACKENDS else None
+    return StereoMatcher(weights=weights, backend=backend, exported=exported, **options)
+
+
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,
         loads: Sequence[int] = (0,), parameters: Mapping[str, str] | None = None, stage_topics: bool = True) -> dict:
     """The whole benchmark: the node once per (load, deadline), with further node ``parameters``
     if given (``stage_topics``: as :func:`node_latencies`), the matcher alone beside it frame by
     frame."""
-    matcher = (StereoMatcher(weights=weights) if max_disparity is None
-               else StereoMatcher(weights=weights, max_disparity=max_disparity))
+    matcher = matcher_alone(weights=weights, max_disparity=max_disparity, parameters=parameters or {})
     report: dict[str, Any] = {
         "machine": machine_report(),
         "frames": len(frames) - warmup,
