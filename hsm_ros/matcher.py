@@ -425,15 +425,24 @@ def choose_backend(backend: str, *, exported: str | os.PathLike[str] | None, dev
 
 def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:
     """What ``backend: auto`` runs, by the measurements of docs/performance.md: with ``exported``
-    stages, "tensorrt" on CUDA, and on the CPU "openvino" where it is installed and the network
-    would run in fp32 (1.4-1.8x the fast backend's speed on a 2-core AVX2 EPYC; ONNX Runtime ran
-    at 0.56-0.91x, so it is never the pick); "fast" otherwise (``precision``, resolved: on CPUs
-    with native bf16 the fast backend runs bf16, which OpenVINO's fp32 graphs were not measured against)."""
-    if exported and device_type == "cuda":
+    stages, "tensorrt" on CUDA where ONNX Runtime has its TensorRT provider, and on the CPU
+    "openvino" where it is installed and the network would run in fp32 (faster than the fast
+    backend at every stage; ONNX Runtime is slower, so it is never the pick); "fast" otherwise
+    (``precision``, resolved: on CPUs with native bf16 the fast backend runs bf16, which
+    OpenVINO's fp32 graphs were not measured against)."""
+    if exported and device_type == "cuda" and _has_tensorrt():
         return "tensorrt"
     if exported and device_type == "cpu" and precision == "fp32" and importlib.util.find_spec("openvino") is not None:
         return "openvino"
     return "fast"
+
+
+def _has_tensorrt() -> bool:
+    if importlib.util.find_spec("onnxruntime") is None:
+        return False
+    import onnxruntime
+
+    return "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
 
 
 def exported_runtime_options(backend: str, device: str | torch.device, precision: str) -> RuntimeOptions:

@@ -143,13 +143,16 @@ def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_pa
 
 def test_backend_auto_picks_the_backend_measured_fastest_for_what_it_is_given(exported):
     """With exported stages on the CPU in fp32, OpenVINO (installed with the test extra); the
-    fast backend without them, or where the CPU runs the network in bf16; TensorRT on CUDA."""
+    fast backend without them, or where the CPU runs the network in bf16; TensorRT on CUDA where
+    ONNX Runtime has it."""
     assert StereoMatcher(max_disparity=128, backend="auto", exported=exported, precision="fp32",
                          warn=False).backend == "openvino"
     default = StereoMatcher(max_disparity=128, backend="auto", exported=exported, warn=False)
     assert default.backend == ("openvino" if resolve_precision("auto", "cpu") == "fp32" else "fast")
     assert StereoMatcher(max_disparity=128, backend="auto", warn=False).backend == "fast"
-    assert resolve_backend(exported=True, device_type="cuda", precision="fp16") == "tensorrt"
+    with_tensorrt = "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
+    assert resolve_backend(exported=True, device_type="cuda", precision="fp16") == ("tensorrt" if with_tensorrt
+                                                                                   else "fast")
     assert resolve_backend(exported=True, device_type="cpu", precision="bf16") == "fast"
     assert resolve_backend(exported=False, device_type="cuda", precision="fp16") == "fast"
 

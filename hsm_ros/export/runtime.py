@@ -60,6 +60,10 @@ def _onnxruntime_runner(path: Path, options: RuntimeOptions) -> Runner:
     session_options = onnxruntime.SessionOptions()
     session_options.intra_op_num_threads = options.threads or torch.get_num_threads()
     session_options.inter_op_num_threads = 1
+    # ONNX Runtime's threads spin after each run by default, taking the cores from what the node
+    # does between stages; without it hsm_node reached stage 3 at 300 ms (1280x720, 2 cores) on
+    # most frames instead of stopping at stage 2 (docs/export.md).
+    session_options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return _session_runner(onnxruntime.InferenceSession(str(path), session_options,
                                                         providers=["CPUExecutionProvider"]))
 

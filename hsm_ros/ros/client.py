@@ -49,7 +49,8 @@ class RosSession:
         self.domain_id = next(_DOMAINS) % MAX_DOMAIN_ID + 1
         use_large_data_transport()
         self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=self.domain_id)
+        # No arguments: the command line of the process that opens a session is not a ROS one.
+        rclpy.init(args=[], context=self.context, domain_id=self.domain_id)
         self.executor = SingleThreadedExecutor(context=self.context)
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
