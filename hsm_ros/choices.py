@@ -32,5 +32,7 @@ EXPORTED_BACKENDS = ("onnxruntime", "openvino", "tensorrt")
 #: The fastest backend measured for the device, precision and exported stages at hand
 #: (:func:`hsm_ros.matcher.resolve_backend`).
 AUTO_BACKEND = "auto"
+#: The backends that read the ``exported`` directory (fast and eager do not).
+EXPORTED_READERS = (*EXPORTED_BACKENDS, AUTO_BACKEND)
 #: Every backend the matcher, ``hsm_disparity``, ``hsm_eval`` and ``hsm_node`` take.
 MATCHER_BACKENDS = (*BACKENDS, *EXPORTED_BACKENDS, AUTO_BACKEND)

@@ -430,19 +430,13 @@ def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:
     backend at every stage; ONNX Runtime is slower, so it is never the pick); "fast" otherwise
     (``precision``, resolved: on CPUs with native bf16 the fast backend runs bf16, which
     OpenVINO's fp32 graphs were not measured against)."""
-    if exported and device_type == "cuda" and _has_tensorrt():
+    from .export.runtime import has_tensorrt
+
+    if exported and device_type == "cuda" and has_tensorrt():
         return "tensorrt"
     if exported and device_type == "cpu" and precision == "fp32" and importlib.util.find_spec("openvino") is not None:
         return "openvino"
     return "fast"
-
-
-def _has_tensorrt() -> bool:
-    if importlib.util.find_spec("onnxruntime") is None:
-        return False
-    import onnxruntime
-
-    return "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
 
 
 def exported_runtime_options(backend: str, device: str | torch.device, precision: str) -> RuntimeOptions:

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from ..choices import BACKENDS, DEFAULT_BACKEND
+from ..choices import DEFAULT_BACKEND, EXPORTED_READERS
 from ..datasets.frame import Frame
 from ..evaluation.metrics import disparity_metrics
 from ..matcher import StereoMatcher
@@ -220,7 +220,7 @@ def matcher_alone(*, weights: str, max_disparity: int | None, parameters: Mappin
     if max_disparity is not None:
         options["max_disparity"] = max_disparity
     # As the node: exported is read by the exported backends and auto alone.
-    exported = (parameters.get("exported") or None) if backend not in BACKENDS else None
+    exported = (parameters.get("exported") or None) if backend in EXPORTED_READERS else None
     return StereoMatcher(weights=weights, backend=backend, exported=exported, **options)
 
 

@@ -4,7 +4,7 @@ import argparse
 from pathlib import Path
 
 from .. import sizes
-from ..choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, MATCHER_BACKENDS
+from ..choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, MATCHER_BACKENDS
 from ..precision import resolve_precision
 
 
@@ -41,5 +41,5 @@ def check_backend(parser: argparse.ArgumentParser, backend: str, exported: Path 
     """An argparse error where ``--exported`` and ``--backend`` do not go together."""
     if backend in EXPORTED_BACKENDS and exported is None:
         parser.error(f"--backend {backend} runs the stages of --exported DIR (write them with hsm_export)")
-    if backend not in (*EXPORTED_BACKENDS, AUTO_BACKEND) and exported is not None:
+    if backend not in EXPORTED_READERS and exported is not None:
         parser.error(f"--exported goes with --backend {', '.join(EXPORTED_BACKENDS)} or {AUTO_BACKEND}, not {backend}")

@@ -1,6 +1,7 @@
 """The exported stages run one after another by ONNX Runtime or OpenVINO on the CPU (``backend:
-onnxruntime``, ``openvino``) or by ONNX Runtime's TensorRT engines on a CUDA GPU (``tensorrt``), behind :meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and
-the scale policy run them unchanged: each stage is computed only when the caller asks for it.
+onnxruntime``, ``openvino``) or by ONNX Runtime's TensorRT engines on a CUDA GPU (``tensorrt``),
+behind :meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and the scale
+policy run them unchanged: each stage is computed only when the caller asks for it.
 :class:`ExportedStages` is one set (one network input size and range), :class:`ExportedNetwork`
 every set of an export directory, run by the one that fits the inputs."""
 
@@ -49,6 +50,15 @@ def _import_onnxruntime(backend: str) -> Any:
     return onnxruntime
 
 
+def has_tensorrt() -> bool:
+    """Whether this ONNX Runtime (if installed) has its TensorRT execution provider."""
+    try:
+        import onnxruntime
+    except ImportError:
+        return False
+    return "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
+
+
 def _session_runner(session: Any) -> Runner:
     names = [node.name for node in session.get_outputs()]
     return lambda inputs: dict(zip(names, session.run(names, inputs)))
@@ -60,9 +70,8 @@ def _onnxruntime_runner(path: Path, options: RuntimeOptions) -> Runner:
     session_options = onnxruntime.SessionOptions()
     session_options.intra_op_num_threads = options.threads or torch.get_num_threads()
     session_options.inter_op_num_threads = 1
-    # ONNX Runtime's threads spin after each run by default, taking the cores from what the node
-    # does between stages; without it hsm_node reached stage 3 at 300 ms (1280x720, 2 cores) on
-    # most frames instead of stopping at stage 2 (docs/export.md).
+    # ONNX Runtime's threads spin after each run by default, holding the cores that the node's
+    # other threads (DDS, publishing, the next stage's inputs) need between stages.
     session_options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return _session_runner(onnxruntime.InferenceSession(str(path), session_options,
                                                         providers=["CPUExecutionProvider"]))
@@ -74,10 +83,10 @@ def _tensorrt_runner(path: Path, options: RuntimeOptions) -> Runner:
     beside the graph (``tensorrt/``), so that only the first load of an export pays the build.
     ExportError where this ONNX Runtime has no TensorRT provider or cannot start it."""
     onnxruntime = _import_onnxruntime("tensorrt")
-    available = onnxruntime.get_available_providers()
-    if "TensorrtExecutionProvider" not in available:
+    if not has_tensorrt():
         raise ExportError(f"backend tensorrt needs ONNX Runtime's TensorRT execution provider (onnxruntime-gpu with "
-                          f"TensorRT, on a CUDA machine); this ONNX Runtime has {', '.join(available)}")
+                          f"TensorRT, on a CUDA machine); this ONNX Runtime has "
+                          f"{', '.join(onnxruntime.get_available_providers())}")
     provider = {"device_id": options.device_index, "trt_fp16_enable": options.fp16, "trt_engine_cache_enable": True,
                 "trt_engine_cache_path": str(path.parent / "tensorrt")}
     session = onnxruntime.InferenceSession(str(path), providers=[("TensorrtExecutionProvider", provider)])

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
 from ..checkpoint import Weights
-from ..choices import BACKENDS, ChannelOrder
+from ..choices import EXPORTED_READERS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .parameters import NodeSettings
 
@@ -66,7 +66,7 @@ class NetworkMatcherFactory:
             precision=settings.precision,
             backend=settings.backend,
             # Unused by the torch backends, so that a runtime switch can set it before the backend.
-            exported=(settings.exported or None) if settings.backend not in BACKENDS else None,
+            exported=(settings.exported or None) if settings.backend in EXPORTED_READERS else None,
             warn=False,  # the node logs range_warning and backend_warning itself
         )
         self._weights = {settings.weights: weights}  # keep only the weights in use
