@@ -3,6 +3,9 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = "hsm_ros"
+# Capped so that a CPU machine never resolves to a newer multi-GB CUDA build; install the torch
+# build you want first (e.g. CUDA on a GPU machine) and pip keeps it.
+TORCH = "torch>=2.1,<=2.13.0"
 
 setup(
     name=PACKAGE,
@@ -28,20 +31,21 @@ setup(
         "trimesh",  # meshes of the mesh world (hsm_ros.datasets.mesh_world), ray cast by Embree:
         'embreex; platform_machine == "x86_64"',  # wheels exist for x86_64 only
         "matplotlib",
-        # Capped so that a CPU machine never resolves to a newer multi-GB CUDA build; install the
-        # torch build you want first (e.g. CUDA on a GPU machine) and pip keeps it.
-        "torch>=2.1,<=2.13.0",
     ],
+    # torch is an extra so that an installation for the exported stages alone ([runtime]) has none.
     extras_require={
+        # The network in PyTorch: the default backend (fast), training, evaluation, export.
+        "torch": [TORCH],
         # ruff and mypy: the static checks of .ci/run (ruff.toml, setup.cfg's [mypy]); types-tqdm: tqdm's stubs.
         # ray: the cluster extra's engine, which the tests run on a local instance.
-        "test": ["pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm", "ray>=2.40",
+        "test": [TORCH, "pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm", "ray>=2.40",
                  "onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20", "openvino>=2024.4"],
         # hsm_process --ray: one task per bag on a Ray cluster.
-        "cluster": ["ray>=2.40"],
+        "cluster": [TORCH, "ray>=2.40"],
         # hsm_export: the stages as ONNX graphs (torch's exporter writes them with onnxscript).
-        "export": ["onnx>=1.17", "onnxscript>=0.5"],
-        # backend onnxruntime: the exported stages in ONNX Runtime (onnx reads their metadata).
+        "export": [TORCH, "onnx>=1.17", "onnxscript>=0.5"],
+        # backend onnxruntime: the exported stages in ONNX Runtime (onnx reads their metadata);
+        # without the torch extra, hsm_node and hsm_disparity run them and nothing else needs torch.
         "runtime": ["onnxruntime>=1.20", "onnx>=1.17"],
         # backend openvino: the exported stages in OpenVINO.
         "openvino": ["openvino>=2024.4", "onnx>=1.17"],

@@ -21,13 +21,16 @@ import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from .anytime.calibration import AccuracyTable, file_sha256, find_table, table_path
-from .model import HSMNet
+
+if TYPE_CHECKING:  # torch is imported where weights are read or built: the module's errors and
+    import torch  # Normalisation serve the exported backends of an installation without torch
+
+    from .model import HSMNet
 
 FORMAT = "hsm_ros.checkpoint"
 VERSION = 1
@@ -118,6 +121,8 @@ def _read(path: Path) -> Mapping[str, Any]:
     """The checkpoint file's content, loaded weights-only; CheckpointError for anything else."""
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    import torch
+
     try:
         content = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:
@@ -185,6 +190,10 @@ def load_network(
 def _expected_shapes() -> dict[str, tuple[int, ...]]:
     """Every key of :class:`HSMNet`'s state dict and its shape (built on the meta device: no
     memory, no draw from the random number generator)."""
+    import torch
+
+    from .model import HSMNet
+
     with torch.device("meta"):
         return {key: tuple(tensor.shape) for key, tensor in HSMNet().state_dict().items()}
 
@@ -225,11 +234,11 @@ class Normalisation:
     mean: tuple[float, float, float]
     std: tuple[float, float, float]
 
-    def __call__(self, image: np.ndarray) -> torch.Tensor:
+    def __call__(self, image: np.ndarray) -> np.ndarray:
         """uint8/float RGB ``(H, W, 3)`` in [0, 255] -> normalised ``(3, H, W)`` float32."""
         mean, std = np.array(self.mean, np.float32), np.array(self.std, np.float32)
         scaled = (np.asarray(image, np.float32) / 255.0 - mean) / std
-        return torch.from_numpy(np.ascontiguousarray(scaled.transpose(2, 0, 1)))
+        return np.ascontiguousarray(scaled.transpose(2, 0, 1))
 
 
 #: ImageNet's statistics: what the published weights and the package's own were trained with.
@@ -271,6 +280,10 @@ class Weights:
     def random(cls, *, seed: int = 0) -> Weights:
         """An untrained network's weights, the same for the same ``seed`` (the global random
         number generator is left as it was): exercises a pipeline, its disparities mean nothing."""
+        import torch
+
+        from .model import HSMNet
+
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             return cls.of_network(HSMNet())
@@ -278,6 +291,8 @@ class Weights:
     def network(self, *, device: str | torch.device = "cpu") -> HSMNet:
         """A new :class:`HSMNet` with these weights, in eval mode on ``device``: the caller's to
         move, cast or train."""
+        from .model import HSMNet
+
         network = HSMNet()
         network.load_state_dict(self.state_dict, strict=True)
         return network.to(device).eval()
@@ -314,6 +329,8 @@ def save_checkpoint(path: str | os.PathLike[str], network: HSMNet, *, metadata: 
     Python values (str, int, float, bool, None, lists and dicts of them). ``training_state``
     (optimizer state, step, history) lets training resume; loaders of weights ignore it.
     """
+    import torch
+
     path = Path(path)
     content = {
         "format": FORMAT,

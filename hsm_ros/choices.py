@@ -30,7 +30,7 @@ DEFAULT_BACKEND = "fast"
 #: fp32; "tensorrt" as TensorRT engines (ONNX Runtime's TensorRT provider) on a CUDA GPU, fp16 by default.
 EXPORTED_BACKENDS = ("onnxruntime", "openvino", "tensorrt")
 #: The fastest backend measured for the device, precision and exported stages at hand
-#: (:func:`hsm_ros.matcher.resolve_backend`).
+#: (:func:`hsm_ros.backends.resolve_backend`).
 AUTO_BACKEND = "auto"
 #: The backends that read the ``exported`` directory (fast and eager do not).
 EXPORTED_READERS = (*EXPORTED_BACKENDS, AUTO_BACKEND)

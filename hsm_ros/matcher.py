@@ -9,38 +9,38 @@ disparities at the input image's resolution and in its pixel units.
 from __future__ import annotations
 
 import copy
-import importlib.util
 import math
 import os
 import time
 import warnings
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
-import torch
-from torch.nn import functional as F
 
-from .checkpoint import Weights
+from .anytime.calibration import file_sha256
+from .backends import choose_backend, parse_device
+from .checkpoint import CheckpointError, Weights
 from .choices import (
-    AUTO_BACKEND,
     DEFAULT_BACKEND,
     DEFAULT_CONFIDENCE_THRESHOLD,
     DEFAULT_DEVICE,
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
-    EXPORTED_BACKENDS,
-    MATCHER_BACKENDS,
     ChannelOrder,
 )
-from .model import MIN_SIZE, SIZE_MULTIPLE, STAGES, HSMNet, InferenceOptions, optimise_for_inference
+from .export.runtime import ExportedNetwork, ExportedWeights, RuntimeOptions
+from .model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, StageArrays
 from .precision import resolve_precision
 
-if TYPE_CHECKING:  # onnxruntime: only the exported backends pay it
-    from .export.runtime import ExportedNetwork, RuntimeOptions
+if TYPE_CHECKING:  # torch: only the torch backends pay it; onnxruntime: only the exported ones
+    import torch
+
+    from .model import HSMNet
 
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
@@ -82,9 +82,6 @@ def confidence_from_entropy(entropy: np.ndarray, num_bins: float) -> np.ndarray:
     """``1 - entropy / log(num_bins)``, clipped to [0, 1], as float32."""
     return np.clip(1.0 - entropy / math.log(num_bins), 0.0, 1.0).astype(np.float32)
 
-
-#: torch dtype of each resolved precision.
-DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 def network_max_disparity(max_disparity: float, scale: float) -> int:
     """The network's search range for ``max_disparity`` input pixels at input ``scale``.
@@ -174,7 +171,7 @@ class StereoMatcher:
     within float32 rounding; "onnxruntime" or "openvino" with ``exported``, an ``hsm_export``
     directory of these weights at the matcher's network range and padded input size, in fp32 on
     the CPU; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" the fastest of these
-    for what is given, :func:`resolve_backend`).
+    for what is given, :func:`~hsm_ros.backends.resolve_backend`).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
     A search range outside the ones the weights were validated at
@@ -186,6 +183,9 @@ class StereoMatcher:
 
     #: What runs the stages: the torch network (as the backend prepared it) or the exported graphs.
     network: HSMNet | ExportedNetwork
+    #: The weights the network runs with (their file, validated ranges, accuracy table,
+    #: normalisation); for the exported backends, what the export says of them.
+    weights: Weights | ExportedWeights
 
     def __init__(
         self,
@@ -203,50 +203,61 @@ class StereoMatcher:
         warn: bool = True,
     ) -> None:
         choice = choose_backend(backend, exported=exported, device=device, precision=precision)
-        backend, exported, self._runtime = choice.backend, choice.exported, choice.runtime
-        self.device = parse_device(choice.device)
-        self.precision = resolve_precision(choice.precision, "cuda" if backend == "tensorrt" else self.device.type)
+        self.backend, self._runtime = choice.backend, choice.runtime
+        #: The device the network runs on ("cpu", "cuda:0", ...).
+        self.device = choice.device
+        self.precision = resolve_precision(choice.precision, self.device.partition(":")[0])
         #: Why this backend and precision are far slower than the default, or None.
-        self.backend_warning = backend_warning(backend, self.precision, self.device.type)
+        self.backend_warning = backend_warning(self.backend, self.precision, self.device.partition(":")[0])
         if self.backend_warning is not None and warn:
             warnings.warn(self.backend_warning, SlowBackendWarning, stacklevel=2)
         if weights is not None and network is not None:
             raise ValueError("pass weights or network, not both")
         if metadata is not None and network is None:
             raise ValueError("metadata goes with network; a weights file brings its own")
-        if network is None:
-            #: The weights the network runs with (their file, validated ranges, accuracy table, normalisation).
-            self.weights = weights if isinstance(weights, Weights) else Weights.load(weights)
-            network = self.weights.network(device=self.device)
-        else:
-            self.weights = Weights.of_network(network, metadata)
-        self._set_search(max_disparity, scale, confidence_threshold, warn=warn)
-        self.backend = backend
-        self._dtype = DTYPES["fp32" if self._runtime is not None else self.precision]
         #: The image size (H, W) to warm up on where the backend has one (the camera size of the
         #: exported stages); None: any size does.
         self.warm_up_size: tuple[int, int] | None = None
-        if exported is not None and self._runtime is not None:
-            self.network = self._exported_stages(exported, self._runtime)
+        if choice.exported is not None and self._runtime is not None:
+            given = Weights.of_network(network, metadata) if network is not None else weights
+            self.network, self.weights = self._exported_stages(choice.exported, self._runtime, given)
             self.warm_up_size = self.network.image_size
-            return
-        network = network.to(self.device).eval()
-        if backend == "fast":
-            network = optimise_for_inference(network, InferenceOptions.for_device(self.device))  # a copy
+        else:
+            self.weights = (Weights.of_network(network, metadata) if network is not None
+                            else weights if isinstance(weights, Weights) else Weights.load(weights))
+            self.network = self._torch_network(network if network is not None else self.weights.network())
+        self._set_search(max_disparity, scale, confidence_threshold, warn=warn)
+
+    def _torch_network(self, network: HSMNet) -> HSMNet:
+        """``network`` on the matcher's device and precision, as its backend runs it (a copy
+        where that changes it: the caller's network stays as it was)."""
+        from .model import InferenceOptions, optimise_for_inference
+        from .model.inference import DTYPES
+
+        device = parse_device(self.device)
+        network = network.to(device).eval()
+        if self.backend == "fast":
+            network = optimise_for_inference(network, InferenceOptions.for_device(device))  # a copy
         elif self.precision != "fp32":
-            network = copy.deepcopy(network)  # the caller's network stays in float32
-        self.network = network.to(self._dtype)
+            network = copy.deepcopy(network)
+        return network.to(DTYPES[self.precision])
 
-    def _exported_stages(self, directory: str | os.PathLike[str], options: RuntimeOptions) -> ExportedNetwork:
-        """The stages of ``directory`` in this backend's runtime; they must come from these weights."""
-        from .export.runtime import ExportedNetwork
-
+    def _exported_stages(self, directory: str | os.PathLike[str], options: RuntimeOptions,
+                         weights: Weights | str | os.PathLike[str] | None) -> tuple[ExportedNetwork, ExportedWeights]:
+        """The stages of ``directory`` in this backend's runtime and what they say of their weights;
+        ``weights`` given (a file or a :class:`Weights`) must be the ones they were exported from."""
         stages = ExportedNetwork(directory, runtime=self.backend, options=options)
-        if stages.weights_sha256 != self.weights.sha256:
-            raise ValueError(f"{directory} was exported from other weights (SHA-256 {stages.weights_sha256}) than "
-                             f"{self.weights.path or 'the network given'} ({self.weights.sha256}): pass the weights it "
-                             "was exported from, or export these")
-        return stages
+        if weights is not None:
+            if isinstance(weights, Weights):
+                name, sha256 = str(weights.path or "the network given"), weights.sha256
+            elif Path(weights).is_file():  # its checksum alone: reading the file would need torch
+                name, sha256 = str(weights), file_sha256(weights)
+            else:
+                raise CheckpointError(f"{weights}: no such checkpoint file")
+            if sha256 != stages.weights.sha256:
+                raise ValueError(f"{directory} was exported from other weights (SHA-256 {stages.weights.sha256}) than "
+                                 f"{name} ({sha256}): pass the weights it was exported from, or export these")
+        return stages, stages.weights
 
     @property
     def metadata(self) -> Mapping[str, Any]:
@@ -308,18 +319,16 @@ class StereoMatcher:
         if left_rgb.shape != right_rgb.shape:
             raise ValueError(f"left and right images differ in size: {left.shape} vs {right.shape}")
         height, width = left_rgb.shape[:2]
-        left_tensor, right_tensor = (self._prepare(image) for image in (left_rgb, right_rgb))
+        left_view, right_view = (self._prepare(image) for image in (left_rgb, right_rgb))
         scaled_height, scaled_width = _scaled_size(height, width, self.scale)
-        top_pad = left_tensor.shape[-2] - scaled_height
-        outputs = self.network.stages(
-            left_tensor, right_tensor, max_disparity=self.network_max_disparity, last_stage=max_stage
-        )
+        top_pad = left_view.shape[-2] - scaled_height
+        outputs = self._network_stages(left_view, right_view, last_stage=max_stage)
         while True:
             output = next(outputs, None)
             if output is None:
                 return
-            disparity = output.disparity[0, top_pad:, :scaled_width].float().cpu().numpy()
-            entropy = output.entropy[0, top_pad:, :scaled_width].float().cpu().numpy()
+            disparity = output.disparity[top_pad:, :scaled_width]
+            entropy = output.entropy[top_pad:, :scaled_width]
             confidence = confidence_from_entropy(entropy, max(2.0, self.network_max_disparity / output.bin_spacing))
             yield MatchResult(
                 stage=output.stage,
@@ -332,8 +341,25 @@ class StereoMatcher:
                 latency_s=time.perf_counter() - started,
             )
 
-    def _prepare(self, image: np.ndarray) -> torch.Tensor:
-        """uint8 RGB ``(H, W, 3)`` -> normalised, scaled, padded ``(1, 3, H', W')`` on the device."""
+    def _network_stages(self, left: np.ndarray, right: np.ndarray, *, last_stage: int) -> Iterator[StageArrays]:
+        """The network's stages 1 .. ``last_stage`` of two views :meth:`_prepare` made, as arrays."""
+        if isinstance(self.network, ExportedNetwork):
+            yield from self.network.stages(left, right, max_disparity=self.network_max_disparity, last_stage=last_stage)
+            return
+        import torch
+
+        from .model.inference import DTYPES
+
+        left_tensor, right_tensor = (torch.from_numpy(view).to(self.device, DTYPES[self.precision])
+                                     for view in (left, right))
+        for output in self.network.stages(left_tensor, right_tensor, max_disparity=self.network_max_disparity,
+                                          last_stage=last_stage):
+            yield StageArrays(stage=output.stage, scale=output.scale, disparity=output.disparity[0].float().cpu().numpy(),
+                              entropy=output.entropy[0].float().cpu().numpy(), bin_spacing=output.bin_spacing,
+                              compute_time_s=output.compute_time_s)
+
+    def _prepare(self, image: np.ndarray) -> np.ndarray:
+        """uint8 RGB ``(H, W, 3)`` -> normalised, scaled, padded float32 ``(1, 3, H', W')``."""
         height, width = image.shape[:2]
         scaled: np.ndarray = image.astype(np.float32)
         if self.scale != 1:
@@ -343,9 +369,8 @@ class StereoMatcher:
         scaled_height, scaled_width = scaled.shape[:2]
         # Zero padding (of the normalised image) on top and right: the published script's layout,
         # so that row 0 of the image sits at row top_pad of the network input.
-        padded = F.pad(self.weights.normalisation(scaled), (0, padded_size(scaled_width) - scaled_width,
-                                           padded_size(scaled_height) - scaled_height, 0))
-        return padded[None].to(self.device, self._dtype)
+        padding = ((0, 0), (padded_size(scaled_height) - scaled_height, 0), (0, padded_size(scaled_width) - scaled_width))
+        return np.pad(self.weights.normalisation(scaled), padding)[None]
 
     def _to_input_pixels(self, disparity: np.ndarray, confidence: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         """Network-resolution disparity -> input resolution and pixel units, invalid as ``inf``."""
@@ -388,82 +413,3 @@ def as_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str = "image") 
     if image.ndim == 2:
         return np.repeat(image[:, :, None], 3, axis=2)
     return np.ascontiguousarray(image[:, :, ::-1]) if channel_order == "bgr" else image
-
-
-@dataclass(frozen=True)
-class BackendChoice:
-    """What a matcher runs: ``backend`` ("auto" resolved), the ``exported`` directory (None: the
-    torch network), the torch ``device`` and ``precision`` asked for (an exported backend
-    prepares its views on the CPU in float32), and the exported runtime's ``runtime`` options."""
-
-    backend: str
-    exported: str | os.PathLike[str] | None
-    device: str | torch.device
-    precision: str
-    runtime: RuntimeOptions | None
-
-
-def choose_backend(backend: str, *, exported: str | os.PathLike[str] | None, device: str | torch.device,
-                   precision: str) -> BackendChoice:
-    """:class:`BackendChoice` of the matcher's arguments; ValueError for an unknown backend, or
-    exported stages without an exported backend or the other way round."""
-    if backend not in MATCHER_BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(MATCHER_BACKENDS)}, got {backend!r}")
-    if backend == AUTO_BACKEND:
-        device_type = str(device).partition(":")[0]
-        backend = resolve_backend(exported=exported is not None, device_type=device_type,
-                                  precision=resolve_precision(precision, device_type))
-        exported = exported if backend in EXPORTED_BACKENDS else None
-    if (backend in EXPORTED_BACKENDS) != (exported is not None):
-        raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
-                         f"directory) go with backend {', '.join(EXPORTED_BACKENDS)} or auto, and only with them")
-    if backend not in EXPORTED_BACKENDS:
-        return BackendChoice(backend, None, device, precision, None)
-    runtime = exported_runtime_options(backend, device, precision)
-    return BackendChoice(backend, exported, "cpu", "fp16" if runtime.fp16 else "fp32", runtime)
-
-
-def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:
-    """What ``backend: auto`` runs, by the measurements of docs/performance.md: with ``exported``
-    stages, "tensorrt" on CUDA where ONNX Runtime has its TensorRT provider, and on the CPU
-    "openvino" where it is installed and the network would run in fp32 (faster than the fast
-    backend at every stage; ONNX Runtime is slower, so it is never the pick); "fast" otherwise
-    (``precision``, resolved: on CPUs with native bf16 the fast backend runs bf16, which
-    OpenVINO's fp32 graphs were not measured against)."""
-    from .export.runtime import has_tensorrt
-
-    if exported and device_type == "cuda" and has_tensorrt():
-        return "tensorrt"
-    if exported and device_type == "cpu" and precision == "fp32" and importlib.util.find_spec("openvino") is not None:
-        return "openvino"
-    return "fast"
-
-
-def exported_runtime_options(backend: str, device: str | torch.device, precision: str) -> RuntimeOptions:
-    """How exported ``backend`` runs on ``device`` in ``precision``: onnxruntime and openvino on
-    the CPU in fp32 ("auto" or "fp32"); tensorrt on "cuda[:N]" in fp16 ("auto" or "fp16") or fp32.
-    The device is not torch's: a CPU-only torch serves a GPU runtime. ValueError otherwise."""
-    from .export.runtime import RuntimeOptions
-
-    kind, _, index = str(device).partition(":")
-    if backend != "tensorrt":
-        if kind != "cpu" or precision not in ("auto", "fp32"):
-            raise ValueError(f"backend {backend!r} runs fp32 on the CPU, got device {device} and precision "
-                             f"{precision!r}")
-        return RuntimeOptions()
-    if kind != "cuda" or not (index == "" or index.isdigit()) or precision not in ("auto", "fp16", "fp32"):
-        raise ValueError(f"backend 'tensorrt' runs on a CUDA device ('cuda' or 'cuda:N') in fp16 (auto) or fp32, got "
-                         f"device {device} and precision {precision!r}")
-    return RuntimeOptions(device_index=int(index or 0), fp16=precision != "fp32")
-
-
-def parse_device(device: str | torch.device) -> torch.device:
-    try:
-        parsed = torch.device(device)
-    except RuntimeError as error:
-        raise ValueError(f"not a torch device: {device!r} ({error})") from error
-    if parsed.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} asked for, but CUDA is not available on this machine")
-    if parsed.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda[:N]', got {device!r}")
-    return parsed

@@ -14,6 +14,7 @@ import onnx
 import onnxruntime
 import pytest
 
+from hsm_ros.backends import resolve_backend
 from hsm_ros.bench.accuracy import motorcycle
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS, Weights
 from hsm_ros.cli.disparity import main as hsm_disparity
@@ -23,7 +24,7 @@ from hsm_ros.datasets.synthetic import drive
 from hsm_ros.datasets.write import write_kitti
 from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
 from hsm_ros.export.runtime import ExportedNetwork, ExportedStages, ExportError
-from hsm_ros.matcher import StereoMatcher, resolve_backend
+from hsm_ros.matcher import StereoMatcher
 from hsm_ros.precision import resolve_precision
 
 #: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
@@ -87,6 +88,23 @@ def test_the_graphs_pass_the_checker_and_say_what_they_are(exported):
                                                      "std": list(weights.normalisation.std)}
         assert [node.name for node in model.graph.input] == list(stage_inputs(stage))
         assert [node.name for node in model.graph.output] == list(stage_outputs(stage))
+
+
+def test_the_export_carries_what_the_exported_backends_need_of_the_weights(exported, reference_dir):
+    """The exported backends read no weights file: the checksum, normalisation, validated ranges,
+    checkpoint metadata and accuracy table (what scale_policy auto chooses by) come from the
+    graphs. A weights file given beside them is compared by its checksum."""
+    shipped = Weights.load(DEFAULT_WEIGHTS)
+    matcher = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, warn=False)
+    assert matcher.weights.sha256 == shipped.sha256 and matcher.weights.normalisation == shipped.normalisation
+    assert matcher.weights.validated_ranges == shipped.validated_ranges
+    assert matcher.weights.accuracy_table == shipped.accuracy_table is not None
+    assert matcher.metadata == json.loads(json.dumps(dict(shipped.metadata)))
+    assert StereoMatcher(weights=DEFAULT_WEIGHTS, max_disparity=128, backend="onnxruntime", exported=exported,
+                         warn=False).weights.sha256 == shipped.sha256
+    with pytest.raises(ValueError, match="exported from other weights .* than .*random_official.tar"):
+        StereoMatcher(weights=reference_dir / "random_official.tar", max_disparity=128, backend="onnxruntime",
+                      exported=exported)
 
 
 def test_hsm_disparity_on_the_exported_stages_writes_torchs_answers(exported, tmp_path, capsys):

@@ -36,16 +36,17 @@ def spin_count_when_torch_loads(module: str, **environment: str) -> str | None:
     return seen["torch"]
 
 
-@pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.matcher", "hsm_ros.checkpoint", "hsm_ros.model",
+@pytest.mark.parametrize("module", ["hsm_ros.model.network", "hsm_ros.model.inference", "hsm_ros.export.exporter",
                                     "hsm_ros.bench.model", "hsm_ros.training.train"])
 def test_every_module_that_loads_torch_sets_the_spin_count_first(module):
     # The default is set before the package's imports load torch (libgomp reads its environment
-    # once, when it loads). The tools import these inside main().
+    # once, when it loads). The tools import these inside main(); the matcher and the node import
+    # the network's modules when they build a torch network.
     assert spin_count_when_torch_loads(module) == str(SPIN_COUNT)
 
 
 def test_a_users_choice_stands():
     # A user's GOMP_SPINCOUNT is kept, and none is set under a user's OMP_WAIT_POLICY (GOMP_SPINCOUNT
     # would override the policy's spinning).
-    assert spin_count_when_torch_loads("hsm_ros.ros.node", GOMP_SPINCOUNT="50") == "50"
-    assert spin_count_when_torch_loads("hsm_ros.ros.node", OMP_WAIT_POLICY="passive") is None
+    assert spin_count_when_torch_loads("hsm_ros.model.network", GOMP_SPINCOUNT="50") == "50"
+    assert spin_count_when_torch_loads("hsm_ros.model.network", OMP_WAIT_POLICY="passive") is None

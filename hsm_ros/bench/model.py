@@ -18,7 +18,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import cv2
 import torch
@@ -27,13 +27,11 @@ from tqdm import tqdm
 
 from ..checkpoint import IMAGENET, Weights
 from ..choices import BACKENDS, EXPORTED_BACKENDS
-from ..matcher import DTYPES
+from ..export.runtime import ExportedStages, RuntimeOptions
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
+from ..model.inference import DTYPES
 from ..model.network import device_clock
 from ..precision import machine_report, resolve_precision
-
-if TYPE_CHECKING:
-    from ..export.runtime import ExportedStages
 
 
 class PublishedStyleHSMNet(HSMNet):
@@ -87,7 +85,6 @@ def exported_backend(network: HSMNet, directory: Path, *, runtime: str, width: i
     ``max_disparity``, loaded by ``runtime`` (an exported backend) with torch's thread count, in
     ``precision`` (fp16: tensorrt's fp16 engines) on ``device`` (tensorrt: its CUDA index)."""
     from ..export import export_stages
-    from ..export.runtime import ExportedStages, RuntimeOptions
 
     written = export_stages(Weights.of_network(network), directory, max_disparity=max_disparity,
                             input_size=(height, width))
@@ -101,7 +98,8 @@ def benchmark_inputs(width: int, height: int, *, device: torch.device) -> tuple[
 
     pair = motorcycle()
     resized = [cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA) for image in (pair.left, pair.right)]
-    return IMAGENET(resized[0])[None].to(device), IMAGENET(resized[1])[None].to(device)
+    left, right = (torch.from_numpy(IMAGENET(image))[None].to(device) for image in resized)
+    return left, right
 
 
 def stage_flops(network: HSMNet, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int) -> dict[int, int]:
@@ -129,15 +127,23 @@ def matmul_rate(*, device: torch.device, dtype: torch.dtype = torch.float32, rep
 
 def _timed_run(network: HSMNet | ExportedStages, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int
                ) -> Iterator[tuple[int, float, torch.Tensor, int]]:
-    """Yield (stage, latency s, disparity, peak bytes) for one pass; peak memory on CUDA only."""
+    """Yield (stage, latency s, disparity, peak bytes) for one pass; peak memory on CUDA only.
+    Exported stages take the views as arrays: the conversion is timed with them."""
     device = left.device
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
     started = device_clock(device)
-    for output in network.stages(left, right, max_disparity=max_disparity):
+    if isinstance(network, ExportedStages):
+        views = (left.cpu().numpy(), right.cpu().numpy())
+        answers = ((answer.stage, torch.from_numpy(answer.disparity)[None])
+                   for answer in network.stages(*views, max_disparity=max_disparity))
+    else:
+        answers = ((output.stage, output.disparity.float()) for output in network.stages(left, right,
+                                                                                         max_disparity=max_disparity))
+    for stage, disparity in answers:
         latency = device_clock(device) - started
         peak = torch.cuda.max_memory_allocated(device) if device.type == "cuda" else 0
-        yield output.stage, latency, output.disparity.float(), peak
+        yield stage, latency, disparity, peak
 
 
 def run(

@@ -207,9 +207,9 @@ def _pooled_anytime(args: argparse.Namespace) -> int:
 def model_main(args: argparse.Namespace) -> int:
     import torch
 
+    from ..backends import parse_device
     from ..bench import model as model_benchmark
     from ..checkpoint import CheckpointError, Weights
-    from ..matcher import parse_device
 
     try:
         if args.threads is not None:

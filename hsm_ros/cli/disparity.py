@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.random_weights:
             print("hsm_disparity: warning: random weights, the disparities are meaningless", file=sys.stderr)
         matcher = StereoMatcher(
-            weights=Weights.random() if args.random_weights else Weights.load(args.weights),
+            weights=Weights.random() if args.random_weights else args.weights,  # None: the shipped ones
             device=args.device,
             max_disparity=args.max_disparity,
             scale=args.scale,

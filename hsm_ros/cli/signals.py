@@ -5,14 +5,18 @@ background job of a non-interactive shell (``tool &`` in a script) inherits it i
 ``kill -INT`` of it would be lost. SIGTERM, which a launch system sends after SIGINT, ends a
 Python process on the spot, without clean-up. :func:`tool_main` handles both from the first line
 of a tool's ``main()``, before its heavy imports (torch, rclpy), so that an interrupt at any
-moment of start-up ends the tool quietly, never with a traceback.
+moment of start-up ends the tool quietly, never with a traceback. It also turns a tool's import of
+torch where torch is not installed (an installation of the runtime extra alone) into one line
+naming the extra.
 """
 
 from __future__ import annotations
 
 import functools
 import signal
+import sys
 from collections.abc import Callable
+from pathlib import Path
 from types import FrameType
 
 #: The signals every tool stops on.
@@ -43,7 +47,9 @@ def tool_main(*, interrupted_exit: int | None = None) -> Callable[[Main], Main]:
     (0 for a tool that Ctrl-C normally ends) or, by default, 128 + the signal's number (130 for
     SIGINT, 143 for SIGTERM), the status a shell gives an interrupted job. On the way out both
     signals are ignored: the process is ending, and a second Ctrl-C must not raise in the
-    interpreter's clean-up. Called with an argument list (from Python), signals stay the caller's.
+    interpreter's clean-up. A ModuleNotFoundError for torch ends it with one line naming the
+    extra (exit status 1). Called with an argument list (from Python), signals and errors stay
+    the caller's.
     """
 
     def decorate(main: Main) -> Main:
@@ -57,6 +63,13 @@ def tool_main(*, interrupted_exit: int | None = None) -> Callable[[Main], Main]:
                 return main()
             except Stopped as stopped:
                 return 128 + stopped.number if interrupted_exit is None else interrupted_exit
+            except ModuleNotFoundError as error:
+                if error.name != "torch":
+                    raise
+                print(f"{Path(sys.argv[0]).name}: error: this runs the torch network, and torch is not installed "
+                      "here: pip install 'hsm_ros[torch]' (without it, hsm_node and hsm_disparity run exported "
+                      "stages: backend onnxruntime, openvino or auto)", file=sys.stderr)
+                return 1
             finally:
                 for number in STOP_SIGNALS:
                     signal.signal(number, signal.SIG_IGN)

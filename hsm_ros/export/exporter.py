@@ -25,32 +25,13 @@ from typing import Any
 import torch
 
 from ..checkpoint import Weights
-from ..model import MIN_SIZE, SIZE_MULTIPLE, STAGES, InferenceOptions, optimise_for_inference
-from ..model.network import stage_num_bins
-from .graphs import StageGraph, stage_inputs, stage_outputs
+from ..model import InferenceOptions, optimise_for_inference
+from ..model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, stage_num_bins
+from .graphs import StageGraph
+from .layout import FORMAT, METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
 
 #: The ONNX opset of the graphs (ONNX Runtime 1.16+, TensorRT 8.6+).
 OPSET = 18
-#: What every graph's metadata holds (``metadata_props``, JSON values).
-METADATA_KEYS = ("hsm_ros.format", "hsm_ros.stage", "hsm_ros.max_disparity", "hsm_ros.input_size",
-                 "hsm_ros.image_size", "hsm_ros.bin_spacing",
-                 "hsm_ros.normalisation", "hsm_ros.validated_ranges", "hsm_ros.weights", "hsm_ros.weights_sha256",
-                 "hsm_ros.inputs", "hsm_ros.outputs")
-#: ``hsm_ros.format``'s value: the layout of the graphs' inputs and outputs.
-FORMAT = "hsm_ros-stages-1"
-
-
-def stage_file(directory: str | os.PathLike[str], stage: int) -> Path:
-    """Where stage ``stage``'s graph lives in an export directory."""
-    return Path(directory) / f"stage_{stage}.onnx"
-
-
-def variant_directory(directory: str | os.PathLike[str], *, input_size: tuple[int, int], max_disparity: int) -> Path:
-    """Where an export directory keeps the stages for network inputs of ``input_size`` (H, W) at
-    ``max_disparity`` network pixels: ``DIR/<W>x<H>_<max_disparity>px``."""
-    return Path(directory) / f"{input_size[1]}x{input_size[0]}_{max_disparity}px"
-
-
 def export_stages(weights: Weights, directory: str | os.PathLike[str], *, max_disparity: int,
                   input_size: tuple[int, int], image_size: tuple[int, int] | None = None) -> list[Path]:
     """Write the three stage graphs of ``weights`` for network inputs of ``input_size`` (H, W)
@@ -121,6 +102,10 @@ def _metadata(weights: Weights, *, stage: int, max_disparity: int, input_size: t
         "hsm_ros.validated_ranges": None if weights.validated_ranges is None else list(weights.validated_ranges),
         "hsm_ros.weights": None if weights.path is None else weights.path.name,
         "hsm_ros.weights_sha256": weights.sha256,
+        # What the exported backends read of the weights in place of the file (which needs torch):
+        # the checkpoint's own metadata and the accuracy table that scale_policy auto chooses by.
+        "hsm_ros.weights_metadata": dict(weights.metadata),
+        "hsm_ros.accuracy_table": None if weights.accuracy_table is None else weights.accuracy_table.to_json(),
         "hsm_ros.inputs": list(stage_inputs(stage)), "hsm_ros.outputs": list(stage_outputs(stage)),
     }
     assert tuple(values) == METADATA_KEYS

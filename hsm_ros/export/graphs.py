@@ -9,31 +9,10 @@ import torch
 from torch import nn
 
 from ..model import HSMNet
-from ..model.encoder import DESCRIPTOR_SCALES, EncoderState
-from ..model.network import STAGE_SCALES, STAGES, LevelState
-
-#: The images stage 1 takes: ImageNet-normalised ``(1, 3, H, W)``, H and W multiples of 64.
-IMAGE_INPUTS = ("left", "right")
-#: What every stage returns first: ``(1, H, W)`` disparity (pixels) and entropy (nats).
-ANSWER_OUTPUTS = ("disparity", "entropy")
-
-
-def carry_names(level: int) -> tuple[str, ...]:
-    """The tensors handed on after ``level`` (1 or 2): the encoder's upward path, the backbone
-    maps the finer levels still fuse (finest first, named by scale) and the level's features;
-    each name carries the level (a graph's input and output names must differ)."""
-    skips = tuple(f"skip_1_{DESCRIPTOR_SCALES[finer]}" for finer in range(STAGES[-1], level, -1))
-    return tuple(f"level{level}_{name}" for name in ("path", *skips, "features"))
-
-
-def stage_inputs(stage: int) -> tuple[str, ...]:
-    """The input names of stage ``stage``'s graph."""
-    return IMAGE_INPUTS if stage == STAGES[1] else carry_names(stage - 1)
-
-
-def stage_outputs(stage: int) -> tuple[str, ...]:
-    """The output names of stage ``stage``'s graph: the answer, then what the next stage takes."""
-    return ANSWER_OUTPUTS + (carry_names(stage) if stage < STAGES[-1] else ())
+from ..model.encoder import EncoderState
+from ..model.layout import STAGE_SCALES, STAGES
+from ..model.network import LevelState
+from .layout import stage_inputs
 
 
 class StageGraph(nn.Module):

@@ -3,25 +3,27 @@ onnxruntime``, ``openvino``) or by ONNX Runtime's TensorRT engines on a CUDA GPU
 behind :meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and the scale
 policy run them unchanged: each stage is computed only when the caller asks for it.
 :class:`ExportedStages` is one set (one network input size and range), :class:`ExportedNetwork`
-every set of an export directory, run by the one that fits the inputs."""
+every set of an export directory, run by the one that fits the inputs, and
+:class:`ExportedWeights` what an export says of its weights. Nothing here needs torch: an
+installation without it runs the exported stages (``pip install 'hsm_ros[runtime]'``)."""
 
 from __future__ import annotations
 
 import json
 import os
+import sys
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from ..model import STAGES, StageOutput
-from ..model.network import STAGE_SCALES
-from .exporter import FORMAT, stage_file
-from .graphs import stage_inputs, stage_outputs
+from ..anytime.calibration import AccuracyTable, AccuracyTableError
+from ..checkpoint import Normalisation, validated_search_ranges
+from ..model.layout import STAGE_SCALES, STAGES, StageArrays
+from .layout import FORMAT, stage_file, stage_inputs, stage_outputs
 
 #: A loaded stage: named input arrays -> named output arrays.
 Runner = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
@@ -33,12 +35,20 @@ class ExportError(ValueError):
 
 @dataclass(frozen=True)
 class RuntimeOptions:
-    """How a runtime runs the graphs: ``threads`` CPU threads (None: torch's count); for
-    ``tensorrt``, the CUDA device ``device_index`` and fp16 engines with ``fp16`` (else fp32)."""
+    """How a runtime runs the graphs: ``threads`` CPU threads (None: :func:`default_threads`);
+    for ``tensorrt``, the CUDA device ``device_index`` and fp16 engines with ``fp16`` (else fp32)."""
 
     threads: int | None = None
     device_index: int = 0
     fp16: bool = False
+
+
+def default_threads() -> int:
+    """The CPU threads a runtime gets by default: torch's count where this process has loaded
+    torch (it honours ``OMP_NUM_THREADS`` and ``torch.set_num_threads``, so that both run on the
+    same cores), else 0, the runtime's own default (its physical cores, as torch's)."""
+    torch = sys.modules.get("torch")
+    return int(torch.get_num_threads()) if torch is not None else 0
 
 
 def _import_onnxruntime(backend: str) -> Any:
@@ -68,7 +78,7 @@ def _onnxruntime_runner(path: Path, options: RuntimeOptions) -> Runner:
     """Stage graph ``path`` in an ONNX Runtime CPU session of ``options.threads`` intra-op threads."""
     onnxruntime = _import_onnxruntime("onnxruntime")
     session_options = onnxruntime.SessionOptions()
-    session_options.intra_op_num_threads = options.threads or torch.get_num_threads()
+    session_options.intra_op_num_threads = options.threads or default_threads()
     session_options.inter_op_num_threads = 1
     # ONNX Runtime's threads spin after each run by default, holding the cores that the node's
     # other threads (DDS, publishing, the next stage's inputs) need between stages.
@@ -105,7 +115,7 @@ def _openvino_runner(path: Path, options: RuntimeOptions) -> Runner:
         raise ExportError(f"backend openvino needs OpenVINO ({error}): pip install 'hsm_ros[openvino]'") from error
     core = openvino.Core()
     compiled = core.compile_model(core.read_model(str(path)), "CPU",
-                                  {"INFERENCE_NUM_THREADS": options.threads or torch.get_num_threads(),
+                                  {"INFERENCE_NUM_THREADS": options.threads or default_threads(),
                                    "INFERENCE_PRECISION_HINT": "f32"})
     return lambda inputs: {port.get_any_name(): value for port, value in compiled(inputs).items()}
 
@@ -115,11 +125,58 @@ RUNNERS: dict[str, Callable[[Path, RuntimeOptions], Runner]] = {
     "onnxruntime": _onnxruntime_runner, "openvino": _openvino_runner, "tensorrt": _tensorrt_runner}
 
 
+@dataclass(frozen=True, kw_only=True)
+class ExportedWeights:
+    """What an export says of the weights it was exported from: what the exported backends need of
+    them, so that they run without the weights file (and without torch). ``path`` is the weights
+    file's name as exported (None: weights without a file), ``sha256`` its checksum, ``metadata``
+    what its checkpoint says about itself, ``normalisation`` the input normalisation, and
+    ``accuracy_table`` the table beside it at export time (None: none). ``table_path`` is where
+    that table was read from: the export directory."""
+
+    path: Path | None
+    sha256: str | None
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+    normalisation: Normalisation
+    accuracy_table: AccuracyTable | None
+    table_path: Path
+
+    @property
+    def validated_ranges(self) -> tuple[int, ...] | None:
+        """As :attr:`hsm_ros.checkpoint.Weights.validated_ranges`."""
+        return validated_search_ranges(self.metadata)
+
+
+def _exported_weights(directory: Path, metadata: Mapping[str, Any]) -> ExportedWeights:
+    """:class:`ExportedWeights` of a graph's decoded ``metadata``; ExportError for a table that is
+    not one, or one measured for other weights."""
+    name, sha256, table = metadata["hsm_ros.weights"], metadata["hsm_ros.weights_sha256"], None
+    if metadata["hsm_ros.accuracy_table"] is not None:
+        try:
+            table = AccuracyTable.from_json(metadata["hsm_ros.accuracy_table"], source=f"{directory}'s accuracy table")
+        except AccuracyTableError as error:
+            raise ExportError(str(error)) from None
+        if table.weights_sha256 != sha256:
+            raise ExportError(f"{directory}: its accuracy table was measured for other weights (SHA-256 "
+                              f"{table.weights_sha256}) than the stages' ({sha256})")
+    normalisation = metadata["hsm_ros.normalisation"]
+    return ExportedWeights(path=None if name is None else Path(name), sha256=sha256,
+                           metadata=dict(metadata["hsm_ros.weights_metadata"]),
+                           normalisation=Normalisation(mean=tuple(normalisation["mean"]), std=tuple(normalisation["std"])),
+                           accuracy_table=table, table_path=directory)
+
+
+#: The metadata every graph of a set must agree on (its search range, sizes and weights).
+SHARED_METADATA = ("hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.image_size", "hsm_ros.weights",
+                   "hsm_ros.weights_sha256", "hsm_ros.weights_metadata", "hsm_ros.normalisation",
+                   "hsm_ros.accuracy_table")
+
+
 class ExportedStages:
     """The graphs of an ``hsm_export`` directory, loaded by ``runtime`` (a key of
-    :data:`RUNNERS`) with ``options`` (default: the CPU with torch's thread count). The metadata
+    :data:`RUNNERS`) with ``options`` (default: the CPU, :func:`default_threads`). The metadata
     of every graph is checked first: format, stage, inputs and outputs, and one search range,
-    input size and weights checksum for all three (:class:`ExportError` naming the file otherwise)."""
+    input size and weights for all three (:class:`ExportError` naming the file otherwise)."""
 
     def __init__(self, directory: str | os.PathLike[str], *, runtime: str = "onnxruntime",
                  options: RuntimeOptions = RuntimeOptions()) -> None:
@@ -128,9 +185,8 @@ class ExportedStages:
         self.directory = Path(directory)
         self.runtime = runtime
         metadata = {stage: _checked_metadata(self.directory, stage) for stage in STAGES[1:]}
-        for key in ("hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.image_size", "hsm_ros.weights_sha256",
-                    "hsm_ros.normalisation"):
-            if len({json.dumps(values[key]) for values in metadata.values()}) != 1:
+        for key in SHARED_METADATA:
+            if len({json.dumps(values[key], sort_keys=True) for values in metadata.values()}) != 1:
                 raise ExportError(f"{self.directory}: the stages disagree on {key}: "
                                   f"{[values[key] for values in metadata.values()]} (export them together)")
         first = metadata[STAGES[1]]
@@ -142,44 +198,39 @@ class ExportedStages:
         #: The camera images (H, W) they were exported for (None: not recorded).
         image_size = first["hsm_ros.image_size"]
         self.image_size = None if image_size is None else (int(image_size[0]), int(image_size[1]))
-        #: The SHA-256 of the weights file they were exported from (None: weights without a file).
-        self.weights_sha256: str | None = first["hsm_ros.weights_sha256"]
+        #: The weights they were exported from.
+        self.weights = _exported_weights(self.directory, first)
         self.bin_spacing = {stage: float(values["hsm_ros.bin_spacing"]) for stage, values in metadata.items()}
         load = RUNNERS[runtime]
         self.runners = {stage: load(stage_file(self.directory, stage), options) for stage in STAGES[1:]}
 
-    def stages(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, first_stage: int = 1,
-               last_stage: int = 3) -> Iterator[StageOutput]:
-        """As :meth:`HSMNet.stages` for normalised ``(1, 3, H, W)`` float32 views; every stage
-        from 1 is computed (the later ones need the earlier ones' tensors), those before
-        ``first_stage`` are not yielded. ValueError for another search range than the export's."""
+    def stages(self, left: np.ndarray, right: np.ndarray, *, max_disparity: int,
+               last_stage: int = 3) -> Iterator[StageArrays]:
+        """Stages 1 .. ``last_stage`` of normalised float32 ``(1, 3, H, W)`` views, each computed
+        when the caller asks for the next (as :meth:`HSMNet.stages`). ValueError for another search
+        range or input size than the export's."""
         if max_disparity != self.max_disparity:
             raise ValueError(f"{self.directory} was exported at a {self.max_disparity} px network range, asked for "
                              f"{max_disparity} px (export again with --max-disparity {max_disparity})")
-        if not STAGES[1] <= first_stage <= last_stage <= STAGES[-1]:
-            raise ValueError(f"need {STAGES[1]} <= first_stage <= last_stage <= {STAGES[-1]}, got {first_stage}, "
-                             f"{last_stage}")
+        if not STAGES[1] <= last_stage <= STAGES[-1]:
+            raise ValueError(f"last_stage must be between {STAGES[1]} and {STAGES[-1]}, got {last_stage}")
+        for name, view in (("left", left), ("right", right)):
+            if not isinstance(view, np.ndarray) or view.ndim != 4 or view.shape[:2] != (1, 3) or view.dtype != np.float32:
+                raise ValueError(f"expected a float32 (1, 3, H, W) {name} view, got "
+                                 f"{getattr(view, 'dtype', type(view).__name__)} {tuple(getattr(view, 'shape', ()))}")
         if tuple(left.shape[-2:]) != self.input_size:
             raise ValueError(f"{self.directory} was exported for {self.input_size[1]}x{self.input_size[0]} network inputs "
                              f"(padded), got {left.shape[-1]}x{left.shape[-2]} (export again with --size for these "
                              "images)")
-        carried: dict[str, np.ndarray] = {"left": _array(left), "right": _array(right)}
+        carried: dict[str, np.ndarray] = {"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)}
         for stage in range(STAGES[1], last_stage + 1):
             started = time.perf_counter()
             names = stage_outputs(stage)
             results = self.runners[stage]({name: carried.pop(name) for name in stage_inputs(stage)})
             carried.update((name, np.ascontiguousarray(results[name])) for name in names)
             disparity, entropy = carried.pop("disparity"), carried.pop("entropy")
-            if stage >= first_stage:
-                yield StageOutput(stage=stage, scale=STAGE_SCALES[stage], disparity=torch.from_numpy(disparity),
-                                  entropy=torch.from_numpy(entropy), bin_spacing=self.bin_spacing[stage],
-                                  compute_time_s=time.perf_counter() - started)
-
-
-def _array(view: torch.Tensor) -> np.ndarray:
-    if view.ndim != 4 or view.shape[:2] != (1, 3) or view.dtype != torch.float32:
-        raise ValueError(f"expected a float32 (1, 3, H, W) view, got {view.dtype} {tuple(view.shape)}")
-    return np.ascontiguousarray(view.cpu().numpy())
+            yield StageArrays(stage=stage, scale=STAGE_SCALES[stage], disparity=disparity[0], entropy=entropy[0],
+                              bin_spacing=self.bin_spacing[stage], compute_time_s=time.perf_counter() - started)
 
 
 def _checked_metadata(directory: Path, stage: int) -> dict[str, Any]:
@@ -235,12 +286,12 @@ class ExportedNetwork:
         for path in found:
             stages = ExportedStages(path, runtime=runtime, options=options)
             self.variants[stages.input_size, stages.max_disparity] = stages
-        checksums = {stages.weights_sha256 for stages in self.variants.values()}
+        checksums = {stages.weights.sha256 for stages in self.variants.values()}
         if len(checksums) != 1:
             raise ExportError(f"{self.directory}: its sets come from different weights (SHA-256 "
                               f"{', '.join(sorted(map(str, checksums)))}): export each weights file to its own directory")
-        #: The SHA-256 of the weights file the stages were exported from (None: weights without a file).
-        self.weights_sha256: str | None = checksums.pop()
+        #: The weights the stages were exported from.
+        self.weights = next(iter(self.variants.values())).weights
         image_sizes = {stages.image_size for stages in self.variants.values() if stages.image_size is not None}
         #: The camera images (H, W) the stages were exported for (the largest where several were).
         self.image_size = max(image_sizes, key=lambda size: (size[0] * size[1], size)) if image_sizes else None
@@ -250,8 +301,8 @@ class ExportedNetwork:
         return ", ".join(f"{width}x{height} at {max_disparity} px"
                          for (height, width), max_disparity in sorted(self.variants, reverse=True))
 
-    def stages(self, left: torch.Tensor, right: torch.Tensor, *, max_disparity: int, first_stage: int = 1,
-               last_stage: int = 3) -> Iterator[StageOutput]:
+    def stages(self, left: np.ndarray, right: np.ndarray, *, max_disparity: int,
+               last_stage: int = 3) -> Iterator[StageArrays]:
         """:meth:`ExportedStages.stages` of the set for these inputs' size and ``max_disparity``;
         ValueError naming what the directory has where no set fits."""
         height, width = left.shape[-2:]
@@ -260,4 +311,4 @@ class ExportedNetwork:
             raise ValueError(f"{self.directory} has no stages for {width}x{height} network inputs at a {max_disparity} px "
                              f"network range (it has {self.describe()}): export them with hsm_export --size (these "
                              "images), --max-disparity and --scale as the matcher runs")
-        return variant.stages(left, right, max_disparity=max_disparity, first_stage=first_stage, last_stage=last_stage)
+        return variant.stages(left, right, max_disparity=max_disparity, last_stage=last_stage)

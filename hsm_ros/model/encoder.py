@@ -13,8 +13,6 @@ from .layers import Conv2dBN, ResidualBlock2d, pyramid_pool_sizes
 
 #: Channels of the descriptors, coarsest (1/64) first.
 DESCRIPTOR_CHANNELS = (32, 16, 16, 16)
-#: Downsampling factor of each descriptor, coarsest first.
-DESCRIPTOR_SCALES = (64, 32, 16, 8)
 
 
 class SpatialPyramidPooling(nn.Module):

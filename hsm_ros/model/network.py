@@ -11,18 +11,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from .decoder import DecoderBlock
-from .encoder import DESCRIPTOR_SCALES, EncoderState, FeaturePyramidEncoder
+from .encoder import EncoderState, FeaturePyramidEncoder
+from .layout import DESCRIPTOR_SCALES, MIN_SIZE, SIZE_MULTIPLE, STAGE_SCALES, STAGES, stage_num_bins
 from .regression import distribution_entropy, expected_disparity
 from .volume import difference_volume
 
-#: Stages in coarse-to-fine order. Stage k is computed by decoder k on the 1/SCALE volume;
-#: stages 1, 2, 3 are the paper's test-time outputs HSM-x1, x2, x3, stage 0 the 1/64 head.
-STAGES = (0, 1, 2, 3)
-STAGE_SCALES = dict(zip(STAGES, DESCRIPTOR_SCALES))
-#: Inputs (height, width, max_disparity) must be multiples of the coarsest scale ...
-SIZE_MULTIPLE = 64
-#: ... and at least this large, so that every pyramid pooling window is well defined.
-MIN_SIZE = 128
 #: The training path's bins, pixels apart, at every level (``max_disparity / 16`` of them).
 TRAINING_BIN_SPACING = 16
 
@@ -52,14 +45,6 @@ class LevelState:
 
     encoder: EncoderState
     features: torch.Tensor
-
-
-def stage_num_bins(stage: int, max_disparity: int) -> int:
-    """The number of disparity bins stage ``stage`` regresses over (their step is
-    ``max_disparity / stage_num_bins``)."""
-    # Stage 1 regresses over the 1/32 volume's own bins, as the published test path does; the
-    # 1/64 head (stage 0) goes through D/16 bins, as it is supervised.
-    return max_disparity // 32 if stage == 1 else max_disparity // 16
 
 
 class HSMNet(nn.Module):

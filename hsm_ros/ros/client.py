@@ -154,17 +154,19 @@ class StereoClient:
 
 
 class NodeProcess:
-    """The installed ``hsm_node`` (or ``program``, e.g. ``hsm_lifecycle_node``) running as its own
-    process on ``session``'s DDS domain; with ``ignore_sigint`` it starts with SIGINT ignored, as a
-    background job of a shell script does."""
+    """The installed ``hsm_node`` (or ``program``, e.g. ``hsm_lifecycle_node``, or a ``command``
+    line that runs a node) running as its own process on ``session``'s DDS domain; with
+    ``ignore_sigint`` it starts with SIGINT ignored, as a background job of a shell script does."""
 
     def __init__(self, session: RosSession, ros_arguments: list[str], *, ignore_sigint: bool = False,
-                 program: str = "hsm_node") -> None:
-        executable = shutil.which(program, path=str(Path(sys.executable).parent)) or shutil.which(program)
-        if executable is None:
-            raise FileNotFoundError(f"{program} is not installed (pip install -e '.[ros]' or colcon build)")
+                 program: str = "hsm_node", command: list[str] | None = None) -> None:
+        if command is None:
+            executable = shutil.which(program, path=str(Path(sys.executable).parent)) or shutil.which(program)
+            if executable is None:
+                raise FileNotFoundError(f"{program} is not installed (pip install -e '.[ros]' or colcon build)")
+            command = [executable]
         self.process = subprocess.Popen(
-            [executable, "--ros-args", *ros_arguments],
+            [*command, "--ros-args", *ros_arguments],
             env={**os.environ, "ROS_DOMAIN_ID": str(session.domain_id)},
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
             preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if ignore_sigint else None,

@@ -5,15 +5,18 @@ arithmetic (:func:`workload`, :func:`stage_work`), and ``scale_policy`` for
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable, Hashable, Iterator
 from typing import Protocol
 
 import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
+from ..backends import installed, resolve_backend
 from ..checkpoint import Weights
-from ..choices import EXPORTED_READERS, ChannelOrder
+from ..choices import AUTO_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
+from ..precision import resolve_precision
 from .parameters import NodeSettings
 
 
@@ -50,15 +53,15 @@ NodeAutoScale = AutoScale[Matcher]
 
 
 class NetworkMatcherFactory:
-    """Builds StereoMatchers, reading each weights file once (and its accuracy table with it)."""
+    """Builds StereoMatchers, reading each weights file once (and its accuracy table with it);
+    the exported backends read what they need of the weights from the export (no torch)."""
 
     def __init__(self) -> None:
         self._weights: dict[str, Weights] = {}
 
     def __call__(self, settings: NodeSettings) -> StereoMatcher:
-        weights = self._weights.get(settings.weights) or Weights.load(settings.weights or None)
         matcher = StereoMatcher(
-            weights=weights,
+            weights=self._weights.get(settings.weights) or settings.weights or None,
             device=settings.device,
             max_disparity=settings.max_disparity,
             scale=settings.input_scale,
@@ -69,8 +72,21 @@ class NetworkMatcherFactory:
             exported=(settings.exported or None) if settings.backend in EXPORTED_READERS else None,
             warn=False,  # the node logs range_warning and backend_warning itself
         )
-        self._weights = {settings.weights: weights}  # keep only the weights in use
+        # Keep only the weights in use (none where the matcher runs exported stages).
+        self._weights = {settings.weights: matcher.weights} if isinstance(matcher.weights, Weights) else {}
         return matcher
+
+
+def import_backend(settings: NodeSettings) -> None:
+    """Import torch's network modules now where ``settings``' backend runs torch, so that the
+    calling thread (the main one, where Ctrl-C interrupts an import; the worker's cannot be) pays
+    for them, not the worker that builds the matcher. Nothing for the exported backends."""
+    device_type = settings.device.partition(":")[0]
+    backend = settings.backend if settings.backend != AUTO_BACKEND else resolve_backend(
+        exported=bool(settings.exported), device_type=device_type,
+        precision=resolve_precision(settings.precision, device_type))
+    if backend not in EXPORTED_BACKENDS and installed("torch"):
+        importlib.import_module("hsm_ros.model.inference")
 
 
 def workload(size: tuple[int, int], settings: NodeSettings, scale: float) -> tuple[Hashable, ...]:

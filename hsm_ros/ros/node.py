@@ -2,8 +2,7 @@
 stage within a deadline. The work lives in the matcher and the anytime controller
 (:mod:`hsm_ros.anytime`); the node wires ROS topics and parameters around them, from parts each
 with one concern: pairing (:mod:`.pairing`), the worker thread (:mod:`.worker`), a frame on the
-worker (:mod:`.frames`) and the node's health (:mod:`.diagnostics`). This module holds the
-lifecycle and the parameters.
+worker (:mod:`.frames`) and the node's health (:mod:`.diagnostics`). Here: lifecycle, parameters.
 
 Two executables share one implementation: ``hsm_node`` (a plain node that configures and
 activates itself) and ``hsm_lifecycle_node`` (a managed node: configure = load the weights and
@@ -41,6 +40,7 @@ from ..messages import InputError
 from ..model import MIN_SIZE
 from ..sizes import parse_size
 from ..topics import SIDES, compressed
+from . import matching
 from .declaration import DeclaredParameters
 from .diagnostics import THROTTLE_S, NodeDiagnostics
 from .frames import FramePublisher, decode, frame_info
@@ -104,6 +104,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         """Start the worker, load the network on it (ValueError, FileNotFoundError or
         CheckpointError if it cannot be) and warm it up at ``warmup_size``."""
         settings = self._settings
+        matching.import_backend(settings)  # here, where Ctrl-C interrupts an import; on the worker it could not
         self._worker.start()
         try:
             matcher, auto, fixed_because = self._worker.call(lambda: self._load(settings))
@@ -182,7 +183,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             self.statistics.last_input_monotonic_s = time.monotonic()
         self.get_logger().info(
             f"ready: backend {matcher.backend}, device {settings.device}, precision {matcher.precision}, "
-            f"weights {settings.weights or 'shipped default'}, "
+            f"weights {matcher.weights.path or 'without a file'}, "
             f"{matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
             f"in: {', '.join(subscription.topic_name for _, subscription in subscriptions)}; "
             f"out: {', '.join(outputs.topics(settings))}"

@@ -183,7 +183,7 @@ class StereoPool(Dataset):
             target = torch.from_numpy(target_array)
             known = float(valid_mask(target, max_disparity=search_range).float().mean())
             if known >= self.min_known_fraction:
-                return IMAGENET(left), IMAGENET(right), target, search_range
+                return torch.from_numpy(IMAGENET(left)), torch.from_numpy(IMAGENET(right)), target, search_range
             best = max(best, known)
         raise ValueError(
             f"{self.paths[index]} ({frame.name}): in {CROP_DRAWS} draws of a {crop[1]}x{crop[0]} crop at a "
@@ -233,7 +233,7 @@ class PairPool(Dataset):
         left, right, _ = augment_pair(pair.left, pair.right, unknown, crop=crop, augmentation=None, rng=rng)
         if self.augmentation.chromatic:
             left, right = shared_chromatic(left, right, rng, self.augmentation)
-        return IMAGENET(left), IMAGENET(right), search_range
+        return torch.from_numpy(IMAGENET(left)), torch.from_numpy(IMAGENET(right)), search_range
 
 
 class SourceSampler(Sampler[int]):
