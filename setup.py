@@ -6,6 +6,10 @@ PACKAGE = "hsm_ros"
 # Capped so that a CPU machine never resolves to a newer multi-GB CUDA build; install the torch
 # build you want first (e.g. CUDA on a GPU machine) and pip keeps it.
 TORCH = "torch>=2.1,<=2.13.0"
+#: What the tools around the torch network need beside it: the synthetic worlds (scikit-image's
+#: photographs texture the scenes; trimesh's meshes ray cast by Embree, whose wheels exist for
+#: x86_64 only) and the figures.
+AROUND_TORCH = ["scikit-image", "trimesh", 'embreex; platform_machine == "x86_64"', "matplotlib"]
 
 setup(
     name=PACKAGE,
@@ -27,23 +31,20 @@ setup(
         "tqdm",
         "rosbags",
         "mcap",
-        "scikit-image",  # its photographs texture the synthetic scenes
-        "trimesh",  # meshes of the mesh world (hsm_ros.datasets.mesh_world), ray cast by Embree:
-        'embreex; platform_machine == "x86_64"',  # wheels exist for x86_64 only
-        "matplotlib",
     ],
     # torch is an extra so that an installation for the exported stages alone ([runtime]) has none.
     extras_require={
-        # The network in PyTorch: the default backend (fast), training, evaluation, export.
-        "torch": [TORCH],
+        # The network in PyTorch and the tools around it: the default backend (fast), training,
+        # evaluation, benchmarks, synthetic bags (hsm_make_bag), export.
+        "torch": [TORCH, *AROUND_TORCH],
         # ruff and mypy: the static checks of .ci/run (ruff.toml, setup.cfg's [mypy]); types-tqdm: tqdm's stubs.
         # ray: the cluster extra's engine, which the tests run on a local instance.
-        "test": [TORCH, "pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm", "ray>=2.40",
+        "test": [TORCH, *AROUND_TORCH, "pytest", "pyyaml", "mcap-ros2-support", "ruff>=0.17", "mypy>=2.4", "types-tqdm", "ray>=2.40",
                  "onnx>=1.17", "onnxscript>=0.5", "onnxruntime>=1.20", "openvino>=2024.4"],
         # hsm_process --ray: one task per bag on a Ray cluster.
-        "cluster": [TORCH, "ray>=2.40"],
+        "cluster": [TORCH, *AROUND_TORCH, "ray>=2.40"],
         # hsm_export: the stages as ONNX graphs (torch's exporter writes them with onnxscript).
-        "export": [TORCH, "onnx>=1.17", "onnxscript>=0.5"],
+        "export": [TORCH, *AROUND_TORCH, "onnx>=1.17", "onnxscript>=0.5"],
         # backend onnxruntime: the exported stages in ONNX Runtime (onnx reads their metadata);
         # without the torch extra, hsm_node and hsm_disparity run them and nothing else needs torch.
         "runtime": ["onnxruntime>=1.20", "onnx>=1.17"],

@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# The installation without torch (docs/export.md): a fresh virtual environment of the runtime
-# extra (pip install '.[runtime,ros]') beside one of the default install with torch (pip install
-# torch==2.13.0 '.[ros]'), both non-editable from this checkout. For each: its size on disk and
-# distributions, then from a cold process on a 1280x720 pair (motorcycle resized), the wall time
-# of hsm_disparity to stage 3 (median of 3 runs) and of hsm_node from its start to its "ready"
-# line (weights or stages loaded, warm-up done). The stages are the shipped weights exported for
-# 1280x720 with hsm_export's defaults.
+# The installations without torch (docs/export.md): fresh virtual environments of the runtime
+# extra (pip install '.[runtime,ros]') and of the openvino extra beside one of the full install
+# (pip install torch==2.13.0 '.[torch,ros]'), all non-editable from this checkout. For each: its
+# size on disk and distributions, then from a cold process on a 1280x720 pair (motorcycle
+# resized), the wall time of hsm_disparity to stage 3 (median of 3 runs) and of hsm_node from its
+# start to its "ready" line (weights or stages loaded, warm-up done: the exported backends warm up
+# at the export's camera size at every scale the policy may choose, the torch one on a 128x128
+# pair). The stages are the shipped weights exported for 1280x720 with hsm_export's defaults.
 # Writes benchmarks/results/runtime_install.md and the machine's lscpu. About 10 minutes on 2 cores.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,10 +27,13 @@ for side, image in (("left", pair.left), ("right", pair.right)):
 PY
 "$bin/hsm_export" --size 1280x720 --out "$work/stages" > /dev/null
 
-python3 -m venv "$work/torch" && "$work/torch/bin/pip" install -q torch==2.13.0 '.[ros]'
+python3 -m venv "$work/torch" && "$work/torch/bin/pip" install -q torch==2.13.0 '.[torch,ros]'
 python3 -m venv "$work/runtime" && "$work/runtime/bin/pip" install -q '.[runtime,ros]'
-"$work/runtime/bin/python" -c 'import importlib.util, sys; sys.exit(importlib.util.find_spec("torch") is not None)' \
-    || { echo "torch was installed into the runtime environment"; exit 1; }
+python3 -m venv "$work/openvino" && "$work/openvino/bin/pip" install -q '.[openvino,ros]'
+for venv in runtime openvino; do
+    "$work/$venv/bin/python" -c 'import importlib.util, sys; sys.exit(importlib.util.find_spec("torch") is not None)' \
+        || { echo "torch was installed into the $venv environment"; exit 1; }
+done
 
 median_disparity_s() {  # venv, backend arguments...: median wall seconds of 3 cold runs to stage 3
     local venv=$1; shift
@@ -60,12 +64,15 @@ exported=(--backend onnxruntime --exported "$work/stages")
 {
     echo "| install | backend | site-packages MB | distributions | hsm_disparity to stage 3 s | hsm_node start to ready s |"
     echo "|---|---|---|---|---|---|"
-    echo "| torch==2.13.0 '.[ros]' (the default) | fast | $(size_mb torch) | $(packages torch) |" \
+    echo "| torch==2.13.0 '.[torch,ros]' | fast (the default) | $(size_mb torch) | $(packages torch) |" \
          "$(median_disparity_s torch) | $(ready_s torch) |"
-    echo "| torch==2.13.0 '.[ros]' + onnxruntime | onnxruntime | | |" \
+    echo "| the same + onnxruntime, onnx | onnxruntime | | |" \
          "$("$work/torch/bin/pip" install -q onnxruntime onnx && median_disparity_s torch "${exported[@]}") |" \
          "$(ready_s torch -p backend:=onnxruntime -p exported:="$work/stages") |"
     echo "| '.[runtime,ros]' (no torch) | onnxruntime | $(size_mb runtime) | $(packages runtime) |" \
          "$(median_disparity_s runtime "${exported[@]}") |" \
          "$(ready_s runtime -p backend:=onnxruntime -p exported:="$work/stages") |"
-} | tee "$out/runtime_install.md"
+    echo "| '.[openvino,ros]' (no torch) | auto (openvino) | $(size_mb openvino) | $(packages openvino) |" \
+         "$(median_disparity_s openvino --backend auto --exported "$work/stages") |" \
+         "$(ready_s openvino -p backend:=auto -p exported:="$work/stages") |"
+} 2> /dev/null | tee "$out/runtime_install.md"

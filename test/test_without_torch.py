@@ -1,10 +1,10 @@
-"""An installation without torch (``pip install 'hsm_ros[runtime]'``): hsm_disparity and hsm_node
-run the exported stages and give the torch answers, backend auto picks a runtime that is there,
-and the torch backends say in one line what is missing.
+"""An installation without the torch extra (``pip install 'hsm_ros[runtime]'``): hsm_disparity and
+hsm_node run the exported stages and give the torch answers, backend auto picks a runtime that is
+there, and the torch backends and the tools that need the extra say in one line what is missing.
 
-The child processes run with torch unimportable (``sys.modules["torch"] = None``: every
-``import torch`` raises ModuleNotFoundError, as where it is not installed), so that any import of
-torch on these paths fails the test; CI also installs the runtime extra into a virtual
+The child processes run with the extra's modules unimportable (``sys.modules["torch"] = None``:
+every ``import torch`` raises ModuleNotFoundError, as where it is not installed), so that any
+import of them on these paths fails the test; CI also installs the runtime extra into a virtual
 environment without torch and runs the same commands there."""
 
 from __future__ import annotations
@@ -19,12 +19,14 @@ import pytest
 from conftest import EXPORTED_IMAGE_SIZE, textured_pair
 from ros_harness import camera_infos
 
+from hsm_ros.cli.signals import TORCH_EXTRA_MODULES
 from hsm_ros.matcher import StereoMatcher
 from hsm_ros.messages import disparity_array
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 
-#: Run before the code of every child: torch cannot be imported from here on.
-WITHOUT_TORCH = "import sys; sys.modules['torch'] = None; "
+#: Run before the code of every child: nothing of the torch extra (torch, scikit-image, scipy,
+#: trimesh, embreex, matplotlib) can be imported from here on.
+WITHOUT_TORCH = f"import sys; sys.modules.update(dict.fromkeys({TORCH_EXTRA_MODULES!r})); "
 HEIGHT, WIDTH = EXPORTED_IMAGE_SIZE
 #: The targets of the exported stages against torch (test_export).
 TOLERANCE_PX = {1: 1e-2, 2: 1e-2, 3: 1e-3}
@@ -120,6 +122,6 @@ def test_a_tool_that_needs_torch_says_so_in_one_line_where_it_is_missing(tmp_pat
                                            "sys.exit(main())"), "--size", "160x96", "--out", str(tmp_path / "x")],
                           capture_output=True, text=True, timeout=120)
     assert (done.returncode, done.stderr.strip().splitlines()) == (1, [
-        "hsm_export: error: this runs the torch network, and torch is not installed here: pip install "
+        "hsm_export: error: this needs the torch extra, and torch is not installed here: pip install "
         "'hsm_ros[torch]' (without it, hsm_node and hsm_disparity run exported stages: backend onnxruntime, "
         "openvino or auto)"])

@@ -6,8 +6,8 @@ background job of a non-interactive shell (``tool &`` in a script) inherits it i
 Python process on the spot, without clean-up. :func:`tool_main` handles both from the first line
 of a tool's ``main()``, before its heavy imports (torch, rclpy), so that an interrupt at any
 moment of start-up ends the tool quietly, never with a traceback. It also turns a tool's import of
-torch where torch is not installed (an installation of the runtime extra alone) into one line
-naming the extra.
+what the torch extra installs, where it is not installed (an installation of the runtime extra
+alone), into one line naming the extra.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ from types import FrameType
 
 #: The signals every tool stops on.
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+#: The top-level modules that come with setup.py's torch extra (torch and the tools around it).
+TORCH_EXTRA_MODULES = ("torch", "skimage", "scipy", "trimesh", "embreex", "matplotlib")
 
 Main = Callable[..., int]
 
@@ -47,8 +49,8 @@ def tool_main(*, interrupted_exit: int | None = None) -> Callable[[Main], Main]:
     (0 for a tool that Ctrl-C normally ends) or, by default, 128 + the signal's number (130 for
     SIGINT, 143 for SIGTERM), the status a shell gives an interrupted job. On the way out both
     signals are ignored: the process is ending, and a second Ctrl-C must not raise in the
-    interpreter's clean-up. A ModuleNotFoundError for torch ends it with one line naming the
-    extra (exit status 1). Called with an argument list (from Python), signals and errors stay
+    interpreter's clean-up. A ModuleNotFoundError for a module of the torch extra
+    (:data:`TORCH_EXTRA_MODULES`) ends it with one line naming the extra (exit status 1). Called with an argument list (from Python), signals and errors stay
     the caller's.
     """
 
@@ -64,9 +66,9 @@ def tool_main(*, interrupted_exit: int | None = None) -> Callable[[Main], Main]:
             except Stopped as stopped:
                 return 128 + stopped.number if interrupted_exit is None else interrupted_exit
             except ModuleNotFoundError as error:
-                if error.name != "torch":
+                if (error.name or "").partition(".")[0] not in TORCH_EXTRA_MODULES:
                     raise
-                print(f"{Path(sys.argv[0]).name}: error: this runs the torch network, and torch is not installed "
+                print(f"{Path(sys.argv[0]).name}: error: this needs the torch extra, and {error.name} is not installed "
                       "here: pip install 'hsm_ros[torch]' (without it, hsm_node and hsm_disparity run exported "
                       "stages: backend onnxruntime, openvino or auto)", file=sys.stderr)
                 return 1
