@@ -95,7 +95,7 @@ def test_hsm_node_runs_the_exported_stages_without_torch(exported_stages, pair):
                        command=_without_torch("from hsm_ros.cli.node import main; sys.exit(main())"))
     try:
         client = StereoClient(session)
-        client.wait_for_subscribers(timeout_s=120)
+        client.wait_for_subscribers(timeout_s=120, node=node)
         infos = camera_infos(WIDTH, HEIGHT)
         offset = infos[0].k[2] - infos[1].k[2]
         for attempt in range(5):  # best-effort subscriptions: a stream, as a camera sends one

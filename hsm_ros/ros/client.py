@@ -113,13 +113,18 @@ class StereoClient:
         with self.lock:
             return [message for message, _ in self.received[topic]]
 
-    def wait_for_subscribers(self, timeout_s: float = 10.0, *, outputs: tuple[str, ...] = ("disparity",)) -> None:
+    def wait_for_subscribers(self, timeout_s: float = 10.0, *, outputs: tuple[str, ...] = ("disparity",),
+                             node: NodeProcess | None = None) -> None:
         """Wait until the node subscribes to every input and publishes ``outputs`` to us: a
-        message sent before both ends have matched is lost (volatile durability)."""
+        message sent before both ends have matched is lost (volatile durability). With the
+        ``node``'s process, RuntimeError with its output as soon as it has exited."""
         deadline = time.monotonic() + timeout_s
         while any(publisher.get_subscription_count() == 0 for publisher in self.publishers.values()) or any(
             self.subscriptions[topic].get_publisher_count() == 0 for topic in outputs
         ):
+            if node is not None and node.process.poll() is not None:
+                raise RuntimeError(f"the node exited (status {node.process.returncode}) before it matched: "
+                                   f"{node.process.communicate()[0]}")
             if time.monotonic() > deadline:
                 raise TimeoutError(f"the node did not match the client's inputs and {outputs} within {timeout_s} s")
             time.sleep(0.02)
