@@ -159,8 +159,9 @@ class StereoMatcher:
     """Stage-by-stage stereo matching on rectified images.
 
     Keyword arguments: ``weights`` (a :class:`~hsm_ros.checkpoint.Weights` or a checkpoint path;
-    None = the shipped default) or a ready ``network`` (with its checkpoint's ``metadata``, if
-    known); ``device`` ("cpu", "cuda",
+    None = the shipped default; with ``exported``, None = the weights the stages were exported
+    from, and weights given must be those, by checksum) or a ready ``network`` (with its
+    checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
     "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= :data:`MAX_INPUT_SCALE`;
     above 1 the images are upsampled); ``confidence_threshold`` in [0, 1] (pixels
     whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel);
@@ -169,8 +170,8 @@ class StereoMatcher:
     and entropy in float32; the resolved choice is in ``precision``); ``backend``
     (one of :data:`~hsm_ros.choices.MATCHER_BACKENDS`; the default "fast" gives the eager results
     within float32 rounding; "onnxruntime" or "openvino" with ``exported``, an ``hsm_export``
-    directory of these weights at the matcher's network range and padded input size, in fp32 on
-    the CPU; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" the fastest of these
+    directory with a set at the matcher's network range and padded input size, in fp32 on the
+    CPU, without torch; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" the fastest of these
     for what is given, :func:`~hsm_ros.backends.resolve_backend`).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
