@@ -14,9 +14,8 @@ import numpy as np
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
 from ..backends import installed, resolve_backend
 from ..checkpoint import Weights
-from ..choices import AUTO_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, ChannelOrder
+from ..choices import EXPORTED_BACKENDS, EXPORTED_READERS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
-from ..precision import resolve_precision
 from .parameters import NodeSettings
 
 
@@ -81,10 +80,8 @@ def import_backend(settings: NodeSettings) -> None:
     """Import torch's network modules now where ``settings``' backend runs torch, so that the
     calling thread (the main one, where Ctrl-C interrupts an import; the worker's cannot be) pays
     for them, not the worker that builds the matcher. Nothing for the exported backends."""
-    device_type = settings.device.partition(":")[0]
-    backend = settings.backend if settings.backend != AUTO_BACKEND else resolve_backend(
-        exported=bool(settings.exported), device_type=device_type,
-        precision=resolve_precision(settings.precision, device_type))
+    backend = resolve_backend(settings.backend, exported=bool(settings.exported), device=settings.device,
+                              precision=settings.precision)
     if backend not in EXPORTED_BACKENDS and installed("torch"):
         importlib.import_module("hsm_ros.model.inference")
 
