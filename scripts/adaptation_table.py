@@ -6,7 +6,12 @@
 (a) Synthetic shift: an ``hsm_make_bag`` drive (640x384) given a camera look unlike the training
 world (gamma 1.5, the right view 25 % darker than the left, vignetting, blur, noise, JPEG);
 adapted on its first half, scored on the second half with ground truth (and on that half as
-rendered, without the look: what the look costs the shipped weights). (b) Real: adapted on the
+rendered, without the look: what the look costs the shipped weights). Beside it, two measures of
+what the photometric loss can teach there: the ceiling, the same 200 steps supervised with the
+adapted half's own ground truth (``hsm_train --dataset``), and the loss's witness, whether the
+ground truth explains the views better than the shipped answer where that answer is wrong, and
+where a free disparity map started from the shipped answer goes when it minimises the loss
+itself. (b) Real: adapted on the
 left/right images of the real ETH3D and Middlebury folders (ground truth unused: test-time
 adaptation; ``--validation-split`` holds one pair of each out for the photometric score), scored
 with their ground truth on all their pairs. Motorcycle before/after beside both: the distillation
@@ -22,16 +27,19 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from hsm_ros.bag.make import make_bag
 from hsm_ros.bench.accuracy import motorcycle, score
 from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 from hsm_ros.cli.train import main as hsm_train
 from hsm_ros.datasets import Frame, open_dataset
+from hsm_ros.evaluation.report import SCORERS
 from hsm_ros.matcher import StereoMatcher
 from hsm_ros.precision import machine_report
 from hsm_ros.training.augment import sensor_effects
 from hsm_ros.training.config import Augmentation
+from hsm_ros.training.photometric import SelfSupervisedLoss, photometric_loss, smoothness_loss
 
 REPO = Path(__file__).resolve().parents[1]
 RANGE = 256
@@ -39,6 +47,10 @@ RANGE = 256
 LOOK = Augmentation(white_balance=(0.9, 1.1), blur=(1.0, 1.0, 1.4), vignetting=(1.0, 0.35, 0.45),
                     noise=(1.0, 5.0, 7.0), jpeg=(1.0, 35.0, 45.0))
 GAMMA, RIGHT_EXPOSURE = 1.5, 0.75
+#: The supervised ceiling's learning rate: ``hsm_train``'s fine-tuning rate (docs/training.md).
+SUPERVISED_LEARNING_RATE = 1e-4
+#: The free disparity map's descent on the photometric loss: Adam steps and rate (pixels).
+FREE_MAP_STEPS, FREE_MAP_RATE = 300, 0.05
 
 
 def camera_look(image: np.ndarray, rng: np.random.Generator, *, exposure: float) -> np.ndarray:
@@ -59,8 +71,9 @@ def write_folder(frames: list[Frame], root: Path, *, ground_truth: bool) -> None
 
 
 def shifted_sets(work: Path, *, frames: int) -> tuple[Path, Path, list[Frame]]:
-    """The shifted drive's first half as unlabeled pairs and second half with ground truth, and
-    the second half as rendered (before the camera look)."""
+    """The shifted drive's first half as unlabeled pairs (and, apart, with its ground truth for
+    the supervised ceiling: ``shift_labelled``) and second half with ground truth, and the second
+    half as rendered (before the camera look)."""
     bag = make_bag(work / "drive", frames=frames, width=640, height=384, max_disparity=192, seed=7,
                    overwrite=True, progress=False)
     rng = np.random.default_rng(7)
@@ -70,6 +83,7 @@ def shifted_sets(work: Path, *, frames: int) -> tuple[Path, Path, list[Frame]]:
                for index, frame in enumerate(rendered)]
     half = len(shifted) // 2
     write_folder(shifted[:half], work / "shift_adapt", ground_truth=False)
+    write_folder(shifted[:half], work / "shift_labelled", ground_truth=True)
     write_folder(shifted[half:], work / "shift_test", ground_truth=True)
     return work / "shift_adapt", work / "shift_test", rendered[half:]
 
@@ -87,17 +101,70 @@ def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path, reuse: boo
     return metadata["training_seconds"] / metadata["iterations"]
 
 
+def supervised(run: Path, folder: Path, *, steps: int, weights: Path, reuse: bool) -> None:
+    """The ceiling: ``hsm_train --dataset folder`` for ``steps`` from the shipped weights with the
+    adapt run's batch, crops, range and frozen batch norm, exported to ``weights`` (kept with
+    ``reuse`` where it has that many steps)."""
+    if reuse and weights.is_file() and load_checkpoint(weights)[1]["iterations"] == steps:
+        return
+    arguments = ["--out", str(run), "--dataset", str(folder), "--init-weights", str(DEFAULT_WEIGHTS),
+                 "--iterations", str(steps), "--batch-size", "2", "--crop", "640x384", "--search-ranges", str(RANGE),
+                 "--validation-ranges", str(RANGE), "--learning-rate", str(SUPERVISED_LEARNING_RATE),
+                 "--batch-norm", "frozen", "--validation-split", "0", "--validate-every", str(steps)]
+    if hsm_train(arguments) != 0 or hsm_train(["--out", str(run), "--export-weights", str(weights)]) != 0:
+        raise SystemExit(f"hsm_train failed for {run}")
+
+
+def unit_view(image: np.ndarray) -> torch.Tensor:
+    """uint8 RGB ``(H, W, 3)`` -> ``(1, 3, H, W)`` float in [0, 1]."""
+    return torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+
+
+def photometric_witness(frames: list[Frame]) -> tuple[float, float, float]:
+    """What the adapt loss says on ``frames``: the share (%) of the shipped stage 3's wrong pixels
+    (more than 4 px off, counted by the loss at both disparities) where the ground truth has the
+    lower per-pixel photometric error; and bad-4 (%) of a free disparity map, started from the
+    shipped answer, before and after :data:`FREE_MAP_STEPS` Adam steps on the photometric loss
+    plus the default smoothness (what the loss would make of that answer with unlimited capacity)."""
+    matcher = StereoMatcher(weights=DEFAULT_WEIGHTS, max_disparity=RANGE)
+    smoothness = SelfSupervisedLoss().smoothness
+    truth_lower, before, after = [], [], []
+    for frame in frames:
+        *_, final = matcher.stages(frame.left, frame.right, channel_order="rgb")
+        left, right = unit_view(frame.left), unit_view(frame.right)
+        answer = np.where(np.isfinite(final.disparity), final.disparity, 0.0)
+        truth = np.where(np.isfinite(frame.ground_truth), frame.ground_truth, 0.0)
+        at_answer, at_truth = (photometric_loss(left, right, torch.from_numpy(map_)[None].float(), automask=False)
+                               for map_ in (answer, truth))
+        counted = (at_answer.mask & at_truth.mask)[0, 0].numpy()
+        wrong = counted & np.isfinite(frame.ground_truth) & (np.abs(answer - frame.ground_truth) > 4)
+        truth_lower.append(float((at_truth.error[0, 0].numpy() < at_answer.error[0, 0].numpy())[wrong].mean()))
+        disparity = torch.tensor(answer[None], dtype=torch.float32, requires_grad=True)
+        optimiser = torch.optim.Adam([disparity], lr=FREE_MAP_RATE)
+        for _ in range(FREE_MAP_STEPS):
+            loss = photometric_loss(left, right, disparity).loss + smoothness * smoothness_loss(disparity, left)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+        for scores, map_ in ((before, final.disparity), (after, disparity.detach()[0].numpy())):
+            scores.append(SCORERS["generic"].score(map_, frame, None)["bad4"])
+    return 100 * float(np.mean(truth_lower)), float(np.mean(before)), float(np.mean(after))
+
+
 def stage_scores(weights: Path, frames: list[Frame], *, benchmark: str) -> dict[str, dict[str, float]]:
     """Stages 1-3 of ``weights`` at :data:`RANGE` px over ``frames``."""
     return score(frames, StereoMatcher(weights=weights, max_disparity=RANGE), benchmark=benchmark, sgbm=False)
 
 
 def table_rows(label: str, frames: list[Frame], *, benchmark: str, metrics: tuple[str, ...],
-               after: Path) -> list[str]:
-    """One row per stage and metric: the shipped weights and ``after``."""
-    before, adapted = (stage_scores(weights, frames, benchmark=benchmark) for weights in (DEFAULT_WEIGHTS, after))
-    return [f"| {label} | {stage} | {metric.replace('bad', 'bad-')} | {before[stage][metric]:.2f} | "
-            f"{adapted[stage][metric]:.2f} |" for stage in ("stage 1", "stage 2", "stage 3") for metric in metrics]
+               after: Path, ceiling: Path | None = None) -> list[str]:
+    """One row per stage and metric: the shipped weights, ``after`` and the supervised
+    ``ceiling`` (blank without one)."""
+    runs = [stage_scores(weights, frames, benchmark=benchmark) for weights in (DEFAULT_WEIGHTS, after)]
+    tail = stage_scores(ceiling, frames, benchmark=benchmark) if ceiling is not None else None
+    return [f"| {label} | {stage} | {metric.replace('bad', 'bad-')} | {runs[0][stage][metric]:.2f} | "
+            f"{runs[1][stage][metric]:.2f} | {f'{tail[stage][metric]:.2f}' if tail is not None else ''} |"
+            for stage in ("stage 1", "stage 2", "stage 3") for metric in metrics]
 
 
 def main() -> int:
@@ -115,22 +182,28 @@ def main() -> int:
         parser.error(f"need --steps >= 1, --frames >= 4 and --real holding eth3d/ and middlebury/, got {args.steps}, "
                      f"{args.frames}, {args.real}")
     adapt_folder, test_folder, unshifted = shifted_sets(args.work, frames=args.frames)
-    shift_weights, real_weights = args.work / "shift.pt", args.work / "real.pt"
+    shift_weights, real_weights, ceiling = (args.work / f"{name}.pt" for name in ("shift", "real", "shift_supervised"))
     step_s = {"shift": adapt(args.work / "run_shift", [adapt_folder], steps=args.steps, weights=shift_weights,
                              reuse=args.reuse),
               "real": adapt(args.work / "run_real", real, steps=args.steps, weights=real_weights, reuse=args.reuse)}
+    supervised(args.work / "run_shift_supervised", args.work / "shift_labelled", steps=args.steps, weights=ceiling,
+               reuse=args.reuse)
     yardstick = [motorcycle()]
-    rows = [*table_rows("synthetic shift, held-out half", list(open_dataset(test_folder).frames()),
-                        benchmark="generic", metrics=("bad4",), after=shift_weights),
+    shifted = list(open_dataset(test_folder).frames())
+    rows = [*table_rows("synthetic shift, held-out half", shifted, benchmark="generic", metrics=("bad4",),
+                        after=shift_weights, ceiling=ceiling),
             *table_rows("same half without the camera look", unshifted, benchmark="generic", metrics=("bad4",),
-                        after=shift_weights),
+                        after=shift_weights, ceiling=ceiling),
             *table_rows("motorcycle (shift run)", yardstick, benchmark="middlebury", metrics=("bad4",),
-                        after=shift_weights)]
+                        after=shift_weights, ceiling=ceiling)]
     for folder, metrics in zip(real, (("bad2", "bad4"), ("bad4",))):
         rows += table_rows(f"{folder.name} (test-time)", list(open_dataset(folder).frames()), benchmark="generic",
                            metrics=metrics, after=real_weights)
     rows += table_rows("motorcycle (real run)", yardstick, benchmark="middlebury", metrics=("bad4",),
                        after=real_weights)
+    witness = [f"| {label} | {lower:.1f} | {before:.2f} | {after:.2f} |" for label, (lower, before, after) in
+               (("synthetic shift, held-out half", photometric_witness(shifted)),
+                ("same half without the camera look", photometric_witness(unshifted)))]
     machine = machine_report()
     lines = ["# Self-supervised adaptation (hsm_train --adapt) before and after", "",
              f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}` on "
@@ -141,7 +214,16 @@ def main() -> int:
              f"{step_s['shift']:.1f} s a step in the shift run ({args.steps * step_s['shift'] / 60:.0f} min), "
              f"{step_s['real']:.1f} s in the real run ({args.steps * step_s['real'] / 60:.0f} min). Scores at "
              f"{RANGE} px, every pixel with ground truth, %; one seed.", "",
-             "| set | stage | metric | shipped | adapted |", "|---|---|---|---|---|", *rows]
+             "| set | stage | metric | shipped | adapted | supervised ceiling |", "|---|---|---|---|---|---|", *rows,
+             "", f"Supervised ceiling: the same {args.steps} steps, batch, crops, range and frozen batch norm with "
+             f"the adapted half's own ground truth (`hsm_train --dataset`, lr {SUPERVISED_LEARNING_RATE:g}).", "",
+             "What the photometric loss witnesses on the shipped weights' stage-3 answer: where that answer is "
+             "more than 4 px off (and both it and the truth are counted by the loss), the share of pixels whose "
+             "truth has the lower SSIM + L1 error; and stage-3 bad-4 of a free disparity map started from the "
+             f"shipped answer before and after {FREE_MAP_STEPS} Adam steps (rate {FREE_MAP_RATE} px) on the "
+             "adapt loss's photometric and smoothness terms.", "",
+             "| set | truth explains the views better, % of wrong pixels | bad-4 shipped | bad-4 at the loss's "
+             "optimum |", "|---|---|---|---|", *witness]
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
