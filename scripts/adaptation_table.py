@@ -88,36 +88,36 @@ def shifted_sets(work: Path, *, frames: int) -> tuple[Path, Path, list[Frame]]:
     return work / "shift_adapt", work / "shift_test", rendered[half:]
 
 
-def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path, reuse: bool) -> float:
-    """``hsm_train --adapt`` for ``steps`` from the shipped weights, exported to ``weights``
+def trained(run: Path, weights: Path, arguments: list[str], *, steps: int, reuse: bool) -> float:
+    """``hsm_train --out run`` with ``arguments`` (``steps`` iterations), exported to ``weights``
     (with ``reuse``, weights of that many steps already there are scored as they are); returns
     the seconds per step."""
     if not (reuse and weights.is_file() and load_checkpoint(weights)[1]["iterations"] == steps):
-        arguments = ["--out", str(run), "--adapt", *map(str, paths), "--iterations", str(steps),
-                     "--validate-every", str(steps), "--validation-ranges", str(RANGE)]
+        arguments = ["--out", str(run), *arguments, "--iterations", str(steps), "--validate-every", str(steps),
+                     "--validation-ranges", str(RANGE)]
         if hsm_train(arguments) != 0 or hsm_train(["--out", str(run), "--export-weights", str(weights)]) != 0:
             raise SystemExit(f"hsm_train failed for {run}")
     metadata = load_checkpoint(weights)[1]
     return metadata["training_seconds"] / metadata["iterations"]
 
 
-def supervised(run: Path, folder: Path, *, steps: int, weights: Path, reuse: bool) -> None:
-    """The ceiling: ``hsm_train --dataset folder`` for ``steps`` from the shipped weights with the
-    adapt run's batch, crops, range and frozen batch norm, exported to ``weights`` (kept with
-    ``reuse`` where it has that many steps)."""
-    if reuse and weights.is_file() and load_checkpoint(weights)[1]["iterations"] == steps:
-        return
-    arguments = ["--out", str(run), "--dataset", str(folder), "--init-weights", str(DEFAULT_WEIGHTS),
-                 "--iterations", str(steps), "--batch-size", "2", "--crop", "640x384", "--search-ranges", str(RANGE),
-                 "--validation-ranges", str(RANGE), "--learning-rate", str(SUPERVISED_LEARNING_RATE),
-                 "--batch-norm", "frozen", "--validation-split", "0", "--validate-every", str(steps)]
-    if hsm_train(arguments) != 0 or hsm_train(["--out", str(run), "--export-weights", str(weights)]) != 0:
-        raise SystemExit(f"hsm_train failed for {run}")
+def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path, reuse: bool) -> float:
+    """``hsm_train --adapt paths`` from the shipped weights at its defaults (:func:`trained`)."""
+    return trained(run, weights, ["--adapt", *map(str, paths)], steps=steps, reuse=reuse)
+
+
+def supervised(run: Path, folder: Path, *, steps: int, weights: Path, reuse: bool) -> float:
+    """The ceiling: ``hsm_train --dataset folder`` from the shipped weights with the adapt run's
+    batch, crops, range and frozen batch norm (:func:`trained`)."""
+    return trained(run, weights, ["--dataset", str(folder), "--init-weights", str(DEFAULT_WEIGHTS),
+                                  "--batch-size", "2", "--crop", "640x384", "--search-ranges", str(RANGE),
+                                  "--learning-rate", str(SUPERVISED_LEARNING_RATE), "--batch-norm", "frozen",
+                                  "--validation-split", "0"], steps=steps, reuse=reuse)
 
 
 def unit_view(image: np.ndarray) -> torch.Tensor:
     """uint8 RGB ``(H, W, 3)`` -> ``(1, 3, H, W)`` float in [0, 1]."""
-    return torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
+    return torch.from_numpy(image.copy()).permute(2, 0, 1)[None].float() / 255  # a copy: frames are read-only
 
 
 def photometric_witness(frames: list[Frame]) -> tuple[float, float, float]:
@@ -186,8 +186,8 @@ def main() -> int:
     step_s = {"shift": adapt(args.work / "run_shift", [adapt_folder], steps=args.steps, weights=shift_weights,
                              reuse=args.reuse),
               "real": adapt(args.work / "run_real", real, steps=args.steps, weights=real_weights, reuse=args.reuse)}
-    supervised(args.work / "run_shift_supervised", args.work / "shift_labelled", steps=args.steps, weights=ceiling,
-               reuse=args.reuse)
+    step_s["ceiling"] = supervised(args.work / "run_shift_supervised", args.work / "shift_labelled",
+                                   steps=args.steps, weights=ceiling, reuse=args.reuse)
     yardstick = [motorcycle()]
     shifted = list(open_dataset(test_folder).frames())
     rows = [*table_rows("synthetic shift, held-out half", shifted, benchmark="generic", metrics=("bad4",),
@@ -216,7 +216,8 @@ def main() -> int:
              f"{RANGE} px, every pixel with ground truth, %; one seed.", "",
              "| set | stage | metric | shipped | adapted | supervised ceiling |", "|---|---|---|---|---|---|", *rows,
              "", f"Supervised ceiling: the same {args.steps} steps, batch, crops, range and frozen batch norm with "
-             f"the adapted half's own ground truth (`hsm_train --dataset`, lr {SUPERVISED_LEARNING_RATE:g}).", "",
+             f"the adapted half's own ground truth (`hsm_train --dataset`, lr {SUPERVISED_LEARNING_RATE:g}; "
+             f"{step_s['ceiling']:.1f} s a step).", "",
              "What the photometric loss witnesses on the shipped weights' stage-3 answer: where that answer is "
              "more than 4 px off (and both it and the truth are counted by the loss), the share of pixels whose "
              "truth has the lower SSIM + L1 error; and stage-3 bad-4 of a free disparity map started from the "
