@@ -1,7 +1,7 @@
 """Before/after table of ``hsm_train --adapt`` (self-supervised fine-tuning from the shipped weights).
 
     .venv/bin/python scripts/adaptation_table.py [--steps 200] [--frames 16] [--real ../shared/real]
-        [--work out/adaptation] [--out benchmarks/results/adaptation.md] [--reuse]
+        [--ceiling-learning-rate 1e-4] [--work out/adaptation] [--out benchmarks/results/adaptation.md] [--reuse]
 
 (a) Synthetic shift: an ``hsm_make_bag`` drive (640x384) given a camera look unlike the training
 world (gamma 1.5, the right view 25 % darker than the left, vignetting, blur, noise, JPEG);
@@ -47,8 +47,8 @@ RANGE = 256
 LOOK = Augmentation(white_balance=(0.9, 1.1), blur=(1.0, 1.0, 1.4), vignetting=(1.0, 0.35, 0.45),
                     noise=(1.0, 5.0, 7.0), jpeg=(1.0, 35.0, 45.0))
 GAMMA, RIGHT_EXPOSURE = 1.5, 0.75
-#: The supervised ceiling's learning rate: ``hsm_train``'s fine-tuning rate (docs/training.md).
-SUPERVISED_LEARNING_RATE = 1e-4
+#: The supervised ceiling's default learning rate: ``hsm_train``'s fine-tuning rate (docs/training.md).
+CEILING_LEARNING_RATE = 1e-4
 #: The free disparity map's descent on the photometric loss: Adam steps and rate (pixels).
 FREE_MAP_STEPS, FREE_MAP_RATE = 300, 0.05
 
@@ -106,12 +106,12 @@ def adapt(run: Path, paths: list[Path], *, steps: int, weights: Path, reuse: boo
     return trained(run, weights, ["--adapt", *map(str, paths)], steps=steps, reuse=reuse)
 
 
-def supervised(run: Path, folder: Path, *, steps: int, weights: Path, reuse: bool) -> float:
+def supervised(run: Path, folder: Path, *, steps: int, learning_rate: float, weights: Path, reuse: bool) -> float:
     """The ceiling: ``hsm_train --dataset folder`` from the shipped weights with the adapt run's
-    batch, crops, range and frozen batch norm (:func:`trained`)."""
+    batch, crops, range and frozen batch norm, at ``learning_rate`` (:func:`trained`)."""
     return trained(run, weights, ["--dataset", str(folder), "--init-weights", str(DEFAULT_WEIGHTS),
                                   "--batch-size", "2", "--crop", "640x384", "--search-ranges", str(RANGE),
-                                  "--learning-rate", str(SUPERVISED_LEARNING_RATE), "--batch-norm", "frozen",
+                                  "--learning-rate", str(learning_rate), "--batch-norm", "frozen",
                                   "--validation-split", "0"], steps=steps, reuse=reuse)
 
 
@@ -171,6 +171,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=200, help="adapt steps per stage (default 200)")
     parser.add_argument("--frames", type=int, default=16, help="frames of the shifted drive, half adapted on")
+    parser.add_argument("--ceiling-learning-rate", type=float, default=CEILING_LEARNING_RATE,
+                        help=f"the supervised ceiling's learning rate (default {CEILING_LEARNING_RATE:g})")
     parser.add_argument("--real", type=Path, default=REPO.parent / "shared" / "real")
     parser.add_argument("--work", type=Path, default=REPO / "out" / "adaptation")
     parser.add_argument("--out", type=Path, default=REPO / "benchmarks" / "results" / "adaptation.md")
@@ -178,16 +180,18 @@ def main() -> int:
                         help="score the adapted weights already in --work (of --steps steps) instead of adapting again")
     args = parser.parse_args()
     real = [args.real / name for name in ("eth3d", "middlebury")]
-    if args.steps < 1 or args.frames < 4 or not all(folder.is_dir() for folder in real):
-        parser.error(f"need --steps >= 1, --frames >= 4 and --real holding eth3d/ and middlebury/, got {args.steps}, "
-                     f"{args.frames}, {args.real}")
+    if args.steps < 1 or args.frames < 4 or not args.ceiling_learning_rate > 0 or not all(folder.is_dir() for folder in real):
+        parser.error(f"need --steps >= 1, --frames >= 4, --ceiling-learning-rate > 0 and --real holding eth3d/ "
+                     f"and middlebury/, got {args.steps}, {args.frames}, {args.ceiling_learning_rate}, {args.real}")
     adapt_folder, test_folder, unshifted = shifted_sets(args.work, frames=args.frames)
-    shift_weights, real_weights, ceiling = (args.work / f"{name}.pt" for name in ("shift", "real", "shift_supervised"))
+    shift_weights, real_weights = args.work / "shift.pt", args.work / "real.pt"
+    ceiling = args.work / f"shift_supervised_lr{args.ceiling_learning_rate:g}.pt"
     step_s = {"shift": adapt(args.work / "run_shift", [adapt_folder], steps=args.steps, weights=shift_weights,
                              reuse=args.reuse),
               "real": adapt(args.work / "run_real", real, steps=args.steps, weights=real_weights, reuse=args.reuse)}
-    step_s["ceiling"] = supervised(args.work / "run_shift_supervised", args.work / "shift_labelled",
-                                   steps=args.steps, weights=ceiling, reuse=args.reuse)
+    step_s["ceiling"] = supervised(args.work / ceiling.stem.replace("shift", "run_shift"), args.work / "shift_labelled",
+                                   steps=args.steps, learning_rate=args.ceiling_learning_rate, weights=ceiling,
+                                   reuse=args.reuse)
     yardstick = [motorcycle()]
     shifted = list(open_dataset(test_folder).frames())
     rows = [*table_rows("synthetic shift, held-out half", shifted, benchmark="generic", metrics=("bad4",),
@@ -216,7 +220,7 @@ def main() -> int:
              f"{RANGE} px, every pixel with ground truth, %; one seed.", "",
              "| set | stage | metric | shipped | adapted | supervised ceiling |", "|---|---|---|---|---|---|", *rows,
              "", f"Supervised ceiling: the same {args.steps} steps, batch, crops, range and frozen batch norm with "
-             f"the adapted half's own ground truth (`hsm_train --dataset`, lr {SUPERVISED_LEARNING_RATE:g}; "
+             f"the adapted half's own ground truth (`hsm_train --dataset`, lr {args.ceiling_learning_rate:g}; "
              f"{step_s['ceiling']:.1f} s a step).", "",
              "What the photometric loss witnesses on the shipped weights' stage-3 answer: where that answer is "
              "more than 4 px off (and both it and the truth are counted by the loss), the share of pixels whose "
