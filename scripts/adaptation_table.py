@@ -167,6 +167,34 @@ def table_rows(label: str, frames: list[Frame], *, benchmark: str, metrics: tupl
             for stage in ("stage 1", "stage 2", "stage 3") for metric in metrics]
 
 
+def report(args: argparse.Namespace, *, step_s: dict[str, float], rows: list[str], witness: list[str]) -> list[str]:
+    """The Markdown lines of the results: the command and machine, the before/after table, the
+    supervised ceiling's recipe and the photometric witness."""
+    machine = machine_report()
+    ceiling_option = ("" if args.ceiling_learning_rate == CEILING_LEARNING_RATE
+                      else f" --ceiling-learning-rate {args.ceiling_learning_rate:g}")
+    return ["# Self-supervised adaptation (hsm_train --adapt) before and after", "",
+            f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}{ceiling_option}` on "
+            f"{machine['processor']}, {machine['cpus']} CPUs, flags {' '.join(machine['cpu_flags']) or 'none notable'}, "
+            f"{machine['platform']}. {args.steps} steps of `hsm_train --adapt` from the shipped weights per run with "
+            f"its defaults (batch 2, 640x384 crops, {RANGE} px, lr 1e-5, batch norm frozen, exposure-matched SSIM + "
+            f"L1 with automask and occlusion mask, smoothness 1e-3, distillation 1 below 0.25 nats); "
+            f"{step_s['shift']:.1f} s a step in the shift run ({args.steps * step_s['shift'] / 60:.0f} min), "
+            f"{step_s['real']:.1f} s in the real run ({args.steps * step_s['real'] / 60:.0f} min). Scores at "
+            f"{RANGE} px, every pixel with ground truth, %; one seed.", "",
+            "| set | stage | metric | shipped | adapted | supervised ceiling |", "|---|---|---|---|---|---|", *rows,
+            "", f"Supervised ceiling: the same {args.steps} steps, batch, crops, range and frozen batch norm with "
+            f"the adapted half's own ground truth (`hsm_train --dataset`, lr {args.ceiling_learning_rate:g}; "
+            f"{step_s['ceiling']:.1f} s a step).", "",
+            "What the photometric loss witnesses on the shipped weights' stage-3 answer: where that answer is "
+            "more than 4 px off (and both it and the truth are counted by the loss), the share of pixels whose "
+            "truth has the lower SSIM + L1 error; and stage-3 bad-4 of a free disparity map started from the "
+            f"shipped answer before and after {FREE_MAP_STEPS} Adam steps (rate {FREE_MAP_RATE} px) on the "
+            "adapt loss's photometric and smoothness terms.", "",
+            "| set | truth explains the views better, % of wrong pixels | bad-4 shipped | bad-4 at the loss's "
+            "optimum |", "|---|---|---|---|", *witness]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=200, help="adapt steps per stage (default 200)")
@@ -208,27 +236,7 @@ def main() -> int:
     witness = [f"| {label} | {lower:.1f} | {before:.2f} | {after:.2f} |" for label, (lower, before, after) in
                (("synthetic shift, held-out half", photometric_witness(shifted)),
                 ("same half without the camera look", photometric_witness(unshifted)))]
-    machine = machine_report()
-    lines = ["# Self-supervised adaptation (hsm_train --adapt) before and after", "",
-             f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}` on "
-             f"{machine['processor']}, {machine['cpus']} CPUs, flags {' '.join(machine['cpu_flags']) or 'none notable'}, "
-             f"{machine['platform']}. {args.steps} steps of `hsm_train --adapt` from the shipped weights per run with "
-             f"its defaults (batch 2, 640x384 crops, {RANGE} px, lr 1e-5, batch norm frozen, exposure-matched SSIM + "
-             f"L1 with automask and occlusion mask, smoothness 1e-3, distillation 1 below 0.25 nats); "
-             f"{step_s['shift']:.1f} s a step in the shift run ({args.steps * step_s['shift'] / 60:.0f} min), "
-             f"{step_s['real']:.1f} s in the real run ({args.steps * step_s['real'] / 60:.0f} min). Scores at "
-             f"{RANGE} px, every pixel with ground truth, %; one seed.", "",
-             "| set | stage | metric | shipped | adapted | supervised ceiling |", "|---|---|---|---|---|---|", *rows,
-             "", f"Supervised ceiling: the same {args.steps} steps, batch, crops, range and frozen batch norm with "
-             f"the adapted half's own ground truth (`hsm_train --dataset`, lr {args.ceiling_learning_rate:g}; "
-             f"{step_s['ceiling']:.1f} s a step).", "",
-             "What the photometric loss witnesses on the shipped weights' stage-3 answer: where that answer is "
-             "more than 4 px off (and both it and the truth are counted by the loss), the share of pixels whose "
-             "truth has the lower SSIM + L1 error; and stage-3 bad-4 of a free disparity map started from the "
-             f"shipped answer before and after {FREE_MAP_STEPS} Adam steps (rate {FREE_MAP_RATE} px) on the "
-             "adapt loss's photometric and smoothness terms.", "",
-             "| set | truth explains the views better, % of wrong pixels | bad-4 shipped | bad-4 at the loss's "
-             "optimum |", "|---|---|---|---|", *witness]
+    lines = report(args, step_s=step_s, rows=rows, witness=witness)
     args.out.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
