@@ -40,7 +40,7 @@ def choose_backend(backend: str, *, exported: str | os.PathLike[str] | None, dev
     if backend not in MATCHER_BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(MATCHER_BACKENDS)}, got {backend!r}")
     if backend == AUTO_BACKEND:
-        backend = resolve_backend(backend, exported=exported is not None, device=device, precision=precision)
+        backend = backend_to_run(backend, exported=exported is not None, device=device, precision=precision)
         exported = exported if backend in EXPORTED_BACKENDS else None
     if (backend in EXPORTED_BACKENDS) != (exported is not None):
         raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
@@ -57,19 +57,24 @@ def installed(module: str) -> bool:
     return importlib.util.find_spec(module) is not None
 
 
-def resolve_backend(backend: str, *, exported: bool, device: str | torch.device, precision: str) -> str:
-    """``backend`` itself, unless it is ``auto``; what ``backend: auto`` runs, by the measurements of docs/performance.md: with ``exported``
-    stages, "tensorrt" on CUDA where ONNX Runtime has its TensorRT provider, and on the CPU
-    "openvino" where it is installed and the network would run in fp32 (faster than the fast
-    backend at every stage; ONNX Runtime is slower, so it is never the pick where torch runs);
-    "fast" otherwise (``precision`` as :func:`~hsm_ros.precision.resolve_precision` resolves it on
-    ``device``: on CPUs with native bf16 the fast backend runs bf16, which OpenVINO's fp32 graphs
-    were not measured against). Without torch, exported stages run in OpenVINO where it is
-    installed, else in ONNX Runtime."""
+def backend_to_run(backend: str, *, exported: bool, device: str | torch.device, precision: str) -> str:
+    """``backend`` itself, unless it is ``auto``: then :func:`resolve_backend` for ``device``'s
+    type at ``precision`` as :func:`~hsm_ros.precision.resolve_precision` resolves it there."""
     if backend != AUTO_BACKEND:
         return backend
     device_type = str(device).partition(":")[0]
-    precision = resolve_precision(precision, device_type)
+    return resolve_backend(exported=exported, device_type=device_type,
+                           precision=resolve_precision(precision, device_type))
+
+
+def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:
+    """What ``backend: auto`` runs, by the measurements of docs/performance.md: with ``exported``
+    stages, "tensorrt" on CUDA where ONNX Runtime has its TensorRT provider, and on the CPU
+    "openvino" where it is installed and the network would run in fp32 (faster than the fast
+    backend at every stage; ONNX Runtime is slower, so it is never the pick where torch runs);
+    "fast" otherwise (``precision``, resolved: on CPUs with native bf16 the fast backend runs bf16,
+    which OpenVINO's fp32 graphs were not measured against). Without torch, exported stages run
+    in OpenVINO where it is installed, else in ONNX Runtime."""
     if exported and device_type == "cuda" and has_tensorrt():
         return "tensorrt"
     torch_runs = installed("torch")

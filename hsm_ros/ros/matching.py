@@ -12,7 +12,7 @@ from typing import Protocol
 import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
-from ..backends import installed, resolve_backend
+from ..backends import backend_to_run, installed
 from ..checkpoint import Weights
 from ..choices import EXPORTED_BACKENDS, EXPORTED_READERS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
@@ -80,8 +80,8 @@ def import_backend(settings: NodeSettings) -> None:
     """Import torch's network modules now where ``settings``' backend runs torch, so that the
     calling thread (the main one, where Ctrl-C interrupts an import; the worker's cannot be) pays
     for them, not the worker that builds the matcher. Nothing for the exported backends."""
-    backend = resolve_backend(settings.backend, exported=bool(settings.exported), device=settings.device,
-                              precision=settings.precision)
+    backend = backend_to_run(settings.backend, exported=bool(settings.exported), device=settings.device,
+                             precision=settings.precision)
     if backend not in EXPORTED_BACKENDS and installed("torch"):
         importlib.import_module("hsm_ros.model.inference")
 
