@@ -39,7 +39,7 @@ from hsm_ros.matcher import StereoMatcher
 from hsm_ros.precision import machine_report
 from hsm_ros.training.augment import sensor_effects
 from hsm_ros.training.config import Augmentation
-from hsm_ros.training.photometric import SelfSupervisedLoss, photometric_loss, smoothness_loss
+from hsm_ros.training.photometric import SelfSupervisedLoss, photometric_loss, smoothness_loss, unit_view
 
 REPO = Path(__file__).resolve().parents[1]
 RANGE = 256
@@ -113,11 +113,6 @@ def supervised(run: Path, folder: Path, *, steps: int, learning_rate: float, wei
                                   "--batch-size", "2", "--crop", "640x384", "--search-ranges", str(RANGE),
                                   "--learning-rate", str(learning_rate), "--batch-norm", "frozen",
                                   "--validation-split", "0"], steps=steps, reuse=reuse)
-
-
-def unit_view(image: np.ndarray) -> torch.Tensor:
-    """uint8 RGB ``(H, W, 3)`` -> ``(1, 3, H, W)`` float in [0, 1]."""
-    return torch.from_numpy(image.copy()).permute(2, 0, 1)[None].float() / 255  # a copy: frames are read-only
 
 
 def photometric_witness(frames: list[Frame]) -> tuple[float, float, float]:

@@ -23,6 +23,7 @@ from hsm_ros.training.photometric import (
     photometric_loss,
     smoothness_loss,
     teacher_answer,
+    unit_view,
     visible_in_right,
     warp_right_to_left,
 )
@@ -30,14 +31,9 @@ from hsm_ros.training.photometric import (
 HEIGHT, WIDTH, SHIFT = 24, 48, 6
 
 
-def _tensor(image: np.ndarray) -> torch.Tensor:
-    """uint8 RGB (H, W, 3) -> (1, 3, H, W) in [0, 1]."""
-    return torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255
-
-
 def _shifted_pair() -> tuple[torch.Tensor, torch.Tensor]:
     left, right = textured_pair(HEIGHT, WIDTH, shift=SHIFT, seed=3)
-    return _tensor(left), _tensor(right)
+    return unit_view(left), unit_view(right)
 
 
 def _constant(value: float) -> torch.Tensor:
@@ -45,6 +41,15 @@ def _constant(value: float) -> torch.Tensor:
 
 
 # Warping and the photometric term -------------------------------------------------------------------
+
+def test_a_uint8_view_becomes_channels_first_in_unit_range_even_when_read_only():
+    image = np.array([[[0, 128, 255], [255, 0, 51]]], dtype=np.uint8)  # (1, 2, 3): one row, two pixels
+    image.flags.writeable = False
+    view = unit_view(image)
+    assert view.shape == (1, 3, 1, 2) and view.dtype == torch.float32
+    assert view[0, :, 0, 0].tolist() == pytest.approx([0, 128 / 255, 1])
+    assert view[0, :, 0, 1].tolist() == pytest.approx([1, 0, 0.2])
+
 
 def test_warp_samples_right_at_x_minus_d_and_marks_samples_outside():
     left, right = _shifted_pair()
@@ -90,7 +95,7 @@ def _occluding_scene() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.
     disparity, right_disparity = _constant(background), _constant(background)
     disparity[..., start:stop] = foreground
     right_disparity[..., start - foreground:stop - foreground] = foreground
-    return _tensor(left), _tensor(right), disparity, right_disparity, slice(start - (foreground - background), start)
+    return unit_view(left), unit_view(right), disparity, right_disparity, slice(start - (foreground - background), start)
 
 
 def test_occluded_band_is_out_of_the_mask_and_its_warp_error_carries_no_gradient():
@@ -189,7 +194,7 @@ def test_distillation_steps_pin_the_student_to_the_teachers_confident_answer():
 def test_a_student_equal_to_its_teacher_is_at_zero_distillation_at_every_scale():
     torch.manual_seed(0)
     network = HSMNet().eval()
-    left, right = (_tensor(view) for view in textured_pair(128, 128, shift=10, seed=2))
+    left, right = (unit_view(view) for view in textured_pair(128, 128, shift=10, seed=2))
     teacher = teacher_answer(network, left, right, max_disparity=128)
     assert len(teacher.disparities) == len(SCALE_WEIGHTS)
     predictions = network(left, right, max_disparity=128)
@@ -203,7 +208,7 @@ def test_a_student_equal_to_its_teacher_is_at_zero_distillation_at_every_scale()
 def test_loss_on_the_network_outputs_backpropagates_with_every_term():
     torch.manual_seed(0)
     network, teacher_network = HSMNet().eval(), HSMNet().eval()  # two draws of the weights
-    left, right = (_tensor(view) for view in textured_pair(128, 128, shift=10, seed=2))
+    left, right = (unit_view(view) for view in textured_pair(128, 128, shift=10, seed=2))
     teacher = teacher_answer(teacher_network, left, right, max_disparity=128)
     assert all(disparity.shape == teacher.entropy.shape == (1, 128, 128) for disparity in teacher.disparities)
     predictions = network(left, right, max_disparity=128)

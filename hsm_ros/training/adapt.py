@@ -21,7 +21,7 @@ from ..matcher import StereoMatcher
 from ..model import HSMNet
 from .config import AdaptConfig
 from .data import PairPool, StereoPool, load_pair
-from .photometric import photometric_loss, teacher_answer, to_unit_range
+from .photometric import photometric_loss, teacher_answer, to_unit_range, unit_view
 from .sources import pair_sources, validation_sets
 from .train import PHOTOMETRIC_VALIDATION, Trainer
 
@@ -43,7 +43,7 @@ def photometric_score(network: HSMNet, pairs: list[Pair], *, search_range: int, 
         *_, final = matcher.stages(pair.left, pair.right, channel_order="rgb")
         disparity = torch.from_numpy(final.disparity)[None]
         finite = torch.isfinite(disparity)
-        left, right = (torch.from_numpy(view).permute(2, 0, 1)[None].float() / 255 for view in (pair.left, pair.right))
+        left, right = unit_view(pair.left), unit_view(pair.right)
         scored = photometric_loss(left, right, torch.where(finite, disparity, 0.0), automask=False)
         counted = scored.mask & finite[:, None]
         errors.append(float(scored.error[counted].mean()) if counted.any() else 1.0)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch.nn import functional as F
 
@@ -33,6 +34,12 @@ SSIM_WEIGHT = 0.85
 SSIM_WINDOW = 3
 #: Monodepth2's guard when dividing a disparity map by its mean.
 MEAN_EPSILON = 1e-7
+
+
+def unit_view(image: np.ndarray) -> torch.Tensor:
+    """A uint8 RGB view ``(H, W, 3)`` -> ``(1, 3, H, W)`` float in [0, 1] (a copy: read-only
+    arrays, as datasets give them, are fine)."""
+    return torch.tensor(image).permute(2, 0, 1)[None].float() / 255
 
 
 def to_unit_range(images: torch.Tensor, normalisation: Normalisation) -> torch.Tensor:
