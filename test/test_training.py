@@ -635,3 +635,49 @@ def test_hsm_train_without_options_trains_with_the_library_defaults(tmp_path, mo
     monkeypatch.setattr(training, "train", lambda config: started.append(config) or tmp_path / "last.pt")
     assert main(["--out", str(tmp_path / "run"), "--dataset", str(tmp_path / "own")]) == 0
     assert started == [TrainConfig(out=tmp_path / "run", datasets=(str(tmp_path / "own"),))]
+
+
+def test_a_resized_frame_scales_views_ground_truth_masks_and_hints_together():
+    """Bug caught: the disparity values kept at their old size (``resample_ground_truth`` without
+    the factor): an enlarged Middlebury pair would teach half its disparities."""
+    from hsm_ros.datasets import Frame
+    from hsm_ros.training.augment import resize_frame
+
+    rng = np.random.default_rng(0)
+    truth = np.full((30, 40), 5.0, np.float32)
+    truth[:, :10] = np.nan
+    mask = np.zeros((30, 40), bool)
+    mask[15:] = True
+    frame = Frame(name="f", left=rng.integers(0, 255, (30, 40, 3), dtype=np.uint8),
+                  right=rng.integers(0, 255, (30, 40, 3), dtype=np.uint8), ground_truth=truth, nonoccluded=mask,
+                  max_disparity=64.0, focal_length=100.0, baseline=0.5)
+    enlarged = resize_frame(frame, 2.0)
+    assert enlarged.left.shape == enlarged.right.shape == (60, 80, 3) and enlarged.left.dtype == np.uint8
+    assert np.isnan(enlarged.ground_truth[:, :20]).all()
+    np.testing.assert_allclose(enlarged.ground_truth[:, 20:], 10.0)
+    assert enlarged.nonoccluded is not None and enlarged.nonoccluded[30:].all() and not enlarged.nonoccluded[:30].any()
+    assert (enlarged.max_disparity, enlarged.focal_length, enlarged.baseline) == (128.0, 200.0, 0.5)
+    assert resize_frame(frame, 1.0) is frame
+    with pytest.raises(ValueError, match="-1"):
+        resize_frame(frame, -1.0)
+
+
+def test_a_dataset_is_stored_at_its_resize_factor_and_a_store_at_another_factor_is_not_reused(tmp_path):
+    """Bug caught: the store of an earlier run at factor 1 reused for factor 2 (the store's source
+    label without the factor): the run would train on the frames at the wrong size."""
+    from hsm_ros.datasets.write import write_kitti
+    from hsm_ros.training.sources import dataset_sources
+
+    frame, = _synthetic_frames(1, width=192, height=120)
+    write_kitti([frame], tmp_path / "kitti", keep=1.0, seed=3)
+    sizes = []
+    for factor in (1.0, 2.0):
+        source, = dataset_sources((str(tmp_path / "kitti"),), (1.0,), out=tmp_path / "run", validation_split=0,
+                                  seed=0, min_known_fraction=0.0, resizes=(factor,), progress=False)
+        sizes.append(np.load(source.paths[0])["disparity"].shape)
+        assert source.describe()["resize"] == factor
+    assert sizes == [(120, 192), (240, 384)]
+    with pytest.raises(ValueError, match=r"resize factor .* per dataset, got \[1.0, 2.0\] for 1 datasets"):
+        TrainConfig(out=tmp_path / "bad", datasets=(str(tmp_path / "kitti"),), dataset_resizes=(1.0, 2.0))
+    with pytest.raises(ValueError, match=r"got \[9.0\]"):
+        TrainConfig(out=tmp_path / "bad", datasets=(str(tmp_path / "kitti"),), dataset_resizes=(9.0,))

@@ -27,6 +27,10 @@ def build_parser(defaults: type[TrainConfig] = TrainConfig) -> argparse.Argument
     parser.add_argument("--dataset-weight", type=float, nargs="+", default=[], metavar="W",
                         help="sampling weight of each --dataset, in their order (default 1 each); a source's share of "
                              "every epoch is its weight over the sum of all weights")
+    parser.add_argument("--dataset-resize", type=float, nargs="+", default=[], metavar="F",
+                        help="resize each --dataset's frames by this factor once, before augmentation, in their "
+                             "order (default 1 each; the ground truth scaled with them): a small set brought to the "
+                             "resolution it should serve, as the paper enlarges its low-resolution sets")
     parser.add_argument("--pool-weight", type=float, default=defaults.pool_weight, metavar="W",
                         help="sampling weight of the synthetic pool beside --dataset "
                              f"(default {defaults.pool_weight:g})")
@@ -190,7 +194,8 @@ def export(args: argparse.Namespace) -> int:
                 raise ValueError(misfit)
             # The run's own training frames (stored in RUN, the same split): held-out frames stay out.
             sources = dataset_sources(tuple(args.dataset), (1.0,) * len(args.dataset), out=args.out,
-                                      validation_split=args.validation_split, seed=args.seed, min_known_fraction=0.0)
+                                      validation_split=args.validation_split, seed=args.seed, min_known_fraction=0.0,
+                                      resizes=tuple(args.dataset_resize))
         except (argparse.ArgumentTypeError, ValueError) as error:
             return _error(str(error))
         paths += [path for source in sources for path in source.paths]
@@ -230,6 +235,7 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
     config_type, adapt_options = (AdaptConfig, adaptation_options(args)) if args.adapt else (TrainConfig, {})
     return config_type(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
                        datasets=tuple(args.dataset), dataset_weights=tuple(args.dataset_weight),
+                       dataset_resizes=tuple(args.dataset_resize),
                        pool_weight=args.pool_weight, validation_split=args.validation_split,
                        validation_datasets=tuple(args.validation_dataset),
                        validation_frames=args.validation_frames, min_known_fraction=args.min_known_fraction,

@@ -10,12 +10,14 @@ truth is only changed by the symmetric scaling and cropping.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
 import numpy as np
 
 from ..checkpoint import IMAGENET
+from ..datasets import Frame
 from .config import Augmentation
 
 
@@ -157,6 +159,30 @@ def resample_ground_truth(disparity: np.ndarray, size: tuple[int, int]) -> np.nd
     sources = nearest_known(np.isfinite(disparity), size)
     values = disparity.ravel()[np.maximum(sources, 0)] * np.float32(size[0] / disparity.shape[1])
     return np.where(sources >= 0, values, np.float32(np.nan)).astype(np.float32)
+
+
+def resize_frame(frame: Frame, factor: float) -> Frame:
+    """``frame`` at ``factor`` times its size (both axes), once, before any augmentation: the views
+    resampled (cubic when enlarging, area when shrinking), the ground truth by
+    :func:`resample_ground_truth` (values times the factor, nothing interpolated), masks by their
+    nearest pixel, the focal length and the search-range hint times the factor (the baseline
+    stays). The paper enlarges its low-resolution sets (scales 0.9-4.8, Yang et al. 2019, Sec. 4);
+    this brings a small dataset (Middlebury 2014 at quarter size) to the resolution of the images
+    it should serve (half size) while the scaling augmentation still draws around it."""
+    if not (math.isfinite(factor) and factor > 0):
+        raise ValueError(f"{frame.name}: the resize factor must be positive, got {factor}")
+    if math.isclose(factor, 1.0):
+        return frame
+    height, width = frame.ground_truth.shape
+    size = (max(1, round(width * factor)), max(1, round(height * factor)))
+    interpolation = cv2.INTER_CUBIC if factor > 1 else cv2.INTER_AREA
+    left, right = (cv2.resize(view, size, interpolation=interpolation) for view in (frame.left, frame.right))
+    masks = {name: cv2.resize(mask.astype(np.uint8), size, interpolation=cv2.INTER_NEAREST).astype(bool)
+             for name in ("nonoccluded", "foreground") if (mask := getattr(frame, name)) is not None}
+    scaled = {name: value * factor for name in ("max_disparity", "focal_length")
+              if (value := getattr(frame, name)) is not None}
+    return dataclasses.replace(frame, left=left, right=right,
+                               ground_truth=resample_ground_truth(frame.ground_truth, size), **masks, **scaled)
 
 
 def pad_to_crop(left: np.ndarray, right: np.ndarray, disparity: np.ndarray, *, crop: tuple[int, int]

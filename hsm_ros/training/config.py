@@ -20,6 +20,9 @@ if TYPE_CHECKING:
 PRECISIONS = ("auto", "fp32", "bf16")
 #: What batch normalisation does while training (see :attr:`TrainConfig.batch_norm`).
 BATCH_NORM_MODES = ("train", "frozen")
+#: The resize factors a dataset may be stored at (see :attr:`TrainConfig.dataset_resizes`); the
+#: paper enlarges low-resolution sets by up to 4.8.
+MIN_RESIZE, MAX_RESIZE = 0.25, 4.8
 #: One training crop, ``(height, width)`` pixels.
 Crop = tuple[int, int]
 
@@ -76,6 +79,10 @@ class TrainConfig:
     #: of every epoch is its weight over the sum (see :class:`~hsm_ros.training.data.SourceSampler`).
     dataset_weights: tuple[float, ...] = ()
     pool_weight: float = 1.0
+    #: Factor each dataset's frames are resized by once, before augmentation (same order; empty =
+    #: 1 each; see :func:`~hsm_ros.training.augment.resize_frame`): a small set brought to the
+    #: resolution it should serve.
+    dataset_resizes: tuple[float, ...] = ()
     #: Share of each dataset's frames held out for validation (0 = none), drawn by ``seed``.
     validation_split: float = 0.0
     #: Datasets to validate on only (at most ``validation_frames`` frames of each).
@@ -164,6 +171,12 @@ class TrainConfig:
         weights = (*self.dataset_weights, self.pool_weight)
         if not all(math.isfinite(weight) and weight > 0 for weight in weights):
             raise ValueError(f"dataset and pool weights must be positive, got {list(weights)}")
+        if not self.dataset_resizes:
+            self.dataset_resizes = (1.0,) * len(self.datasets)
+        if len(self.dataset_resizes) != len(self.datasets) or not all(
+                math.isfinite(factor) and MIN_RESIZE <= factor <= MAX_RESIZE for factor in self.dataset_resizes):
+            raise ValueError(f"need one resize factor in [{MIN_RESIZE:g}, {MAX_RESIZE:g}] per dataset, got "
+                             f"{list(self.dataset_resizes)} for {len(self.datasets)} datasets {list(self.datasets)}")
         if not 0 <= self.validation_split < 1:
             raise ValueError(f"validation_split must be in [0, 1), got {self.validation_split}")
         if self.validation_split and not self.datasets:

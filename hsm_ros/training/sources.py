@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets import Benchmark, DatasetError, Motorcycle, open_dataset, unlabeled_pairs
+from .augment import resize_frame
 from .data import load_frame, save_pair, store_frames
 from .validation import ValidationSet
 
@@ -32,10 +33,12 @@ class Source:
     weight: float
     paths: tuple[Path, ...]
     held_out: tuple[Path, ...] = ()
+    #: The factor the frames were resized by when stored (see :func:`~hsm_ros.training.augment.resize_frame`).
+    resize: float = 1.0
 
     def describe(self) -> dict[str, object]:
         return {"label": self.label, "format": self.format, "benchmark": self.benchmark, "weight": self.weight,
-                "frames": len(self.paths), "held_out": len(self.held_out)}
+                "frames": len(self.paths), "held_out": len(self.held_out), "resize": self.resize}
 
 
 def check_dataset_path(path: str | os.PathLike[str], *, option: str) -> None:
@@ -71,19 +74,24 @@ def check_known(paths: list[Path], *, min_known_fraction: float, label: str) -> 
 
 
 def dataset_sources(datasets: tuple[str, ...], weights: tuple[float, ...], *, out: Path, validation_split: float,
-                    seed: int, min_known_fraction: float, progress: bool = True) -> list[Source]:
-    """One :class:`Source` per dataset path, its frames stored under ``out/frames/NN`` (reused
-    when a run resumes), ``validation_split`` of them held out."""
+                    seed: int, min_known_fraction: float, resizes: tuple[float, ...] = (),
+                    progress: bool = True) -> list[Source]:
+    """One :class:`Source` per dataset path, its frames resized by its factor in ``resizes``
+    (empty = 1 each; :func:`~hsm_ros.training.augment.resize_frame`) and stored under
+    ``out/frames/NN`` (reused when a run resumes with the same factor), ``validation_split`` of
+    them held out (held-out frames are resized alike)."""
     sources = []
-    for number, (path, weight) in enumerate(zip(datasets, weights)):
+    for number, (path, weight, factor) in enumerate(zip(datasets, weights, resizes or (1.0,) * len(datasets))):
         dataset = open_dataset(path)
-        stored = store_frames(dataset.frames(), out / FRAMES / f"{number:02d}", source=str(path), progress=progress)
+        frames = (resize_frame(frame, factor) for frame in dataset.frames())
+        label = str(path) if factor == 1 else f"{path}, resized by {factor:g}"
+        stored = store_frames(frames, out / FRAMES / f"{number:02d}", source=label, progress=progress)
         training, held_out = (list(range(len(stored))), []) if validation_split == 0 else split_frames(
             len(stored), fraction=validation_split, seed=seed, label=path)
         paths = [stored[n] for n in training]
         check_known(paths, min_known_fraction=min_known_fraction, label=path)
         sources.append(Source(label=path, format=dataset.format, benchmark=dataset.benchmark, weight=weight,
-                              paths=tuple(paths), held_out=tuple(stored[n] for n in held_out)))
+                              paths=tuple(paths), held_out=tuple(stored[n] for n in held_out), resize=factor))
     return sources
 
 

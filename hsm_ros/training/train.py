@@ -262,6 +262,7 @@ class Trainer:
         self.sources = dataset_sources(config.datasets, config.dataset_weights, out=config.out,
                                        validation_split=config.validation_split, seed=config.seed,
                                        min_known_fraction=config.min_known_fraction,
+                                       resizes=config.dataset_resizes,
                                        progress=self.progress and self.rank == 0)
         if config.train_pool is not None:
             pool = pool_source(config.train_pool, weight=config.pool_weight)
