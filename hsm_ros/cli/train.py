@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ..choices import DEFAULT_MAX_DISPARITY
+from ..datasets.textures import TextureError, TextureLibrary
 from ..training.config import PRECISIONS, AdaptConfig, Augmentation, TrainConfig
 from . import parse_size
 from .signals import tool_main
@@ -73,6 +74,9 @@ def build_parser(defaults: type[TrainConfig] = TrainConfig) -> argparse.Argument
     parser.add_argument("--render-mesh-share", type=float, default=0.5, metavar="F",
                         help="with --render: the share of scenes from the mesh world (solids, shading, shadows, "
                              "highlights; needs embreex), the rest planar (default 0.5)")
+    parser.add_argument("--textures", type=Path, metavar="DIR",
+                        help="with --render: the scenes' photographs also come from this texture library (built by "
+                             "python scripts/texture_library.py --out DIR); default: scikit-image's 16 alone")
     parser.add_argument("--iterations", type=int, default=defaults.iterations)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size, help="per process")
     crops = [f"{width}x{height}" for height, width in defaults.crops]
@@ -279,17 +283,19 @@ def adaptation_options(args: argparse.Namespace) -> dict[str, Any]:
             "max_entropy": args.max_entropy}
 
 
-def render(args: argparse.Namespace) -> None:
-    """``--render``: the 16 validation scenes and ``--render`` training scenes of ``--pool``, where missing."""
+def render(args: argparse.Namespace, textures: TextureLibrary | None) -> None:
+    """``--render``: the 16 validation scenes and ``--render`` training scenes of ``--pool``, where
+    missing, the training scenes wearing ``textures`` too."""
     from ..training.data import render_pool
 
     train_pool, validation_pool = _pool_folders(args.pool)
     width, height = parse_size(args.render_size)
     render_max = args.render_max_disparity or max(args.search_ranges)
+    # The validation scenes keep scikit-image's photographs: pools with and without a library validate alike.
     render_pool(validation_pool, count=16, width=width, height=height, max_disparity=render_max, seed=1000,
                 mesh_share=args.render_mesh_share)
     render_pool(train_pool, count=args.render, width=width, height=height, max_disparity=render_max,
-                seed=args.seed, mesh_share=args.render_mesh_share)
+                seed=args.seed, mesh_share=args.render_mesh_share, textures=textures)
 
 
 def pool_error(config: TrainConfig) -> tuple[str, int] | None:
@@ -335,8 +341,16 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
     if args.render and args.pool is None:
         return _error("--render needs --pool")
-    if args.render:
-        render(args)
+    if args.textures is not None and not args.render:
+        return _error(f"--textures {args.textures} dresses the scenes --render renders; give --render N")
+    try:
+        textures = None if args.textures is None else TextureLibrary.open(args.textures)
+        if args.render:
+            render(args, textures)
+    except TextureError as error:
+        return _error(str(error))
+    except ValueError as error:  # a pool rendered with other textures
+        return _error(str(error), 1)
     if (problem := pool_error(config)) is not None:
         return _error(*problem)
     try:

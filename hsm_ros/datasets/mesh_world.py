@@ -25,7 +25,8 @@ import numpy as np
 import trimesh
 
 from .frame import Frame
-from .synthetic import OBJECT_TEXTURES, ROAD_TEXTURE, SKY_DEPTH_M, VERGE_TEXTURE, WALL_TEXTURE, sample_texture
+from .synthetic import SKY_DEPTH_M, sample_texture
+from .textures import ROAD_TEXTURE, VERGE_TEXTURE, WALL_TEXTURE, object_textures
 
 #: Material patterns: a photograph, one flat colour (textureless), stripes and a checkerboard (repetitive).
 PATTERNS = ("photo", "flat", "stripes", "checker")
@@ -261,7 +262,7 @@ def random_material(rng: np.random.Generator, *, scale_m: float) -> Material:
                       p=[0.42, 0.18, 0.1, 0.06, 0.06, 0.1, 0.08])
     texel_m = scale_m * float(np.exp(rng.uniform(np.log(0.002), np.log(0.02))))
     tint = tuple(rng.uniform(0.6, 1.25, 3))
-    texture = str(rng.choice(OBJECT_TEXTURES + (WALL_TEXTURE, ROAD_TEXTURE, VERGE_TEXTURE)))
+    texture = str(rng.choice(object_textures(with_surfaces=True)))
     if kind == "matte":
         return Material(texture=texture, texel_m=texel_m, tint=tint)
     if kind == "shiny":
@@ -439,7 +440,7 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
             storey = rng.uniform(5, 20)
             x = side * (12.0 + depth_m / 2 + rng.uniform(0, 3))
             bodies.append(Body(_flat_box((x, ground - storey / 2, z + front / 2), (depth_m, storey, front)),
-                               Material(texture=WALL_TEXTURE if rng.uniform() < 0.5 else str(rng.choice(OBJECT_TEXTURES)),
+                               Material(texture=WALL_TEXTURE if rng.uniform() < 0.5 else str(rng.choice(object_textures())),
                                         texel_m=float(rng.uniform(0.008, 0.02)), tint=tuple(rng.uniform(0.5, 1.2, 3)),
                                         specular=float(rng.choice([0.0, 0.3])))))
             windows = [_flat_box((x - side * (depth_m / 2 + 0.03), ground - level, z + along), (0.05, 1.2, 1.4))
@@ -463,7 +464,7 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
             sign.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1, 0, 0]) @
                                  trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))
             bodies.append(Body(sign.apply_translation([x, ground - height + 0.4, z - 0.12]),
-                               Material(texture=str(rng.choice(OBJECT_TEXTURES)), texel_m=0.003)))
+                               Material(texture=str(rng.choice(object_textures())), texel_m=0.003)))
     for _ in range(num_trees):
         z, x = nearest_m + (length_m - nearest_m) * rng.uniform(), rng.choice([-1, 1]) * rng.uniform(7.0, 11.0)
         height = rng.uniform(3.0, 8.0)

@@ -6,8 +6,8 @@ markings, walls of houses, verges, a far sky plane, and upright objects (rectang
 polygons) and thin poles at many depths. Each view is ray cast and composed with a z-buffer, so
 occlusions are exact, and both views sample the same texture at the same 3D point, so
 ``left(x, y) = right(x - d, y)`` wherever the point is visible in both. Textures are real
-photographs shipped with scikit-image (never its Middlebury "motorcycle" pair, our yardstick),
-sampled from a mip-map level matched to each pixel's footprint. Deterministic given a seed.
+photographs (:mod:`~hsm_ros.datasets.textures`: scikit-image's, and a texture library's where one
+is in use), sampled from a mip-map level matched to each pixel's footprint. Deterministic given a seed.
 """
 
 from __future__ import annotations
@@ -23,11 +23,8 @@ import cv2
 import numpy as np
 
 from .frame import Frame
+from .textures import ROAD_TEXTURE, VERGE_TEXTURE, WALL_TEXTURE, object_textures, texture_path
 
-#: scikit-image photographs used as textures (file names).
-OBJECT_TEXTURES = ("astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "camera.png", "coins.png",
-                   "page.png", "text.png", "moon.png", "color.png", "hubble_deep_field.jpg", "ihc.png", "horse.png")
-ROAD_TEXTURE, WALL_TEXTURE, VERGE_TEXTURE = "gravel.png", "brick.png", "grass.png"
 CAMERA_HEIGHT_M = 1.6
 SKY_DEPTH_M = 5000.0
 MIP_LEVELS = 6
@@ -127,13 +124,11 @@ def _inside(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray) -> np.nd
 
 
 @functools.cache
-def _mip_map(name: str) -> tuple[np.ndarray, ...]:
-    """A texture's mip-map pyramid, float32 RGB, finest first."""
-    import skimage
-
-    image = cv2.imread(str(Path(skimage.__file__).parent / "data" / name), cv2.IMREAD_COLOR)
+def _mip_map(path: Path) -> tuple[np.ndarray, ...]:
+    """The mip-map pyramid of the photograph at ``path``, float32 RGB, finest first."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
-        raise FileNotFoundError(f"texture {name} is missing from scikit-image's data")
+        raise FileNotFoundError(f"texture {path} is missing or not an image")
     levels: list[np.ndarray] = [cv2.cvtColor(image, cv2.COLOR_BGR2RGB).astype(np.float32)]
     for _ in range(MIP_LEVELS - 1):
         levels.append(cv2.pyrDown(levels[-1]))
@@ -152,10 +147,11 @@ def _sample(surface: Surface, plane_u: np.ndarray, plane_v: np.ndarray, footprin
 
 
 def sample_texture(name: str, tex_u: np.ndarray, tex_v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
-    """RGB float32 ``(N, 3)`` in [0, 255] of the scikit-image photograph ``name``, tiled, at texel
+    """RGB float32 ``(N, 3)`` in [0, 255] of the photograph ``name`` (a scikit-image file or a
+    texture library's, :func:`~hsm_ros.datasets.textures.texture_path`), tiled, at texel
     coordinates ``tex_u``, ``tex_v`` ``(N,)``, each from the mip-map level that matches its pixel's
     ``footprint`` (texels per pixel)."""
-    levels = _mip_map(name)
+    levels = _mip_map(texture_path(name))
     level = np.clip(np.floor(np.log2(np.maximum(footprint, 1e-6))), 0, MIP_LEVELS - 1).astype(int)
     tex_u, tex_v = tex_u.astype(np.float32), tex_v.astype(np.float32)
     colours = np.empty((tex_u.size, 3), np.float32)
@@ -225,7 +221,7 @@ def driving_scene(*, rng: np.random.Generator, nearest_m: float, length_m: float
         lift = rng.uniform(0.0, 0.8) if shape != "rectangle" else 0.0
         surfaces.append(Surface(origin=np.array([rng.uniform(-7.0, 7.0), ground - half_h - lift, z]),
                                 axis_u=axis_u, axis_v=_unit(0, 1, 0),
-                                texture=str(rng.choice(OBJECT_TEXTURES)), texel_m=rng.uniform(0.003, 0.01),
+                                texture=str(rng.choice(object_textures())), texel_m=rng.uniform(0.003, 0.01),
                                 shape=str(shape), extent=(half_w, half_h), polygon=polygon,
                                 tint=tuple(rng.uniform(0.7, 1.2, 3))))
     for _ in range(num_poles):
@@ -255,7 +251,7 @@ def layered_scene(*, rng: np.random.Generator, focal_length: float, baseline: fl
     axis_u, axis_v = slanted_axes(0.7)
     background_depth = depth_for(background_disparity)
     surfaces = [Surface(origin=np.array([0.0, 0.0, background_depth]), axis_u=axis_u, axis_v=axis_v,
-                        texture=str(rng.choice(OBJECT_TEXTURES + (WALL_TEXTURE, ROAD_TEXTURE, VERGE_TEXTURE))),
+                        texture=str(rng.choice(object_textures(with_surfaces=True))),
                         texel_m=background_depth / focal_length * rng.uniform(0.3, 1.5),
                         tint=tuple(rng.uniform(0.7, 1.2, 3)))]
     # Disparity sampling denser near the background: most pixels are far, a few very close.
@@ -273,14 +269,14 @@ def layered_scene(*, rng: np.random.Generator, focal_length: float, baseline: fl
         axis_u, axis_v = slanted_axes(0.8)
         surfaces.append(Surface(origin=np.array([rng.uniform(-0.8, 0.8) * half_view, rng.uniform(-0.6, 0.6) * half_view,
                                                  depth]),
-                                axis_u=axis_u, axis_v=axis_v, texture=str(rng.choice(OBJECT_TEXTURES)),
+                                axis_u=axis_u, axis_v=axis_v, texture=str(rng.choice(object_textures())),
                                 texel_m=depth / focal_length * rng.uniform(0.3, 1.5), shape=shape,
                                 extent=(half_w, half_h), polygon=polygon, tint=tuple(rng.uniform(0.6, 1.3, 3))))
     for _ in range(rng.integers(*num_poles, endpoint=True)):
         depth = depth_for(rng.uniform(background_disparity, 0.95 * max_disparity))
         half_view = depth * 0.5 / 0.8
         surfaces.append(Surface(origin=np.array([rng.uniform(-0.9, 0.9) * half_view, 0.0, depth]),
-                                axis_u=_unit(1, 0, 0), axis_v=_unit(0, 1, 0), texture=str(rng.choice(OBJECT_TEXTURES)),
+                                axis_u=_unit(1, 0, 0), axis_v=_unit(0, 1, 0), texture=str(rng.choice(object_textures())),
                                 texel_m=depth / focal_length * 0.5, shape="rectangle",
                                 extent=(half_view * rng.uniform(0.005, 0.03), half_view * rng.uniform(0.5, 1.2)),
                                 tint=tuple(rng.uniform(0.6, 1.3, 3))))

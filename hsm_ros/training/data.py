@@ -19,6 +19,7 @@ from tqdm import tqdm
 from ..checkpoint import IMAGENET
 from ..datasets import Frame, Pair
 from ..datasets.synthetic import driving_scene, layered_scene, stereo_rig
+from ..datasets.textures import TextureLibrary, object_textures, use_texture_library
 from .augment import augment_pair, shared_chromatic
 from .config import Augmentation, Crop
 from .loss import valid_mask
@@ -64,23 +65,39 @@ def render_scene(rng: np.random.Generator, *, width: int, height: int, max_dispa
                         noise=float(rng.uniform(0.0, 2.0)), seed=int(rng.integers(1 << 30)))
 
 
+#: A rendered pool's record of the photographs its scenes wear (see :func:`render_pool`).
+POOL_TEXTURES = "textures.json"
+
+
 def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, height: int, max_disparity: float,
-                seed: int, driving_share: float = 0.2, mesh_share: float = 0.5, progress: bool = True) -> list[Path]:
+                seed: int, driving_share: float = 0.2, mesh_share: float = 0.5, textures: TextureLibrary | None = None,
+                progress: bool = True) -> list[Path]:
     """Render ``count`` scenes (:func:`render_scene`) to ``directory/scene_<seed>_<i>.npz``
-    (skipping ones already there, so an interrupted pool resumes)."""
+    (skipping ones already there, so an interrupted pool resumes), their photographs drawn from
+    the scikit-image set and ``textures`` (a texture library, or None). ``directory/textures.json``
+    records the library; resuming a pool with another one is a ValueError naming both."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    record = {"library": None if textures is None else str(textures.root),
+              "digest": None if textures is None else textures.digest,
+              "photographs": len(object_textures(with_surfaces=True)) + (0 if textures is None else len(textures.files))}
+    recorded = directory / POOL_TEXTURES
+    if recorded.is_file() and (earlier := json.loads(recorded.read_text()))["digest"] != record["digest"]:
+        raise ValueError(f"{directory} was rendered with the textures of {earlier['library'] or 'scikit-image alone'}, "
+                         f"not {record['library'] or 'scikit-image alone'}: render into another pool")
+    recorded.write_text(json.dumps(record, indent=1) + "\n")
     paths = []
-    for index in tqdm(range(count), desc=f"rendering {directory.name}", unit="scene", disable=not progress):
-        path = directory / f"scene_{seed}_{index:05d}.npz"
-        paths.append(path)
-        if path.exists():
-            continue
-        frame = render_scene(np.random.default_rng([seed, index]), width=width, height=height,
-                             max_disparity=max_disparity, driving_share=driving_share, mesh_share=mesh_share)
-        temporary = path.with_suffix(".tmp.npz")
-        np.savez(temporary, left=frame.left, right=frame.right, disparity=frame.ground_truth)
-        os.replace(temporary, path)
+    with use_texture_library(textures):
+        for index in tqdm(range(count), desc=f"rendering {directory.name}", unit="scene", disable=not progress):
+            path = directory / f"scene_{seed}_{index:05d}.npz"
+            paths.append(path)
+            if path.exists():
+                continue
+            frame = render_scene(np.random.default_rng([seed, index]), width=width, height=height,
+                                 max_disparity=max_disparity, driving_share=driving_share, mesh_share=mesh_share)
+            temporary = path.with_suffix(".tmp.npz")
+            np.savez(temporary, left=frame.left, right=frame.right, disparity=frame.ground_truth)
+            os.replace(temporary, path)
     return paths
 
 
