@@ -57,14 +57,16 @@ def installed(module: str) -> bool:
     return importlib.util.find_spec(module) is not None
 
 
-def backend_to_run(backend: str, *, exported: bool, device: str | torch.device, precision: str) -> str:
+def backend_to_run(backend: str, *, exported: bool, device: str | torch.device, precision: str,
+                   flags: frozenset[str] | None = None) -> str:
     """``backend`` itself, unless it is ``auto``: then :func:`resolve_backend` for ``device``'s
-    type at ``precision`` as :func:`~hsm_ros.precision.resolve_precision` resolves it there."""
+    type at ``precision`` as :func:`~hsm_ros.precision.resolve_precision` resolves it there, on a
+    CPU with ``flags`` (default this one's: :func:`~hsm_ros.precision.cpu_flags`)."""
     if backend != AUTO_BACKEND:
         return backend
     device_type = str(device).partition(":")[0]
     return resolve_backend(exported=exported, device_type=device_type,
-                           precision=resolve_precision(precision, device_type))
+                           precision=resolve_precision(precision, device_type, flags=flags))
 
 
 def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:

@@ -22,7 +22,7 @@ def crop():
 
 
 def test_a_strip_as_tall_as_the_image_scores_like_the_image(crop):
-    matcher = StereoMatcher(max_disparity=128)
+    matcher = StereoMatcher(max_disparity=128, precision="fp32")
     whole = accuracy.score([crop], matcher, benchmark="middlebury")
     strips = accuracy.strip_scores(crop, matcher, heights=[200, 130], benchmark="middlebury")
     assert set(strips) == {"200", "130"}
@@ -53,7 +53,7 @@ def test_hsm_bench_and_hsm_eval_give_a_pair_the_same_scores(crop, tmp_path):
         def frames(self, *, max_frames=None):
             yield crop
 
-    matcher = StereoMatcher(max_disparity=128)
+    matcher = StereoMatcher(max_disparity=128, precision="fp32")
     bench = accuracy.score([crop], matcher, benchmark="middlebury")
     report = evaluate(OnePair(tmp_path), matcher=matcher, out=tmp_path / "eval", sgbm=True)
     for method in ("stage 1", "stage 3", "SGBM2"):
@@ -103,7 +103,8 @@ def test_a_dataset_row_scores_its_frames_as_hsm_eval_would(crop, tmp_path):
     rows = report["rows"]
     assert [row["kind"] for row in rows] == ["dataset", "middlebury"]  # the folder, then motorcycle
     assert rows[0]["name"].startswith("real (1 pairs, 300x200-300x200)") and rows[0]["benchmark"] == "generic"
-    expected = accuracy.score([crop], StereoMatcher(max_disparity=128), benchmark="generic")
+    # hsm_bench accuracy runs the matcher at precision auto (and has no --precision).
+    expected = accuracy.score([crop], StereoMatcher(max_disparity=128, precision="auto"), benchmark="generic")
     for method in ("stage 3", "SGBM2"):
         assert rows[0]["cells"]["128"][method] == pytest.approx(expected[method], abs=1e-3), method
     assert hsm_bench(["accuracy", "--dataset", str(tmp_path / "real")]) == 1  # needs --search-ranges

@@ -68,6 +68,7 @@ def test_a_short_adapt_run_checkpoints_resumes_and_exports_weights_the_matcher_l
     assert load_training_state(run / "last.pt")["step"] == 3
     assert main(["--out", str(run), "--export-weights", str(tmp_path / "adapted.pt")]) == 0
     left, right = textured_pair(128, 192, shift=4)
+    # precision: any (only the stage and shape are compared)
     *_, final = StereoMatcher(weights=tmp_path / "adapted.pt", max_disparity=128).stages(left, right)
     assert final.stage == 3 and final.disparity.shape == (128, 192)
 

@@ -93,7 +93,7 @@ def test_model_benchmark_times_each_precision_and_records_the_cpu(tmp_path):
     (["--device", "tpu"], "not a torch device"),
 ])
 def test_model_benchmark_bad_arguments(arguments, message, capsys):
-    assert main(["model", "--repeats", "1", *arguments]) == 1
+    assert main(["model", "--repeats", "1", *arguments]) == 1  # precision: any (an error path)
     assert message in capsys.readouterr().err
 
 

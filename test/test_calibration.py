@@ -80,9 +80,10 @@ def test_calibrate_scores_each_scale_as_hsm_bench_accuracy_does(tmp_path, capsys
     assert f"wrote {output}" in capsys.readouterr().out
     table = AccuracyTable.load(output, weights=DEFAULT_WEIGHTS)
     assert set(table.errors) == {64} and len(table.errors[64]) == 9
-    # Each entry is the mean over the calibration frames of score() with the matcher at that scale.
+    # Each entry is the mean over the calibration frames of score() with the matcher at that scale
+    # and at precision auto, which hsm_bench accuracy runs.
     frames = accuracy.calibration_frames(size=(256, 128), search_range=64, frames=1)
-    matcher = StereoMatcher(max_disparity=64, scale=0.5)
+    matcher = StereoMatcher(max_disparity=64, scale=0.5, precision="auto")
     expected = np.mean([accuracy.score([frame], matcher, benchmark=benchmark, sgbm=False)["stage 2"]["bad4"]
                         for frame, benchmark in frames])
     assert table.errors[64][(0.5, 2)] == pytest.approx(expected)
@@ -108,7 +109,9 @@ def test_calibrate_on_the_users_own_frames(tmp_path, capsys):
     table = AccuracyTable.load(output, weights=DEFAULT_WEIGHTS)
     assert table.inputs.startswith(f"1 pairs of {tmp_path / 'own'} at every search range")
     [(own, benchmark)] = accuracy.dataset_frames([str(tmp_path / "own")])
-    expected = accuracy.score([own], StereoMatcher(max_disparity=64, scale=0.5), benchmark=benchmark, sgbm=False)
+    # At precision auto, as hsm_bench accuracy runs the matcher.
+    expected = accuracy.score([own], StereoMatcher(max_disparity=64, scale=0.5, precision="auto"), benchmark=benchmark,
+                              sgbm=False)
     assert table.errors[64][(0.5, 3)] == pytest.approx(expected["stage 3"]["bad4"])
     assert main(["accuracy", "--calibrate", "--dataset", str(tmp_path / "nothing")]) == 1
     assert "nothing" in capsys.readouterr().err

@@ -28,6 +28,7 @@ def pair_files(tmp_path: Path) -> tuple[Path, Path]:
 def test_writes_one_npy_and_png_per_stage(pair_files, tmp_path, reference_dir, capsys):
     left, right = pair_files
     out = tmp_path / "out"
+    # precision: any (the files, dtypes, shapes and printed bin spacings are compared)
     code = main([str(left), str(right), "--out", str(out), "--weights", str(reference_dir / "random_official.tar"),
                  "--max-disparity", "128", "--stages", "2"])
     assert code == 0
@@ -43,8 +44,8 @@ def test_writes_one_npy_and_png_per_stage(pair_files, tmp_path, reference_dir, c
 def test_cli_matches_library(pair_files, tmp_path, reference_dir):
     left, right = pair_files
     main([str(left), str(right), "--out", str(tmp_path / "out"), "--weights",
-          str(reference_dir / "random_official.tar"), "--max-disparity", "128", "--stages", "1"])
-    matcher = StereoMatcher(weights=reference_dir / "random_official.tar", max_disparity=128)
+          str(reference_dir / "random_official.tar"), "--max-disparity", "128", "--stages", "1", "--precision", "fp32"])
+    matcher = StereoMatcher(weights=reference_dir / "random_official.tar", max_disparity=128, precision="fp32")
     expected = next(matcher.stages(cv2.imread(str(left)), cv2.imread(str(right)), channel_order="bgr"))
     np.testing.assert_array_equal(np.load(tmp_path / "out" / "stage_1.npy"), expected.disparity)
 
@@ -62,7 +63,7 @@ def test_cli_eager_backend_is_the_trained_network(pair_files, tmp_path):
 
 
 def _fails(argv: list[str], capsys) -> str:
-    assert main(argv) == 1
+    assert main(argv) == 1  # precision: any (error paths: the status and message are compared)
     error = capsys.readouterr().err.strip()
     assert error.startswith("hsm_disparity: error:") and "\n" not in error, error
     return error
@@ -105,7 +106,8 @@ def test_installed_executable(pair_files, tmp_path):
     assert executable, "hsm_disparity is not installed next to this Python (pip install -e .)"
     left, right = pair_files
     done = subprocess.run([executable, str(left), str(right), "--out", str(tmp_path / "o"), "--random-weights",
-                           "--max-disparity", "64", "--stages", "1"], capture_output=True, text=True, timeout=300)
+                           "--max-disparity", "64", "--stages", "1"],  # precision: any (a message and a shape)
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "random weights" in done.stderr
     assert np.load(tmp_path / "o" / "stage_1.npy").shape == (96, 160)
@@ -120,6 +122,6 @@ def test_a_search_range_outside_the_validated_ones_is_said_once_in_the_tools_wor
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # a Python warning fails the run
         assert main([str(left), str(right), "--out", str(tmp_path / "o"), "--weights", str(tmp_path / "rig.pt"),
-                     "--max-disparity", "256", "--stages", "1"]) == 0
+                     "--max-disparity", "256", "--stages", "1"]) == 0  # precision: any (the warning is compared)
     error = capsys.readouterr().err
     assert error.count("hsm_disparity: warning: ") == 1 and "validated at 128 px only" in error

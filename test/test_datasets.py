@@ -292,7 +292,7 @@ def test_hsm_eval_on_a_middlebury_scene_scores_as_the_library(tmp_path, capsys):
     cv2.imwrite(str(scene / "mask0nocc.png"), mask)
     (scene / "calib.txt").write_text(CALIBRATION.replace("ndisp=280", "ndisp=64"))
     out = tmp_path / "eval"
-    assert main([str(scene), "--random-weights", "--sgbm", "--out", str(out)]) == 0
+    assert main([str(scene), "--random-weights", "--sgbm", "--out", str(out)]) == 0  # precision: any (SGBM's numbers)
     report = json.loads((out / "report.json").read_text())
     assert report["format"] == "middlebury2014" and report["max_disparity"] == 128  # ndisp 64 -> the network's 128
     sgbm = sgbm_disparity(left, right, max_disparity=128, channel_order="rgb")
@@ -316,6 +316,7 @@ def test_hsm_eval_on_kitti_reports_d1(tmp_path):
     (root / "disp_occ_0").mkdir()
     cv2.imwrite(str(root / "disp_occ_0" / "000000_10.png"), stored.astype(np.uint16))
     out = tmp_path / "eval"
+    # precision: any (SGBM's numbers and the network's density are compared)
     assert main([str(tmp_path), "--random-weights", "--sgbm", "--max-disparity", "64", "--out", str(out)]) == 0
     methods = json.loads((out / "report.json").read_text())["methods"]
     sgbm = methods["SGBM2"]["all"]

@@ -15,6 +15,7 @@ SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
 
 def test_report_figures_and_consistency(tmp_path, reference_dir, capsys):
     out = tmp_path / "eval"
+    # precision: any (the report's files, orderings and methods are compared: they hold at every precision)
     code = main([str(SAMPLE), "--out", str(out), "--weights", str(reference_dir / "random_official.tar"),
                  "--max-disparity", "96", "--frames", "2", "--sgbm"])
     assert code == 0
@@ -38,7 +39,7 @@ def test_sgbm_is_a_real_anchor_on_the_synthetic_scene():
 
 
 def test_bad_bag(tmp_path, capsys):
-    assert main([str(tmp_path / "absent"), "--random-weights"]) == 1
+    assert main([str(tmp_path / "absent"), "--random-weights"]) == 1  # precision: any (an error path)
     assert "no such bag" in capsys.readouterr().err
 
 
@@ -47,5 +48,6 @@ def test_without_a_hint_the_search_range_is_the_products_default(tmp_path, capsy
     from hsm_ros.choices import DEFAULT_MAX_DISPARITY
 
     out = tmp_path / "eval"
+    # precision: any (the search range is compared)
     assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1"]) == 0
     assert json.loads((out / "report.json").read_text())["max_disparity"] == DEFAULT_MAX_DISPARITY == 256

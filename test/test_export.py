@@ -60,9 +60,10 @@ def _pairs() -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
 def test_every_exported_stage_answers_as_the_torch_fast_backend(exported, name, backend):
     left, right, scale = _pairs()[name]
     max_disparity = RANGE if scale != 1 else RANGE * SCALE
-    torch_stages = list(StereoMatcher(max_disparity=max_disparity, scale=scale, warn=False).stages(left, right))
+    torch_stages = list(StereoMatcher(max_disparity=max_disparity, scale=scale, precision="fp32",
+                                       warn=False).stages(left, right))
     onnx_matcher = StereoMatcher(max_disparity=max_disparity, scale=scale, backend=backend, exported=exported,
-                                 warn=False)
+                                 precision="fp32", warn=False)
     assert onnx_matcher.network.runtime == backend
     onnx_stages = list(onnx_matcher.stages(left, right))
     assert [result.stage for result in onnx_stages] == [1, 2, 3]
@@ -95,13 +96,13 @@ def test_the_export_carries_what_the_exported_backends_need_of_the_weights(expor
     checkpoint metadata and accuracy table (what scale_policy auto chooses by) come from the
     graphs. A weights file given beside them is compared by its checksum."""
     shipped = Weights.load(DEFAULT_WEIGHTS)
-    matcher = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, warn=False)
+    matcher = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, precision="fp32", warn=False)
     assert matcher.weights.sha256 == shipped.sha256 and matcher.weights.normalisation == shipped.normalisation
     assert matcher.weights.validated_ranges == shipped.validated_ranges
     assert matcher.weights.accuracy_table == shipped.accuracy_table is not None
     assert matcher.metadata == json.loads(json.dumps(dict(shipped.metadata)))
     assert StereoMatcher(weights=DEFAULT_WEIGHTS, max_disparity=128, backend="onnxruntime", exported=exported,
-                         warn=False).weights.sha256 == shipped.sha256
+                         precision="fp32", warn=False).weights.sha256 == shipped.sha256
     with pytest.raises(ValueError, match="exported from other weights .* than .*random_official.tar"):
         StereoMatcher(weights=reference_dir / "random_official.tar", max_disparity=128, backend="onnxruntime",
                       exported=exported)
@@ -114,7 +115,8 @@ def test_hsm_disparity_on_the_exported_stages_writes_torchs_answers(exported, tm
 
     for side, image in (("left", left), ("right", right)):
         cv2.imwrite(str(tmp_path / f"{side}.png"), image[:, :, ::-1])
-    common = [str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--max-disparity", str(RANGE * SCALE)]
+    common = [str(tmp_path / "left.png"), str(tmp_path / "right.png"), "--max-disparity", str(RANGE * SCALE),
+              "--precision", "fp32"]
     assert hsm_disparity([*common, "--out", str(tmp_path / "torch")]) == 0
     assert hsm_disparity([*common, "--out", str(tmp_path / "onnx"), "--backend", "onnxruntime", "--exported",
                           str(exported)]) == 0
@@ -128,7 +130,7 @@ def test_hsm_eval_on_the_exported_stages_scores_as_on_torch(exported, tmp_path):
     """hsm_eval --backend onnxruntime: the report of the torch backend, to 0.01 points."""
     frame = next(drive(width=SIZE[0], height=SIZE[1], max_disparity=100, frames=2, seed=4))
     dataset = write_kitti([frame], tmp_path / "kitti")
-    common = [str(dataset), "--max-disparity", str(RANGE * SCALE)]
+    common = [str(dataset), "--max-disparity", str(RANGE * SCALE), "--precision", "fp32"]
     assert hsm_eval([*common, "--out", str(tmp_path / "torch")]) == 0
     assert hsm_eval([*common, "--out", str(tmp_path / "onnx"), "--backend", "onnxruntime", "--exported",
                      str(exported)]) == 0
@@ -141,11 +143,13 @@ def test_hsm_eval_on_the_exported_stages_scores_as_on_torch(exported, tmp_path):
 
 def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_path):
     left, right, _ = _pairs()["synthetic"]
-    other_range = StereoMatcher(max_disparity=256, backend="onnxruntime", exported=exported, warn=False)
+    other_range = StereoMatcher(max_disparity=256, backend="onnxruntime", exported=exported, precision="fp32",
+                                warn=False)
     with pytest.raises(ValueError, match="no stages for 384x256 network inputs at a 256 px network range "
                                          r"\(it has 384x256 at 128 px\)"):
         next(other_range.stages(left, right))
-    other_size = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, warn=False)
+    other_size = StereoMatcher(max_disparity=128, backend="onnxruntime", exported=exported, precision="fp32",
+                               warn=False)
     with pytest.raises(ValueError, match="no stages for 320x256 network inputs"):
         next(other_size.stages(left[:, :300], right[:, :300]))
     with pytest.raises(ValueError, match="exported from other weights"):
@@ -165,8 +169,10 @@ def test_backend_auto_picks_the_backend_measured_fastest_for_what_it_is_given(ex
     ONNX Runtime has it."""
     assert StereoMatcher(max_disparity=128, backend="auto", exported=exported, precision="fp32",
                          warn=False).backend == "openvino"
+    # precision: any (what auto picks on this CPU is under test)
     default = StereoMatcher(max_disparity=128, backend="auto", exported=exported, warn=False)
     assert default.backend == ("openvino" if resolve_precision("auto", "cpu") == "fp32" else "fast")
+    # precision: any (without exported stages, auto is the fast backend at every precision)
     assert StereoMatcher(max_disparity=128, backend="auto", warn=False).backend == "fast"
     with_tensorrt = "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
     assert resolve_backend(exported=True, device_type="cuda", precision="fp16") == ("tensorrt" if with_tensorrt
@@ -192,7 +198,8 @@ def test_backend_tensorrt_says_what_it_needs_where_it_cannot_run(exported):
 def test_tensorrt_engines_answer_as_torch(exported, precision):
     """fp32 engines to the CPU targets; fp16 engines to within 1 px where the torch answer is confident."""
     left, right, scale = _pairs()["motorcycle"]
-    torch_stages = list(StereoMatcher(max_disparity=RANGE, scale=scale, warn=False).stages(left, right))
+    torch_stages = list(StereoMatcher(max_disparity=RANGE, scale=scale, precision="fp32",
+                                      warn=False).stages(left, right))
     engines = StereoMatcher(max_disparity=RANGE, scale=scale, backend="tensorrt", device="cuda", precision=precision,
                             exported=exported, warn=False)
     for expected, found in zip(torch_stages, engines.stages(left, right)):
@@ -232,8 +239,8 @@ def test_the_default_export_serves_every_scale_the_node_policy_may_choose(export
     left, right, _ = _pairs()["synthetic"]
     small_left, small_right = (np.ascontiguousarray(view[:96, :160]) for view in (left, right))
     for scale in (1.0, 0.5, 0.25):
-        torch_stages = StereoMatcher(scale=scale, warn=False).stages(small_left, small_right)
-        onnx_stages = StereoMatcher(scale=scale, backend="onnxruntime", exported=exported_stages,
+        torch_stages = StereoMatcher(scale=scale, precision="fp32", warn=False).stages(small_left, small_right)
+        onnx_stages = StereoMatcher(scale=scale, backend="onnxruntime", exported=exported_stages, precision="fp32",
                                     warn=False).stages(small_left, small_right)
         for expected, found in zip(torch_stages, onnx_stages, strict=True):
             assert np.abs(found.disparity - expected.disparity).max() <= TOLERANCE_PX[found.stage], (scale, found.stage)

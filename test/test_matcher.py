@@ -10,7 +10,6 @@ from conftest import requires_bf16, textured_pair
 
 from hsm_ros.checkpoint import IMAGENET, default_weights_path, load_network
 from hsm_ros.matcher import SlowBackendWarning, StereoMatcher, backend_warning, network_max_disparity, padded_size
-from hsm_ros.precision import resolve_precision
 
 
 @pytest.mark.parametrize(
@@ -57,7 +56,7 @@ def test_scale_returns_input_resolution_and_pixel_units(random_network, scale):
     """At scale 0.5 the result is the half-size image's result, upsampled and doubled; at scale 2
     (upsampled input, for sub-pixel precision) the double-size image's, shrunk and halved."""
     left, right = textured_pair(256, 320, shift=10, seed=4)
-    scaled = StereoMatcher(network=random_network, max_disparity=256, scale=scale)
+    scaled = StereoMatcher(network=random_network, max_disparity=256, scale=scale, precision="fp32")
     results = list(scaled.stages(left, right))
     size = (round(320 * scale), round(256 * scale))
     resized_left, resized_right = (
@@ -65,7 +64,7 @@ def test_scale_returns_input_resolution_and_pixel_units(random_network, scale):
         .astype(np.uint8)
         for image in (left, right)
     )
-    full = StereoMatcher(network=random_network, max_disparity=round(256 * scale))
+    full = StereoMatcher(network=random_network, max_disparity=round(256 * scale), precision="fp32")
     for result, other in zip(results, full.stages(resized_left, resized_right)):
         assert result.disparity.shape == (256, 320)
         assert result.max_disparity == 256 and result.bin_spacing == pytest.approx(other.bin_spacing / scale)
@@ -76,7 +75,7 @@ def test_scale_returns_input_resolution_and_pixel_units(random_network, scale):
 
 def test_mono_and_bgr_inputs_match_rgb(random_network):
     left, right = textured_pair(128, 128, shift=4, seed=2)
-    matcher = StereoMatcher(network=random_network, max_disparity=128)
+    matcher = StereoMatcher(network=random_network, max_disparity=128, precision="fp32")
 
     def first(*args, **kwargs):
         return next(matcher.stages(*args, **kwargs)).disparity
@@ -93,13 +92,14 @@ def test_mono_and_bgr_inputs_match_rgb(random_network):
 
 def test_confidence_threshold_marks_exactly_the_uncertain_pixels(random_network):
     left, right = textured_pair(128, 192, shift=5, seed=5)
-    plain = next(StereoMatcher(network=random_network, max_disparity=128).stages(left, right))
+    plain = next(StereoMatcher(network=random_network, max_disparity=128, precision="fp32").stages(left, right))
     # Confidence is normalised by the stage's bin count: stage 1 at 128 px has 128 / 32 = 4 bins.
     assert plain.num_bins == 4
     np.testing.assert_allclose(plain.confidence, np.clip(1 - plain.entropy / np.log(4), 0, 1), atol=1e-6)
     threshold = float(np.median(plain.confidence))
     cleaned = next(
-        StereoMatcher(network=random_network, max_disparity=128, confidence_threshold=threshold).stages(left, right)
+        StereoMatcher(network=random_network, max_disparity=128, confidence_threshold=threshold,
+                      precision="fp32").stages(left, right)
     )
     rejected = np.isinf(cleaned.disparity)
     np.testing.assert_array_equal(rejected, plain.confidence < threshold)
@@ -108,7 +108,7 @@ def test_confidence_threshold_marks_exactly_the_uncertain_pixels(random_network)
 
 def test_max_stage_stops_early(random_network):
     left, right = textured_pair(128, 128, shift=3)
-    matcher = StereoMatcher(network=random_network, max_disparity=128)
+    matcher = StereoMatcher(network=random_network, max_disparity=128)  # precision: any (the stages are compared)
     assert [result.stage for result in matcher.stages(left, right, max_stage=2)] == [1, 2]
 
 
@@ -123,7 +123,7 @@ def test_max_stage_stops_early(random_network):
     ],
 )
 def test_bad_images_are_rejected(random_network, left, right, message):
-    matcher = StereoMatcher(network=random_network)
+    matcher = StereoMatcher(network=random_network)  # precision: any (an error path)
     with pytest.raises(ValueError, match=message):
         next(matcher.stages(left, right))
 
@@ -158,10 +158,12 @@ def test_cuda_without_cuda_is_a_clear_error(random_network):
 
 
 def test_loads_weights_from_a_file(reference_dir):
+    # precision: any (the metadata is compared)
     matcher = StereoMatcher(weights=reference_dir / "random_official.tar", max_disparity=128)
     assert matcher.metadata["source"] == "published"
 
 
+# precision: any (warnings and the search are compared)
 def test_a_search_range_the_weights_were_not_validated_at_warns_once_with_the_way_out(random_network):
     import warnings
 
@@ -195,15 +197,6 @@ def test_older_checkpoints_are_validated_at_the_range_they_were_trained_at():
     assert validated_search_ranges({"search_ranges": [256, 128]}) == (128, 256)
     assert validated_search_ranges({"validated_search_ranges": [512], "search_ranges": [128]}) == (512,)
     assert validated_search_ranges({}) is None
-
-
-def test_precision_auto_follows_the_device_and_the_cpu():
-    avx512 = {"avx2", "avx512f", "avx512bw", "avx512vl", "avx512dq"}
-    assert resolve_precision("auto", "cpu", flags=frozenset({*avx512, "avx512_bf16"})) == "bf16"
-    assert resolve_precision("auto", "cpu", flags=frozenset({*avx512, "amx_bf16"})) == "bf16"
-    assert resolve_precision("auto", "cpu", flags=frozenset({"avx2", "fma"})) == "fp32"
-    assert resolve_precision("auto", "cuda") == "fp16"
-    assert resolve_precision("bf16", "cpu", flags=frozenset()) == "bf16"  # flags unknown: torch decides
 
 
 @requires_bf16

@@ -80,15 +80,15 @@ def _image(message) -> np.ndarray:
 @pytest.mark.parametrize("backend", ["fast", "onnxruntime"])
 def test_a_frame_gives_every_stage_in_order_and_one_disparity(session, reference_dir, exported_stages, backend):
     # The torch backend with the published-layout random weights; the exported stages (the
-    # shipped weights', hsm_export's defaults) behind the same contract.
+    # shipped weights', hsm_export's defaults) behind the same contract; both in fp32.
     parameters = ({"weights": str(reference_dir / "random_official.tar"), "max_disparity": 128} if backend == "fast"
-                  else {"backend": backend, "exported": str(exported_stages)})
+                  else {"backend": backend, "exported": str(exported_stages)}) | {"precision": "fp32"}
     node, client = _start(session, parameters)
     left, right = textured_pair(HEIGHT, WIDTH, shift=6)
     client.publish_pair(left, right, stamp_ns=1_500_000_123)
     final = client.wait_for("disparity", 1)[0]
     matcher = StereoMatcher(weights=parameters.get("weights") or None, max_disparity=parameters.get("max_disparity", 256),
-                            backend=backend, exported=parameters.get("exported"))
+                            backend=backend, exported=parameters.get("exported"), precision="fp32")
     expected = list(matcher.stages(left, right))
     arrival = []
     for result in expected:

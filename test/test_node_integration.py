@@ -122,7 +122,7 @@ def test_a_compressed_bag_plays_through_the_node(session, tmp_path, reference_di
     weights = str(reference_dir / "random_official.tar")
     session.add(HsmNode(context=session.context, parameter_overrides=[
         Parameter("weights", value=weights), Parameter("max_disparity", value=128),
-        Parameter("image_transport", value="compressed")]))
+        Parameter("precision", value="fp32"), Parameter("image_transport", value="compressed")]))
     client = StereoClient(session)
     _wait_until(lambda: client.subscriptions["disparity"].get_publisher_count() > 0, "the node never published")
     _play(client, bag, {"left/image_rect/compressed": CompressedImage, "right/image_rect/compressed": CompressedImage})
@@ -133,7 +133,7 @@ def test_a_compressed_bag_plays_through_the_node(session, tmp_path, reference_di
     lefts = [decode_compressed(m) for m in messages if m.header.frame_id == "camera_left"]
     rights = [decode_compressed(m) for m in messages if m.header.frame_id == "camera_right"]
     assert len(lefts) == len(rights) == 2
-    matcher = StereoMatcher(weights=weights, max_disparity=128)
+    matcher = StereoMatcher(weights=weights, max_disparity=128, precision="fp32")
     for message, (left, order), (right, _) in zip(received, lefts, rights):
         expected = list(matcher.stages(left, right, channel_order=order))[-1].disparity
         np.testing.assert_allclose(disparity_array(message), expected, atol=1e-4)

@@ -1,5 +1,6 @@
-"""bf16 where the CPU can run it: the rule on the flag sets of the three kinds of machines (and
-edge cases), and a tool asked for bf16 on this CPU where it cannot."""
+"""What precision and backend auto pick and where bf16 runs: the rules on the flag sets of the
+three kinds of machines (and edge cases), whatever CPU runs the tests; and a tool asked for bf16
+on this CPU where it cannot."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import cv2
 import pytest
 from conftest import textured_pair
 
+from hsm_ros.backends import backend_to_run
 from hsm_ros.precision import bf16_refusal, machine_report, resolve_precision
 
 # /proc/cpuinfo flags (the ones that matter here) of the three kinds of machines the suite runs on.
@@ -20,6 +22,22 @@ AVX2_EPYC = frozenset({"sse4_2", "avx", "avx2", "fma", "f16c"})
 AVX512_EPYC = AVX2_EPYC | {"avx512f", "avx512dq", "avx512bw", "avx512vl", "avx512_vnni", "avx512_bf16"}
 AMX_XEON = AVX512_EPYC | {"avx512_fp16", "amx_tile", "amx_bf16", "amx_int8"}
 MODEL = "AMD EPYC 7B13 64-Core Processor"
+
+
+@pytest.mark.parametrize(("flags", "precision", "backend"), [
+    (AVX2_EPYC, "fp32", "openvino"), (AVX512_EPYC, "bf16", "fast"), (AMX_XEON, "bf16", "fast"),
+], ids=["AVX2 EPYC", "AVX-512 BF16 EPYC", "AMX Xeon"])
+def test_auto_resolves_by_the_cpus_flags_alone(flags, precision, backend):
+    """Precision auto on each kind of CPU, and backend auto with exported stages there (OpenVINO
+    runs fp32 graphs: it is the pick only where the network would run in fp32), from the flags
+    given, whatever CPU runs the test; CUDA is fp16 on every one."""
+    # Bugs caught: auto resolved by this CPU's flags instead of the ones given, auto fixed to one
+    # precision on every CPU, backend auto picking OpenVINO's fp32 graphs where torch runs bf16.
+    assert resolve_precision("auto", "cpu", flags=flags) == precision
+    assert resolve_precision("auto", "cuda", flags=flags) == "fp16"
+    assert backend_to_run("auto", exported=True, device="cpu", precision="auto", flags=flags) == backend
+    assert backend_to_run("auto", exported=True, device="cpu", precision="fp32", flags=flags) == "openvino"
+    assert backend_to_run("auto", exported=False, device="cpu", precision="auto", flags=flags) == "fast"
 
 
 def test_bf16_runs_where_onednn_has_bf16_convolutions_and_is_refused_in_one_sentence_elsewhere():
@@ -43,7 +61,10 @@ def test_bf16_runs_where_onednn_has_bf16_convolutions_and_is_refused_in_one_sent
     assert resolve_precision("auto", "cpu", flags=AVX2_EPYC | {"avx_ne_convert"}) == "fp32"
     # A native bf16 flag without the convolution flags (no such CPU known): auto stays fp32.
     assert resolve_precision("auto", "cpu", flags=AVX2_EPYC | {"avx512_bf16"}) == "fp32"
+    assert resolve_precision("auto", "cpu", flags=AMX_XEON - {"avx512_bf16"}) == "bf16"  # AMX alone is native bf16
     assert bf16_refusal(frozenset(), MODEL) is None  # flags unknown (macOS, ARM): torch decides
+    assert resolve_precision("bf16", "cpu", flags=frozenset()) == "bf16"
+    assert resolve_precision("auto", "cpu", flags=frozenset()) == "fp32"
     assert resolve_precision("bf16", "cuda", flags=AVX2_EPYC) == "bf16"
     assert "(model unknown)" in bf16_refusal(AVX2_EPYC, "")
 

@@ -30,7 +30,8 @@ from hsm_ros.topics import BAG_TOPICS, DEPTH_BAG_TOPICS, stage_disparity
 
 WIDTH, HEIGHT, RANGE = 192, 128, 64
 #: One thread per worker: the bytes depend on torch's thread count (see hsm_ros.processing.run).
-SETTINGS = ProcessSettings(max_disparity=RANGE, stage_topics=True, points=True, copy_inputs=True, threads=1)
+SETTINGS = ProcessSettings(max_disparity=RANGE, precision="fp32", stage_topics=True, points=True, copy_inputs=True,
+                           threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -113,7 +114,7 @@ def test_hsm_eval_scores_a_depth_bag_as_it_scores_its_input(bags, one_process, t
     """The recorded stages of a depth bag score exactly what the network gives on its input."""
     dataset = open_dataset(one_process / "second")
     recorded = evaluate(dataset, recorded=RecordedStages(one_process / "second"), out=tmp_path / "recorded")
-    live = evaluate(open_dataset(bags[1]), matcher=StereoMatcher(max_disparity=RANGE, warn=False),
+    live = evaluate(open_dataset(bags[1]), matcher=StereoMatcher(max_disparity=RANGE, precision="fp32", warn=False),
                     out=tmp_path / "live")
     assert recorded["frames"] == live["frames"] == 3
     for stage in ("stage 1", "stage 2", "stage 3"):
@@ -126,8 +127,9 @@ def _process(arguments: list[str], **options) -> subprocess.Popen:
 
 
 def _arguments(bags: list[Path], out: Path, *extra: str) -> list[str]:
-    return [*map(str, bags), "--out", str(out), "--max-disparity", str(RANGE), "--stage-topics", "--points",
-            "--copy-inputs", "--threads", "1", *extra]
+    """The command line of hsm_process for :data:`SETTINGS`."""
+    return [*map(str, bags), "--out", str(out), "--max-disparity", str(RANGE), "--precision", SETTINGS.precision,
+            "--stage-topics", "--points", "--copy-inputs", "--threads", "1", *extra]
 
 
 def test_an_interrupted_run_resumes_to_the_same_bags(bags, one_process, tmp_path):
@@ -181,7 +183,7 @@ def test_a_damaged_bag_is_reported_and_the_others_are_processed(bags, tmp_path):
     data = source.read_bytes()
     (cut / "cut.mcap").write_bytes(data[: len(data) * 7 // 10])
     process = _process([str(bags[0]), str(not_a_bag), str(cut), "--out", str(tmp_path / "out"), "--max-disparity",
-                        str(RANGE), "--threads", "1"])
+                        str(RANGE), "--threads", "1"])  # precision: any (failures and message counts)
     stdout, stderr = process.communicate(timeout=300)
     assert process.returncode == 1, stderr
     assert "failed bag" in stdout and "notes.mcap" in stdout and "bad magic" in stdout

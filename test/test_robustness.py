@@ -101,7 +101,7 @@ def test_every_sweep_starts_unperturbed_and_subsamples_its_ends():
 def test_sweep_end_to_end_on_the_sample_bag(tmp_path, capsys):
     out = tmp_path / "sweep"
     code = main([str(SAMPLE), "--frames", "2", "--perturb", "all", "--levels", "2", "--max-disparity", "64",
-                 "--out", str(out)])
+                 "--precision", "fp32", "--out", str(out)])
     assert code == 0
     names = {"robustness.json", "robustness.md", *(f"robustness_{kind}.png" for kind in PERTURBATIONS)}
     assert {path.name for path in out.iterdir()} == names
@@ -133,6 +133,7 @@ def test_sweep_end_to_end_on_the_sample_bag(tmp_path, capsys):
 
 
 def test_bad_levels_and_kinds(capsys):
+    # precision: any (an error path)
     assert main([str(SAMPLE), "--random-weights", "--frames", "1", "--perturb", "rotation", "--levels", "1"]) == 1
     assert "at least 2 levels, got 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):

@@ -16,4 +16,4 @@ def test_shipped_weights_come_from_hsm_train_and_fit_the_budget():
 
 
 def test_matcher_uses_them_by_default():
-    assert StereoMatcher().metadata["iterations"] > 0
+    assert StereoMatcher().metadata["iterations"] > 0  # precision: any (the weights' metadata)

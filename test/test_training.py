@@ -559,9 +559,10 @@ def test_fine_tune_on_kitti_middlebury_and_a_bag_validated_as_hsm_eval_scores(la
     middlebury = entries[f"{layouts['middlebury']} (held out)"]["results"]["128"]["3"]
     assert set(middlebury) == {"all", "nonocc"} and "bad0.5" in middlebury["all"]
     assert metadata["best_snapshot"]["step"] == 2 and (run / "curves.png").is_file()
-    # The snapshot's weights through hsm_eval give the numbers the run recorded.
+    # The snapshot's weights through hsm_eval give the numbers the run recorded (validation runs
+    # the matcher as users do: at precision auto, whatever the training precision).
     evaluate([str(layouts["kitti_validation"]), "--weights", str(run / "snapshots" / "step_000002.pt"),
-              "--max-disparity", "128", "--out", str(tmp_path / "eval")])
+              "--max-disparity", "128", "--precision", "auto", "--out", str(tmp_path / "eval")])
     report = json.loads((tmp_path / "eval" / "report.json").read_text())
     for stage in ("1", "2", "3"):
         recorded = entries[str(layouts["kitti_validation"])]["results"]["128"][stage]["all"]
@@ -612,7 +613,9 @@ def test_a_short_fine_tune_from_the_shipped_weights_keeps_motorcycle_at_the_defa
     state = load_training_state(run / "last.pt")
     (step, entries), = state["history"]["dataset_validation"]
     tuned = entries["skimage:motorcycle"]["results"]["256"]["3"]["all"]["bad4"]
-    shipped = score([motorcycle()], StereoMatcher(max_disparity=256), benchmark="middlebury", sgbm=False)
+    # Validation scores at precision auto, as users run the matcher: the shipped weights too.
+    shipped = score([motorcycle()], StereoMatcher(max_disparity=256, precision="auto"), benchmark="middlebury",
+                    sgbm=False)
     assert step == 12 and abs(tuned - shipped["stage 3"]["bad4"]) <= 1.0, (tuned, shipped["stage 3"]["bad4"])
     _, metadata = load_checkpoint(run / "last.pt")
     assert metadata["batch_norm"] == "frozen"

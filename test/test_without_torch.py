@@ -63,10 +63,10 @@ def test_the_modules_of_the_exported_path_import_without_torch(module):
 def test_hsm_disparity_runs_the_exported_stages_without_torch(exported_stages, pair, tmp_path):
     left_path, right_path, left, right = pair
     done = _hsm_disparity(str(left_path), str(right_path), "--out", str(tmp_path / "run"), "--backend", "onnxruntime",
-                          "--exported", str(exported_stages))
+                          "--exported", str(exported_stages), "--precision", "fp32")
     assert done.returncode == 0, done.stderr
     assert "backend onnxruntime" in done.stdout
-    for expected in StereoMatcher().stages(left, right):  # torch, in this process
+    for expected in StereoMatcher(precision="fp32").stages(left, right):  # torch, in this process
         found = np.load(tmp_path / "run" / f"stage_{expected.stage}.npy")
         assert np.abs(found - expected.disparity).max() <= TOLERANCE_PX[expected.stage], expected.stage
 
@@ -75,10 +75,11 @@ def test_without_torch_auto_runs_an_installed_runtime_and_the_torch_backends_say
         exported_stages, pair, tmp_path):
     left_path, right_path, _, _ = pair
     common = [str(left_path), str(right_path), "--out", str(tmp_path / "run")]
+    # precision: any (only the runtime auto picks is compared)
     auto = _hsm_disparity(*common, "--backend", "auto", "--exported", str(exported_stages))
     assert auto.returncode == 0, auto.stderr
     assert "backend openvino" in auto.stdout  # installed with the test extra; faster than ONNX Runtime
-    default = _hsm_disparity(*common)
+    default = _hsm_disparity(*common)  # precision: any (an error path)
     assert default.returncode == 1
     assert default.stderr.strip().splitlines() == [
         "hsm_disparity: error: backend 'fast' runs the torch network, and torch is not installed here (import of "
@@ -111,7 +112,7 @@ def test_hsm_node_runs_the_exported_stages_without_torch(exported_stages, pair):
         session.close()
     assert code == 0, node.log
     assert "ready: backend onnxruntime" in node.log, node.log
-    for expected in StereoMatcher().stages(left, right):
+    for expected in StereoMatcher(precision="fp32").stages(left, right):
         found = disparity_array(received[expected.stage], principal_point_offset=offset)
         error = np.abs(found - expected.disparity)
         assert np.nanmax(error) <= TOLERANCE_PX[expected.stage] + 1e-4, expected.stage
