@@ -124,3 +124,41 @@ def test_an_adapt_path_without_pairs_is_refused_naming_it(tmp_path, capsys):
     assert f"--adapt {tmp_path / 'empty'}: no stereo pairs" in capsys.readouterr().err
     assert main(["--out", str(tmp_path / "run"), "--adapt", "skimage:motorcycle"]) == 2
     assert "accuracy yardstick" in capsys.readouterr().err
+
+
+def test_a_run_beside_labelled_frames_takes_unlabeled_batches_at_their_share(folder, tmp_path):
+    """``--unlabeled`` beside ``--dataset``: the steps drawn for the unlabeled share (by seed and
+    step) train on the self-supervised loss with the starting weights as teacher, the others on
+    the ground truth. Bug caught: the unlabeled share ignored (``_takes_unlabeled`` always
+    False): no step would record self-supervised terms."""
+    from hsm_ros.checkpoint import DEFAULT_WEIGHTS
+
+    unlabeled = tmp_path / "unlabeled"
+    for side in ("left", "right"):
+        (unlabeled / side).mkdir(parents=True)
+        for path in sorted((folder / side).glob("*.png")):
+            (unlabeled / side / path.name).write_bytes(path.read_bytes())
+    run = tmp_path / "run"
+    assert main(["--out", str(run), "--dataset", str(folder), "--unlabeled", str(unlabeled), "--unlabeled-weight", "3",
+                 "--init-weights", str(DEFAULT_WEIGHTS), "--iterations", "4", "--crop", "128x128", "--search-ranges",
+                 "128", "--validation-ranges", "128", "--validate-every", "4", "--validation-split", "0.34",
+                 "--batch-size", "1"]) == 0
+    state = load_training_state(run / "last.pt")
+    share = 3 / (1 + 3)
+    expected = [step + 1 for step in range(4) if np.random.default_rng([0, step]).uniform() < share]
+    assert 0 < len(expected) < 4  # both kinds of step are in the run
+    assert [step for step, _ in state["history"]["terms"]] == expected
+    assert all(terms["distillation"] >= 0 and terms["photometric"] > 0 for _, terms in state["history"]["terms"])
+    assert len(state["history"]["loss"]) == 4
+    _, metadata = load_checkpoint(run / "last.pt")
+    assert metadata["data"]["unlabeled_share"] == share and metadata["data"]["unlabeled"][0]["frames"] == 3
+
+
+@pytest.mark.parametrize("extra, named", [
+    (["--unlabeled-weight", "0"], "unlabeled_weight must be positive, got 0"),
+    ([], "distils the starting weights: give init_weights"),
+])
+def test_bad_unlabeled_options_are_refused_with_the_values(folder, tmp_path, capsys, extra, named):
+    code = main(["--out", str(tmp_path / "run"), "--dataset", str(folder), "--unlabeled", str(folder), *extra,
+                 *(["--init-weights", str(tmp_path / "w.pt")] if extra else [])])
+    assert code == 2 and named in capsys.readouterr().err

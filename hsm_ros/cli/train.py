@@ -56,17 +56,24 @@ def build_parser(defaults: type[TrainConfig] = TrainConfig) -> argparse.Argument
                              f"{AdaptConfig.batch_size}, learning rate {AdaptConfig.learning_rate:g}, validation split "
                              f"{AdaptConfig.validation_split:g}, validate every {AdaptConfig.validate_every}); "
                              "--init-weights defaults to the shipped weights")
+    parser.add_argument("--unlabeled", nargs="+", default=[], metavar="PATH",
+                        help="also train on the unlabeled stereo pairs at these paths (as --adapt reads them; ground "
+                             "truth is never read) through the self-supervised loss below, the starting weights "
+                             "(--init-weights) as the distillation teacher")
+    parser.add_argument("--unlabeled-weight", type=float, default=defaults.unlabeled_weight, metavar="W",
+                        help="with --unlabeled: their sampling weight beside --dataset-weight and --pool-weight: the "
+                             f"share of steps on unlabeled batches (default {defaults.unlabeled_weight:g})")
     parser.add_argument("--photometric-weight", type=float, default=AdaptConfig.photometric_weight, metavar="W",
-                        help="with --adapt: weight of the SSIM + L1 error of the right view warped onto the left "
+                        help="with --adapt or --unlabeled: weight of the SSIM + L1 error of the right view warped onto the left "
                              f"(default {AdaptConfig.photometric_weight:g})")
     parser.add_argument("--smoothness-weight", type=float, default=AdaptConfig.smoothness_weight, metavar="W",
-                        help="with --adapt: weight of the edge-aware disparity smoothness "
+                        help="with --adapt or --unlabeled: weight of the edge-aware disparity smoothness "
                              f"(default {AdaptConfig.smoothness_weight:g})")
     parser.add_argument("--distillation-weight", type=float, default=AdaptConfig.distillation_weight, metavar="W",
-                        help="with --adapt: weight of the smooth-L1 towards the starting weights' confident stage-3 "
+                        help="with --adapt or --unlabeled: weight of the smooth-L1 towards the starting weights' confident stage-3 "
                              f"answers (default {AdaptConfig.distillation_weight:g}; 0 switches the teacher off)")
     parser.add_argument("--max-entropy", type=float, default=AdaptConfig.max_entropy, metavar="NATS",
-                        help="with --adapt: the teacher's pixels below this stage-3 entropy are distilled "
+                        help="with --adapt or --unlabeled: the teacher's pixels below this stage-3 entropy are distilled "
                              f"(default {AdaptConfig.max_entropy:g})")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="first render N training scenes (and 16 validation scenes) into the pool if missing")
@@ -237,6 +244,8 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
     augmentation = Augmentation(chromatic=not args.no_chromatic, y_disparity=not args.no_y_disparity,
                                 masking=not args.no_masking, scaling=not args.no_scaling, sensor=not args.no_sensor)
     config_type, adapt_options = (AdaptConfig, adaptation_options(args)) if args.adapt else (TrainConfig, {})
+    for path in args.unlabeled:
+        check_unlabeled_path(path, option="--unlabeled")
     return config_type(train_pool=train_pool, validation_pool=validation_pool, out=args.out,
                        datasets=tuple(args.dataset), dataset_weights=tuple(args.dataset_weight),
                        dataset_resizes=tuple(args.dataset_resize),
@@ -251,7 +260,10 @@ def training_config(args: argparse.Namespace) -> TrainConfig:
                        augmentation=augmentation, checkpoint_every_s=args.checkpoint_every,
                        validate_every=args.validate_every, seed=args.seed,
                        rank_weights_dir=args.rank_weights_dir, init_weights=args.init_weights,
-                       batch_norm=batch_norm_mode(args), **adapt_options)
+                       batch_norm=batch_norm_mode(args), unlabeled=tuple(args.unlabeled),
+                       unlabeled_weight=args.unlabeled_weight, photometric_weight=args.photometric_weight,
+                       smoothness_weight=args.smoothness_weight, distillation_weight=args.distillation_weight,
+                       max_entropy=args.max_entropy, **adapt_options)
 
 
 def adapting(argv: list[str] | None) -> bool:
@@ -262,25 +274,30 @@ def adapting(argv: list[str] | None) -> bool:
 
 
 def adaptation_options(args: argparse.Namespace) -> dict[str, Any]:
-    """:class:`AdaptConfig`'s own settings from ``--adapt`` and the loss options; ValueError naming
-    an option given beside ``--adapt`` that has no meaning there or a path without stereo pairs
-    (the layout only: nothing is read)."""
+    """:class:`AdaptConfig`'s own settings from ``--adapt``; ValueError naming an option given
+    beside ``--adapt`` that has no meaning there or a path without stereo pairs (the layout only:
+    nothing is read)."""
+    given = {"--pool": args.pool, "--dataset": args.dataset, "--render": args.render,
+             "--dataset-weight": args.dataset_weight, "--exclude-occluded": args.exclude_occluded,
+             "--unlabeled": args.unlabeled}
+    if clashes := [f"{option} {value}" for option, value in given.items() if value]:
+        raise ValueError(f"--adapt trains on its unlabeled pairs alone; drop {', '.join(clashes)}")
+    for path in args.adapt:
+        check_unlabeled_path(path, option="--adapt")
+    return {"adapt": tuple(args.adapt)}
+
+
+def check_unlabeled_path(path: str, *, option: str) -> None:
+    """A ValueError naming ``option`` and ``path`` unless it holds stereo pairs (the layout only:
+    nothing is read); the Motorcycle pair is refused: it stays the yardstick."""
     from ..datasets import DatasetError, Motorcycle, unlabeled_pairs
 
-    given = {"--pool": args.pool, "--dataset": args.dataset, "--render": args.render,
-             "--dataset-weight": args.dataset_weight, "--exclude-occluded": args.exclude_occluded}
-    if clashes := [f"{option} {value}" for option, value in given.items() if value]:
-        raise ValueError(f"--adapt trains on unlabeled pairs alone; drop {', '.join(clashes)}")
-    for path in args.adapt:
-        if Motorcycle.recognises(Path(path)):
-            raise ValueError(f"--adapt {path}: the Motorcycle pair is the accuracy yardstick, never training data")
-        try:
-            unlabeled_pairs(path)
-        except DatasetError as error:
-            raise ValueError(f"--adapt {error}") from None
-    return {"adapt": tuple(args.adapt), "photometric_weight": args.photometric_weight,
-            "smoothness_weight": args.smoothness_weight, "distillation_weight": args.distillation_weight,
-            "max_entropy": args.max_entropy}
+    if Motorcycle.recognises(Path(path)):
+        raise ValueError(f"{option} {path}: the Motorcycle pair is the accuracy yardstick, never training data")
+    try:
+        unlabeled_pairs(path)
+    except DatasetError as error:
+        raise ValueError(f"{option} {error}") from None
 
 
 def render(args: argparse.Namespace, textures: TextureLibrary | None) -> None:

@@ -15,13 +15,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..checkpoint import IMAGENET, default_weights_path, load_network
+from ..checkpoint import default_weights_path
 from ..datasets import Pair
 from ..matcher import StereoMatcher
 from ..model import HSMNet
 from .config import AdaptConfig
 from .data import PairPool, StereoPool, load_pair
-from .photometric import photometric_loss, teacher_answer, to_unit_range, unit_view
+from .photometric import SelfSupervision, photometric_loss, unit_view
 from .sources import pair_sources, validation_sets
 from .train import PHOTOMETRIC_VALIDATION, Trainer
 
@@ -64,13 +64,10 @@ class Adapter(Trainer):
     def __init__(self, config: AdaptConfig, *, progress: bool = True) -> None:
         if config.init_weights is None:
             config = dataclasses.replace(config, init_weights=default_weights_path())
-        self.loss = config.loss()
         self.held_out: list[Pair] = []
         super().__init__(config, progress=progress)
-        self.teacher, _ = load_network(self.history["initialised_from"]["path"], device=self.device)
-        self.teacher.requires_grad_(False)
-        if self.device.type == "cpu":
-            self.teacher.use_channels_last()
+        self.self_supervision = SelfSupervision(config.loss(), teacher_path=self.history["initialised_from"]["path"],
+                                                device=self.device, bf16=config.precision == "bf16")
 
     def _start(self) -> None:
         """As :meth:`Trainer._start`, with the photometric validation's history."""
@@ -94,18 +91,9 @@ class Adapter(Trainer):
         return PairPool(self.train_paths, augmentation=self.config.augmentation, seed=self.config.seed)
 
     def _loss(self, predictions: list[torch.Tensor], batch: list[torch.Tensor], search_range: int) -> torch.Tensor:
-        """The self-supervised loss of ``predictions`` for the views ``batch`` (normalised), the
-        teacher asked at stage 3 where distillation counts; each term goes to the history (``terms``)."""
-        left, right = batch
-        teacher = None
-        if self.loss.distillation > 0:
-            with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16,
-                                enabled=self.config.precision == "bf16"):
-                teacher = teacher_answer(self.teacher, left, right, max_disparity=search_range)
-        loss, terms = self.loss(predictions, to_unit_range(left, IMAGENET), to_unit_range(right, IMAGENET),
-                                teacher=teacher)
-        self.history.setdefault("terms", []).append((self.step + 1, dataclasses.asdict(terms)))
-        return loss
+        """The self-supervised loss of ``predictions`` for the views ``batch`` (normalised); each
+        term goes to the history (``terms``)."""
+        return self._self_supervised_loss(predictions, batch, search_range)
 
     def _score(self, bar: tqdm) -> float | None:
         """The held-out pairs' photometric score at each validation range into the history, then
@@ -128,7 +116,7 @@ class Adapter(Trainer):
                                      "gamma": augmentation.gamma, "contrast": augmentation.contrast}
         photometric = self.history[PHOTOMETRIC_VALIDATION]
         metadata["adaptation"] = {
-            "paths": list(config.adapt), "loss": dataclasses.asdict(self.loss),
+            "paths": list(config.adapt), "loss": dataclasses.asdict(self.self_supervision.loss),
             "held_out_pairs": len(self.held_out), "photometric_metrics": photometric[-1][1] if photometric else {},
             "teacher": self.history["initialised_from"]["path"]}
         if not self.validation_sets:

@@ -79,6 +79,18 @@ class TrainConfig:
     #: of every epoch is its weight over the sum (see :class:`~hsm_ros.training.data.SourceSampler`).
     dataset_weights: tuple[float, ...] = ()
     pool_weight: float = 1.0
+    #: Unlabeled stereo pairs to train on beside the labelled sources (any path
+    #: :func:`hsm_ros.datasets.unlabeled_pairs` reads; ground truth is never opened), through the
+    #: self-supervised loss (:meth:`loss`) with the starting weights as the distillation teacher;
+    #: ``unlabeled_weight`` is their share of the steps against the labelled sources' weights.
+    unlabeled: tuple[str, ...] = ()
+    unlabeled_weight: float = 1.0
+    #: The self-supervised loss's weights (see :class:`~hsm_ros.training.photometric.SelfSupervisedLoss`).
+    photometric_weight: float = 1.0
+    smoothness_weight: float = 1e-3
+    distillation_weight: float = 1.0
+    #: Distillation keeps the teacher's pixels below this entropy (nats) at stage 3.
+    max_entropy: float = 0.25
     #: Factor each dataset's frames are resized by once, before augmentation (same order; empty =
     #: 1 each; see :func:`~hsm_ros.training.augment.resize_frame`): a small set brought to the
     #: resolution it should serve.
@@ -188,6 +200,36 @@ class TrainConfig:
         if not 0 <= self.min_known_fraction <= 1 or self.validation_frames < 1:
             raise ValueError(f"min_known_fraction must be in [0, 1] and validation_frames >= 1, got "
                              f"{self.min_known_fraction}, {self.validation_frames}")
+        if self.unlabeled:
+            self._check_unlabeled()
+
+    def _check_unlabeled(self) -> None:
+        """A positive share, a teacher where distillation counts, a valid loss and no unlabeled
+        path that is also validated on (that would score test-time adaptation)."""
+        if not (math.isfinite(self.unlabeled_weight) and self.unlabeled_weight > 0):
+            raise ValueError(f"unlabeled_weight must be positive, got {self.unlabeled_weight}")
+        if self.distillation_weight > 0 and self.init_weights is None:
+            raise ValueError(f"distillation weight {self.distillation_weight:g} distils the starting weights: give "
+                             "init_weights, or distillation_weight 0")
+        if both := sorted({str(Path(p).resolve()) for p in self.unlabeled}
+                          & {str(Path(p).resolve()) for p in self.validation_datasets}):
+            raise ValueError(f"{', '.join(both)}: both unlabeled training pairs and a validation dataset")
+        self.loss()
+
+    def unlabeled_share(self) -> float:
+        """The share of steps on unlabeled pairs: their weight over all sources' weights."""
+        if not self.unlabeled:
+            return 0.0
+        labelled = sum(self.dataset_weights) + (self.pool_weight if self.train_pool is not None else 0.0)
+        return self.unlabeled_weight / (labelled + self.unlabeled_weight)
+
+    def loss(self) -> SelfSupervisedLoss:
+        """The :class:`~hsm_ros.training.photometric.SelfSupervisedLoss` of these weights (loads
+        torch; ValueError naming a negative weight or a non-positive ``max_entropy``)."""
+        from .photometric import SelfSupervisedLoss
+
+        return SelfSupervisedLoss(photometric=self.photometric_weight, smoothness=self.smoothness_weight,
+                                  distillation=self.distillation_weight, max_entropy=self.max_entropy)
 
     def describe(self) -> dict[str, Any]:
         """Every setting as JSON-ready values (paths as text), the augmentation's included."""
@@ -228,11 +270,6 @@ class AdaptConfig(TrainConfig):
     ``augmentation.chromatic`` applies, drawn once per pair for both views (the photometric model holds)."""
 
     adapt: tuple[str, ...] = ()
-    photometric_weight: float = 1.0
-    smoothness_weight: float = 1e-3
-    distillation_weight: float = 1.0
-    #: Distillation keeps the teacher's pixels below this entropy (nats) at stage 3.
-    max_entropy: float = 0.25
     validation_split: float = 0.2
     iterations: int = 200
     batch_size: int = 2
@@ -247,20 +284,12 @@ class AdaptConfig(TrainConfig):
         weights :class:`~hsm_ros.training.photometric.SelfSupervisedLoss` accepts."""
         if not self.adapt:
             raise ValueError("nothing to adapt on: give at least one path of unlabeled pairs")
-        if self.train_pool is not None or self.datasets:
-            raise ValueError(f"adapting trains on unlabeled pairs only, got a pool {self.train_pool} and datasets "
-                             f"{list(self.datasets)}")
+        if self.train_pool is not None or self.datasets or self.unlabeled:
+            raise ValueError(f"adapting trains on the adapt pairs only, got a pool {self.train_pool}, datasets "
+                             f"{list(self.datasets)} and unlabeled pairs {list(self.unlabeled)}")
         if not 0 < self.validation_split < 1:
             raise ValueError(f"validation_split must be in (0, 1) when adapting (held-out pairs score every "
                              f"validation), got {self.validation_split}")
         if self.validation_frames < 1:
             raise ValueError(f"validation_frames must be >= 1, got {self.validation_frames}")
         self.loss()
-
-    def loss(self) -> SelfSupervisedLoss:
-        """The :class:`~hsm_ros.training.photometric.SelfSupervisedLoss` of these weights (loads
-        torch; ValueError naming a negative weight or a non-positive ``max_entropy``)."""
-        from .photometric import SelfSupervisedLoss
-
-        return SelfSupervisedLoss(photometric=self.photometric_weight, smoothness=self.smoothness_weight,
-                                  distillation=self.distillation_weight, max_entropy=self.max_entropy)

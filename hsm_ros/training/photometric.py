@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..checkpoint import Normalisation
+from ..checkpoint import IMAGENET, Normalisation
 from ..model.network import TRAINING_BIN_SPACING, HSMNet
 from ..model.regression import distribution_entropy, expected_disparity
 from .loss import SCALE_WEIGHTS
@@ -334,3 +334,33 @@ class SelfSupervisedLoss:
             smoothness=float(smoothness.detach()), distillation=float(distillation.detach()),
             counted_fraction=float(counted))
         return total, terms
+
+
+class SelfSupervision:
+    """A run's :class:`SelfSupervisedLoss` with its teacher: the frozen weights at ``teacher_path``
+    (eval mode, no gradients, channels-last on the CPU), loaded only where the distillation weight
+    is positive and asked under bf16 autocast where the run trains in bf16 (``bf16``)."""
+
+    def __init__(self, loss: SelfSupervisedLoss, *, teacher_path: str | None, device: torch.device,
+                 bf16: bool) -> None:
+        from ..checkpoint import load_network
+
+        self.loss, self.device, self.bf16 = loss, device, bf16
+        self.teacher: HSMNet | None = None
+        if loss.distillation > 0:
+            if teacher_path is None:
+                raise ValueError(f"distillation weight {loss.distillation:g} needs a teacher: the run's starting weights")
+            self.teacher, _ = load_network(teacher_path, device=device)
+            self.teacher.requires_grad_(False)
+            if device.type == "cpu":
+                self.teacher.use_channels_last()
+
+    def __call__(self, predictions: list[torch.Tensor], left: torch.Tensor, right: torch.Tensor, *,
+                 search_range: int) -> tuple[torch.Tensor, SelfSupervisedTerms]:
+        """The loss of the network's ``predictions`` for the normalised views ``left``, ``right``
+        ``(B, 3, H, W)`` at ``search_range``, the teacher asked where distillation counts."""
+        teacher = None
+        if self.teacher is not None:
+            with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+                teacher = teacher_answer(self.teacher, left, right, max_disparity=search_range)
+        return self.loss(predictions, to_unit_range(left, IMAGENET), to_unit_range(right, IMAGENET), teacher=teacher)

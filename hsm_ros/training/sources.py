@@ -100,12 +100,13 @@ def pair_sources(paths: tuple[str, ...], *, out: Path, validation_split: float, 
     """One :class:`Source` of unlabeled pairs per path (:func:`~hsm_ros.datasets.unlabeled_pairs`:
     the views only, ground truth never opened), stored under ``out/frames/aNN`` as
     :func:`~hsm_ros.training.data.save_pair` files (reused when a run resumes), weight 1 each,
-    ``validation_split`` of each path's pairs (at least one) held out."""
+    ``validation_split`` of each path's pairs (at least one; none where it is 0) held out."""
     sources = []
     for number, path in enumerate(paths):
         stored = store_frames(unlabeled_pairs(path), out / FRAMES / f"a{number:02d}", source=str(path),
                               progress=progress, save=save_pair, nothing="no stereo pair with both views")
-        training, held_out = split_frames(len(stored), fraction=validation_split, seed=seed, label=path)
+        training, held_out = (list(range(len(stored))), []) if validation_split == 0 else split_frames(
+            len(stored), fraction=validation_split, seed=seed, label=path)
         sources.append(Source(label=path, format="unlabeled pairs", benchmark="generic", weight=1.0,
                               paths=tuple(stored[n] for n in training), held_out=tuple(stored[n] for n in held_out)))
     return sources

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import json
 import math
 import os
@@ -10,6 +12,7 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -27,7 +30,8 @@ from ..model import HSMNet
 from .config import Crop, TrainConfig, learning_rate_at
 from .data import CropBatchSampler, PairPool, SourceSampler, StereoPool
 from .loss import multiscale_loss
-from .sources import dataset_sources, pool_source, validation_sets
+from .photometric import SelfSupervision
+from .sources import Source, dataset_sources, pair_sources, pool_source, validation_sets
 from .validation import (
     HEADLINE,
     SNAPSHOT_RULE,
@@ -235,6 +239,7 @@ class Trainer:
             self.network.use_channels_last()  # 19 % faster steps on the CPU; same function and weights
         self.model = DistributedDataParallel(self.network) if self.world_size > 1 else self.network
         self.validation_sets: list[ValidationSet] = []
+        self.unlabeled_sources: list[Source] = []
         # Rank 0 reads the datasets into the run directory; the other processes then reuse what it stored.
         if self.rank == 0:
             self._read_data()
@@ -247,7 +252,32 @@ class Trainer:
         self.sampler = SourceSampler([len(source.paths) for source in self.sources],
                                      [source.weight for source in self.sources], seed=config.seed, rank=self.rank,
                                      world_size=self.world_size, min_draws=config.batch_size * self.world_size)
+        if config.unlabeled:
+            self.self_supervision = SelfSupervision(
+                config.loss(), teacher_path=self.history.get("initialised_from", {}).get("path"), device=self.device,
+                bf16=config.precision == "bf16")
+            self._unlabeled_batches = self._endless_unlabeled_batches()
         self._record_segment()
+
+    def _endless_unlabeled_batches(self) -> Iterator[list[Any]]:
+        """Batches of the unlabeled pairs, epoch after epoch (each source weighed alike), crops and
+        search ranges drawn as the labelled batches draw theirs (a resumed run starts them afresh)."""
+        config = self.config
+        dataset = PairPool([path for source in self.unlabeled_sources for path in source.paths],
+                           augmentation=config.augmentation, seed=config.seed)
+        sampler = SourceSampler([len(source.paths) for source in self.unlabeled_sources],
+                                [1.0] * len(self.unlabeled_sources), seed=config.seed + 1, rank=self.rank,
+                                world_size=self.world_size, min_draws=config.batch_size * self.world_size)
+        for epoch in itertools.count():
+            sampler.set_epoch(epoch)
+            yield from epoch_batches(dataset, sampler, batch_size=config.batch_size, crops=config.crops,
+                                     search_ranges=config.search_ranges, seed=config.seed + 1, epoch=epoch)
+
+    def _takes_unlabeled(self) -> bool:
+        """Whether the coming step trains on an unlabeled batch: drawn by ``(seed, step)`` alone
+        (the same on every process) with the config's unlabeled share."""
+        share = self.config.unlabeled_share()
+        return share > 0 and float(np.random.default_rng([self.config.seed, self.step]).uniform()) < share
 
     def _training_dataset(self) -> StereoPool | PairPool:
         """What the batches draw from: augmented crops of the training frames (``train_paths``)."""
@@ -269,6 +299,8 @@ class Trainer:
             if not pool.paths:
                 raise ValueError(f"no rendered pairs in {config.train_pool}")
             self.sources.insert(0, pool)
+        self.unlabeled_sources = pair_sources(config.unlabeled, out=config.out, validation_split=0.0, seed=config.seed,
+                                              progress=self.progress and self.rank == 0)
         if self.rank == 0:
             self.validation_sets = validation_sets(
                 pool=config.validation_pool, pool_frames=config.validation_frames, sources=self.sources,
@@ -310,7 +342,8 @@ class Trainer:
             "sources": [source.describe() for source in self.sources],
             "validation_sets": [validation.label for validation in self.validation_sets],
             "crops": [list(crop) for crop in config.crops], "search_ranges": list(config.search_ranges),
-            "precision": config.precision,
+            "precision": config.precision, "unlabeled": [source.describe() for source in self.unlabeled_sources],
+            "unlabeled_share": config.unlabeled_share(),
         })
 
     def metadata(self) -> dict[str, Any]:
@@ -318,6 +351,9 @@ class Trainer:
         return {
             "data": {"train_pool": _optional_path(config.train_pool), "scenes": len(self.train_paths),
                      "sources": [source.describe() for source in self.sources],
+                     "unlabeled": [source.describe() for source in self.unlabeled_sources],
+                     "unlabeled_share": config.unlabeled_share(),
+                     "self_supervised_loss": dataclasses.asdict(config.loss()) if config.unlabeled else None,
                      "validation_sets": {validation.label: len(validation.frames)
                                          for validation in self.validation_sets},
                      "validation_split": config.validation_split, "min_known_fraction": config.min_known_fraction,
@@ -352,13 +388,27 @@ class Trainer:
 
     def _loss(self, predictions: list[torch.Tensor], batch: list[torch.Tensor], search_range: int) -> torch.Tensor:
         """The loss of the network's ``predictions`` for ``batch`` (the dataset's tensors on the
-        device: left, right, ground truth) at ``search_range``: the multi-scale smooth-L1."""
+        device: left, right, ground truth) at ``search_range``: the multi-scale smooth-L1; for an
+        unlabeled batch (left, right) the self-supervised loss."""
+        if len(batch) == 2:
+            return self._self_supervised_loss(predictions, batch, search_range)
         loss, _ = multiscale_loss(predictions, batch[2], max_disparity=search_range)
+        return loss
+
+    def _self_supervised_loss(self, predictions: list[torch.Tensor], batch: list[torch.Tensor],
+                              search_range: int) -> torch.Tensor:
+        """:attr:`self_supervision`'s loss of ``predictions`` for the normalised views ``batch``;
+        its terms go to the history (``terms``, by step)."""
+        left, right = batch
+        loss, terms = self.self_supervision(predictions, left, right, search_range=search_range)
+        self.history.setdefault("terms", []).append((self.step + 1, dataclasses.asdict(terms)))
         return loss
 
     def _train_step(self, batch: list[torch.Tensor], bar: tqdm) -> float:
         """One optimiser step on ``batch`` (the dataset's tensors, the search range last); returns the loss."""
         started = time.monotonic()
+        if self._takes_unlabeled():
+            batch = next(self._unlabeled_batches)  # this step's labelled batch is left for the unlabeled one
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate_at(self.config, self.step)
         *tensors, ranges = batch
