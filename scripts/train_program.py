@@ -25,6 +25,7 @@ import json
 import math
 import os
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -223,6 +224,17 @@ def run_leg(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, minute
     return entry
 
 
+def snapshot_steps(runs: list[dict[str, Any]]) -> dict[str, float]:
+    """Per folder, the median absolute change of the judged metric between consecutive snapshots
+    over every run; empty where no run has two snapshots."""
+    changes: dict[str, list[float]] = {folder: [] for folder in FOLDERS}
+    for run in runs:
+        for before, after in zip(run["snapshots"], run["snapshots"][1:]):
+            for folder in FOLDERS:
+                changes[folder].append(abs(after[folder] - before[folder]))
+    return {folder: statistics.median(values) for folder, values in changes.items()} if changes["eth3d"] else {}
+
+
 def markdown(ledger: list[dict[str, Any]]) -> str:
     """The ledger as tables: per leg, the machine, each run's steps and snapshot scores, each
     candidate against the start at every stage."""
@@ -249,6 +261,10 @@ def markdown(ledger: list[dict[str, Any]]) -> str:
         for run in entry["runs"]:
             lines += [f"| {run['name']} | {row['step']} | " + " | ".join(f"{row[folder]:.2f}" for folder in FOLDERS)
                       + " |" for row in run["snapshots"]]
+        if steps := snapshot_steps(entry["runs"]):
+            lines += ["", "How far one validation moves from the next (the noise a difference must clear with one "
+                      "seed and these few pairs), the median absolute change between consecutive snapshots of a "
+                      "run: " + ", ".join(f"{folder} {steps[folder]:.2f}" for folder in FOLDERS) + " points."]
         lines += ["", "Candidates (stages 1 / 2 / 3; judged metric per folder):", "",
                   "| weights | " + " | ".join(f"{folder} {FOLDERS[folder][1]}" for folder in FOLDERS)
                   + " | worst ratio |", "|---|" + "---|" * (len(FOLDERS) + 1)]
