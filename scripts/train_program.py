@@ -181,6 +181,50 @@ def candidates(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, ini
     return found
 
 
+#: Ground-truth disparity bands (px) the ``where`` record splits each folder's judged metric into.
+BANDS = ((0.0, 16.0), (16.0, 48.0), (48.0, math.inf))
+
+
+def band_name(low: float, high: float) -> str:
+    return f"{low:g}-{high:g} px" if math.isfinite(high) else f"{low:g}+ px"
+
+
+def where_it_changes(start: Path, tuned: Path) -> dict[str, Any]:
+    """Where ``tuned`` differs from ``start`` at stage 3 (256 px, fp32), per folder: the judged
+    metric of every pair, and of the pixels in each ground-truth disparity band of :data:`BANDS`
+    (pixels pooled over the folder), as ``[start, tuned]``."""
+    import numpy as np
+
+    from hsm_ros.datasets import open_dataset
+    from hsm_ros.matcher import StereoMatcher
+
+    matchers = [StereoMatcher(weights=weights, max_disparity=SCORE_RANGE, precision="fp32") for weights in (start, tuned)]
+    record: dict[str, Any] = {}
+    for folder, (_, metric) in FOLDERS.items():
+        threshold = float(metric.removeprefix("bad"))
+        pairs: dict[str, list[float]] = {}
+        wrong = {band: [0, 0] for band in BANDS}
+        counted = dict.fromkeys(BANDS, 0)
+        for frame in open_dataset(folder_path(folder)).frames():
+            known = np.isfinite(frame.ground_truth)
+            truth = frame.ground_truth[known]
+            pairs[frame.name] = []
+            for index, matcher in enumerate(matchers):
+                *_, final = matcher.stages(frame.left, frame.right, channel_order="rgb")
+                found = np.where(np.isfinite(final.disparity), final.disparity, np.inf)[known]
+                miss = np.abs(found - truth) > threshold
+                pairs[frame.name].append(round(100 * float(miss.mean()), 2))
+                for low, high in BANDS:
+                    inside = (truth >= low) & (truth < high)
+                    wrong[(low, high)][index] += int(miss[inside].sum())
+                    if index == 0:
+                        counted[(low, high)] += int(inside.sum())
+        record[folder] = {"metric": metric, "pairs": pairs,
+                          "bands": {band_name(*band): [round(100 * value / counted[band], 2) for value in wrong[band]]
+                                    + [counted[band]] for band in BANDS if counted[band]}}
+    return record
+
+
 def machine() -> dict[str, Any]:
     from hsm_ros.precision import machine_report
 
@@ -206,13 +250,15 @@ def run_leg(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, minute
                      "seconds_per_step": round(record["seconds"] / max(1, record["step"]), 2),
                      "skipped_steps": len(history.get("skipped_steps", [])), "snapshots": snapshot_table(history)})
     found = candidates(leg, defaults, work=work, init=init, start=start)
+    where = {candidate["name"]: where_it_changes(init, Path(candidate["weights"]))
+             for candidate in found if candidate["share"] == 1}
     best = min(found, key=lambda candidate: candidate["worst_ratio"]) if found else None
     wins = best is not None and best["worst_ratio"] < 1
     entry = {"leg": leg["name"], "question": " ".join(leg["question"].split()),
              "date": datetime.date.today().isoformat(), "machine": machine(),
              "wall_minutes": round((time.time() - began) / 60, 1), "defaults": defaults["args"],
              "start": {"weights": str(init.relative_to(ROOT)), "sha256": file_sha256(init), "scores": start_scores},
-             "runs": runs, "candidates": found, "best": best["name"] if best else None,
+             "runs": runs, "candidates": found, "where": where, "best": best["name"] if best else None,
              "verdict": ("beats the start on every folder" if wins else "no candidate beats the start on every folder")}
     if wins:
         assert best is not None
@@ -233,6 +279,18 @@ def snapshot_steps(runs: list[dict[str, Any]]) -> dict[str, float]:
             for folder in FOLDERS:
                 changes[folder].append(abs(after[folder] - before[folder]))
     return {folder: statistics.median(values) for folder, values in changes.items()} if changes["eth3d"] else {}
+
+
+def band_cells(bands: dict[str, list[float]]) -> list[str]:
+    """``start / tuned (share of the pixels)`` per band of :data:`BANDS`; "-" for a band under
+    0.1 % of the folder's pixels."""
+    pixels = sum(count for *_, count in bands.values())
+    cells = []
+    for limits in BANDS:
+        before, after, count = bands.get(band_name(*limits), (0.0, 0.0, 0))
+        cells.append(f"{before:.2f} / {after:.2f} ({100 * count / pixels:.0f} % of pixels)"
+                     if count >= pixels / 1000 else "-")
+    return cells
 
 
 def markdown(ledger: list[dict[str, Any]]) -> str:
@@ -275,6 +333,15 @@ def markdown(ledger: list[dict[str, Any]]) -> str:
                      for folder in FOLDERS]
             bold = name == entry["best"]
             lines.append(f"| {'**' + name + '**' if bold else name} | " + " | ".join(cells) + f" | {ratio:.3f} |")
+        for name, record in entry.get("where", {}).items():
+            lines += ["", f"Where {name} differs from the start (stage 3, start / tuned, %; pixels pooled per band, bands under 0.1 % of the pixels left out):", "",
+                      "| folder | metric | " + " | ".join(band_name(*band) for band in BANDS) + " | per pair |",
+                      "|---|---|" + "---|" * (len(BANDS) + 1)]
+            for folder, values in record.items():
+                bands = band_cells(values["bands"])
+                pairs = ", ".join(f"{pair.removeprefix('eth3d_')} {before:.1f} / {after:.1f}"
+                                  for pair, (before, after) in values["pairs"].items())
+                lines.append(f"| {folder} | {values['metric']} | " + " | ".join(bands) + f" | {pairs} |")
         lines += ["", f"Verdict: {entry['verdict']}.", ""]
     return "\n".join(lines)
 
@@ -291,12 +358,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--leg", help="run this leg (default: the first without a ledger entry)")
     parser.add_argument("--minutes", type=float, help="training minutes (default: the program's)")
     parser.add_argument("--report", action="store_true", help="only write the ledger's .md from its .json")
+    parser.add_argument("--where", metavar="LEG", help="only add to LEG's ledger entry where its unblended candidates "
+                                                         "differ from the start (per pair, per disparity band)")
     parser.add_argument("--program", type=Path, default=PROGRAM, help="the legs (default scripts/train_program.toml)")
     parser.add_argument("--ledger", type=Path, default=LEDGER,
                         help="the ledger's .json (default benchmarks/results/training_ledger.json; .md beside it)")
     args = parser.parse_args(argv)
     ledger = load_ledger(args.ledger)
     if args.report:
+        write_ledger(ledger, args.ledger)
+        return 0
+    if args.where:
+        for entry in ledger:
+            if entry["leg"] == args.where:
+                entry["where"] = {candidate["name"]: where_it_changes(ROOT / entry["start"]["weights"],
+                                                                      Path(candidate["weights"]))
+                                  for candidate in entry["candidates"] if candidate["share"] == 1}
         write_ledger(ledger, args.ledger)
         return 0
     if sys.version_info < (3, 11):
