@@ -124,6 +124,9 @@ def train_side_by_side(leg: dict[str, Any], defaults: dict[str, Any], *, work: P
             status = process.wait()
             log.close()
             print(f"{name}: hsm_train ended with status {status}")
+            if status != 0 and not (work / name / "run" / "last.pt").is_file():
+                tail = (work / name / "train.log").read_text(errors="replace")[-2000:]
+                raise SystemExit(f"train_program: {name} failed before its first checkpoint (status {status}):\n{tail}")
     except KeyboardInterrupt:
         for process, _ in processes.values():
             process.send_signal(signal.SIGTERM)
