@@ -4,14 +4,16 @@ folders at the defaults, and record it in the ledger (benchmarks/results/trainin
 
     python scripts/train_program.py [--work out/program] [--minutes M] [--leg NAME]
     python scripts/train_program.py --report      # the ledger's .md again from its .json
+    python scripts/train_program.py --rescore LEG # judge a recorded leg's runs again, no training
 
 A leg runs from the best committed state (the shipped weights); its runs train side by side, the
 cores shared out, for the leg's minutes, then stop cleanly (hsm_train saves on SIGTERM). Running
 the script again with the work folder in place resumes the leg's runs from their last.pt; on a
 fresh machine, a leg without a ledger entry starts again. Every run validates on
 ../shared/real/middlebury, ../shared/real/eth3d and motorcycle at 256 px every 100 steps; the
-snapshot that is best against the start on its worst folder is the run's candidate, beside it
-that snapshot pulled back towards the start (WiSE-FT shares). Every candidate and the start are
+snapshot that is best against the start on its worst folder is a candidate, and so is the soup
+(mean) of the snapshots of the run's later half, each also pulled back towards the start (WiSE-FT
+shares). Every candidate and the start are
 then scored by `hsm_eval FOLDER --max-disparity 256 --precision fp32` (the default range; fp32 so
 that ledger rows compare across CPUs). A candidate better than the start on every folder at stage
 3 is written to WORK/LEG/best.pt with the commands that ship it.
@@ -159,9 +161,11 @@ def snapshot_table(history: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def candidates(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, init: Path,
-               start: dict[str, float]) -> list[dict[str, Any]]:
-    """Each run's best snapshot against ``start`` and its blends towards ``init``, scored."""
-    from hsm_ros.training.blend import blend_checkpoints
+               start: dict[str, float], known: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per run, scored, each with its blends towards ``init``: the snapshot best against
+    ``start`` on its worst folder, and the soup (mean) of the snapshots of the run's later half.
+    A candidate in ``known`` (by name, from the same weights file) keeps its scores."""
+    from hsm_ros.training.blend import blend_checkpoints, soup_checkpoints
 
     found = []
     for run in leg["run"]:
@@ -171,17 +175,48 @@ def candidates(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, ini
             print(f"{run['name']}: no validation yet, no candidate")
             continue
         best = min(rows, key=lambda row: (worst_ratio(row, start), -row["step"]))
-        snapshot = run_folder / "snapshots" / f"step_{best['step']:06d}.pt"
-        for share in (*defaults["blend_shares"], 1.0):
-            name = f"{run['name']} step {best['step']}" + ("" if share == 1 else f" blended {share:g}")
-            path = snapshot if share == 1 else blend_checkpoints(
-                init, snapshot, share=share, out=work / run["name"] / f"blend_{best['step']}_{share:g}.pt")
-            print(f"scoring {name}")
-            scores = score(path, work / run["name"] / "scores" / path.stem)
-            found.append({"name": name, "run": run["name"], "step": best["step"], "share": share,
-                          "weights": str(path), "scores": scores, "worst_ratio": round(worst_ratio(headline(scores),
-                                                                                                  start), 4)})
+        bases = [(f"{run['name']} step {best['step']}", best["step"],
+                  run_folder / "snapshots" / f"step_{best['step']:06d}.pt")]
+        later = [row["step"] for row in rows if row["step"] > rows[-1]["step"] / 2]
+        if len(later) >= 2:
+            bases.append((f"{run['name']} soup of steps {later[0]}-{later[-1]}", later[-1], soup_checkpoints(
+                [run_folder / "snapshots" / f"step_{step:06d}.pt" for step in later],
+                out=work / run["name"] / f"soup_{later[0]}_{later[-1]}.pt")))
+        for base_name, step, base in bases:
+            for share in (*defaults["blend_shares"], 1.0):
+                name = base_name + ("" if share == 1 else f" blended {share:g}")
+                path = base if share == 1 else blend_checkpoints(
+                    init, base, share=share, out=work / run["name"] / f"{base.stem}_blend_{share:g}.pt")
+                if name in known and known[name]["weights"] == str(path):
+                    scores = known[name]["scores"]
+                else:
+                    print(f"scoring {name}")
+                    scores = score(path, work / run["name"] / "scores" / path.stem)
+                found.append({"name": name, "run": run["name"], "step": step, "share": share, "weights": str(path),
+                              "scores": scores, "worst_ratio": round(worst_ratio(headline(scores), start), 4)})
     return found
+
+
+def judge(entry: dict[str, Any], leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, init: Path) -> None:
+    """Into ``entry`` (a leg's runs trained, the start scored): the candidates, where the
+    unblended ones differ from the start, the best and the verdict; a winner is copied to
+    ``work/best.pt`` and the commands that ship it are printed."""
+    start = headline(entry["start"]["scores"])
+    found = candidates(leg, defaults, work=work, init=init, start=start,
+                       known={candidate["name"]: candidate for candidate in entry.get("candidates", [])})
+    best = min(found, key=lambda candidate: candidate["worst_ratio"]) if found else None
+    wins = best is not None and best["worst_ratio"] < 1
+    entry.update(candidates=found, best=best["name"] if best else None,
+                 where={candidate["name"]: where_it_changes(init, Path(candidate["weights"]))
+                        for candidate in found if candidate["share"] == 1},
+                 verdict="beats the start on every folder" if wins else "no candidate beats the start on every folder")
+    if wins:
+        assert best is not None
+        target = work / "best.pt"
+        target.write_bytes(Path(best["weights"]).read_bytes())
+        print(f"{best['name']} beats the start on every folder: {target}. To ship it:\n"
+              f"  cp {target} {SHIPPED.relative_to(ROOT)}\n  hsm_bench accuracy --calibrate\n"
+              "  python scripts/accuracy_doc.py   # the synthetic matrix: no cell worse by more than 1 point")
 
 
 #: Ground-truth disparity bands (px) the ``where`` record splits each folder's judged metric into.
@@ -241,7 +276,6 @@ def run_leg(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, minute
     work.mkdir(parents=True, exist_ok=True)
     print(f"leg {leg['name']}: scoring the start ({init.name})")
     start_scores = score(init, work / "start_scores")
-    start = headline(start_scores)
     began = time.time()
     threads = train_side_by_side(leg, defaults, work=work, init=init, minutes=minutes)
     runs = []
@@ -252,24 +286,12 @@ def run_leg(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, minute
                      "steps": record["step"], "training_seconds": round(record["seconds"]),
                      "seconds_per_step": round(record["seconds"] / max(1, record["step"]), 2),
                      "skipped_steps": len(history.get("skipped_steps", [])), "snapshots": snapshot_table(history)})
-    found = candidates(leg, defaults, work=work, init=init, start=start)
-    where = {candidate["name"]: where_it_changes(init, Path(candidate["weights"]))
-             for candidate in found if candidate["share"] == 1}
-    best = min(found, key=lambda candidate: candidate["worst_ratio"]) if found else None
-    wins = best is not None and best["worst_ratio"] < 1
     entry = {"leg": leg["name"], "question": " ".join(leg["question"].split()),
              "date": datetime.date.today().isoformat(), "machine": machine(),
              "wall_minutes": round((time.time() - began) / 60, 1), "defaults": defaults["args"],
              "start": {"weights": str(init.relative_to(ROOT)), "sha256": file_sha256(init), "scores": start_scores},
-             "runs": runs, "candidates": found, "where": where, "best": best["name"] if best else None,
-             "verdict": ("beats the start on every folder" if wins else "no candidate beats the start on every folder")}
-    if wins:
-        assert best is not None
-        target = work / "best.pt"
-        target.write_bytes(Path(best["weights"]).read_bytes())
-        print(f"{best['name']} beats the start on every folder: {target}. To ship it:\n"
-              f"  cp {target} {SHIPPED.relative_to(ROOT)}\n  hsm_bench accuracy --calibrate\n"
-              "  python scripts/accuracy_doc.py   # the synthetic matrix: no cell worse by more than 1 point")
+             "runs": runs}
+    judge(entry, leg, defaults, work=work, init=init)
     return entry
 
 
@@ -361,22 +383,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--leg", help="run this leg (default: the first without a ledger entry)")
     parser.add_argument("--minutes", type=float, help="training minutes (default: the program's)")
     parser.add_argument("--report", action="store_true", help="only write the ledger's .md from its .json")
-    parser.add_argument("--where", metavar="LEG", help="only add to LEG's ledger entry where its unblended candidates "
-                                                         "differ from the start (per pair, per disparity band)")
+    parser.add_argument("--rescore", metavar="LEG", help="judge LEG's recorded runs again (its work folder still "
+                                                           "there) by today's candidate rules, without training")
     parser.add_argument("--program", type=Path, default=PROGRAM, help="the legs (default scripts/train_program.toml)")
     parser.add_argument("--ledger", type=Path, default=LEDGER,
                         help="the ledger's .json (default benchmarks/results/training_ledger.json; .md beside it)")
     args = parser.parse_args(argv)
     ledger = load_ledger(args.ledger)
     if args.report:
-        write_ledger(ledger, args.ledger)
-        return 0
-    if args.where:
-        for entry in ledger:
-            if entry["leg"] == args.where:
-                entry["where"] = {candidate["name"]: where_it_changes(ROOT / entry["start"]["weights"],
-                                                                      Path(candidate["weights"]))
-                                  for candidate in entry["candidates"] if candidate["share"] == 1}
         write_ledger(ledger, args.ledger)
         return 0
     if sys.version_info < (3, 11):
@@ -387,11 +401,21 @@ def main(argv: list[str] | None = None) -> int:
     program = tomllib.loads(args.program.read_text())
     legs, defaults = program["leg"], program["defaults"]
     done = {entry["leg"] for entry in ledger}
-    chosen = [leg for leg in legs if (leg["name"] == args.leg if args.leg else leg["name"] not in done)]
+    wanted = args.rescore or args.leg
+    chosen = [leg for leg in legs if (leg["name"] == wanted if wanted else leg["name"] not in done)]
     if not chosen:
-        print(f"train_program: {'no leg named ' + args.leg if args.leg else 'every leg has a ledger entry'}; "
+        print(f"train_program: {'no leg named ' + wanted if wanted else 'every leg has a ledger entry'}; "
               f"add a leg to {args.program}", file=sys.stderr)
         return 2
+    if args.rescore:
+        entry = next((old for old in ledger if old["leg"] == args.rescore), None)
+        if entry is None or chosen[0]["name"] != args.rescore:
+            print(f"train_program: no recorded leg {args.rescore} in {args.ledger}", file=sys.stderr)
+            return 2
+        judge(entry, chosen[0], defaults, work=args.work / args.rescore, init=ROOT / entry["start"]["weights"])
+        write_ledger(ledger, args.ledger)
+        print(f"ledger: {args.ledger} and .md; verdict: {entry['verdict']}")
+        return 0
     minutes = args.minutes if args.minutes is not None else float(defaults["minutes"])
     if not (math.isfinite(minutes) and minutes > 0):
         print(f"train_program: --minutes must be positive, got {minutes}", file=sys.stderr)

@@ -7,7 +7,7 @@ import torch
 
 from hsm_ros.checkpoint import load_checkpoint, save_checkpoint
 from hsm_ros.model import HSMNet
-from hsm_ros.training.blend import blend_checkpoints, blend_state
+from hsm_ros.training.blend import blend_checkpoints, blend_state, soup_checkpoints
 
 
 def _state(value: float) -> dict[str, torch.Tensor]:
@@ -49,3 +49,22 @@ def test_the_blended_checkpoint_holds_the_mean_weights_and_names_both_files(tmp_
     torch.testing.assert_close(state[name], expected)
     assert metadata["iterations"] == 2 and metadata["blend"]["share"] == 0.5
     assert metadata["blend"]["start"].endswith("start.pt") and len(metadata["blend"]["tuned_sha256"]) == 64
+
+
+def test_a_soup_is_the_plain_mean_of_its_checkpoints(tmp_path):
+    """Bug caught: the running mean weighed towards the last checkpoint (share ``1 / count``
+    instead of ``(count - 1) / count``): three nets would not average to their mean."""
+    torch.manual_seed(1)
+    networks = [HSMNet() for _ in range(3)]
+    paths = []
+    for index, network in enumerate(networks):
+        paths.append(tmp_path / f"step_{index}.pt")
+        save_checkpoint(paths[-1], network, metadata={"iterations": index})
+    soup_checkpoints(paths, out=tmp_path / "soup.pt")
+    state, metadata = load_checkpoint(tmp_path / "soup.pt")
+    name = next(key for key, value in state.items() if value.dim() == 4)
+    expected = sum(network.state_dict()[name] for network in networks) / 3
+    torch.testing.assert_close(state[name], expected)
+    assert metadata["iterations"] == 2 and [entry["path"] for entry in metadata["soup"]] == [str(p) for p in paths]
+    with pytest.raises(ValueError, match="at least two"):
+        soup_checkpoints(paths[:1], out=tmp_path / "one.pt")

@@ -1,6 +1,9 @@
-"""Weights between two checkpoints of one network: the fine-tuned weights pulled back towards the
+"""Weights made of other checkpoints of one network: the fine-tuned weights pulled back towards the
 ones they started from (WiSE-FT, Wortsman et al., CVPR 2022), which keeps what the start did well
-on data the fine-tune never saw while keeping most of what the fine-tune bought."""
+on data the fine-tune never saw while keeping most of what the fine-tune bought; and the mean of
+a run's snapshots (a uniform "model soup", Wortsman et al., ICML 2022, over one run's path, as
+stochastic weight averaging takes it), which averages out how far one snapshot strays from the
+next."""
 
 from __future__ import annotations
 
@@ -41,4 +44,21 @@ def blend_checkpoints(start: str | os.PathLike[str], tuned: str | os.PathLike[st
     record: dict[str, Any] = {"start": str(start), "start_sha256": file_sha256(start), "tuned": str(tuned),
                               "tuned_sha256": file_sha256(tuned), "share": share}
     save_checkpoint(out, network, metadata={**metadata, "blend": record})
+    return Path(out)
+
+
+def soup_checkpoints(paths: list[Path], *, out: str | os.PathLike[str]) -> Path:
+    """Write to ``out`` the mean of the checkpoints ``paths`` (floating-point tensors averaged,
+    integer buffers the last one's), with the last one's metadata and a ``soup`` record (each
+    file and its SHA-256). A ValueError for fewer than two, or checkpoints that do not match."""
+    if len(paths) < 2:
+        raise ValueError(f"a soup needs at least two checkpoints, got {len(paths)}")
+    network, metadata = load_network(paths[-1])
+    mean = network.state_dict()
+    for count, path in enumerate(paths[:-1], start=2):
+        state, _ = load_checkpoint(path)
+        mean = blend_state(state, mean, share=(count - 1) / count)  # the running mean over ``count`` files
+    network.load_state_dict(mean)
+    record = [{"path": str(path), "sha256": file_sha256(path)} for path in paths]
+    save_checkpoint(out, network, metadata={**metadata, "soup": record})
     return Path(out)
