@@ -64,17 +64,17 @@ def build_parser(defaults: type[TrainConfig] = TrainConfig) -> argparse.Argument
                         help="with --unlabeled: their sampling weight beside --dataset-weight and --pool-weight: the "
                              f"share of steps on unlabeled batches (default {defaults.unlabeled_weight:g})")
     parser.add_argument("--photometric-weight", type=float, default=AdaptConfig.photometric_weight, metavar="W",
-                        help="with --adapt or --unlabeled: weight of the SSIM + L1 error of the right view warped onto the left "
-                             f"(default {AdaptConfig.photometric_weight:g})")
+                        help="with --adapt or --unlabeled: weight of the SSIM + L1 error of the right view warped "
+                             f"onto the left (default {AdaptConfig.photometric_weight:g})")
     parser.add_argument("--smoothness-weight", type=float, default=AdaptConfig.smoothness_weight, metavar="W",
                         help="with --adapt or --unlabeled: weight of the edge-aware disparity smoothness "
                              f"(default {AdaptConfig.smoothness_weight:g})")
     parser.add_argument("--distillation-weight", type=float, default=AdaptConfig.distillation_weight, metavar="W",
-                        help="with --adapt or --unlabeled: weight of the smooth-L1 towards the starting weights' confident stage-3 "
-                             f"answers (default {AdaptConfig.distillation_weight:g}; 0 switches the teacher off)")
+                        help="with --adapt or --unlabeled: weight of the smooth-L1 towards the starting weights' "
+                             f"confident stage-3 answers (default {AdaptConfig.distillation_weight:g}; 0 switches the teacher off)")
     parser.add_argument("--max-entropy", type=float, default=AdaptConfig.max_entropy, metavar="NATS",
-                        help="with --adapt or --unlabeled: the teacher's pixels below this stage-3 entropy are distilled "
-                             f"(default {AdaptConfig.max_entropy:g})")
+                        help="with --adapt or --unlabeled: the teacher's pixels below this stage-3 entropy are "
+                             f"distilled (default {AdaptConfig.max_entropy:g})")
     parser.add_argument("--render", type=int, default=0, metavar="N",
                         help="first render N training scenes (and 16 validation scenes) into the pool if missing")
     parser.add_argument("--render-size", default="576x288", help="WxH of rendered scenes (default 576x288)")

@@ -440,7 +440,8 @@ def driving_mesh_scene(*, rng: np.random.Generator, nearest_m: float, length_m: 
             storey = rng.uniform(5, 20)
             x = side * (12.0 + depth_m / 2 + rng.uniform(0, 3))
             bodies.append(Body(_flat_box((x, ground - storey / 2, z + front / 2), (depth_m, storey, front)),
-                               Material(texture=WALL_TEXTURE if rng.uniform() < 0.5 else str(rng.choice(object_textures())),
+                               Material(texture=WALL_TEXTURE if rng.uniform() < 0.5
+                                        else str(rng.choice(object_textures())),
                                         texel_m=float(rng.uniform(0.008, 0.02)), tint=tuple(rng.uniform(0.5, 1.2, 3)),
                                         specular=float(rng.choice([0.0, 0.3])))))
             windows = [_flat_box((x - side * (depth_m / 2 + 0.03), ground - level, z + along), (0.05, 1.2, 1.4))

@@ -276,7 +276,8 @@ def layered_scene(*, rng: np.random.Generator, focal_length: float, baseline: fl
         depth = depth_for(rng.uniform(background_disparity, 0.95 * max_disparity))
         half_view = depth * 0.5 / 0.8
         surfaces.append(Surface(origin=np.array([rng.uniform(-0.9, 0.9) * half_view, 0.0, depth]),
-                                axis_u=_unit(1, 0, 0), axis_v=_unit(0, 1, 0), texture=str(rng.choice(object_textures())),
+                                axis_u=_unit(1, 0, 0), axis_v=_unit(0, 1, 0),
+                                texture=str(rng.choice(object_textures())),
                                 texel_m=depth / focal_length * 0.5, shape="rectangle",
                                 extent=(half_view * rng.uniform(0.005, 0.03), half_view * rng.uniform(0.5, 1.2)),
                                 tint=tuple(rng.uniform(0.6, 1.3, 3))))

@@ -78,9 +78,10 @@ def render_pool(directory: str | os.PathLike[str], *, count: int, width: int, he
     records the library; resuming a pool with another one is a ValueError naming both."""
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
+    library_files = 0 if textures is None else len(textures.files)
     record = {"library": None if textures is None else str(textures.root),
               "digest": None if textures is None else textures.digest,
-              "photographs": len(object_textures(with_surfaces=True)) + (0 if textures is None else len(textures.files))}
+              "photographs": len(object_textures(with_surfaces=True)) + library_files}
     recorded = directory / POOL_TEXTURES
     if recorded.is_file() and (earlier := json.loads(recorded.read_text()))["digest"] != record["digest"]:
         raise ValueError(f"{directory} was rendered with the textures of {earlier['library'] or 'scikit-image alone'}, "

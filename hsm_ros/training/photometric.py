@@ -349,7 +349,8 @@ class SelfSupervision:
         self.teacher: HSMNet | None = None
         if loss.distillation > 0:
             if teacher_path is None:
-                raise ValueError(f"distillation weight {loss.distillation:g} needs a teacher: the run's starting weights")
+                raise ValueError(f"distillation weight {loss.distillation:g} needs a teacher (the run's starting "
+                                 "weights)")
             self.teacher, _ = load_network(teacher_path, device=device)
             self.teacher.requires_grad_(False)
             if device.type == "cpu":
