@@ -20,10 +20,11 @@ from ..datasets import Pair
 from ..matcher import StereoMatcher
 from ..model import HSMNet
 from .config import AdaptConfig
+from .curves import PHOTOMETRIC_VALIDATION
 from .data import PairPool, StereoPool, load_pair
 from .photometric import SelfSupervision, photometric_loss, unit_view
 from .sources import pair_sources, validation_sets
-from .train import PHOTOMETRIC_VALIDATION, Trainer
+from .train import Trainer
 
 #: The history's record of each validation's photometric score, ``(step, {range: score})``.
 PHOTOMETRIC_SNAPSHOT_RULE = ("without validation datasets: the lowest photometric score of the held-out unlabeled "
