@@ -6,13 +6,15 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..choices import DEFAULT_MAX_DISPARITY
-from ..datasets.textures import TextureError, TextureLibrary
 from ..training.config import PRECISIONS, AdaptConfig, Augmentation, TrainConfig
 from . import parse_size
 from .signals import tool_main
+
+if TYPE_CHECKING:
+    from ..datasets.textures import TextureLibrary
 
 
 def build_parser(defaults: type[TrainConfig] = TrainConfig) -> argparse.ArgumentParser:
@@ -360,6 +362,8 @@ def main(argv: list[str] | None = None) -> int:
         return _error("--render needs --pool")
     if args.textures is not None and not args.render:
         return _error(f"--textures {args.textures} dresses the scenes --render renders; give --render N")
+    from ..datasets.textures import TextureError, TextureLibrary
+
     try:
         textures = None if args.textures is None else TextureLibrary.open(args.textures)
         if args.render:
