@@ -444,11 +444,21 @@ def test_lifecycle_shutdown_ends_the_process_and_diagnostics_say_finalized():
     node = NodeProcess(session, [], program="hsm_lifecycle_node")
     try:
         listener = StereoClient(session, outputs={"/diagnostics": DiagnosticArray})
+        # A report received proves both ends matched: the node waits for the acknowledgement of
+        # its last report only from subscribers it has matched when it shuts down.
+        listener.wait_for("/diagnostics", 1, timeout_s=90)
         response = _call(listener.node, ChangeState, "/hsm_node/change_state", ChangeState.Request(
             transition=Transition(id=Transition.TRANSITION_UNCONFIGURED_SHUTDOWN)), timeout_s=90)
         assert response.success
         code = node.process.wait(timeout=10)
         node.log = node.process.stdout.read()
+
+        def states() -> list[str]:
+            return [{value.key: value.value for value in message.status[0].values}["state"]
+                    for message in listener.messages("/diagnostics")]
+
+        # Acknowledged by DDS before the process ended; the client's callback may still be on its way.
+        _wait_until(lambda: "finalized" in states(), f"no finalized report after shutdown: {states()}", 10)
         last = listener.messages("/diagnostics")[-1].status[0]
     finally:
         if node.process.poll() is None:
