@@ -66,3 +66,32 @@ def exported_stages(tmp_path_factory) -> Path:
 def random_network() -> HSMNet:
     torch.manual_seed(0)
     return HSMNet().eval()
+
+
+def awkward_bag(source: Path, target: Path) -> tuple[list[int], dict[int, str]]:
+    """``source`` (a bag of at least five ``hsm_make_bag`` frames) as a recording comes out
+    awkward: the first two frames' images come before any camera info (their infos are left
+    out), the fourth's right image is stamped 3 us after its left, and the fifth has no right
+    image. Returns the stamps every tool must give a frame for, and, for each stamp it must give
+    up, the image named first in the record ("left image": its right image never matched)."""
+    from hsm_ros.messages import BagReader, BagWriter, header_stamp_ns
+    from hsm_ros.topics import BAG_TOPICS
+
+    infos = {BAG_TOPICS["left_info"], BAG_TOPICS["right_info"]}
+    with BagReader(source) as reader, BagWriter(target) as writer:
+        stamps = sorted({message.log_time_ns for message in reader.messages([BAG_TOPICS["left_image"]])})
+        assert len(stamps) >= 5, f"{source} has {len(stamps)} frames, five are needed"
+        for message in reader.messages():
+            index = stamps.index(message.log_time_ns)
+            if message.topic in infos and index < 2:
+                continue
+            if message.topic == BAG_TOPICS["right_image"] and index == 4:
+                continue
+            if message.topic == BAG_TOPICS["right_image"] and index == 3:
+                decoded = message.decode()
+                decoded.header.stamp.nanosec += 3_000
+                assert header_stamp_ns(decoded.header) == stamps[3] + 3_000
+                writer.write(message.topic, decoded, message.log_time_ns)
+                continue
+            writer.copy(message)
+    return stamps[:3] + stamps[5:], {stamps[3]: "left image", stamps[4]: "left image"}

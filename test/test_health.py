@@ -7,7 +7,8 @@ import pytest
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.topic_endpoint_info import TopicEndpointInfo
 
-from hsm_ros.ros.health import ExpiringText, LossReport, RecentEvents, input_problem
+from hsm_ros.ros.health import input_problem
+from hsm_ros.serving import ExpiringText, LossReport, RecentEvents
 
 
 class FakeClock:

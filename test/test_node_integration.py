@@ -4,6 +4,7 @@ that deliver nothing, diagnostics under sim time, camera_info checks and a quiet
 
 from __future__ import annotations
 
+import functools
 import signal
 import time
 from pathlib import Path
@@ -12,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import rclpy
-from conftest import REPO, textured_pair
+from conftest import REPO, awkward_bag, textured_pair
 from diagnostic_msgs.msg import DiagnosticArray
 from lifecycle_msgs.msg import State, Transition
 from lifecycle_msgs.srv import ChangeState, GetState
@@ -467,3 +468,48 @@ def test_lifecycle_shutdown_ends_the_process_and_diagnostics_say_finalized():
     assert code == 0, node.log
     values = {value.key: value.value for value in last.values}
     assert values["state"] == "finalized" and last.level == last.WARN and "shut down" in last.message
+
+
+def _took(statistics, pairing, side: str, images: int, info) -> bool:
+    """Whether the node has taken a message of ``side`` since it had ``images`` images and camera info ``info``."""
+    return statistics.images_received[side] > images or pairing.camera_infos.get(side) is not info
+
+
+def test_the_node_pairs_an_awkward_recording_as_hsm_process_does_and_names_what_it_gives_up(session, tmp_path):
+    """The bag of test_processing's awkward-recording test played into the node, each message
+    taken before the next goes out: the node forms the same pairs, and /diagnostics names each
+    stamp it gave up with the same image first."""
+    drive = make_bag(tmp_path / "drive", frames=6, width=WIDTH, height=HEIGHT, max_disparity=48, progress=False)
+    kept, given_up = awkward_bag(drive, tmp_path / "awkward")
+    reliable = [Parameter(f"qos_overrides./{topic}.subscription.reliability", value="reliable")
+                for topic in RELIABLE_INPUTS]
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher(),
+                               parameter_overrides=reliable))
+    client = StereoClient(session)
+    client.wait_for_subscribers(outputs=("disparity", "/diagnostics"))
+    statistics, pairing = node.statistics, node._pairing
+    publishers = {topic.lstrip("/"): publisher for topic, publisher in client.publishers.items()}
+    for message in BagReader(tmp_path / "awkward").messages():
+        topic = message.topic.lstrip("/")
+        if topic not in publishers:
+            continue
+        side = topic.split("/")[0]
+        images, info = statistics.images_received[side], pairing.camera_infos.get(side)
+        publishers[topic].publish(message.data)
+        _wait_until(functools.partial(_took, statistics, pairing, side, images, info), f"{topic} never reached the node",
+                    30)
+    _wait_until(lambda: statistics.frames_processed + statistics.frames_dropped_stale == len(kept),
+                "the node did not take every pair", 30)
+    assert statistics.frames_received == len(kept)
+    answered = [message.header.stamp.sec * 10**9 + message.header.stamp.nanosec
+                for message in client.messages("disparity")]
+    assert set(answered) <= set(kept) and kept[-1] in answered, (answered, kept)
+
+    def named() -> str:
+        reports = client.messages("/diagnostics")
+        values = {value.key: value.value for value in reports[-1].status[0].values} if reports else {}
+        return values.get("newest inputs given up", "")
+
+    _wait_until(lambda: all(f"{what} {stamp}: " in named() for stamp, what in given_up.items()),
+                f"/diagnostics does not name {given_up}", 10)
+    assert "approximate_sync pairs them" in named(), named()

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import awkward_bag
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -244,3 +245,31 @@ def test_bad_settings_and_a_foreign_manifest_are_refused_by_name(bags, tmp_path)
         run(bags[:1], tmp_path / "out", SETTINGS, progress=False)
     with pytest.raises(ValueError, match="workers must be >= 1"):
         run(bags[:1], tmp_path / "other", SETTINGS, workers=0, progress=False)
+
+
+def test_every_stamp_of_an_awkward_recording_is_processed_or_named_with_its_reason(tmp_path):
+    """Images before the camera infos, two cameras stamping 3 us apart, a right image missing:
+    hsm_process and hsm_eval give the same frames, and name every other stamp with why."""
+    drive = make_bag(tmp_path / "drive", frames=6, width=WIDTH, height=HEIGHT, max_disparity=48, progress=False)
+    kept, given_up = awkward_bag(drive, tmp_path / "awkward")
+    summary = run([tmp_path / "awkward"], tmp_path / "out", dataclasses.replace(SETTINGS, copy_inputs=False),
+                  progress=False)
+    outcome, = summary.outcomes
+    with BagReader(tmp_path / "out" / "awkward") as reader:
+        written = [message.decode().header for message in reader.messages([DEPTH_BAG_TOPICS["disparity"]])]
+    assert [header.stamp.sec * 10**9 + header.stamp.nanosec for header in written] == kept
+    assert outcome.frames == len(kept)
+    named = {failure.stamp: failure.reason for failure in outcome.failures}
+    assert set(named) >= set(given_up), named
+    for stamp, what in given_up.items():
+        assert named[stamp].startswith(f"{what} {stamp}: "), named[stamp]
+    assert "approximate_sync pairs them" in named[min(given_up)], "the 3 us offset is named as the cause"
+    manifest = json.loads((tmp_path / "out" / MANIFEST_NAME).read_text())
+    assert {failure["stamp"] for failure in manifest["bags"]["awkward"]["failures"]} >= set(given_up)
+
+    report = evaluate(open_dataset(tmp_path / "awkward"), out=tmp_path / "eval",
+                      matcher=StereoMatcher(max_disparity=RANGE, precision="fp32", warn=False))
+    assert report["frames"] == len(kept)
+    skipped = "\n".join(report["skipped"])
+    assert all(f"{what} {stamp}: " in skipped for stamp, what in given_up.items()), skipped
+    assert "gave no frame" in (tmp_path / "eval" / "report.md").read_text()

@@ -87,6 +87,11 @@ class Dataset(ABC):
     def frames(self, *, max_frames: int | None = None) -> Iterator[Frame]:
         """The dataset's frames in order, at most ``max_frames``."""
 
+    def skipped(self) -> list[str]:
+        """What the last :meth:`frames` gave up on while reading and why (a bag's stamps without
+        a partner image, a camera info or ground truth); files of a folder are never skipped."""
+        return []
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({str(self.path)!r})"
 

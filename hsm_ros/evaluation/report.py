@@ -137,7 +137,7 @@ def evaluate(dataset: Dataset, *, matcher: StereoMatcher | None = None, recorded
                                       "max": float(np.max(latencies[name]))}
     report: dict[str, Any] = {
         "dataset": str(dataset.path), "format": dataset.format, "benchmark": dataset.benchmark, "frames": count,
-        "methods": methods, **_source(matcher, recorded),
+        "methods": methods, **_source(matcher, recorded), "skipped": dataset.skipped(),
     }
     (out / "report.json").write_text(json.dumps(report, indent=2, allow_nan=True) + "\n")
     (out / "report.md").write_text(format_report(report) + "\n")
@@ -190,6 +190,10 @@ def format_report(report: dict[str, Any]) -> str:
         for name, method in report["methods"].items():
             cells = [f"{m['bad4']:.1f} / {m['avgerr']:.2f}" if m else "-" for m in method["ranges"].values()]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    skipped = report.get("skipped", [])
+    if skipped:
+        lines += ["", f"{len(skipped)} inputs of the dataset gave no frame:", "",
+                  *(f"- {reason}" for reason in skipped)]
     return "\n".join(lines)
 
 

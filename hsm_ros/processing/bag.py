@@ -1,5 +1,5 @@
-"""One input bag -> one depth bag: pair left/right by stamp as hsm_node does, run the matcher on
-every pair without a deadline, and write what :class:`~hsm_ros.processing.settings.ProcessSettings`
+"""One input bag -> one depth bag: pair left/right by stamp as hsm_node does (every stamp given up
+is a failure of the outcome, with why), run the matcher on every pair without a deadline, and write what :class:`~hsm_ros.processing.settings.ProcessSettings`
 asks for with the left image's header (same stamp and frame id) at the log time of the message
 that completed the pair. The depth bag is written under a temporary name and moved into place
 only when complete (:class:`~hsm_ros.messages.BagWriter`)."""
@@ -98,7 +98,7 @@ def process_bag(source: Path, target: Path, settings: ProcessSettings, *, matche
 def _write_frames(reader: BagReader, writer: BagWriter, settings: ProcessSettings, *, matcher: StereoMatcher,
                   outcome: BagOutcome, on_frame: Callable[[], object] | None) -> None:
     """Every message of ``reader`` through the pairing (and copied when asked), every pair's
-    outputs into ``writer``; failures into ``outcome``."""
+    outputs into ``writer``; failures, and every stamp the pairing gave up, into ``outcome``."""
     pairing = StampPairing(ground_truth=False)
     uncopyable: set[str] = set()
     for message in reader.messages(None if settings.copy_inputs else pairing.topics):
@@ -109,19 +109,20 @@ def _write_frames(reader: BagReader, writer: BagWriter, settings: ProcessSetting
                 uncopyable.add(message.topic)
                 outcome.failures.append(FrameFailure(None, f"not copied: {error}"))
         try:
-            pair = pairing.add(message)
-        except (BagError, InputError, ValueError) as error:
+            pairs = pairing.add(message)
+        except (BagError, ValueError) as error:
             outcome.failures.append(FrameFailure(_stamp_of(message), f"{message.topic}: {error}"))
             continue
-        if pair is None:
-            continue
-        try:
-            write_outputs(writer, pair, settings, matcher=matcher, log_time_ns=message.log_time_ns)
-            outcome.frames += 1
-        except (InputError, ValueError, RuntimeError) as error:  # RuntimeError: torch's, for a frame it cannot run
-            outcome.failures.append(FrameFailure(pair.stamp, str(error)))
-        if on_frame is not None:
-            on_frame()
+        for pair in pairs:
+            try:
+                write_outputs(writer, pair.decode(), settings, matcher=matcher, log_time_ns=message.log_time_ns)
+                outcome.frames += 1
+            except (InputError, ValueError, RuntimeError) as error:  # RuntimeError: torch's, for a frame it cannot run
+                outcome.failures.append(FrameFailure(pair.stamp, str(error)))
+            if on_frame is not None:
+                on_frame()
+    pairing.finish()
+    outcome.failures += [FrameFailure(record.stamp_ns, record.describe()) for record in pairing.given_up]
 
 
 def _stamp_of(message: Any) -> int | None:

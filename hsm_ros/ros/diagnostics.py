@@ -7,8 +7,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import Counter, deque
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -18,77 +16,19 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from std_msgs.msg import Header
 
+from ..serving import LIMITS, LossReport, Statistics
 from ..topics import COMPRESSED_SUFFIX, SIDES, compressed
-from .health import ExpiringText, HealthLimits, LossReport, RecentEvents, input_problem
+from .health import input_problem
 from .matching import Matcher
 from .parameters import NodeSettings
 
-LATENCY_WINDOW = 200  # per-stage latencies kept for the diagnostics percentiles
 THROTTLE_S = 5.0
-LIMITS = HealthLimits()
 #: How often the node checks for missing input: the warning comes this soon after silence_s.
 INPUT_CHECK_S = 0.25
 #: Where the node publishes its health (the ROS convention: one topic for every node).
 DIAGNOSTICS_TOPIC = "/diagnostics"
 #: The input images' relative names, in either transport.
 _IMAGE_INPUTS = frozenset(name for image, _ in SIDES.values() for name in (image, compressed(image)))
-
-
-def _recent() -> RecentEvents:
-    return RecentEvents(window_s=LIMITS.window_s)
-
-
-def _expiring() -> ExpiringText:
-    return ExpiringText(keep_s=LIMITS.window_s)
-
-
-@dataclass
-class Statistics:
-    """Counters and latencies reported on /diagnostics (updated under the node's lock)."""
-
-    frames_received: int = 0
-    frames_processed: int = 0
-    frames_dropped_stale: int = 0
-    frames_rejected: int = 0
-    frames_held_for_camera_info: int = 0
-    #: Images that left the pairing queue without a partner (overflow, or overtaken by a pair).
-    images_unpaired: int = 0
-    deadline_misses: int = 0
-    #: Images per side since the last pair formed.
-    images_since_pair: Counter[str] = field(default_factory=Counter)
-    rejections: Counter[str] = field(default_factory=Counter)
-    final_stage_counts: dict[int, int] = field(default_factory=dict)
-    stage_latencies_s: dict[int, deque[float]] = field(default_factory=dict)
-    #: time.monotonic() of the newest pair, or of the activation before the first one.
-    last_input_monotonic_s: float = 0.0
-    #: Node clock minus the newest pair's stamp, seconds (None before the first pair).
-    stamp_offset_s: float | None = None
-    input_rate: RecentEvents = field(default_factory=_recent)
-    output_rate: RecentEvents = field(default_factory=_recent)
-    recent_misses: RecentEvents = field(default_factory=_recent)
-    recent_rejections: RecentEvents = field(default_factory=_recent)
-    last_error: ExpiringText = field(default_factory=_expiring)
-    #: The last warning about lost or dropped input.
-    last_loss: ExpiringText = field(default_factory=_expiring)
-
-    def losses(self) -> dict[str, int]:
-        """Input lost or dropped so far, by what happened to it (:class:`LossReport`'s totals)."""
-        return {"pairs dropped unprocessed (a newer pair overtook them while the worker was busy)":
-                self.frames_dropped_stale,
-                "images never paired (none with the same stamp arrived on the other side)": self.images_unpaired}
-
-    def add_latency(self, stage: int, latency_s: float) -> None:
-        self.stage_latencies_s.setdefault(stage, deque(maxlen=LATENCY_WINDOW)).append(latency_s)
-
-    def add_answer(self, stage: int, *, missed_deadline: bool, under_deadline: bool) -> None:
-        """A frame answered with ``stage``; ``under_deadline``: it had a deadline."""
-        self.frames_processed += 1
-        self.output_rate.add()
-        self.recent_rejections.add(False)
-        self.deadline_misses += missed_deadline
-        if under_deadline:
-            self.recent_misses.add(missed_deadline)
-        self.final_stage_counts[stage] = self.final_stage_counts.get(stage, 0) + 1
 
 
 class NodeDiagnostics(Node):
@@ -192,6 +132,7 @@ class NodeDiagnostics(Node):
                 "search range warning": (matcher.range_warning or "") if matcher is not None else "",
                 "last error": statistics.last_error.get(),
                 "recent input losses": statistics.last_loss.get(),
+                "newest inputs given up": "; ".join(record.describe() for record in statistics.given_up),
                 **self._latency_values(statistics),
             }
             problems = self._problems(statistics, settings, miss_share, miss_count, rejection_share, rejection_count)

@@ -1,104 +1,12 @@
-"""What the node says about its own health: recent events (input and output rates as
-diagnostic_updater's FrequencyStatus, shares of missed deadlines and rejected frames), an error text that expires, and why an
-input topic delivers nothing. Pure logic with an injected clock, except :func:`input_problem`,
-which reads rclpy's endpoint information."""
+"""Why an input topic delivers nothing (:func:`input_problem`), from rclpy's endpoint
+information; the node's counters are ROS-free (:mod:`hsm_ros.serving.statistics`)."""
 
 from __future__ import annotations
 
-import time
-from collections import deque
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 from rclpy.qos import QoSCompatibility, QoSProfile, qos_check_compatible
 from rclpy.topic_endpoint_info import TopicEndpointInfo
-
-Clock = Callable[[], float]
-
-
-class RecentEvents:
-    """Events of the last ``window_s`` seconds of ``clock``, each flagged or not: their rate (as
-    diagnostic_updater's FrequencyStatus) and the share of flagged ones."""
-
-    def __init__(self, *, window_s: float, clock: Clock = time.monotonic) -> None:
-        if not window_s > 0:
-            raise ValueError(f"window_s must be positive, got {window_s}")
-        self.window_s = window_s
-        self._clock = clock
-        self._events: deque[tuple[float, bool]] = deque()
-
-    def add(self, flag: bool = False) -> None:
-        self._events.append((self._clock(), bool(flag)))
-        self._forget()
-
-    def rate_hz(self) -> float:
-        """Events per second over the window."""
-        self._forget()
-        return len(self._events) / self.window_s
-
-    def share(self) -> tuple[float, int]:
-        """(share of flagged events, number of events) in the window; (0.0, 0) when empty."""
-        self._forget()
-        if not self._events:
-            return 0.0, 0
-        return sum(flag for _, flag in self._events) / len(self._events), len(self._events)
-
-    def _forget(self) -> None:
-        oldest = self._clock() - self.window_s
-        while self._events and self._events[0][0] < oldest:
-            self._events.popleft()
-
-
-class ExpiringText:
-    """The last text set, for ``keep_s`` seconds after it was set; then empty."""
-
-    def __init__(self, *, keep_s: float, clock: Clock = time.monotonic) -> None:
-        self.keep_s = keep_s
-        self._clock = clock
-        self._text = ""
-        self._set_at = -float("inf")
-
-    def set(self, text: str) -> None:
-        self._text, self._set_at = text, self._clock()
-
-    def get(self) -> str:
-        return self._text if self._clock() - self._set_at <= self.keep_s else ""
-
-
-class LossReport:
-    """What was lost or dropped since the last report, at most one report per ``every_s``: fed
-    the running totals by kind, it returns the new counts as text (None when there is nothing new
-    or the last report is recent), so a throttled warning never swallows a count."""
-
-    def __init__(self, *, every_s: float, clock: Clock = time.monotonic) -> None:
-        self.every_s = every_s
-        self._clock = clock
-        self._reported: dict[str, int] = {}
-        self._reported_at = -float("inf")
-
-    def report(self, totals: Mapping[str, int]) -> str | None:
-        now = self._clock()
-        new = {kind: total - self._reported.get(kind, 0) for kind, total in totals.items()
-               if total > self._reported.get(kind, 0)}
-        if not new or now - self._reported_at < self.every_s:
-            return None
-        self._reported, self._reported_at = dict(totals), now
-        return "; ".join(f"{count} {kind} (total {totals[kind]})" for kind, count in new.items())
-
-
-@dataclass(frozen=True)
-class HealthLimits:
-    """When /diagnostics turns WARN."""
-
-    #: No frame for this long (while subscribed) is a warning.
-    silence_s: float = 5.0
-    #: Shares of missed deadlines / rejected frames above these, over the recent window, warn.
-    miss_share: float = 0.2
-    rejection_share: float = 0.2
-    #: Under ``deadline_reference: stamp``, stamps further than this from the node's clock warn.
-    stamp_offset_s: float = 1.0
-    #: How long the recent-window statistics and the last error are kept.
-    window_s: float = 10.0
 
 
 def input_problem(topic: str, subscription_qos: QoSProfile, publishers: Sequence[TopicEndpointInfo],

@@ -38,6 +38,7 @@ from ..anytime import AnytimeController, IdleMeasurement, StageCostEstimator, fr
 from ..checkpoint import CheckpointError
 from ..messages import InputError
 from ..model import MIN_SIZE
+from ..serving import Side
 from ..sizes import parse_size
 from ..topics import SIDES, compressed
 from . import matching
@@ -49,7 +50,6 @@ from .outputs import Outputs
 from .pairing import Frame, InputImage, Pairing
 from .parameters import NETWORK_PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, SPECS, NodeSettings
 from .qos import input_qos
-from .sync import Side
 from .transport import use_large_data_transport
 from .worker import Task, Worker
 
@@ -96,7 +96,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         self._start_diagnostics()
         self._pairing = Pairing(self._settings, self.statistics,
                                 warn=lambda text: self.get_logger().warning(text, throttle_duration_sec=THROTTLE_S),
-                                clock_ns=lambda: self.get_clock().now().nanoseconds)
+                                clock_ns=lambda: self.get_clock().now().nanoseconds, monotonic=time.monotonic)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -194,7 +194,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         with self._lock:
             self._active = False
             self._worker.pending = None
-            self._pairing.clear()
+            self._pairing.clear(reason="the node was deactivated")
             self._worker.wait_until_idle(timeout_s=30)
             outputs, subscriptions = self._outputs, self._input_subscriptions
             self._outputs, self._input_subscriptions = None, []
@@ -208,7 +208,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         self._worker.stop(timeout_s=30)
         with self._lock:
             self._matcher = None
-            self._pairing.clear(camera_infos=True)
+            self._pairing.clear(reason="the node was cleaned up", camera_infos=True)
 
     def _stop(self) -> None:
         if self._active:
@@ -248,7 +248,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             if policy is not None:
                 self._auto = policy[0]
                 self._log_policy(*policy)
-            self._pairing.reconfigure(self._settings, candidate)
+            self._pairing.reconfigure(candidate)
             for name in changes:
                 old, new = getattr(self._settings, name), getattr(candidate, name)
                 if old != new:
@@ -282,8 +282,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
         with self._lock:
             if not self._active:
                 return
-            frame = self._pairing.add_image(side, message, arrival_s=time.monotonic())
-            if frame is not None:
+            for frame in self._pairing.add_image(side, message):
                 self._dispatch(frame)
 
     def _on_info(self, side: Side, message: CameraInfo) -> None:
@@ -293,8 +292,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             if side == "left" and self._idle_size is None and message.height and message.width:
                 self._idle_size = (message.height, message.width)
                 self._lock.notify_all()  # the worker may learn costs at this size
-            frame = self._pairing.add_info(side, message)
-            if frame is not None:
+            for frame in self._pairing.add_info(side, message):
                 self._dispatch(frame)
 
     def _dispatch(self, frame: Frame) -> None:
@@ -309,14 +307,14 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
     def _take_frame(self, frame: Frame) -> Task:
         """The task for ``frame`` with the settings, matcher and outputs in force now (called
         with the lock held)."""
-        frame.started_monotonic_s = time.monotonic()
+        started_s = time.monotonic()
         settings, matcher, auto, outputs = self._settings, self._matcher, self._auto, self._outputs
 
         def task() -> None:
             try:
                 if matcher is None or outputs is None:
                     raise RuntimeError("a frame reached an unconfigured or inactive node")
-                self._process(frame, settings, matcher, auto, outputs)
+                self._process(frame, started_s, settings, matcher, auto, outputs)
             except InputError as error:
                 self._reject(error)
             except Exception as error:  # a failing frame must not stop the node
@@ -364,7 +362,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
                               workload=lambda scale: workload(size, settings, scale), measurement=measurement,
                               max_stage=settings.max_stage, stop=stop)
 
-    def _process(self, frame: Frame, settings: NodeSettings, matcher: Matcher, auto: NodeAutoScale | None,
+    def _process(self, frame: Frame, started_s: float, settings: NodeSettings, matcher: Matcher, auto: NodeAutoScale | None,
                  outputs: Outputs) -> None:
         """One frame: decoded, run by the anytime controller (each stage published as it comes),
         counted, and its companions published after the answer."""
@@ -372,9 +370,9 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             frame, settings, warn=lambda text: self.get_logger().warning(text, throttle_duration_sec=THROTTLE_S))
         stamp_age_s = (self.get_clock().now().nanoseconds - frame.stamp_ns) / 1e9
         deadline_s = frame_deadline_s(budget_ms=settings.deadline_ms, reference=settings.deadline_reference,
-                                      arrival_s=frame.arrival_monotonic_s, stamp_age_s=stamp_age_s,
+                                      arrival_s=frame.arrival_s, stamp_age_s=stamp_age_s,
                                       now_s=time.monotonic())
-        times = {"queued ms": frame.started_monotonic_s, "decoded ms": time.monotonic()}
+        times = {"queued ms": started_s, "decoded ms": time.monotonic()}
         size = (left.shape[0], left.shape[1])
         with self._lock:
             self._idle_size = size  # costs are learned between frames at the size frames have
@@ -383,7 +381,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
 
         def stage_done(stage: int) -> None:
             with self._lock:
-                self.statistics.add_latency(stage, time.monotonic() - frame.arrival_monotonic_s)
+                self.statistics.add_latency(stage, time.monotonic() - frame.arrival_s)
 
         publisher = FramePublisher(outputs, context, settings, stage_done=stage_done)
         record = self._anytime.run_frame(
@@ -397,7 +395,7 @@ class HsmBehaviour(DeclaredParameters, NodeDiagnostics):
             self.statistics.add_answer(record.answer.stage, missed_deadline=record.missed_deadline,
                                        under_deadline=deadline_s is not None)
         plan = "" if record.plan is None or planned is None else record.plan.describe(planned.metric)
-        info = frame_info(record, arrival_s=frame.arrival_monotonic_s, times=times, plan=plan)
+        info = frame_info(record, arrival_s=frame.arrival_s, times=times, plan=plan)
         outputs.publish_companions(record.answer, context, publisher.answer, info, settings)
 
     def _reject(self, error: InputError) -> None:

@@ -1,0 +1,177 @@
+"""What a serving loop counts about itself, free of ROS: recent events (input and output rates
+as diagnostic_updater's FrequencyStatus, shares of missed deadlines and rejected frames), an
+error text that expires, throttled loss reports, and :class:`Statistics`, the counters that the
+node's ``/diagnostics`` reads. Pure logic with an injected clock."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter, deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+from .pairing import GivenUp
+
+Clock = Callable[[], float]
+LATENCY_WINDOW = 200  # per-stage latencies kept for the diagnostics percentiles
+#: The newest records of inputs given up that :class:`Statistics` keeps.
+GIVEN_UP_WINDOW = 5
+
+
+class RecentEvents:
+    """Events of the last ``window_s`` seconds of ``clock``, each flagged or not: their rate (as
+    diagnostic_updater's FrequencyStatus) and the share of flagged ones."""
+
+    def __init__(self, *, window_s: float, clock: Clock = time.monotonic) -> None:
+        if not window_s > 0:
+            raise ValueError(f"window_s must be positive, got {window_s}")
+        self.window_s = window_s
+        self._clock = clock
+        self._events: deque[tuple[float, bool]] = deque()
+
+    def add(self, flag: bool = False) -> None:
+        self._events.append((self._clock(), bool(flag)))
+        self._forget()
+
+    def rate_hz(self) -> float:
+        """Events per second over the window."""
+        self._forget()
+        return len(self._events) / self.window_s
+
+    def share(self) -> tuple[float, int]:
+        """(share of flagged events, number of events) in the window; (0.0, 0) when empty."""
+        self._forget()
+        if not self._events:
+            return 0.0, 0
+        return sum(flag for _, flag in self._events) / len(self._events), len(self._events)
+
+    def _forget(self) -> None:
+        oldest = self._clock() - self.window_s
+        while self._events and self._events[0][0] < oldest:
+            self._events.popleft()
+
+
+class ExpiringText:
+    """The last text set, for ``keep_s`` seconds after it was set; then empty."""
+
+    def __init__(self, *, keep_s: float, clock: Clock = time.monotonic) -> None:
+        self.keep_s = keep_s
+        self._clock = clock
+        self._text = ""
+        self._set_at = -float("inf")
+
+    def set(self, text: str) -> None:
+        self._text, self._set_at = text, self._clock()
+
+    def get(self) -> str:
+        return self._text if self._clock() - self._set_at <= self.keep_s else ""
+
+
+class LossReport:
+    """What was lost or dropped since the last report, at most one report per ``every_s``: fed
+    the running totals by kind, it returns the new counts as text (None when there is nothing new
+    or the last report is recent), so a throttled warning never swallows a count."""
+
+    def __init__(self, *, every_s: float, clock: Clock = time.monotonic) -> None:
+        self.every_s = every_s
+        self._clock = clock
+        self._reported: dict[str, int] = {}
+        self._reported_at = -float("inf")
+
+    def report(self, totals: Mapping[str, int]) -> str | None:
+        now = self._clock()
+        new = {kind: total - self._reported.get(kind, 0) for kind, total in totals.items()
+               if total > self._reported.get(kind, 0)}
+        if not new or now - self._reported_at < self.every_s:
+            return None
+        self._reported, self._reported_at = dict(totals), now
+        return "; ".join(f"{count} {kind} (total {totals[kind]})" for kind, count in new.items())
+
+
+@dataclass(frozen=True)
+class HealthLimits:
+    """When /diagnostics turns WARN."""
+
+    #: No frame for this long (while subscribed) is a warning.
+    silence_s: float = 5.0
+    #: Shares of missed deadlines / rejected frames above these, over the recent window, warn.
+    miss_share: float = 0.2
+    rejection_share: float = 0.2
+    #: Under ``deadline_reference: stamp``, stamps further than this from the node's clock warn.
+    stamp_offset_s: float = 1.0
+    #: How long the recent-window statistics and the last error are kept.
+    window_s: float = 10.0
+
+
+LIMITS = HealthLimits()
+
+
+def _recent() -> RecentEvents:
+    return RecentEvents(window_s=LIMITS.window_s)
+
+
+def _expiring() -> ExpiringText:
+    return ExpiringText(keep_s=LIMITS.window_s)
+
+
+@dataclass
+class Statistics:
+    """Counters and latencies reported on /diagnostics (the node updates them under its lock)."""
+
+    frames_received: int = 0
+    frames_processed: int = 0
+    frames_dropped_stale: int = 0
+    frames_rejected: int = 0
+    frames_held_for_camera_info: int = 0
+    #: Images that left the pairing queue without a partner (overflow, or overtaken by a pair).
+    images_unpaired: int = 0
+    deadline_misses: int = 0
+    #: Images per side received.
+    images_received: Counter[str] = field(default_factory=Counter)
+    #: Images per side since the last pair formed.
+    images_since_pair: Counter[str] = field(default_factory=Counter)
+    rejections: Counter[str] = field(default_factory=Counter)
+    final_stage_counts: dict[int, int] = field(default_factory=dict)
+    stage_latencies_s: dict[int, deque[float]] = field(default_factory=dict)
+    #: time.monotonic() of the newest pair, or of the activation before the first one.
+    last_input_monotonic_s: float = 0.0
+    #: Node clock minus the newest pair's stamp, seconds (None before the first pair).
+    stamp_offset_s: float | None = None
+    input_rate: RecentEvents = field(default_factory=_recent)
+    output_rate: RecentEvents = field(default_factory=_recent)
+    recent_misses: RecentEvents = field(default_factory=_recent)
+    recent_rejections: RecentEvents = field(default_factory=_recent)
+    last_error: ExpiringText = field(default_factory=_expiring)
+    #: The last warning about lost or dropped input.
+    last_loss: ExpiringText = field(default_factory=_expiring)
+    #: The newest images and pairs the pairing gave up on, with why.
+    given_up: deque[GivenUp] = field(default_factory=lambda: deque(maxlen=GIVEN_UP_WINDOW))
+
+    def add_given_up(self, record: GivenUp) -> None:
+        """An image or pair the pairing gave up on, counted by what it was and kept with the newest."""
+        if record.what == "pair":
+            self.frames_dropped_stale += 1
+        else:
+            self.images_unpaired += 1
+        self.given_up.append(record)
+
+    def losses(self) -> dict[str, int]:
+        """Input lost or dropped so far, by what happened to it (:class:`LossReport`'s totals)."""
+        return {"pairs dropped unprocessed (a newer pair overtook them while the worker was busy)":
+                self.frames_dropped_stale,
+                "images never paired (none with the same stamp arrived on the other side)": self.images_unpaired}
+
+    def add_latency(self, stage: int, latency_s: float) -> None:
+        self.stage_latencies_s.setdefault(stage, deque(maxlen=LATENCY_WINDOW)).append(latency_s)
+
+    def add_answer(self, stage: int, *, missed_deadline: bool, under_deadline: bool) -> None:
+        """A frame answered with ``stage``; ``under_deadline``: it had a deadline."""
+        self.frames_processed += 1
+        self.output_rate.add()
+        self.recent_rejections.add(False)
+        self.deadline_misses += missed_deadline
+        if under_deadline:
+            self.recent_misses.add(missed_deadline)
+        self.final_stage_counts[stage] = self.final_stage_counts.get(stage, 0) + 1
+
+
