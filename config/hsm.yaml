@@ -68,8 +68,8 @@
     # sync_tolerance_s: Largest stamp difference for approximate pairing, seconds. (range [0.0,
     #   1.0])
     sync_tolerance_s: 0.005
-    # queue_size: Unpaired images kept per side while waiting for the other side; also the depth of
-    #   the subscriptions. (range [1, 100])
+    # queue_size: Unpaired images kept per side while waiting for the other side, and pairs kept
+    #   waiting for camera infos; also the depth of the subscriptions. (range [1, 100])
     queue_size: 5
     # image_transport: Input images: 'raw' (sensor_msgs/Image on <side>/image_rect) or 'compressed'
     #   (sensor_msgs/CompressedImage, jpeg or png, on <side>/image_rect/compressed). (one of raw,

@@ -21,6 +21,7 @@ from ..choices import (
     MATCHER_BACKENDS,
 )
 from ..precision import PRECISIONS
+from ..serving import PairingSettings
 from ..sizes import parse_size
 
 
@@ -87,8 +88,9 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "sync_tolerance_s instead of by identical stamps."),
     ParameterSpec("sync_tolerance_s", 0.005, "Largest stamp difference for approximate pairing, seconds.",
                   0.0, 1.0),
-    ParameterSpec("queue_size", 5, "Unpaired images kept per side while waiting for the other side; also the "
-                  "depth of the subscriptions.", 1, 100),
+    ParameterSpec("queue_size", PairingSettings().queue_size, "Unpaired images kept per side while waiting for "
+                  "the other side, and pairs kept waiting for camera infos; also the depth of the subscriptions.",
+                  1, 100),
     ParameterSpec("image_transport", "raw", "Input images: 'raw' (sensor_msgs/Image on <side>/image_rect) or "
                   "'compressed' (sensor_msgs/CompressedImage, jpeg or png, on <side>/image_rect/compressed).",
                   choices=("raw", "compressed"), read_only=True),
