@@ -37,7 +37,7 @@ def main() -> None:
     from hsm_ros.datasets.synthetic import textured_pair
     from hsm_ros.matcher import StereoMatcher
     from hsm_ros.precision import machine_text
-    from hsm_ros.ros.node import freeze_heap
+    from hsm_ros.serving.server import freeze_heap
     from hsm_ros.sizes import parse_size
 
     width, height = parse_size(options.size, name="--size")

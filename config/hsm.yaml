@@ -4,7 +4,7 @@
 # Runtime changes (ros2 param set) take effect on the next frame; read-only ones need a restart.
 # QoS: the standard read-only qos_overrides.<topic>.<publisher|subscription>.<policy> parameters,
 # e.g. qos_overrides./left/image_rect.subscription.reliability: reliable (topics fully qualified).
-# Generated from hsm_ros/ros/parameters.py (python -m hsm_ros.ros.parameters > config/hsm.yaml).
+# Generated from hsm_ros/serving/settings.py (python -m hsm_ros.serving.settings > config/hsm.yaml).
 /**:
   ros__parameters:
     # deadline_ms: Latency budget per frame in ms; 0 = no deadline. A stage predicted to end after

@@ -19,7 +19,7 @@ from hsm_ros.messages import disparity_array, point_cloud_array
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.convert import array_to_image, stamped_header
 from hsm_ros.ros.node import HsmNode
-from hsm_ros.ros.parameters import SPECS
+from hsm_ros.serving.settings import SPECS
 
 HEIGHT, WIDTH = EXPORTED_IMAGE_SIZE
 OFFSET = LEFT_CX - RIGHT_CX
@@ -48,7 +48,7 @@ def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, floa
     client = StereoClient(session)
     client.wait_for_subscribers()
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._pairing.camera_infos) == 2, "the node never got both camera infos")
+    _wait_until(lambda: len(node.server.pairing.camera_infos) == 2, "the node never got both camera infos")
     return node, client
 
 
@@ -69,8 +69,8 @@ def _wait_until(condition, message: str, timeout_s: float = 20.0) -> None:
 
 def _replaced(node, side: str):
     """A condition: the node's camera info of ``side`` is another message than it is now."""
-    before = node._pairing.camera_infos.get(side)
-    return lambda: node._pairing.camera_infos.get(side) is not before
+    before = node.server.pairing.camera_infos.get(side)
+    return lambda: node.server.pairing.camera_infos.get(side) is not before
 
 
 def _image(message) -> np.ndarray:
@@ -154,8 +154,8 @@ def test_deadline_picks_the_last_stage_that_fits(session):
         assert all(result.successful for result in results)
         client.publish_pair(left, right, stamp_ns=frame * 1_000_000_000)
         assert _final_stage(client, frame) == expected, f"frame {frame} with {changes}"
-    assert node.statistics.final_stage_counts == {1: 1, 2: 2, 3: 3}
-    assert node.statistics.deadline_misses == 0
+    assert node.server.statistics.final_stage_counts == {1: 1, 2: 2, 3: 3}
+    assert node.server.statistics.deadline_misses == 0
 
 
 def test_a_late_stage_one_counts_as_a_miss(session):
@@ -163,13 +163,13 @@ def test_a_late_stage_one_counts_as_a_miss(session):
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1)
     assert _final_stage(client, 1) == 1
-    assert node.statistics.deadline_misses == 1
+    assert node.server.statistics.deadline_misses == 1
 
 
 def test_bursts_drop_stale_pairs_and_queue_nothing(session):
     node, client = _start(session, {"max_stage": 1}, durations_s={1: 0.25})
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
-    statistics = node.statistics
+    statistics = node.server.statistics
     for frame in range(20):
         received = statistics.frames_received
         client.publish_pair(left, right, stamp_ns=(frame + 1) * 10_000_000)
@@ -178,7 +178,7 @@ def test_bursts_drop_stale_pairs_and_queue_nothing(session):
     newest = lambda: client.messages("disparity")[-1:] and client.messages("disparity")[-1].header.stamp  # noqa: E731
     _wait_until(lambda: newest() and newest().nanosec == 200_000_000, f"the newest pair won no answer: {statistics}")
     _wait_until(lambda: statistics.frames_processed + statistics.frames_dropped_stale == statistics.frames_received
-                and node._worker.pending is None and not node._worker.busy
+                and node.server.worker.pending is None and not node.server.worker.busy
                 and len(client.messages("disparity")) == statistics.frames_processed,
                 f"the burst was not worked off: {statistics}")
     assert statistics.frames_received >= 15  # best effort on loopback: nearly all arrive
@@ -197,8 +197,8 @@ def test_dropped_and_unpaired_input_is_reported_with_counts(session):
     client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(1)))
     for frame in range(4):  # the first is taken, the rest overtake each other while the worker is busy
         client.publish_pair(left, right, stamp_ns=(frame + 2) * 10_000_000)
-    statistics = node.statistics
-    _wait_until(lambda: statistics.frames_received == 4 and node._worker.pending is None and not node._worker.busy,
+    statistics = node.server.statistics
+    _wait_until(lambda: statistics.frames_received == 4 and node.server.worker.pending is None and not node.server.worker.busy,
                 f"the burst was not taken: {statistics}")
     dropped, unpaired = statistics.frames_dropped_stale, statistics.images_unpaired
     assert dropped >= 2 and unpaired == 1, "the lone left image left the queue when a later pair formed"
@@ -213,7 +213,7 @@ def test_dropped_and_unpaired_input_is_reported_with_counts(session):
     values = {status.key: status.value for status in client.messages("/diagnostics")[-1].status[0].values}
     assert values["images never paired"] == "1" and values["frames dropped as stale"] == str(dropped)
     assert "1 images never paired" in values["recent input losses"]
-    assert not any("no pair has formed" in problem for problem in node.input_problems()), "pairs did form"
+    assert not any("no pair has formed" in problem for problem in node.diagnostics.input_problems()), "pairs did form"
 
 
 def test_depth_and_points_beyond_the_range_limit_are_invalid(session):
@@ -263,8 +263,8 @@ def _bad_frame(node, client: StereoClient, case: str) -> None:
 def test_bad_input_is_skipped_counted_and_the_node_goes_on(session, case, reason):
     node, client = _start(session, {"max_image_pixels": 30_000}, durations_s={})
     _bad_frame(node, client, case)
-    _wait_until(lambda: node.statistics.frames_rejected > 0, "the bad frame was not rejected", timeout_s=10)
-    assert reason in node.statistics.last_error.get()
+    _wait_until(lambda: node.server.statistics.frames_rejected > 0, "the bad frame was not rejected", timeout_s=10)
+    assert reason in node.server.statistics.last_error.get()
     assert client.messages("disparity") == []
     arrived = [_replaced(node, side) for side in ("left", "right")]
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
@@ -272,7 +272,7 @@ def test_bad_input_is_skipped_counted_and_the_node_goes_on(session, case, reason
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=6)
     assert _final_stage(client, 1) == 3
-    assert node.statistics.frames_rejected == 1
+    assert node.server.statistics.frames_rejected == 1
 
 
 def test_pairs_wait_for_camera_info(session):
@@ -281,7 +281,7 @@ def test_pairs_wait_for_camera_info(session):
     client.wait_for_subscribers()
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=7)
-    _wait_until(lambda: node.statistics.frames_held_for_camera_info == 1, "the pair was not held back")
+    _wait_until(lambda: node.server.statistics.frames_held_for_camera_info == 1, "the pair was not held back")
     assert client.messages("disparity") == []
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
     assert client.wait_for("disparity", 1)[0].header.stamp.nanosec == 7
@@ -293,9 +293,9 @@ def test_approximate_sync(session):
     client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(1_000_000_000)))
     client.publishers["right/image_rect"].publish(
         array_to_image(right, encoding="rgb8", header=stamped_header(1_003_000_000)))
-    since = node.statistics.images_since_pair
+    since = node.server.statistics.images_since_pair
     _wait_until(lambda: since["left"] == 1 and since["right"] == 1, "the node did not get both images")
-    assert node.statistics.frames_received == 0, "exact sync paired different stamps"
+    assert node.server.statistics.frames_received == 0, "exact sync paired different stamps"
     changes = [Parameter("approximate_sync", value=True), Parameter("sync_tolerance_s", value=0.005)]
     assert all(result.successful for result in node.set_parameters(changes))
     client.publishers["left/image_rect"].publish(array_to_image(left, encoding="rgb8", header=stamped_header(2_000_000_000)))
@@ -372,7 +372,7 @@ def test_stamp_reference_counts_from_the_header_stamp(session):
     assert node.set_parameters([Parameter("deadline_reference", value="stamp")])[0].successful
     client.publish_pair(left, right, stamp_ns=one_second_ago + 1)
     assert _final_stage(client, 3) == 1, "500 ms from a stamp 1 s old is already over"
-    assert node.statistics.deadline_misses == 1
+    assert node.server.statistics.deadline_misses == 1
 
 
 def test_a_search_range_outside_the_validated_ones_is_reported_on_diagnostics(session):
@@ -385,7 +385,7 @@ def test_a_search_range_outside_the_validated_ones_is_reported_on_diagnostics(se
     assert status.level == status.WARN and values["search range warning"] in status.message
     # A range they were validated at clears it.
     assert node.set_parameters([Parameter("max_disparity", value=128)])[0].successful
-    assert node.diagnostic_values()["search range warning"] == ""
+    assert node.diagnostics.diagnostic_values()["search range warning"] == ""
 
 
 def test_a_bgr8_right_view_beside_an_rgb8_left_gives_the_same_depth(session):
@@ -404,15 +404,15 @@ def test_a_bgr8_right_view_beside_an_rgb8_left_gives_the_same_depth(session):
 
 def test_search_parameters_keep_the_network_and_network_parameters_replace_it(session, reference_dir):
     node, _ = _start(session, {"max_disparity": 128})
-    network = node._matcher.network
+    network = node.server.matcher.network
     for change in (Parameter("max_disparity", value=256), Parameter("confidence_threshold", value=0.5),
                    Parameter("input_scale", value=0.5)):
         assert node.set_parameters([change])[0].successful
-        assert node._matcher.network is network, f"{change.name} rebuilt the network"
-    assert (node._matcher.searched_range, node._matcher.confidence_threshold) == (256, 0.5)
+        assert node.server.matcher.network is network, f"{change.name} rebuilt the network"
+    assert (node.server.matcher.searched_range, node.server.matcher.confidence_threshold) == (256, 0.5)
     assert node.set_parameters([Parameter("weights", value=str(reference_dir / "random_official.tar"))])[0].successful
-    assert node._matcher.network is not network
-    assert (node._matcher.max_disparity, node._matcher.scale) == (256, 0.5)  # the search carries over
+    assert node.server.matcher.network is not network
+    assert (node.server.matcher.max_disparity, node.server.matcher.scale) == (256, 0.5)  # the search carries over
 
 
 def test_every_network_call_runs_on_the_worker_thread(session):
@@ -436,13 +436,13 @@ def test_every_network_call_runs_on_the_worker_thread(session):
     client = StereoClient(session)
     client.wait_for_subscribers()
     client.publish_infos(camera_infos(WIDTH, HEIGHT))
-    _wait_until(lambda: len(node._pairing.camera_infos) == 2, "the node never got both camera infos")
+    _wait_until(lambda: len(node.server.pairing.camera_infos) == 2, "the node never got both camera infos")
     client.publish_pair(*textured_pair(HEIGHT, WIDTH, shift=4), stamp_ns=1_000_000_000)
     client.wait_for("disparity", 1)
     assert node.set_parameters([Parameter("backend", value="eager")])[0].successful
     calls = [call for call, _ in threads]
     assert calls.count("load") == 2 and "stages" in calls, calls  # start-up, the change; warm-up and the frame
-    assert {thread for _, thread in threads} == {node._worker.thread}, [(call, thread.name) for call, thread in threads]
+    assert {thread for _, thread in threads} == {node.server.worker.thread}, [(call, thread.name) for call, thread in threads]
 
 
 def test_the_loaded_node_leaves_full_collections_nothing_to_walk(session):
@@ -496,8 +496,8 @@ def _info(client, frames):
 def _learned(node) -> None:
     """Wait until the node, idle, has nothing left to measure between frames."""
     def done():
-        with node._lock:
-            return not node._worker.busy and node._worker.pending is None and node._idle_task() is None
+        with node.server.lock:
+            return not node.server.worker.busy and node.server.worker.pending is None and node.server._idle_task() is None
     _wait_until(done, "the node kept measuring between frames")
 
 
@@ -505,7 +505,7 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     weights = _weights_with_table(tmp_path)
     node, client = _start(session, {"weights": str(weights), "deadline_ms": 150.0},
                           matcher=StubMatcher(scale_durations_s=SCALE_DURATIONS))
-    assert node.diagnostic_values()["scale policy"].startswith("auto")
+    assert node.diagnostics.diagnostic_values()["scale policy"].startswith("auto")
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     chosen = []
     for frame in range(1, 7):
@@ -517,11 +517,11 @@ def test_scale_policy_auto_picks_the_scale_and_stage_that_fit(session, tmp_path)
     # whose priors fit; the node measures H between frames, and in time.
     assert chosen[0][:2] == ("0.25", "3") and chosen[1:] == [("0.5", "3", "false")] * 5, chosen
     assert values["plan"].startswith("input scale 0.5 to stage 3: expected bad4 16.1, predicted")
-    assert node.statistics.deadline_misses == 0, chosen
+    assert node.server.statistics.deadline_misses == 0, chosen
     # Planned frames' outcomes teach the planner the risk of a late answer (bad-4: 100 %); those
     # planned on nothing measured (the first) teach nothing.
-    assert node._auto.planner.miss_error == 100.0
-    assert 3 <= node._auto.planner.outcomes <= 5
+    assert node.server.auto.planner.miss_error == 100.0
+    assert 3 <= node.server.auto.planner.outcomes <= 5
     # fixed: full scale, where F1 alone overruns the budget.
     assert node.set_parameters([Parameter("scale_policy", value="fixed")])[0].successful
     client.publish_pair(left, right, stamp_ns=7_000_000_000)
@@ -542,11 +542,11 @@ def test_a_run_that_stops_short_of_its_plan_gives_way_to_the_best_plan_for_the_t
         values = _info(client, frame)
         _learned(node)
     assert (values["input scale"], values["stage"]) == ("0.5", "3")
-    durations = node._anytime.estimator._durations  # per (workload, stage); the workload's scale is its 4th item
-    for key in [key for key in durations if key[0][3] == 1.0]:  # F's measurements made stale
+    durations = node.server.anytime.estimator._durations  # per (workload, stage); the workload has its scale
+    for key in [key for key in durations if key[0].scale == 1.0]:  # F's measurements made stale
         durations[key] = deque(((0.0, duration, reference) for _, duration, reference in durations[key]),
                                maxlen=durations[key].maxlen)
-    node._auto.planner.settings = replace(node._auto.planner.settings, probe_every=1)
+    node.server.auto.planner.settings = replace(node.server.auto.planner.settings, probe_every=1)
     del stub.produced[:]
     client.publish_pair(left, right, stamp_ns=3_000_000_000)
     values = _info(client, 3)
@@ -559,14 +559,14 @@ def test_scale_policy_auto_without_a_usable_table(session, tmp_path):
     weights = tmp_path / "other.pt"
     weights.write_bytes(b"weights without a table")
     node, _ = _start(session, {"weights": str(weights), "deadline_ms": 100.0, "scale_policy": "auto"}, durations_s={})
-    note = node.diagnostic_values()["scale policy"]
+    note = node.diagnostics.diagnostic_values()["scale policy"]
     assert "runs input_scale 1 fixed: no accuracy table" in note and "hsm_bench accuracy --calibrate" in note
     # A table beside other weights is refused, naming both.
     stale = _weights_with_table(tmp_path)
     stale.write_bytes(b"retrained weights")
     result = node.set_parameters([Parameter("weights", value=str(stale))])[0]
     assert not result.successful and "measured for other weights" in result.reason
-    assert node._settings.weights == str(weights)
+    assert node.server.settings.weights == str(weights)
 
 
 def test_a_warm_up_lets_the_first_frame_be_planned_on_measurements(session, tmp_path):
@@ -581,8 +581,8 @@ def test_a_warm_up_lets_the_first_frame_be_planned_on_measurements(session, tmp_
 
 def test_scale_policy_auto_chooses_among_the_table_scales_up_to_input_scale(tmp_path):
     from hsm_ros.anytime import AnytimeController, StageCostEstimator
-    from hsm_ros.ros.matching import scale_policy
-    from hsm_ros.ros.parameters import NodeSettings
+    from hsm_ros.serving.matchers import scale_policy
+    from hsm_ros.serving.settings import NodeSettings
 
     weights = _weights_with_table(tmp_path)
     stub = StubMatcher(scale_durations_s=SCALE_DURATIONS).with_weights(weights)
@@ -636,8 +636,8 @@ def test_exported_stages_are_warmed_up_at_their_camera_size_at_every_scale_the_p
     # measures that size at start-up, at every scale of the shipped table: the first frame is
     # planned on measurements.
     node, _ = _start(session, {"backend": "onnxruntime", "exported": str(exported_stages), "deadline_ms": 500.0})
-    from hsm_ros.ros.matching import workload
+    from hsm_ros.serving.matchers import workload
 
     for scale in (1.0, 0.5, 0.25):
-        key = workload(EXPORTED_IMAGE_SIZE, node._settings, scale)
-        assert all(node._anytime.estimator.last_known(key, stage) is not None for stage in (1, 2, 3)), scale
+        key = workload(EXPORTED_IMAGE_SIZE, node.server.settings, scale)
+        assert all(node.server.anytime.estimator.last_known(key, stage) is not None for stage in (1, 2, 3)), scale

@@ -29,7 +29,7 @@ from hsm_ros.matcher import StereoMatcher
 from hsm_ros.messages import BagReader, decode_compressed, disparity_array, image_to_array, point_cloud_array
 from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 from hsm_ros.ros.node import HsmLifecycleNode, HsmNode
-from hsm_ros.ros.parameters import SPECS
+from hsm_ros.serving.settings import SPECS
 
 HEIGHT, WIDTH = 96, 160
 
@@ -114,7 +114,7 @@ def test_points2_from_a_synthetic_bag_match_reprojection_and_ground_truth(sessio
     error_px = np.abs(fx * baseline / xyz[known][:, 2] - truth[known])
     assert np.mean(error_px > 3) < 0.1, f"{np.mean(error_px > 3):.1%} of points off by more than 3 px"
     assert np.median(error_px) < 1.0, f"median error {np.median(error_px):.2f} px"
-    assert node.statistics.frames_processed == 1
+    assert node.server.statistics.frames_processed == 1
 
 
 def test_a_compressed_bag_plays_through_the_node(session, tmp_path, reference_dir):
@@ -173,7 +173,7 @@ def test_lifecycle_transitions_through_the_lifecycle_services(session):
     assert change(Transition.TRANSITION_DEACTIVATE) and state() == State.PRIMARY_STATE_INACTIVE
     _wait_until(lambda: not subscribed(), "deactivate left the subscriptions in place")
     assert change(Transition.TRANSITION_CLEANUP) and state() == State.PRIMARY_STATE_UNCONFIGURED
-    assert node._matcher is None
+    assert node.server.matcher is None
     assert change(Transition.TRANSITION_UNCONFIGURED_SHUTDOWN) and state() == State.PRIMARY_STATE_FINALIZED
 
 
@@ -186,7 +186,7 @@ def test_a_lifecycle_configure_with_bad_weights_fails_and_says_why(session, tmp_
                      ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE)))
     assert not response.success
     state = _call(caller, GetState, "/hsm_node/get_state", GetState.Request()).current_state.id
-    assert state == State.PRIMARY_STATE_UNCONFIGURED and node._matcher is None
+    assert state == State.PRIMARY_STATE_UNCONFIGURED and node.server.matcher is None
 
 
 # --- QoS and parameters ---------------------------------------------------------------------
@@ -212,7 +212,7 @@ def test_an_integer_for_a_double_is_accepted_at_runtime(session):
     [result] = node.set_parameters([Parameter("deadline_ms", value=150)])
     assert result.successful, result.reason
     assert node.get_parameter("deadline_ms").type_ == Parameter.Type.DOUBLE
-    assert node._settings.deadline_ms == 150.0
+    assert node.server.settings.deadline_ms == 150.0
 
 
 def test_the_params_file_applies_under_a_namespace_and_integers_pass_as_doubles(tmp_path, reference_dir):
@@ -260,10 +260,10 @@ def test_an_input_in_another_namespace_is_named_with_the_remap(session):
     assert client.publishers["left/image_rect"].topic_name == "/left/image_rect"
 
     def named() -> bool:
-        return any("/left/image_rect has publishers" in problem for problem in node.input_problems())
+        return any("/left/image_rect has publishers" in problem for problem in node.diagnostics.input_problems())
 
-    _wait_until(named, f"no hint at the remap: {node.input_problems()}")
-    problem = next(problem for problem in node.input_problems() if "/stereo/left/image_rect" in problem)
+    _wait_until(named, f"no hint at the remap: {node.diagnostics.input_problems()}")
+    problem = next(problem for problem in node.diagnostics.input_problems() if "/stereo/left/image_rect" in problem)
     assert problem.startswith("no publisher on /stereo/left/image_rect") and "-r left/image_rect:=/left/image_rect" \
         in problem
 
@@ -276,9 +276,9 @@ def test_an_incompatible_publisher_qos_is_named(session):
     session.add(publisher_node)
     publisher_node.create_publisher(Image, "/left/image_rect", QoSProfile(depth=1,
                                                                            reliability=ReliabilityPolicy.BEST_EFFORT))
-    _wait_until(lambda: any("incompatible" in problem for problem in node.input_problems()),
-                f"no QoS diagnosis: {node.input_problems()}")
-    assert not any("/right/image_rect" in problem and "incompatible" in problem for problem in node.input_problems())
+    _wait_until(lambda: any("incompatible" in problem for problem in node.diagnostics.input_problems()),
+                f"no QoS diagnosis: {node.diagnostics.input_problems()}")
+    assert not any("/right/image_rect" in problem and "incompatible" in problem for problem in node.diagnostics.input_problems())
 
 
 def test_diagnostics_keep_coming_under_sim_time_and_warn_when_nothing_arrives(session):
@@ -304,12 +304,12 @@ def test_deadline_misses_and_stamps_far_from_the_clock_turn_diagnostics_warn(ses
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=node.get_clock().now().nanoseconds, infos=camera_infos(WIDTH, HEIGHT))
     client.wait_for("disparity/info", 1)  # after the node's statistics
-    assert "100% of the last 1 frames missed the deadline" in node.diagnostic_values()["problems"]
+    assert "100% of the last 1 frames missed the deadline" in node.diagnostics.diagnostic_values()["problems"]
     assert node.set_parameters([Parameter("deadline_reference", value="stamp"),
                                 Parameter("deadline_ms", value=1000.0)])[0].successful
     client.publish_pair(left, right, stamp_ns=5_000_000_000, infos=camera_infos(WIDTH, HEIGHT))  # 1970
     client.wait_for("disparity/info", 2)
-    assert "image stamps are" in node.diagnostic_values()["problems"]
+    assert "image stamps are" in node.diagnostics.diagnostic_values()["problems"]
 
 
 def _infos(case: str):
@@ -335,17 +335,17 @@ def test_camera_info_problems_skip_the_frame_counted_by_reason(session, case):
     client.wait_for_subscribers()
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=1, infos=_infos(case))
-    _wait_until(lambda: node.statistics.frames_rejected == 1, "the frame was not rejected")
-    assert dict(node.statistics.rejections) == {case: 1}
+    _wait_until(lambda: node.server.statistics.frames_rejected == 1, "the frame was not rejected")
+    assert dict(node.server.statistics.rejections) == {case: 1}
     assert client.messages("disparity") == []
-    values = node.diagnostic_values()
+    values = node.diagnostics.diagnostic_values()
     assert f"{case}: 1" in values["rejections by reason"] and values["last error"]
     # A good camera_info (once the node has it: topics are not ordered): the next frame goes through.
     good = camera_infos(WIDTH, HEIGHT)
     client.publish_infos(good)
-    _wait_until(lambda: list(node._pairing.camera_infos["right"].p) == list(good[1].p) and
-                list(node._pairing.camera_infos["left"].p) == list(good[0].p) and
-                node._pairing.camera_infos["left"].width == WIDTH and node._pairing.camera_infos["left"].binning_x == 0,
+    _wait_until(lambda: list(node.server.pairing.camera_infos["right"].p) == list(good[1].p) and
+                list(node.server.pairing.camera_infos["left"].p) == list(good[0].p) and
+                node.server.pairing.camera_infos["left"].width == WIDTH and node.server.pairing.camera_infos["left"].binning_x == 0,
                 "the good camera_info never arrived")
     client.publish_pair(left, right, stamp_ns=2)
     assert client.wait_for("disparity", 1)[0].header.stamp.nanosec == 2
@@ -358,7 +358,7 @@ def test_an_empty_frame_id_is_processed(session):
     left, right = textured_pair(HEIGHT, WIDTH, shift=4)
     client.publish_pair(left, right, stamp_ns=3, frame_id="", infos=camera_infos(WIDTH, HEIGHT))
     assert client.wait_for("disparity", 1)[0].header.frame_id == ""
-    assert node.statistics.frames_rejected == 0
+    assert node.server.statistics.frames_rejected == 0
 
 
 @pytest.mark.parametrize(("parent", "sent"), [("terminal", signal.SIGINT), ("script", signal.SIGINT),
@@ -397,8 +397,8 @@ def test_a_raw_node_fed_compressed_images_names_the_compressed_topics_and_the_pa
     for side in ("left", "right"):
         camera.create_publisher(CompressedImage, f"/{side}/image_rect/compressed", 1)
     hint = "/left/image_rect/compressed has publishers: start the node with -p image_transport:=compressed"
-    _wait_until(lambda: any(hint in problem for problem in node.input_problems()),
-                f"no hint at the compressed topics: {node.input_problems()}")
+    _wait_until(lambda: any(hint in problem for problem in node.diagnostics.input_problems()),
+                f"no hint at the compressed topics: {node.diagnostics.input_problems()}")
 
 
 def test_a_misspelt_parameter_is_named_accepted_changes_are_logged_and_silence_is_reported_within_5_s():
@@ -487,7 +487,7 @@ def test_the_node_pairs_an_awkward_recording_as_hsm_process_does_and_names_what_
                                parameter_overrides=reliable))
     client = StereoClient(session)
     client.wait_for_subscribers(outputs=("disparity", "/diagnostics"))
-    statistics, pairing = node.statistics, node._pairing
+    statistics, pairing = node.server.statistics, node.server.pairing
     publishers = {topic.lstrip("/"): publisher for topic, publisher in client.publishers.items()}
     for message in BagReader(tmp_path / "awkward").messages():
         topic = message.topic.lstrip("/")
@@ -501,9 +501,13 @@ def test_the_node_pairs_an_awkward_recording_as_hsm_process_does_and_names_what_
     _wait_until(lambda: statistics.frames_processed + statistics.frames_dropped_stale == len(kept),
                 "the node did not take every pair", 30)
     assert statistics.frames_received == len(kept)
-    answered = [message.header.stamp.sec * 10**9 + message.header.stamp.nanosec
-                for message in client.messages("disparity")]
-    assert set(answered) <= set(kept) and kept[-1] in answered, (answered, kept)
+
+    def answered() -> set[int]:
+        return {message.header.stamp.sec * 10**9 + message.header.stamp.nanosec
+                for message in client.messages("disparity")}
+
+    _wait_until(lambda: kept[-1] in answered(), "the last pair was never answered", 30)
+    assert answered() <= set(kept), (answered(), kept)
 
     def named() -> str:
         reports = client.messages("/diagnostics")

@@ -12,7 +12,7 @@ from xml.etree import ElementTree
 import pytest
 import setuptools  # noqa: F401 -- first: it decides which distutils (its own or Python's) setup() runs on
 
-from hsm_ros.ros.parameters import SPECS
+from hsm_ros.serving.settings import SPECS
 from hsm_ros.topics import INPUTS, LEFT_IMAGE, RIGHT_IMAGE, compressed
 
 REPO = Path(__file__).resolve().parents[1]
@@ -192,7 +192,7 @@ def test_launch_sets_only_node_parameters_and_remaps_node_inputs():
     for action in actions:
         unknown = sorted(action["parameters"] - set(SPECS))
         assert not unknown, (f"{action['executable']} (line {action['line']}) is given parameters that "
-                             f"hsm_ros.ros.parameters.PARAMETERS lacks: {unknown}")
+                             f"hsm_ros.serving.settings.PARAMETERS lacks: {unknown}")
         assert {"weights", "deadline_ms", "image_transport"} <= action["parameters"], action
         assert action["remapped"] == NODE_INPUTS, (
             f"{action['executable']} remaps {sorted(action['remapped'])}, the node's inputs are {sorted(NODE_INPUTS)}")

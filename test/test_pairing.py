@@ -19,7 +19,7 @@ def _synchronizer(**settings) -> tuple[StereoSynchronizer[str], list[tuple[str, 
 
 
 def test_the_serving_core_imports_neither_rclpy_nor_torch():
-    code = ("import sys, hsm_ros.serving; "
+    code = ("import sys, hsm_ros.serving.server; "
             "print(sorted(m for m in ('rclpy', 'torch', 'sensor_msgs') if m in sys.modules))")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert result.stdout.strip() == "[]", result.stdout

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from hsm_ros.ros.parameters import (
+from hsm_ros.serving.settings import (
     NETWORK_PARAMETERS,
     PARAMETERS,
     SEARCH_PARAMETERS,
@@ -28,7 +28,7 @@ def test_settings_fields_are_the_parameters():
 
 def test_config_file_lists_every_parameter_with_its_default_for_any_node_name():
     text = CONFIG.read_text()
-    assert text == parameters_yaml(), "config/hsm.yaml is stale: python -m hsm_ros.ros.parameters > config/hsm.yaml"
+    assert text == parameters_yaml(), "config/hsm.yaml is stale: python -m hsm_ros.serving.settings > config/hsm.yaml"
     # '/**' and not 'hsm_node': a node under a namespace (or renamed) ignores a file keyed by its name.
     values = yaml.safe_load(text)["/**"]["ros__parameters"]
     assert values == {spec.name: spec.default for spec in PARAMETERS}

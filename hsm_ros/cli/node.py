@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import sys
 
-from ..ros.parameters import PARAMETERS
+from ..serving.settings import PARAMETERS
 from .signals import tool_main
 
 

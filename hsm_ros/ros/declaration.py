@@ -9,7 +9,7 @@ from rclpy.exceptions import ParameterNotDeclaredException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
-from .parameters import PARAMETERS, SPECS, NodeSettings, ParameterSpec, as_declared_type, unknown_parameter
+from ..serving.settings import PARAMETERS, SPECS, NodeSettings, ParameterSpec, as_declared_type, unknown_parameter
 
 
 def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
@@ -38,7 +38,7 @@ class DeclaredParameters(Node):
     """The node's parameter declaration (a part of :class:`~hsm_ros.ros.node.HsmBehaviour`)."""
 
     def _declare_parameters(self) -> NodeSettings:
-        """Declare every parameter of :data:`~hsm_ros.ros.parameters.PARAMETERS` and hook the
+        """Declare every parameter of :data:`~hsm_ros.serving.settings.PARAMETERS` and hook the
         runtime checks; the settings the start-up values give."""
         self.add_pre_set_parameters_callback(self._before_set_parameters)  # runtime changes
         # Start-up values (-p, --params-file) are checked against the declared type without the

@@ -1,12 +1,12 @@
-"""What the node reports about itself: its counters (:class:`Statistics`) and
-:class:`NodeDiagnostics`, the part of the node that publishes ``/diagnostics``, warns about
-missing or lost input and says why an input delivers nothing."""
+""":class:`NodeDiagnostics`, the part of the node that publishes ``/diagnostics`` from the
+server's counters (:class:`~hsm_ros.serving.Statistics`), warns about missing or lost input and
+says why an input delivers nothing."""
 
 from __future__ import annotations
 
 import math
-import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -17,10 +17,10 @@ from rclpy.publisher import Publisher
 from std_msgs.msg import Header
 
 from ..serving import LIMITS, LossReport, Statistics
+from ..serving.server import StereoServer
+from ..serving.settings import NodeSettings
 from ..topics import COMPRESSED_SUFFIX, SIDES, compressed
 from .health import input_problem
-from .matching import Matcher
-from .parameters import NodeSettings
 
 THROTTLE_S = 5.0
 #: How often the node checks for missing input: the warning comes this soon after silence_s.
@@ -31,56 +31,45 @@ DIAGNOSTICS_TOPIC = "/diagnostics"
 _IMAGE_INPUTS = frozenset(name for image, _ in SIDES.values() for name in (image, compressed(image)))
 
 
-class NodeDiagnostics(Node):
-    """The node's health (a part of :class:`~hsm_ros.ros.node.HsmBehaviour`): ``/diagnostics``
-    once a second, a warning about missing input every :data:`INPUT_CHECK_S` check and about
-    lost input at most every :data:`THROTTLE_S`. :meth:`_start_diagnostics` sets it up; the
-    attributes below are the node's, read under ``_lock``."""
+class NodeDiagnostics:
+    """The node's health: ``/diagnostics`` once a second, a warning about missing input every
+    :data:`INPUT_CHECK_S` check and about lost input at most every :data:`THROTTLE_S`, read from
+    the ``server``'s state under its lock. ``subscriptions()`` gives (relative topic name,
+    subscription) of each input; :attr:`finalized` is set by a lifecycle shutdown."""
 
-    _lock: threading.Condition
-    _settings: NodeSettings
-    _matcher: Matcher | None
-    #: The scale policy in force, in words.
-    _policy_note: str
-    _active: bool
-    _finalized: bool
-    #: (relative topic name, subscription) of each input.
-    _input_subscriptions: list[tuple[str, Any]]
-    statistics: Statistics
-
-    def _start_diagnostics(self) -> None:
-        self.statistics = Statistics()
+    def __init__(self, node: Node, server: StereoServer, *,
+                 subscriptions: Callable[[], list[tuple[str, Any]]]) -> None:
+        self._node = node
+        self._server = server
+        self._subscriptions = subscriptions
+        self.finalized = False
         self._loss_report = LossReport(every_s=THROTTLE_S)
         self._inputs_warned_at = -math.inf
-        self._diagnostics_publisher: Publisher = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.publisher: Publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
-        self.create_timer(INPUT_CHECK_S, self._check_inputs, clock=steady)
-
-    def _count_error(self, text: str) -> None:
-        with self._lock:
-            self.statistics.last_error.set(text)
-        self.get_logger().error(text, throttle_duration_sec=THROTTLE_S)
+        node.create_timer(1.0, self.publish, clock=steady)
+        node.create_timer(INPUT_CHECK_S, self._check_inputs, clock=steady)
 
     def input_problems(self) -> list[str]:
         """Why no stereo pairs arrive, topic by topic (empty if each input has a publisher)."""
-        with self._lock:
-            subscriptions = list(self._input_subscriptions)
-            images = dict(self.statistics.images_since_pair)
-            on_compressed = self._settings.image_transport == "compressed"
-        known = [name for name, _ in self.get_topic_names_and_types()]
+        server, node = self._server, self._node
+        with server.lock:
+            subscriptions = list(self._subscriptions())
+            images = dict(server.statistics.images_since_pair)
+            on_compressed = server.settings.image_transport == "compressed"
+        known = [name for name, _ in node.get_topic_names_and_types()]
         problems = []
         for relative, subscription in subscriptions:
             topic = subscription.topic_name
             elsewhere = [name for name in known if name.endswith("/" + relative) and name != topic
-                         and self.count_publishers(name) > 0]
+                         and node.count_publishers(name) > 0]
             other_transport = None
             if relative in _IMAGE_INPUTS:
                 other = topic.removesuffix("/" + COMPRESSED_SUFFIX) if on_compressed else compressed(topic)
-                if self.count_publishers(other) > 0:
+                if node.count_publishers(other) > 0:
                     other_transport = (other, "raw" if on_compressed else "compressed")
-            problem = input_problem(topic, subscription.qos_profile, self.get_publishers_info_by_topic(topic),
+            problem = input_problem(topic, subscription.qos_profile, node.get_publishers_info_by_topic(topic),
                                     relative_name=relative, same_name_elsewhere=elsewhere,
                                     other_transport=other_transport)
             if problem is not None:
@@ -94,23 +83,24 @@ class NodeDiagnostics(Node):
         """A warning, at most every THROTTLE_S, when no pair arrived for LIMITS.silence_s: which
         input lacks what."""
         now = time.monotonic()
-        with self._lock:
-            silent_s = now - self.statistics.last_input_monotonic_s
-            if not self._active or silent_s < LIMITS.silence_s or now - self._inputs_warned_at < THROTTLE_S:
+        with self._server.lock:
+            silent_s = now - self._server.statistics.last_input_monotonic_s
+            if not self._server.active or silent_s < LIMITS.silence_s or now - self._inputs_warned_at < THROTTLE_S:
                 return
             self._inputs_warned_at = now
         problems = self.input_problems()
-        self.get_logger().warning(
+        self._node.get_logger().warning(
             f"no stereo pair for {silent_s:.0f} s: " + ("; ".join(problems) or "every input has a publisher"))
 
     def diagnostic_values(self) -> dict[str, str]:
         """``/diagnostics``' key-value pairs, ``problems`` among them (empty when all is well)."""
-        with self._lock:
-            statistics, settings, matcher = self.statistics, self._settings, self._matcher
+        server = self._server
+        with server.lock:
+            statistics, settings, matcher = server.statistics, server.settings, server.matcher
             miss_share, miss_count = statistics.recent_misses.share()
             rejection_share, rejection_count = statistics.recent_rejections.share()
             values: dict[str, object] = {
-                "state": self._state(),
+                "state": "finalized" if self.finalized else server.state(),
                 "frames received": statistics.frames_received,
                 "frames processed": statistics.frames_processed,
                 "frames dropped as stale": statistics.frames_dropped_stale,
@@ -126,7 +116,7 @@ class NodeDiagnostics(Node):
                 f"recent rejection share ({LIMITS.window_s:g} s)": f"{rejection_share:.2f} of {rejection_count}",
                 "stamp offset s": "" if statistics.stamp_offset_s is None else f"{statistics.stamp_offset_s:.3f}",
                 "device": settings.device,
-                "scale policy": self._policy_note,
+                "scale policy": server.policy_note,
                 "deadline ms": settings.deadline_ms,
                 "search range": matcher.describe_search() if matcher is not None else "",
                 "search range warning": (matcher.range_warning or "") if matcher is not None else "",
@@ -156,9 +146,9 @@ class NodeDiagnostics(Node):
                   rejection_share: float, rejection_count: int) -> list[str]:
         """What turns /diagnostics WARN, besides the last error and the search-range warning
         (called with the lock held)."""
-        problems = ["shut down (lifecycle shutdown): the node publishes nothing more"] if self._finalized else []
+        problems = ["shut down (lifecycle shutdown): the node publishes nothing more"] if self.finalized else []
         silent_s = time.monotonic() - statistics.last_input_monotonic_s
-        if self._active and silent_s > LIMITS.silence_s:
+        if self._server.active and silent_s > LIMITS.silence_s:
             problems.append(f"no stereo pair for {silent_s:.0f} s")
         if miss_count and miss_share > LIMITS.miss_share:
             problems.append(f"{miss_share:.0%} of the last {miss_count} frames missed the deadline")
@@ -171,37 +161,33 @@ class NodeDiagnostics(Node):
                             "'stamp' (set use_sim_time for a bag with /clock, or use deadline_reference 'arrival')")
         return problems
 
-    def _state(self) -> str:
-        """The lifecycle state /diagnostics reports (called with the lock held)."""
-        if self._finalized:
-            return "finalized"
-        return "active" if self._active else ("inactive" if self._matcher is not None else "unconfigured")
-
     def _warn_about_losses(self) -> None:
         """A warning, at most every THROTTLE_S, with what was lost or dropped since the last one."""
-        with self._lock:
-            text = self._loss_report.report(self.statistics.losses())
+        statistics = self._server.statistics
+        with self._server.lock:
+            text = self._loss_report.report(statistics.losses())
             if text is None:
                 return
-            self.statistics.last_loss.set(text)
-            rates = (f"input {self.statistics.input_rate.rate_hz():.1f} pairs/s, output "
-                     f"{self.statistics.output_rate.rate_hz():.1f} frames/s over {LIMITS.window_s:g} s")
-        self.get_logger().warning(
+            statistics.last_loss.set(text)
+            rates = (f"input {statistics.input_rate.rate_hz():.1f} pairs/s, output "
+                     f"{statistics.output_rate.rate_hz():.1f} frames/s over {LIMITS.window_s:g} s")
+        self._node.get_logger().warning(
             f"input dropped: {text}; {rates}. The node matches one pair at a time and takes the newest: set "
             "deadline_ms, a smaller input_scale or a lower camera rate. An image whose partner never came was lost "
             "on the way or stamped differently: a reliable subscription "
             "(qos_overrides.<topic>.subscription.reliability:=reliable) or approximate_sync")
 
-    def _publish_diagnostics(self) -> None:
+    def publish(self) -> None:
+        """Warn about input lost since the last warning, and publish the report."""
         self._warn_about_losses()
         values = self.diagnostic_values()
         problems = values.pop("problems")
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
-            name=f"{self.get_fully_qualified_name()}: stereo matching",
+            name=f"{self._node.get_fully_qualified_name()}: stereo matching",
             message=problems or "ok",
             hardware_id=values["device"],
             values=[KeyValue(key=key, value=value) for key, value in values.items()],
         )
-        self._diagnostics_publisher.publish(DiagnosticArray(header=Header(stamp=self.get_clock().now().to_msg()),
-                                                            status=[status]))
+        self.publisher.publish(DiagnosticArray(header=Header(stamp=self._node.get_clock().now().to_msg()),
+                                               status=[status]))

@@ -11,23 +11,21 @@ the stage disparities is computed only while it has a subscriber.
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
-from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
 
 from ..evaluation.visualize import colorize_disparity
 from ..matcher import MatchResult
-from ..messages import StereoGeometry, depth
+from ..messages import depth
 from ..model import STAGES
+from ..serving.frames import FrameContext
+from ..serving.settings import NodeSettings
 from .convert import array_to_image, disparity_message, float_image, point_cloud
-from .parameters import NodeSettings
 from .qos import output_qos
 
 #: Every topic hsm_node publishes (relative names) and its message type.
@@ -65,19 +63,6 @@ def published(topic: str, settings: NodeSettings) -> bool:
     stage = topic.rsplit("/stage_", 1)[1] if "/stage_" in topic else None
     switch = OUTPUT_SWITCHES.get(topic)
     return (switch is None or getattr(settings, switch)) and (stage is None or int(stage) <= settings.max_stage)
-
-
-@dataclass(frozen=True)
-class FrameContext:
-    """What every output of one frame shares: the left image's header (stamp and optical frame),
-    the pair's camera infos and geometry, the left image as uint8 RGB ``(H, W, 3)`` (point
-    colours) and the time the deadline counts from."""
-
-    header: Header
-    left_info: CameraInfo
-    right_info: CameraInfo
-    geometry: StereoGeometry
-    left_rgb: np.ndarray
 
 
 class Outputs:

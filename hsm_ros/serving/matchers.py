@@ -1,12 +1,14 @@
-"""The node's matchers and what the anytime controller needs from them: a matcher per
+"""The server's matchers and what the anytime controller needs from them: a matcher per
 weights file read once (:class:`NetworkMatcherFactory`), the estimator's workload key and
-arithmetic (:func:`workload`, :func:`stage_work`), and ``scale_policy`` for
-:class:`~hsm_ros.ros.parameters.NodeSettings` (:func:`scale_policy`)."""
+arithmetic (:class:`Workload`, :func:`stage_work`), the matchers by input scale
+(:func:`matchers_by_scale`) and ``scale_policy`` for
+:class:`~hsm_ros.serving.settings.NodeSettings` (:func:`scale_policy`)."""
 
 from __future__ import annotations
 
 import importlib
 from collections.abc import Callable, Hashable, Iterator
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -16,7 +18,7 @@ from ..backends import backend_to_run, installed
 from ..checkpoint import Weights
 from ..choices import EXPORTED_BACKENDS, EXPORTED_READERS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
-from .parameters import NodeSettings
+from .settings import NodeSettings
 
 
 class Matcher(Protocol):
@@ -86,19 +88,42 @@ def import_backend(settings: NodeSettings) -> None:
         importlib.import_module("hsm_ros.model.inference")
 
 
-def workload(size: tuple[int, int], settings: NodeSettings, scale: float) -> tuple[Hashable, ...]:
-    """Everything that sets a stage's cost: the estimator keeps its durations per workload,
-    ``(height, width, max_disparity, scale, precision, backend, device)``."""
-    return (*size, settings.max_disparity, scale, settings.precision, settings.backend, settings.device)
+@dataclass(frozen=True)
+class Workload:
+    """Everything that sets a stage's cost: the estimator keeps its durations per workload."""
+
+    height: int
+    width: int
+    max_disparity: float
+    scale: float
+    precision: str
+    backend: str
+    device: str
+
+    @property
+    def runs_on(self) -> tuple[str, str, str]:
+        """The rate class of what runs it: stages on the same one share a FLOP rate."""
+        return self.precision, self.backend, self.device
+
+
+def workload(size: tuple[int, int], settings: NodeSettings, scale: float) -> Workload:
+    """The workload of a ``size`` (H, W) pair at ``scale`` under ``settings``."""
+    return Workload(*size, max_disparity=settings.max_disparity, scale=scale, precision=settings.precision,
+                    backend=settings.backend, device=settings.device)
 
 
 def stage_work(key: Hashable, stage: int | str) -> Work | None:
-    """A stage's arithmetic for the estimator's prior: its FLOPs at the :func:`workload` ``key``,
-    within the rate class of what runs it (precision, backend, device); None for the finishing work."""
-    if stage == FINISH or not isinstance(key, tuple) or isinstance(stage, str):
+    """A stage's arithmetic for the estimator's prior: its FLOPs at the :class:`Workload` ``key``,
+    within the rate class of what runs it; None for the finishing work."""
+    if stage == FINISH or not isinstance(key, Workload) or isinstance(stage, str):
         return None
-    height, width, max_disparity, scale, *runs_on = key
-    return tuple(runs_on), stage_flops(height, width, max_disparity=max_disparity, scale=scale)[stage]
+    return key.runs_on, stage_flops(key.height, key.width, max_disparity=key.max_disparity, scale=key.scale)[stage]
+
+
+def matchers_by_scale(settings: NodeSettings, matcher: Matcher, auto: NodeAutoScale | None) -> dict[float, Matcher]:
+    """The matcher of each input scale the node may run: every scale of ``scale_policy: auto``,
+    else ``input_scale``'s alone."""
+    return dict(auto.matchers) if auto is not None else {settings.input_scale: matcher}
 
 
 def scale_policy(settings: NodeSettings, matcher: Matcher,

@@ -21,8 +21,8 @@ from ..choices import (
     MATCHER_BACKENDS,
 )
 from ..precision import PRECISIONS
-from ..serving import PairingSettings
 from ..sizes import parse_size
+from .pairing import PairingSettings
 
 
 @dataclass(frozen=True)
@@ -149,7 +149,7 @@ def parameters_yaml() -> str:
              "# Runtime changes (ros2 param set) take effect on the next frame; read-only ones need a restart.",
              "# QoS: the standard read-only qos_overrides.<topic>.<publisher|subscription>.<policy> parameters,",
              "# e.g. qos_overrides./left/image_rect.subscription.reliability: reliable (topics fully qualified).",
-             "# Generated from hsm_ros/ros/parameters.py (python -m hsm_ros.ros.parameters > config/hsm.yaml).",
+             "# Generated from hsm_ros/serving/settings.py (python -m hsm_ros.serving.settings > config/hsm.yaml).",
              "/**:", "  ros__parameters:"]
     for spec in PARAMETERS:
         notes = []

@@ -1,0 +1,159 @@
+"""The serving loop without ROS (hsm_ros.serving.server): rosbags' messages in, a recording sink
+out, a stub matcher on the real worker thread. No rclpy is imported here."""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from hsm_ros.checkpoint import Weights
+from hsm_ros.matcher import MatchResult
+from hsm_ros.messages import rosbags_messages
+from hsm_ros.serving import NodeSettings, StereoServer
+
+WIDTH, HEIGHT = 96, 64
+BUILD = rosbags_messages()
+
+
+class Stages:
+    """Stages that take no time; stage k's disparity is 10 k everywhere."""
+
+    range_warning = None
+    backend_warning = None
+    precision = "fp32"
+    backend = "stub"
+    warm_up_size = None
+    weights = Weights.load(None)
+
+    def describe_search(self) -> str:
+        return "stub search"
+
+    def with_search(self, **options) -> Stages:
+        return self
+
+    def stages(self, left, right, *, channel_order, max_stage):
+        for stage in range(1, max_stage + 1):
+            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
+                              entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
+                              compute_time_s=0.0, latency_s=0.0)
+
+
+@dataclass
+class Log:
+    lines: list[tuple[str, str]] = field(default_factory=list)
+    #: Set by each error.
+    errored: threading.Event = field(default_factory=threading.Event)
+
+    def info(self, text: str) -> None:
+        self.lines.append(("info", text))
+
+    def warning(self, text: str, *, throttled: bool = False) -> None:
+        self.lines.append(("warning", text))
+
+    def error(self, text: str, *, throttled: bool = False) -> None:
+        self.lines.append(("error", text))
+        self.errored.set()
+
+
+class Recording:
+    """A sink that keeps every frame's published stages and account."""
+
+    def __init__(self) -> None:
+        self.frames: list[dict] = []
+        self.done = threading.Semaphore(0)
+
+    def __call__(self, context, settings, stage_done):
+        frame = {"stamp": context.header.stamp.sec * 10**9 + context.header.stamp.nanosec, "stages": [],
+                 "answer": None, "info": None}
+        self.frames.append(frame)
+        sink = self
+
+        class Output:
+            answered = False
+
+            def publish(self, result, *, final):
+                frame["stages"].append(result.stage)
+                if final:
+                    Output.answered = True
+
+            def follow_up(self, result):
+                stage_done(result.stage)
+
+            def finish(self, answer, info):
+                frame["answer"], frame["info"] = answer.stage, info
+                sink.done.release()
+
+        return Output()
+
+    def wait(self, count: int = 1) -> None:
+        for _ in range(count):
+            assert self.done.acquire(timeout=30), f"{len(self.frames)} frames opened, fewer finished"
+
+
+@pytest.fixture()
+def server():
+    log = Log()
+    server = StereoServer(NodeSettings.from_values({}), log=log, clock_ns=lambda: 0, matcher_factory=lambda s: Stages())
+    server.configure()
+    sink = Recording()
+    server.activate(sink)
+    yield server, sink, log
+    server.deactivate()
+    server.cleanup()
+
+
+def _send(server: StereoServer, stamp_ns: int, *, right_width: int = WIDTH, infos: bool = True) -> None:
+    header = BUILD.header(stamp_ns, "camera_left")
+    if infos:
+        for side, info in zip(("left", "right"), BUILD.stereo_camera_infos(
+                width=WIDTH, height=HEIGHT, focal_length=100.0, baseline=0.1, header=header)):
+            server.add_info(side, info)
+    pixels = np.random.default_rng(stamp_ns).integers(0, 256, (HEIGHT, WIDTH, 3), np.uint8)
+    server.add_image("left", BUILD.image(pixels, encoding="rgb8", header=header))
+    server.add_image("right", BUILD.image(pixels[:, :right_width].copy(), encoding="rgb8", header=header))
+
+
+def test_a_pair_gives_every_stage_in_order_then_its_account(server):
+    server, sink, _ = server
+    _send(server, 1_000)
+    sink.wait()
+    [frame] = sink.frames
+    assert frame["stamp"] == 1_000 and frame["stages"] == [1, 2, 3] and frame["answer"] == 3
+    assert frame["info"]["stage"] == "3" and frame["info"]["deadline missed"] == "false"
+    statistics = server.statistics
+    assert (statistics.frames_received, statistics.frames_processed, statistics.final_stage_counts) == (1, 1, {3: 1})
+
+
+def test_a_pair_that_cannot_be_matched_is_rejected_and_counted_by_reason(server):
+    server, sink, log = server
+    _send(server, 1_000, right_width=WIDTH // 2)
+    assert log.errored.wait(timeout=30), "the bad pair was never refused"
+    _send(server, 2_000)
+    sink.wait()
+    assert [frame["stamp"] for frame in sink.frames] == [2_000], "the bad pair opens no output"
+    assert server.statistics.rejections == {"image size": 1}
+    assert ("error", "skipped a frame: left 96x64 and right 48x64 differ in size") in log.lines
+
+
+def test_a_bad_change_is_refused_with_nothing_changed_and_a_good_one_is_logged(server):
+    server, _, log = server
+    with pytest.raises(ValueError, match="max_stage"):
+        server.change({"max_stage": 7})
+    assert server.settings.max_stage == 3
+    server.change({"max_stage": 2, "deadline_ms": 100})
+    assert (server.settings.max_stage, server.settings.deadline_ms) == (2, 100.0)
+    assert ("info", "max_stage: 3 -> 2") in log.lines
+
+
+def test_what_waits_at_deactivation_is_given_up_with_the_reason(server):
+    server, _, _ = server
+    header = BUILD.header(5_000, "camera_left")
+    server.add_image("left", BUILD.image(np.zeros((HEIGHT, WIDTH, 3), np.uint8), encoding="rgb8", header=header))
+    server.deactivate()
+    [record] = server.statistics.given_up
+    assert (record.stamp_ns, record.what) == (5_000, "left image")
+    assert record.reason == "the node was deactivated before a right image with its stamp came"
+    assert server.statistics.images_unpaired == 1
