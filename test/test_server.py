@@ -3,7 +3,9 @@ out, a stub matcher on the real worker thread. No rclpy is imported here."""
 
 from __future__ import annotations
 
+import gc
 import threading
+import tracemalloc
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,6 +60,25 @@ class Log:
         self.errored.set()
 
 
+class Output:
+    """One frame's outputs, kept in ``frame`` (a dict); ``done`` released when it finishes."""
+
+    def __init__(self, frame: dict, stage_done, done: threading.Semaphore) -> None:
+        self.frame, self.stage_done, self.done = frame, stage_done, done
+        self.answered = False
+
+    def publish(self, result, *, final):
+        self.frame["stages"].append(result.stage)
+        self.answered = self.answered or final
+
+    def follow_up(self, result):
+        self.stage_done(result.stage)
+
+    def finish(self, answer, info):
+        self.frame["answer"], self.frame["info"] = answer.stage, info
+        self.done.release()
+
+
 class Recording:
     """A sink that keeps every frame's published stages and account."""
 
@@ -65,28 +86,11 @@ class Recording:
         self.frames: list[dict] = []
         self.done = threading.Semaphore(0)
 
-    def __call__(self, context, settings, stage_done):
+    def __call__(self, context, settings, stage_done) -> Output:
         frame = {"stamp": context.header.stamp.sec * 10**9 + context.header.stamp.nanosec, "stages": [],
                  "answer": None, "info": None}
         self.frames.append(frame)
-        sink = self
-
-        class Output:
-            answered = False
-
-            def publish(self, result, *, final):
-                frame["stages"].append(result.stage)
-                if final:
-                    Output.answered = True
-
-            def follow_up(self, result):
-                stage_done(result.stage)
-
-            def finish(self, answer, info):
-                frame["answer"], frame["info"] = answer.stage, info
-                sink.done.release()
-
-        return Output()
+        return Output(frame, stage_done, self.done)
 
     def wait(self, count: int = 1) -> None:
         for _ in range(count):
@@ -157,3 +161,38 @@ def test_what_waits_at_deactivation_is_given_up_with_the_reason(server):
     assert (record.stamp_ns, record.what) == (5_000, "left image")
     assert record.reason == "the node was deactivated before a right image with its stamp came"
     assert server.statistics.images_unpaired == 1
+
+
+def test_frames_through_the_server_leave_nothing_behind():
+    """Hundreds of frames at 10 Hz (a fake clock: the recent-event windows hold 10 s of them):
+    what the server still holds grows by less than 16 bytes a frame from 400 frames to 800 (a
+    list that kept one small object per frame would grow by 50 or more)."""
+    now = [0.0]
+    server = StereoServer(NodeSettings.from_values({"deadline_ms": 100.0, "scale_policy": "fixed"}), log=Log(),
+                          clock_ns=lambda: 0, matcher_factory=lambda s: Stages(), monotonic=lambda: now[0])
+    server.configure()
+    sink = Recording()
+    server.activate(sink)
+
+    def run(first: int, count: int) -> None:
+        for index in range(first, first + count):
+            now[0] = index / 10
+            _send(server, 1 + index * 1_000, infos=index % 50 == 0)
+            sink.wait()
+            sink.frames.clear()
+
+    try:
+        run(0, 200)  # past the windows and every first-call allocation
+        tracemalloc.start()
+        snapshots = []
+        for first in (200, 400):  # taken in the same state: the last frame's objects are in both
+            run(first, 200 if first == 200 else 400)
+            gc.collect()
+            snapshots.append(tracemalloc.take_snapshot())
+    finally:
+        tracemalloc.stop()
+        server.deactivate()
+        server.cleanup()
+    growth = sorted(snapshots[1].compare_to(snapshots[0], "lineno"), key=lambda stat: -stat.size_diff)
+    kept = sum(stat.size_diff for stat in growth)
+    assert kept < 400 * 16, f"{kept} bytes kept after 400 frames; most from {growth[:3]}"

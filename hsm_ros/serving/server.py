@@ -110,7 +110,7 @@ class StereoServer:
         self._matcher_factory: MatcherFactory = matcher_factory or NetworkMatcherFactory()
         #: Guards everything below; the worker waits on it.
         self.lock = threading.Condition()
-        self.statistics = Statistics()
+        self.statistics = Statistics(clock=monotonic)
         self.matcher: Matcher | None = None
         self.auto: NodeAutoScale | None = None
         #: The scale policy in force, in words.

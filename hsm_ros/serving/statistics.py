@@ -106,17 +106,12 @@ class HealthLimits:
 LIMITS = HealthLimits()
 
 
-def _recent() -> RecentEvents:
-    return RecentEvents(window_s=LIMITS.window_s)
-
-
-def _expiring() -> ExpiringText:
-    return ExpiringText(keep_s=LIMITS.window_s)
-
-
 @dataclass
 class Statistics:
-    """Counters and latencies reported on /diagnostics (the node updates them under its lock)."""
+    """Counters and latencies reported on /diagnostics (the node updates them under its lock);
+    the recent-window ones on ``clock``."""
+
+    clock: Clock = time.monotonic
 
     frames_received: int = 0
     frames_processed: int = 0
@@ -137,15 +132,21 @@ class Statistics:
     last_input_monotonic_s: float = 0.0
     #: Node clock minus the newest pair's stamp, seconds (None before the first pair).
     stamp_offset_s: float | None = None
-    input_rate: RecentEvents = field(default_factory=_recent)
-    output_rate: RecentEvents = field(default_factory=_recent)
-    recent_misses: RecentEvents = field(default_factory=_recent)
-    recent_rejections: RecentEvents = field(default_factory=_recent)
-    last_error: ExpiringText = field(default_factory=_expiring)
+    input_rate: RecentEvents = field(init=False)
+    output_rate: RecentEvents = field(init=False)
+    recent_misses: RecentEvents = field(init=False)
+    recent_rejections: RecentEvents = field(init=False)
+    last_error: ExpiringText = field(init=False)
     #: The last warning about lost or dropped input.
-    last_loss: ExpiringText = field(default_factory=_expiring)
+    last_loss: ExpiringText = field(init=False)
     #: The newest images and pairs the pairing gave up on, with why.
     given_up: deque[GivenUp] = field(default_factory=lambda: deque(maxlen=GIVEN_UP_WINDOW))
+
+    def __post_init__(self) -> None:
+        for name in ("input_rate", "output_rate", "recent_misses", "recent_rejections"):
+            setattr(self, name, RecentEvents(window_s=LIMITS.window_s, clock=self.clock))
+        self.last_error = ExpiringText(keep_s=LIMITS.window_s, clock=self.clock)
+        self.last_loss = ExpiringText(keep_s=LIMITS.window_s, clock=self.clock)
 
     def add_given_up(self, record: GivenUp) -> None:
         """An image or pair the pairing gave up on, counted by what it was and kept with the newest."""
