@@ -386,6 +386,32 @@ class StereoMatcher:
         return disparity
 
 
+@dataclass(frozen=True, kw_only=True)
+class MatcherSettings:
+    """What a :class:`StereoMatcher` is built from, as plain values (they travel to worker
+    processes and into manifests): ``weights`` a checkpoint path (None: the shipped weights),
+    ``exported`` the exported stages the exported backends (and ``auto``) read, the rest as
+    :class:`StereoMatcher` takes them. The node's parameters, hsm_process, hsm_disparity,
+    hsm_eval and hsm_bench all build their matcher through :meth:`build`."""
+
+    weights: str | None = None
+    device: str = DEFAULT_DEVICE
+    max_disparity: float = DEFAULT_MAX_DISPARITY
+    scale: float = DEFAULT_SCALE
+    confidence_threshold: float = DEFAULT_CONFIDENCE_THRESHOLD
+    precision: str = DEFAULT_PRECISION
+    backend: str = DEFAULT_BACKEND
+    exported: str | None = None
+
+    def build(self, *, weights: Weights | None = None, warn: bool = False) -> StereoMatcher:
+        """The matcher; ``weights`` already read (or random) stand in for the ``weights`` path.
+        ``warn``: also issue the range and backend warnings (the tools say them in their own words)."""
+        return StereoMatcher(weights=weights if weights is not None else self.weights, device=self.device,
+                             max_disparity=self.max_disparity, scale=self.scale,
+                             confidence_threshold=self.confidence_threshold, precision=self.precision,
+                             backend=self.backend, exported=self.exported, warn=warn)
+
+
 def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
     """The size cv2.resize produces for ``fx = fy = scale`` (rounded, at least 1)."""
     return max(1, round(height * scale)), max(1, round(width * scale))

@@ -21,7 +21,6 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from ..choices import DEFAULT_BACKEND, EXPORTED_READERS
 from ..datasets.frame import Frame
 from ..evaluation.metrics import disparity_metrics
 from ..matcher import StereoMatcher
@@ -31,6 +30,7 @@ from ..precision import machine_report, machine_text
 from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
+from ..serving.settings import NodeSettings
 from ..topics import INPUTS
 
 #: The node's subscriptions a measurement makes reliable: every input.
@@ -215,13 +215,13 @@ def node_latencies(
 def matcher_alone(*, weights: str, max_disparity: int | None, parameters: Mapping[str, str]) -> StereoMatcher:
     """The network the node runs with these node ``parameters`` (backend, exported, precision,
     device; the rest at the defaults), as a matcher at input scale 1."""
-    backend = parameters.get("backend", DEFAULT_BACKEND)
-    options: dict[str, Any] = {name: parameters[name] for name in ("precision", "device") if name in parameters}
+    values: dict[str, Any] = {name: parameters[name] for name in ("backend", "exported", "precision", "device")
+                              if name in parameters}
     if max_disparity is not None:
-        options["max_disparity"] = max_disparity
-    # As the node: exported is read by the exported backends and auto alone.
-    exported = (parameters.get("exported") or None) if backend in EXPORTED_READERS else None
-    return StereoMatcher(weights=weights, backend=backend, exported=exported, **options)
+        values["max_disparity"] = float(max_disparity)
+    # As the node builds it, at input scale 1.
+    settings = NodeSettings.from_values({**values, "weights": weights, "input_scale": 1.0})
+    return settings.matcher_settings().build(warn=True)
 
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: list[float], warmup: int,

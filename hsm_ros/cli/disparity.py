@@ -83,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from ..checkpoint import CheckpointError, Weights
     from ..evaluation.visualize import colorize_disparity
-    from ..matcher import StereoMatcher
+    from ..matcher import MatcherSettings
 
     try:
         left, right = read_image(args.left), read_image(args.right)
@@ -91,17 +91,11 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"left and right images differ in size: {left.shape[:2]} vs {right.shape[:2]}")
         if args.random_weights:
             print("hsm_disparity: warning: random weights, the disparities are meaningless", file=sys.stderr)
-        matcher = StereoMatcher(
-            weights=Weights.random() if args.random_weights else args.weights,  # None: the shipped ones
-            device=args.device,
-            max_disparity=args.max_disparity,
-            scale=args.scale,
-            confidence_threshold=args.confidence_threshold,
-            precision=args.precision,
-            backend=args.backend,
-            exported=args.exported,
-            warn=False,  # said below, once each, in this tool's words
-        )
+        settings = MatcherSettings(weights=args.weights, device=args.device, max_disparity=args.max_disparity,
+                                   scale=args.scale, confidence_threshold=args.confidence_threshold,
+                                   precision=args.precision, backend=args.backend, exported=args.exported)
+        # The warnings are said below, once each, in this tool's words.
+        matcher = settings.build(weights=Weights.random() if args.random_weights else None)
         for warning in (matcher.backend_warning, matcher.range_warning):
             if warning is not None:
                 print(f"hsm_disparity: warning: {warning}", file=sys.stderr)

@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..datasets import open_dataset
     from ..evaluation.report import evaluate, format_report
     from ..evaluation.robustness import format_sweeps, sweep, write_sweeps
-    from ..matcher import StereoMatcher
+    from ..matcher import MatcherSettings
 
     try:
         dataset = open_dataset(args.dataset, gt_scale=args.gt_scale)
@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.random_weights:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
         weights = Weights.random() if args.random_weights else Weights.load(args.weights)
-        matcher = StereoMatcher(weights=weights, max_disparity=max_disparity, scale=args.scale,
-                                precision=args.precision, backend=args.backend, exported=args.exported)
+        matcher = MatcherSettings(max_disparity=max_disparity, scale=args.scale, precision=args.precision,
+                                  backend=args.backend, exported=args.exported).build(weights=weights, warn=True)
         if frames is not None:  # --perturb: its frames were read above
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
             report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,

@@ -63,12 +63,10 @@ def build_matcher(settings: ProcessSettings) -> StereoMatcher:
     import torch
 
     from ..checkpoint import Weights
-    from ..matcher import StereoMatcher
 
     if settings.threads is not None:
         torch.set_num_threads(settings.threads)
-    return StereoMatcher(weights=Weights.load(settings.weights), max_disparity=settings.max_disparity,
-                         scale=settings.scale, precision=settings.precision, backend=settings.backend, warn=False)
+    return settings.matcher_settings().build(weights=Weights.load(settings.weights))
 
 
 def process_bag(source: Path, target: Path, settings: ProcessSettings, *, matcher: StereoMatcher,

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..choices import BACKENDS, DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
+from ..matcher import MatcherSettings
 from ..precision import PRECISIONS
 
 
@@ -57,6 +58,11 @@ class ProcessSettings:
             raise ValueError(f"depth_min_disparity must be >= 0 (px), got {self.depth_min_disparity}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+    def matcher_settings(self) -> MatcherSettings:
+        """The matcher these settings run."""
+        return MatcherSettings(weights=self.weights, max_disparity=self.max_disparity, scale=self.scale,
+                               precision=self.precision, backend=self.backend)
 
     def outputs(self) -> dict[str, Any]:
         """What decides a depth bag's content (everything but ``threads``), for the manifest."""

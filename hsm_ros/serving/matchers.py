@@ -16,7 +16,7 @@ import numpy as np
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
 from ..backends import backend_to_run, installed
 from ..checkpoint import Weights
-from ..choices import EXPORTED_BACKENDS, EXPORTED_READERS, ChannelOrder
+from ..choices import EXPORTED_BACKENDS, ChannelOrder
 from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .settings import NodeSettings
 
@@ -61,18 +61,8 @@ class NetworkMatcherFactory:
         self._weights: dict[str, Weights] = {}
 
     def __call__(self, settings: NodeSettings) -> StereoMatcher:
-        matcher = StereoMatcher(
-            weights=self._weights.get(settings.weights) or settings.weights or None,
-            device=settings.device,
-            max_disparity=settings.max_disparity,
-            scale=settings.input_scale,
-            confidence_threshold=settings.confidence_threshold,
-            precision=settings.precision,
-            backend=settings.backend,
-            # Unused by the torch backends, so that a runtime switch can set it before the backend.
-            exported=(settings.exported or None) if settings.backend in EXPORTED_READERS else None,
-            warn=False,  # the node logs range_warning and backend_warning itself
-        )
+        # warn=False: the node logs range_warning and backend_warning itself.
+        matcher = settings.matcher_settings().build(weights=self._weights.get(settings.weights))
         # Keep only the weights in use (none where the matcher runs exported stages).
         self._weights = {settings.weights: matcher.weights} if isinstance(matcher.weights, Weights) else {}
         return matcher

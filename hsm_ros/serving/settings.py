@@ -18,8 +18,10 @@ from ..choices import (
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
+    EXPORTED_READERS,
     MATCHER_BACKENDS,
 )
+from ..matcher import MatcherSettings
 from ..precision import PRECISIONS
 from ..sizes import parse_size
 from .pairing import PairingSettings
@@ -226,6 +228,14 @@ class NodeSettings:
 
     def with_changes(self, changes: Mapping[str, Any]) -> NodeSettings:
         return NodeSettings.from_values({**dataclasses.asdict(self), **changes})
+
+    def matcher_settings(self) -> MatcherSettings:
+        """The matcher these parameters ask for (``weights`` "" is the shipped one; ``exported``
+        only for the backends that read it, so that a runtime switch can set it first)."""
+        return MatcherSettings(weights=self.weights or None, device=self.device, max_disparity=self.max_disparity,
+                               scale=self.input_scale, confidence_threshold=self.confidence_threshold,
+                               precision=self.precision, backend=self.backend,
+                               exported=(self.exported or None) if self.backend in EXPORTED_READERS else None)
 
     def differs(self, other: NodeSettings, names: tuple[str, ...]) -> bool:
         """Whether any of the parameters ``names`` differ between the two snapshots."""
