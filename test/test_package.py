@@ -264,3 +264,10 @@ def test_package_xml_maintainer_and_licence(monkeypatch):
     distribution = _distribution(monkeypatch)
     assert "LICENSE" in _installed(distribution, f"share/{PACKAGE}"), "setup.py does not install LICENSE"
     assert distribution.metadata.license == license_tag.text, "setup.py's licence differs from package.xml's"
+
+
+def test_the_package_says_it_is_typed(monkeypatch):
+    """PEP 561: the py.typed marker ships with the package, so that users' type checkers read our hints."""
+    distribution = _distribution(monkeypatch)
+    assert (REPO / PACKAGE / "py.typed").is_file()
+    assert "py.typed" in distribution.package_data[PACKAGE], distribution.package_data

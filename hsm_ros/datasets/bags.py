@@ -130,7 +130,9 @@ class StampPairing:
         self._pairs: dict[int, InputPair[Any, Any]] = {}
         self._truths: dict[int, Any] = {}
         #: The topics :meth:`add` reads.
-        self.topics = [*self._image_sides, *self._info_sides, *([self._truth_topic] if ground_truth else [])]
+        self.topics: list[str] = [*self._image_sides, *self._info_sides]
+        if self._truth_topic is not None:
+            self.topics.append(self._truth_topic)
 
     def add(self, message: BagMessage) -> list[BagPair]:
         """The pairs ``message`` completes, oldest first (messages of other topics are ignored);

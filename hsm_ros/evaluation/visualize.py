@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import cv2
 import numpy as np
 
@@ -21,7 +23,7 @@ def colorize_disparity(disparity: np.ndarray, max_disparity: float) -> np.ndarra
     return picture
 
 
-def pyplot():
+def pyplot() -> ModuleType:
     """matplotlib's pyplot on the file-only Agg backend (no display needed), imported on first use."""
     import matplotlib
 
