@@ -20,9 +20,9 @@ DEFAULT_DEVICE = "cpu"
 #: The network precision (one of :data:`hsm_ros.precision.PRECISIONS`; "auto" picks per device).
 DEFAULT_PRECISION = "auto"
 
-#: How the network is run: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
+#: How torch runs the network: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
 #: folded, oneDNN 3D convolutions, channels-last on the CPU); "eager" = the network as trained.
-BACKENDS = ("fast", "eager")
+TORCH_BACKENDS = ("fast", "eager")
 #: The backend the network runs on by default.
 DEFAULT_BACKEND = "fast"
 #: Backends that run the graphs ``hsm_export`` wrote (the matcher's ``exported`` directory) instead
@@ -35,4 +35,4 @@ AUTO_BACKEND = "auto"
 #: The backends that read the ``exported`` directory (fast and eager do not).
 EXPORTED_READERS = (*EXPORTED_BACKENDS, AUTO_BACKEND)
 #: Every backend the matcher, ``hsm_disparity``, ``hsm_eval`` and ``hsm_node`` take.
-MATCHER_BACKENDS = (*BACKENDS, *EXPORTED_BACKENDS, AUTO_BACKEND)
+MATCHER_BACKENDS = (*TORCH_BACKENDS, *EXPORTED_BACKENDS, AUTO_BACKEND)

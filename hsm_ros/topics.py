@@ -1,6 +1,6 @@
-"""The topic names hsm_node reads, as relative names (namespaces and remaps apply), and the
-absolute names our bags record them under. No ROS here: names only; the QoS profiles are
-:mod:`hsm_ros.ros.qos`'s, the output topics and their types :mod:`hsm_ros.ros.outputs`'."""
+"""The topic names hsm_node reads and publishes, as relative names (namespaces and remaps
+apply), and the absolute names our bags record them under. No ROS here: names only; the QoS
+profiles are :mod:`hsm_ros.ros.qos`'s, the outputs' message types :mod:`hsm_ros.ros.outputs`'."""
 
 from __future__ import annotations
 
@@ -20,6 +20,21 @@ SIDES: dict[Literal["left", "right"], tuple[str, str]] = {"left": (LEFT_IMAGE, L
 INPUTS = (LEFT_IMAGE, RIGHT_IMAGE, LEFT_INFO, RIGHT_INFO)
 #: Ground truth in our bags: a DisparityImage with the node's output semantics.
 GROUND_TRUTH = "ground_truth/disparity"
+
+#: hsm_node's outputs (docs/ros.md); the per-stage ones are :func:`stage_topic`'s of the first three.
+DISPARITY = "disparity"
+CONFIDENCE = "confidence"
+POINTS = "points2"
+DISPARITY_INFO = "disparity/info"
+DISPARITY_IMAGE = "disparity/image"
+DISPARITY_IMAGE_COLOR = "disparity/image_color"
+DEPTH = "depth"
+DEPTH_INFO = "depth/camera_info"
+
+
+def stage_topic(topic: str, stage: int) -> str:
+    """The per-stage topic of ``topic``: ``disparity`` -> ``disparity/stage_2``."""
+    return f"{topic}/stage_{stage}"
 
 
 def compressed(image_topic: str) -> str:
@@ -46,14 +61,14 @@ BAG_COMPRESSED_TOPICS = {key: compressed(BAG_TOPICS[key]) for key in ("left_imag
 #: hsm_node's outputs as a depth bag (``hsm_process``) records them, by role; per-stage disparities
 #: are :func:`stage_disparity`'s.
 DEPTH_BAG_TOPICS = {
-    "disparity": "/disparity",
-    "depth": "/depth",
-    "depth_info": "/depth/camera_info",
-    "confidence": "/confidence",
-    "points": "/points2",
+    "disparity": absolute(DISPARITY),
+    "depth": absolute(DEPTH),
+    "depth_info": absolute(DEPTH_INFO),
+    "confidence": absolute(CONFIDENCE),
+    "points": absolute(POINTS),
 }
 
 
 def stage_disparity(stage: int) -> str:
     """The recorded per-stage disparity topic of ``stage``: ``/disparity/stage_<k>`` (hsm_node's)."""
-    return f"{DEPTH_BAG_TOPICS['disparity']}/stage_{stage}"
+    return absolute(stage_topic(DISPARITY, stage))

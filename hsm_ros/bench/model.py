@@ -26,7 +26,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
 from ..checkpoint import IMAGENET, Weights
-from ..choices import BACKENDS, EXPORTED_BACKENDS
+from ..choices import EXPORTED_BACKENDS, TORCH_BACKENDS
 from ..export.runtime import ExportedStages, RuntimeOptions
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.inference import DTYPES
@@ -58,7 +58,7 @@ ABLATIONS = tuple(f"fast-no-{field.name.replace('_', '-')}" for field in datacla
 def build_backend(network: HSMNet, backend: str) -> HSMNet:
     """An eval-mode network for ``backend`` with ``network``'s weights.
 
-    ``backend`` is "baseline", one of ``BACKENDS`` or one of ``ABLATIONS``.
+    ``backend`` is "baseline", one of ``TORCH_BACKENDS`` or one of ``ABLATIONS``.
     """
     device = next(network.parameters()).device
     if backend == "baseline":
@@ -72,7 +72,7 @@ def build_backend(network: HSMNet, backend: str) -> HSMNet:
     if backend in ABLATIONS:
         lever = backend.removeprefix("fast-no-").replace("-", "_")
         return optimise_for_inference(network, dataclasses.replace(InferenceOptions(), **{lever: False}))
-    raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(BACKENDS + ABLATIONS)}")
+    raise ValueError(f"unknown backend {backend!r}: choose from baseline, {', '.join(TORCH_BACKENDS + ABLATIONS)}")
 
 
 #: The precisions each exported backend runs in (the graphs are fp32; TensorRT builds fp16 engines of them).

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..choices import BACKENDS, EXPORTED_BACKENDS
+from ..choices import EXPORTED_BACKENDS, TORCH_BACKENDS
 from ..precision import PRECISIONS
 from . import parse_size
 from .signals import tool_main
@@ -69,7 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="input sizes WxH, multiples of 64 (default 640x384)")
     model.add_argument("--max-disparity", type=int, default=128, help="search range in pixels (default 128)")
     model.add_argument("--device", default="cpu", help="cpu or cuda[:N] (default cpu)")
-    model.add_argument("--backend", nargs="+", default=["fast"], choices=(*BACKENDS, *EXPORTED_BACKENDS),
+    model.add_argument("--backend", nargs="+", default=["fast"], choices=(*TORCH_BACKENDS, *EXPORTED_BACKENDS),
                        help="backends to time (default fast); onnxruntime and openvino export the stages for each "
                             "size first and run them in fp32 with torch's thread count, tensorrt (--device cuda) "
                             "as fp16 and fp32 engines")

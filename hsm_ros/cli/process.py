@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..choices import BACKENDS, DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
+from ..choices import DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE, TORCH_BACKENDS
 from ..precision import PRECISIONS
 from . import check_precision
 from .signals import tool_main
@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="last stage computed, written on /disparity (default 3, the finest)")
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                         help=f"network precision (default {DEFAULT_PRECISION})")
-    parser.add_argument("--backend", choices=BACKENDS, default=DEFAULT_BACKEND,
+    parser.add_argument("--backend", choices=TORCH_BACKENDS, default=DEFAULT_BACKEND,
                         help=f"network backend (default {DEFAULT_BACKEND})")
     parser.add_argument("--stage-topics", action="store_true", help="also write /disparity/stage_<k> for every stage")
     parser.add_argument("--no-depth", action="store_true", help="leave out /depth and /depth/camera_info")

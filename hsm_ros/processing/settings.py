@@ -9,7 +9,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from ..choices import BACKENDS, DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
+from ..choices import DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE, TORCH_BACKENDS
 from ..matcher import MatcherSettings
 from ..precision import PRECISIONS
 
@@ -48,8 +48,8 @@ class ProcessSettings:
             raise ValueError(f"scale must be positive, got {self.scale}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
+        if self.backend not in TORCH_BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(TORCH_BACKENDS)}, got {self.backend!r}")
         from ..model import STAGES  # torch: whoever builds settings runs the network
 
         if self.stage not in STAGES[1:]:

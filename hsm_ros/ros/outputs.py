@@ -25,35 +25,46 @@ from ..messages import depth
 from ..model import STAGES
 from ..serving.frames import FrameContext
 from ..serving.settings import NodeSettings
+from ..topics import (
+    CONFIDENCE,
+    DEPTH,
+    DEPTH_INFO,
+    DISPARITY,
+    DISPARITY_IMAGE,
+    DISPARITY_IMAGE_COLOR,
+    DISPARITY_INFO,
+    POINTS,
+    stage_topic,
+)
 from .convert import array_to_image, disparity_message, float_image, point_cloud
 from .qos import output_qos
 
 #: Every topic hsm_node publishes (relative names) and its message type.
 OUTPUT_TYPES: dict[str, type] = {
-    "disparity": DisparityImage,
-    "disparity/info": DiagnosticArray,
-    "disparity/image": Image,
-    "disparity/image_color": Image,
-    "confidence": Image,
-    "depth": Image,
-    "depth/camera_info": CameraInfo,
-    "points2": PointCloud2,
-    **{f"disparity/stage_{stage}": DisparityImage for stage in STAGES[1:]},
-    **{f"confidence/stage_{stage}": Image for stage in STAGES[1:]},
-    **{f"points2/stage_{stage}": PointCloud2 for stage in STAGES[1:]},
+    DISPARITY: DisparityImage,
+    DISPARITY_INFO: DiagnosticArray,
+    DISPARITY_IMAGE: Image,
+    DISPARITY_IMAGE_COLOR: Image,
+    CONFIDENCE: Image,
+    DEPTH: Image,
+    DEPTH_INFO: CameraInfo,
+    POINTS: PointCloud2,
+    **{stage_topic(DISPARITY, stage): DisparityImage for stage in STAGES[1:]},
+    **{stage_topic(CONFIDENCE, stage): Image for stage in STAGES[1:]},
+    **{stage_topic(POINTS, stage): PointCloud2 for stage in STAGES[1:]},
 }
 
 #: The parameter that switches each optional output on; the others are always published.
 OUTPUT_SWITCHES: dict[str, str] = {
-    "disparity/image": "publish_disparity_image",
-    "disparity/image_color": "publish_disparity_image",
-    "confidence": "publish_confidence",
-    "depth": "publish_depth",
-    "depth/camera_info": "publish_depth",
-    "points2": "publish_points",
-    **{f"disparity/stage_{stage}": "publish_stages" for stage in STAGES[1:]},
-    **{f"confidence/stage_{stage}": "publish_confidence" for stage in STAGES[1:]},
-    **{f"points2/stage_{stage}": "publish_stage_points" for stage in STAGES[1:]},
+    DISPARITY_IMAGE: "publish_disparity_image",
+    DISPARITY_IMAGE_COLOR: "publish_disparity_image",
+    CONFIDENCE: "publish_confidence",
+    DEPTH: "publish_depth",
+    DEPTH_INFO: "publish_depth",
+    POINTS: "publish_points",
+    **{stage_topic(DISPARITY, stage): "publish_stages" for stage in STAGES[1:]},
+    **{stage_topic(CONFIDENCE, stage): "publish_confidence" for stage in STAGES[1:]},
+    **{stage_topic(POINTS, stage): "publish_stage_points" for stage in STAGES[1:]},
 }
 
 
@@ -94,17 +105,17 @@ class Outputs:
         deadline is for), then on ``disparity/stage_<k>``. Returns the message."""
         message = disparity_message(result, frame.geometry, frame.header)
         if final:
-            self._publishers["disparity"].publish(message)
+            self._publishers[DISPARITY].publish(message)
         if settings.publish_stages:
-            self._publishers[f"disparity/stage_{result.stage}"].publish(message)
+            self._publishers[stage_topic(DISPARITY, result.stage)].publish(message)
         return message
 
     def publish_stage_extras(self, result: MatchResult, frame: FrameContext, settings: NodeSettings) -> None:
         """``confidence/stage_<k>`` and ``points2/stage_<k>``, for their subscribers."""
-        publisher = self._subscribed(f"confidence/stage_{result.stage}", settings)
+        publisher = self._subscribed(stage_topic(CONFIDENCE, result.stage), settings)
         if publisher is not None:
             publisher.publish(float_image(result.confidence, frame.header))
-        publisher = self._subscribed(f"points2/stage_{result.stage}", settings)
+        publisher = self._subscribed(stage_topic(POINTS, result.stage), settings)
         if publisher is not None:
             publisher.publish(self._points(result, frame, settings))
 
@@ -115,25 +126,25 @@ class Outputs:
         status = DiagnosticStatus(level=DiagnosticStatus.OK, name=f"{self._node.get_fully_qualified_name()}: disparity",
                                   message=f"stage {result.stage}",
                                   values=[KeyValue(key=key, value=value) for key, value in info.items()])
-        self._publishers["disparity/info"].publish(DiagnosticArray(header=frame.header, status=[status]))
-        publisher = self._subscribed("disparity/image", settings)
+        self._publishers[DISPARITY_INFO].publish(DiagnosticArray(header=frame.header, status=[status]))
+        publisher = self._subscribed(DISPARITY_IMAGE, settings)
         if publisher is not None:
             publisher.publish(message.image)
-        publisher = self._subscribed("disparity/image_color", settings)
+        publisher = self._subscribed(DISPARITY_IMAGE_COLOR, settings)
         if publisher is not None:
             colour = colorize_disparity(result.disparity, result.max_disparity)[:, :, ::-1]
             publisher.publish(array_to_image(colour, encoding="rgb8", header=frame.header))
-        publisher = self._subscribed("confidence", settings)
+        publisher = self._subscribed(CONFIDENCE, settings)
         if publisher is not None:
             publisher.publish(float_image(result.confidence, frame.header))
-        publisher = self._subscribed("depth", settings)
+        publisher = self._subscribed(DEPTH, settings)
         if publisher is not None:
             publisher.publish(float_image(depth(result, frame.geometry, min_disparity=settings.depth_min_disparity),
                                           frame.header))
             info_message = copy.copy(frame.left_info)
             info_message.header = frame.header  # depth_image_proc pairs depth and info by stamp
-            self._publishers["depth/camera_info"].publish(info_message)
-        publisher = self._subscribed("points2", settings)
+            self._publishers[DEPTH_INFO].publish(info_message)
+        publisher = self._subscribed(POINTS, settings)
         if publisher is not None:
             publisher.publish(self._points(result, frame, settings))
 
