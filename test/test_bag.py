@@ -125,7 +125,7 @@ def test_reader_errors(tmp_path, case):
 
 
 def test_writer_refuses_to_overwrite(bag):
-    with pytest.raises(BagError, match="already exists"):
+    with pytest.raises(BagError, match=r"already exists \(replace it with --overwrite, overwrite=True in Python\)"):
         BagWriter(bag)
 
 

@@ -471,6 +471,20 @@ def test_help_prints_the_parameters_and_exits():
     assert done.stdout.startswith("usage: hsm_node") and "max_disparity (default 256)" in done.stdout
 
 
+def test_ros_arguments_before_ros_args_are_refused_not_ignored():
+    """``hsm_node -p deadline_ms:=50`` (no --ros-args): rclpy would start with deadline 0 without a word."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    executable = shutil.which("hsm_node", path=str(Path(sys.executable).parent))
+    done = subprocess.run([executable, "-p", "deadline_ms:=50"], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stdout + done.stderr
+    assert done.stderr.strip() == ("hsm_node: error: -p deadline_ms:=50: ROS arguments go after --ros-args "
+                                   "(hsm_node --ros-args -p deadline_ms:=50); hsm_node --help lists the parameters")
+
+
 # Durations per input scale shaped like the shipped weights' at 720p (F costs 8x H): F1 alone
 # overruns a 150 ms budget, H3 fits it.
 SCALE_DURATIONS = {1.0: {1: 0.16, 2: 0.20, 3: 0.40}, 0.5: {1: 0.02, 2: 0.02, 3: 0.05},

@@ -419,6 +419,13 @@ def test_a_misspelt_parameter_is_named_accepted_changes_are_logged_and_silence_i
         _wait_until(lambda: len([message for message in listener.messages("/diagnostics")
                                  if "no stereo pair for" in message.status[0].message]) >= 2,
                     "the log line comes with the first WARN; one more report lets it be flushed")
+
+        def silent_s() -> int:
+            reports = [message.status[0].message for message in listener.messages("/diagnostics")]
+            said = [part for report in reports for part in report.split("; ") if part.startswith("no stereo pair for")]
+            return int(said[-1].split()[4]) if said else 0
+
+        _wait_until(lambda: silent_s() >= 12, "no report of 12 s without input", 30)  # two throttle periods more
     finally:
         code = node.stop()
         session.close()
@@ -435,7 +442,9 @@ def test_a_misspelt_parameter_is_named_accepted_changes_are_logged_and_silence_i
     def stamp(line: str) -> float:
         return float(line.split("] [")[1].split("]")[0])
 
-    [warned, *_] = [line for line in node.log.splitlines() if "no stereo pair for" in line]
+    warnings = [line for line in node.log.splitlines() if "no stereo pair for" in line]
+    assert len(warnings) == 1, f"said once per silence, not every 5 s: {warnings}"
+    [warned] = warnings
     silence_s = stamp(warned) - stamp(ready)
     assert 5.0 <= silence_s <= 5.5, f"the no-input warning came {silence_s:.1f} s after ready"
 

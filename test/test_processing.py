@@ -225,7 +225,7 @@ def test_outputs_already_there_are_kept_only_when_asked(bags, one_process, tmp_p
     under other output settings redoes every bag; two inputs of one name are refused."""
     out = tmp_path / "out"
     run(bags[:1], out, SETTINGS, progress=False)
-    with pytest.raises(ValueError, match="already holds first"):
+    with pytest.raises(ValueError, match="already holds first: pass --resume to go on or --overwrite to redo"):
         run(bags[:1], out, SETTINGS, progress=False)
     assert run(bags[:1], out, SETTINGS, resume=True, progress=False).kept == ["first"]
     redone = run(bags[:1], out, dataclasses.replace(SETTINGS, points=False), resume=True, progress=False)

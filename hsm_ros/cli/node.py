@@ -24,18 +24,24 @@ def usage(program: str) -> str:
     return "\n".join(lines)
 
 
-def _asks_for_help(args: list[str] | None) -> bool:
-    """``-h`` or ``--help`` among the arguments before ``--ros-args`` (``args`` includes the program)."""
+def _own_arguments(args: list[str] | None) -> list[str]:
+    """The arguments before ``--ros-args`` (``args`` includes the program)."""
     own = sys.argv[1:] if args is None else args[1:]
-    own = own[: own.index("--ros-args")] if "--ros-args" in own else own
-    return "-h" in own or "--help" in own
+    return own[: own.index("--ros-args")] if "--ros-args" in own else own
 
 
 def _run(args: list[str] | None, program: str, entry: str) -> int:
-    """``program``'s usage for ``--help`` (no rclpy, no torch), else ``hsm_ros.ros.node``'s ``entry``."""
-    if _asks_for_help(args):
+    """``program``'s usage for ``--help`` (no rclpy, no torch), an error for anything else before
+    ``--ros-args`` (rclpy would ignore ``-p deadline_ms:=50`` there without a word), else
+    ``hsm_ros.ros.node``'s ``entry``."""
+    own = _own_arguments(args)
+    if "-h" in own or "--help" in own:
         print(usage(program))
         return 0
+    if own:
+        print(f"{program}: error: {' '.join(own)}: ROS arguments go after --ros-args "
+              f"({program} --ros-args {' '.join(own)}); {program} --help lists the parameters", file=sys.stderr)
+        return 2
     from ..ros import node
 
     return getattr(node, entry)(args)

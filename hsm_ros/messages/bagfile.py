@@ -66,7 +66,7 @@ class BagWriter:
     def __init__(self, path: str | os.PathLike[str], *, overwrite: bool = False) -> None:
         self.path = Path(path)
         if self.path.exists() and not overwrite:
-            raise BagError(f"{self.path} already exists (pass overwrite to replace it)")
+            raise BagError(f"{self.path} already exists (replace it with --overwrite, overwrite=True in Python)")
         self.overwrite = overwrite
         self.count = 0
         self._staging: Path | None = None
@@ -90,7 +90,7 @@ class BagWriter:
             if exc_type is None:
                 if self.path.exists():
                     if not self.overwrite:
-                        raise BagError(f"{self.path} appeared while writing (pass overwrite to replace it)")
+                        raise BagError(f"{self.path} appeared while writing (replace it with --overwrite, overwrite=True in Python)")
                     shutil.rmtree(self.path) if self.path.is_dir() else self.path.unlink()
                 os.replace(self._staging / self.path.name, self.path)
         finally:

@@ -110,7 +110,7 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
         raise ValueError("resume keeps finished bags and overwrite redoes them: give one")
     existing = [job.name for job in jobs if (out / job.name).exists()]
     if existing and not (resume or overwrite):
-        raise ValueError(f"{out} already holds {', '.join(existing)}: pass resume to go on or overwrite to redo")
+        raise ValueError(f"{out} already holds {', '.join(existing)}: pass --resume to go on or --overwrite to redo")
     out.mkdir(parents=True, exist_ok=True)
     _remove_staging(out, jobs)
     manifest = Manifest(out)

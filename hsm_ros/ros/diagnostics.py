@@ -44,7 +44,8 @@ class NodeDiagnostics:
         self._subscriptions = subscriptions
         self.finalized = False
         self._loss_report = LossReport(every_s=THROTTLE_S)
-        self._inputs_warned_at = -math.inf
+        #: The last input (time.monotonic()) whose silence was warned about, and the diagnosis said.
+        self._silence_warned: tuple[float, str] | None = None
         self.publisher: Publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -80,17 +81,20 @@ class NodeDiagnostics:
         return problems
 
     def _check_inputs(self) -> None:
-        """A warning, at most every THROTTLE_S, when no pair arrived for LIMITS.silence_s: which
-        input lacks what."""
+        """A warning when no pair arrived for LIMITS.silence_s: which input lacks what; once per
+        silence and diagnosis (a bag that ended is said once, not every few seconds, while
+        /diagnostics stays WARN; a publisher that appears with the wrong QoS is said anew)."""
         now = time.monotonic()
         with self._server.lock:
             silent_s = now - self._server.statistics.last_input_monotonic_s
-            if not self._server.active or silent_s < LIMITS.silence_s or now - self._inputs_warned_at < THROTTLE_S:
+            last_input = self._server.statistics.last_input_monotonic_s
+            if not self._server.active or silent_s < LIMITS.silence_s:
                 return
-            self._inputs_warned_at = now
-        problems = self.input_problems()
-        self._node.get_logger().warning(
-            f"no stereo pair for {silent_s:.0f} s: " + ("; ".join(problems) or "every input has a publisher"))
+        diagnosis = "; ".join(self.input_problems()) or "every input has a publisher"
+        if self._silence_warned == (last_input, diagnosis):
+            return
+        self._silence_warned = (last_input, diagnosis)
+        self._node.get_logger().warning(f"no stereo pair for {silent_s:.0f} s: {diagnosis}")
 
     def diagnostic_values(self) -> dict[str, str]:
         """``/diagnostics``' key-value pairs, ``problems`` among them (empty when all is well)."""
