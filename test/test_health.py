@@ -91,13 +91,18 @@ def test_input_problem_names_the_other_transport_and_its_parameter():
 def test_a_loss_report_is_throttled_and_loses_no_count():
     clock = FakeClock()
     report = LossReport(every_s=5.0, clock=clock)
-    assert report.report({"pairs dropped": 0, "images never paired": 0}) is None, "nothing lost: no report"
-    assert report.report({"pairs dropped": 2, "images never paired": 0}) == "2 pairs dropped (total 2)"
+    assert report.report({"stale": 0, "unpaired": 0}) is None, "nothing lost: no report"
+    counts, advice = report.report({"stale": 2, "unpaired": 0})
+    assert counts == "2 pairs dropped unprocessed (a newer pair overtook them while the worker was busy) (total 2)"
+    assert advice.startswith("The node matches one pair at a time") and "approximate_sync" not in advice, (
+        "no image went unpaired: no pairing advice")
     clock.now += 1.0
-    assert report.report({"pairs dropped": 3, "images never paired": 1}) is None, "throttled"
+    assert report.report({"stale": 3, "unpaired": 1}) is None, "throttled"
     clock.now += 4.0
-    # What came during the quiet period is in the next report.
-    assert report.report({"pairs dropped": 3, "images never paired": 1}) == (
-        "1 pairs dropped (total 3); 1 images never paired (total 1)")
+    # What came during the quiet period is in the next report, one of a kind said as one.
+    counts, advice = report.report({"stale": 3, "unpaired": 1})
+    assert counts == ("1 pair dropped unprocessed (a newer pair overtook it while the worker was busy) (total 3); "
+                      "1 image never paired (none with its stamp arrived on the other side) (total 1)")
+    assert "approximate_sync" in advice
     clock.now += 10.0
-    assert report.report({"pairs dropped": 3, "images never paired": 1}) is None, "nothing new: no report"
+    assert report.report({"stale": 3, "unpaired": 1}) is None, "nothing new: no report"

@@ -212,7 +212,7 @@ def test_dropped_and_unpaired_input_is_reported_with_counts(session):
     _wait_until(reported, f"no WARN with '{expected}': {client.messages('/diagnostics')[-1:]}")
     values = {status.key: status.value for status in client.messages("/diagnostics")[-1].status[0].values}
     assert values["images never paired"] == "1" and values["frames dropped as stale"] == str(dropped)
-    assert "1 images never paired" in values["recent input losses"]
+    assert "1 image never paired" in values["recent input losses"]
     assert not any("no pair has formed" in problem for problem in node.diagnostics.input_problems()), "pairs did form"
 
 

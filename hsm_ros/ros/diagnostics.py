@@ -169,17 +169,14 @@ class NodeDiagnostics:
         """A warning, at most every THROTTLE_S, with what was lost or dropped since the last one."""
         statistics = self._server.statistics
         with self._server.lock:
-            text = self._loss_report.report(statistics.losses())
-            if text is None:
+            report = self._loss_report.report(statistics.losses())
+            if report is None:
                 return
+            text, advice = report
             statistics.last_loss.set(text)
             rates = (f"input {statistics.input_rate.rate_hz():.1f} pairs/s, output "
                      f"{statistics.output_rate.rate_hz():.1f} frames/s over {LIMITS.window_s:g} s")
-        self._node.get_logger().warning(
-            f"input dropped: {text}; {rates}. The node matches one pair at a time and takes the newest: set "
-            "deadline_ms, a smaller input_scale or a lower camera rate. An image whose partner never came was lost "
-            "on the way or stamped differently: a reliable subscription "
-            "(qos_overrides.<topic>.subscription.reliability:=reliable) or approximate_sync")
+        self._node.get_logger().warning(f"input dropped: {text}; {rates}. {advice}")
 
     def publish(self) -> None:
         """Warn about input lost since the last warning, and publish the report."""

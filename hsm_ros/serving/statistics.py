@@ -67,10 +67,38 @@ class ExpiringText:
         return self._text if self._clock() - self._set_at <= self.keep_s else ""
 
 
+@dataclass(frozen=True)
+class LossKind:
+    """A kind of input loss as a report says it: ``1 pair dropped ...``, ``2 pairs dropped ...``,
+    and what helps against it."""
+
+    one: str
+    many: str
+    advice: str
+
+    def count(self, number: int) -> str:
+        return f"{number} {self.one if number == 1 else self.many}"
+
+
+#: The losses :meth:`Statistics.losses` counts, by key.
+LOSSES = {
+    "stale": LossKind("pair dropped unprocessed (a newer pair overtook it while the worker was busy)",
+                      "pairs dropped unprocessed (a newer pair overtook them while the worker was busy)",
+                      "The node matches one pair at a time and takes the newest: set deadline_ms, a smaller "
+                      "input_scale or a lower camera rate."),
+    "unpaired": LossKind("image never paired (none with its stamp arrived on the other side)",
+                         "images never paired (none with their stamps arrived on the other side)",
+                         "An image whose partner never came was lost on the way or stamped differently: a "
+                         "reliable subscription (qos_overrides.<topic>.subscription.reliability:=reliable) or "
+                         "approximate_sync."),
+}
+
+
 class LossReport:
     """What was lost or dropped since the last report, at most one report per ``every_s``: fed
-    the running totals by kind, it returns the new counts as text (None when there is nothing new
-    or the last report is recent), so a throttled warning never swallows a count."""
+    the running totals by :data:`LOSSES` key, it returns the new counts as text and the advice
+    for the kinds among them (None when there is nothing new or the last report is recent), so
+    a throttled warning never swallows a count."""
 
     def __init__(self, *, every_s: float, clock: Clock = time.monotonic) -> None:
         self.every_s = every_s
@@ -78,14 +106,16 @@ class LossReport:
         self._reported: dict[str, int] = {}
         self._reported_at = -float("inf")
 
-    def report(self, totals: Mapping[str, int]) -> str | None:
+    def report(self, totals: Mapping[str, int]) -> tuple[str, str] | None:
+        """(the new counts, the advice for them), or None."""
         now = self._clock()
         new = {kind: total - self._reported.get(kind, 0) for kind, total in totals.items()
                if total > self._reported.get(kind, 0)}
         if not new or now - self._reported_at < self.every_s:
             return None
         self._reported, self._reported_at = dict(totals), now
-        return "; ".join(f"{count} {kind} (total {totals[kind]})" for kind, count in new.items())
+        counts = "; ".join(f"{LOSSES[kind].count(count)} (total {totals[kind]})" for kind, count in new.items())
+        return counts, " ".join(LOSSES[kind].advice for kind in new)
 
 
 @dataclass(frozen=True)
@@ -157,10 +187,8 @@ class Statistics:
         self.given_up.append(record)
 
     def losses(self) -> dict[str, int]:
-        """Input lost or dropped so far, by what happened to it (:class:`LossReport`'s totals)."""
-        return {"pairs dropped unprocessed (a newer pair overtook them while the worker was busy)":
-                self.frames_dropped_stale,
-                "images never paired (none with the same stamp arrived on the other side)": self.images_unpaired}
+        """Input lost or dropped so far, by :data:`LOSSES` key (:class:`LossReport`'s totals)."""
+        return {"stale": self.frames_dropped_stale, "unpaired": self.images_unpaired}
 
     def add_latency(self, stage: int, latency_s: float) -> None:
         self.stage_latencies_s.setdefault(stage, deque(maxlen=LATENCY_WINDOW)).append(latency_s)
