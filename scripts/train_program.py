@@ -83,10 +83,12 @@ def worst_ratio(values: dict[str, float], start: dict[str, float]) -> float:
     return max(values[folder] / start[folder] for folder in FOLDERS)
 
 
-def expand(arguments: list[str]) -> list[str]:
+def expand(arguments: list[str], *, run_folder: Path) -> list[str]:
+    """The TOML's placeholders filled in: {real_train}, {real_unlabeled} and {run_folder} (the
+    run's own folder, e.g. for a pool it renders)."""
     shared = shared_folder()
-    return [argument.format(real_train=shared / "real-train", real_unlabeled=shared / "real-unlabeled")
-            for argument in arguments]
+    return [argument.format(real_train=shared / "real-train", real_unlabeled=shared / "real-unlabeled",
+                            run_folder=run_folder) for argument in arguments]
 
 
 def validation_arguments() -> list[str]:
@@ -95,7 +97,8 @@ def validation_arguments() -> list[str]:
 
 def run_command(run: dict[str, Any], defaults: dict[str, Any], *, out: Path, init: Path) -> list[str]:
     return [sys.executable, "-m", "hsm_ros.cli.train", "--out", str(out), "--init-weights", str(init),
-            *expand(defaults["args"]), *expand(run["args"]), *validation_arguments()]
+            *expand(defaults["args"], run_folder=out.parent), *expand(run["args"], run_folder=out.parent),
+            *validation_arguments()]
 
 
 def train_side_by_side(leg: dict[str, Any], defaults: dict[str, Any], *, work: Path, init: Path,
