@@ -125,3 +125,21 @@ def test_a_search_range_outside_the_validated_ones_is_said_once_in_the_tools_wor
                      "--max-disparity", "256", "--stages", "1"]) == 0  # precision: any (the warning is compared)
     error = capsys.readouterr().err
     assert error.count("hsm_disparity: warning: ") == 1 and "validated at 128 px only" in error
+
+
+@pytest.mark.parametrize("tool", ["disparity", "evaluate", "export", "process", "make_bag"])
+@pytest.mark.parametrize(("option", "value"), [("--max-disparity", "0"), ("--scale", "-0.5"), ("--max-disparity", "nan")])
+def test_a_non_positive_range_or_scale_is_a_usage_error_in_every_tool(tool, option, value, capsys):
+    """Exit 2 with the option named, as argparse's other refusals (a bad value used to be exit 1,
+    found only when the matcher was built)."""
+    import importlib
+
+    module = importlib.import_module(f"hsm_ros.cli.{tool}")
+    if option == "--scale" and tool == "make_bag":
+        pytest.skip("hsm_make_bag has no --scale")
+    positional = {"disparity": ["left.png", "right.png"], "evaluate": ["skimage:motorcycle"], "export": [],
+                  "process": ["in.mcap", "--out", "out"], "make_bag": ["out"]}[tool]
+    with pytest.raises(SystemExit) as stopped:
+        module.build_parser().parse_args([*positional, option, value, *(["--size", "64x64"] if tool == "export" else [])])
+    assert stopped.value.code == 2
+    assert f"argument {option}: must be positive, got {value}" in capsys.readouterr().err

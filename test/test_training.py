@@ -206,7 +206,8 @@ def test_learning_rate_steps_down_at_each_milestone(tmp_path):
     assert learning_rate_at(TrainConfig(train_pool=tmp_path, validation_pool=tmp_path, out=tmp_path), 10**6) == 1e-3
 
 
-def test_sigterm_saves_the_run_and_exits_cleanly(tiny_pool, tmp_path):
+def test_sigterm_saves_the_run_and_exits_as_an_interrupted_job(tiny_pool, tmp_path):
+    """Bug caught: a stopped run that exits 0, which a script takes for a finished one."""
     arguments = ["--out", str(tmp_path / "run"), "--pool", str(tiny_pool), "--iterations", "1000", "--batch-size", "2",
                  "--crop", "128x128", "--validate-every", "1000", "--checkpoint-every", "1000"]
     process = subprocess.Popen([sys.executable, "-m", "hsm_ros.cli.train", *arguments], stderr=subprocess.PIPE,
@@ -216,8 +217,8 @@ def test_sigterm_saves_the_run_and_exits_cleanly(tiny_pool, tmp_path):
         seen += process.stderr.read(1)
     process.send_signal(signal.SIGTERM)
     output, errors = process.communicate(timeout=120)
-    assert process.returncode == 0, errors[-2000:]
-    assert "stopped by a signal" in seen + errors + output
+    assert process.returncode == 128 + signal.SIGTERM, errors[-2000:]
+    assert "stopped by a signal" in seen + errors + output and "Traceback" not in errors
     state = load_training_state(tmp_path / "run" / "last.pt")
     assert 1 <= state["step"] < 1000 and len(state["history"]["loss"]) == state["step"]
 

@@ -16,6 +16,17 @@ def parse_size(text: str) -> tuple[int, int]:
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
+def positive_float(text: str) -> float:
+    """A positive, finite number (a search range, an input scale); an argparse error (exit 2) for anything else."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be positive, got {text}")
+    return value
+
+
 def check_precision(parser: argparse.ArgumentParser, precision: str, device: str = "cpu") -> None:
     """An argparse error (exit 2) where ``device`` ("cpu", "cuda:1", ...) cannot run ``precision``
     (e.g. bf16 on a CPU without the flags it needs), before any network is loaded."""

@@ -15,7 +15,7 @@ from ..choices import (
     DEFAULT_SCALE,
 )
 from ..precision import PRECISIONS
-from . import add_backend_arguments, check_backend, check_precision
+from . import add_backend_arguments, check_backend, check_precision, positive_float
 from .signals import tool_main
 
 if TYPE_CHECKING:
@@ -38,9 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default: the weights shipped with hsm_ros)")
     weights.add_argument("--random-weights", action="store_true",
                          help="untrained network: exercises the pipeline, the disparities mean nothing")
-    parser.add_argument("--max-disparity", type=float, default=DEFAULT_MAX_DISPARITY,
+    parser.add_argument("--max-disparity", type=positive_float, default=DEFAULT_MAX_DISPARITY,
                         help=f"search range in input pixels (default {DEFAULT_MAX_DISPARITY})")
-    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE,
+    parser.add_argument("--scale", type=positive_float, default=DEFAULT_SCALE,
                         help=f"input scale, e.g. 1, 0.5, 0.25 (default {DEFAULT_SCALE:g})")
     parser.add_argument("--stages", type=int, default=STAGES[-1], choices=STAGES[1:],
                         help="compute stages 1 .. K (default 3)")

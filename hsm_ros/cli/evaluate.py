@@ -20,7 +20,7 @@ from ..choices import (
 )
 from ..evaluation.perturb import PERTURBATIONS
 from ..precision import PRECISIONS
-from . import add_backend_arguments, check_backend, check_precision
+from . import add_backend_arguments, check_backend, check_precision, positive_float
 from .signals import tool_main
 
 
@@ -35,10 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
     weights = parser.add_mutually_exclusive_group()
     weights.add_argument("--weights", type=Path, help="checkpoint (default: the shipped weights)")
     weights.add_argument("--random-weights", action="store_true", help="untrained network (pipeline check only)")
-    parser.add_argument("--max-disparity", type=float,
+    parser.add_argument("--max-disparity", type=positive_float,
                         help="search range in pixels (default: the first frame's hint, e.g. Middlebury's ndisp; "
                              f"else {DEFAULT_MAX_DISPARITY:g}, what hsm_node and hsm_disparity search by default)")
-    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
+    parser.add_argument("--scale", type=positive_float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
     parser.add_argument("--frames", type=int, help="evaluate at most N frames")
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                         help=f"network precision (default {DEFAULT_PRECISION}); auto: bf16 on CPUs with native bf16, fp16 on CUDA), "

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 
 from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_SCALE
 from ..sizes import parse_size
+from . import positive_float
 from .signals import tool_main
 
 if TYPE_CHECKING:  # torch only once the arguments are parsed
@@ -37,13 +38,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="export directory (one subdirectory per scale)")
     parser.add_argument("--weights", type=Path, help="checkpoint (default: the shipped weights)")
     parser.add_argument("--size", required=True, help="WxH of the images the graphs will run on, e.g. 1280x720")
-    parser.add_argument("--max-disparity", type=float, default=DEFAULT_MAX_DISPARITY,
+    parser.add_argument("--max-disparity", type=positive_float, default=DEFAULT_MAX_DISPARITY,
                         help=f"search range in input pixels (default {DEFAULT_MAX_DISPARITY:g}, hsm_node's and "
                              "hsm_disparity's); the bins are fixed per export")
     parser.add_argument("--input-scale", type=float, default=DEFAULT_SCALE,
                         help=f"the matcher's input scale (default {DEFAULT_SCALE:g}): exported with every smaller "
                              "scale scale_policy auto may choose")
-    parser.add_argument("--scale", type=float, action="append",
+    parser.add_argument("--scale", type=positive_float, action="append",
                         help="export this input scale alone (repeat for several) instead of --input-scale's set")
     return parser
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from . import parse_size
+from . import parse_size, positive_float
 from .signals import tool_main
 
 
@@ -15,7 +15,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("out", type=Path, help="bag directory to create")
     parser.add_argument("--frames", type=int, default=10, help="number of stereo frames (default 10)")
     parser.add_argument("--size", type=parse_size, default=(640, 480), help="WxH (default 640x480)")
-    parser.add_argument("--max-disparity", type=float, default=128, help="largest ground-truth disparity ~ 0.95 x this")
+    parser.add_argument("--max-disparity", type=positive_float, default=128, help="largest ground-truth disparity ~ 0.95 x this")
     parser.add_argument("--fps", type=float, default=10.0, help="frame rate of the stamps (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
     parser.add_argument("--focal-length", type=float, metavar="PX",

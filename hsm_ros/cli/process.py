@@ -20,7 +20,7 @@ from pathlib import Path
 
 from ..choices import DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE, TORCH_BACKENDS
 from ..precision import PRECISIONS
-from . import check_precision
+from . import check_precision, positive_float
 from .signals import tool_main
 
 
@@ -30,9 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("bags", nargs="+", type=Path, help="input bags: rosbag2 directories or .mcap files")
     parser.add_argument("--out", type=Path, required=True, help="output directory: one depth bag per input")
     parser.add_argument("--weights", type=Path, help="checkpoint (default: the shipped weights)")
-    parser.add_argument("--max-disparity", type=float, default=DEFAULT_MAX_DISPARITY,
+    parser.add_argument("--max-disparity", type=positive_float, default=DEFAULT_MAX_DISPARITY,
                         help=f"search range in input pixels (default {DEFAULT_MAX_DISPARITY:g}, as hsm_node)")
-    parser.add_argument("--scale", type=float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
+    parser.add_argument("--scale", type=positive_float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
     parser.add_argument("--stage", type=int, default=3, choices=(1, 2, 3),
                         help="last stage computed, written on /disparity (default 3, the finest)")
     parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,

@@ -341,8 +341,8 @@ def main(argv: list[str] | None = None) -> int:
         return export(args)
     if args.pool is None and not args.dataset and args.adapt is None:
         return _error("--pool or --dataset is required for training")
-    from ..training.adapt import adapt
-    from ..training.train import train
+    from ..training.adapt import Adapter
+    from ..training.train import Trainer
 
     try:
         config = training_config(args)
@@ -375,11 +375,13 @@ def main(argv: list[str] | None = None) -> int:
     if (problem := pool_error(config)) is not None:
         return _error(*problem)
     try:
-        path = adapt(config) if isinstance(config, AdaptConfig) else train(config)
+        runner = Adapter(config) if isinstance(config, AdaptConfig) else Trainer(config)
+        path = runner.run()
     except ValueError as error:
         return _error(str(error))
     print(f"checkpoint: {path}")
-    return 0
+    # Saved and resumable, yet stopped short: the status a shell gives an interrupted job (130, 143).
+    return 0 if runner.stopped_by is None else 128 + runner.stopped_by
 
 
 if __name__ == "__main__":

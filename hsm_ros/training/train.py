@@ -131,6 +131,8 @@ class _StopSignals:
 
     def __init__(self) -> None:
         self.requested = False
+        #: The signal that asked, if one did.
+        self.number: int | None = None
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> _StopSignals:
@@ -140,7 +142,7 @@ class _StopSignals:
         return self
 
     def _request(self, number: int, frame: Any) -> None:
-        self.requested = True
+        self.requested, self.number = True, number
 
     def __exit__(self, *exc_info: object) -> None:
         for number, handler in self._previous.items():
@@ -159,6 +161,8 @@ class Trainer:
     def __init__(self, config: TrainConfig, *, progress: bool = True) -> None:
         self.config = config
         self.progress = progress
+        #: The signal (SIGINT, SIGTERM) that stopped :meth:`run` before ``config.iterations``, or None.
+        self.stopped_by: int | None = None
         self.rank, self.world_size = _distributed()
         torch.manual_seed(config.seed)
         self.device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available()
@@ -440,6 +444,8 @@ class Trainer:
                         break
                 epoch += 1
         if signalled:
+            # Another rank's signal stopped this one: its own is unknown, SIGTERM is what a launcher sends.
+            self.stopped_by = signals.number or signal.SIGTERM
             bar.write(f"stopped by a signal at step {self.step}; {self.last} holds the run")
         bar.close()
         self._finish()
@@ -461,5 +467,6 @@ class Trainer:
 
 
 def train(config: TrainConfig, *, progress: bool = True) -> Path:
-    """Train (or resume from ``out/last.pt``) until ``config.iterations``; returns the checkpoint."""
+    """Train (or resume from ``out/last.pt``) until ``config.iterations`` or a stop signal;
+    returns the checkpoint (:attr:`Trainer.stopped_by` says which)."""
     return Trainer(config, progress=progress).run()
