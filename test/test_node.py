@@ -655,3 +655,23 @@ def test_exported_stages_are_warmed_up_at_their_camera_size_at_every_scale_the_p
     for scale in (1.0, 0.5, 0.25):
         key = workload(EXPORTED_IMAGE_SIZE, node.server.settings, scale)
         assert all(node.server.anytime.estimator.last_known(key, stage) is not None for stage in (1, 2, 3)), scale
+
+
+@pytest.mark.parametrize("case", ["override without :=", "missing params file", "broken params file"])
+def test_malformed_ros_arguments_are_one_line_not_a_traceback(case, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("hsm_node:\n  ros__parameters:\n    deadline_ms: [1,\n")
+    arguments = {"override without :=": ["-p", "deadline_ms=50"], "missing params file": ["--params-file", "/nope.yaml"],
+                 "broken params file": ["--params-file", str(broken)]}[case]
+    executable = shutil.which("hsm_node", path=str(Path(sys.executable).parent))
+    done = subprocess.run([executable, "--ros-args", *arguments], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert "Traceback" not in done.stderr and "/project/src" not in done.stderr, done.stderr
+    [line] = [line for line in done.stderr.splitlines() if line.startswith("hsm_node: error: ")]
+    assert ("a parameter reads -p NAME:=VALUE" in line) == (case == "override without :="), line
+    assert "Couldn't parse" in line and arguments[-1] in line, line

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import functools
 import math
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -21,6 +22,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
@@ -226,12 +228,26 @@ class HsmLifecycleNode(HsmBehaviour, LifecycleNode):
         super().destroy_node()
 
 
+def ros_argument_error(error: Exception) -> str:
+    """rcl's refusal of the ROS arguments in a sentence: what it could not parse, without the C
+    source locations (``..., at /project/src/rcl/arguments.c:352``), and how it should read."""
+    text = str(error).removeprefix("failed to initialize rcl: ")
+    text = re.sub(r"(, at /\S+:\d+)+$", "", text)
+    if "parameter override rule" in text:
+        text += " (a parameter reads -p NAME:=VALUE)"
+    return text
+
+
 def _run(node_class: Callable[[], HsmBehaviour], program: str, args: list[str] | None) -> int:
     use_large_data_transport()
     # rclpy's own SIGINT handler shuts the context down under the worker's feet (its next publish
     # fails); the KeyboardInterrupt that hsm_ros.cli.signals raises on SIGINT and SIGTERM instead
     # lets the node stop its worker first.
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except RCLError as error:  # a malformed -p or an unreadable --params-file: one line, not a traceback
+        print(f"{program}: error: {ros_argument_error(error)}", file=sys.stderr)
+        return 2
     node = None
     try:
         node = node_class()
