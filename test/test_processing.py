@@ -11,6 +11,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -273,3 +274,39 @@ def test_every_stamp_of_an_awkward_recording_is_processed_or_named_with_its_reas
     skipped = "\n".join(report["skipped"])
     assert all(f"{what} {stamp}: " in skipped for stamp, what in given_up.items()), skipped
     assert "gave no frame" in (tmp_path / "eval" / "report.md").read_text()
+
+
+@pytest.mark.parametrize("parallel", [["--workers", "2"], ["--ray", "local"]], ids=["workers", "ray"])
+def test_ctrl_c_of_a_parallel_run_keeps_the_manifest_contract(bags, tmp_path, parallel):
+    """Ctrl-C in a terminal (SIGINT to the whole process group) once a bag is in the manifest:
+    the run ends with 130, nothing of it runs on, every depth bag in DIR is in the manifest and
+    no half-written (staging) directory is left. Bugs caught: workers that take SIGINT
+    themselves (one starts the next bag and finishes it unrecorded), staging left by a task
+    killed mid-bag."""
+    out = tmp_path / "out"
+    process = _process(_arguments(bags, out, *parallel), env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                       start_new_session=True)
+    assert process.stdout is not None
+    names = {bag.name for bag in bags}
+    for line in process.stdout:  # a line per bag, printed once it is in the manifest
+        if line.split(":")[0] in names:
+            break
+    else:
+        pytest.fail(f"hsm_process ended before its first bag: {process.communicate()}")
+    os.killpg(process.pid, signal.SIGINT)
+    assert process.wait(timeout=60) == 130, process.communicate()
+    deadline = time.monotonic() + 20
+
+    def group_alive() -> bool:
+        try:
+            os.killpg(process.pid, 0)
+            return True
+        except ProcessLookupError:
+            return False
+
+    while group_alive():  # the workers end with the run
+        assert time.monotonic() < deadline, "a worker of the run lives on after it ended"
+        time.sleep(0.1)
+    finished = set(json.loads((out / MANIFEST_NAME).read_text())["bags"])
+    written = {path.name for path in out.iterdir()} - {MANIFEST_NAME}
+    assert finished and written == finished, (written, finished)  # no staging, nothing unrecorded

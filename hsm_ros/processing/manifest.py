@@ -50,6 +50,10 @@ class Manifest:
     def record(self, name: str, outcome: BagOutcome, settings: ProcessSettings) -> None:
         """Enter ``outcome`` for ``name`` and rewrite the file atomically."""
         self.bags[name] = {**outcome.as_dict(), "fingerprint": settings.fingerprint(), "settings": settings.outputs()}
+        self.write()
+
+    def write(self) -> None:
+        """(Re)write the file atomically: a run's manifest exists from its start on."""
         self.out.mkdir(parents=True, exist_ok=True)
         descriptor, staging = tempfile.mkstemp(prefix=f".{MANIFEST_NAME}.", dir=self.out)
         try:

@@ -17,6 +17,7 @@ import concurrent.futures
 import multiprocessing
 import os
 import shutil
+import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -114,6 +115,7 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
     out.mkdir(parents=True, exist_ok=True)
     _remove_staging(out, jobs)
     manifest = Manifest(out)
+    manifest.write()
     summary = Summary()
     todo = []
     for job in jobs:
@@ -135,12 +137,22 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
             from ..checkpoint import Weights
 
             Weights.load(settings.weights)  # a bad checkpoint is one error here, not one per bag there
-        if ray_address is not None:
-            _run_ray(todo, out, settings, address=ray_address, finished=finished, progress=progress)
-        elif workers == 1:
-            _run_here(todo, out, settings, finished=finished, progress=progress)
-        else:
-            _run_pool(todo, out, settings, workers=workers, finished=finished, progress=progress)
+        try:
+            if ray_address is not None:
+                _run_ray(todo, out, settings, address=ray_address, finished=finished, progress=progress)
+            elif workers == 1:
+                _run_here(todo, out, settings, finished=finished, progress=progress)
+            else:
+                _run_pool(todo, out, settings, workers=workers, finished=finished, progress=progress)
+        except BaseException:
+            # Stopped (Ctrl-C, SIGTERM) or failed: the bags in flight were abandoned. What they
+            # half-wrote goes, and so does a bag a worker moved into place whose outcome never
+            # reached the manifest (--resume does it again): DIR holds what the manifest names.
+            _remove_staging(out, todo)
+            for job in todo:
+                if job.name not in manifest.bags and (out / job.name).exists():
+                    shutil.rmtree(out / job.name)
+            raise
     summary.seconds = time.perf_counter() - started
     return summary
 
@@ -177,6 +189,10 @@ _WORKER_MATCHER: StereoMatcher | None = None
 
 def _start_worker(settings: ProcessSettings) -> None:
     global _WORKER_MATCHER
+    # The parent decides when the run stops (a terminal's Ctrl-C reaches the whole process
+    # group): a worker that took SIGINT itself would die mid-bag or start the next one regardless.
+    for number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(number, signal.SIG_IGN)
     _WORKER_MATCHER = build_matcher(settings)
 
 
@@ -193,10 +209,26 @@ def _run_pool(jobs: list[Job], out: Path, settings: ProcessSettings, *, workers:
     with concurrent.futures.ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=context,
                                                 initializer=_start_worker, initargs=(settings,)) as pool:
         futures = {pool.submit(_worker_job, job, out / job.name, settings): job for job in jobs}
+        recorded: set[str] = set()
+
+        def record(job: Job, outcome: BagOutcome) -> None:
+            recorded.add(job.name)
+            finished(job, outcome)
+
         try:
-            _collect(futures, finished=finished, progress=progress)
+            _collect(futures, finished=record, progress=progress)
         except BaseException:
-            pool.shutdown(wait=True, cancel_futures=True)
+            # No bag starts after this: the workers ignore signals, so they are ended here; the
+            # outcomes that came back meanwhile are still recorded.
+            processes = list(getattr(pool, "_processes", {}).values())  # the executor has no public handle
+            pool.shutdown(wait=False, cancel_futures=True)
+            for process in processes:
+                process.terminate()
+            for process in processes:
+                process.join(timeout=10)
+            for future, job in futures.items():
+                if job.name not in recorded and future.done() and not future.cancelled() and future.exception() is None:
+                    record(job, future.result())
             raise
 
 
@@ -237,17 +269,33 @@ def _run_ray(jobs: list[Job], out: Path, settings: ProcessSettings, *, address: 
         task = ray.remote(num_cpus=threads)(_ray_job)
         pending = {task.remote(str(job.source), str(out.resolve() / job.name), settings): job for job in jobs}
         with tqdm(total=len(pending), desc="bags (ray)", unit="bag", disable=not progress) as bar:
-            while pending:
-                ready, _ = ray.wait(list(pending), num_returns=1)
-                for reference in ready:
-                    job = pending.pop(reference)
+            try:
+                _collect_ray(ray, pending, finished=finished, bar=bar)
+            except BaseException:
+                ready, running = ray.wait(list(pending), num_returns=len(pending), timeout=0)
+                for reference in running:  # stopped: nothing of the run goes on
+                    ray.cancel(reference, force=True)
+                for reference in ready:  # what ended meanwhile is still recorded
                     try:
-                        outcome = ray.get(reference)
-                    except ray.exceptions.RayError as error:  # the task or its node died
-                        outcome = BagOutcome(input=str(job.source), output="", error=f"Ray task failed: {error}")
-                    finished(job, outcome)
-                    bar.update(1)
-                    bar.set_postfix(frames=outcome.frames)
+                        finished(pending[reference], ray.get(reference))
+                    except ray.exceptions.RayError:
+                        pass  # its output, if any, is removed with the unrecorded ones
+                raise
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _collect_ray(ray: Any, pending: dict[Any, Job], *, finished: Callable[[Job, BagOutcome], None], bar: tqdm) -> None:
+    """Each Ray task's outcome as it ends (``pending`` shrinks as they do)."""
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for reference in ready:
+            job = pending.pop(reference)
+            try:
+                outcome = ray.get(reference)
+            except ray.exceptions.RayError as error:  # the task or its node died
+                outcome = BagOutcome(input=str(job.source), output="", error=f"Ray task failed: {error}")
+            finished(job, outcome)
+            bar.update(1)
+            bar.set_postfix(frames=outcome.frames)
