@@ -34,7 +34,8 @@ from .choices import (
     ChannelOrder,
 )
 from .export.runtime import ExportedNetwork, ExportedWeights, RuntimeOptions
-from .model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, StageArrays
+from .messages.convert import as_rgb
+from .model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, MatchResult, StageArrays, confidence_from_entropy
 from .precision import resolve_precision
 
 if TYPE_CHECKING:  # torch: only the torch backends pay it; onnxruntime: only the exported ones
@@ -45,42 +46,6 @@ if TYPE_CHECKING:  # torch: only the torch backends pay it; onnxruntime: only th
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
 MAX_INPUT_SCALE = 2.0
-
-
-@dataclass(frozen=True)
-class MatchResult:
-    """One stage for one image pair, at the input image's resolution and pixel units.
-
-    ``disparity`` is float32 ``(H, W)``, ``inf`` where the entropy threshold rejected the
-    pixel; ``entropy`` float32 ``(H, W)`` in nats. ``max_disparity`` is the searched range and
-    ``bin_spacing`` the stage's bin step, both in input pixels. ``compute_time_s`` is the
-    network's time for this stage; ``latency_s`` the time from the call to this result.
-    """
-
-    stage: int
-    scale: int
-    disparity: np.ndarray
-    entropy: np.ndarray
-    max_disparity: float
-    bin_spacing: float
-    compute_time_s: float
-    latency_s: float
-
-    @property
-    def num_bins(self) -> float:
-        """The number of disparity bins of this stage's volume (at least 2)."""
-        return max(2.0, self.max_disparity / self.bin_spacing)
-
-    @property
-    def confidence(self) -> np.ndarray:
-        """float32 ``(H, W)`` in [0, 1]: ``1 - entropy / log(num_bins)``, 1 = one bin certain,
-        0 = uniform over every bin; comparable between stages with different bin counts."""
-        return confidence_from_entropy(self.entropy, self.num_bins)
-
-
-def confidence_from_entropy(entropy: np.ndarray, num_bins: float) -> np.ndarray:
-    """``1 - entropy / log(num_bins)``, clipped to [0, 1], as float32."""
-    return np.clip(1.0 - entropy / math.log(num_bins), 0.0, 1.0).astype(np.float32)
 
 
 def network_max_disparity(max_disparity: float, scale: float) -> int:
@@ -421,22 +386,3 @@ def _resize(image: np.ndarray, size: tuple[int, int], interpolation: int) -> np.
     if image.shape[:2] == size:
         return np.ascontiguousarray(image)
     return cv2.resize(image, (size[1], size[0]), interpolation=interpolation)
-
-
-def as_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str = "image") -> np.ndarray:
-    """uint8 ``(H, W)`` mono (replicated), ``(H, W, 1)`` or ``(H, W, 3)`` in ``channel_order`` -> uint8 RGB
-    ``(H, W, 3)``; the one colour conversion of the package. ValueError naming ``name`` otherwise."""
-    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
-        found = image.dtype if isinstance(image, np.ndarray) else type(image).__name__
-        raise ValueError(f"{name} image must be a uint8 numpy array, got {found}")
-    if channel_order not in ("rgb", "bgr"):
-        raise ValueError(f"channel_order must be 'rgb' or 'bgr', got {channel_order!r}")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
-        raise ValueError(f"{name} image must be (H, W) or (H, W, 3), got shape {image.shape}")
-    if image.shape[0] == 0 or image.shape[1] == 0:
-        raise ValueError(f"{name} image is empty: shape {image.shape}")
-    if image.ndim == 2:
-        return np.repeat(image[:, :, None], 3, axis=2)
-    return np.ascontiguousarray(image[:, :, ::-1]) if channel_order == "bgr" else image

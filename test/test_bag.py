@@ -18,8 +18,16 @@ from rosbags.highlevel import AnyReader
 
 from hsm_ros.bag.make import FIRST_STAMP_NS, make_bag
 from hsm_ros.datasets.bags import evaluation_frames
-from hsm_ros.matcher import as_rgb
-from hsm_ros.messages import BagError, BagMessage, BagReader, BagWriter, decode_compressed, image_to_array, serialize
+from hsm_ros.messages import (
+    BagError,
+    BagMessage,
+    BagReader,
+    BagWriter,
+    as_rgb,
+    decode_compressed,
+    image_to_array,
+    serialize,
+)
 from hsm_ros.topics import BAG_COMPRESSED_TOPICS as COMPRESSED_TOPICS
 from hsm_ros.topics import BAG_TOPICS as TOPICS
 

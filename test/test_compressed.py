@@ -10,8 +10,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import CompressedImage
 
 from hsm_ros.datasets.synthetic import textured_pair
-from hsm_ros.matcher import as_rgb
-from hsm_ros.messages import InputError, decode_compressed
+from hsm_ros.messages import InputError, as_rgb, decode_compressed
 from hsm_ros.ros.convert import encode_compressed, stamped_header
 from hsm_ros.topics import compressed
 

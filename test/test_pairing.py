@@ -1,4 +1,4 @@
-"""The pairing every tool shares (hsm_ros.serving.pairing), without rclpy: exact and approximate
+"""The pairing every tool shares (hsm_ros.messages.pairing), without rclpy: exact and approximate
 stamps, bounded queues, pairs held for camera infos, and a record for every input given up."""
 
 from __future__ import annotations

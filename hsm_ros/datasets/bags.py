@@ -15,13 +15,18 @@ from ..messages import (
     BagError,
     BagMessage,
     BagReader,
+    GivenUp,
+    InputPair,
+    PairingSettings,
+    Side,
     StereoGeometry,
+    StereoPairing,
+    as_rgb,
     decode_image,
     disparity_array,
     header_stamp_ns,
     stereo_geometry,
 )
-from ..serving import GivenUp, InputPair, PairingSettings, Side, StereoPairing
 from ..topics import BAG_COMPRESSED_TOPICS, BAG_TOPICS
 from .frame import Dataset, Frame
 
@@ -95,8 +100,6 @@ class BagPair:
     def decode(self) -> StampedPair:
         """Both views as RGB and the camera geometry; InputError for images or camera infos the
         pair cannot use."""
-        from ..matcher import as_rgb  # torch: only a reader of frames pays it
-
         pair = self.pair
         left, right = (as_rgb(*decode_image(image), side) for image, side in ((pair.left, "left"),
                                                                               (pair.right, "right")))

@@ -19,7 +19,7 @@ import numpy as np
 from ..choices import ChannelOrder
 
 if TYPE_CHECKING:  # the matcher brings torch, which converting messages needs not
-    from ..matcher import MatchResult
+    from ..model.layout import MatchResult
 
 
 def header_stamp_ns(header: Any) -> int:
@@ -220,3 +220,22 @@ def depth(result: MatchResult, geometry: StereoGeometry, *, min_disparity: float
         invalid = ~np.isfinite(adjusted) | (adjusted <= 0) | (adjusted < min_disparity) | ~np.isfinite(metres)
     metres[invalid] = np.nan  # inf: d' underflowed
     return metres.astype(np.float32)
+
+
+def as_rgb(image: np.ndarray, channel_order: ChannelOrder, name: str = "image") -> np.ndarray:
+    """uint8 ``(H, W)`` mono (replicated), ``(H, W, 1)`` or ``(H, W, 3)`` in ``channel_order`` -> uint8 RGB
+    ``(H, W, 3)``; the one colour conversion of the package. ValueError naming ``name`` otherwise."""
+    if not isinstance(image, np.ndarray) or image.dtype != np.uint8:
+        found = image.dtype if isinstance(image, np.ndarray) else type(image).__name__
+        raise ValueError(f"{name} image must be a uint8 numpy array, got {found}")
+    if channel_order not in ("rgb", "bgr"):
+        raise ValueError(f"channel_order must be 'rgb' or 'bgr', got {channel_order!r}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] != 3):
+        raise ValueError(f"{name} image must be (H, W) or (H, W, 3), got shape {image.shape}")
+    if image.shape[0] == 0 or image.shape[1] == 0:
+        raise ValueError(f"{name} image is empty: shape {image.shape}")
+    if image.ndim == 2:
+        return np.repeat(image[:, :, None], 3, axis=2)
+    return np.ascontiguousarray(image[:, :, ::-1]) if channel_order == "bgr" else image

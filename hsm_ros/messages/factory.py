@@ -19,7 +19,7 @@ from .convert import StereoGeometry, invalid_disparity
 from .pointcloud import POINT_FIELD_FLOAT32, point_cloud_layout
 
 if TYPE_CHECKING:  # the matcher brings torch, which building messages needs not
-    from ..matcher import MatchResult
+    from ..model.layout import MatchResult
 
 #: The message types a factory builds (``package/msg/Name``).
 BUILT_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "sensor_msgs/msg/Image",

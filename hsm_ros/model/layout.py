@@ -1,11 +1,13 @@
 """The network's pyramid, free of torch: its stages and their scales, the sizes it takes, the bins
-each stage regresses over, and one stage's answer for one pair as arrays (what the exported
-backends return and the matcher reads). The torch network (:mod:`hsm_ros.model.network`) and the
+each stage regresses over, one stage's answer for one pair as arrays (what the exported
+backends return and the matcher reads) and as the matcher gives it (:class:`MatchResult`, low
+enough for the message conversions to name it). The torch network (:mod:`hsm_ros.model.network`) and the
 exported stages (:mod:`hsm_ros.export.runtime`) share these, so that an installation without
 torch runs the exported stages."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,3 +46,39 @@ class StageArrays:
     entropy: np.ndarray
     bin_spacing: float
     compute_time_s: float
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """One stage for one image pair, at the input image's resolution and pixel units.
+
+    ``disparity`` is float32 ``(H, W)``, ``inf`` where the entropy threshold rejected the
+    pixel; ``entropy`` float32 ``(H, W)`` in nats. ``max_disparity`` is the searched range and
+    ``bin_spacing`` the stage's bin step, both in input pixels. ``compute_time_s`` is the
+    network's time for this stage; ``latency_s`` the time from the call to this result.
+    """
+
+    stage: int
+    scale: int
+    disparity: np.ndarray
+    entropy: np.ndarray
+    max_disparity: float
+    bin_spacing: float
+    compute_time_s: float
+    latency_s: float
+
+    @property
+    def num_bins(self) -> float:
+        """The number of disparity bins of this stage's volume (at least 2)."""
+        return max(2.0, self.max_disparity / self.bin_spacing)
+
+    @property
+    def confidence(self) -> np.ndarray:
+        """float32 ``(H, W)`` in [0, 1]: ``1 - entropy / log(num_bins)``, 1 = one bin certain,
+        0 = uniform over every bin; comparable between stages with different bin counts."""
+        return confidence_from_entropy(self.entropy, self.num_bins)
+
+
+def confidence_from_entropy(entropy: np.ndarray, num_bins: float) -> np.ndarray:
+    """``1 - entropy / log(num_bins)``, clipped to [0, 1], as float32."""
+    return np.clip(1.0 - entropy / math.log(num_bins), 0.0, 1.0).astype(np.float32)

@@ -1,8 +1,9 @@
 """hsm_node's serving logic without ROS, shared by the node and the offline tools:
 
-- :mod:`.pairing`: left and right images paired by stamp, each pair held until both camera
-  infos are known, every queue bounded and every input given up told with its reason
-  (:class:`StereoPairing`, :class:`StereoSynchronizer`, :class:`GivenUp`).
+- pairing (:mod:`hsm_ros.messages.pairing`, low enough for the dataset readers): left and
+  right images paired by stamp, each pair held until both camera infos are known, every queue
+  bounded and every input given up told with its reason (:class:`StereoPairing`,
+  :class:`StereoSynchronizer`, :class:`GivenUp`).
 - :mod:`.statistics`: the counters, rates and loss reports the node's ``/diagnostics`` reads
   (:class:`Statistics`), on an injected clock.
 - :mod:`.settings`: the node's settings and the one parameter table behind its ROS parameters,
@@ -16,7 +17,7 @@ Tested without rclpy (``test/test_pairing.py``, ``test/test_server.py``). The na
 """
 
 from ..lazy import lazy_exports
-from .pairing import SIDES, GivenUp, InputPair, PairingSettings, Side, StereoPairing, StereoSynchronizer
+from ..messages.pairing import SIDES, GivenUp, InputPair, PairingSettings, Side, StereoPairing, StereoSynchronizer
 from .settings import SPECS, NodeSettings
 from .statistics import LIMITS, ExpiringText, HealthLimits, LossReport, RecentEvents, Statistics
 

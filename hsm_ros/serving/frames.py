@@ -11,9 +11,8 @@ from typing import Any
 import numpy as np
 
 from ..anytime import FrameRecord
-from ..matcher import as_rgb
-from ..messages import InputError, StereoGeometry, camera_info_warnings, decode_image, stereo_geometry
-from .pairing import InputPair
+from ..messages import InputError, StereoGeometry, as_rgb, camera_info_warnings, decode_image, stereo_geometry
+from ..messages.pairing import InputPair
 from .settings import NodeSettings
 
 

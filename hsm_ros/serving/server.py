@@ -24,6 +24,7 @@ from ..anytime import AnytimeController, Clock, IdleMeasurement, StageCostEstima
 from ..checkpoint import CheckpointError
 from ..matcher import MatchResult
 from ..messages import InputError, header_stamp_ns
+from ..messages.pairing import InputPair, PairingSettings, Side, StereoPairing
 from ..model import MIN_SIZE
 from ..sizes import parse_size
 from .frames import FrameContext, decode, frame_info
@@ -38,7 +39,6 @@ from .matchers import (
     stage_work,
     workload,
 )
-from .pairing import InputPair, PairingSettings, Side, StereoPairing
 from .settings import NETWORK_PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, NodeSettings
 from .statistics import Statistics
 from .worker import Task, Worker

@@ -22,9 +22,9 @@ from ..choices import (
     MATCHER_BACKENDS,
 )
 from ..matcher import MatcherSettings
+from ..messages.pairing import PairingSettings
 from ..precision import PRECISIONS
 from ..sizes import parse_size
-from .pairing import PairingSettings
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ from collections import Counter, deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
-from .pairing import GivenUp
+from ..messages.pairing import GivenUp
 
 Clock = Callable[[], float]
 LATENCY_WINDOW = 200  # per-stage latencies kept for the diagnostics percentiles
