@@ -14,6 +14,7 @@ import pytest
 from conftest import textured_pair
 
 from hsm_ros.cli.disparity import main
+from hsm_ros.evaluation.visualize import BAR_HEIGHT, colorize_disparity, scene_max_disparity, with_colour_bar
 from hsm_ros.matcher import StereoMatcher
 
 
@@ -36,8 +37,9 @@ def test_writes_one_npy_and_png_per_stage(pair_files, tmp_path, reference_dir, c
     for stage in (1, 2):
         disparity = np.load(out / f"stage_{stage}.npy")
         assert disparity.dtype == np.float32 and disparity.shape == (96, 160)
-        assert cv2.imread(str(out / f"stage_{stage}.png")).shape == (96, 160, 3)
+        assert cv2.imread(str(out / f"stage_{stage}.png")).shape == (96 + BAR_HEIGHT, 160, 3)  # the colour bar under it
     printed = capsys.readouterr().out
+    assert "colours 0-" in printed and "px (the finest stage's 99th percentile" in printed
     assert "1/32" in printed and "1/16" in printed and "1/8" not in printed
 
 
@@ -143,3 +145,19 @@ def test_a_non_positive_range_or_scale_is_a_usage_error_in_every_tool(tool, opti
         module.build_parser().parse_args([*positional, option, value, *(["--size", "64x64"] if tool == "export" else [])])
     assert stopped.value.code == 2
     assert f"argument {option}: must be positive, got {value}" in capsys.readouterr().err
+
+
+def test_the_pictures_scale_to_the_scene_and_carry_their_scale():
+    """A 7-60 px scene searched at 256 px: its colours span the whole map (bug caught: a scale
+    fixed to the search range, a washed-out blue picture), and the bar says the range."""
+    disparity = np.tile(np.linspace(7, 60, 200, dtype=np.float32), (50, 1))
+    top = scene_max_disparity(disparity)
+    assert 59 < top <= 60
+    turbo = cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_TURBO)[0]
+    picture = colorize_disparity(disparity, top)
+    np.testing.assert_array_equal(picture[0, -1], turbo[1], err_msg="the scene's far end is the hot end")
+    barred = with_colour_bar(picture, top)
+    assert barred.shape == (50 + BAR_HEIGHT, 200, 3)
+    np.testing.assert_array_equal(barred[50, 0], turbo[0])
+    np.testing.assert_array_equal(barred[50, -1], turbo[1])
+    assert scene_max_disparity(np.full((4, 4), np.inf, np.float32)) == 1.0, "nothing valid: a 1 px scale"

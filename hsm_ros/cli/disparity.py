@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from ..checkpoint import CheckpointError, Weights
-    from ..evaluation.visualize import colorize_disparity
+    from ..evaluation.visualize import SCENE_PERCENTILE, colorize_disparity, scene_max_disparity, with_colour_bar
     from ..matcher import MatcherSettings
 
     try:
@@ -103,12 +103,20 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}, "
               f"precision {matcher.precision}, backend {matcher.backend}")
         print(f"{'stage':>5} {'volume':>7} {'stage ms':>9} {'total ms':>9}  file")
+        results = []
         for result in matcher.stages(left, right, channel_order="bgr", max_stage=args.stages):
             stem = args.out / f"stage_{result.stage}"
             np.save(stem.with_suffix(".npy"), result.disparity)
-            cv2.imwrite(str(stem.with_suffix(".png")), colorize_disparity(result.disparity, result.max_disparity))
+            results.append(result)
             print(f"{result.stage:>5} {'1/' + str(result.scale):>7} {result.compute_time_s * 1e3:9.1f} "
                   f"{result.latency_s * 1e3:9.1f}  {stem}.npy")
+        # One scale for every stage, fitted to the finest one's disparities, so the stages compare by eye.
+        top = scene_max_disparity(results[-1].disparity)
+        for result in results:
+            picture = with_colour_bar(colorize_disparity(result.disparity, top), top)
+            cv2.imwrite(str(args.out / f"stage_{result.stage}.png"), picture)
+        print(f"pictures: stage_K.png, colours 0-{top:.3g} px (the finest stage's {SCENE_PERCENTILE:g}th percentile; "
+              "the bar under each), invalid black")
     except (ValueError, FileNotFoundError, CheckpointError, OSError) as error:
         print(f"hsm_disparity: error: {error}", file=sys.stderr)
         return 1
