@@ -65,6 +65,7 @@ setup(
             "hsm_process = hsm_ros.cli.process:main",
             "hsm_export = hsm_ros.cli.export:main",
             "hsm_train = hsm_ros.cli.train:main",
+            "hsm_bag_to_folder = hsm_ros.cli.bag_to_folder:main",
         ],
     },
 )

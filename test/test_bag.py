@@ -295,3 +295,34 @@ def test_a_split_bag_is_read_whole_in_time_order(tmp_path):
         assert [(m.topic, m.log_time_ns, m.data) for m in reader.messages()] == expected
         assert reader.topics() == TYPES and reader.stopped_early is None
     assert [frame.name for frame in evaluation_frames(split)] == [str(stamp) for stamp in stamps]
+
+
+def test_a_bag_cut_into_a_folder_is_read_back_frame_for_frame(tmp_path, capsys):
+    """hsm_bag_to_folder: the plain folder hsm_eval and hsm_train read, each pair's views and
+    ground truth as the bag has them; the stamps the pairing gave up named; a second run into
+    the same folder refused without --overwrite."""
+    from conftest import awkward_bag
+
+    from hsm_ros.bag.make import make_bag
+    from hsm_ros.cli.bag_to_folder import main
+    from hsm_ros.datasets import open_dataset
+    from hsm_ros.datasets.bags import evaluation_frames
+    from hsm_ros.datasets.folder import Folder
+
+    drive = make_bag(tmp_path / "drive", frames=6, width=96, height=64, max_disparity=32, progress=False)
+    kept, given_up = awkward_bag(drive, tmp_path / "awkward")
+    assert main([str(tmp_path / "awkward"), "--out", str(tmp_path / "pairs"), "--ground-truth"]) == 0
+    printed = capsys.readouterr()
+    assert f"wrote {len(kept)} pair(s)" in printed.out
+    assert all(f"skipped {what} {stamp}: " in printed.err for stamp, what in given_up.items()), printed.err
+    folder = open_dataset(tmp_path / "pairs")
+    assert isinstance(folder, Folder)
+    expected = {frame.name: frame for frame in evaluation_frames(tmp_path / "awkward")}
+    read = list(folder.frames())
+    assert sorted(frame.name for frame in read) == sorted(map(str, kept))
+    for frame in read:
+        np.testing.assert_array_equal(frame.left, expected[frame.name].left)
+        np.testing.assert_array_equal(frame.right, expected[frame.name].right)
+        np.testing.assert_array_equal(frame.ground_truth, expected[frame.name].ground_truth)
+    assert main([str(tmp_path / "awkward"), "--out", str(tmp_path / "pairs")]) == 1
+    assert "already holds pairs (replace them with --overwrite)" in capsys.readouterr().err

@@ -47,8 +47,8 @@ def _argparse_help(module: str) -> str:
             "try:\n    main(['--help'])\nexcept SystemExit as done:\n    assert done.code == 0")
 
 
-@pytest.mark.parametrize("tool", ["hsm_replay", "hsm_make_bag", "hsm_eval --help", "hsm_node --help",
-                                  "hsm_train --help"])
+@pytest.mark.parametrize("tool", ["hsm_replay", "hsm_make_bag", "hsm_bag_to_folder", "hsm_eval --help",
+                                  "hsm_node --help", "hsm_train --help"])
 def test_tools_that_build_no_network_never_import_torch(tool, tmp_path):
     """Each tool's whole run (its imports inside main() included), then the check."""
     runs = {
@@ -56,6 +56,8 @@ def test_tools_that_build_no_network_never_import_torch(tool, tmp_path):
                       f"assert main([{str(SAMPLE)!r}, '--rate', '100', '--wait-for-subscribers', '0']) == 0",
         "hsm_make_bag": "from hsm_ros.cli.make_bag import main\n"
                         f"assert main([{str(tmp_path / 'bag')!r}, '--frames', '1', '--size', '64x48']) == 0",
+        "hsm_bag_to_folder": "from hsm_ros.cli.bag_to_folder import main\n"
+                             f"assert main([{str(SAMPLE)!r}, '--out', {str(tmp_path / 'pairs')!r}]) == 0",
         "hsm_eval --help": _argparse_help("evaluate"),
         "hsm_node --help": "from hsm_ros.cli.node import main\nassert main(['hsm_node', '--help']) == 0",
         "hsm_train --help": _argparse_help("train"),

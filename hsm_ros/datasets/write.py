@@ -1,5 +1,5 @@
-"""Frames written in the KITTI 2015 and Middlebury 2014 layouts (what :class:`~.kitti.Kitti` and
-:class:`~.middlebury.Middlebury2014` read): fixtures from synthetic frames, or a user's own
+"""Frames written in the KITTI 2015, Middlebury 2014 and plain folder layouts (what :class:`~.kitti.Kitti`,
+:class:`~.middlebury.Middlebury2014` and :class:`~.folder.Folder` read): fixtures from synthetic frames, or a user's own
 recordings put into a layout every tool here reads."""
 
 from __future__ import annotations
@@ -80,3 +80,22 @@ def write_middlebury2014(frames: Iterable[Frame], root: str | os.PathLike[str], 
             f"cam0={matrix}\ncam1={matrix}\ndoffs=0\nbaseline={(frame.baseline or 0.001) * 1000:g}\n"
             f"width={width}\nheight={height}\nndisp={ndisp}\n")
     return root
+
+
+def write_folder(pairs: Iterable[tuple[str, np.ndarray, np.ndarray, np.ndarray | None]],
+                 root: str | os.PathLike[str]) -> int:
+    """``(name, left RGB, right RGB, ground truth or None)`` pairs as the plain folder layout
+    (:class:`~.folder.Folder`, and ``hsm_train --adapt``/``--unlabeled``): ``left/NAME.png``,
+    ``right/NAME.png`` and, where given, ``disparity/NAME.npy`` (float32, NaN = unknown);
+    returns how many were written."""
+    root = Path(root)
+    count = 0
+    for name, left, right, truth in pairs:
+        for side, view in (("left", left), ("right", right)):
+            (root / side).mkdir(parents=True, exist_ok=True)
+            _write_rgb(root / side / f"{name}.png", view)
+        if truth is not None:
+            (root / "disparity").mkdir(parents=True, exist_ok=True)
+            np.save(root / "disparity" / f"{name}.npy", truth.astype(np.float32))
+        count += 1
+    return count
