@@ -42,9 +42,12 @@ def choose_backend(backend: str, *, exported: str | os.PathLike[str] | None, dev
     if backend == AUTO_BACKEND:
         backend = backend_to_run(backend, exported=exported is not None, device=device, precision=precision)
         exported = exported if backend in EXPORTED_BACKENDS else None
-    if (backend in EXPORTED_BACKENDS) != (exported is not None):
-        raise ValueError(f"backend {backend!r} with exported={exported!r}: the exported stages (an hsm_export "
-                         f"directory) go with backend {', '.join(EXPORTED_BACKENDS)} or auto, and only with them")
+    if backend in EXPORTED_BACKENDS and exported is None:
+        raise ValueError(f"backend {backend} runs exported stages: give the hsm_export directory (--exported DIR, "
+                         "-p exported:=DIR)")
+    if backend not in EXPORTED_BACKENDS and exported is not None:
+        raise ValueError(f"backend {backend} runs the torch network, not the exported stages in {exported}: those go "
+                         f"with backend {', '.join(EXPORTED_BACKENDS)} or auto")
     if backend not in EXPORTED_BACKENDS:
         return BackendChoice(backend, None, str(parse_device(device, backend=backend)), precision, None)
     runtime = exported_runtime_options(backend, device, precision)

@@ -82,10 +82,14 @@ def search_range_warning(validated: tuple[int, ...] | None, *, max_disparity: fl
     if validated is None or network_range in validated:
         return None
     largest = max(validated)
+    # The tip names a scale of the scale policy's kind (1, 0.5, 0.25, ...), not an odd 0.512.
+    tip = 1.0
+    while max_disparity * tip > largest:
+        tip /= 2
     return (f"max_disparity {max_disparity:g} at input_scale {scale:g} is a network search range of "
             f"{network_range} px, but these weights were validated at {', '.join(map(str, validated))} px only: "
             f"expect poor depth. Keep max_disparity x input_scale at most {largest} "
-            f"(e.g. input_scale {min(1.0, largest / max_disparity):.3g} for max_disparity {max_disparity:g}).")
+            f"(e.g. input_scale {tip:g} for max_disparity {max_disparity:g}).")
 
 
 def padded_size(extent: int) -> int:

@@ -78,6 +78,9 @@ def test_unreadable_and_non_image_files(pair_files, tmp_path, capsys):
                                           "--random-weights"], capsys)
     assert "cannot read image" in _fails([str(left), str(tmp_path / "notes.png"), "--out", str(tmp_path / "o"),
                                           "--random-weights"], capsys)
+    # --out naming a file (the left image, say): said in words, not "[Errno 17] File exists".
+    said = _fails([str(left), str(left), "--out", str(left), "--random-weights"], capsys)
+    assert f"--out {left} is a file: give a folder for the stage files" in said and "Errno" not in said
 
 
 def test_different_sizes(pair_files, tmp_path, capsys):

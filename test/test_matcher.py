@@ -226,3 +226,20 @@ def test_an_eager_bf16_matcher_warns_at_construction(random_network):
     with pytest.warns(SlowBackendWarning, match="over a hundred times slower"):
         matcher = StereoMatcher(network=random_network, precision="bf16", backend="eager")
     assert matcher.backend_warning is not None
+
+
+def test_the_range_tip_names_a_scale_the_scale_policy_has():
+    """Bug caught: ``input_scale 0.512 for max_disparity 1000`` (largest / range, unrounded)."""
+    from hsm_ros.matcher import search_range_warning
+
+    warning = search_range_warning((128, 256, 512), max_disparity=1000, scale=1.0)
+    assert warning is not None and warning.endswith("(e.g. input_scale 0.5 for max_disparity 1000).")
+    assert search_range_warning((128, 256, 512), max_disparity=3000, scale=1.0).endswith(
+        "(e.g. input_scale 0.125 for max_disparity 3000).")
+
+
+def test_an_exported_backend_without_stages_is_refused_in_words_not_a_python_none():
+    with pytest.raises(ValueError) as refused:
+        StereoMatcher(backend="onnxruntime")
+    assert str(refused.value) == ("backend onnxruntime runs exported stages: give the hsm_export directory "
+                                  "(--exported DIR, -p exported:=DIR)")
