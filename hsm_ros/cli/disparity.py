@@ -86,6 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     from ..matcher import MatcherSettings
 
     try:
+        if args.out.exists() and not args.out.is_dir():  # said before any work, not as "[Errno 17] File exists"
+            raise ValueError(f"--out {args.out} is a file: give a folder for the stage files (e.g. out/pair)")
         left, right = read_image(args.left), read_image(args.right)
         if left.shape[:2] != right.shape[:2]:
             raise ValueError(f"left and right images differ in size: {left.shape[:2]} vs {right.shape[:2]}")
@@ -99,8 +101,6 @@ def main(argv: list[str] | None = None) -> int:
         for warning in (matcher.backend_warning, matcher.range_warning):
             if warning is not None:
                 print(f"hsm_disparity: warning: {warning}", file=sys.stderr)
-        if args.out.exists() and not args.out.is_dir():
-            raise ValueError(f"--out {args.out} is a file: give a folder for the stage files (e.g. out/pair)")
         args.out.mkdir(parents=True, exist_ok=True)
         print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}, "
               f"precision {matcher.precision}, backend {matcher.backend}")
