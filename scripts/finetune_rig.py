@@ -126,7 +126,7 @@ def experiment(name: str, *, work: Path, steps: int, batch_size: int, learning_r
         per_set = []
         for number, path in enumerate(held):
             report = out / f"set{number}"
-            run([str(BIN / "hsm_eval"), path, "--max-disparity", str(search_range), "--out", str(report),
+            run([str(BIN / "hsm_eval"), path, "--max-disparity", str(search_range), "--out", str(report), "--overwrite",
                  "--weights", str(weights)], log)
             per_set.append(stage3(report))
         return {key: float(np.mean([scores[key] for scores in per_set])) for key in per_set[0]}

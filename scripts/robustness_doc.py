@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.perf_counter()
     sections, commands = [], []
     for title, folder, arguments in RUNS:
-        argv_run = [arguments[0], "--out", str((FIGURES / folder).relative_to(REPO)), *arguments[1:]]
+        argv_run = [arguments[0], "--out", str((FIGURES / folder).relative_to(REPO)), "--overwrite", *arguments[1:]]
         if args.weights:
             argv_run += ["--weights", str(args.weights)]
         commands.append("hsm_eval " + shlex.join(argv_run))

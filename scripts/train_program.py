@@ -65,7 +65,7 @@ def score(weights: Path, out: Path) -> dict[str, dict[str, dict[str, float]]]:
     for folder in FOLDERS:
         report = out / folder
         subprocess.run([sys.executable, "-m", "hsm_ros.cli.evaluate", folder_path(folder), "--weights", str(weights),
-                        "--max-disparity", str(SCORE_RANGE), "--precision", "fp32", "--out", str(report)],
+                        "--max-disparity", str(SCORE_RANGE), "--precision", "fp32", "--out", str(report), "--overwrite"],
                        check=True, stdout=subprocess.DEVNULL)
         methods = json.loads((report / "report.json").read_text())["methods"]
         scores[folder] = {stage: {metric: round(float(values["all"][metric]), 3) for metric in METRICS}

@@ -51,3 +51,18 @@ def test_without_a_hint_the_search_range_is_the_products_default(tmp_path, capsy
     # precision: any (the search range is compared)
     assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1"]) == 0
     assert json.loads((out / "report.json").read_text())["max_disparity"] == DEFAULT_MAX_DISPARITY == 256
+
+
+def test_a_report_already_there_is_kept_unless_overwrite_is_given(tmp_path, capsys):
+    """Bug caught: a second hsm_eval into the same --out silently replacing the first report."""
+    out = tmp_path / "eval"
+    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1"]) == 0
+    first = (out / "report.json").read_text()
+    capsys.readouterr()
+    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1", "--max-disparity", "64"]) == 1
+    assert (f"hsm_eval: error: {out} already holds report.json (replace it with --overwrite, or give another --out)"
+            in capsys.readouterr().err)
+    assert (out / "report.json").read_text() == first
+    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1", "--max-disparity", "64",
+                 "--overwrite"]) == 0
+    assert (out / "report.json").read_text() != first

@@ -32,6 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="score the disparities the bag records (an hsm_process depth bag with the inputs copied: "
                              "/disparity/stage_<k>, else /disparity) instead of running the network")
     parser.add_argument("--out", type=Path, default=Path("out/eval"), help="report directory (default out/eval)")
+    parser.add_argument("--overwrite", action="store_true", help="replace the report --out already holds")
     weights = parser.add_mutually_exclusive_group()
     weights.add_argument("--weights", type=Path, help="checkpoint (default: the shipped weights)")
     weights.add_argument("--random-weights", action="store_true", help="untrained network (pipeline check only)")
@@ -64,6 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.recorded and (args.weights or args.random_weights or args.perturb or args.sgbm):
         parser.error("--recorded scores what the bag holds: --weights, --random-weights, --perturb and --sgbm "
                      "run the network or SGBM")
+    held = [name for name in ("report.json", "robustness.json") if (args.out / name).exists()]
+    if held and not args.overwrite:
+        print(f"hsm_eval: error: {args.out} already holds {' and '.join(held)} (replace it with --overwrite, or give "
+              "another --out)", file=sys.stderr)
+        return 1
     from ..checkpoint import CheckpointError, Weights
     from ..datasets import open_dataset
     from ..evaluation.report import evaluate, format_report
