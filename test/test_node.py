@@ -675,3 +675,49 @@ def test_malformed_ros_arguments_are_one_line_not_a_traceback(case, tmp_path):
     [line] = [line for line in done.stderr.splitlines() if line.startswith("hsm_node: error: ")]
     assert ("a parameter reads -p NAME:=VALUE" in line) == (case == "override without :="), line
     assert "Couldn't parse" in line and arguments[-1] in line, line
+
+
+@pytest.mark.parametrize("spin", ["hsm_node's", "rclpy's"])
+def test_spinning_until_shutdown_keeps_nothing_per_callback(spin):
+    """hsm_node's main loop over a thousand callbacks (a 1 ms timer) keeps no memory per callback.
+    rclpy's spin_until_future_complete, the one-line bug this catches, adds a done callback to the
+    future at every wake-up: 1.2 KB a frame in hsm_node's resident set."""
+    import tracemalloc
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.task import Future
+
+    from hsm_ros.ros.node import spin_until_done
+
+    context = rclpy.Context()
+    rclpy.init(args=[], context=context)
+    try:
+        node = rclpy.create_node("spinner", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        finished, ticks = Future(), []
+
+        def tick() -> None:
+            ticks.append(None)
+            if len(ticks) == 1000:
+                finished.set_result(True)
+
+        node.create_timer(0.001, tick)
+        tracemalloc.start()
+        before = tracemalloc.take_snapshot()
+        if spin == "hsm_node's":
+            spin_until_done(executor, finished)
+        else:
+            executor.spin_until_future_complete(finished)
+        kept = sum(stat.size_diff for stat in tracemalloc.take_snapshot().compare_to(before, "filename"))
+        tracemalloc.stop()
+        executor.shutdown()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    if spin == "rclpy's":  # the control: the same check tells the leak (rclpy 9 keeps about 100 KB here)
+        if kept <= 50_000:
+            pytest.skip(f"this rclpy keeps {kept} B: its spin_until_future_complete no longer leaks")
+        return
+    assert kept < 20_000, f"{kept} B kept over 1000 callbacks"

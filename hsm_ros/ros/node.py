@@ -25,7 +25,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -238,6 +238,16 @@ def ros_argument_error(error: Exception) -> str:
     return text
 
 
+def spin_until_done(executor: Executor, future: RosFuture) -> None:
+    """Run ``executor``'s callbacks until ``future`` is done (or the context shuts down). Not
+    rclpy's ``spin_until_future_complete``: its SingleThreadedExecutor adds a done callback to the
+    future at every wake-up, and the future keeps each one; hsm_node's resident set grew 1.2 KB a
+    frame with it (``python benchmarks/soak_bench.py --matcher network``)."""
+    future.add_done_callback(lambda _: executor.wake())
+    while executor.context.ok() and not future.done():
+        executor.spin_once()
+
+
 def _run(node_class: Callable[[], HsmBehaviour], program: str, args: list[str] | None) -> int:
     use_large_data_transport()
     # rclpy's own SIGINT handler shuts the context down under the worker's feet (its next publish
@@ -249,15 +259,18 @@ def _run(node_class: Callable[[], HsmBehaviour], program: str, args: list[str] |
         print(f"{program}: error: {ros_argument_error(error)}", file=sys.stderr)
         return 2
     node = None
+    executor = SingleThreadedExecutor()
     try:
         node = node_class()
-        rclpy.spin_until_future_complete(node, node.finished)  # a lifecycle shutdown completes it
+        executor.add_node(node)
+        spin_until_done(executor, node.finished)  # a lifecycle shutdown completes it
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, FileNotFoundError, CheckpointError, ParameterException) as error:
         print(f"{program}: error: {error}", file=sys.stderr)
         return 1
     finally:
+        executor.shutdown(timeout_sec=1)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
