@@ -66,6 +66,7 @@ setup(
             "hsm_export = hsm_ros.cli.export:main",
             "hsm_train = hsm_ros.cli.train:main",
             "hsm_bag_to_folder = hsm_ros.cli.bag_to_folder:main",
+            "hsm_ctl = hsm_ros.cli.ctl:main",
         ],
     },
 )

@@ -39,7 +39,7 @@ def test_sgbm_is_a_real_anchor_on_the_synthetic_scene():
 
 
 def test_bad_bag(tmp_path, capsys):
-    assert main([str(tmp_path / "absent"), "--random-weights"]) == 1  # precision: any (an error path)
+    assert main([str(tmp_path / "absent"), "--random-weights", "--out", str(tmp_path / "eval")]) == 1  # precision: any (an error path)
     assert "no such bag" in capsys.readouterr().err
 
 
@@ -56,13 +56,15 @@ def test_without_a_hint_the_search_range_is_the_products_default(tmp_path, capsy
 def test_a_report_already_there_is_kept_unless_overwrite_is_given(tmp_path, capsys):
     """Bug caught: a second hsm_eval into the same --out silently replacing the first report."""
     out = tmp_path / "eval"
-    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1"]) == 0
+    # precision: fp32 (the two reports are compared)
+    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1", "--precision", "fp32"]) == 0
     first = (out / "report.json").read_text()
     capsys.readouterr()
-    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1", "--max-disparity", "64"]) == 1
+    assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1", "--max-disparity", "64",
+                 "--precision", "fp32"]) == 1
     assert (f"hsm_eval: error: {out} already holds report.json (replace it with --overwrite, or give another --out)"
             in capsys.readouterr().err)
     assert (out / "report.json").read_text() == first
     assert main([str(SAMPLE), "--out", str(out), "--random-weights", "--frames", "1", "--max-disparity", "64",
-                 "--overwrite"]) == 0
+                 "--precision", "fp32", "--overwrite"]) == 0
     assert (out / "report.json").read_text() != first

@@ -180,7 +180,7 @@ def test_a_search_range_the_weights_were_not_validated_at_warns_once_with_the_wa
         outside = StereoMatcher(network=random_network, metadata=metadata, max_disparity=384)
     assert len(record) == 1 and outside.range_warning == str(record[0].message)
     assert "384 px" in outside.range_warning and "128, 192, 256" in outside.range_warning
-    assert "input_scale 0.667" in outside.range_warning  # the way out: 384 x 0.667 = 256
+    assert "input_scale 0.5" in outside.range_warning  # the way out: 384 x 0.5 = 192, a scale of the policy's kind
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         quiet = StereoMatcher(network=random_network, metadata=metadata, max_disparity=384, warn=False)

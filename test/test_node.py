@@ -316,7 +316,7 @@ def test_invalid_parameters_are_refused_with_a_reason(session, reference_dir, tm
         (Parameter("weights", value=str(tmp_path / "absent.pt")), "no such checkpoint file"),
         (Parameter("precision", value="fp16"), "CUDA"),
         (Parameter("device", value="cuda:3"), "CUDA is not available"),
-        (Parameter("backend", value="onnxruntime"), "an hsm_export directory"),  # exported unset
+        (Parameter("backend", value="onnxruntime"), "give the hsm_export directory"),  # exported unset
     ]
     for parameter, reason in cases:
         [result] = node.set_parameters([parameter])

@@ -5,7 +5,12 @@ that deliver nothing, diagnostics under sim time, camera_info checks and a quiet
 from __future__ import annotations
 
 import functools
+import os
+import re
+import shutil
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -526,3 +531,48 @@ def test_the_node_pairs_an_awkward_recording_as_hsm_process_does_and_names_what_
     _wait_until(lambda: all(f"{what} {stamp}: " in named() for stamp, what in given_up.items()),
                 f"/diagnostics does not name {given_up}", 10)
     assert "approximate_sync pairs them" in named(), named()
+
+
+def _ctl(session: RosSession, *arguments: str) -> subprocess.CompletedProcess:
+    executable = shutil.which("hsm_ctl", path=str(Path(sys.executable).parent))
+    assert executable, "hsm_ctl is not installed next to this Python"
+    return subprocess.run([executable, *arguments], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "ROS_DOMAIN_ID": str(session.domain_id)})
+
+
+def test_hsm_ctl_sees_and_steers_the_node_without_the_ros2_command_line(session):
+    """What a pip install offers instead of ros2 topic / param: the node's topics listed, its
+    answered frames summarised, deadline_ms set and read back, the parameters dumped as YAML.
+    Bugs caught: a set that reports success without reaching the node, an echo that never joins
+    disparity with disparity/info."""
+    node = session.add(HsmNode(context=session.context, matcher_factory=lambda settings: StubMatcher(),
+                               parameter_overrides=[Parameter("scale_policy", value="fixed")]))
+    client = StereoClient(session)
+    client.wait_for_subscribers()
+    topics = _ctl(session, "topics", "--seconds", "1")
+    assert topics.returncode == 0, topics.stderr
+    assert any(line.startswith("/disparity ") and "stereo_msgs/msg/DisparityImage" in line
+               for line in topics.stdout.splitlines()), topics.stdout
+
+    echo = subprocess.Popen([shutil.which("hsm_ctl", path=str(Path(sys.executable).parent)), "echo", "--count", "1",
+                             "--timeout", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "ROS_DOMAIN_ID": str(session.domain_id)})
+    _wait_until(lambda: node.count_subscribers("/disparity") >= 2 and node.count_subscribers("/disparity/info") >= 2,
+                "hsm_ctl echo never subscribed", 60)  # the test client is the other subscriber of each
+    client.publish_pair(*textured_pair(HEIGHT, WIDTH, shift=4), stamp_ns=1_000_000_000, infos=camera_infos(WIDTH, HEIGHT))
+    output, errors = echo.communicate(timeout=60)
+    assert echo.returncode == 0, errors
+    assert re.match(r"1000000000: stage 3, 160x96, [\d.]+-[\d.]+ px \(100% valid\), deadline missed false, "
+                    r"margin \S+ ms, age -?\d+ ms\n$", output), output
+
+    changed = _ctl(session, "param", "set", "hsm_node", "deadline_ms", "50")
+    assert changed.returncode == 0 and changed.stdout.strip() == "deadline_ms: 50.0", changed.stdout + changed.stderr
+    assert node.server.settings.deadline_ms == 50.0
+    read = _ctl(session, "param", "get", "hsm_node", "deadline_ms", "max_stage")
+    assert read.stdout.splitlines() == ["deadline_ms: 50.0", "max_stage: 3"], read.stdout + read.stderr
+    refused = _ctl(session, "param", "set", "hsm_node", "max_stage", "7")
+    assert refused.returncode == 1 and "refused max_stage: Parameter max_stage out of range. Min: 1, Max: 3" in refused.stderr
+    dumped = _ctl(session, "param", "dump", "hsm_node")
+    assert dumped.stdout.startswith("hsm_node:\n  ros__parameters:\n") and "    deadline_ms: 50.0\n" in dumped.stdout
+    absent = _ctl(session, "param", "get", "no_such_node", "deadline_ms")
+    assert absent.returncode == 1 and "no node /no_such_node answers" in absent.stderr

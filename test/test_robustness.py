@@ -132,9 +132,10 @@ def test_sweep_end_to_end_on_the_sample_bag(tmp_path, capsys):
     assert "### lighting" in capsys.readouterr().out
 
 
-def test_bad_levels_and_kinds(capsys):
+def test_bad_levels_and_kinds(tmp_path, capsys):
     # precision: any (an error path)
-    assert main([str(SAMPLE), "--random-weights", "--frames", "1", "--perturb", "rotation", "--levels", "1"]) == 1
+    assert main([str(SAMPLE), "--random-weights", "--frames", "1", "--perturb", "rotation", "--levels", "1",
+                 "--out", str(tmp_path / "sweep")]) == 1
     assert "at least 2 levels, got 1" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([str(SAMPLE), "--perturb", "fog"])

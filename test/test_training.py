@@ -636,7 +636,19 @@ def test_hsm_train_without_options_trains_with_the_library_defaults(tmp_path, mo
     (tmp_path / "own" / "disparity").mkdir()
     np.save(tmp_path / "own" / "disparity" / "a.npy", np.ones((64, 64), np.float32))
     started = []
-    monkeypatch.setattr(training, "train", lambda config: started.append(config) or tmp_path / "last.pt")
+
+    class Recorder:
+        """The trainer the command line builds, recording its config instead of training."""
+
+        stopped_by = None
+
+        def __init__(self, config: TrainConfig) -> None:
+            started.append(config)
+
+        def run(self) -> Path:
+            return tmp_path / "last.pt"
+
+    monkeypatch.setattr(training, "Trainer", Recorder)
     assert main(["--out", str(tmp_path / "run"), "--dataset", str(tmp_path / "own")]) == 0
     assert started == [TrainConfig(out=tmp_path / "run", datasets=(str(tmp_path / "own"),))]
 
