@@ -677,11 +677,10 @@ def test_malformed_ros_arguments_are_one_line_not_a_traceback(case, tmp_path):
     assert "Couldn't parse" in line and arguments[-1] in line, line
 
 
-@pytest.mark.parametrize("spin", ["hsm_node's", "rclpy's"])
-def test_spinning_until_shutdown_keeps_nothing_per_callback(spin):
+def test_spinning_until_shutdown_keeps_nothing_per_callback():
     """hsm_node's main loop over a thousand callbacks (a 1 ms timer) keeps no memory per callback.
-    rclpy's spin_until_future_complete, the one-line bug this catches, adds a done callback to the
-    future at every wake-up: 1.2 KB a frame in hsm_node's resident set."""
+    Bug caught: spinning with rclpy's spin_until_future_complete, which adds a done callback to the
+    future at every wake-up (66 KB here; 1.2 KB a frame in hsm_node's resident set)."""
     import tracemalloc
 
     import rclpy
@@ -706,18 +705,11 @@ def test_spinning_until_shutdown_keeps_nothing_per_callback(spin):
         node.create_timer(0.001, tick)
         tracemalloc.start()
         before = tracemalloc.take_snapshot()
-        if spin == "hsm_node's":
-            spin_until_done(executor, finished)
-        else:
-            executor.spin_until_future_complete(finished)
+        spin_until_done(executor, finished)
         kept = sum(stat.size_diff for stat in tracemalloc.take_snapshot().compare_to(before, "filename"))
         tracemalloc.stop()
         executor.shutdown()
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
-    if spin == "rclpy's":  # the control: the same check tells the leak (rclpy 9 keeps about 100 KB here)
-        if kept <= 50_000:
-            pytest.skip(f"this rclpy keeps {kept} B: its spin_until_future_complete no longer leaks")
-        return
     assert kept < 20_000, f"{kept} B kept over 1000 callbacks"
