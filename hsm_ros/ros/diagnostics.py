@@ -46,6 +46,7 @@ class NodeDiagnostics:
         self._loss_report = LossReport(every_s=THROTTLE_S)
         #: The last input (time.monotonic()) whose silence was warned about, and the diagnosis said.
         self._silence_warned: tuple[float, str] | None = None
+        self._diagnosed_at = -math.inf
         self.publisher: Publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
         # A steady clock: under use_sim_time a ROS-time timer stalls with the bag's /clock.
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -90,6 +91,11 @@ class NodeDiagnostics:
             last_input = self._server.statistics.last_input_monotonic_s
             if not self._server.active or silent_s < LIMITS.silence_s:
                 return
+            # The graph is asked again at most every THROTTLE_S of a silence already said, not every check.
+            if self._silence_warned is not None and self._silence_warned[0] == last_input and \
+                    now - self._diagnosed_at < THROTTLE_S:
+                return
+            self._diagnosed_at = now
         diagnosis = "; ".join(self.input_problems()) or "every input has a publisher"
         if self._silence_warned == (last_input, diagnosis):
             return
