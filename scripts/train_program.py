@@ -321,15 +321,48 @@ def band_cells(bands: dict[str, list[float]]) -> list[str]:
     return cells
 
 
+def run_spread(run: dict[str, Any], start: dict[str, float]) -> dict[str, tuple[float, float, float]]:
+    """Per folder, a run's validation against the start over its snapshots (points, tuned minus
+    start): (mean, lowest, highest). The spread over snapshots stands in for a second seed."""
+    spread = {}
+    for folder in FOLDERS:
+        changes = [row[folder] - start[folder] for row in run["snapshots"]]
+        spread[folder] = (statistics.fmean(changes), min(changes), max(changes)) if changes else (math.nan,) * 3
+    return spread
+
+
+def lever_table(ledger: list[dict[str, Any]]) -> list[str]:
+    """What each run bought against the start, every leg in one table: per folder the mean change
+    of the judged stage-3 metric over the run's snapshots with its range (the spread over
+    snapshots), and the run's best candidate's worst ratio."""
+    lines = ["## What each lever bought", "",
+             "Every run of every leg against the start, stage 3, points of the judged metric (tuned minus start; "
+             "negative is better): the mean over the run's validation snapshots, and in brackets the lowest and "
+             "highest snapshot, the spread a second seed would have to clear. \"best ratio\": the run's best "
+             "candidate (snapshot, soup or blend), its worst ratio to the start over the folders.", "",
+             "| leg | run | steps | " + " | ".join(f"{folder} {FOLDERS[folder][1]}" for folder in FOLDERS)
+             + " | best ratio |", "|---|---|---|" + "---|" * (len(FOLDERS) + 1)]
+    for entry in ledger:
+        start = headline(entry["start"]["scores"])
+        for run in entry["runs"]:
+            spread = run_spread(run, start)
+            ratios = [candidate["worst_ratio"] for candidate in entry["candidates"] if candidate.get("run") == run["name"]]
+            cells = [f"{mean:+.2f} ({low:+.2f} to {high:+.2f})" for mean, low, high in spread.values()]
+            best = f"{min(ratios):.3f}" if ratios else "-"
+            lines.append(f"| {entry['leg']} | {run['name']} | {run['steps']} | " + " | ".join(cells) + f" | {best} |")
+    return lines + [""]
+
+
 def markdown(ledger: list[dict[str, Any]]) -> str:
-    """The ledger as tables: per leg, the machine, each run's steps and snapshot scores, each
-    candidate against the start at every stage."""
+    """The ledger as tables: what each run bought against the start (all legs), then per leg the
+    machine, each run's steps and snapshot scores, each candidate against the start at every stage."""
     lines = ["# Training ledger", "",
              "Every leg of `scripts/train_program.toml`, by `python scripts/train_program.py`, newest last. "
              "Scores: `hsm_eval FOLDER --max-disparity 256 --precision fp32`, every pixel with ground truth; stage 3 "
              "is judged by ETH3D bad-2, Middlebury bad-4 and motorcycle bad-4 (%). \"worst ratio\" is the largest "
              "ratio of a candidate's judged score to the start's over the three folders: under 1 beats the start "
              "everywhere, and the issue's target is 0.9 or less.", ""]
+    lines += lever_table(ledger)
     for entry in ledger:
         machine_record = entry["machine"]
         lines += [f"## {entry['leg']} ({entry['date']})", "", entry["question"], "",

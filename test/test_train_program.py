@@ -56,8 +56,11 @@ def test_the_ledger_table_shows_each_candidate_at_every_stage_and_the_snapshot_n
              "start": {"weights": "w.pt", "sha256": "0" * 64, "scores": scores},
              "runs": [{"name": "a", "args": [], "threads": 1, "steps": 200, "seconds_per_step": 3.0, "skipped_steps": 0,
                        "snapshots": [{"step": 100, **snapshot}, {"step": 200, **dict(snapshot, eth3d=11.5)}]}],
-             "candidates": [{"name": "a step 100", "scores": scores, "worst_ratio": 1.0}], "best": "a step 100",
+             "candidates": [{"name": "a step 100", "run": "a", "scores": scores, "worst_ratio": 1.0}],
+             "best": "a step 100",
              "verdict": "no candidate beats the start on every folder"}
     text = program_module.markdown([entry])
+    # The lever table: the mean change over the snapshots and their range, against the start's 6.00 / 12.00.
+    assert "| leg | a | 200 | +4.75 (+4.00 to +5.50) | -2.00 (-2.00 to -2.00) | -2.00 (-2.00 to -2.00) | 1.000 |" in text
     assert "| **a step 100** | 2.00 / 4.00 / 6.00 | 4.00 / 8.00 / 12.00 | 4.00 / 8.00 / 12.00 | 1.000 |" in text
     assert "eth3d 1.50, middlebury 0.00, motorcycle 0.00 points" in text
