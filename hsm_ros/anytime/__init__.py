@@ -7,7 +7,9 @@ that would end late.
 - :class:`ScaleStagePlanner`, :class:`Plan`, :func:`idle_measurement` (:mod:`.planner`): which
   input scale and last stage a deadline allows, and what to measure between frames.
 - :class:`AnytimeController` (:mod:`.controller`): one frame end to end (plan, run, fall back,
-  observe) and the measuring runs off the critical path.
+  refine, observe) and the measuring runs off the critical path.
+- :func:`refine_in_time` (:mod:`.regions`): regions of interest after the answer's last stage,
+  each started only where it fits the frame's deadline whole.
 - :class:`AutoScale`, :func:`auto_scale`, :class:`CalibratedWeights` (:mod:`.scale_policy`) and
   :mod:`.calibration`: a checkpoint's accuracy table that ``scale_policy: auto`` plans by.
 
@@ -30,9 +32,10 @@ previous stage, is before the deadline.
 """
 
 from .calibration import LATE_ERRORS, LATE_SHARE_ERROR, AccuracyTable, AccuracyTableError, find_table, table_path
-from .controller import AnytimeController, FrameRecord, StagePublisher, StageSource, frame_deadline_s
+from .controller import AnytimeController, FrameRecord, Refinement, StagePublisher, StageSource, frame_deadline_s
 from .estimator import FINISH, Clock, StageCostEstimator, Work, WorkFunction
 from .planner import IdleMeasurement, Plan, ScaleStagePlanner, idle_measurement
+from .regions import RegionOutcome, RegionTask, predicted_region_s, refine_in_time, reserve_s
 from .run import AnytimeRun, StageResultLike
 from .scale_policy import AutoScale, CalibratedWeights, auto_scale
 from .settings import AnytimeSettings
@@ -40,6 +43,7 @@ from .settings import AnytimeSettings
 __all__ = [
     "FINISH", "LATE_ERRORS", "LATE_SHARE_ERROR", "AccuracyTable", "AccuracyTableError", "AnytimeController",
     "AnytimeRun", "AnytimeSettings", "AutoScale", "CalibratedWeights", "Clock", "FrameRecord", "IdleMeasurement",
-    "Plan", "ScaleStagePlanner", "StageCostEstimator", "StagePublisher", "StageResultLike", "StageSource", "Work",
-    "WorkFunction", "auto_scale", "find_table", "frame_deadline_s", "idle_measurement", "table_path",
+    "Plan", "Refinement", "RegionOutcome", "RegionTask", "ScaleStagePlanner", "StageCostEstimator", "StagePublisher", "StageResultLike", "StageSource", "Work",
+    "WorkFunction", "auto_scale", "find_table", "frame_deadline_s", "idle_measurement", "predicted_region_s",
+    "refine_in_time", "reserve_s", "table_path",
 ]

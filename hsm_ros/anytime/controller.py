@@ -11,7 +11,7 @@ from collections.abc import Callable, Hashable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Generic, Protocol, TypeVar
 
-from .estimator import Clock, StageCostEstimator
+from .estimator import FINISH, Clock, StageCostEstimator
 from .planner import IdleMeasurement, Plan, ScaleStagePlanner, idle_measurement
 from .run import AnytimeRun, Result, StageResultLike
 
@@ -32,6 +32,18 @@ class StagePublisher(Protocol[Published]):
 
     def follow_up(self, result: Published) -> None:
         """What follows a published stage that the deadline does not wait for (after the answer's end)."""
+
+
+class Refinement(Protocol[Result]):
+    """Work on a frame's answer after its last stage and before it is published, inside the same
+    deadline (regions of interest refined into it)."""
+
+    def reserve_s(self) -> float:
+        """Seconds to keep free before the deadline for it (the whole frame is planned in the rest)."""
+
+    def refine(self, answer: Result, *, deadline_s: float | None, finish_s: float) -> Result:
+        """The answer to publish: ``answer`` with what fits by ``deadline_s`` done, the
+        publishing's predicted ``finish_s`` kept free."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +72,9 @@ class FrameRecord(Generic[Result]):
     missed_deadline: bool
     #: The estimator's margin after the frame, seconds.
     margin_s: float
+    #: Seconds kept free before the deadline for the refinement, and spent on it.
+    reserved_s: float = 0.0
+    refined_s: float = 0.0
 
 
 @dataclass
@@ -73,6 +88,10 @@ class _Frame(Generic[Result]):
     publisher: StagePublisher[Result]
     planner: ScaleStagePlanner | None
     cancelled: Callable[[], bool]
+    refinement: Refinement[Result] | None
+    #: The frame's own deadline (``deadline_s`` is what its stages get: less the reserve).
+    final_deadline_s: float | None
+    refined_s: float = 0.0
     computed: list[tuple[float, int]] = field(default_factory=list)
     published: list[tuple[float, int]] = field(default_factory=list)
     stage_s: dict[int, float] = field(default_factory=dict)
@@ -121,31 +140,43 @@ class AnytimeController:
 
     def run_frame(self, stages: StageSource[Result], *, workload: WorkloadAt, scale: float,
                   deadline_s: float | None, max_stage: int, publisher: StagePublisher[Result],
-                  planner: ScaleStagePlanner | None = None,
+                  planner: ScaleStagePlanner | None = None, refinement: Refinement[Result] | None = None,
                   cancelled: Callable[[], bool] = _never) -> FrameRecord[Result] | None:
         """One frame: its stages at ``scale`` (or the planner's choice, under a deadline) to the
         answer, each published through ``publisher``. None when ``cancelled()`` turned True after
-        a stage (that stage and the rest unpublished)."""
+        a stage (that stage and the rest unpublished). With ``refinement``, the stages and the plan
+        see the deadline less its :meth:`~Refinement.reserve_s` (at most the settings'
+        ``region_share`` of the time left), and the answer is refined before it is published."""
+        reserved_s = 0.0
+        stages_deadline_s = deadline_s
+        if refinement is not None and deadline_s is not None:
+            share = self.estimator.settings.region_share
+            reserved_s = min(refinement.reserve_s(), share * max(0.0, deadline_s - self._clock()))
+            stages_deadline_s = deadline_s - reserved_s
         plan = None
-        if planner is not None and deadline_s is not None:
-            plan = planner.plan(self.estimator, workload=workload, budget_s=deadline_s - self._clock(),
+        if planner is not None and stages_deadline_s is not None:
+            plan = planner.plan(self.estimator, workload=workload, budget_s=stages_deadline_s - self._clock(),
                                 max_stage=max_stage)
             scale = plan.scale
-        frame = _Frame(stages, workload, deadline_s, max_stage, publisher, planner, cancelled)
+        frame = _Frame(stages, workload, stages_deadline_s, max_stage, publisher, planner, cancelled, refinement,
+                       deadline_s)
         given_up: list[Plan] = []
         while True:
             run = AnytimeRun(stages(scale, max_stage), estimator=self.estimator, workload=workload(scale),
-                             deadline_s=deadline_s, last_stage=max_stage,
+                             deadline_s=stages_deadline_s, last_stage=max_stage,
                              planned_stage=None if plan is None else plan.last_stage, clock=self._clock)
             outcome = self._through(run, scale, plan, frame)
             if outcome is None:
                 return None
             if not isinstance(outcome, Plan):
+                missed = run.missed_deadline if refinement is None else (
+                    deadline_s is not None and frame.published_s > deadline_s)
                 return FrameRecord(answer=outcome, scale=scale, plan=plan, given_up=tuple(given_up),
                                    computed=tuple(frame.computed), published=tuple(frame.published),
                                    stage_s=dict(frame.stage_s), published_s=frame.published_s,
-                                   skipped_stage=run.skipped_stage, missed_deadline=run.missed_deadline,
-                                   margin_s=self.estimator.margin())
+                                   skipped_stage=run.skipped_stage, missed_deadline=missed,
+                                   margin_s=self.estimator.margin(), reserved_s=reserved_s,
+                                   refined_s=frame.refined_s)
             assert plan is not None  # only a planned run gives way
             given_up.append(plan)
             plan, scale = outcome, outcome.scale
@@ -169,18 +200,33 @@ class AnytimeController:
                 if fallback is not None:
                     run.close()
                     return fallback
+            if final and frame.refinement is not None:
+                result = self._refined(result, run, scale, frame)
             frame.publisher.publish(result, final=final)
             frame.published.append((scale, result.stage))
             if final:
                 run.finish()
                 frame.published_s = self._clock()
                 if plan is not None and planner is not None:
-                    planner.observe(plan, stage=result.stage, published_s=frame.published_s)
+                    # The planner's predictions are of the stages: the refinement's time is not theirs.
+                    planner.observe(plan, stage=result.stage, published_s=frame.published_s - frame.refined_s)
             frame.publisher.follow_up(result)
             if final:
                 return result
         raise RuntimeError(f"the stages at input scale {scale:g} ended after (scale, stage) "
                            f"{frame.computed[-1:]}, before stage {frame.max_stage}")
+
+    def _refined(self, answer: Result, run: AnytimeRun[Result], scale: float, frame: _Frame[Result]) -> Result:
+        """``answer`` through the frame's refinement by its own deadline, the time set aside from
+        the run's finishing measurement."""
+        assert frame.refinement is not None
+        began = self._clock()
+        finishing = self.estimator.predict(frame.workload(scale), FINISH)
+        refined = frame.refinement.refine(answer, deadline_s=frame.final_deadline_s,
+                                          finish_s=0.0 if finishing is None else finishing)
+        frame.refined_s = self._clock() - began
+        run.set_aside(frame.refined_s)
+        return refined
 
     def idle_measurement(self, *, workload: WorkloadAt, scales: Iterable[float], budget_s: float,
                          max_stage: int) -> IdleMeasurement | None:

@@ -139,6 +139,14 @@ class AnytimeRun(Iterator[Result]):
             self.missed_deadline = True
         return result
 
+    def set_aside(self, seconds: float) -> None:
+        """``seconds`` of work between the final result and publishing that is measured on its
+        own (regions refined into the answer): the finishing cost and the prediction error are
+        measured without it."""
+        self._last_result_s += seconds
+        if self._predicted_end_s is not None:
+            self._predicted_end_s += seconds
+
     def finish(self) -> None:
         """The caller has published its final result: measure that work, the prediction error
         and whether the deadline held."""

@@ -40,11 +40,15 @@ class AnytimeSettings:
     outcome_window: int = 100
     #: How many outcomes must be known (at a scale, else at all) before a risk is other than 0.
     outcome_min_samples: int = 20
+    #: The largest share of a frame's budget kept free for its regions of interest (their
+    #: predicted time, at most this share): the whole frame is planned in the rest.
+    region_share: float = 0.5
 
     def __post_init__(self) -> None:
         if self.window < 1:
             raise ValueError(f"window must be at least 1, got {self.window}")
-        for name, value in (("quantile", self.quantile), ("margin_quantile", self.margin_quantile)):
+        for name, value in (("quantile", self.quantile), ("margin_quantile", self.margin_quantile),
+                            ("region_share", self.region_share)):
             if not 0 <= value <= 1:
                 raise ValueError(f"{name} must be in [0, 1], got {value}")
         for name, value in (("max_age_s", self.max_age_s), ("probe_interval_s", self.probe_interval_s)):
