@@ -15,6 +15,7 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>stereo_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>  <!-- regions: geometry_msgs/PolygonStamped -->
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>  <!-- hsm_lifecycle_node (rclpy.lifecycle) -->
   <exec_depend>launch</exec_depend>

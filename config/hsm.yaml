@@ -101,3 +101,17 @@
     publish_stage_points: false
     # max_image_pixels: Larger images are rejected (bounds memory and time). (range [1, 100000000])
     max_image_pixels: 12000000
+    # roi_valid_s: How long a set of regions (on regions, stamped; or roi, stamped on arrival)
+    #   applies to later frames: a frame takes the newest set stamped at or before it and at most
+    #   this much older; an older one is stale and ignored (counted). (range [0.0, 60.0])
+    roi_valid_s: 0.5
+    # roi_scale: Input scale of the regions' refinement: the fine stage on a crop of both views per
+    #   region, at this scale whatever scale the whole frame ran at (up to 2 upsamples the crop).
+    #   (range [0.25, 2.0])
+    roi_scale: 1.0
+    # roi_margin: Context around a region in its crop, input px on every side (besides the search
+    #   range to its left); benchmarks/results/region_crops.md measures it. (range [0, 256])
+    roi_margin: 32
+    # roi_order: Which regions come first when not all fit the deadline: 'disparity' (the smallest
+    #   search range first: the farthest objects) or 'given' (as listed). (one of disparity, given)
+    roi_order: "disparity"

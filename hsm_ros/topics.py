@@ -30,6 +30,12 @@ DISPARITY_IMAGE = "disparity/image"
 DISPARITY_IMAGE_COLOR = "disparity/image_color"
 DEPTH = "depth"
 DEPTH_INFO = "depth/camera_info"
+#: The refined regions alone (a DisparityImage of the frame's size, invalid outside them).
+DISPARITY_ROI = "disparity/roi"
+#: Regions of interest in: a list stamped with its image (geometry_msgs/PolygonStamped), or one
+#: sensor_msgs/RegionOfInterest stamped on arrival.
+REGIONS = "regions"
+ROI = "roi"
 
 
 def stage_topic(topic: str, stage: int) -> str:

@@ -14,6 +14,7 @@ import pytest
 from hsm_ros.checkpoint import Weights
 from hsm_ros.matcher import MatchResult
 from hsm_ros.messages import rosbags_messages
+from hsm_ros.regions import Region
 from hsm_ros.serving import NodeSettings, StereoServer
 
 WIDTH, HEIGHT = 96, 64
@@ -21,7 +22,12 @@ BUILD = rosbags_messages()
 
 
 class Stages:
-    """Stages that take no time; stage k's disparity is 10 k everywhere."""
+    """Stages that take no time; stage k's disparity is 10 k everywhere, plus ``offset``: 1000 for
+    the matchers :meth:`with_search` makes (a region's refinement; without a deadline the frames
+    run on the matcher the factory built)."""
+
+    def __init__(self, offset: float = 0.0) -> None:
+        self.offset = offset
 
     range_warning = None
     backend_warning = None
@@ -34,11 +40,12 @@ class Stages:
         return "stub search"
 
     def with_search(self, **options) -> Stages:
-        return self
+        return Stages(offset=1000.0)
 
     def stages(self, left, right, *, channel_order, max_stage):
         for stage in range(1, max_stage + 1):
-            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], 10.0 * stage, np.float32),
+            value = 10.0 * stage + self.offset
+            yield MatchResult(stage=stage, scale=64 >> stage, disparity=np.full(left.shape[:2], value, np.float32),
                               entropy=np.zeros(left.shape[:2], np.float32), max_disparity=128.0, bin_spacing=16.0,
                               compute_time_s=0.0, latency_s=0.0)
 
@@ -74,8 +81,9 @@ class Output:
     def follow_up(self, result):
         self.stage_done(result.stage)
 
-    def finish(self, answer, info):
+    def finish(self, answer, info, *, roi=None):
         self.frame["answer"], self.frame["info"] = answer.stage, info
+        self.frame["disparity"], self.frame["roi"] = answer.disparity, roi
         self.done.release()
 
 
@@ -196,3 +204,34 @@ def test_frames_through_the_server_leave_nothing_behind():
     growth = sorted(snapshots[1].compare_to(snapshots[0], "lineno"), key=lambda stat: -stat.size_diff)
     kept = sum(stat.size_diff for stat in growth)
     assert kept < 400 * 16, f"{kept} bytes kept after 400 frames; most from {growth[:3]}"
+
+
+def test_a_region_is_refined_into_the_answer_of_its_frame_and_published_alone(server):
+    """Bug caught: the refinement computed but the answer published without it (or the crop's
+    pixels pasted at the crop's origin rather than the region's)."""
+    server, sink, _ = server
+    server.add_regions([Region(x=50, y=20, width=16, height=12)], stamp_ns=1_000)
+    _send(server, 1_000)
+    sink.wait()
+    [frame] = sink.frames
+    disparity = frame["disparity"]
+    assert (disparity[20:32, 50:66] == 1030).all()
+    outside = np.ones(disparity.shape, bool)
+    outside[20:32, 50:66] = False
+    assert (disparity[outside] == 30).all()
+    alone, window = frame["roi"]
+    assert window == Region(x=50, y=20, width=16, height=12) and np.isinf(alone.disparity[outside]).all()
+    assert frame["info"]["regions refined"] == "1" and frame["info"]["regions skipped"] == "0"
+    assert server.statistics.regions_refined == 1
+
+
+def test_a_stale_region_is_ignored_and_counted(server):
+    """Bug caught: applying the newest set whatever its age (a tracker that stopped keeps its last
+    boxes refined for ever)."""
+    server, sink, _ = server
+    server.add_regions([Region(x=50, y=20, width=16, height=12)], stamp_ns=1_000)
+    _send(server, 1_000 + 600_000_000)  # roi_valid_s 0.5 by default
+    sink.wait()
+    [frame] = sink.frames
+    assert frame["roi"] is None and "regions refined" not in frame["info"] and (frame["disparity"] == 30).all()
+    assert server.statistics.region_sets_stale == 1

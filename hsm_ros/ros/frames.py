@@ -8,6 +8,7 @@ from collections.abc import Callable
 from stereo_msgs.msg import DisparityImage
 
 from ..matcher import MatchResult
+from ..regions import Region
 from ..serving.frames import FrameContext
 from ..serving.settings import NodeSettings
 from .outputs import Outputs
@@ -39,6 +40,9 @@ class FramePublisher:
         self._stage_done(result.stage)
         self._outputs.publish_stage_extras(result, self._context, self._settings)
 
-    def finish(self, answer: MatchResult, info: dict[str, str]) -> None:
+    def finish(self, answer: MatchResult, info: dict[str, str], *,
+               roi: tuple[MatchResult, Region] | None = None) -> None:
         assert self.answer is not None, "finish follows the published answer"
         self._outputs.publish_companions(answer, self._context, self.answer, info, self._settings)
+        if roi is not None:
+            self._outputs.publish_regions(*roi, self._context)

@@ -21,6 +21,7 @@ from collections.abc import Callable
 from typing import Any
 
 import rclpy
+from geometry_msgs.msg import PolygonStamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
@@ -32,14 +33,16 @@ from rclpy.parameter import Parameter
 from rclpy.qos_overriding_options import QoSOverridingOptions
 from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future as RosFuture
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, RegionOfInterest
 
 from ..checkpoint import CheckpointError
+from ..messages import InputError
+from ..messages.regions import region_from_roi, regions_from_polygon
 from ..serving.frames import FrameContext
 from ..serving.matchers import MatcherFactory
 from ..serving.server import SETTING_ERRORS, FrameOutput, StereoServer
 from ..serving.settings import SPECS, NodeSettings
-from ..topics import SIDES, compressed
+from ..topics import REGIONS, ROI, SIDES, compressed
 from .declaration import DeclaredParameters
 from .diagnostics import THROTTLE_S, NodeDiagnostics
 from .frames import FramePublisher
@@ -92,6 +95,8 @@ class HsmBehaviour(DeclaredParameters):
         self._outputs: Outputs | None = None
         #: (relative topic name, subscription) of each input.
         self._input_subscriptions: list[tuple[str, Any]] = []
+        #: The subscriptions to regions of interest (``regions``, ``roi``).
+        self._region_subscriptions: list[Any] = []
         self.diagnostics = NodeDiagnostics(self, self.server, subscriptions=lambda: self._input_subscriptions)
         #: Done when a lifecycle shutdown has ended the node: the process then exits.
         self.finished = RosFuture()
@@ -114,6 +119,10 @@ class HsmBehaviour(DeclaredParameters):
         image_type = CompressedImage if on_compressed else Image
         options = QoSOverridingOptions.with_default_policies()
         subscriptions = []
+        regions = [self.create_subscription(PolygonStamped, REGIONS, self._on_regions, input_qos(settings.queue_size),
+                                            qos_overriding_options=options),
+                   self.create_subscription(RegionOfInterest, ROI, self._on_roi, input_qos(settings.queue_size),
+                                            qos_overriding_options=options)]
         for side, (image_topic, info_topic) in SIDES.items():
             if on_compressed:
                 image_topic = compressed(image_topic)
@@ -128,13 +137,14 @@ class HsmBehaviour(DeclaredParameters):
             return FramePublisher(outputs, context, frame_settings, stage_done=stage_done)
 
         with server.lock:
-            self._outputs, self._input_subscriptions = outputs, subscriptions
+            self._outputs, self._input_subscriptions, self._region_subscriptions = outputs, subscriptions, regions
         server.activate(sink)
         self.get_logger().info(
             f"ready: backend {matcher.backend}, device {settings.device}, precision {matcher.precision}, "
             f"weights {matcher.weights.path or 'without a file'}, "
             f"{matcher.describe_search()}, deadline {settings.deadline_ms:g} ms; "
             f"in: {', '.join(subscription.topic_name for _, subscription in subscriptions)}; "
+            f"regions in: {', '.join(subscription.topic_name for subscription in regions)}; "
             f"out: {', '.join(outputs.topics(settings))}"
         )
 
@@ -142,12 +152,23 @@ class HsmBehaviour(DeclaredParameters):
         """Stop taking frames, let the frame in flight end at its next stage, drop the topics."""
         self.server.deactivate()
         with self.server.lock:
-            outputs, subscriptions = self._outputs, self._input_subscriptions
-            self._outputs, self._input_subscriptions = None, []
-        for _, subscription in subscriptions:
+            outputs, subscriptions, regions = self._outputs, self._input_subscriptions, self._region_subscriptions
+            self._outputs, self._input_subscriptions, self._region_subscriptions = None, [], []
+        for subscription in [*(each for _, each in subscriptions), *regions]:
             self.destroy_subscription(subscription)
         if outputs is not None:
             outputs.destroy()
+
+    def _on_regions(self, message: PolygonStamped) -> None:
+        try:
+            stamp_ns, regions = regions_from_polygon(message)
+        except InputError as error:
+            self.server.count_error(f"ignored a region list on {REGIONS}: {error}")
+            return
+        self.server.add_regions(regions, stamp_ns=stamp_ns)
+
+    def _on_roi(self, message: RegionOfInterest) -> None:
+        self.server.add_regions(region_from_roi(message), stamp_ns=None)
 
     def _cleanup(self) -> None:
         """Stop the worker and release the network."""

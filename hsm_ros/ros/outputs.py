@@ -4,8 +4,9 @@ Per stage, as it finishes: ``disparity/stage_<k>`` (DisparityImage), ``confidenc
 and ``points2/stage_<k>``. For the frame's final stage: ``disparity`` first (what the deadline is
 for), then ``disparity/info`` (which stage, bin spacing, timings: same stamp), the viewer images
 ``disparity/image`` and ``disparity/image_color``, ``confidence``, ``depth`` with
-``depth/camera_info``, and ``points2``. Every output except ``disparity``, ``disparity/info`` and
-the stage disparities is computed only while it has a subscriber.
+``depth/camera_info``, and ``points2``; where regions were refined, ``disparity/roi`` (the regions
+alone). Every output except ``disparity``, ``disparity/info``, ``disparity/roi`` and the stage
+disparities is computed only while it has a subscriber.
 """
 
 from __future__ import annotations
@@ -16,13 +17,14 @@ from typing import Any
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.qos_overriding_options import QoSOverridingOptions
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, RegionOfInterest
 from stereo_msgs.msg import DisparityImage
 
 from ..evaluation.visualize import colorize_disparity
 from ..matcher import MatchResult
 from ..messages import depth
 from ..model import STAGES
+from ..regions import Region
 from ..serving.frames import FrameContext
 from ..serving.settings import NodeSettings
 from ..topics import (
@@ -33,6 +35,7 @@ from ..topics import (
     DISPARITY_IMAGE,
     DISPARITY_IMAGE_COLOR,
     DISPARITY_INFO,
+    DISPARITY_ROI,
     POINTS,
     stage_topic,
 )
@@ -49,6 +52,7 @@ OUTPUT_TYPES: dict[str, type] = {
     DEPTH: Image,
     DEPTH_INFO: CameraInfo,
     POINTS: PointCloud2,
+    DISPARITY_ROI: DisparityImage,
     **{stage_topic(DISPARITY, stage): DisparityImage for stage in STAGES[1:]},
     **{stage_topic(CONFIDENCE, stage): Image for stage in STAGES[1:]},
     **{stage_topic(POINTS, stage): PointCloud2 for stage in STAGES[1:]},
@@ -147,6 +151,14 @@ class Outputs:
         publisher = self._subscribed(POINTS, settings)
         if publisher is not None:
             publisher.publish(self._points(result, frame, settings))
+
+    def publish_regions(self, result: MatchResult, window: Region, frame: FrameContext) -> None:
+        """``disparity/roi``: the refined regions alone (``result``, invalid outside them), its
+        ``valid_window`` the box around them."""
+        message = disparity_message(result, frame.geometry, frame.header)
+        message.valid_window = RegionOfInterest(x_offset=window.x, y_offset=window.y, width=window.width,
+                                                height=window.height)
+        self._publishers[DISPARITY_ROI].publish(message)
 
     @staticmethod
     def _points(result: MatchResult, frame: FrameContext, settings: NodeSettings) -> PointCloud2:

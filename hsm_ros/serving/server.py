@@ -26,6 +26,7 @@ from ..matcher import MatchResult
 from ..messages import InputError, header_stamp_ns
 from ..messages.pairing import InputPair, PairingSettings, Side, StereoPairing
 from ..model import MIN_SIZE
+from ..regions import Region
 from ..sizes import parse_size
 from .frames import FrameContext, decode, frame_info
 from .matchers import (
@@ -39,6 +40,7 @@ from .matchers import (
     stage_work,
     workload,
 )
+from .regions import FrameRegions, RegionStore
 from .settings import NETWORK_PARAMETERS, POLICY_PARAMETERS, SEARCH_PARAMETERS, NodeSettings
 from .statistics import Statistics
 from .worker import Task, Worker
@@ -61,13 +63,15 @@ class Log(Protocol):
 
 class FrameOutput(StagePublisher[MatchResult], Protocol):
     """One frame's outputs: its stages as they come (the controller's StagePublisher), then
-    :meth:`finish` with the answer and the frame's account; :attr:`answered` once the frame's
+    :meth:`finish` with the answer, the frame's account and its refined regions alone with the
+    box around them (``roi``; None where no region was refined); :attr:`answered` once the frame's
     answer went out."""
 
     @property
     def answered(self) -> bool: ...
 
-    def finish(self, answer: MatchResult, info: dict[str, str]) -> None: ...
+    def finish(self, answer: MatchResult, info: dict[str, str], *,
+               roi: tuple[MatchResult, Region] | None = None) -> None: ...
 
 
 #: Opens a frame's outputs: ``sink(context, settings, stage_done)``, ``stage_done(stage)`` to be
@@ -125,6 +129,10 @@ class StereoServer:
         self.worker: Worker[Frame] = Worker(self.lock, take=self._take_frame, idle=self._idle_task)
         self.pairing: StereoPairing[Any, Any] = StereoPairing(pairing_settings(settings),
                                                               give_up=self.statistics.add_given_up, clock=monotonic)
+        #: The region sets that came in (:meth:`add_regions`), matched to frames by stamp.
+        self.regions = RegionStore()
+        #: The newest answer's disparity (H, W): its ranges set the next frame's region reserve.
+        self._previous_answer: np.ndarray | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
     def configure(self) -> None:
@@ -306,6 +314,15 @@ class StereoServer:
                 self.lock.notify_all()  # the worker may learn costs at this size
             self._dispatch(self.pairing.add_info(side, message))
 
+    def add_regions(self, regions: list[Region], *, stamp_ns: int | None) -> None:
+        """Regions of interest for the image stamped ``stamp_ns`` (None: stamped now, on the
+        host's clock), refined in the frames they apply to (``roi_valid_s``)."""
+        with self.lock:
+            if not self.active:
+                return
+            self.regions.add(self._clock_ns() if stamp_ns is None else stamp_ns, regions)
+            self.statistics.region_sets_received += 1
+
     def _dispatch(self, frames: list[Frame]) -> None:
         """Hand frames to the worker; the newest wins (called with the lock held)."""
         for frame in frames:
@@ -391,6 +408,11 @@ class StereoServer:
         size = (left.shape[0], left.shape[1])
         with self.lock:
             self._idle_size = size  # costs are learned between frames at the size frames have
+            regions = self._regions_for(frame.stamp_ns, settings)
+            previous = self._previous_answer
+        refinement = None if not regions else FrameRegions(
+            regions, left=left, right=right, matcher=matcher, settings=settings, estimator=self.anytime.estimator,
+            previous=previous if previous is not None and previous.shape == size else None, clock=self._monotonic)
         planned = auto if auto is not None and deadline_s is not None else None
         matchers = matchers_by_scale(settings, matcher, planned)
 
@@ -403,14 +425,30 @@ class StereoServer:
             lambda scale, last: matchers[scale].stages(left, right, channel_order="rgb", max_stage=last),
             workload=lambda scale: workload(size, settings, scale), scale=settings.input_scale,
             deadline_s=deadline_s, max_stage=settings.max_stage, publisher=output,
-            planner=None if planned is None else planned.planner, cancelled=self.interrupted)
+            planner=None if planned is None else planned.planner, refinement=refinement, cancelled=self.interrupted)
         if record is None or not output.answered:
             return  # shutting down or deactivated mid-frame
         with self.lock:
             self.statistics.add_answer(record.answer.stage, missed_deadline=record.missed_deadline,
                                        under_deadline=deadline_s is not None)
+            self._previous_answer = record.answer.disparity
+            if refinement is not None:
+                self.statistics.add_regions(refined=len(refinement.refined),
+                                            skipped=len(refinement.skipped) + refinement.left_out)
         plan = "" if record.plan is None or planned is None else record.plan.describe(planned.metric)
-        output.finish(record.answer, frame_info(record, arrival_s=frame.arrival_s, times=times, plan=plan))
+        info = frame_info(record, arrival_s=frame.arrival_s, times=times, plan=plan)
+        if refinement is not None:
+            info |= refinement.describe() | {"regions reserved ms": f"{record.reserved_s * 1e3:.2f}",
+                                             "regions ms": f"{record.refined_s * 1e3:.2f}"}
+        output.finish(record.answer, info, roi=None if refinement is None else refinement.alone(record.answer))
+
+    def _regions_for(self, stamp_ns: int, settings: NodeSettings) -> list[Region]:
+        """The regions that apply to the frame stamped ``stamp_ns`` (called with the lock held);
+        a set passed over as stale is counted."""
+        region_set, stale = self.regions.for_frame(stamp_ns, valid_s=settings.roi_valid_s)
+        if stale:
+            self.statistics.region_sets_stale += 1
+        return [] if region_set is None else list(region_set.regions)
 
     def _reject(self, error: InputError) -> None:
         reason = getattr(error, "reason", "input")

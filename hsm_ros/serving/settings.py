@@ -24,6 +24,7 @@ from ..choices import (
 from ..matcher import MatcherSettings
 from ..messages.pairing import PairingSettings
 from ..precision import PRECISIONS
+from ..regions import DEFAULT_MARGIN, ORDERS
 from ..sizes import parse_size
 
 
@@ -115,6 +116,17 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("publish_stage_points", False, "Also publish points2/stage_<k> as each stage finishes."),
     ParameterSpec("max_image_pixels", 12_000_000, "Larger images are rejected (bounds memory and time).",
                   1, 100_000_000),
+    ParameterSpec("roi_valid_s", 0.5, "How long a set of regions (on regions, stamped; or roi, stamped on "
+                  "arrival) applies to later frames: a frame takes the newest set stamped at or before it and at "
+                  "most this much older; an older one is stale and ignored (counted).", 0.0, 60.0),
+    ParameterSpec("roi_scale", 1.0, "Input scale of the regions' refinement: the fine stage on a crop of both "
+                  "views per region, at this scale whatever scale the whole frame ran at (up to 2 upsamples the "
+                  "crop).", 0.25, 2.0),
+    ParameterSpec("roi_margin", DEFAULT_MARGIN, "Context around a region in its crop, input px on every side "
+                  "(besides the search range to its left); benchmarks/results/region_crops.md measures it.", 0, 256),
+    ParameterSpec("roi_order", "disparity", "Which regions come first when not all fit the deadline: "
+                  "'disparity' (the smallest search range first: the farthest objects) or 'given' (as listed).",
+                  choices=ORDERS),
 )
 SPECS = {spec.name: spec for spec in PARAMETERS}
 #: Parameters that need another network (a load, and the inference rewrites): a new matcher.
@@ -204,6 +216,10 @@ class NodeSettings:
     publish_points: bool
     publish_stage_points: bool
     max_image_pixels: int
+    roi_valid_s: float
+    roi_scale: float
+    roi_margin: int
+    roi_order: str
 
     @classmethod
     def from_values(cls, values: Mapping[str, Any]) -> NodeSettings:

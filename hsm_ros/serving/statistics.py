@@ -151,6 +151,12 @@ class Statistics:
     #: Images that left the pairing queue without a partner (overflow, or overtaken by a pair).
     images_unpaired: int = 0
     deadline_misses: int = 0
+    #: Region sets received; sets a frame passed over as older than roi_valid_s; regions refined
+    #: into an answer, and regions that did not fit their frame's deadline (or the set's limit).
+    region_sets_received: int = 0
+    region_sets_stale: int = 0
+    regions_refined: int = 0
+    regions_skipped: int = 0
     #: Images per side received.
     images_received: Counter[str] = field(default_factory=Counter)
     #: Images per side since the last pair formed.
@@ -192,6 +198,11 @@ class Statistics:
 
     def add_latency(self, stage: int, latency_s: float) -> None:
         self.stage_latencies_s.setdefault(stage, deque(maxlen=LATENCY_WINDOW)).append(latency_s)
+
+    def add_regions(self, *, refined: int, skipped: int) -> None:
+        """A frame's regions: ``refined`` into its answer, ``skipped`` for want of time."""
+        self.regions_refined += refined
+        self.regions_skipped += skipped
 
     def add_answer(self, stage: int, *, missed_deadline: bool, under_deadline: bool) -> None:
         """A frame answered with ``stage``; ``under_deadline``: it had a deadline."""
