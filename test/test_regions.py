@@ -16,6 +16,8 @@ from hsm_ros.anytime import (
     refine_in_time,
     reserve_s,
 )
+from hsm_ros.messages import InputError, rosbags_messages, typestore
+from hsm_ros.messages.regions import region_from_roi, regions_from_polygon
 from hsm_ros.model.layout import MatchResult
 from hsm_ros.regions import (
     CROP_MULTIPLE,
@@ -208,3 +210,34 @@ def test_the_whole_frame_leaves_the_regions_their_predicted_time():
     assert record.reserved_s == pytest.approx(0.020)
     assert record.answer.stage == 2 and [item for item, _ in regions.outcome.refined] == ["car"]
     assert not record.missed_deadline and record.published_s <= deadline_s
+
+
+# --- regions from messages (rosbags' classes; rclpy's have the same fields) ----------------------
+def _polygon(points, stamp_ns=5):
+    types = typestore().types
+    point, polygon, stamped = (types[f"geometry_msgs/msg/{name}"] for name in ("Point32", "Polygon", "PolygonStamped"))
+    return stamped(header=rosbags_messages().header(stamp_ns, "camera_left"),
+                   polygon=polygon(points=[point(x=x, y=y, z=z) for x, y, z in points]))
+
+
+def test_a_region_list_is_box_corners_in_pairs_with_an_optional_range():
+    """Bug caught: reading the second corner as a width and height (a box 10 px wide at x 100
+    would become 110 px wide)."""
+    stamp_ns, regions = regions_from_polygon(_polygon([(100, 20, 48), (110, 50, 0), (-5, 0, 0), (20, 10, 0)]))
+    assert stamp_ns == 5
+    assert regions == [Region(x=100, y=20, width=10, height=30, max_disparity=48.0),
+                       Region(x=0, y=0, width=20, height=10)]
+    assert regions_from_polygon(_polygon([])) == (5, [])
+    with pytest.raises(InputError, match="corners in pairs, got 3 points"):
+        regions_from_polygon(_polygon([(0, 0, 0), (5, 5, 0), (1, 1, 0)]))
+    with pytest.raises(InputError, match=r"region 0 from \(5, 5\) to \(5, 9\) has no area"):
+        regions_from_polygon(_polygon([(5, 5, 0), (5, 9, 0)]))
+    roi = _roi(x=3, y=4, width=30, height=20)
+    assert region_from_roi(roi) == [Region(x=3, y=4, width=30, height=20)]
+    assert region_from_roi(_roi(x=0, y=0, width=0, height=0)) == []  # the "full image" value
+
+
+def _roi(*, x, y, width, height):
+    roi = rosbags_messages().region_of_interest(width=width, height=height)
+    roi.x_offset, roi.y_offset = x, y
+    return roi
