@@ -24,6 +24,17 @@ REPO = Path(__file__).resolve().parents[1]
 REFERENCE_DIR = Path(os.environ.get("HSM_REFERENCE_DIR", REPO.parent / "shared" / "hsm_reference"))
 
 
+@pytest.fixture()
+def session():
+    """A :class:`~hsm_ros.ros.client.RosSession` (a fresh rclpy context on a DDS domain of its
+    own) for a ROS test, closed after it."""
+    from hsm_ros.ros.client import RosSession  # rclpy: only the ROS tests pay it
+
+    ros = RosSession()
+    yield ros
+    ros.close()
+
+
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
     if not (REFERENCE_DIR / "golden.npz").is_file():

@@ -25,13 +25,6 @@ HEIGHT, WIDTH = EXPORTED_IMAGE_SIZE
 OFFSET = LEFT_CX - RIGHT_CX
 
 
-@pytest.fixture()
-def session():
-    ros = RosSession()
-    yield ros
-    ros.close()
-
-
 def _start(session: RosSession, parameters: dict, *, durations_s: dict[int, float] | None = None,
            matcher: StubMatcher | None = None):
     """The node in this process with ``parameters``: the real matcher, a stub taking

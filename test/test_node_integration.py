@@ -39,13 +39,6 @@ from hsm_ros.serving.settings import SPECS
 HEIGHT, WIDTH = 96, 160
 
 
-@pytest.fixture()
-def session():
-    ros = RosSession()
-    yield ros
-    ros.close()
-
-
 def _wait_until(condition, message: str, timeout_s: float = 20.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():

@@ -7,7 +7,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
 from conftest import textured_pair
 from geometry_msgs.msg import Point32, PolygonStamped
 from rclpy.parameter import Parameter
@@ -24,13 +23,6 @@ HEIGHT, WIDTH = 128, 256
 #: The region: x, y, width, height.
 BOX = (160, 40, 48, 40)
 OFFSET = LEFT_CX - RIGHT_CX
-
-
-@pytest.fixture()
-def session():
-    ros = RosSession()
-    yield ros
-    ros.close()
 
 
 def _node(session: RosSession, *overrides: Parameter) -> tuple[HsmNode, StereoClient, object]:

@@ -241,3 +241,28 @@ def _roi(*, x, y, width, height):
     roi = rosbags_messages().region_of_interest(width=width, height=height)
     roi.x_offset, roi.y_offset = x, y
     return roi
+
+
+# --- the benchmark's scenes ----------------------------------------------------------------------
+def test_a_surface_box_is_where_the_camera_sees_it():
+    """Bug caught: projecting the boxes without the principal point (every region beside its vehicle)."""
+    from hsm_ros.datasets.synthetic import Scene, Surface
+
+    board = Surface(origin=np.array([0.0, 0.0, 50.0]), axis_u=np.array([1.0, 0, 0]), axis_v=np.array([0, 1.0, 0]),
+                    texture="camera.png", texel_m=0.01, extent=(1.0, 0.5))
+    [(x0, y0, x1, y1, depth_m)] = Scene([board]).boxes(width=641, height=361, focal_length=500.0, z=10.0)
+    assert (x0, y0, x1, y1, depth_m) == pytest.approx((320 - 12.5, 180 - 6.25, 320 + 12.5, 180 + 6.25, 40.0))
+
+
+def test_each_far_vehicle_region_shows_far_pixels():
+    from hsm_ros.bench.regions import FAR_M, MIN_VISIBLE, far_vehicle_frames
+
+    [case] = far_vehicle_frames(size=(640, 360), max_disparity=128, count=1)
+    frame = case.frame
+    depth = frame.focal_length * frame.baseline / frame.ground_truth
+    assert case.regions
+    for region in case.regions:
+        assert region.x + region.width <= 640 and region.y + region.height <= 360
+        inside = depth[region.pixels]
+        far = (inside >= FAR_M[0] - 5) & (inside < FAR_M[1] + 5)
+        assert far.mean() >= MIN_VISIBLE, f"{region}: {far.mean():.2f} of its pixels are far"

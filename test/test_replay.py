@@ -64,13 +64,6 @@ def _wait_for_match(node, recorder: Recorder, timeout_s: float = 10.0) -> None:
         time.sleep(0.01)
 
 
-@pytest.fixture()
-def session():
-    ros = RosSession()
-    yield ros
-    ros.close()
-
-
 def _replay(session, recorder: Recorder, options: ReplayOptions, bag: Path = SAMPLE):
     node = rclpy.create_node("replayer", context=session.context)
     session.add(node)

@@ -20,8 +20,6 @@ from conftest import textured_pair
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
-from hsm_ros.ros.client import RosSession
-
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "bags" / "sample"
 #: How soon a tool must be gone after the signal.
@@ -124,13 +122,6 @@ def _interrupt(process: subprocess.Popen, parent: str) -> tuple[float, str]:
             process.kill()
             process.communicate()
     return time.monotonic() - sent, stderr
-
-
-@pytest.fixture()
-def session():
-    ros = RosSession()
-    yield ros
-    ros.close()
 
 
 @pytest.mark.parametrize("moment", ["handler", "imports", "playing"])

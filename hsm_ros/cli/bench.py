@@ -1,7 +1,8 @@
 """``hsm_bench``: ``node`` (hsm_node through DDS vs the matcher alone), ``anytime`` (the error of
 hsm_node's answer against the deadline, per scale policy), ``model`` (per-stage latency of each
 backend beside the published way of computing the network), ``accuracy`` (vs SGBM, the
-search-range matrix, or the weights' accuracy table)."""
+search-range matrix, or the weights' accuracy table), ``regions`` (far vehicles refined inside a
+deadline against the whole frame)."""
 
 from __future__ import annotations
 
@@ -114,7 +115,34 @@ def build_parser() -> argparse.ArgumentParser:
                                "<stem>.accuracy.json, where hsm_node finds it)")
     accuracy.add_argument("--figure", type=Path, help="with --search-ranges: write the stage-3 heat map here (PNG)")
     accuracy.add_argument("--json", type=Path, help="also write the report here")
+    regions = commands.add_parser("regions", help="far vehicles refined at full resolution inside a deadline, "
+                                  "against the whole frame at full resolution and the whole-frame plan alone")
+    regions.add_argument("--size", type=parse_size, default=(1280, 720), help="scene size WxH (default 1280x720)")
+    regions.add_argument("--frames", type=int, default=4, help="driving frames with far vehicles (default 4)")
+    regions.add_argument("--passes", type=int, default=2,
+                         help="runs of the frames per row, the last scored (the first teach the costs; default 2)")
+    regions.add_argument("--max-disparity", type=int, help="search range (default: the node's default)")
+    regions.add_argument("--deadline-ms", type=float, nargs="+",
+                         help="deadlines (default: twice the measured half-scale whole frame)")
+    regions.add_argument("--json", type=Path, help="also write the report here")
     return parser
+
+
+def regions_main(args: argparse.Namespace) -> int:
+    from ..bench import regions
+
+    try:
+        if min(args.frames, args.passes) < 1:
+            raise ValueError(f"--frames and --passes must be at least 1, got {args.frames}, {args.passes}")
+        if args.deadline_ms is not None and min(args.deadline_ms) <= 0:
+            raise ValueError(f"--deadline-ms must be positive, got {args.deadline_ms}")
+        report = regions.regions_benchmark(size=args.size, frames=args.frames, deadlines_ms=args.deadline_ms,
+                                           passes=args.passes, max_disparity=args.max_disparity)
+    except ValueError as error:
+        print(f"hsm_bench: error: {error}", file=sys.stderr)
+        return 1
+    report["command"] = args.command_line
+    return _emit(f"`{args.command_line}`\n\n" + regions.regions_table(report), report, args.json)
 
 
 def accuracy_main(args: argparse.Namespace) -> int:
@@ -252,6 +280,8 @@ def main(argv: list[str] | None = None) -> int:
         return model_main(args)
     if args.command == "anytime":
         return anytime_main(args)
+    if args.command == "regions":
+        return regions_main(args)
     import numpy as np
 
     from ..bench import node as node_benchmark  # imports rclpy: only when asked for

@@ -63,6 +63,26 @@ class Scene:
         return Frame(name=f"z={z:g}m", left=views[0], right=views[1], ground_truth=disparity, nonoccluded=visible,
                      focal_length=focal_length, baseline=baseline)
 
+    def boxes(self, *, width: int, height: int, focal_length: float, z: float = 0.0) -> list[tuple[float, float, float, float, float]]:
+        """Where each bounded surface (the objects and poles, not the road, walls or sky) lies in
+        the left view at ``z``: ``(x0, y0, x1, y1, depth m)`` per surface in front of the camera,
+        its projected corners' box in pixels (unclipped, occlusion ignored) and its centre's depth."""
+        cx, cy = (width - 1) / 2, (height - 1) / 2
+        found = []
+        for surface in self.surfaces:
+            half_u, half_v = surface.extent
+            if not (math.isfinite(half_u) and math.isfinite(half_v)):
+                continue
+            corners = np.array([surface.origin + su * half_u * surface.axis_u + sv * half_v * surface.axis_v
+                                for su in (-1, 1) for sv in (-1, 1)]) - np.array([0.0, 0.0, z])
+            if (corners[:, 2] <= 0.3).any():
+                continue
+            columns = focal_length * corners[:, 0] / corners[:, 2] + cx
+            rows = focal_length * corners[:, 1] / corners[:, 2] + cy
+            found.append((float(columns.min()), float(rows.min()), float(columns.max()), float(rows.max()),
+                          float(surface.origin[2] - z)))
+        return found
+
     @staticmethod
     def _quantise(view: np.ndarray, noise: float, rng: np.random.Generator) -> np.ndarray:
         if noise > 0:
