@@ -33,6 +33,7 @@ MODULE_KEYS = {
     "rclpy": "rclpy",
     "rcl_interfaces": "rcl_interfaces",
     "rosgraph_msgs": "rosgraph_msgs",
+    "geometry_msgs": "geometry_msgs",
     "builtin_interfaces": "builtin_interfaces",
     "std_msgs": "std_msgs",
     "sensor_msgs": "sensor_msgs",
