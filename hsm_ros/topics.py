@@ -61,6 +61,8 @@ BAG_TOPICS = {
     "right_info": absolute(RIGHT_INFO),
     "ground_truth": absolute(GROUND_TRUTH),
 }
+#: The regions of interest a bag may carry (hsm_make_bag --regions), played to hsm_node's ``regions``.
+BAG_REGIONS_TOPIC = absolute(REGIONS)
 #: The image topics of a bag written with compressed images.
 BAG_COMPRESSED_TOPICS = {key: compressed(BAG_TOPICS[key]) for key in ("left_image", "right_image")}
 

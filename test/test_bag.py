@@ -326,3 +326,21 @@ def test_a_bag_cut_into_a_folder_is_read_back_frame_for_frame(tmp_path, capsys):
         np.testing.assert_array_equal(frame.ground_truth, expected[frame.name].ground_truth)
     assert main([str(tmp_path / "awkward"), "--out", str(tmp_path / "pairs")]) == 1
     assert "already holds pairs (replace them with --overwrite)" in capsys.readouterr().err
+
+
+def test_a_bag_with_regions_carries_each_frames_far_vehicles_stamped_as_the_frame(tmp_path):
+    """Bug caught: the boxes of the scene's first frame written for every frame (the camera drives:
+    a far vehicle's box moves from frame to frame)."""
+    from hsm_ros.datasets.synthetic import drive, driving_route, far_vehicle_boxes
+    from hsm_ros.messages.regions import regions_from_polygon
+    from hsm_ros.regions import Region
+    from hsm_ros.topics import BAG_REGIONS_TOPIC
+
+    options = dict(width=640, height=360, max_disparity=128, frames=3, seed=2)
+    path = make_bag(tmp_path / "regions", progress=False, regions=True, **options)
+    written = [regions_from_polygon(message.decode()) for message in BagReader(path).messages([BAG_REGIONS_TOPIC])]
+    route = driving_route(**options)
+    expected = [[Region(x=x, y=y, width=w, height=h) for x, y, w, h in far_vehicle_boxes(route.scene, frame, z=route.z(index))]
+                for index, frame in enumerate(drive(**options))]
+    assert [stamp for stamp, _ in written] == [FIRST_STAMP_NS + index * 100_000_000 for index in range(3)]
+    assert [regions for _, regions in written] == expected and expected[0] and expected[0] != expected[2]

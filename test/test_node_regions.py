@@ -8,14 +8,15 @@ import time
 
 import numpy as np
 from conftest import textured_pair
-from geometry_msgs.msg import Point32, PolygonStamped
+from geometry_msgs.msg import PolygonStamped
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_harness import LEFT_CX, RIGHT_CX, camera_infos
 
 from hsm_ros.messages import disparity_array
+from hsm_ros.regions import Region
 from hsm_ros.ros.client import RosSession, StereoClient
-from hsm_ros.ros.convert import stamped_header
+from hsm_ros.ros.convert import region_list, stamped_header
 from hsm_ros.ros.node import HsmNode
 from hsm_ros.topics import REGIONS
 
@@ -40,10 +41,7 @@ def _node(session: RosSession, *overrides: Parameter) -> tuple[HsmNode, StereoCl
 
 def _send_regions(publisher, stamp_ns: int) -> None:
     x, y, width, height = BOX
-    message = PolygonStamped(header=stamped_header(stamp_ns, "camera_left"))
-    message.polygon.points = [Point32(x=float(x), y=float(y), z=0.0),
-                              Point32(x=float(x + width), y=float(y + height), z=0.0)]
-    publisher.publish(message)
+    publisher.publish(region_list([Region(x=x, y=y, width=width, height=height)], stamped_header(stamp_ns, "camera_left")))
 
 
 def _info(message) -> dict[str, str]:

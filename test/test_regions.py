@@ -232,6 +232,8 @@ def test_a_region_list_is_box_corners_in_pairs_with_an_optional_range():
         regions_from_polygon(_polygon([(0, 0, 0), (5, 5, 0), (1, 1, 0)]))
     with pytest.raises(InputError, match=r"region 0 from \(5, 5\) to \(5, 9\) has no area"):
         regions_from_polygon(_polygon([(5, 5, 0), (5, 9, 0)]))
+    built = rosbags_messages().region_list(regions, rosbags_messages().header(9, "camera_left"))
+    assert regions_from_polygon(built) == (9, regions)  # the writer is the reader's inverse
     roi = _roi(x=3, y=4, width=30, height=20)
     assert region_from_roi(roi) == [Region(x=3, y=4, width=30, height=20)]
     assert region_from_roi(_roi(x=0, y=0, width=0, height=0)) == []  # the "full image" value
@@ -255,7 +257,8 @@ def test_a_surface_box_is_where_the_camera_sees_it():
 
 
 def test_each_far_vehicle_region_shows_far_pixels():
-    from hsm_ros.bench.regions import FAR_M, MIN_VISIBLE, far_vehicle_frames
+    from hsm_ros.bench.regions import far_vehicle_frames
+    from hsm_ros.datasets.synthetic import FAR_M, MIN_VISIBLE
 
     [case] = far_vehicle_frames(size=(640, 360), max_disparity=128, count=1)
     frame = case.frame

@@ -10,9 +10,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from ..datasets.synthetic import drive, stereo_rig
+from ..datasets.synthetic import drive, driving_route, far_vehicle_boxes
 from ..messages import BagWriter, StereoGeometry, rosbags_messages
-from ..topics import BAG_COMPRESSED_TOPICS, BAG_TOPICS
+from ..regions import Region
+from ..topics import BAG_COMPRESSED_TOPICS, BAG_REGIONS_TOPIC, BAG_TOPICS
 
 #: What ``compressed`` takes.
 COMPRESSED_FORMATS = ("jpeg", "png")
@@ -35,6 +36,7 @@ def make_bag(
     focal_length: float | None = None,
     baseline: float | None = None,
     noise: float = 1.0,
+    regions: bool = False,
 ) -> Path:
     """Write ``frames`` synthetic stereo frames at ``fps`` to a rosbag2 MCAP bag at ``out``; with
     ``compressed`` ("jpeg" or "png") the images go to :data:`~hsm_ros.topics.BAG_COMPRESSED_TOPICS` as
@@ -42,7 +44,9 @@ def make_bag(
 
     The rig: ``focal_length`` (px) and ``baseline`` (m), by default
     :func:`~hsm_ros.datasets.synthetic.stereo_rig`'s for the size and ``max_disparity``; ``noise`` the
-    sensor noise's standard deviation in grey levels (default 1)."""
+    sensor noise's standard deviation in grey levels (default 1). With ``regions``, each frame's far
+    vehicles (:func:`~hsm_ros.datasets.synthetic.far_vehicle_boxes`) also go to
+    :data:`~hsm_ros.topics.BAG_REGIONS_TOPIC`, stamped as the frame, as a tracker would send them."""
     if compressed is not None and compressed not in COMPRESSED_FORMATS:
         raise ValueError(f"compressed must be one of {', '.join(COMPRESSED_FORMATS)}, got '{compressed}'")
     if frames < 1:
@@ -52,8 +56,9 @@ def make_bag(
     if not noise >= 0:
         raise ValueError(f"noise must be at least 0, got {noise}")
     # The rig is resolved (and checked) before anything is written.
-    focal_length, baseline, _ = stereo_rig(width=width, height=height, max_disparity=max_disparity,
-                                           focal_length=focal_length, baseline=baseline)
+    route = driving_route(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed,
+                          focal_length=focal_length, baseline=baseline)
+    focal_length, baseline = route.focal_length, route.baseline
     scenes = drive(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed,
                    noise=noise, focal_length=focal_length, baseline=baseline)
     build = rosbags_messages()
@@ -77,6 +82,10 @@ def make_bag(
                           for key, pixels, header in sides]
             messages = ((BAG_TOPICS["left_info"], left_info), (BAG_TOPICS["right_info"], right_info), *images,
                         (BAG_TOPICS["ground_truth"], ground_truth))
+            if regions:
+                boxes = [Region(x=x, y=y, width=w, height=h)
+                         for x, y, w, h in far_vehicle_boxes(route.scene, frame, z=route.z(index))]
+                messages = (*messages, (BAG_REGIONS_TOPIC, build.region_list(boxes, left_header)))
             for topic, message in messages:
                 bag.write(topic, message, stamp_ns)
     return Path(out)

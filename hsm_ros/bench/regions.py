@@ -16,29 +16,21 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from ..datasets.frame import Frame
-from ..datasets.synthetic import driving_scene, stereo_rig
+from ..datasets.synthetic import FAR_M, driving_scene, far_pixels, far_vehicle_boxes, stereo_rig
+from ..evaluation.visualize import colorize_disparity, scene_max_disparity, with_colour_bar
 from ..messages import rosbags_messages
 from ..precision import machine_report
 from ..regions import Region
 from ..serving import NodeSettings, StereoServer
 from .accuracy import SCENE_FILL
 
-#: The far depth bin the benchmark scores (m), the reports' farthest.
-FAR_M = (60.0, 115.0)
-#: Pixels around a vehicle's projected box in its region (a tracker's box is not tight).
-BOX_PAD = 2
-#: A vehicle's box is at least this wide (px) and at most this many times as tall as wide: the
-#: scene's poles (a few px wide, tall) are not vehicles.
-MIN_VEHICLE_WIDTH = 12
-MAX_VEHICLE_ASPECT = 3.0
-#: A region is sent for a vehicle whose box shows it (its pixels in the far bin) at least this
-#: much: a tracker does not report what a nearer object hides.
-MIN_VISIBLE = 0.3
 #: First seed of the benchmark's scenes.
 REGIONS_SEED = 9000
 MESSAGES = rosbags_messages()
@@ -55,10 +47,8 @@ class FarFrame:
 def far_vehicle_frames(*, size: tuple[int, int], max_disparity: float, count: int,
                        seed: int = REGIONS_SEED) -> list[FarFrame]:
     """``count`` driving frames at ``size`` (W, H), made for disparities to ~90 % of
-    ``max_disparity``, each with at least one vehicle in the far bin, and the region of each (its
-    projected box, :data:`BOX_PAD` px larger, clipped to the image; the scene's objects at least
-    :data:`MIN_VEHICLE_WIDTH` px wide, not its poles, and only where :data:`MIN_VISIBLE` of the box
-    shows far pixels)."""
+    ``max_disparity``, each showing at least one far vehicle, with a region per far vehicle
+    (:func:`~hsm_ros.datasets.synthetic.far_vehicle_boxes`)."""
     width, height = size
     focal_length, baseline, nearest_m = stereo_rig(width=width, height=height,
                                                    max_disparity=SCENE_FILL * max_disparity)
@@ -66,19 +56,11 @@ def far_vehicle_frames(*, size: tuple[int, int], max_disparity: float, count: in
     scene_seed = seed
     while len(frames) < count:
         scene = driving_scene(rng=np.random.default_rng(scene_seed), nearest_m=nearest_m)
-        regions = []
-        for x0, y0, x1, y1, depth_m in scene.boxes(width=width, height=height, focal_length=focal_length):
-            if not FAR_M[0] <= depth_m < FAR_M[1]:
-                continue
-            left, top = max(0, math.floor(x0) - BOX_PAD), max(0, math.floor(y0) - BOX_PAD)
-            right, bottom = min(width, math.ceil(x1) + BOX_PAD), min(height, math.ceil(y1) + BOX_PAD)
-            if right - left >= MIN_VEHICLE_WIDTH and bottom - top <= MAX_VEHICLE_ASPECT * (right - left):
-                regions.append(Region(x=left, y=top, width=right - left, height=bottom - top))
         frame = scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
                              noise=1.0, seed=scene_seed)
-        visible = tuple(region for region in regions if _far_share(frame, region) >= MIN_VISIBLE)
-        if visible:
-            frames.append(FarFrame(frame, visible))
+        boxes = far_vehicle_boxes(scene, frame)
+        if boxes:
+            frames.append(FarFrame(frame, tuple(Region(x=x, y=y, width=w, height=h) for x, y, w, h in boxes)))
         scene_seed += 1
     return frames
 
@@ -156,24 +138,12 @@ class _Feed:
         return answer
 
 
-def _far_depths(frame: Frame) -> np.ndarray:
-    """Whether each pixel's ground truth lies in the far bin."""
-    assert frame.focal_length is not None and frame.baseline is not None
-    with np.errstate(divide="ignore"):
-        depth = frame.focal_length * frame.baseline / frame.ground_truth
-    return np.isfinite(frame.ground_truth) & (depth >= FAR_M[0]) & (depth < FAR_M[1])
-
-
-def _far_share(frame: Frame, region: Region) -> float:
-    return float(_far_depths(frame)[region.pixels].mean())
-
-
 def _far_mask(far: FarFrame) -> np.ndarray:
     """The regions' pixels whose ground truth lies in the far bin."""
     inside = np.zeros(far.frame.ground_truth.shape, bool)
     for region in far.regions:
         inside[region.pixels] = True
-    return inside & _far_depths(far.frame)
+    return inside & far_pixels(far.frame)
 
 
 def _score(frames: Sequence[FarFrame], answers: Sequence[dict[str, Any]]) -> dict[str, Any]:
@@ -202,12 +172,13 @@ def _score(frames: Sequence[FarFrame], answers: Sequence[dict[str, Any]]) -> dic
 
 
 def regions_benchmark(*, size: tuple[int, int], frames: int, deadlines_ms: Sequence[float] | None,
-                      passes: int = 2, max_disparity: int | None = None) -> dict[str, Any]:
+                      passes: int = 2, max_disparity: int | None = None, figure: Path | None = None) -> dict[str, Any]:
     """The report: the quality target (whole frame at full resolution, no deadline), then per
     deadline the whole-frame plan alone and with the far vehicles' regions; ``passes`` runs of the
     frames per row, the last scored (the earlier ones teach the costs, as a running node learns
     them). Without ``deadlines_ms``: twice the measured time of the half-scale whole frame, a
-    budget the half-scale plan fits and full resolution does not."""
+    budget the half-scale plan fits and full resolution does not. ``figure``: a PNG of the first
+    frame's far vehicles in each row (:func:`regions_figure`)."""
     defaults = NodeSettings.from_values({})
     search = defaults.max_disparity if max_disparity is None else max_disparity
     cases = far_vehicle_frames(size=size, max_disparity=search, count=frames)
@@ -226,6 +197,7 @@ def regions_benchmark(*, size: tuple[int, int], frames: int, deadlines_ms: Seque
         full = [[feed.send(case, with_regions=False) for case in cases] for _ in range(passes)][-1]
         rows.append({"name": "whole frame, full resolution, no deadline (quality target)", "deadline_ms": 0.0,
                      **_score(cases, full)})
+        pictures = {"full resolution": full[0]["disparity"]}
         if deadlines_ms is None:
             server.change({"input_scale": 0.5})
             half = [feed.send(case, with_regions=False) for case in cases]
@@ -239,12 +211,46 @@ def regions_benchmark(*, size: tuple[int, int], frames: int, deadlines_ms: Seque
                 name = "whole frame and far regions" if with_regions else "whole frame alone (cost target)"
                 rows.append({"name": f"{name}, deadline {deadline_ms:g} ms", "deadline_ms": float(deadline_ms),
                              **_score(cases, answers)})
+                pictures[f"{'with regions' if with_regions else 'whole frame alone'}, {deadline_ms:g} ms"] = \
+                    answers[0]["disparity"]
     finally:
         server.deactivate()
         server.cleanup()
+    if figure is not None:
+        regions_figure(cases[0], pictures, figure)
     return {"size": f"{width}x{height}", "max_disparity": search, "frames": frames, "passes": passes,
             "regions": sum(len(case.regions) for case in cases), "far_m": FAR_M, "rows": rows,
             "wall_s": round(time.monotonic() - started, 1), "machine": machine_report()}
+
+
+def regions_figure(case: FarFrame, disparities: dict[str, np.ndarray], path: Path, *, zoom: int = 3,
+                   context: int = 48) -> None:
+    """``path`` (PNG): the part of ``case``'s frame around its far vehicles, ``zoom`` times, as the
+    left image and then each named disparity, every one in the ground truth's colour scale there,
+    the regions outlined."""
+    height, width = case.frame.ground_truth.shape
+    x0 = max(0, min(region.x for region in case.regions) - context)
+    y0 = max(0, min(region.y for region in case.regions) - context)
+    x1 = min(width, max(region.x + region.width for region in case.regions) + context)
+    y1 = min(height, max(region.y + region.height for region in case.regions) + context)
+    window = (slice(y0, y1), slice(x0, x1))
+    top = scene_max_disparity(case.frame.ground_truth[window])
+    panels = [("left image", cv2.cvtColor(case.frame.left[window], cv2.COLOR_RGB2BGR)),
+              ("ground truth", colorize_disparity(case.frame.ground_truth[window], top)),
+              *((name, colorize_disparity(values[window], top)) for name, values in disparities.items())]
+    rows = []
+    for name, panel in panels:
+        panel = cv2.resize(panel, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST)
+        for region in case.regions:
+            corner = ((region.x - x0) * zoom, (region.y - y0) * zoom)
+            cv2.rectangle(panel, corner, (corner[0] + region.width * zoom, corner[1] + region.height * zoom),
+                          (255, 255, 255), 1)
+        cv2.putText(panel, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+        rows.append(panel)
+    picture = with_colour_bar(np.concatenate(rows, axis=0), top)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), picture):
+        raise ValueError(f"{path}: could not write the figure")
 
 
 def regions_table(report: dict[str, Any]) -> str:

@@ -124,6 +124,8 @@ def build_parser() -> argparse.ArgumentParser:
     regions.add_argument("--max-disparity", type=int, help="search range (default: the node's default)")
     regions.add_argument("--deadline-ms", type=float, nargs="+",
                          help="deadlines (default: twice the measured half-scale whole frame)")
+    regions.add_argument("--figure", type=Path,
+                         help="also draw the first frame's far vehicles in each row here (PNG), regions outlined")
     regions.add_argument("--json", type=Path, help="also write the report here")
     return parser
 
@@ -137,7 +139,7 @@ def regions_main(args: argparse.Namespace) -> int:
         if args.deadline_ms is not None and min(args.deadline_ms) <= 0:
             raise ValueError(f"--deadline-ms must be positive, got {args.deadline_ms}")
         report = regions.regions_benchmark(size=args.size, frames=args.frames, deadlines_ms=args.deadline_ms,
-                                           passes=args.passes, max_disparity=args.max_disparity)
+                                           passes=args.passes, max_disparity=args.max_disparity, figure=args.figure)
     except ValueError as error:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1

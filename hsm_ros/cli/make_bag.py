@@ -25,6 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "inside --max-disparity)")
     parser.add_argument("--noise", type=float, default=1.0, metavar="SIGMA",
                         help="sensor noise on each view, standard deviation in grey levels (default 1)")
+    parser.add_argument("--regions", action="store_true",
+                        help="also write each frame's far vehicles (60-115 m) as regions of interest on /regions "
+                             "(geometry_msgs/PolygonStamped, as hsm_node takes them), as a tracker would send them")
     parser.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     parser.add_argument("--compressed", choices=("jpeg", "png"),
                         help="write the images as image_transport's compressed streams (sensor_msgs/CompressedImage "
@@ -43,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         path = make_bag(args.out, frames=args.frames, width=width, height=height, max_disparity=args.max_disparity,
                         fps=args.fps, seed=args.seed, overwrite=args.overwrite, compressed=args.compressed,
-                        focal_length=args.focal_length, baseline=args.baseline, noise=args.noise)
+                        focal_length=args.focal_length, baseline=args.baseline, noise=args.noise,
+                        regions=args.regions)
     except (BagError, ValueError, OSError) as error:
         print(f"hsm_make_bag: error: {error}", file=sys.stderr)
         return 1

@@ -330,20 +330,86 @@ def stereo_rig(*, width: int, height: int, max_disparity: float, focal_length: f
     return focal_length, baseline, nearest_m
 
 
+#: The far depth bin (m) the reports and the region benchmark score, and what counts as a far
+#: vehicle's box there: at least ``MIN_VEHICLE_WIDTH`` px wide and at most ``MAX_VEHICLE_ASPECT``
+#: times as tall (the scene's poles are not vehicles), ``BOX_PAD`` px around its projection (a
+#: tracker's box is not tight), and sent only where ``MIN_VISIBLE`` of the box shows far pixels
+#: (a tracker does not report what a nearer object hides).
+FAR_M = (60.0, 115.0)
+MIN_VEHICLE_WIDTH = 12
+MAX_VEHICLE_ASPECT = 3.0
+BOX_PAD = 2
+MIN_VISIBLE = 0.3
+
+
+def far_pixels(frame: Frame) -> np.ndarray:
+    """Whether each pixel's ground truth lies in :data:`FAR_M` (needs the frame's rig)."""
+    if frame.focal_length is None or frame.baseline is None:
+        raise ValueError(f"{frame.name}: the far bin needs the frame's focal length and baseline")
+    with np.errstate(divide="ignore"):
+        depth = frame.focal_length * frame.baseline / frame.ground_truth
+    return np.isfinite(frame.ground_truth) & (depth >= FAR_M[0]) & (depth < FAR_M[1])
+
+
+def far_vehicle_boxes(scene: Scene, frame: Frame, *, z: float = 0.0) -> list[tuple[int, int, int, int]]:
+    """``(x, y, width, height)`` of each far vehicle of ``scene`` that ``frame`` (its render at
+    ``z``) shows, as a tracker would send it (see :data:`FAR_M`)."""
+    height, width = frame.ground_truth.shape
+    assert frame.focal_length is not None
+    far = far_pixels(frame)
+    boxes = []
+    for x0, y0, x1, y1, depth_m in scene.boxes(width=width, height=height, focal_length=frame.focal_length, z=z):
+        if not FAR_M[0] <= depth_m < FAR_M[1]:
+            continue
+        left, top = max(0, math.floor(x0) - BOX_PAD), max(0, math.floor(y0) - BOX_PAD)
+        right, bottom = min(width, math.ceil(x1) + BOX_PAD), min(height, math.ceil(y1) + BOX_PAD)
+        if right - left < MIN_VEHICLE_WIDTH or bottom - top > MAX_VEHICLE_ASPECT * (right - left):
+            continue
+        if far[top:bottom, left:right].mean() >= MIN_VISIBLE:
+            boxes.append((left, top, right - left, bottom - top))
+    return boxes
+
+
+@dataclass(frozen=True)
+class Drive:
+    """One scene and the rig a camera drives through it with (:func:`drive`): ``focal_length``
+    (px), ``baseline`` (m), forward at ``speed_m_s``, a frame every 1 / ``fps`` s."""
+
+    scene: Scene
+    focal_length: float
+    baseline: float
+    speed_m_s: float
+    fps: float
+
+    def z(self, index: int) -> float:
+        """The camera's position along the road at frame ``index`` (m)."""
+        return index * self.speed_m_s / self.fps
+
+
+def driving_route(*, width: int, height: int, max_disparity: float, frames: int, fps: float = 10.0,
+                  speed_m_s: float = 8.0, seed: int = 0, focal_length: float | None = None,
+                  baseline: float | None = None) -> Drive:
+    """The scene and rig of :func:`drive`'s frames: the rig :func:`stereo_rig`'s, the nearest
+    object beyond where the camera ends up."""
+    focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=max_disparity,
+                                                   focal_length=focal_length, baseline=baseline)
+    travel_m = speed_m_s * frames / fps
+    scene = driving_scene(rng=np.random.default_rng(seed), nearest_m=nearest_m + travel_m)
+    return Drive(scene, focal_length, baseline, speed_m_s, fps)
+
+
 def drive(*, width: int, height: int, max_disparity: float, frames: int, fps: float = 10.0,
           speed_m_s: float = 8.0, seed: int = 0, noise: float = 1.0, focal_length: float | None = None,
           baseline: float | None = None) -> Iterator[Frame]:
     """Frames of one scene with the camera driving forward at ``speed_m_s``; ``noise`` is the
     sensor noise's standard deviation (8-bit grey levels, each view its own); the rig is
-    :func:`stereo_rig`'s, ``focal_length`` (px) and ``baseline`` (m) as it takes them."""
-    focal_length, baseline, nearest_m = stereo_rig(width=width, height=height, max_disparity=max_disparity,
-                                                   focal_length=focal_length, baseline=baseline)
-    rng = np.random.default_rng(seed)
-    travel_m = speed_m_s * frames / fps
-    scene = driving_scene(rng=rng, nearest_m=nearest_m + travel_m)
+    :func:`stereo_rig`'s, ``focal_length`` (px) and ``baseline`` (m) as it takes them
+    (:func:`driving_route` gives the scene and rig)."""
+    route = driving_route(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps,
+                          speed_m_s=speed_m_s, seed=seed, focal_length=focal_length, baseline=baseline)
     for index in range(frames):
-        yield scene.render(width=width, height=height, focal_length=focal_length, baseline=baseline,
-                           z=index * speed_m_s / fps, noise=noise, seed=seed * 100_003 + index)
+        yield route.scene.render(width=width, height=height, focal_length=route.focal_length, baseline=route.baseline,
+                                 z=route.z(index), noise=noise, seed=seed * 100_003 + index)
 
 
 def textured_pair(height: int, width: int, *, shift: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

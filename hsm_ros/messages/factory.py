@@ -9,7 +9,7 @@ stereo_image_proc (see there).
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -20,11 +20,13 @@ from .pointcloud import POINT_FIELD_FLOAT32, point_cloud_layout
 
 if TYPE_CHECKING:  # the matcher brings torch, which building messages needs not
     from ..model.layout import MatchResult
+    from ..regions import Region
 
 #: The message types a factory builds (``package/msg/Name``).
 BUILT_TYPES = ("builtin_interfaces/msg/Time", "std_msgs/msg/Header", "sensor_msgs/msg/Image",
                "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo", "sensor_msgs/msg/RegionOfInterest",
-               "stereo_msgs/msg/DisparityImage", "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/PointField")
+               "stereo_msgs/msg/DisparityImage", "sensor_msgs/msg/PointCloud2", "sensor_msgs/msg/PointField",
+               "geometry_msgs/msg/Point32", "geometry_msgs/msg/Polygon", "geometry_msgs/msg/PolygonStamped")
 
 
 class MessageFactory:
@@ -74,6 +76,18 @@ class MessageFactory:
         """A RegionOfInterest at the origin (all zero: the full image)."""
         return self.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=height, width=width,
                                                               do_rectify=False)
+
+    def region_list(self, regions: Sequence[Region], header: Any) -> Any:
+        """Regions of interest as hsm_node's ``regions`` topic takes them: a PolygonStamped whose
+        points are each box's corners in pairs, the first's ``z`` its ``max_disparity`` (0: none);
+        the inverse of :func:`~hsm_ros.messages.regions.regions_from_polygon`."""
+        point = self.types["geometry_msgs/msg/Point32"]
+        points = []
+        for region in regions:
+            points += [point(x=float(region.x), y=float(region.y), z=float(region.max_disparity or 0.0)),
+                       point(x=float(region.x + region.width), y=float(region.y + region.height), z=0.0)]
+        return self.types["geometry_msgs/msg/PolygonStamped"](
+            header=header, polygon=self.types["geometry_msgs/msg/Polygon"](points=points))
 
     def stereo_camera_infos(self, *, width: int, height: int, focal_length: float, baseline: float,
                             left_cx: float | None = None, right_cx: float | None = None,

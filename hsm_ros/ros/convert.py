@@ -10,6 +10,7 @@ import array
 
 import numpy as np
 from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point32, Polygon, PolygonStamped
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField, RegionOfInterest
 from std_msgs.msg import Header
 from stereo_msgs.msg import DisparityImage
@@ -30,6 +31,8 @@ RCLPY_MESSAGES = MessageFactory(types={
     "sensor_msgs/msg/CompressedImage": CompressedImage, "sensor_msgs/msg/CameraInfo": CameraInfo,
     "sensor_msgs/msg/RegionOfInterest": RegionOfInterest, "stereo_msgs/msg/DisparityImage": DisparityImage,
     "sensor_msgs/msg/PointCloud2": PointCloud2, "sensor_msgs/msg/PointField": PointField,
+    "geometry_msgs/msg/Point32": Point32, "geometry_msgs/msg/Polygon": Polygon,
+    "geometry_msgs/msg/PolygonStamped": PolygonStamped,
 }, byte_array=_byte_array)
 
 stamped_header = RCLPY_MESSAGES.header
@@ -40,8 +43,9 @@ disparity_image = RCLPY_MESSAGES.disparity_image
 disparity_message = RCLPY_MESSAGES.disparity_message
 encode_compressed = RCLPY_MESSAGES.compressed_image
 point_cloud = RCLPY_MESSAGES.point_cloud
+region_list = RCLPY_MESSAGES.region_list
 
 __all__ = [
     "RCLPY_MESSAGES", "array_to_image", "disparity_image", "disparity_message", "encode_compressed", "float_image",
-    "point_cloud", "stereo_camera_infos", "stamped_header",
+    "point_cloud", "region_list", "stereo_camera_infos", "stamped_header",
 ]
