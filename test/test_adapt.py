@@ -163,3 +163,14 @@ def test_bad_unlabeled_options_are_refused_with_the_values(folder, tmp_path, cap
     code = main(["--out", str(tmp_path / "run"), "--dataset", str(folder), "--unlabeled", str(folder), *extra,
                  *(["--init-weights", str(tmp_path / "w.pt")] if extra else [])])
     assert code == 2 and named in capsys.readouterr().err
+
+
+def test_the_curves_of_a_run_without_ground_truth_leave_no_axis_empty():
+    """Bug caught: the photometric score on a second y axis beside a first one that holds nothing
+    (a self-supervised run has no ground-truth series)."""
+    from hsm_ros.training.curves import PHOTOMETRIC_VALIDATION, curves_figure
+
+    history = {"loss": [(1, 0.5), (2, 0.4)], "validation": [], PHOTOMETRIC_VALIDATION: [(2, {"128": 0.2})]}
+    figure = curves_figure(history)
+    _, validation_axis = figure.axes[:2]
+    assert len(figure.axes) == 2 and validation_axis.lines and "photometric" in validation_axis.get_ylabel()

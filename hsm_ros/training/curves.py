@@ -14,12 +14,13 @@ from .validation import dataset_series, validation_series
 PHOTOMETRIC_VALIDATION = "photometric_validation"
 
 
-def _plot_photometric(axis: Any, history: dict[str, Any]) -> None:
-    """A self-supervised run's held-out photometric error per search range, on ``axis``'s second y axis."""
+def _plot_photometric(axis: Any, history: dict[str, Any], *, beside: bool) -> None:
+    """A self-supervised run's held-out photometric error per search range: on ``axis``'s second
+    y axis ``beside`` ground-truth series there, else on ``axis`` itself (no axis left empty)."""
     entries = history.get(PHOTOMETRIC_VALIDATION, [])
     if not entries:
         return
-    twin = axis.twinx()
+    twin = axis.twinx() if beside else axis
     for search_range in sorted({key for _, scores in entries for key in scores}, key=float):
         points = [(step, scores[search_range]) for step, scores in entries if search_range in scores]
         twin.plot(*zip(*points), marker="s", linestyle="--", label=f"held-out photometric, {search_range} px")
@@ -28,8 +29,16 @@ def _plot_photometric(axis: Any, history: dict[str, Any]) -> None:
 
 
 def plot_curves(history: dict[str, Any], path: Path) -> None:
-    """``path``: the training loss and every validation series per step (a self-supervised run's
-    photometric score on a second axis), with resumed segments and learning-rate steps marked."""
+    """``path``: :func:`curves_figure` of ``history``."""
+    figure = curves_figure(history)
+    figure.savefig(path, dpi=80)
+    visualize.pyplot().close(figure)
+
+
+def curves_figure(history: dict[str, Any]) -> Any:
+    """The training loss and every validation series per step (a self-supervised run's
+    photometric score on a second axis beside them, or alone), with resumed segments and
+    learning-rate steps marked: a matplotlib figure of two axes."""
     pyplot = visualize.pyplot()
 
     figure, (loss_axis, validation_axis) = pyplot.subplots(1, 2, figsize=(11, 4))
@@ -47,7 +56,8 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     for label, points in series.items():
         validation_axis.plot(*zip(*points), marker="o", label=label)
     validation_axis.set_xlabel("step")
-    validation_axis.set_ylabel("validation error (%): bad-4.0, KITTI D1-all")
+    if series:
+        validation_axis.set_ylabel("validation error (%): bad-4.0, KITTI D1-all")
     # Where the run was resumed with other settings, and where the learning rate stepped down.
     segments = history.get("segments", [])
     for previous, segment in zip(segments, segments[1:]):
@@ -63,9 +73,8 @@ def plot_curves(history: dict[str, Any], path: Path) -> None:
     for milestone in milestones:
         for axis in (loss_axis, validation_axis):
             axis.axvline(milestone, color="red", linestyle="--", linewidth=1)
-    if validation_axis.get_legend_handles_labels()[0]:  # an adapt run without ground truth has no series
+    if series:  # an adapt run without ground truth has none: its photometric score takes the axis
         validation_axis.legend(fontsize=7)
-    _plot_photometric(validation_axis, history)
+    _plot_photometric(validation_axis, history, beside=bool(series))
     figure.tight_layout()
-    figure.savefig(path, dpi=80)
-    pyplot.close(figure)
+    return figure
