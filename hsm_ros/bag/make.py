@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Any
 
 from tqdm import tqdm
 
+from ..datasets.frame import Frame
 from ..datasets.synthetic import drive, driving_route, far_vehicle_boxes
 from ..messages import BagWriter, StereoGeometry, rosbags_messages
 from ..regions import Region
@@ -17,6 +19,7 @@ from ..topics import BAG_COMPRESSED_TOPICS, BAG_REGIONS_TOPIC, BAG_TOPICS
 
 #: What ``compressed`` takes.
 COMPRESSED_FORMATS = ("jpeg", "png")
+BUILD = rosbags_messages()
 #: Header stamp of the first frame (2023-11-14T22:13:20Z): far from zero, like a real recording.
 FIRST_STAMP_NS = 1_700_000_000 * 1_000_000_000
 
@@ -58,34 +61,40 @@ def make_bag(
     # The rig is resolved (and checked) before anything is written.
     route = driving_route(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed,
                           focal_length=focal_length, baseline=baseline)
-    focal_length, baseline = route.focal_length, route.baseline
     scenes = drive(width=width, height=height, max_disparity=max_disparity, frames=frames, fps=fps, seed=seed,
-                   noise=noise, focal_length=focal_length, baseline=baseline)
-    build = rosbags_messages()
+                   noise=noise, focal_length=route.focal_length, baseline=route.baseline)
     with BagWriter(out, overwrite=overwrite) as bag:
         for index, frame in enumerate(tqdm(scenes, total=frames, desc="frames", unit="frame", disable=not progress)):
             stamp_ns = FIRST_STAMP_NS + round(index * 1e9 / fps)
-            left_header, right_header = build.header(stamp_ns, "camera_left"), build.header(stamp_ns, "camera_right")
-            left_info, right_info = build.stereo_camera_infos(width=width, height=height, header=left_header,
-                                                              focal_length=focal_length, baseline=baseline)
-            right_info.header = right_header
-            geometry = StereoGeometry(focal_length, baseline, 0.0)
-            ground_truth = build.disparity_image(frame.ground_truth, geometry, left_header,
-                                                 max_disparity=float(max_disparity), delta_d=1.0 / 16)
-            sides = (("left_image", frame.left, left_header), ("right_image", frame.right, right_header))
-            if compressed is None:
-                images = [(BAG_TOPICS[key], build.image(pixels, encoding="rgb8", header=header))
-                          for key, pixels, header in sides]
-            else:
-                images = [(BAG_COMPRESSED_TOPICS[key], build.compressed_image(pixels, encoding="rgb8", header=header,
-                                                                              format=compressed))
-                          for key, pixels, header in sides]
-            messages = ((BAG_TOPICS["left_info"], left_info), (BAG_TOPICS["right_info"], right_info), *images,
-                        (BAG_TOPICS["ground_truth"], ground_truth))
+            messages = _frame_messages(frame, stamp_ns, max_disparity=max_disparity, compressed=compressed)
             if regions:
                 boxes = [Region(x=x, y=y, width=w, height=h)
                          for x, y, w, h in far_vehicle_boxes(route.scene, frame, z=route.z(index))]
-                messages = (*messages, (BAG_REGIONS_TOPIC, build.region_list(boxes, left_header)))
+                messages.append((BAG_REGIONS_TOPIC, BUILD.region_list(boxes, BUILD.header(stamp_ns, "camera_left"))))
             for topic, message in messages:
                 bag.write(topic, message, stamp_ns)
     return Path(out)
+
+
+def _frame_messages(frame: Frame, stamp_ns: int, *, max_disparity: float,
+                    compressed: str | None) -> list[tuple[str, Any]]:
+    """(topic, message) of one frame: camera infos, images (raw or ``compressed``), ground truth."""
+    assert frame.focal_length is not None and frame.baseline is not None
+    height, width = frame.ground_truth.shape
+    left_header, right_header = BUILD.header(stamp_ns, "camera_left"), BUILD.header(stamp_ns, "camera_right")
+    left_info, right_info = BUILD.stereo_camera_infos(width=width, height=height, header=left_header,
+                                                      focal_length=frame.focal_length, baseline=frame.baseline)
+    right_info.header = right_header
+    geometry = StereoGeometry(frame.focal_length, frame.baseline, 0.0)
+    ground_truth = BUILD.disparity_image(frame.ground_truth, geometry, left_header,
+                                         max_disparity=float(max_disparity), delta_d=1.0 / 16)
+    sides = (("left_image", frame.left, left_header), ("right_image", frame.right, right_header))
+    if compressed is None:
+        images = [(BAG_TOPICS[key], BUILD.image(pixels, encoding="rgb8", header=header))
+                  for key, pixels, header in sides]
+    else:
+        images = [(BAG_COMPRESSED_TOPICS[key], BUILD.compressed_image(pixels, encoding="rgb8", header=header,
+                                                                      format=compressed))
+                  for key, pixels, header in sides]
+    return [(BAG_TOPICS["left_info"], left_info), (BAG_TOPICS["right_info"], right_info), *images,
+            (BAG_TOPICS["ground_truth"], ground_truth)]
