@@ -70,6 +70,17 @@ def test_a_region_searches_what_the_frames_answer_says_it_needs():
     assert region_range(far, None, frame_range=256) == 256
 
 
+def test_a_crop_covers_what_the_network_searches_not_only_what_the_region_needs():
+    """Bug caught: the crop reaching left by the range the region needs (37 px) while the network
+    searches 128: a weakly textured far object then matched the crop's zeros, 70 px off."""
+    answer = np.full((200, 800), 20.0, np.float32)
+    region = Region(x=500, y=80, width=20, height=16)
+    [job] = region_jobs([region], image_size=(200, 800), answer=answer, frame_range=256, margin=32,
+                        order="given", searched=lambda needed: max(128.0, needed))
+    assert job.search_range == pytest.approx(20 * 1.25 + 16)
+    assert job.crop.x0 <= 500 - 128 - 32
+
+
 def test_regions_are_tried_farthest_first_or_as_given():
     answer = np.full((200, 400), 100.0, np.float32)
     answer[:, 300:] = 8.0

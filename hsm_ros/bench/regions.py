@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import statistics
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -176,8 +177,8 @@ def regions_benchmark(*, size: tuple[int, int], frames: int, deadlines_ms: Seque
     """The report: the quality target (whole frame at full resolution, no deadline), then per
     deadline the whole-frame plan alone and with the far vehicles' regions; ``passes`` runs of the
     frames per row, the last scored (the earlier ones teach the costs, as a running node learns
-    them). Without ``deadlines_ms``: twice the measured time of the half-scale whole frame, a
-    budget the half-scale plan fits and full resolution does not. ``figure``: a PNG of the first
+    them). Without ``deadlines_ms``: twice and 1.25 times the measured time of the half-scale
+    whole frame, budgets the half-scale plan fits and full resolution does not. ``figure``: a PNG of the first
     frame's far vehicles in each row (:func:`regions_figure`)."""
     defaults = NodeSettings.from_values({})
     search = defaults.max_disparity if max_disparity is None else max_disparity
@@ -197,11 +198,13 @@ def regions_benchmark(*, size: tuple[int, int], frames: int, deadlines_ms: Seque
         full = [[feed.send(case, with_regions=False) for case in cases] for _ in range(passes)][-1]
         rows.append({"name": "whole frame, full resolution, no deadline (quality target)", "deadline_ms": 0.0,
                      **_score(cases, full)})
+        print(f"regions: {rows[-1]['name']} done", file=sys.stderr, flush=True)
         pictures = {"full resolution": full[0]["disparity"]}
         if deadlines_ms is None:
             server.change({"input_scale": 0.5})
             half = [feed.send(case, with_regions=False) for case in cases]
-            deadlines_ms = [round(2 * statistics.median(float(each["info"]["disparity published ms"]) for each in half))]
+            half_ms = statistics.median(float(each["info"]["disparity published ms"]) for each in half)
+            deadlines_ms = [round(2 * half_ms), round(1.25 * half_ms)]
             server.change({"input_scale": 1.0})
         server.change({"scale_policy": "auto"})
         for deadline_ms in deadlines_ms:
@@ -211,6 +214,7 @@ def regions_benchmark(*, size: tuple[int, int], frames: int, deadlines_ms: Seque
                 name = "whole frame and far regions" if with_regions else "whole frame alone (cost target)"
                 rows.append({"name": f"{name}, deadline {deadline_ms:g} ms", "deadline_ms": float(deadline_ms),
                              **_score(cases, answers)})
+                print(f"regions: {rows[-1]['name']} done", file=sys.stderr, flush=True)
                 pictures[f"{'with regions' if with_regions else 'whole frame alone'}, {deadline_ms:g} ms"] = \
                     answers[0]["disparity"]
     finally:

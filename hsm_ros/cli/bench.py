@@ -118,12 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
     regions = commands.add_parser("regions", help="far vehicles refined at full resolution inside a deadline, "
                                   "against the whole frame at full resolution and the whole-frame plan alone")
     regions.add_argument("--size", type=parse_size, default=(1280, 720), help="scene size WxH (default 1280x720)")
-    regions.add_argument("--frames", type=int, default=4, help="driving frames with far vehicles (default 4)")
+    regions.add_argument("--frames", type=int, default=8, help="driving frames with far vehicles (default 8)")
     regions.add_argument("--passes", type=int, default=2,
                          help="runs of the frames per row, the last scored (the first teach the costs; default 2)")
     regions.add_argument("--max-disparity", type=int, help="search range (default: the node's default)")
     regions.add_argument("--deadline-ms", type=float, nargs="+",
-                         help="deadlines (default: twice the measured half-scale whole frame)")
+                         help="deadlines (default: twice and 1.25 times the measured half-scale whole frame)")
     regions.add_argument("--figure", type=Path,
                          help="also draw the first frame's far vehicles in each row here (PNG), regions outlined")
     regions.add_argument("--json", type=Path, help="also write the report here")

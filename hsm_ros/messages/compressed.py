@@ -18,6 +18,7 @@ import numpy as np
 
 from ..choices import ChannelOrder
 from .convert import InputError, image_to_array
+from .fields import CompressedImageMessage, ImageMessage
 
 #: codec -> the extension cv2.imencode takes and the stream's first bytes
 _CODECS = {"jpeg": (".jpg", b"\xff\xd8"), "png": (".png", b"\x89PNG\r\n\x1a\n")}
@@ -68,7 +69,7 @@ def _declared_size(data: bytes, codec: str) -> tuple[int, int] | None:
     return None
 
 
-def decode_compressed(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
+def decode_compressed(message: CompressedImageMessage, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """A CompressedImage as uint8 ``(H, W)`` or ``(H, W, 3)`` and its channel order ("rgb" or
     "bgr"), the contract of :func:`hsm_ros.messages.convert.image_to_array`.
 
@@ -137,7 +138,7 @@ def compress(array: np.ndarray, *, encoding: str, format: str = "jpeg", jpeg_qua
     return f"{encoding}; {format} compressed {target}", data.reshape(-1)
 
 
-def decode_image(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
+def decode_image(message: ImageMessage | CompressedImageMessage, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """Pixels and channel order of a raw Image or an image_transport CompressedImage (told apart
     by CompressedImage's ``format`` field; the contract of :func:`hsm_ros.messages.convert.image_to_array`)."""
     if hasattr(message, "format"):

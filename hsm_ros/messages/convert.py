@@ -12,17 +12,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..choices import ChannelOrder
+from .fields import CameraInfoMessage, DisparityImageMessage, Header, ImageMessage
 
 if TYPE_CHECKING:  # the matcher brings torch, which converting messages needs not
     from ..model.layout import MatchResult
 
 
-def header_stamp_ns(header: Any) -> int:
+def header_stamp_ns(header: Header) -> int:
     """A header's stamp in nanoseconds."""
     return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
 
@@ -58,7 +59,7 @@ class StereoGeometry:
     principal_point_offset: float  # cx_left - cx_right, pixels
 
 
-def image_to_array(message: Any, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
+def image_to_array(message: ImageMessage, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """An Image as uint8 ``(H, W)`` or ``(H, W, 3)`` and its channel order ("rgb" or "bgr")."""
     if message.encoding not in ENCODINGS:
         raise InputError(f"unsupported encoding '{message.encoding}' (expected one of {', '.join(ENCODINGS)})",
@@ -96,7 +97,7 @@ ROW_TOLERANCE_PX = 0.01
 FOCAL_TOLERANCE = 1e-4
 
 
-def _size_check(side: str, info: Any, image_size: tuple[int, int] | None) -> None:
+def _size_check(side: str, info: CameraInfoMessage, image_size: tuple[int, int] | None) -> None:
     if image_size is not None and info.width > 0 and info.height > 0 and (info.width, info.height) != tuple(image_size):
         raise InputError(
             f"{side} camera_info is for {info.width}x{info.height} images but the images are "
@@ -123,7 +124,7 @@ def _size_check(side: str, info: Any, image_size: tuple[int, int] | None) -> Non
         )
 
 
-def stereo_geometry(left: Any, right: Any, *, image_size: tuple[int, int] | None = None
+def stereo_geometry(left: CameraInfoMessage, right: CameraInfoMessage, *, image_size: tuple[int, int] | None = None
                     ) -> StereoGeometry:
     """Focal length, baseline and principal-point offset of a horizontally rectified pair, from
     the two projection matrices as image_geometry's StereoCameraModel reads them.
@@ -176,7 +177,7 @@ def stereo_geometry(left: Any, right: Any, *, image_size: tuple[int, int] | None
     return StereoGeometry(focal_length, baseline, left_cx - right_cx)
 
 
-def camera_info_warnings(left_info: Any, *, frame_id: str) -> list[str]:
+def camera_info_warnings(left_info: CameraInfoMessage, *, frame_id: str) -> list[str]:
     """Problems that leave the geometry right but the output hard to use, as sentences naming
     the fix: an empty ``frame_id`` of the images (the disparity, depth and point cloud take the
     left image's header), and a left camera_info whose frame differs from the images' (the
@@ -199,7 +200,7 @@ def invalid_disparity(geometry: StereoGeometry) -> float:
     return min(0.0, -geometry.principal_point_offset) - 1.0
 
 
-def disparity_array(message: Any, *, principal_point_offset: float = 0.0) -> np.ndarray:
+def disparity_array(message: DisparityImageMessage, *, principal_point_offset: float = 0.0) -> np.ndarray:
     """The raw disparities ``x_left - x_right`` (float32 ``(H, W)``, NaN where invalid) of a
     DisparityImage whose values are adjusted by ``principal_point_offset`` (``cx_l - cx_r``):
     the inverse of :func:`disparity_image`. Raw disparities are never negative and

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from .convert import stereo_geometry
+from .fields import CameraInfoMessage, PointCloud2Message
 
 _FLOAT32_SIZE = 4
 #: sensor_msgs/PointField's FLOAT32 datatype.
@@ -42,7 +43,7 @@ def _layout(*, colour: bool, avoid_padding: bool) -> tuple[dict[str, int], int]:
     return offsets | {"rgb": xyz_step}, xyz_step + rgb_step
 
 
-def reprojection_matrix(left_info: Any, right_info: Any) -> np.ndarray:
+def reprojection_matrix(left_info: CameraInfoMessage, right_info: CameraInfoMessage) -> np.ndarray:
     """image_geometry's 4x4 float64 ``Q`` (StereoCameraModel::updateQ): ``[X Y Z W]^T = Q [u v d 1]^T``
     for a left pixel ``(u, v)`` and raw disparity ``d = x_left - x_right`` in pixels; the point
     ``(X, Y, Z) / W`` is in metres in the left optical frame. Unlike OpenCV's stereoRectify Q it
@@ -87,8 +88,8 @@ class CloudLayout:
 
 def point_cloud_layout(
     disparity: np.ndarray,
-    left_info: Any,
-    right_info: Any,
+    left_info: CameraInfoMessage,
+    right_info: CameraInfoMessage,
     *,
     colour: np.ndarray | None,
     avoid_padding: bool = False,
@@ -156,7 +157,7 @@ def _points(disparity: np.ndarray, q: np.ndarray, *, min_disparity: float) -> np
     return xyz
 
 
-def point_cloud_array(cloud: Any) -> tuple[np.ndarray, np.ndarray | None]:
+def point_cloud_array(cloud: PointCloud2Message) -> tuple[np.ndarray, np.ndarray | None]:
     """The inverse of :func:`point_cloud_layout` (a PointCloud2 of any implementation): float32 ``(H, W, 3)`` x, y, z (NaN where invalid) and
     uint8 ``(H, W, 3)`` RGB decoded from ``rgb`` (None without that field). Reads any organised
     cloud with float32 x, y, z (and rgb) fields at any offsets, step and byte order."""

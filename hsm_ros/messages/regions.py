@@ -4,13 +4,12 @@ install here) and one sensor_msgs/RegionOfInterest (:func:`region_from_roi`)."""
 
 from __future__ import annotations
 
-from typing import Any
-
 from ..regions import Region
 from .convert import InputError, header_stamp_ns
+from .fields import PolygonStampedMessage, RegionOfInterestMessage
 
 
-def regions_from_polygon(message: Any) -> tuple[int, list[Region]]:
+def regions_from_polygon(message: PolygonStampedMessage) -> tuple[int, list[Region]]:
     """(stamp in ns, regions) of a geometry_msgs/PolygonStamped whose points are the corners of
     boxes in pairs, left-image pixels: (x0, y0) then (x1, y1), exclusive, of each box; the z of a
     box's first corner is its largest disparity in px where the sender knows it (a tracked
@@ -33,7 +32,7 @@ def regions_from_polygon(message: Any) -> tuple[int, list[Region]]:
     return header_stamp_ns(message.header), regions
 
 
-def region_from_roi(message: Any) -> list[Region]:
+def region_from_roi(message: RegionOfInterestMessage) -> list[Region]:
     """The region a sensor_msgs/RegionOfInterest names; none for its all-zero "full image" value."""
     if message.width == 0 or message.height == 0:
         return []

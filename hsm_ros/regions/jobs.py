@@ -3,7 +3,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -28,7 +28,8 @@ class StageMatcher(Protocol):
 @dataclass(frozen=True)
 class RegionJob:
     """One region to refine: where it is (``region``, image pixels), the crop of both views it is
-    matched in and the search range there (input px)."""
+    matched in and the search range it needs (input px; the matcher may search further, and the
+    crop covers what it searches)."""
 
     region: Region
     crop: Crop
@@ -44,10 +45,14 @@ class RegionJob:
 
 
 def region_jobs(regions: Sequence[Region], *, image_size: tuple[int, int], answer: np.ndarray | None,
-                frame_range: float, margin: int, order: str) -> list[RegionJob]:
+                frame_range: float, margin: int, order: str,
+                searched: Callable[[float], float] = float) -> list[RegionJob]:
     """A job per region inside an ``image_size`` (H, W) image, in ``order`` (:data:`ORDERS`);
     regions wholly outside the image are left out. ``answer``: the frame's disparity the search
-    ranges follow (:func:`region_range`)."""
+    ranges follow (:func:`region_range`); ``searched(range)``: what the matcher searches for a
+    range (input px; the network rounds it up: 128 at least at input scale 1). The crop reaches
+    that far left of the region: a search past the crop's content finds the zeros there, not the
+    match (a weakly textured far object matched 70 px off with a crop that covered 37 px)."""
     if order not in ORDERS:
         raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
     height, width = image_size
@@ -57,7 +62,7 @@ def region_jobs(regions: Sequence[Region], *, image_size: tuple[int, int], answe
         if inside is None:
             continue
         search_range = region_range(inside, answer, frame_range=frame_range)
-        jobs.append(RegionJob(inside, crop_for(inside, image_size=image_size, search_range=search_range,
+        jobs.append(RegionJob(inside, crop_for(inside, image_size=image_size, search_range=searched(search_range),
                                                margin=margin), search_range))
     if order == "disparity":
         jobs.sort(key=lambda job: job.search_range)  # stable: equal ranges keep the order given

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..anytime import RegionOutcome, RegionTask, StageCostEstimator, refine_in_time, reserve_s
-from ..matcher import MatchResult
+from ..matcher import MatchResult, network_max_disparity
 from ..model import STAGES
 from ..regions import RefinedRegion, Region, RegionJob, bounding_box, merge, region_jobs, regions_only
 from .matchers import Matcher, Workload
@@ -80,8 +80,10 @@ class FrameRegions:
 
     def _jobs(self, answer: np.ndarray | None) -> list[RegionJob]:
         settings = self._settings
+        scale = settings.roi_scale
         return region_jobs(self._regions, image_size=self._left.shape[:2], answer=answer,
-                           frame_range=settings.max_disparity, margin=settings.roi_margin, order=settings.roi_order)
+                           frame_range=settings.max_disparity, margin=settings.roi_margin, order=settings.roi_order,
+                           searched=lambda needed: network_max_disparity(needed, scale) / scale)
 
     def _workload(self, job: RegionJob) -> Workload:
         height, width = job.crop.size
