@@ -64,6 +64,7 @@ def evaluation_frames(path: str | os.PathLike[str], *, max_frames: int | None = 
     latest before it; BagError where the bag is damaged. The stamps given up are appended to
     ``given_up``."""
     for pair in islice(stamped_pairs(path, ground_truth=True, given_up=given_up), max_frames):
+        assert pair.ground_truth is not None  # asked for: pairs without it are given up
         truth = disparity_array(pair.ground_truth, principal_point_offset=pair.geometry.principal_point_offset)
         yield Frame(name=str(pair.stamp), left=pair.left, right=pair.right, ground_truth=truth,
                     focal_length=pair.geometry.focal_length, baseline=pair.geometry.baseline)

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..datasets import Frame
 from ..messages import BagError, BagReader, disparity_array, header_stamp_ns, stereo_geometry
+from ..messages.fields import CameraInfoMessage
 from ..topics import BAG_TOPICS, DEPTH_BAG_TOPICS, stage_disparity
 
 #: The recorded topics scored, each under the method name a network run gets in a report.
@@ -28,7 +29,7 @@ class RecordedStages:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         self.by_stamp: dict[int, dict[str, np.ndarray]] = {}
-        infos: dict[str, object] = {}
+        infos: dict[str, CameraInfoMessage] = {}
         info_sides = {BAG_TOPICS["left_info"]: "left", BAG_TOPICS["right_info"]: "right"}
         names = {**RECORDED_METHODS, DISPARITY_TOPIC: f"recorded {DISPARITY_TOPIC}"}
         #: The largest disparity any recorded message says its stage evaluated (px).

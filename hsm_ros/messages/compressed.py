@@ -11,7 +11,7 @@ write the bare codec (``"jpeg"``, ``"png"``). OpenCV encodes and decodes the str
 
 from __future__ import annotations
 
-from typing import Any
+from typing import cast
 
 import cv2
 import numpy as np
@@ -138,9 +138,10 @@ def compress(array: np.ndarray, *, encoding: str, format: str = "jpeg", jpeg_qua
     return f"{encoding}; {format} compressed {target}", data.reshape(-1)
 
 
-def decode_image(message: ImageMessage | CompressedImageMessage, *, max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
+def decode_image(message: ImageMessage | CompressedImageMessage, *,
+                 max_pixels: int | None = None) -> tuple[np.ndarray, ChannelOrder]:
     """Pixels and channel order of a raw Image or an image_transport CompressedImage (told apart
     by CompressedImage's ``format`` field; the contract of :func:`hsm_ros.messages.convert.image_to_array`)."""
     if hasattr(message, "format"):
-        return decode_compressed(message, max_pixels=max_pixels)
+        return decode_compressed(cast(CompressedImageMessage, message), max_pixels=max_pixels)
     return image_to_array(message, max_pixels=max_pixels)

@@ -20,7 +20,6 @@ and so gives the points the two projection matrices define.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
