@@ -19,6 +19,8 @@ from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
+from geometry_msgs.msg import PolygonStamped
+from rclpy.qos import QoSProfile, ReliabilityPolicy
 from tqdm import tqdm
 
 from ..datasets.frame import Frame
@@ -27,11 +29,12 @@ from ..matcher import StereoMatcher
 from ..messages import disparity_array, header_stamp_ns
 from ..model import STAGES
 from ..precision import machine_report, machine_text
+from ..regions import Region
 from ..ros.client import NodeProcess, RosSession, StereoClient
-from ..ros.convert import stereo_camera_infos
+from ..ros.convert import region_list, stamped_header, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
 from ..serving.settings import NodeSettings
-from ..topics import INPUTS
+from ..topics import INPUTS, REGIONS
 
 #: The node's subscriptions a measurement makes reliable: every input.
 RELIABLE_INPUTS = INPUTS
@@ -117,8 +120,11 @@ class NodeUnderTest:
         #: disparity/info's ``plan`` of each answer (empty unless scale_policy auto planned it).
         self.final_plans: list[str] = []
         self.timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
+        #: Each recorded answer: its raw disparities (NaN = invalid), disparity/info and latency (s).
+        self.answers: list[tuple[np.ndarray, dict[str, str], float]] = []
         self.lost = 0
         self.sent = 0
+        self._regions: Any = None
         self._session = RosSession()
         self._node = NodeProcess(self._session, arguments)
         try:
@@ -130,13 +136,16 @@ class NodeUnderTest:
             self.close()
             raise
 
-    def measure(self, frame: Frame, *, record: bool = True) -> None:
-        """Publish ``frame`` and wait for the node's answer; keep its numbers if ``record``."""
+    def measure(self, frame: Frame, *, record: bool = True, regions: Sequence[Region] = ()) -> None:
+        """Publish ``frame`` (after its ``regions`` of interest, if any) and wait for the node's
+        answer; keep its numbers if ``record``."""
         client, timeout_s = self._client, self.timeout_s
         height, width = frame.left.shape[:2]
         infos = stereo_camera_infos(width=width, height=height, focal_length=width, baseline=0.1)
         self.sent += 1
         stamp_ns = self.sent * 100_000_000
+        if regions:
+            self._publish_regions(regions, stamp_ns)
         published_at = client.publish_pair(frame.left, frame.right, stamp_ns, infos=infos)
         try:
             # disparity/info follows disparity and carries the node's timeline of the frame.
@@ -170,6 +179,21 @@ class NodeUnderTest:
         for step, begin, end in zip(TIMELINE[1:], marks_ms, marks_ms[1:]):
             self.timeline[step].append(end - begin)
         self.scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
+        self.answers.append((disparity_array(final), info, received_at - published_at))
+
+    def _publish_regions(self, regions: Sequence[Region], stamp_ns: int) -> None:
+        """The frame's regions on the node's ``regions`` topic, reliable, before its images (a
+        message of a few points arrives before a camera-sized image, and the node matches them by stamp)."""
+        client = self._client
+        if self._regions is None:
+            self._regions = client.node.create_publisher(PolygonStamped, REGIONS, QoSProfile(
+                depth=10, reliability=ReliabilityPolicy.RELIABLE))
+            deadline = time.monotonic() + self.timeout_s
+            while self._regions.get_subscription_count() == 0:
+                if time.monotonic() > deadline:
+                    raise TimeoutError("hsm_node never subscribed to regions")
+                time.sleep(0.02)
+        self._regions.publish(region_list(list(regions), stamped_header(stamp_ns, "camera_left")))
 
     def close(self) -> None:
         self._node.stop()
