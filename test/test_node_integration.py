@@ -555,7 +555,7 @@ def test_hsm_ctl_sees_and_steers_the_node_without_the_ros2_command_line(session)
     client.publish_pair(*textured_pair(HEIGHT, WIDTH, shift=4), stamp_ns=1_000_000_000, infos=camera_infos(WIDTH, HEIGHT))
     output, errors = echo.communicate(timeout=60)
     assert echo.returncode == 0, errors
-    assert re.match(r"1000000000: stage 3, 160x96, [\d.]+-[\d.]+ px \(100% valid\), deadline missed false, "
+    assert re.match(r"1000000000: stage 3 at input scale 1, 160x96, [\d.]+-[\d.]+ px \(100% valid\), deadline missed false, "
                     r"margin \S+ ms, age -?\d+ ms\n$", output), output
 
     changed = _ctl(session, "param", "set", "hsm_node", "deadline_ms", "50")

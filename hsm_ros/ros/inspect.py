@@ -104,7 +104,8 @@ def topic_table(inspector: Inspector, *, seconds: float) -> list[dict[str, Any]]
 
 def frame_lines(inspector: Inspector, *, namespace: str, count: int, timeout_s: float) -> Iterator[str]:
     """A line per answered frame (``disparity`` joined with ``disparity/info`` by stamp): stamp,
-    stage, size, the valid disparities' range and share, the deadline's account, the age on arrival."""
+    stage and input scale, size, the valid disparities' range and share, the deadline's account, the
+    age on arrival, and the regions refined of those sent where the frame had any."""
     from diagnostic_msgs.msg import DiagnosticArray
     from stereo_msgs.msg import DisparityImage
 
@@ -143,9 +144,13 @@ def frame_lines(inspector: Inspector, *, namespace: str, count: int, timeout_s: 
         valid = disparity[np.isfinite(disparity)]
         spread = f"{valid.min():.1f}-{valid.max():.1f} px ({valid.size / disparity.size:.0%} valid)" if valid.size \
             else "no valid pixel"
-        yield (f"{stamp}: stage {info.get('stage', '?')}, {disparity.shape[1]}x{disparity.shape[0]}, {spread}, "
+        regions = "" if "regions refined" not in info else (
+            f", regions refined {info['regions refined']} of "
+            f"{int(info['regions refined']) + int(info.get('regions skipped', 0))}")
+        yield (f"{stamp}: stage {info.get('stage', '?')} at input scale {info.get('input scale', '?')}, "
+               f"{disparity.shape[1]}x{disparity.shape[0]}, {spread}, "
                f"deadline missed {info.get('deadline missed', '?')}, margin {info.get('margin ms', '?')} ms, "
-               f"age {(arrived_ns - stamp) / 1e6:.0f} ms")
+               f"age {(arrived_ns - stamp) / 1e6:.0f} ms{regions}")
         printed += 1
 
 
