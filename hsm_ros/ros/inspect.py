@@ -27,12 +27,15 @@ from rclpy.qos import qos_profile_sensor_data
 
 from ..messages import disparity_array, header_stamp_ns
 from ..serving.settings import SPECS
+from .transport import use_large_data_transport
 
 
 class Inspector:
     """A node of its own (``hsm_ctl``) on a context of its own, spun on a thread while in use."""
 
     def __init__(self) -> None:
+        # The node's transports: without them a running node's topics were missed one time in three.
+        use_large_data_transport()
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
         self.node: Node = rclpy.create_node("hsm_ctl", context=self.context)
@@ -59,10 +62,19 @@ class Inspector:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    def topics(self, *, discovery_s: float = 1.0) -> dict[str, str]:
-        """Topic -> message type (``pkg/msg/Name``) of every topic seen within ``discovery_s``."""
-        time.sleep(discovery_s)  # DDS discovery has no "done" event: the graph fills in over time
-        return {name: types[0] for name, types in self.node.get_topic_names_and_types() if types}
+    def topics(self, *, settle_s: float = 1.0, limit_s: float = 8.0) -> dict[str, str]:
+        """Topic -> message type (``pkg/msg/Name``) of every topic seen once the graph has not
+        changed for ``settle_s`` (at most ``limit_s`` in all): DDS discovery has no "done" event,
+        the graph fills in over time."""
+        started = time.monotonic()
+        seen: dict[str, str] = {}
+        changed = started
+        while time.monotonic() - changed < settle_s and time.monotonic() - started < limit_s:
+            time.sleep(0.05)
+            now = {name: types[0] for name, types in self.node.get_topic_names_and_types() if types}
+            if now != seen:
+                seen, changed = now, time.monotonic()
+        return seen
 
 
 def message_class(type_name: str) -> type | None:
