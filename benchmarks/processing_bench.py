@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from hsm_ros.bag.make import make_bag
 from hsm_ros.datasets import open_dataset
+from hsm_ros.datasets.synthetic_bag import make_bag
 from hsm_ros.precision import machine_text
 from hsm_ros.processing import ProcessSettings, build_matcher, run
 

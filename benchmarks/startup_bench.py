@@ -68,8 +68,8 @@ class FirstMessage:
         use_large_data_transport()  # the transport hsm_node and hsm_replay use
         import rclpy
 
-        from hsm_ros.bag.replay import message_class
         from hsm_ros.messages import BagReader
+        from hsm_ros.ros.replay import message_class
 
         self._rclpy = rclpy
         rclpy.init()

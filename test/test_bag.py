@@ -16,8 +16,8 @@ from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.highlevel import AnyReader
 
-from hsm_ros.bag.make import FIRST_STAMP_NS, make_bag
 from hsm_ros.datasets.bags import evaluation_frames
+from hsm_ros.datasets.synthetic_bag import FIRST_STAMP_NS, make_bag
 from hsm_ros.messages import (
     BagError,
     BagMessage,
@@ -303,11 +303,11 @@ def test_a_bag_cut_into_a_folder_is_read_back_frame_for_frame(tmp_path, capsys):
     the same folder refused without --overwrite."""
     from conftest import awkward_bag
 
-    from hsm_ros.bag.make import make_bag
     from hsm_ros.cli.bag_to_folder import main
     from hsm_ros.datasets import open_dataset
     from hsm_ros.datasets.bags import evaluation_frames
     from hsm_ros.datasets.folder import Folder
+    from hsm_ros.datasets.synthetic_bag import make_bag
 
     drive = make_bag(tmp_path / "drive", frames=6, width=96, height=64, max_disparity=32, progress=False)
     kept, given_up = awkward_bag(drive, tmp_path / "awkward")

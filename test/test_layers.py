@@ -14,7 +14,7 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / "hsm_ros"
 OFFLINE = ("model", "matcher", "backends", "lazy", "export", "checkpoint", "choices", "precision", "sizes", "openmp", "anytime", "datasets",
            "evaluation", "training", "messages", "processing", "regions", "serving", "topics")
 #: What an offline module must not import: the ROS edge, the tools, rclpy and ROS message packages.
-FORBIDDEN = ("hsm_ros.ros", "hsm_ros.bag", "hsm_ros.cli", "rclpy", "builtin_interfaces", "diagnostic_msgs", "geometry_msgs",
+FORBIDDEN = ("hsm_ros.ros", "hsm_ros.cli", "rclpy", "builtin_interfaces", "diagnostic_msgs", "geometry_msgs",
              "lifecycle_msgs", "rcl_interfaces", "rosgraph_msgs", "sensor_msgs", "std_msgs", "stereo_msgs")
 MAX_MODULE_LINES = 500
 MAX_FUNCTION_LINES = 60
@@ -74,7 +74,7 @@ def test_imports_resolve_relative_and_lazy_ones(tmp_path):
 
 
 def test_offline_layers_import_nothing_of_ros():
-    """No module of an offline layer imports hsm_ros.ros, hsm_ros.bag, hsm_ros.cli, rclpy or a ROS
+    """No module of an offline layer imports hsm_ros.ros, hsm_ros.cli, rclpy or a ROS
     message package, at its top or inside a function."""
     offenders = {name: sorted(module for module in imported_modules(name, path) if _forbidden(module))
                  for name, path in _modules().items() if _is_offline(name)}

@@ -21,8 +21,8 @@ from conftest import awkward_bag
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
-from hsm_ros.bag.make import make_bag
 from hsm_ros.datasets import open_dataset
+from hsm_ros.datasets.synthetic_bag import make_bag
 from hsm_ros.evaluation.recorded import RecordedStages
 from hsm_ros.evaluation.report import evaluate
 from hsm_ros.matcher import StereoMatcher

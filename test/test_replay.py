@@ -19,10 +19,10 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
-from hsm_ros.bag.make import FIRST_STAMP_NS, make_bag
-from hsm_ros.bag.replay import Replayer, ReplayOptions, message_class, parse_remap
+from hsm_ros.datasets.synthetic_bag import FIRST_STAMP_NS, make_bag
 from hsm_ros.messages import BagError, BagReader
 from hsm_ros.ros.client import RosSession
+from hsm_ros.ros.replay import Replayer, ReplayOptions, message_class, parse_remap
 from hsm_ros.topics import BAG_TOPICS as TOPICS
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"

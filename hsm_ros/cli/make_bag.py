@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
 @tool_main()
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from ..bag.make import make_bag
+    from ..datasets.synthetic_bag import make_bag
     from ..messages import BagError
 
     width, height = args.size

@@ -45,8 +45,8 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.signals import SignalHandlerOptions
     from tqdm import tqdm
 
-    from ..bag.replay import Replayer, ReplayOptions, parse_remap
     from ..messages import BagError, BagReader
+    from ..ros.replay import Replayer, ReplayOptions, parse_remap
     from ..ros.transport import use_large_data_transport
 
     try:

@@ -11,11 +11,11 @@ from typing import Any
 
 from tqdm import tqdm
 
-from ..datasets.frame import Frame
-from ..datasets.synthetic import drive, driving_route, far_vehicle_boxes
 from ..messages import BagWriter, StereoGeometry, rosbags_messages
 from ..regions import Region
 from ..topics import BAG_COMPRESSED_TOPICS, BAG_REGIONS_TOPIC, BAG_TOPICS
+from .frame import Frame
+from .synthetic import drive, driving_route, far_vehicle_boxes
 
 #: What ``compressed`` takes.
 COMPRESSED_FORMATS = ("jpeg", "png")
