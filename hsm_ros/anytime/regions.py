@@ -66,9 +66,9 @@ def refine_in_time(tasks: Sequence[RegionTask[Item, Result]], *, estimator: Stag
                    clock: Clock = time.monotonic) -> RegionOutcome[Item, Result]:
     """Run ``tasks`` in order, each only where it fits: a task starts only if its highest
     plausible time (:func:`predicted_region_s`), the frame's predicted finishing ``finish_s`` (its
-    publishing, which follows the regions) and the estimator's margin end by ``deadline_s`` (on ``clock``; None: every task runs), and before each
-    of its later stages the same is asked again of what is left, on the durations this task has
-    measured. A task that does not fit is skipped and the next one tried (a smaller region may
+    publishing, which follows the regions) and the estimator's margin end by ``deadline_s`` (on
+    ``clock``; None: every task runs), and before each of its later stages the same is asked
+    again of what is left, on the durations this task has measured. A task that does not fit is skipped and the next one tried (a smaller region may
     still fit). Every stage run is measured into ``estimator``."""
     refined: list[tuple[Item, Result]] = []
     skipped: list[Item] = []
@@ -91,10 +91,8 @@ def _fits(estimator: StageCostEstimator, predicted_s: float | None, *, deadline_
 
 def _run(task: RegionTask[Item, Result], *, estimator: StageCostEstimator, deadline_s: float | None,
          last_stage: int, finish_s: float, clock: Clock) -> Result | None:
-    """The task's last stage, or None where it did not fit (its stages closed)."""
-    if not _fits(estimator, predicted_region_s(estimator, task.workload, last_stage=last_stage),
-                 deadline_s=deadline_s, finish_s=finish_s, clock=clock):
-        return None
+    """The task's last stage, or None where it did not fit (its stages closed): before each stage,
+    what is left of the task (from this task's measured durations once it has begun) must fit."""
     stages = task.stages()
     started = clock()
     stage_one_s: float | None = None
@@ -102,11 +100,10 @@ def _run(task: RegionTask[Item, Result], *, estimator: StageCostEstimator, deadl
     result: Result | None = None
     try:
         for stage in range(1, last_stage + 1):
-            if stage > 1:
-                left = predicted_region_s(estimator, task.workload, last_stage=last_stage, from_stage=stage,
-                                          previous_s=previous_s, reference_s=stage_one_s)
-                if not _fits(estimator, left, deadline_s=deadline_s, finish_s=finish_s, clock=clock):
-                    return None
+            left = predicted_region_s(estimator, task.workload, last_stage=last_stage, from_stage=stage,
+                                      previous_s=previous_s, reference_s=stage_one_s)
+            if not _fits(estimator, left, deadline_s=deadline_s, finish_s=finish_s, clock=clock):
+                return None
             result = next(stages)
             finished = clock()
             previous_s = finished - started

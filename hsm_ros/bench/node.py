@@ -100,7 +100,8 @@ class NodeUnderTest:
     """
 
     def __init__(self, *, weights: str, max_disparity: int | None, deadline_ms: float,
-                 parameters: Mapping[str, str] | None = None, stage_topics: bool = True, timeout_s: float = 60) -> None:
+                 parameters: Mapping[str, str] | None = None, stage_topics: bool = True, timeout_s: float = 60,
+                 keep_answers: bool = False) -> None:
         # Reliable input, so that no frame is lost on the way and every one is measured (best effort,
         # the node's default, may drop a camera-sized image between processes).
         arguments = ["-p", f"weights:={weights}", "-p", f"deadline_ms:={float(deadline_ms)}"]
@@ -120,7 +121,9 @@ class NodeUnderTest:
         #: disparity/info's ``plan`` of each answer (empty unless scale_policy auto planned it).
         self.final_plans: list[str] = []
         self.timeline: dict[str, list[float]] = {step: [] for step in TIMELINE}
-        #: Each recorded answer: its raw disparities (NaN = invalid), disparity/info and latency (s).
+        #: With ``keep_answers``, each recorded answer: its raw disparities (NaN = invalid),
+        #: disparity/info and latency (s); otherwise empty (a long run keeps no frame).
+        self.keep_answers = keep_answers
         self.answers: list[tuple[np.ndarray, dict[str, str], float]] = []
         self.lost = 0
         self.sent = 0
@@ -178,8 +181,10 @@ class NodeUnderTest:
         self.timeline["input transport"].append((arrival_s - published_at) * 1e3)
         for step, begin, end in zip(TIMELINE[1:], marks_ms, marks_ms[1:]):
             self.timeline[step].append(end - begin)
-        self.scores.setdefault("disparity", []).append(disparity_metrics(disparity_array(final), frame.ground_truth))
-        self.answers.append((disparity_array(final), info, received_at - published_at))
+        values = disparity_array(final)
+        self.scores.setdefault("disparity", []).append(disparity_metrics(values, frame.ground_truth))
+        if self.keep_answers:
+            self.answers.append((values, info, received_at - published_at))
 
     def _publish_regions(self, regions: Sequence[Region], stamp_ns: int) -> None:
         """The frame's regions on the node's ``regions`` topic, reliable, before its images (a

@@ -104,7 +104,7 @@ def _node_rows(cases: Sequence[FarFrame], *, weights: str, max_disparity: int, d
     """One hsm_node process through DDS: ``passes`` runs of the frames per entry of ``regions``
     (with the frames' regions or without), the last of each kept."""
     node = NodeUnderTest(weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                         parameters=parameters, stage_topics=False, timeout_s=300)
+                         parameters=parameters, stage_topics=False, timeout_s=300, keep_answers=True)
     kept = []
     try:
         for with_regions in regions:

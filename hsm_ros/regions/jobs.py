@@ -9,6 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
+from ..choices import ChannelOrder
 from ..model.layout import MatchResult
 from .geometry import Crop, Region, crop_for, region_range
 
@@ -21,7 +22,7 @@ ORDERS = ("disparity", "given")
 class StageMatcher(Protocol):
     """What a region job needs of a :class:`~hsm_ros.matcher.StereoMatcher`."""
 
-    def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: str,
+    def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: ChannelOrder,
                max_stage: int) -> Iterator[MatchResult]: ...
 
 

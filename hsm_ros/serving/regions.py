@@ -4,6 +4,7 @@ the controller's :class:`~hsm_ros.anytime.Refinement`)."""
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -52,6 +53,9 @@ class RegionStore:
         if (stamp_ns - newest.stamp_ns) / 1e9 > valid_s:
             return None, True
         return newest, False
+
+    def __len__(self) -> int:
+        return len(self._sets)
 
     def clear(self) -> None:
         self._sets.clear()
@@ -102,8 +106,8 @@ class FrameRegions:
             matcher = self._matcher.with_search(max_disparity=job.search_range, scale=settings.roi_scale,
                                                 confidence_threshold=settings.confidence_threshold, warn=False)
             tasks.append(RegionTask(item=job, workload=self._workload(job),
-                                    stages=lambda job=job, matcher=matcher: job.stages(  # type: ignore[misc]
-                                        matcher, self._left, self._right, last_stage=STAGES[-1])))
+                                    stages=functools.partial(job.stages, matcher, self._left, self._right,
+                                                             last_stage=STAGES[-1])))
         self.outcome = refine_in_time(tasks, estimator=self._estimator, deadline_s=deadline_s,
                                       last_stage=STAGES[-1], finish_s=finish_s, clock=self._clock)
         self.refined = [RefinedRegion(job.region, job.crop, job.search_range, result)
@@ -111,13 +115,14 @@ class FrameRegions:
         return merge(answer, self.refined)
 
     @property
-    def skipped(self) -> tuple[RegionJob, ...]:
-        """The regions that did not fit the deadline (none before :meth:`refine`)."""
-        return () if self.outcome is None else self.outcome.skipped
+    def skipped(self) -> int:
+        """How many regions were not refined: those that did not fit the deadline (none before
+        :meth:`refine`) and those past :data:`MAX_REGIONS`."""
+        return self.left_out + (0 if self.outcome is None else len(self.outcome.skipped))
 
     def describe(self) -> dict[str, str]:
         """``disparity/info``'s region values: how many were refined and skipped, and where."""
-        return {"regions refined": str(len(self.refined)), "regions skipped": str(len(self.skipped) + self.left_out),
+        return {"regions refined": str(len(self.refined)), "regions skipped": str(self.skipped),
                 "refined regions": "; ".join(f"{each.region.width}x{each.region.height}+{each.region.x}+{each.region.y}"
                                              f" range {each.search_range:.0f} px" for each in self.refined)}
 

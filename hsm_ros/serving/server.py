@@ -131,7 +131,8 @@ class StereoServer:
                                                               give_up=self.statistics.add_given_up, clock=monotonic)
         #: The region sets that came in (:meth:`add_regions`), matched to frames by stamp.
         self.regions = RegionStore()
-        #: The newest answer's disparity (H, W): its ranges set the next frame's region reserve.
+        #: The newest answer's disparity (H, W) while regions come in: its ranges set the next
+        #: frame's region reserve.
         self._previous_answer: np.ndarray | None = None
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -210,6 +211,7 @@ class StereoServer:
             self.active = False
             self.worker.pending = None
             self.pairing.give_up_all("the node was deactivated")
+            self.regions.clear()  # sets sent before a deactivation do not steer frames after it
             self.worker.wait_until_idle(timeout_s=30)
             self._sink = None
 
@@ -431,10 +433,10 @@ class StereoServer:
         with self.lock:
             self.statistics.add_answer(record.answer.stage, missed_deadline=record.missed_deadline,
                                        under_deadline=deadline_s is not None)
-            self._previous_answer = record.answer.disparity
+            # Kept only while regions come in: a node without them holds no frame past its answer.
+            self._previous_answer = record.answer.disparity if self.regions else None
             if refinement is not None:
-                self.statistics.add_regions(refined=len(refinement.refined),
-                                            skipped=len(refinement.skipped) + refinement.left_out)
+                self.statistics.add_regions(refined=len(refinement.refined), skipped=refinement.skipped)
         plan = "" if record.plan is None or planned is None else record.plan.describe(planned.metric)
         info = frame_info(record, arrival_s=frame.arrival_s, times=times, plan=plan)
         if refinement is not None:
