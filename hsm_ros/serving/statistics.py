@@ -151,7 +151,7 @@ class Statistics:
     #: Images that left the pairing queue without a partner (overflow, or overtaken by a pair).
     images_unpaired: int = 0
     deadline_misses: int = 0
-    #: Region sets received; sets a frame passed over as older than roi_valid_s; regions refined
+    #: Region sets received; frames that passed over a set older than roi_valid_s; regions refined
     #: into an answer, and regions that did not fit their frame's deadline (or the set's limit).
     region_sets_received: int = 0
     region_sets_stale: int = 0
