@@ -62,7 +62,7 @@ class Inspector:
     def __exit__(self, *exc_info: object) -> None:
         self.close()
 
-    def topics(self, *, settle_s: float = 1.0, limit_s: float = 8.0) -> dict[str, str]:
+    def topics(self, *, settle_s: float = 2.0, limit_s: float = 8.0) -> dict[str, str]:
         """Topic -> message type (``pkg/msg/Name``) of every topic seen once the graph has not
         changed for ``settle_s`` (at most ``limit_s`` in all): DDS discovery has no "done" event,
         the graph fills in over time."""
