@@ -40,7 +40,8 @@
   <exec_depend>python3-protobuf</exec_depend>
   <!-- Optional features without a rosdep key, from pip through setup.py's extras:
        pip: onnx and pip: onnxscript (hsm_export, the export extra; onnx reads the graphs for the runtime extra too),
-       pip: openvino (backend openvino, the openvino extra), pip: ray (hsm_process on Ray, the cluster extra) -->
+       pip: openvino (backend openvino, the openvino extra), pip: ray (hsm_process on Ray, the cluster extra),
+       pip: foxglove-sdk (hsm_view, with the ros extra) -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-yaml</test_depend>

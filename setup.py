@@ -51,7 +51,7 @@ setup(
         # backend openvino: the exported stages in OpenVINO.
         "openvino": ["openvino>=2024.4", "onnx>=1.17"],
         # A ROS installation already provides these; the PyPI wheels are for a ROS-less venv.
-        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces"],
+        "ros": ["ros-jazzy-rclpy[fastrtps]", "ros-jazzy-common-interfaces", "foxglove-sdk>=0.30.3,<0.31"],
     },
     entry_points={
         "console_scripts": [
@@ -67,6 +67,7 @@ setup(
             "hsm_train = hsm_ros.cli.train:main",
             "hsm_bag_to_folder = hsm_ros.cli.bag_to_folder:main",
             "hsm_ctl = hsm_ros.cli.ctl:main",
+            "hsm_view = hsm_ros.cli.view:main",
         ],
     },
 )

@@ -64,7 +64,8 @@ MODULE_KEYS = {
 }
 #: Imports of optional features that rosdep has no key for: each must come with an extra of
 #: setup.py (the distribution named here), and package.xml says so in a comment.
-PIP_EXTRAS = {"onnx": "onnx", "onnxscript": "onnxscript", "ray": "ray", "openvino": "openvino"}
+PIP_EXTRAS = {"onnx": "onnx", "onnxscript": "onnxscript", "ray": "ray", "openvino": "openvino",
+              "foxglove": "foxglove-sdk"}
 RUN_TAGS = ("exec_depend", "depend")
 TEST_TAGS = ("test_depend", "exec_depend", "depend")
 

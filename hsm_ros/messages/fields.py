@@ -178,3 +178,39 @@ class PointCloud2Message(Stamped, Protocol):
 
     @property
     def data(self) -> Any: ...  # a buffer, as ImageMessage.data
+
+
+class KeyValueMessage(Protocol):
+    """diagnostic_msgs/KeyValue."""
+
+    @property
+    def key(self) -> str: ...
+
+    @property
+    def value(self) -> str: ...
+
+
+class DiagnosticStatusMessage(Protocol):
+    """diagnostic_msgs/DiagnosticStatus."""
+
+    @property
+    def level(self) -> Any: ...  # rclpy: bytes of one byte; rosbags: an int
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def message(self) -> str: ...
+
+    @property
+    def hardware_id(self) -> str: ...
+
+    @property
+    def values(self) -> Sequence[KeyValueMessage]: ...
+
+
+class DiagnosticArrayMessage(Stamped, Protocol):
+    """diagnostic_msgs/DiagnosticArray."""
+
+    @property
+    def status(self) -> Sequence[DiagnosticStatusMessage]: ...

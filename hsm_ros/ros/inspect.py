@@ -31,14 +31,15 @@ from .transport import use_large_data_transport
 
 
 class Inspector:
-    """A node of its own (``hsm_ctl``) on a context of its own, spun on a thread while in use."""
+    """A node of its own (``name``: hsm_ctl's or hsm_view's) on a context of its own, spun on a
+    thread while in use."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, name: str = "hsm_ctl") -> None:
         # The node's transports: without them a running node's topics were missed one time in three.
         use_large_data_transport()
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
-        self.node: Node = rclpy.create_node("hsm_ctl", context=self.context)
+        self.node: Node = rclpy.create_node(name, context=self.context)
         self._executor = SingleThreadedExecutor(context=self.context)
         self._executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
