@@ -219,7 +219,7 @@ def judge(entry: dict[str, Any], leg: dict[str, Any], defaults: dict[str, Any], 
         target.write_bytes(Path(best["weights"]).read_bytes())
         print(f"{best['name']} beats the start on every folder: {target}. To ship it:\n"
               f"  cp {target} {SHIPPED.relative_to(ROOT)}\n  hsm_bench accuracy --calibrate\n"
-              "  python scripts/accuracy_doc.py   # the synthetic matrix: no cell worse by more than 1 point")
+              "  python benchmarks/accuracy_doc.py   # the synthetic matrix: no cell worse by more than 1 point")
 
 
 #: Ground-truth disparity bands (px) the ``where`` record splits each folder's judged metric into.

@@ -1,7 +1,7 @@
 """Regenerate docs/robustness.md and docs/robustness/ (the paper's §4.4 sweeps for the shipped
 weights on the sample bag and on the Middlebury Motorcycle pair).
 
-    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 .venv/bin/python scripts/robustness_doc.py [--weights W]
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 .venv/bin/python benchmarks/robustness_doc.py [--weights W]
 
 Every number in the document comes from the hsm_eval runs below; the document lists them.
 """

@@ -2,7 +2,7 @@
 Middlebury-layout fixtures written from synthetic frames; score held-out frames of each with
 ``hsm_eval`` before and after. Writes ``benchmarks/results/finetune_<experiment>.json``.
 
-    nice -n 19 .venv/bin/python scripts/finetune_rig.py --work /tmp/finetune --experiment rig
+    nice -n 19 .venv/bin/python benchmarks/finetune_rig.py --work /tmp/finetune --experiment rig
 
 Every step is a command a user would type (``hsm_make_bag``, ``hsm_train``, ``hsm_eval``), run
 as a subprocess and recorded with its wall time; the fixtures come from :mod:`hsm_ros.datasets.synthetic`
@@ -155,7 +155,7 @@ def experiment(name: str, *, work: Path, steps: int, batch_size: int, learning_r
 def report() -> str:
     """``finetune_rig.md``: the before / after table of every experiment with a result file."""
     lines = ["# Fine-tuning the shipped weights on other rigs and layouts", "",
-             "Written by `scripts/finetune_rig.py`; stage 3, held-out frames, scored by `hsm_eval` at the "
+             "Written by `benchmarks/finetune_rig.py`; stage 3, held-out frames, scored by `hsm_eval` at the "
              "search range shown (mean over the held-out sets). Wall times on a 2-core AMD EPYC shared with "
              "another job (bf16 autocast).", "",
              "| experiment | metric | shipped | fine-tuned | steps | batch | crops | training wall s |",

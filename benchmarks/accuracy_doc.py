@@ -2,7 +2,7 @@
 and accuracy_real.json: the shipped weights on real pairs with ground truth (Middlebury and ETH3D
 folders, motorcycle) and the synthetic search-range matrix (``hsm_bench accuracy --search-ranges ...``).
 
-    .venv/bin/python scripts/accuracy_doc.py [--weights W] [--frames 2] [--real DIR]
+    .venv/bin/python benchmarks/accuracy_doc.py [--weights W] [--frames 2] [--real DIR]
         [--compare OLD.json LABEL] [--reuse] [--reuse-real]
 
 ``--real`` (default ../shared/real beside the repository) holds middlebury/ and eth3d/ in the
@@ -38,7 +38,7 @@ SIZES = ("768x512", "1280x720", "1536x1024")
 REAL_TARGETS = {"middlebury": ("bad4", 7.0), "eth3d": ("bad2", 6.0), "motorcycle": ("bad4", 8.0)}
 METRIC_NAMES = {"bad2": "bad-2", "bad4": "bad-4", "avgerr": "avgerr"}
 #: What a missed real-image target is made of and what would close it, by (row name start, stage),
-#: from the shipped weights' error analysis (scripts/subpixel_analysis.py: pixels pooled over a
+#: from the shipped weights' error analysis (benchmarks/subpixel_analysis.py: pixels pooled over a
 #: folder's pairs, so its numbers differ a little from the per-pair means above).
 CLOSING = {
     ("middlebury", 3): "A perfect 1/8 map would still be at 3.5 % bad-4 (29 % near depth edges, 8 % of the pixels), "
@@ -98,7 +98,7 @@ def real_section(report: dict[str, Any], command: list[str]) -> list[str]:
              "Wood2, 2014 Teddy) and ETH3D folder (delivery_area_1l, electro_1s, forest_1s), and scikit-image's "
              "Middlebury motorcycle; every pixel with ground truth, a missing prediction counted as wrong, SGBM "
              "searching the same range. Means over each folder's pairs.", "",
-             f"Regenerate: `python scripts/accuracy_doc.py --reuse` measures these again (runs "
+             f"Regenerate: `python benchmarks/accuracy_doc.py --reuse` measures these again (runs "
              f"`{shown(command)}`, {report.get('minutes', float('nan')):.0f} min on {report.get('machine', '?')}).",
              "", "| input | method | bad-2 % | bad-4 % | avgerr px |", "|---|---|---|---|---|"]
     for row, _, _ in real_rows(report):
@@ -118,7 +118,7 @@ def real_section(report: dict[str, Any], command: list[str]) -> list[str]:
             lines.append(f"| {name} stage {stage} {METRIC_NAMES[metric]} {goal} | {value:.1f} % | "
                          f"{'yes' if met else 'no'} | {'' if met else CLOSING.get((key, stage), '')} |")
     lines += ["", "Every miss is the weights': they have seen synthetic scenes only. The error analysis behind the "
-              "last column is `python scripts/subpixel_analysis.py` (`benchmarks/results/subpixel_analysis.md`); "
+              "last column is `python benchmarks/subpixel_analysis.py` (`benchmarks/results/subpixel_analysis.md`); "
               "the training recipe towards real images, what each of its parts does to these folders, and why "
               "fine-tunes on this CPU have not closed them are in "
               "[training.md](training.md#training-for-real-images).", ""]
@@ -174,7 +174,7 @@ def main() -> int:
         f"{report['defaults']['max_disparity']:g}, scale {report['defaults']['scale']:g}). "
         f"{report['frames_per_row']} frame(s), one scene each, per synthetic row.",
         "",
-        f"Regenerate: `python scripts/accuracy_doc.py` (runs `{shown(command)}`, {minutes:.0f} min on "
+        f"Regenerate: `python benchmarks/accuracy_doc.py` (runs `{shown(command)}`, {minutes:.0f} min on "
         f"{report.get('machine', 'the machine the JSON does not name')}).",
         "",
         "![stage-3 bad-4 by search range](accuracy_matrix.png)",

@@ -4,7 +4,7 @@ alone sets (ground truth taken to 1/8 and bilinearly back, as the network's outp
 1/16 likewise), stage 2 beside stage 3, and the same weights at input scale 2 (the paper ran KITTI
 at 1.8x).
 
-    .venv/bin/python scripts/subpixel_analysis.py [--dataset PATH ...] [--scales 1 2]
+    .venv/bin/python benchmarks/subpixel_analysis.py [--dataset PATH ...] [--scales 1 2]
         [--out benchmarks/results/subpixel_analysis.md]
 
 Defaults: ../shared/real/eth3d, ../shared/real/middlebury and skimage:motorcycle, at the default
@@ -101,7 +101,7 @@ def main() -> int:
     text = "\n".join([
         "# Where stage-2 and stage-3 precision is lost on real pairs",
         "",
-        f"`python scripts/subpixel_analysis.py` ({(time.monotonic() - started) / 60:.0f} min on {machine_text()}): "
+        f"`python benchmarks/subpixel_analysis.py` ({(time.monotonic() - started) / 60:.0f} min on {machine_text()}): "
         f"the shipped weights at max_disparity "
         f"{args.max_disparity:g}, every pixel with ground truth, pooled over each dataset's pairs (hsm_eval "
         f"averages per pair instead). Near edges: the ground truth varies by more than "

@@ -1,6 +1,6 @@
 """Before/after table of ``hsm_train --adapt`` (self-supervised fine-tuning from the shipped weights).
 
-    .venv/bin/python scripts/adaptation_table.py [--steps 200] [--frames 16] [--real ../shared/real]
+    .venv/bin/python benchmarks/adaptation_table.py [--steps 200] [--frames 16] [--real ../shared/real]
         [--ceiling-learning-rate 1e-4] [--work out/adaptation] [--out benchmarks/results/adaptation.md] [--reuse]
 
 (a) Synthetic shift: an ``hsm_make_bag`` drive (640x384) given a camera look unlike the training
@@ -169,7 +169,7 @@ def report(args: argparse.Namespace, *, step_s: dict[str, float], rows: list[str
     ceiling_option = ("" if args.ceiling_learning_rate == CEILING_LEARNING_RATE
                       else f" --ceiling-learning-rate {args.ceiling_learning_rate:g}")
     return ["# Self-supervised adaptation (hsm_train --adapt) before and after", "",
-            f"`python scripts/adaptation_table.py --steps {args.steps} --frames {args.frames}{ceiling_option}` on "
+            f"`python benchmarks/adaptation_table.py --steps {args.steps} --frames {args.frames}{ceiling_option}` on "
             f"{machine['processor']}, {machine['cpus']} CPUs, flags {' '.join(machine['cpu_flags']) or 'none notable'}, "
             f"{machine['platform']}. {args.steps} steps of `hsm_train --adapt` from the shipped weights per run with "
             f"its defaults (batch 2, 640x384 crops, {RANGE} px, lr 1e-5, batch norm frozen, exposure-matched SSIM + "

@@ -1,7 +1,7 @@
 """Short fine-tunes of the shipped weights, one recipe change at a time, scored on real pairs:
 what each part of scripts/train_real.sh's recipe does to real-image accuracy in its first steps.
 
-    .venv/bin/python scripts/recipe_ablation.py [--steps 20] [--real ../shared/real]
+    .venv/bin/python benchmarks/recipe_ablation.py [--steps 20] [--real ../shared/real]
         [--work out/recipe_ablation] [--out benchmarks/results/recipe_ablation.md]
 
 Each row is one ``hsm_train`` run from the shipped weights (16 rendered 512x384 scenes, batch 2,
@@ -83,7 +83,7 @@ def main() -> int:
     rows.insert(0, ("shipped weights", json.loads(shipped.stdout.strip().splitlines()[-1])))
     head = " | ".join(f"{name} {metric.replace('bad', 'bad-')} %" for name, metric in COLUMNS)
     lines = ["# Recipe ablation: short fine-tunes scored on real pairs", "",
-             f"`python scripts/recipe_ablation.py --steps {args.steps}` ({(time.monotonic() - started) / 60:.0f} min "
+             f"`python benchmarks/recipe_ablation.py --steps {args.steps}` ({(time.monotonic() - started) / 60:.0f} min "
              f"on {machine_text()}): "
              f"{args.steps} steps of batch 2 from the shipped weights per row, stage 3 at 256 px, every pixel "
              "with ground truth (means over each folder's pairs). One run per row, one seed: "
