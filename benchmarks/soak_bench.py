@@ -48,7 +48,7 @@ def soak(frames: int, width: int, height: int, matcher: str, deadline_ms: float)
     from tqdm import tqdm
 
     from hsm_ros.bench.node import RELIABLE_INPUTS
-    from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
+    from hsm_ros.bench.node_driver import NodeProcess, RosSession, StereoClient
 
     session = RosSession()
     process = None

@@ -26,9 +26,9 @@ REFERENCE_DIR = Path(os.environ.get("HSM_REFERENCE_DIR", REPO.parent / "shared" 
 
 @pytest.fixture()
 def session():
-    """A :class:`~hsm_ros.ros.client.RosSession` (a fresh rclpy context on a DDS domain of its
+    """A :class:`~hsm_ros.bench.node_driver.RosSession` (a fresh rclpy context on a DDS domain of its
     own) for a ROS test, closed after it."""
-    from hsm_ros.ros.client import RosSession  # rclpy: only the ROS tests pay it
+    from hsm_ros.bench.node_driver import RosSession  # rclpy: only the ROS tests pay it
 
     ros = RosSession()
     yield ros

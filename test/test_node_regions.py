@@ -13,9 +13,9 @@ from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from ros_harness import LEFT_CX, RIGHT_CX, camera_infos
 
+from hsm_ros.bench.node_driver import RosSession, StereoClient
 from hsm_ros.messages import disparity_array
 from hsm_ros.regions import Region
-from hsm_ros.ros.client import RosSession, StereoClient
 from hsm_ros.ros.convert import region_list, stamped_header
 from hsm_ros.ros.node import HsmNode
 from hsm_ros.topics import REGIONS

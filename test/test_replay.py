@@ -19,9 +19,9 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image
 from stereo_msgs.msg import DisparityImage
 
+from hsm_ros.bench.node_driver import RosSession
 from hsm_ros.datasets.synthetic_bag import FIRST_STAMP_NS, make_bag
 from hsm_ros.messages import BagError, BagReader
-from hsm_ros.ros.client import RosSession
 from hsm_ros.ros.replay import Replayer, ReplayOptions, message_class, parse_remap
 from hsm_ros.topics import BAG_TOPICS as TOPICS
 

@@ -19,10 +19,10 @@ import pytest
 from conftest import EXPORTED_IMAGE_SIZE, textured_pair
 from ros_harness import camera_infos
 
+from hsm_ros.bench.node_driver import NodeProcess, RosSession, StereoClient
 from hsm_ros.cli.signals import TORCH_EXTRA_MODULES
 from hsm_ros.matcher import StereoMatcher
 from hsm_ros.messages import disparity_array
-from hsm_ros.ros.client import NodeProcess, RosSession, StereoClient
 
 #: Run before the code of every child: nothing of the torch extra (torch, scikit-image, scipy,
 #: trimesh, embreex, matplotlib) can be imported from here on.

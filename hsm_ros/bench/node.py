@@ -30,11 +30,11 @@ from ..messages import disparity_array, header_stamp_ns
 from ..model import STAGES
 from ..precision import machine_report, machine_text
 from ..regions import Region
-from ..ros.client import NodeProcess, RosSession, StereoClient
 from ..ros.convert import region_list, stamped_header, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES
 from ..serving.settings import NodeSettings
 from ..topics import INPUTS, REGIONS
+from .node_driver import NodeProcess, RosSession, StereoClient
 
 #: The node's subscriptions a measurement makes reliable: every input.
 RELIABLE_INPUTS = INPUTS

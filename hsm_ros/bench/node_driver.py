@@ -1,5 +1,6 @@
-"""The other side of hsm_node, for tests and benchmarks: a private rclpy context that spins in
-the background, and a client that publishes stereo frames and records what the node sends."""
+"""What drives an hsm_node from outside, for ``hsm_bench node`` and the ROS tests (not a part of
+the node): a private rclpy context that spins in the background, a client that publishes stereo
+frames and records what the node sends, and the installed node run as a process of its own."""
 
 from __future__ import annotations
 
@@ -24,12 +25,12 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
+from ..ros.convert import array_to_image, stamped_header
+from ..ros.diagnostics import DIAGNOSTICS_TOPIC
+from ..ros.outputs import OUTPUT_TYPES
+from ..ros.qos import player_qos
+from ..ros.transport import use_large_data_transport
 from ..topics import LEFT_IMAGE, LEFT_INFO, RIGHT_IMAGE, RIGHT_INFO, SIDES
-from .convert import array_to_image, stamped_header
-from .diagnostics import DIAGNOSTICS_TOPIC
-from .outputs import OUTPUT_TYPES
-from .qos import player_qos
-from .transport import use_large_data_transport
 
 #: What hsm_node publishes (relative names) and the message types.
 OUTPUTS: dict[str, type] = {**OUTPUT_TYPES, DIAGNOSTICS_TOPIC: DiagnosticArray}
