@@ -178,3 +178,56 @@ def test_every_tool_stops_quietly_during_its_imports(tool, pair, tmp_path):
     assert process.returncode == status, stderr
     assert took < STOP_WITHIN_S, f"took {took:.2f} s to exit"
     assert "Traceback" not in stderr, stderr
+
+
+def _children(pid: int) -> list[int]:
+    """The processes whose parent is ``pid``."""
+    children = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:  # it ended while we looked
+            continue
+        if int(fields[1]) == pid:
+            children.append(int(stat.parent.name))
+    return children
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("moment", ["node starting", "node loading torch", "measuring"])
+def test_hsm_bench_node_stops_quietly_and_takes_its_node_with_it(moment, tmp_path):
+    """SIGINT to ``hsm_bench node``'s PID alone, as to a script's background job (its hsm_node
+    child gets nothing): the bench ends with 130, no abort ("terminate called without an active
+    exception", exit 134, as reported once 3.4 s in) and no hsm_node left behind. Moments: its
+    node process just started; the node loading torch; the node answering frames. Bugs caught: a
+    bench that leaves its node running, or dies with the ROS context's threads still running."""
+    process = _start(["hsm_bench", "node", str(SAMPLE), "--frames", "200", "--deadline-ms", "0",
+                      "--json", str(tmp_path / "bench.json")], "script", os.getpid() % 100 + 1)
+    children: list[int] = []
+
+    def node_started() -> bool:
+        children[:] = _children(process.pid)
+        return bool(children)
+
+    _wait_until(node_started, process, "hsm_bench starting its hsm_node")
+    if moment == "node loading torch":
+        _wait_until(lambda: _has_loaded(children[0], "libtorch_cpu"), process, "the node loading torch")
+    elif moment == "measuring":
+        progress: list[str] = []
+
+        def measured_a_frame() -> bool:  # its progress bar (carriage returns, no newline) counts frames
+            progress.append(os.read(process.stderr.fileno(), 4096).decode(errors="replace"))
+            return " 1/" in "".join(progress)
+
+        _wait_until(measured_a_frame, process, "the bench's first measured frame", 120)
+    took, stderr = _interrupt(process, "script")
+    assert process.returncode == 130, stderr
+    assert "terminate called" not in stderr and "Traceback" not in stderr, stderr
+    assert not [child for child in children if _alive(child)], f"hsm_node {children} still running"
