@@ -16,8 +16,8 @@ lscpu > "$out/node_backends_lscpu.txt"
 uptime >> "$out/node_backends_lscpu.txt"  # the load the runs shared the machine with
 "$bin/hsm_export" --size 1280x720 --out "$stages" | tee "$out/node_backends_export.txt"
 for backend in fast openvino onnxruntime auto; do
-    params=(--param "backend:=$backend")
-    [ "$backend" = fast ] || params+=(--param "exported:=$stages")
+    params=(--backend "$backend")
+    [ "$backend" = fast ] || params+=(--exported "$stages")
     "$bin/hsm_bench" node --cold-starts 3 --frames 30 --size 1280x720 --deadline-ms 300 "${params[@]}" \
         --json "$out/node_backends_1280x720_$backend.json" | tee "$out/node_backends_1280x720_$backend.md"
 done

@@ -10,7 +10,7 @@ import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, MATCHER_BACKENDS
+from .choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, MATCHER_BACKENDS
 from .export.runtime import RuntimeOptions, has_tensorrt
 from .precision import resolve_precision
 
@@ -37,22 +37,28 @@ def choose_backend(backend: str, *, exported: str | os.PathLike[str] | None, dev
     """:class:`BackendChoice` of the matcher's arguments; ValueError for an unknown backend or
     device, exported stages without an exported backend or the other way round, or a torch backend
     where torch is not installed."""
-    if backend not in MATCHER_BACKENDS:
-        raise ValueError(f"backend must be one of {', '.join(MATCHER_BACKENDS)}, got {backend!r}")
+    check_backend(backend, exported=exported)
     if backend == AUTO_BACKEND:
         backend = backend_to_run(backend, exported=exported is not None, device=device, precision=precision)
         exported = exported if backend in EXPORTED_BACKENDS else None
-    if backend in EXPORTED_BACKENDS and exported is None:
-        raise ValueError(f"backend {backend} runs exported stages: give the hsm_export directory (--exported DIR, "
-                         "-p exported:=DIR)")
-    if backend not in EXPORTED_BACKENDS and exported is not None:
-        raise ValueError(f"backend {backend} runs the torch network, not the exported stages in {exported}: those go "
-                         f"with backend {', '.join(EXPORTED_BACKENDS)} or auto")
     if backend not in EXPORTED_BACKENDS:
         return BackendChoice(backend, None, str(parse_device(device, backend=backend)), precision, None)
     runtime = exported_runtime_options(backend, device, precision)
     return BackendChoice(backend, exported, f"cuda:{runtime.device_index}" if backend == "tensorrt" else "cpu",
                          "fp16" if runtime.fp16 else "fp32", runtime)
+
+
+def check_backend(backend: str, *, exported: str | os.PathLike[str] | None) -> None:
+    """ValueError, naming the values, for an unknown ``backend``, an exported backend without
+    ``exported`` stages, or ``exported`` stages beside a torch backend (``auto`` takes either)."""
+    if backend not in MATCHER_BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(MATCHER_BACKENDS)}, got {backend!r}")
+    if backend in EXPORTED_BACKENDS and exported is None:
+        raise ValueError(f"backend {backend} runs exported stages: give the hsm_export directory (--exported DIR, "
+                         "-p exported:=DIR)")
+    if backend not in EXPORTED_READERS and exported is not None:
+        raise ValueError(f"backend {backend} runs the torch network, not the exported stages in {exported}: those go "
+                         f"with backend {', '.join(EXPORTED_BACKENDS)} or auto")
 
 
 def installed(module: str) -> bool:

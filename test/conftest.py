@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ from hsm_ros.datasets.synthetic import textured_pair
 from hsm_ros.model import HSMNet
 from hsm_ros.precision import bf16_refusal
 
-__all__ = ["EXPORTED_IMAGE_SIZE", "requires_bf16", "textured_pair"]  # the tests import them from here
+__all__ = ["EXPORTED_IMAGE_SIZE", "EXPORTED_TOLERANCE_PX", "requires_bf16", "textured_pair"]  # imported from here
 
 #: For a test that runs the network in bf16 on the CPU: skipped, with the flags it lacks, on a CPU
 #: that cannot (e.g. an AVX2-only EPYC), run on one that can (AVX-512, AMX).
@@ -22,6 +23,17 @@ requires_bf16 = pytest.mark.skipif(bf16_refusal() is not None, reason=bf16_refus
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE_DIR = Path(os.environ.get("HSM_REFERENCE_DIR", REPO.parent / "shared" / "hsm_reference"))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def startup_cache(tmp_path_factory) -> Iterator[Path]:
+    """The exported backends' start-up cache (``$XDG_CACHE_HOME/hsm_ros``) in this session's
+    temporary directory, for the tests and the processes they start: never the user's
+    ~/.cache, and cold at the start of every session."""
+    with pytest.MonkeyPatch.context() as patch:
+        home = tmp_path_factory.mktemp("xdg_cache")
+        patch.setenv("XDG_CACHE_HOME", str(home))
+        yield home / "hsm_ros"
 
 
 @pytest.fixture()
@@ -60,6 +72,9 @@ def reference_network(reference_dir: Path) -> HSMNet:
 
 #: The camera size of :func:`exported_stages` (the node tests' images).
 EXPORTED_IMAGE_SIZE = (96, 160)
+#: How close the exported stages answer to the torch fast backend in fp32, px per stage: stage 1
+#: within 1e-2 px, stage 3 within 1e-3 px.
+EXPORTED_TOLERANCE_PX = {1: 1e-2, 2: 1e-2, 3: 1e-3}
 
 
 @pytest.fixture(scope="session")

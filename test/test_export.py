@@ -13,6 +13,7 @@ import numpy as np
 import onnx
 import onnxruntime
 import pytest
+from conftest import EXPORTED_TOLERANCE_PX
 
 from hsm_ros.backends import resolve_backend
 from hsm_ros.bench.accuracy import motorcycle
@@ -30,8 +31,8 @@ from hsm_ros.precision import resolve_precision
 #: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
 #: (384x256 network inputs, a 128 px network range) serves both.
 SIZE, RANGE, SCALE = (370, 250), 256, 0.5
-#: The targets: stage 1 within 1e-2 px of torch, stage 3 within 1e-3 px.
-TOLERANCE_PX = {1: 1e-2, 2: 1e-2, 3: 1e-3}
+#: The targets (conftest's): stage 1 within 1e-2 px of torch, stage 3 within 1e-3 px.
+TOLERANCE_PX = EXPORTED_TOLERANCE_PX
 
 
 @pytest.fixture(scope="module")

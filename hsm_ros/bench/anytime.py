@@ -8,7 +8,7 @@ counts as every pixel wrong in the profile's error (and is reported as a miss be
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,11 +42,11 @@ def profile_frames(*, size: tuple[int, int], max_disparity: int, scenes: int, co
 
 
 def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlines_ms: Sequence[float],
-        policies: Sequence[str], warmup: int) -> dict[str, Any]:
+        policies: Sequence[str], warmup: int, parameters: Mapping[str, str] | None = None) -> dict[str, Any]:
     """Per deadline, one node per policy, side by side: each frame goes to every node in turn
     (the order rotating from frame to frame), so that all policies see the same machine at the
-    same time. Per cell: the error, lateness and (scale, stage) of what the subscriber got, after
-    ``warmup`` frames."""
+    same time; every node also takes ``parameters`` (e.g. backend and exported). Per cell: the
+    error, lateness and (scale, stage) of what the subscriber got, after ``warmup`` frames."""
     from tqdm import tqdm
 
     from .node import NodeUnderTest
@@ -61,6 +61,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
         "machine": machine_report(),
         "size": list(frames[0].left.shape[:2]),
         "max_disparity": max_disparity if max_disparity is not None else "node default",
+        "parameters": dict(parameters or {}),
         "frames": len(frames) - warmup,
         "warmup": warmup,
         "metric": METRIC,
@@ -73,7 +74,7 @@ def run(frames: list[Frame], *, weights: str, max_disparity: int | None, deadlin
         try:
             for policy in policies:
                 nodes[policy] = NodeUnderTest(weights=weights, max_disparity=max_disparity, deadline_ms=deadline_ms,
-                                              parameters=POLICIES[policy])
+                                              parameters={**(parameters or {}), **POLICIES[policy]})
             for index, frame in enumerate(frames):
                 for turn in range(len(policies)):
                     nodes[policies[(index + turn) % len(policies)]].measure(frame, record=index >= warmup)
@@ -126,7 +127,7 @@ def pool(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
     frames of that policy and deadline, in run order and marked with their ``run`` (1, 2, ...), so
     that the paired comparison pairs frame ``i`` of run ``k`` across the policies and resamples
     the runs as well as the frames. ValueError for reports of different machines, sizes,
-    search ranges or cells, which do not pool."""
+    search ranges, node parameters or cells, which do not pool."""
     if not reports:
         raise ValueError("nothing to pool")
     pooled = [index for index, report in enumerate(reports, start=1) if report.get("runs")]
@@ -134,9 +135,10 @@ def pool(reports: Sequence[dict[str, Any]]) -> dict[str, Any]:
         raise ValueError(f"report {pooled[0]} is a pool already: pool the runs' own reports")
     first = reports[0]
     for index, report in enumerate(reports[1:], start=2):
-        for key in ("machine", "size", "max_disparity", "metric", "warmup"):
-            if report[key] != first[key]:
-                raise ValueError(f"report {index} differs from report 1 in {key}: {report[key]!r} vs {first[key]!r}")
+        for key in ("machine", "size", "max_disparity", "metric", "warmup", "parameters"):
+            if report.get(key, {}) != first.get(key, {}):  # reports before parameters were recorded: none
+                raise ValueError(f"report {index} differs from report 1 in {key}: {report.get(key)!r} vs "
+                                 f"{first.get(key)!r}")
         keys = [(cell["policy"], cell["deadline_ms"]) for cell in report["cells"]]
         if keys != [(cell["policy"], cell["deadline_ms"]) for cell in first["cells"]]:
             raise ValueError(f"report {index} has other cells (policy, deadline) than report 1: {keys}")
@@ -258,7 +260,8 @@ def _profile_heading(report: dict[str, Any]) -> str:
             + (f"{report['runs']} runs pooled, {report['frames']} frames per cell, each run " if report.get("runs")
                else f"{report['frames']} frames per run ")
             + f"after {report['warmup']} warm-up frames, {machine['processor']} "
-            f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}")
+            f"({' '.join(machine['cpu_flags'])}), {machine['cpus']} CPUs, {machine['platform']}"
+            + "".join(f", {name}:={value}" for name, value in report.get("parameters", {}).items()))
 
 
 def _on_time_text(cell: dict[str, Any]) -> str:

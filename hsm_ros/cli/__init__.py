@@ -4,8 +4,16 @@ import argparse
 from pathlib import Path
 
 from .. import sizes
-from ..choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, MATCHER_BACKENDS
-from ..precision import resolve_precision
+from ..choices import (
+    AUTO_BACKEND,
+    DEFAULT_BACKEND,
+    DEFAULT_DEVICE,
+    DEFAULT_PRECISION,
+    EXPORTED_BACKENDS,
+    EXPORTED_READERS,
+    MATCHER_BACKENDS,
+)
+from ..precision import PRECISIONS, resolve_precision
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -36,8 +44,24 @@ def check_precision(parser: argparse.ArgumentParser, precision: str, device: str
         parser.error(str(error))
 
 
+def add_device_argument(parser: argparse.ArgumentParser) -> None:
+    """``--device``, as the tools that run one matcher take it (checked by :func:`check_precision`)."""
+    parser.add_argument("--device", default=DEFAULT_DEVICE,
+                        help=f"cpu, cuda, cuda:1, ... (default {DEFAULT_DEVICE}); backend tensorrt runs on cuda[:N], "
+                             "onnxruntime and openvino on the CPU")
+
+
+def add_precision_argument(parser: argparse.ArgumentParser) -> None:
+    """``--precision``, as the tools that run one matcher take it (checked by :func:`check_precision`)."""
+    parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
+                        help=f"network precision (default {DEFAULT_PRECISION}); auto: fp16 on CUDA, bf16 on CPUs with "
+                             "native bf16 (AMX, AVX-512 BF16), fp32 elsewhere; onnxruntime and openvino run fp32, "
+                             "tensorrt fp16 (auto) or fp32")
+
+
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--backend`` and ``--exported DIR``, as ``hsm_disparity`` and ``hsm_eval`` take them."""
+    """``--backend`` and ``--exported DIR``, as the tools that run one matcher take them (checked
+    by :func:`check_backend`)."""
     parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=MATCHER_BACKENDS,
                         help="fast (batch norm folded, oneDNN, channels-last), eager (as trained), onnxruntime or "
                              "openvino (the CPU) or tensorrt (--device cuda[:N]): the graphs of --exported in that "

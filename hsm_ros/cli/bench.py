@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 from ..choices import EXPORTED_BACKENDS, TORCH_BACKENDS
 from ..precision import PRECISIONS
-from . import parse_size
+from . import add_backend_arguments, check_backend, parse_size
 from .signals import tool_main
 
 if TYPE_CHECKING:
@@ -36,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
     node.add_argument("--deadline-ms", type=float, nargs="+", default=[0.0],
                       help="one node run per deadline (0 = none; default 0)")
     node.add_argument("--param", action="append", default=[], metavar="NAME:=VALUE",
-                      help="a further node parameter, as -p takes it (repeatable), e.g. scale_policy:=fixed")
+                      help="a further node parameter, as -p takes it (repeatable), e.g. scale_policy:=fixed "
+                           "(backend and exported: --backend, --exported)")
+    add_backend_arguments(node)
     node.add_argument("--final-only", action="store_true",
                       help="subscribe to disparity and disparity/info only, not to the stage topics: the node's "
                            "overhead without a subscriber taking every stage")
@@ -59,6 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
                          help="deadlines, one node run per deadline and policy (default 50 100 150 250 400 600 1000)")
     anytime.add_argument("--policies", nargs="+", default=["F", "H", "Q", "auto"], choices=["F", "H", "Q", "auto"],
                          help="fixed input scales 1 (F), 0.5 (H), 0.25 (Q) and scale_policy auto (default all)")
+    add_backend_arguments(anytime)
     anytime.add_argument("--pool", type=Path, nargs="+", metavar="JSON",
                          help="run nothing: pool the frames of earlier runs' --json reports (same machine, size "
                               "and cells) into one profile, frame pairs kept per run")
@@ -205,7 +208,7 @@ def anytime_main(args: argparse.Namespace) -> int:
                                         scenes=args.scenes, count=args.frames + args.warmup)
         report = anytime.run(frames, weights=args.weights or str(default_weights_path()),
                              max_disparity=args.max_disparity, deadlines_ms=args.deadline_ms, policies=args.policies,
-                             warmup=args.warmup)
+                             warmup=args.warmup, parameters=args.network)
     except (FileNotFoundError, ValueError, TimeoutError) as error:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1
@@ -263,6 +266,17 @@ def model_main(args: argparse.Namespace) -> int:
     return _emit(model_benchmark.format_table(report), report, args.json)
 
 
+def _network_parameters(parser: argparse.ArgumentParser, args: argparse.Namespace) -> dict[str, str]:
+    """The node parameters of ``--backend`` and ``--exported`` (as the node and the matcher beside
+    it take them); an argparse error (exit 2) where the two do not go together, or where
+    ``--param`` names either as well."""
+    check_backend(parser, args.backend, args.exported)
+    named = sorted({text.partition(":=")[0] for text in getattr(args, "param", [])} & {"backend", "exported"})
+    if named:
+        parser.error(f"--param {', '.join(name + ':=' for name in named)}: give --backend and --exported instead")
+    return {"backend": args.backend, **({} if args.exported is None else {"exported": str(args.exported)})}
+
+
 def _emit(table: str, report: dict, json_path: Path | None) -> int:
     """Print the table; write the report as JSON too when asked."""
     print(table)
@@ -272,18 +286,7 @@ def _emit(table: str, report: dict, json_path: Path | None) -> int:
     return 0
 
 
-@tool_main()
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    args.command_line = " ".join(["hsm_bench", *(sys.argv[1:] if argv is None else argv)])  # what a table records
-    if args.command == "accuracy":
-        return accuracy_main(args)
-    if args.command == "model":
-        return model_main(args)
-    if args.command == "anytime":
-        return anytime_main(args)
-    if args.command == "regions":
-        return regions_main(args)
+def node_main(args: argparse.Namespace) -> int:
     import numpy as np
 
     from ..bench import node as node_benchmark  # imports rclpy: only when asked for
@@ -314,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
             for seed in range(args.frames + warmup):
                 left, right = textured_pair(height, width, shift=16, seed=seed)
                 frames.append(Frame(name=f"textured {seed}", left=left, right=right, ground_truth=truth))
-        parameters = {}
+        parameters = dict(args.network)
         for text in args.param:
             name, separator, value = text.partition(":=")
             if not separator or not name:
@@ -332,6 +335,24 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsm_bench: error: {error}", file=sys.stderr)
         return 1
     return _emit(node_benchmark.format_table(report), report, args.json)
+
+
+@tool_main()
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    args.command_line = " ".join(["hsm_bench", *(sys.argv[1:] if argv is None else argv)])  # what a table records
+    if args.command in ("node", "anytime"):
+        args.network = _network_parameters(parser, args)
+    if args.command == "accuracy":
+        return accuracy_main(args)
+    if args.command == "model":
+        return model_main(args)
+    if args.command == "anytime":
+        return anytime_main(args)
+    if args.command == "regions":
+        return regions_main(args)
+    return node_main(args)
 
 
 if __name__ == "__main__":

@@ -7,15 +7,15 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..choices import (
-    DEFAULT_CONFIDENCE_THRESHOLD,
-    DEFAULT_DEVICE,
-    DEFAULT_MAX_DISPARITY,
-    DEFAULT_PRECISION,
-    DEFAULT_SCALE,
+from ..choices import DEFAULT_CONFIDENCE_THRESHOLD, DEFAULT_MAX_DISPARITY, DEFAULT_SCALE
+from . import (
+    add_backend_arguments,
+    add_device_argument,
+    add_precision_argument,
+    check_backend,
+    check_precision,
+    positive_float,
 )
-from ..precision import PRECISIONS
-from . import add_backend_arguments, check_backend, check_precision, positive_float
 from .signals import tool_main
 
 if TYPE_CHECKING:
@@ -47,10 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--confidence-threshold", type=float, default=DEFAULT_CONFIDENCE_THRESHOLD,
                         help="mark pixels whose confidence (1 - entropy / log(bins), in [0, 1]) is below this "
                              f"invalid (inf); default {DEFAULT_CONFIDENCE_THRESHOLD:g} keeps every pixel")
-    parser.add_argument("--device", default=DEFAULT_DEVICE, help=f"cpu, cuda, cuda:1, ... (default {DEFAULT_DEVICE})")
-    parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
-                        help=f"default {DEFAULT_PRECISION}; auto: fp16 on CUDA, bf16 on CPUs with native bf16 (AMX, "
-                             "AVX-512 BF16), fp32 elsewhere")
+    add_device_argument(parser)
+    add_precision_argument(parser)
     add_backend_arguments(parser)
     return parser
 

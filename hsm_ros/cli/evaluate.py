@@ -13,14 +13,16 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..choices import (
-    DEFAULT_MAX_DISPARITY,
-    DEFAULT_PRECISION,
-    DEFAULT_SCALE,
-)
+from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_SCALE
 from ..evaluation.perturb import PERTURBATIONS
-from ..precision import PRECISIONS
-from . import add_backend_arguments, check_backend, check_precision, positive_float
+from . import (
+    add_backend_arguments,
+    add_device_argument,
+    add_precision_argument,
+    check_backend,
+    check_precision,
+    positive_float,
+)
 from .signals import tool_main
 
 
@@ -41,9 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
                              f"else {DEFAULT_MAX_DISPARITY:g}, what hsm_node and hsm_disparity search by default)")
     parser.add_argument("--scale", type=positive_float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
     parser.add_argument("--frames", type=int, help="evaluate at most N frames")
-    parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
-                        help=f"network precision (default {DEFAULT_PRECISION}); auto: bf16 on CPUs with native bf16, fp16 on CUDA), "
-                             "fp32, bf16, fp16")
+    add_device_argument(parser)
+    add_precision_argument(parser)
     add_backend_arguments(parser)
     parser.add_argument("--sgbm", action="store_true", help="also score OpenCV SGBM (Middlebury's SGBM2 settings)")
     parser.add_argument("--gt-scale", type=float,
@@ -60,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    check_precision(parser, args.precision)
+    check_precision(parser, args.precision, args.device)
     check_backend(parser, args.backend, args.exported)
     if args.recorded and (args.weights or args.random_weights or args.perturb or args.sgbm):
         parser.error("--recorded scores what the bag holds: --weights, --random-weights, --perturb and --sgbm "
@@ -88,8 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.random_weights:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
         weights = Weights.random() if args.random_weights else Weights.load(args.weights)
-        matcher = MatcherSettings(max_disparity=max_disparity, scale=args.scale, precision=args.precision,
-                                  backend=args.backend, exported=args.exported).build(weights=weights, warn=True)
+        matcher = MatcherSettings(device=args.device, max_disparity=max_disparity, scale=args.scale,
+                                  precision=args.precision, backend=args.backend,
+                                  exported=args.exported).build(weights=weights, warn=True)
         if frames is not None:  # --perturb: its frames were read above
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
             report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,

@@ -7,6 +7,8 @@ MCAP bag with ``/disparity`` (stereo_msgs/DisparityImage, the last stage), ``/de
 id. Bags are written atomically and entered in ``DIR/manifest.json`` as they finish; ``--resume``
 keeps the finished ones. ``--workers N`` runs N local processes, ``--ray ADDRESS`` one Ray task
 per bag (``--ray local`` starts Ray on this machine; needs the ``cluster`` extra).
+``--backend onnxruntime|openvino|tensorrt|auto --exported DIR`` runs the stages hsm_export wrote
+for the bags' image size (docs/export.md); every worker and Ray task reads DIR.
 
 Exit status: 0 when every bag and frame was processed, 1 when any failed (the summary and the
 manifest say which and why), 2 for bad arguments.
@@ -18,9 +20,15 @@ import argparse
 import sys
 from pathlib import Path
 
-from ..choices import DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE, TORCH_BACKENDS
-from ..precision import PRECISIONS
-from . import check_precision, positive_float
+from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_SCALE
+from . import (
+    add_backend_arguments,
+    add_device_argument,
+    add_precision_argument,
+    check_backend,
+    check_precision,
+    positive_float,
+)
 from .signals import tool_main
 
 
@@ -35,10 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--scale", type=positive_float, default=DEFAULT_SCALE, help=f"input scale (default {DEFAULT_SCALE:g})")
     parser.add_argument("--stage", type=int, default=3, choices=(1, 2, 3),
                         help="last stage computed, written on /disparity (default 3, the finest)")
-    parser.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
-                        help=f"network precision (default {DEFAULT_PRECISION})")
-    parser.add_argument("--backend", choices=TORCH_BACKENDS, default=DEFAULT_BACKEND,
-                        help=f"network backend (default {DEFAULT_BACKEND})")
+    add_device_argument(parser)
+    add_precision_argument(parser)
+    add_backend_arguments(parser)
     parser.add_argument("--stage-topics", action="store_true", help="also write /disparity/stage_<k> for every stage")
     parser.add_argument("--no-depth", action="store_true", help="leave out /depth and /depth/camera_info")
     parser.add_argument("--no-confidence", action="store_true", help="leave out /confidence")
@@ -54,7 +61,8 @@ def build_parser() -> argparse.ArgumentParser:
                            help="one Ray task per bag: 'local' (a Ray instance on this machine), 'auto' or "
                                 "ray://HOST:PORT (a cluster; DIR must be storage every node writes)")
     parser.add_argument("--threads", type=int,
-                        help="torch threads per worker (default: the cores shared among the workers; 1 per Ray task)")
+                        help="threads per worker, torch's and the exported backends' (default: the cores shared among "
+                             "the workers; 1 per Ray task)")
     existing = parser.add_mutually_exclusive_group()
     existing.add_argument("--resume", action="store_true",
                           help="keep the bags DIR/manifest.json has finished under these settings, do the rest")
@@ -66,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    check_precision(parser, args.precision)
+    check_precision(parser, args.precision, args.device)
+    check_backend(parser, args.backend, args.exported)
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     from ..checkpoint import CheckpointError
@@ -75,7 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = ProcessSettings(
             weights=None if args.weights is None else str(args.weights), max_disparity=args.max_disparity,
-            scale=args.scale, precision=args.precision, backend=args.backend, stage=args.stage,
+            scale=args.scale, device=args.device, precision=args.precision, backend=args.backend,
+            exported=None if args.exported is None else str(args.exported), stage=args.stage,
             stage_topics=args.stage_topics, depth=not args.no_depth, confidence=not args.no_confidence,
             points=args.points, copy_inputs=args.copy_inputs, depth_min_disparity=args.depth_min_disparity,
             threads=args.threads)

@@ -1,7 +1,9 @@
 """The exported stages run one after another by ONNX Runtime or OpenVINO on the CPU (``backend:
 onnxruntime``, ``openvino``) or by ONNX Runtime's TensorRT engines on a CUDA GPU (``tensorrt``),
 behind :meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and the scale
-policy run them unchanged: each stage is computed only when the caller asks for it.
+policy run them unchanged: each stage is computed only when the caller asks for it. What ONNX
+Runtime and OpenVINO make of a graph at the first start is kept for the next
+(:mod:`hsm_ros.export.cache`).
 :class:`ExportedStages` is one set (one network input size and range), :class:`ExportedNetwork`
 every set of an export directory, run by the one that fits the inputs, and
 :class:`ExportedWeights` what an export says of its weights. Nothing here needs torch: an
@@ -23,6 +25,7 @@ import numpy as np
 from ..anytime.calibration import AccuracyTable, AccuracyTableError
 from ..checkpoint import Normalisation, validated_search_ranges
 from ..model.layout import STAGE_SCALES, STAGES, StageArrays
+from . import cache
 from .layout import FORMAT, stage_file, stage_inputs, stage_outputs
 
 #: A loaded stage: named input arrays -> named output arrays.
@@ -69,25 +72,63 @@ def has_tensorrt() -> bool:
     return "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
 
 
+@dataclass(frozen=True)
+class LoadedStage:
+    """A stage graph as a runtime loaded it: ``run`` it, and whether the runtime's compiled form
+    came ``from_cache``, the start-up cache (:mod:`hsm_ros.export.cache`; onnxruntime and
+    openvino), instead of being made now (tensorrt's engines are cached by ONNX Runtime itself:
+    False)."""
+
+    run: Runner
+    from_cache: bool
+
+
 def _session_runner(session: Any) -> Runner:
     names = [node.name for node in session.get_outputs()]
     return lambda inputs: dict(zip(names, session.run(names, inputs)))
 
 
-def _onnxruntime_runner(path: Path, options: RuntimeOptions) -> Runner:
-    """Stage graph ``path`` in an ONNX Runtime CPU session of ``options.threads`` intra-op threads."""
+#: The file an ONNX Runtime cache entry holds: the graph as ONNX Runtime optimised it for this CPU.
+OPTIMISED_GRAPH = "optimised.onnx"
+
+
+def _onnxruntime_runner(path: Path, options: RuntimeOptions) -> LoadedStage:
+    """Stage graph ``path`` in an ONNX Runtime CPU session of ``options.threads`` intra-op threads.
+    The graph ONNX Runtime optimised at the first start is kept in the start-up cache and loaded,
+    without optimising it again, at later ones."""
     onnxruntime = _import_onnxruntime("onnxruntime")
-    session_options = onnxruntime.SessionOptions()
-    session_options.intra_op_num_threads = options.threads or default_threads()
-    session_options.inter_op_num_threads = 1
-    # ONNX Runtime's threads spin after each run by default, holding the cores that the node's
-    # other threads (DDS, publishing, the next stage's inputs) need between stages.
-    session_options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return _session_runner(onnxruntime.InferenceSession(str(path), session_options,
-                                                        providers=["CPUExecutionProvider"]))
+
+    def session(graph: Path, *, optimise: bool, keep: Path | None = None) -> Any:
+        session_options = onnxruntime.SessionOptions()
+        session_options.intra_op_num_threads = options.threads or default_threads()
+        session_options.inter_op_num_threads = 1
+        # ONNX Runtime's threads spin after each run by default, holding the cores that the node's
+        # other threads (DDS, publishing, the next stage's inputs) need between stages.
+        session_options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        if not optimise:  # a graph ONNX Runtime optimised already
+            session_options.graph_optimization_level = onnxruntime.GraphOptimizationLevel.ORT_DISABLE_ALL
+        if keep is not None:
+            session_options.optimized_model_filepath = str(keep)
+            # Its warning that the saved graph suits this CPU alone is what the entry's CPU key is for.
+            session_options.log_severity_level = 3
+        return onnxruntime.InferenceSession(str(graph), session_options, providers=["CPUExecutionProvider"])
+
+    entry = cache.entry_directory(path, runtime="onnxruntime", version=onnxruntime.__version__)
+    if entry is None:
+        return LoadedStage(_session_runner(session(path, optimise=True)), from_cache=False)
+    optimised = entry / OPTIMISED_GRAPH
+    if optimised.is_file():
+        try:
+            return LoadedStage(_session_runner(session(optimised, optimise=False)), from_cache=True)
+        except Exception as error:  # ONNX Runtime's errors derive from Exception alone; a bad entry is made again
+            cache.LOG.warning("hsm_ros: start-up cache entry %s unreadable, made again: %s", optimised, error)
+    staging = cache.staging_path(optimised)
+    loaded = session(path, optimise=True, keep=staging)
+    cache.publish(staging, optimised)
+    return LoadedStage(_session_runner(loaded), from_cache=False)
 
 
-def _tensorrt_runner(path: Path, options: RuntimeOptions) -> Runner:
+def _tensorrt_runner(path: Path, options: RuntimeOptions) -> LoadedStage:
     """Stage graph ``path`` as a TensorRT engine (fp16 with ``options.fp16``) on CUDA device
     ``options.device_index``, built by ONNX Runtime's TensorRT execution provider and cached
     beside the graph (``tensorrt/``), so that only the first load of an export pays the build.
@@ -104,24 +145,29 @@ def _tensorrt_runner(path: Path, options: RuntimeOptions) -> Runner:
     if session.get_providers()[0] != "TensorrtExecutionProvider":
         raise ExportError(f"{path}: ONNX Runtime could not start TensorRT on cuda:{options.device_index} (it runs "
                           f"{', '.join(session.get_providers())}): check the CUDA and TensorRT libraries it logged")
-    return _session_runner(session)
+    return LoadedStage(_session_runner(session), from_cache=False)
 
 
-def _openvino_runner(path: Path, options: RuntimeOptions) -> Runner:
-    """Stage graph ``path`` compiled by OpenVINO for the CPU, fp32, ``options.threads`` threads."""
+def _openvino_runner(path: Path, options: RuntimeOptions) -> LoadedStage:
+    """Stage graph ``path`` compiled by OpenVINO for the CPU, fp32, ``options.threads`` threads;
+    OpenVINO keeps the compiled model in the start-up cache (its ``CACHE_DIR``) and imports it at
+    later starts."""
     try:
         import openvino
     except ImportError as error:
         raise ExportError(f"backend openvino needs OpenVINO ({error}): pip install 'hsm_ros[openvino]'") from error
-    core = openvino.Core()
-    compiled = core.compile_model(core.read_model(str(path)), "CPU",
-                                  {"INFERENCE_NUM_THREADS": options.threads or default_threads(),
-                                   "INFERENCE_PRECISION_HINT": "f32"})
-    return lambda inputs: {port.get_any_name(): value for port, value in compiled(inputs).items()}
+    config: dict[str, Any] = {"INFERENCE_NUM_THREADS": options.threads or default_threads(),
+                              "INFERENCE_PRECISION_HINT": "f32"}
+    entry = cache.entry_directory(path, runtime="openvino", version=openvino.get_version())
+    if entry is not None:
+        config["CACHE_DIR"] = str(entry)
+    compiled = openvino.Core().compile_model(str(path), "CPU", config)
+    return LoadedStage(lambda inputs: {port.get_any_name(): value for port, value in compiled(inputs).items()},
+                       from_cache=entry is not None and bool(compiled.get_property("LOADED_FROM_CACHE")))
 
 
 #: How each exported backend loads a stage graph.
-RUNNERS: dict[str, Callable[[Path, RuntimeOptions], Runner]] = {
+RUNNERS: dict[str, Callable[[Path, RuntimeOptions], LoadedStage]] = {
     "onnxruntime": _onnxruntime_runner, "openvino": _openvino_runner, "tensorrt": _tensorrt_runner}
 
 
@@ -174,9 +220,10 @@ SHARED_METADATA = ("hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.image
 
 class ExportedStages:
     """The graphs of an ``hsm_export`` directory, loaded by ``runtime`` (a key of
-    :data:`RUNNERS`) with ``options`` (default: the CPU, :func:`default_threads`). The metadata
-    of every graph is checked first: format, stage, inputs and outputs, and one search range,
-    input size and weights for all three (:class:`ExportError` naming the file otherwise)."""
+    :data:`RUNNERS`) with ``options`` (default: the CPU, :func:`default_threads`), onnxruntime and
+    openvino through the start-up cache (:mod:`hsm_ros.export.cache`). The metadata of every graph
+    is checked first: format, stage, inputs and outputs, and one search range, input size and
+    weights for all three (:class:`ExportError` naming the file otherwise)."""
 
     def __init__(self, directory: str | os.PathLike[str], *, runtime: str = "onnxruntime",
                  options: RuntimeOptions = RuntimeOptions()) -> None:
@@ -202,7 +249,8 @@ class ExportedStages:
         self.weights = _exported_weights(self.directory, first)
         self.bin_spacing = {stage: float(values["hsm_ros.bin_spacing"]) for stage, values in metadata.items()}
         load = RUNNERS[runtime]
-        self.runners = {stage: load(stage_file(self.directory, stage), options) for stage in STAGES[1:]}
+        #: Each stage as the runtime loaded it (its start-up cache entry reused or written).
+        self.loaded = {stage: load(stage_file(self.directory, stage), options) for stage in STAGES[1:]}
 
     def stages(self, left: np.ndarray, right: np.ndarray, *, max_disparity: int,
                last_stage: int = 3) -> Iterator[StageArrays]:
@@ -226,7 +274,7 @@ class ExportedStages:
         for stage in range(STAGES[1], last_stage + 1):
             started = time.perf_counter()
             names = stage_outputs(stage)
-            results = self.runners[stage]({name: carried.pop(name) for name in stage_inputs(stage)})
+            results = self.loaded[stage].run({name: carried.pop(name) for name in stage_inputs(stage)})
             carried.update((name, np.ascontiguousarray(results[name])) for name in names)
             disparity, entropy = carried.pop("disparity"), carried.pop("entropy")
             yield StageArrays(stage=stage, scale=STAGE_SCALES[stage], disparity=disparity[0], entropy=entropy[0],
@@ -295,6 +343,11 @@ class ExportedNetwork:
         image_sizes = {stages.image_size for stages in self.variants.values() if stages.image_size is not None}
         #: The camera images (H, W) the stages were exported for (the largest where several were).
         self.image_size = max(image_sizes, key=lambda size: (size[0] * size[1], size)) if image_sizes else None
+
+    @property
+    def from_cache(self) -> bool:
+        """Whether every stage of every set came from the start-up cache (:class:`LoadedStage`)."""
+        return all(loaded.from_cache for stages in self.variants.values() for loaded in stages.loaded.values())
 
     def describe(self) -> str:
         """The sets, e.g. ``'1280x768 at 256 px, 640x384 at 128 px'`` (network inputs, network ranges)."""

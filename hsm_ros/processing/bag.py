@@ -35,7 +35,8 @@ class FrameFailure:
 class BagOutcome:
     """What processing one bag gave: ``frames`` written, ``failures`` (frames skipped and
     why), the seconds it took, and ``error``, set when the bag could not be read or written at
-    all (then nothing is under ``output``)."""
+    all (then nothing is under ``output``); the ``threads`` and the ``backend`` (``auto``
+    resolved) that made it."""
 
     input: str
     output: str
@@ -44,6 +45,7 @@ class BagOutcome:
     seconds: float = 0.0
     error: str | None = None
     threads: int | None = None
+    backend: str | None = None
 
     @property
     def ok(self) -> bool:
@@ -59,14 +61,13 @@ class BagOutcome:
 
 
 def build_matcher(settings: ProcessSettings) -> StereoMatcher:
-    """The matcher ``settings`` describe, with torch on ``settings.threads`` threads when given."""
+    """The matcher ``settings`` describe, with torch (and so the exported runtimes,
+    :func:`~hsm_ros.export.runtime.default_threads`) on ``settings.threads`` threads when given."""
     import torch
-
-    from ..checkpoint import Weights
 
     if settings.threads is not None:
         torch.set_num_threads(settings.threads)
-    return settings.matcher_settings().build(weights=Weights.load(settings.weights))
+    return settings.matcher_settings().build()
 
 
 def process_bag(source: Path, target: Path, settings: ProcessSettings, *, matcher: StereoMatcher,
@@ -79,7 +80,8 @@ def process_bag(source: Path, target: Path, settings: ProcessSettings, *, matche
     import torch
 
     started = time.perf_counter()
-    outcome = BagOutcome(input=str(source), output=str(target), threads=torch.get_num_threads())
+    outcome = BagOutcome(input=str(source), output=str(target), threads=torch.get_num_threads(),
+                         backend=matcher.backend)
     try:
         with BagReader(source) as reader, BagWriter(target, overwrite=True) as writer:
             _write_frames(reader, writer, settings, matcher=matcher, outcome=outcome, on_frame=on_frame)

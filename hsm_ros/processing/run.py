@@ -80,12 +80,15 @@ class Summary:
         return [outcome for outcome in self.outcomes if not outcome.ok]
 
     def text(self) -> str:
-        """The summary a user reads: bags, frames, frames per second, every failure and why."""
+        """The summary a user reads: bags, frames, frames per second, the backend that ran, every
+        failure and why."""
         failed_frames = sum(len(outcome.failures) for outcome in self.outcomes)
         rate = self.frames / self.seconds if self.seconds > 0 else 0.0
+        backends = sorted({outcome.backend for outcome in self.outcomes if outcome.backend is not None})
         lines = [f"{len(self.outcomes) - len(self.failed_bags)} bag(s) processed, {len(self.kept)} kept from before, "
                  f"{len(self.failed_bags)} failed; {self.frames} frame(s) in {self.seconds:.1f} s ({rate:.2f} "
-                 f"frames/s), {failed_frames} frame(s) failed"]
+                 f"frames/s), {failed_frames} frame(s) failed"
+                 + (f"; backend {', '.join(backends)}" if backends else "")]
         for outcome in self.outcomes:
             if not outcome.ok:
                 lines.append(f"  failed bag {outcome.input}: {outcome.error}")
@@ -134,9 +137,7 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
 
     if todo:
         if ray_address is not None or workers > 1:
-            from ..checkpoint import Weights
-
-            Weights.load(settings.weights)  # a bad checkpoint is one error here, not one per bag there
+            _check_before_workers(settings)
         try:
             if ray_address is not None:
                 _run_ray(todo, out, settings, address=ray_address, finished=finished, progress=progress)
@@ -155,6 +156,17 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
             raise
     summary.seconds = time.perf_counter() - started
     return summary
+
+
+def _check_before_workers(settings: ProcessSettings) -> None:
+    """A bad checkpoint or export as one error here, not one per bag in the workers; exported
+    stages loaded here also leave the start-up cache that the workers on this machine load from."""
+    if settings.exported is None:
+        from ..checkpoint import Weights
+
+        Weights.load(settings.weights)
+    else:
+        settings.matcher_settings().build()
 
 
 def _remove_staging(out: Path, jobs: list[Job]) -> None:
@@ -253,13 +265,16 @@ def _ray_job(source: str, target: str, settings: ProcessSettings) -> BagOutcome:
 def _run_ray(jobs: list[Job], out: Path, settings: ProcessSettings, *, address: str,
              finished: Callable[[Job, BagOutcome], None], progress: bool) -> None:
     """A Ray task per bag, each on ``settings.threads`` CPUs (1 where not given); the output
-    directory must be one every node writes to (shared storage)."""
+    directory must be one every node writes to, and the weights and exported stages given ones
+    every node reads (shared storage)."""
     try:
         import ray
     except ImportError as error:
         raise ValueError("Ray is not installed: pip install 'hsm_ros[cluster]'") from error
     threads = settings.threads or 1
-    settings = replace(settings, threads=threads)
+    # A task may run on another node, in another working directory: it gets absolute paths.
+    settings = replace(settings, threads=threads, weights=_absolute(settings.weights),
+                       exported=_absolute(settings.exported))
     started_here = not ray.is_initialized()
     if started_here and address == "local":
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)
@@ -284,6 +299,11 @@ def _run_ray(jobs: list[Job], out: Path, settings: ProcessSettings, *, address: 
     finally:
         if started_here:
             ray.shutdown()
+
+
+def _absolute(path: str | None) -> str | None:
+    """``path`` made absolute against this process's working directory (None stays None)."""
+    return None if path is None else str(Path(path).resolve())
 
 
 def _collect_ray(ray: Any, pending: dict[Any, Job], *, finished: Callable[[Job, BagOutcome], None], bar: tqdm) -> None:

@@ -9,7 +9,8 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from ..choices import DEFAULT_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE, TORCH_BACKENDS
+from ..backends import check_backend
+from ..choices import DEFAULT_BACKEND, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
 from ..matcher import MatcherSettings
 from ..precision import PRECISIONS
 
@@ -17,21 +18,26 @@ from ..precision import PRECISIONS
 @dataclass(frozen=True, kw_only=True)
 class ProcessSettings:
     """The matcher and outputs of a processing run. The network runs ``weights`` (None = the
-    shipped weights) at ``max_disparity`` input px, ``scale``, ``precision`` and ``backend``, up
-    to ``stage`` (no deadline: every stage up to it is computed). Every frame gets ``/disparity``
+    shipped weights, or with ``exported`` the weights the stages were exported from) at
+    ``max_disparity`` input px, ``scale``, on ``device`` in ``precision`` with ``backend`` (the
+    exported backends and ``auto`` read ``exported``, an hsm_export directory, as
+    :class:`~hsm_ros.matcher.MatcherSettings`), up to ``stage`` (no deadline: every stage up to it
+    is computed). Every frame gets ``/disparity``
     (the last stage, DisparityImage as hsm_node publishes it); ``stage_topics`` adds
     ``/disparity/stage_<k>`` for every stage computed, ``depth`` ``/depth`` (32FC1 metres) with
     ``/depth/camera_info``, ``confidence`` ``/confidence`` (32FC1 in [0, 1]), ``points``
     ``/points2`` (coloured PointCloud2), ``copy_inputs`` every input message unchanged.
     ``depth_min_disparity`` is hsm_node's: depth and points are invalid below it. ``threads`` is
-    torch's thread count per worker (None = torch's default for one worker; a parallel run shares
-    the cores out)."""
+    the thread count per worker, torch's and the exported runtimes' (None = torch's default for one
+    worker; a parallel run shares the cores out)."""
 
     weights: str | None = None
     max_disparity: float = DEFAULT_MAX_DISPARITY
     scale: float = DEFAULT_SCALE
+    device: str = DEFAULT_DEVICE
     precision: str = DEFAULT_PRECISION
     backend: str = DEFAULT_BACKEND
+    exported: str | None = None
     stage: int = 3
     stage_topics: bool = False
     depth: bool = True
@@ -48,8 +54,7 @@ class ProcessSettings:
             raise ValueError(f"scale must be positive, got {self.scale}")
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.backend not in TORCH_BACKENDS:
-            raise ValueError(f"backend must be one of {', '.join(TORCH_BACKENDS)}, got {self.backend!r}")
+        check_backend(self.backend, exported=self.exported)
         from ..model import STAGES  # torch: whoever builds settings runs the network
 
         if self.stage not in STAGES[1:]:
@@ -61,8 +66,8 @@ class ProcessSettings:
 
     def matcher_settings(self) -> MatcherSettings:
         """The matcher these settings run."""
-        return MatcherSettings(weights=self.weights, max_disparity=self.max_disparity, scale=self.scale,
-                               precision=self.precision, backend=self.backend)
+        return MatcherSettings(weights=self.weights, device=self.device, max_disparity=self.max_disparity,
+                               scale=self.scale, precision=self.precision, backend=self.backend, exported=self.exported)
 
     def outputs(self) -> dict[str, Any]:
         """What decides a depth bag's content (everything but ``threads``), for the manifest."""
