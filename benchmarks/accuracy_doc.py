@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from hsm_ros.bench import accuracy
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.bench import main as hsm_bench
-from hsm_ros.precision import machine_text
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS
+from hsm_ros.inference.precision import machine_text
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "accuracy.md"

@@ -30,13 +30,13 @@ import numpy as np
 import torch
 
 from hsm_ros.bench.accuracy import motorcycle, score
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
 from hsm_ros.cli.train import main as hsm_train
 from hsm_ros.datasets import Frame, open_dataset
 from hsm_ros.datasets.synthetic_bag import make_bag
 from hsm_ros.evaluation.report import SCORERS
-from hsm_ros.matcher import StereoMatcher
-from hsm_ros.precision import machine_report
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from hsm_ros.inference.matcher import StereoMatcher
+from hsm_ros.inference.precision import machine_report
 from hsm_ros.training.augment import sensor_effects
 from hsm_ros.training.config import Augmentation
 from hsm_ros.training.photometric import SelfSupervisedLoss, photometric_loss, smoothness_loss, unit_view

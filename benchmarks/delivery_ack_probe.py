@@ -139,7 +139,7 @@ def main() -> None:
         else:
             print(json.dumps(measure(width, height, args.frames)))
         return
-    from hsm_ros.precision import machine_text
+    from hsm_ros.inference.precision import machine_text
 
     print(f"One DisparityImage from publish() to a subscriber in another process (Fast DDS, reliable, keep last 1; "
           f"hsm_ros's large-data profile), stamped on CLOCK_MONOTONIC; medians of {args.frames} messages; "

@@ -35,8 +35,8 @@ def main() -> None:
     options = parser.parse_args()
 
     from hsm_ros.datasets.synthetic import textured_pair
-    from hsm_ros.matcher import StereoMatcher
-    from hsm_ros.precision import machine_text
+    from hsm_ros.inference.matcher import StereoMatcher
+    from hsm_ros.inference.precision import machine_text
     from hsm_ros.serving.server import freeze_heap
     from hsm_ros.sizes import parse_size
 

@@ -36,7 +36,7 @@ def measure_matcher(width: int, height: int, max_disparity: int, frames: int) ->
     import numpy as np
 
     from hsm_ros.datasets.synthetic import textured_pair
-    from hsm_ros.matcher import StereoMatcher
+    from hsm_ros.inference.matcher import StereoMatcher
 
     left, right = textured_pair(height, width, shift=16, seed=0)
     matcher = StereoMatcher(max_disparity=max_disparity)
@@ -149,7 +149,7 @@ def main() -> None:
         return None
     from tqdm import tqdm
 
-    from hsm_ros.precision import machine_text
+    from hsm_ros.inference.precision import machine_text
 
     cases = [("matcher", case) for case in MATCHER_CASES] + [("delivery", size) for size in DELIVERY_SIZES]
     results: dict = {}

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from hsm_ros.cli import parse_size
-from hsm_ros.precision import machine_text
+from hsm_ros.inference.precision import machine_text
 from hsm_ros.training.data import render_scene
 
 REPO = Path(__file__).resolve().parents[1]

@@ -31,7 +31,7 @@ def measure(where: str, width: int, height: int, max_disparity: int) -> list[flo
     import numpy as np
 
     from hsm_ros.datasets.synthetic import textured_pair
-    from hsm_ros.matcher import StereoMatcher
+    from hsm_ros.inference.matcher import StereoMatcher
 
     left, right = textured_pair(height, width, shift=16, seed=0)
     built: dict[str, StereoMatcher] = {}
@@ -69,7 +69,7 @@ def main() -> None:
         return
     from tqdm import tqdm
 
-    from hsm_ros.precision import machine_text
+    from hsm_ros.inference.precision import machine_text
 
     runs: dict[str, list[list[float]]] = {where: [] for where in WHERE}
     order = list(WHERE)

@@ -28,7 +28,7 @@ import torch
 
 from hsm_ros.datasets import open_dataset
 from hsm_ros.datasets.synthetic_bag import make_bag
-from hsm_ros.precision import machine_text
+from hsm_ros.inference.precision import machine_text
 from hsm_ros.processing import ProcessSettings, build_matcher, run
 
 REPO = Path(__file__).resolve().parents[1]

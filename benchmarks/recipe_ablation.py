@@ -18,8 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_training_state
-from hsm_ros.precision import machine_text
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, load_training_state
+from hsm_ros.inference.precision import machine_text
 
 REPO = Path(__file__).resolve().parents[1]
 #: (row, mesh share of the pool, extra hsm_train arguments)
@@ -75,7 +75,7 @@ def main() -> int:
         print(label, json.dumps({name: round(values["bad4"], 2) for name, values in rows[-1][1].items()}), flush=True)
     shipped = subprocess.run([sys.executable, "-c", (
         "import json, sys; from hsm_ros.bench.accuracy import motorcycle, score; from hsm_ros.datasets import "
-        "open_dataset; from hsm_ros.matcher import StereoMatcher; m = StereoMatcher(max_disparity=256); "
+        "open_dataset; from hsm_ros.inference.matcher import StereoMatcher; m = StereoMatcher(max_disparity=256); "
         "out = {'motorcycle': score([motorcycle()], m, benchmark='middlebury', sgbm=False)['stage 3']}; "
         "out.update({p.split('/')[-1]: score(list(open_dataset(p).frames()), m, sgbm=False)['stage 3'] "
         "for p in sys.argv[1:]}); print(json.dumps(out))"), *map(str, folders)],

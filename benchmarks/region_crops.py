@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from hsm_ros.datasets import open_dataset, synthetic
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.regions import Region, RegionJob, crop_for, region_range
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -18,9 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.evaluate import main as hsm_eval
 from hsm_ros.evaluation.perturb import PERTURBATIONS
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS
 
 REPO = Path(__file__).resolve().parents[1]
 DOC = REPO / "docs" / "robustness.md"

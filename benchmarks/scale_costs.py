@@ -20,9 +20,9 @@ from rclpy.serialization import serialize_message
 from hsm_ros.bench.accuracy import CALIBRATION_SCALES
 from hsm_ros.cli import parse_size
 from hsm_ros.datasets.synthetic import textured_pair
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
+from hsm_ros.inference.precision import machine_text
 from hsm_ros.messages import stereo_geometry
-from hsm_ros.precision import machine_text
 from hsm_ros.ros.convert import disparity_message, stamped_header, stereo_camera_infos
 
 

@@ -125,7 +125,7 @@ def measure(runs: int) -> dict:
                                  "imports_torch": _imports_torch(exiting)}
         finally:
             subscriber.close()
-    from hsm_ros.precision import machine_report
+    from hsm_ros.inference.precision import machine_report
 
     return {"machine": machine_report(), "commit": _commit(),
             "load_average_1min": round(os.getloadavg()[0], 2), "runs": runs, "tools": results}
@@ -141,7 +141,7 @@ def _cell(result: dict | None) -> str:
 
 def format_table(now: dict, before: dict | None) -> str:
     reports = [("before", before), ("after", now)] if before else [("now", now)]
-    from hsm_ros.precision import machine_text
+    from hsm_ros.inference.precision import machine_text
 
     lines = [f"Start-up of the tools that build no network: {machine_text(now['machine'])}; "
              f"median (range) of {now['runs']} fresh processes in ms after one uncounted run, and whether the "

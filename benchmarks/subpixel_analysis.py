@@ -23,7 +23,7 @@ import numpy as np
 
 from hsm_ros import StereoMatcher
 from hsm_ros.datasets import open_dataset
-from hsm_ros.precision import machine_text
+from hsm_ros.inference.precision import machine_text
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "real"

@@ -17,8 +17,8 @@ import time
 
 import torch
 
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_network
-from hsm_ros.precision import machine_text
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, load_network
+from hsm_ros.inference.precision import machine_text
 from hsm_ros.training.loss import multiscale_loss
 
 

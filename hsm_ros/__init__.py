@@ -1,7 +1,7 @@
 """hsm_ros: anytime Hierarchical Stereo Matching, coarse-to-fine disparity within a deadline.
 
 Library API (no ROS): :class:`StereoMatcher` for image pairs, :mod:`hsm_ros.model` for the
-network, :mod:`hsm_ros.checkpoint` for weights, :mod:`hsm_ros.anytime` for the anytime rule
+network, :mod:`hsm_ros.inference.checkpoint` for weights, :mod:`hsm_ros.anytime` for the anytime rule
 (:class:`AnytimeController`, :class:`AnytimeSettings`, :class:`AnytimeRun`,
 :class:`StageCostEstimator`, :class:`ScaleStagePlanner`) and a checkpoint's accuracy table
 (:class:`AccuracyTable`).
@@ -24,17 +24,17 @@ _EXPORTS = {
     "AnytimeController": "anytime",
     "AnytimeRun": "anytime",
     "AnytimeSettings": "anytime",
-    "CheckpointError": "checkpoint",
-    "MatchResult": "matcher",
+    "CheckpointError": "inference.checkpoint",
+    "MatchResult": "inference.matcher",
     "ScaleStagePlanner": "anytime",
     "StageCostEstimator": "anytime",
-    "StereoMatcher": "matcher",
-    "Weights": "checkpoint",
+    "StereoMatcher": "inference.matcher",
+    "Weights": "inference.checkpoint",
     "find_table": "anytime",
-    "load_checkpoint": "checkpoint",
-    "load_network": "checkpoint",
-    "network_max_disparity": "matcher",
-    "save_checkpoint": "checkpoint",
+    "load_checkpoint": "inference.checkpoint",
+    "load_network": "inference.checkpoint",
+    "network_max_disparity": "inference.matcher",
+    "save_checkpoint": "inference.checkpoint",
 }
 
 __all__ = list(_EXPORTS)

@@ -17,7 +17,7 @@ DEFAULT_SCALE = 1.0
 DEFAULT_CONFIDENCE_THRESHOLD = 0.0
 #: The torch device the network runs on.
 DEFAULT_DEVICE = "cpu"
-#: The network precision (one of :data:`hsm_ros.precision.PRECISIONS`; "auto" picks per device).
+#: The network precision (one of :data:`hsm_ros.inference.precision.PRECISIONS`; "auto" picks per device).
 DEFAULT_PRECISION = "auto"
 
 #: How torch runs the network: "fast" = :func:`hsm_ros.model.optimise_for_inference` (batch norm
@@ -30,7 +30,7 @@ DEFAULT_BACKEND = "fast"
 #: fp32; "tensorrt" as TensorRT engines (ONNX Runtime's TensorRT provider) on a CUDA GPU, fp16 by default.
 EXPORTED_BACKENDS = ("onnxruntime", "openvino", "tensorrt")
 #: The fastest backend measured for the device, precision and exported stages at hand
-#: (:func:`hsm_ros.backends.resolve_backend`).
+#: (:func:`hsm_ros.inference.backends.resolve_backend`).
 AUTO_BACKEND = "auto"
 #: The backends that read the ``exported`` directory (fast and eager do not).
 EXPORTED_READERS = (*EXPORTED_BACKENDS, AUTO_BACKEND)

@@ -142,7 +142,7 @@ def train_side_by_side(leg: dict[str, Any], defaults: dict[str, Any], *, work: P
 
 
 def run_history(run_folder: Path) -> dict[str, Any]:
-    from hsm_ros.checkpoint import load_resumable
+    from hsm_ros.inference.checkpoint import load_resumable
 
     _, _, state = load_resumable(run_folder / "last.pt")
     return {"step": state["step"], "seconds": state["seconds"], "history": state["history"]}
@@ -237,7 +237,7 @@ def where_it_changes(start: Path, tuned: Path) -> dict[str, Any]:
     import numpy as np
 
     from hsm_ros.datasets import open_dataset
-    from hsm_ros.matcher import StereoMatcher
+    from hsm_ros.inference.matcher import StereoMatcher
 
     matchers = [StereoMatcher(weights=weights, max_disparity=SCORE_RANGE, precision="fp32") for weights in (start, tuned)]
     record: dict[str, Any] = {}
@@ -267,7 +267,7 @@ def where_it_changes(start: Path, tuned: Path) -> dict[str, Any]:
 
 
 def machine() -> dict[str, Any]:
-    from hsm_ros.precision import machine_report
+    from hsm_ros.inference.precision import machine_report
 
     return machine_report()
 

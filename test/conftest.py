@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import torch
 
-from hsm_ros.checkpoint import load_network
 from hsm_ros.datasets.synthetic import textured_pair
+from hsm_ros.inference.checkpoint import load_network
+from hsm_ros.inference.precision import bf16_refusal
 from hsm_ros.model import HSMNet
-from hsm_ros.precision import bf16_refusal
 
 __all__ = ["EXPORTED_IMAGE_SIZE", "EXPORTED_TOLERANCE_PX", "requires_bf16", "textured_pair"]  # imported from here
 

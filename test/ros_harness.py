@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from sensor_msgs.msg import CameraInfo
 
-from hsm_ros.checkpoint import Weights, default_weights_path
-from hsm_ros.matcher import MatchResult
+from hsm_ros.inference.checkpoint import Weights, default_weights_path
+from hsm_ros.inference.matcher import MatchResult
 from hsm_ros.ros.convert import stereo_camera_infos
 
 FOCAL = 100.0

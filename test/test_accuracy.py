@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from hsm_ros.bench import accuracy
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, Weights
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, Weights
+from hsm_ros.inference.matcher import StereoMatcher
 
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weights shipped yet")
 

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from hsm_ros.checkpoint import load_checkpoint, load_training_state
 from hsm_ros.cli.train import main
 from hsm_ros.datasets import Pair
 from hsm_ros.datasets.synthetic import textured_pair
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.checkpoint import load_checkpoint, load_training_state
+from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.training.augment import shared_chromatic
 from hsm_ros.training.config import Augmentation
 from hsm_ros.training.data import PairPool, save_pair
@@ -132,7 +132,7 @@ def test_a_run_beside_labelled_frames_takes_unlabeled_batches_at_their_share(fol
     step) train on the self-supervised loss with the starting weights as teacher, the others on
     the ground truth. Bug caught: the unlabeled share ignored (``_takes_unlabeled`` always
     False): no step would record self-supervised terms."""
-    from hsm_ros.checkpoint import DEFAULT_WEIGHTS
+    from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS
 
     unlabeled = tmp_path / "unlabeled"
     for side in ("left", "right"):

@@ -7,8 +7,8 @@ import pytest
 from conftest import requires_bf16
 
 from hsm_ros.bench.node import matcher_alone
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.bench import main
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS
 
 
 def test_node_benchmark_report(tmp_path, reference_dir, capsys):
@@ -228,13 +228,13 @@ def test_anytime_benchmark_runs_the_node_per_policy_and_deadline(tmp_path, capsy
 
 
 def test_the_prior_arithmetic_is_the_networks_own():
-    # The node predicts never-measured stages from hsm_ros.matcher.stage_flops; its coefficients
+    # The node predicts never-measured stages from hsm_ros.inference.matcher.stage_flops; its coefficients
     # match the network's counted FLOPs at another size, scale and range than they were counted at,
     # padding included.
     import torch
 
     from hsm_ros.bench.model import stage_flops as counted_flops
-    from hsm_ros.matcher import network_max_disparity, padded_size, stage_flops
+    from hsm_ros.inference.matcher import network_max_disparity, padded_size, stage_flops
     from hsm_ros.model import HSMNet
 
     height, width, max_disparity, scale = 150, 260, 384, 0.5  # network input 128x192, range 192

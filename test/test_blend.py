@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from hsm_ros.checkpoint import load_checkpoint, save_checkpoint
+from hsm_ros.inference.checkpoint import load_checkpoint, save_checkpoint
 from hsm_ros.model import HSMNet
 from hsm_ros.training.blend import blend_checkpoints, blend_state, soup_checkpoints
 

@@ -10,10 +10,10 @@ import pytest
 
 from hsm_ros.anytime.calibration import AccuracyTable, AccuracyTableError, file_sha256, find_table, table_path
 from hsm_ros.bench import accuracy
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.choices import DEFAULT_MAX_DISPARITY
 from hsm_ros.cli.bench import main
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS
+from hsm_ros.inference.matcher import StereoMatcher
 
 ENTRIES = {(1.0, 1): 60.0, (1.0, 3): 5.0, (0.5, 3): 15.0}
 

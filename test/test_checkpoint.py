@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from hsm_ros.checkpoint import (
+from hsm_ros.inference.checkpoint import (
     FORMAT,
     IMAGENET,
     CheckpointError,

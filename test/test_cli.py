@@ -15,7 +15,7 @@ from conftest import textured_pair
 
 from hsm_ros.cli.disparity import main
 from hsm_ros.evaluation.visualize import BAR_HEIGHT, colorize_disparity, scene_max_disparity, with_colour_bar
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 
 
 @pytest.fixture()
@@ -98,9 +98,9 @@ def test_bad_checkpoint(pair_files, tmp_path, capsys):
 
 
 def test_missing_shipped_weights_are_said_plainly(pair_files, tmp_path, capsys, monkeypatch):
-    import hsm_ros.checkpoint
+    import hsm_ros.inference.checkpoint
 
-    monkeypatch.setattr(hsm_ros.checkpoint, "DEFAULT_WEIGHTS", tmp_path / "absent" / "hsm_ros_default.pt")
+    monkeypatch.setattr(hsm_ros.inference.checkpoint, "DEFAULT_WEIGHTS", tmp_path / "absent" / "hsm_ros_default.pt")
     left, right = pair_files
     error = _fails([str(left), str(right), "--out", str(tmp_path / "o")], capsys)
     assert "shipped weights" in error and "missing from this installation" in error and "absent" in error
@@ -120,7 +120,7 @@ def test_installed_executable(pair_files, tmp_path):
 
 def test_a_search_range_outside_the_validated_ones_is_said_once_in_the_tools_words(pair_files, tmp_path, capsys,
                                                                                    random_network):
-    from hsm_ros.checkpoint import save_checkpoint
+    from hsm_ros.inference.checkpoint import save_checkpoint
 
     save_checkpoint(tmp_path / "rig.pt", random_network, metadata={"validated_search_ranges": [128]})
     left, right = pair_files

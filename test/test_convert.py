@@ -10,7 +10,7 @@ from ros_harness import camera_infos
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
-from hsm_ros.matcher import MatchResult
+from hsm_ros.inference.matcher import MatchResult
 from hsm_ros.messages import (
     InputError,
     StereoGeometry,

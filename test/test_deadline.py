@@ -459,7 +459,7 @@ def test_a_scale_not_run_lately_keeps_its_measured_cost():
     assert not record.missed_deadline
 
 
-#: HSM's arithmetic at 1280x720 (FLOPs per padded pixel a + b x network range, as hsm_ros.matcher).
+#: HSM's arithmetic at 1280x720 (FLOPs per padded pixel a + b x network range, as hsm_ros.inference.matcher).
 HSM_PIXELS = {1.0: 1280 * 768, 0.5: 640 * 384, 0.25: 320 * 192}
 HSM_PER_PIXEL = {1: (17_213.875, 25.365234375), 2: (4_640.0, 182.671875), 3: (9_280.0, 651.6875)}
 

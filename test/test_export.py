@@ -15,18 +15,18 @@ import onnxruntime
 import pytest
 from conftest import EXPORTED_TOLERANCE_PX
 
-from hsm_ros.backends import resolve_backend
 from hsm_ros.bench.accuracy import motorcycle
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, Weights
 from hsm_ros.cli.disparity import main as hsm_disparity
 from hsm_ros.cli.evaluate import main as hsm_eval
 from hsm_ros.cli.export import main as hsm_export
 from hsm_ros.datasets.synthetic import drive
 from hsm_ros.datasets.write import write_kitti
-from hsm_ros.export import METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
-from hsm_ros.export.runtime import ExportedNetwork, ExportedStages, ExportError
-from hsm_ros.matcher import StereoMatcher
-from hsm_ros.precision import resolve_precision
+from hsm_ros.inference.backends import resolve_backend
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, Weights
+from hsm_ros.inference.exported import ExportedNetwork, ExportedStages, ExportError
+from hsm_ros.inference.exported_layout import METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
+from hsm_ros.inference.matcher import StereoMatcher
+from hsm_ros.inference.precision import resolve_precision
 
 #: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
 #: (384x256 network inputs, a 128 px network range) serves both.

@@ -1,4 +1,4 @@
-"""The exported backends' start-up cache (hsm_ros.export.cache): the first start of a set of stages
+"""The exported backends' start-up cache (hsm_ros.inference.startup_cache): the first start of a set of stages
 writes what ONNX Runtime and OpenVINO made of each graph, the second loads it and answers the same;
 an entry is never served to a changed graph, another runtime version or another CPU; a cache that
 cannot be written is said once and the stages run without it."""
@@ -18,9 +18,10 @@ from conftest import EXPORTED_IMAGE_SIZE
 from onnx import numpy_helper
 
 from hsm_ros.choices import DEFAULT_MAX_DISPARITY
-from hsm_ros.export import cache, stage_file, variant_directory
-from hsm_ros.export.runtime import OPTIMISED_GRAPH, ExportedStages
-from hsm_ros.matcher import network_input_size, network_max_disparity
+from hsm_ros.inference import startup_cache as cache
+from hsm_ros.inference.exported import OPTIMISED_GRAPH, ExportedStages
+from hsm_ros.inference.exported_layout import stage_file, variant_directory
+from hsm_ros.inference.matcher import network_input_size, network_max_disparity
 
 RUNTIMES = ("onnxruntime", "openvino")
 

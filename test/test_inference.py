@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from hsm_ros.bench.model import PublishedStyleHSMNet, benchmark_inputs, build_backend
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_network
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, load_network
 from hsm_ros.model import InferenceOptions, OneDnnConv3d, optimise_for_inference
 from hsm_ros.model.volume import difference_volume
 

@@ -11,7 +11,7 @@ import pytest
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1] / "hsm_ros"
 #: Modules and packages (dotted, under hsm_ros) that must run without a ROS installation.
-OFFLINE = ("model", "matcher", "backends", "lazy", "export", "checkpoint", "choices", "precision", "sizes", "openmp", "anytime", "datasets",
+OFFLINE = ("model", "inference", "lazy", "export", "choices", "sizes", "openmp", "anytime", "datasets",
            "evaluation", "training", "messages", "processing", "regions", "serving", "topics", "viewer")
 #: What an offline module must not import: the ROS edge, the tools, rclpy and ROS message packages.
 FORBIDDEN = ("hsm_ros.ros", "hsm_ros.cli", "rclpy", "builtin_interfaces", "diagnostic_msgs", "geometry_msgs",

@@ -8,8 +8,14 @@ import pytest
 import torch
 from conftest import requires_bf16, textured_pair
 
-from hsm_ros.checkpoint import IMAGENET, default_weights_path, load_network
-from hsm_ros.matcher import SlowBackendWarning, StereoMatcher, backend_warning, network_max_disparity, padded_size
+from hsm_ros.inference.checkpoint import IMAGENET, default_weights_path, load_network
+from hsm_ros.inference.matcher import (
+    SlowBackendWarning,
+    StereoMatcher,
+    backend_warning,
+    network_max_disparity,
+    padded_size,
+)
 
 
 @pytest.mark.parametrize(
@@ -167,7 +173,7 @@ def test_loads_weights_from_a_file(reference_dir):
 def test_a_search_range_the_weights_were_not_validated_at_warns_once_with_the_way_out(random_network):
     import warnings
 
-    from hsm_ros.matcher import SearchRangeWarning
+    from hsm_ros.inference.matcher import SearchRangeWarning
 
     metadata = {"validated_search_ranges": [128, 192, 256]}
     with warnings.catch_warnings(record=True) as caught:
@@ -191,7 +197,7 @@ def test_a_search_range_the_weights_were_not_validated_at_warns_once_with_the_wa
 
 
 def test_older_checkpoints_are_validated_at_the_range_they_were_trained_at():
-    from hsm_ros.checkpoint import validated_search_ranges
+    from hsm_ros.inference.checkpoint import validated_search_ranges
 
     assert validated_search_ranges({"max_disparity": 128, "iterations": 4000}) == (128,)
     assert validated_search_ranges({"search_ranges": [256, 128]}) == (128, 256)
@@ -230,7 +236,7 @@ def test_an_eager_bf16_matcher_warns_at_construction(random_network):
 
 def test_the_range_tip_names_a_scale_the_scale_policy_has():
     """Bug caught: ``input_scale 0.512 for max_disparity 1000`` (largest / range, unrounded)."""
-    from hsm_ros.matcher import search_range_warning
+    from hsm_ros.inference.matcher import search_range_warning
 
     warning = search_range_warning((128, 256, 512), max_disparity=1000, scale=1.0)
     assert warning is not None and warning.endswith("(e.g. input_scale 0.5 for max_disparity 1000).")

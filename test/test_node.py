@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, StubMatcher, camera_infos
 
 from hsm_ros.bench.node_driver import NodeProcess, RosSession, StereoClient
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.messages import disparity_array, point_cloud_array
 from hsm_ros.ros.convert import array_to_image, stamped_header
 from hsm_ros.ros.node import HsmNode

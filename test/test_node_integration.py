@@ -31,7 +31,7 @@ from sensor_msgs.msg import CompressedImage, Image
 from hsm_ros.bench.node import RELIABLE_INPUTS
 from hsm_ros.bench.node_driver import NodeProcess, RosSession, StereoClient
 from hsm_ros.datasets.synthetic_bag import make_bag
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.messages import BagReader, decode_compressed, disparity_array, image_to_array, point_cloud_array
 from hsm_ros.ros.node import HsmLifecycleNode, HsmNode
 from hsm_ros.serving.settings import SPECS

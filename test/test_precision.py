@@ -14,8 +14,8 @@ import cv2
 import pytest
 from conftest import textured_pair
 
-from hsm_ros.backends import backend_to_run
-from hsm_ros.precision import bf16_refusal, machine_report, resolve_precision
+from hsm_ros.inference.backends import backend_to_run
+from hsm_ros.inference.precision import bf16_refusal, machine_report, resolve_precision
 
 # /proc/cpuinfo flags (the ones that matter here) of the three kinds of machines the suite runs on.
 AVX2_EPYC = frozenset({"sse4_2", "avx", "avx2", "fma", "f16c"})

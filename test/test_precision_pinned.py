@@ -259,7 +259,7 @@ EXAMPLE = """\
 import shutil, subprocess, sys
 from hsm_ros.cli.bench import main as hsm_bench
 from hsm_ros.cli.disparity import main
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 
 COMMON = ["left.png", "right.png", "--precision", "fp32"]
 

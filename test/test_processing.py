@@ -25,7 +25,7 @@ from hsm_ros.datasets import open_dataset
 from hsm_ros.datasets.synthetic_bag import make_bag
 from hsm_ros.evaluation.recorded import RecordedStages
 from hsm_ros.evaluation.report import evaluate
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.messages import BagReader, BagWriter, disparity_array, point_cloud_array, rosbags_messages
 from hsm_ros.processing import MANIFEST_NAME, ProcessSettings, build_matcher, run
 from hsm_ros.topics import BAG_TOPICS, DEPTH_BAG_TOPICS, stage_disparity

@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS
 from hsm_ros.cli.evaluate import main
 from hsm_ros.evaluation.perturb import PERTURBATIONS, exposure, lighting, occlude, rotate, translate_y
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample"
 

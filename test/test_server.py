@@ -11,8 +11,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from hsm_ros.checkpoint import Weights
-from hsm_ros.matcher import MatchResult
+from hsm_ros.inference.checkpoint import Weights
+from hsm_ros.inference.matcher import MatchResult
 from hsm_ros.messages import rosbags_messages
 from hsm_ros.regions import Region
 from hsm_ros.serving import NodeSettings, StereoServer

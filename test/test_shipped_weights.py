@@ -2,8 +2,8 @@
 
 import pytest
 
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, load_checkpoint
+from hsm_ros.inference.matcher import StereoMatcher
 
 pytestmark = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no weights shipped yet")
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from hsm_ros.checkpoint import DEFAULT_WEIGHTS, load_checkpoint, load_training_state
+from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, load_checkpoint, load_training_state
 from hsm_ros.training.augment import augment_pair, chromatic, draw_scale, mask_rectangle, rigid_jitter, sensor_effects
 from hsm_ros.training.config import Augmentation, TrainConfig, learning_rate_at
 from hsm_ros.training.data import SMALLEST_SCENE_DISPARITY, render_pool, scene_max_disparity
@@ -600,7 +600,7 @@ def test_a_short_fine_tune_from_the_shipped_weights_keeps_motorcycle_at_the_defa
     stage 3. Batch-norm running statistics following small batches instead took it from 10.7 %
     to 98 % in 30 steps with the weights themselves unchanged (learning rate 1e-12)."""
     from hsm_ros.bench.accuracy import motorcycle, score
-    from hsm_ros.matcher import StereoMatcher
+    from hsm_ros.inference.matcher import StereoMatcher
 
     run = tmp_path / "run"
     done = subprocess.run([sys.executable, "-m", "hsm_ros.cli.train", "--out", str(run), "--pool", str(tmp_path / "pool"),

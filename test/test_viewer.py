@@ -24,7 +24,7 @@ from ros_harness import StubMatcher, camera_infos
 
 from hsm_ros.bench.node_driver import StereoClient
 from hsm_ros.evaluation.visualize import BAR_HEIGHT
-from hsm_ros.matcher import MatchResult
+from hsm_ros.inference.matcher import MatchResult
 from hsm_ros.messages import header_stamp_ns
 from hsm_ros.ros.node import HsmNode
 from hsm_ros.viewer import VIEWS, disparity_jpeg

@@ -21,7 +21,7 @@ from ros_harness import camera_infos
 
 from hsm_ros.bench.node_driver import NodeProcess, RosSession, StereoClient
 from hsm_ros.cli.signals import TORCH_EXTRA_MODULES
-from hsm_ros.matcher import StereoMatcher
+from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.messages import disparity_array
 
 #: Run before the code of every child: nothing of the torch extra (torch, scikit-image, scipy,
@@ -53,8 +53,8 @@ def pair(tmp_path_factory) -> tuple[Path, Path, np.ndarray, np.ndarray]:
     return paths[0], paths[1], left, right
 
 
-@pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.cli.disparity", "hsm_ros.matcher",
-                                    "hsm_ros.backends", "hsm_ros.checkpoint", "hsm_ros.export.runtime", "hsm_ros.model"])
+@pytest.mark.parametrize("module", ["hsm_ros.ros.node", "hsm_ros.cli.disparity", "hsm_ros.inference.matcher",
+                                    "hsm_ros.inference.backends", "hsm_ros.inference.checkpoint", "hsm_ros.inference.exported", "hsm_ros.model"])
 def test_the_modules_of_the_exported_path_import_without_torch(module):
     done = subprocess.run(_without_torch(f"import {module}"), capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

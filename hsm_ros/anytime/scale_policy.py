@@ -16,7 +16,7 @@ Matcher = TypeVar("Matcher")
 
 
 class CalibratedWeights(Protocol):
-    """What :func:`auto_scale` reads of a set of weights (:class:`hsm_ros.checkpoint.Weights` has it)."""
+    """What :func:`auto_scale` reads of a set of weights (:class:`hsm_ros.inference.checkpoint.Weights` has it)."""
 
     @property
     def path(self) -> Path | None:

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 
 from ..anytime.calibration import AccuracyTable
-from ..checkpoint import Weights
 from ..datasets import Benchmark, Frame, Motorcycle
 from ..evaluation.report import SCORERS, predictions
-from ..matcher import StereoMatcher
+from ..inference.checkpoint import Weights
+from ..inference.matcher import StereoMatcher
 from ..model import STAGES
 
 COLUMNS = ("bad2", "bad4", "avgerr")

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..anytime.calibration import LATE_SHARE_ERROR
 from ..datasets.frame import Frame
-from ..precision import machine_report
+from ..inference.precision import machine_report
 from .accuracy import SCENE_FILL, scene_frames
 
 #: The policies a profile can compare: name -> node parameters.

@@ -25,13 +25,13 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 from tqdm import tqdm
 
-from ..checkpoint import IMAGENET, Weights
 from ..choices import EXPORTED_BACKENDS, TORCH_BACKENDS
-from ..export.runtime import ExportedStages, RuntimeOptions
+from ..inference.checkpoint import IMAGENET, Weights
+from ..inference.exported import ExportedStages, RuntimeOptions
+from ..inference.precision import machine_report, resolve_precision
 from ..model import STAGES, HSMNet, InferenceOptions, optimise_for_inference
 from ..model.inference import DTYPES
 from ..model.network import device_clock
-from ..precision import machine_report, resolve_precision
 
 
 class PublishedStyleHSMNet(HSMNet):
@@ -160,7 +160,7 @@ def run(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Median per-stage latency of every (size, backend, precision), with ratios to the first row.
-    ``precisions`` are names of :data:`hsm_ros.precision.PRECISIONS` ("auto" is resolved for
+    ``precisions`` are names of :data:`hsm_ros.inference.precision.PRECISIONS` ("auto" is resolved for
     ``device``); the network runs cast to each, as :class:`hsm_ros.StereoMatcher` runs it."""
     precisions = list(dict.fromkeys(resolve_precision(precision, device.type) for precision in precisions))
     if repeats < 1 or warmup < 0:

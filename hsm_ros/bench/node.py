@@ -25,10 +25,10 @@ from tqdm import tqdm
 
 from ..datasets.frame import Frame
 from ..evaluation.metrics import disparity_metrics
-from ..matcher import StereoMatcher
+from ..inference.matcher import StereoMatcher
+from ..inference.precision import machine_report, machine_text
 from ..messages import disparity_array, header_stamp_ns
 from ..model import STAGES
-from ..precision import machine_report, machine_text
 from ..regions import Region
 from ..ros.convert import region_list, stamped_header, stereo_camera_infos
 from ..ros.outputs import OUTPUT_TYPES

@@ -23,11 +23,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..checkpoint import default_weights_path
 from ..datasets.frame import Frame
 from ..datasets.synthetic import FAR_M, driving_scene, far_pixels, far_vehicle_boxes, stereo_rig
 from ..evaluation.visualize import colorize_disparity, scene_max_disparity, with_colour_bar
-from ..precision import machine_report, machine_text
+from ..inference.checkpoint import default_weights_path
+from ..inference.precision import machine_report, machine_text
 from ..regions import Region
 from ..serving import NodeSettings
 from .accuracy import SCENE_FILL

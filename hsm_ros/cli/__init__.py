@@ -13,7 +13,7 @@ from ..choices import (
     EXPORTED_READERS,
     MATCHER_BACKENDS,
 )
-from ..precision import PRECISIONS, resolve_precision
+from ..inference.precision import PRECISIONS, resolve_precision
 
 
 def parse_size(text: str) -> tuple[int, int]:

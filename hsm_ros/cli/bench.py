@@ -13,12 +13,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ..choices import EXPORTED_BACKENDS, TORCH_BACKENDS
-from ..precision import PRECISIONS
+from ..inference.precision import PRECISIONS
 from . import add_backend_arguments, check_backend, parse_size
 from .signals import tool_main
 
 if TYPE_CHECKING:
-    from ..checkpoint import Weights
+    from ..inference.checkpoint import Weights
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,7 +152,7 @@ def regions_main(args: argparse.Namespace) -> int:
 
 def accuracy_main(args: argparse.Namespace) -> int:
     from ..bench import accuracy
-    from ..checkpoint import CheckpointError, Weights
+    from ..inference.checkpoint import CheckpointError, Weights
 
     try:
         weights = Weights.load(args.weights)
@@ -195,8 +195,8 @@ def calibrate_main(args: argparse.Namespace, weights: Weights) -> int:
 
 def anytime_main(args: argparse.Namespace) -> int:
     from ..bench import anytime
-    from ..checkpoint import default_weights_path
     from ..choices import DEFAULT_MAX_DISPARITY
+    from ..inference.checkpoint import default_weights_path
 
     try:
         if args.pool:
@@ -240,9 +240,9 @@ def _pooled_anytime(args: argparse.Namespace) -> int:
 def model_main(args: argparse.Namespace) -> int:
     import torch
 
-    from ..backends import parse_device
     from ..bench import model as model_benchmark
-    from ..checkpoint import CheckpointError, Weights
+    from ..inference.backends import parse_device
+    from ..inference.checkpoint import CheckpointError, Weights
 
     try:
         if args.threads is not None:
@@ -299,7 +299,7 @@ def node_main(args: argparse.Namespace) -> int:
     warmup = 0 if args.cold_starts else 2
     try:
         if args.weights is None:
-            from ..checkpoint import default_weights_path
+            from ..inference.checkpoint import default_weights_path
 
             args.weights = str(default_weights_path())
         if args.bag is not None:

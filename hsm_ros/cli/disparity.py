@@ -79,9 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     import cv2
     import numpy as np
 
-    from ..checkpoint import CheckpointError, Weights
     from ..evaluation.visualize import SCENE_PERCENTILE, colorize_disparity, scene_max_disparity, with_colour_bar
-    from ..matcher import MatcherSettings
+    from ..inference.checkpoint import CheckpointError, Weights
+    from ..inference.matcher import MatcherSettings
 
     try:
         if args.out.exists() and not args.out.is_dir():  # said before any work, not as "[Errno 17] File exists"

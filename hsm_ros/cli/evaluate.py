@@ -71,11 +71,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"hsm_eval: error: {args.out} already holds {' and '.join(held)} (replace it with --overwrite, or give "
               "another --out)", file=sys.stderr)
         return 1
-    from ..checkpoint import CheckpointError, Weights
     from ..datasets import open_dataset
     from ..evaluation.report import evaluate, format_report
     from ..evaluation.robustness import format_sweeps, sweep, write_sweeps
-    from ..matcher import MatcherSettings
+    from ..inference.checkpoint import CheckpointError, Weights
+    from ..inference.matcher import MatcherSettings
 
     try:
         dataset = open_dataset(args.dataset, gt_scale=args.gt_scale)

@@ -29,7 +29,7 @@ from . import positive_float
 from .signals import tool_main
 
 if TYPE_CHECKING:  # torch only once the arguments are parsed
-    from ..checkpoint import Weights
+    from ..inference.checkpoint import Weights
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,9 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         parser.error(str(error))
     from ..anytime import AccuracyTableError
-    from ..checkpoint import CheckpointError, Weights
     from ..export import export_stages
-    from ..matcher import network_input_size, network_max_disparity
+    from ..inference.checkpoint import CheckpointError, Weights
+    from ..inference.matcher import network_input_size, network_max_disparity
 
     started = time.perf_counter()
     try:

@@ -78,7 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     check_backend(parser, args.backend, args.exported)
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
-    from ..checkpoint import CheckpointError
+    from ..inference.checkpoint import CheckpointError
     from ..processing import ProcessSettings, run
 
     try:

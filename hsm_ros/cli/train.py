@@ -171,7 +171,7 @@ def batch_norm_mode(args: argparse.Namespace) -> str:
     fine-tune (``--init-weights``) and "train" for a run from scratch."""
     if args.batch_norm != "auto":
         return args.batch_norm
-    from ..checkpoint import load_checkpoint
+    from ..inference.checkpoint import load_checkpoint
     from ..training.train import LAST
 
     if (args.out / LAST).is_file() and "batch_norm" in (recorded := load_checkpoint(args.out / LAST)[1]):
@@ -182,7 +182,7 @@ def batch_norm_mode(args: argparse.Namespace) -> str:
 def export(args: argparse.Namespace) -> int:
     """``--export-weights``: RUN/last.pt's (or a snapshot's) weights and metadata, without the
     training state."""
-    from ..checkpoint import CheckpointError, load_network, save_checkpoint
+    from ..inference.checkpoint import CheckpointError, load_network, save_checkpoint
     from ..training.data import StereoPool
     from ..training.sources import dataset_sources
     from ..training.train import LAST, SNAPSHOTS, recalibrate_batch_norm

@@ -15,7 +15,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ..datasets import Dataset, Frame
-from ..matcher import StereoMatcher
+from ..inference.matcher import StereoMatcher
 from . import visualize
 from .metrics import depth_range_metrics, disparity_metrics, kitti_counts, middlebury_metrics
 from .recorded import RecordedStages

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ..datasets import Frame
-from ..matcher import StereoMatcher
+from ..inference.matcher import StereoMatcher
 from . import visualize
 from .metrics import kitti_interpolate_background
 from .perturb import PERTURBATIONS, Perturbation

@@ -1,10 +1,9 @@
-"""Each stage of the network as its own ONNX graph (``hsm_export``), and the graphs run by ONNX
-Runtime, OpenVINO or TensorRT behind the network's stage interface (``backend: onnxruntime``,
-``openvino``, ``tensorrt``).
+"""Each stage of the network as its own ONNX graph (``hsm_export``): the stage graphs
+(:mod:`.graphs`) and the exporter that writes them with their metadata (:mod:`.exporter`). The
+directory's layout and the runtimes that run the graphs are the inference core's
+(:mod:`hsm_ros.inference.exported_layout`, :mod:`hsm_ros.inference.exported`), free of torch.
 
-Each name loads its module on first use (PEP 562): the directory layout
-(:mod:`hsm_ros.export.layout`) and the runtimes (:mod:`hsm_ros.export.runtime`) without torch,
-the exporter with it.
+Each name loads its module on first use (PEP 562).
 """
 
 from __future__ import annotations
@@ -16,19 +15,12 @@ from ..lazy import lazy_exports
 if TYPE_CHECKING:  # the names for type checkers; at run time __getattr__ loads them
     from .exporter import OPSET, export_stages  # noqa: F401
     from .graphs import StageGraph  # noqa: F401
-    from .layout import METADATA_KEYS, carry_names, stage_file, stage_inputs, stage_outputs, variant_directory  # noqa: F401
 
 #: Public name -> the module that defines it.
 _EXPORTS = {
-    "METADATA_KEYS": "layout",
     "OPSET": "exporter",
     "StageGraph": "graphs",
-    "carry_names": "layout",
     "export_stages": "exporter",
-    "stage_file": "layout",
-    "stage_inputs": "layout",
-    "stage_outputs": "layout",
-    "variant_directory": "layout",
 }
 
 __all__ = list(_EXPORTS)

@@ -24,11 +24,18 @@ from typing import Any
 
 import torch
 
-from ..checkpoint import Weights
+from ..inference.checkpoint import Weights
+from ..inference.exported_layout import (
+    FORMAT,
+    METADATA_KEYS,
+    stage_file,
+    stage_inputs,
+    stage_outputs,
+    variant_directory,
+)
 from ..model import InferenceOptions, optimise_for_inference
 from ..model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, stage_num_bins
 from .graphs import StageGraph
-from .layout import FORMAT, METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
 
 #: The ONNX opset of the graphs (ONNX Runtime 1.16+, TensorRT 8.6+).
 OPSET = 18

@@ -8,11 +8,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..inference.exported_layout import stage_inputs
 from ..model import HSMNet
 from ..model.encoder import EncoderState
 from ..model.layout import STAGE_SCALES, STAGES
 from ..model.network import LevelState
-from .layout import stage_inputs
 
 
 class StageGraph(nn.Module):

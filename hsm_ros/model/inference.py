@@ -28,7 +28,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval
 from .layers import Conv2dBN, Conv3dBN, DisparityStridedProjection
 from .network import HSMNet
 
-#: torch dtype of each resolved precision (:data:`hsm_ros.precision.PRECISIONS`).
+#: torch dtype of each resolved precision (:data:`hsm_ros.inference.precision.PRECISIONS`).
 DTYPES = {"fp32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 

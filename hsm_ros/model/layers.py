@@ -1,7 +1,7 @@
 """Convolution units and residual blocks shared by the encoder and the decoders.
 
 Every convolution that is followed by batch norm is a unit with two children, ``conv`` and
-``bn``, so that the checkpoint key mapping (``hsm_ros.checkpoint``) is one rule per unit.
+``bn``, so that the checkpoint key mapping (``hsm_ros.inference.checkpoint``) is one rule per unit.
 """
 
 from __future__ import annotations

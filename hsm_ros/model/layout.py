@@ -2,7 +2,7 @@
 each stage regresses over, one stage's answer for one pair as arrays (what the exported
 backends return and the matcher reads) and as the matcher gives it (:class:`MatchResult`, low
 enough for the message conversions to name it). The torch network (:mod:`hsm_ros.model.network`) and the
-exported stages (:mod:`hsm_ros.export.runtime`) share these, so that an installation without
+exported stages (:mod:`hsm_ros.inference.exported`) share these, so that an installation without
 torch runs the exported stages."""
 
 from __future__ import annotations

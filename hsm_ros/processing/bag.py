@@ -19,7 +19,7 @@ from ..topics import DEPTH_BAG_TOPICS, stage_disparity
 from .settings import ProcessSettings
 
 if TYPE_CHECKING:
-    from ..matcher import StereoMatcher
+    from ..inference.matcher import StereoMatcher
 
 
 @dataclass(frozen=True)
@@ -62,7 +62,7 @@ class BagOutcome:
 
 def build_matcher(settings: ProcessSettings) -> StereoMatcher:
     """The matcher ``settings`` describe, with torch (and so the exported runtimes,
-    :func:`~hsm_ros.export.runtime.default_threads`) on ``settings.threads`` threads when given."""
+    :func:`~hsm_ros.inference.exported.default_threads`) on ``settings.threads`` threads when given."""
     import torch
 
     if settings.threads is not None:

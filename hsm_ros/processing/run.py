@@ -31,7 +31,7 @@ from .manifest import MANIFEST_NAME, Manifest
 from .settings import ProcessSettings
 
 if TYPE_CHECKING:
-    from ..matcher import StereoMatcher
+    from ..inference.matcher import StereoMatcher
 
 
 @dataclass(frozen=True)
@@ -162,7 +162,7 @@ def _check_before_workers(settings: ProcessSettings) -> None:
     """A bad checkpoint or export as one error here, not one per bag in the workers; exported
     stages loaded here also leave the start-up cache that the workers on this machine load from."""
     if settings.exported is None:
-        from ..checkpoint import Weights
+        from ..inference.checkpoint import Weights
 
         Weights.load(settings.weights)
     else:

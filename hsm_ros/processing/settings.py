@@ -9,10 +9,10 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from ..backends import check_backend
 from ..choices import DEFAULT_BACKEND, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
-from ..matcher import MatcherSettings
-from ..precision import PRECISIONS
+from ..inference.backends import check_backend
+from ..inference.matcher import MatcherSettings
+from ..inference.precision import PRECISIONS
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -21,7 +21,7 @@ class ProcessSettings:
     shipped weights, or with ``exported`` the weights the stages were exported from) at
     ``max_disparity`` input px, ``scale``, on ``device`` in ``precision`` with ``backend`` (the
     exported backends and ``auto`` read ``exported``, an hsm_export directory, as
-    :class:`~hsm_ros.matcher.MatcherSettings`), up to ``stage`` (no deadline: every stage up to it
+    :class:`~hsm_ros.inference.matcher.MatcherSettings`), up to ``stage`` (no deadline: every stage up to it
     is computed). Every frame gets ``/disparity``
     (the last stage, DisparityImage as hsm_node publishes it); ``stage_topics`` adds
     ``/disparity/stage_<k>`` for every stage computed, ``depth`` ``/depth`` (32FC1 metres) with

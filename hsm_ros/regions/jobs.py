@@ -20,7 +20,7 @@ ORDERS = ("disparity", "given")
 
 
 class StageMatcher(Protocol):
-    """What a region job needs of a :class:`~hsm_ros.matcher.StereoMatcher`."""
+    """What a region job needs of a :class:`~hsm_ros.inference.matcher.StereoMatcher`."""
 
     def stages(self, left: np.ndarray, right: np.ndarray, *, channel_order: ChannelOrder,
                max_stage: int) -> Iterator[MatchResult]: ...

@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 from stereo_msgs.msg import DisparityImage
 
-from ..matcher import MatchResult
+from ..inference.matcher import MatchResult
 from ..regions import Region
 from ..serving.frames import FrameContext
 from ..serving.settings import NodeSettings

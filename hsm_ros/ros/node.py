@@ -35,7 +35,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future as RosFuture
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, RegionOfInterest
 
-from ..checkpoint import CheckpointError
+from ..inference.checkpoint import CheckpointError
 from ..messages import InputError
 from ..messages.regions import region_from_roi, regions_from_polygon
 from ..serving.frames import FrameContext

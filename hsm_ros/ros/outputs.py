@@ -21,7 +21,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2, RegionOfInterest
 from stereo_msgs.msg import DisparityImage
 
 from ..evaluation.visualize import colorize_disparity
-from ..matcher import MatchResult
+from ..inference.matcher import MatchResult
 from ..messages import depth
 from ..model import STAGES
 from ..regions import Region

@@ -14,15 +14,15 @@ from typing import Protocol
 import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
-from ..backends import backend_to_run, installed
-from ..checkpoint import Weights
 from ..choices import EXPORTED_BACKENDS, ChannelOrder
-from ..matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
+from ..inference.backends import backend_to_run, installed
+from ..inference.checkpoint import Weights
+from ..inference.matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .settings import NodeSettings
 
 
 class Matcher(Protocol):
-    """What the node uses of a :class:`~hsm_ros.matcher.StereoMatcher`."""
+    """What the node uses of a :class:`~hsm_ros.inference.matcher.StereoMatcher`."""
 
     #: Why the search range is one the weights were not validated at, or None.
     range_warning: str | None

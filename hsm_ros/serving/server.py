@@ -21,8 +21,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from ..anytime import AnytimeController, Clock, IdleMeasurement, StageCostEstimator, StagePublisher, frame_deadline_s
-from ..checkpoint import CheckpointError
-from ..matcher import MatchResult
+from ..inference.checkpoint import CheckpointError
+from ..inference.matcher import MatchResult
 from ..messages import InputError, header_stamp_ns
 from ..messages.pairing import InputPair, PairingSettings, Side, StereoPairing
 from ..model import MIN_SIZE

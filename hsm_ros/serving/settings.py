@@ -21,9 +21,9 @@ from ..choices import (
     EXPORTED_READERS,
     MATCHER_BACKENDS,
 )
-from ..matcher import MatcherSettings
+from ..inference.matcher import MatcherSettings
+from ..inference.precision import PRECISIONS
 from ..messages.pairing import PairingSettings
-from ..precision import PRECISIONS
 from ..regions import DEFAULT_MARGIN, ORDERS
 from ..sizes import parse_size
 

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..checkpoint import default_weights_path
 from ..datasets import Pair
-from ..matcher import StereoMatcher
+from ..inference.checkpoint import default_weights_path
+from ..inference.matcher import StereoMatcher
 from ..model import HSMNet
 from .config import AdaptConfig
 from .curves import PHOTOMETRIC_VALIDATION

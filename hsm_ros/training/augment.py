@@ -16,8 +16,8 @@ import math
 import cv2
 import numpy as np
 
-from ..checkpoint import IMAGENET
 from ..datasets import Frame
+from ..inference.checkpoint import IMAGENET
 from .config import Augmentation
 
 

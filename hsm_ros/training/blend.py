@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from ..anytime.calibration import file_sha256
-from ..checkpoint import load_checkpoint, load_network, save_checkpoint
+from ..inference.checkpoint import load_checkpoint, load_network, save_checkpoint
 
 
 def blend_state(start: dict[str, torch.Tensor], tuned: dict[str, torch.Tensor], *, share: float

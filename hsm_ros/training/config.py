@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..choices import DEFAULT_MAX_DISPARITY
-from ..precision import cpu_has_fast_bf16
+from ..inference.precision import cpu_has_fast_bf16
 
 if TYPE_CHECKING:
     from .photometric import SelfSupervisedLoss

@@ -16,10 +16,10 @@ import torch
 from torch.utils.data import Dataset, Sampler
 from tqdm import tqdm
 
-from ..checkpoint import IMAGENET
 from ..datasets import Frame, Pair
 from ..datasets.synthetic import driving_scene, layered_scene, stereo_rig
 from ..datasets.textures import TextureLibrary, object_textures, use_texture_library
+from ..inference.checkpoint import IMAGENET
 from .augment import augment_pair, shared_chromatic
 from .config import Augmentation, Crop
 from .loss import valid_mask

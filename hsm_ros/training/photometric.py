@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from ..checkpoint import IMAGENET, Normalisation
+from ..inference.checkpoint import IMAGENET, Normalisation
 from ..model.network import TRAINING_BIN_SPACING, HSMNet
 from ..model.regression import distribution_entropy, expected_disparity
 from .loss import SCALE_WEIGHTS
@@ -44,7 +44,7 @@ def unit_view(image: np.ndarray) -> torch.Tensor:
 
 def to_unit_range(images: torch.Tensor, normalisation: Normalisation) -> torch.Tensor:
     """Normalised network inputs ``(B, 3, H, W)`` -> RGB in [0, 1] (the inverse of
-    :class:`~hsm_ros.checkpoint.Normalisation`; padding outside the image may leave [0, 1])."""
+    :class:`~hsm_ros.inference.checkpoint.Normalisation`; padding outside the image may leave [0, 1])."""
     mean = images.new_tensor(normalisation.mean).view(1, 3, 1, 1)
     std = images.new_tensor(normalisation.std).view(1, 3, 1, 1)
     return images * std + mean
@@ -343,7 +343,7 @@ class SelfSupervision:
 
     def __init__(self, loss: SelfSupervisedLoss, *, teacher_path: str | None, device: torch.device,
                  bf16: bool) -> None:
-        from ..checkpoint import load_network
+        from ..inference.checkpoint import load_network
 
         self.loss, self.device, self.bf16 = loss, device, bf16
         self.teacher: HSMNet | None = None

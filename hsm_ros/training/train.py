@@ -24,7 +24,7 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, RandomSampler
 from tqdm import tqdm
 
-from ..checkpoint import load_checkpoint, load_resumable, save_checkpoint
+from ..inference.checkpoint import load_checkpoint, load_resumable, save_checkpoint
 from ..model import HSMNet
 from .config import Crop, TrainConfig, learning_rate_at
 from .curves import PHOTOMETRIC_VALIDATION, plot_curves

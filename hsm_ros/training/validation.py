@@ -13,7 +13,7 @@ import torch
 
 from ..datasets import Benchmark, Frame
 from ..evaluation.report import SCORERS, predictions
-from ..matcher import StereoMatcher
+from ..inference.matcher import StereoMatcher
 from ..model import HSMNet
 
 #: The metric the snapshot rule and the curves follow, per benchmark (stage 3, all pixels).

@@ -10,8 +10,8 @@ import os
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from .choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, MATCHER_BACKENDS
-from .export.runtime import RuntimeOptions, has_tensorrt
+from ..choices import AUTO_BACKEND, DEFAULT_BACKEND, EXPORTED_BACKENDS, EXPORTED_READERS, MATCHER_BACKENDS
+from .exported import RuntimeOptions, has_tensorrt
 from .precision import resolve_precision
 
 if TYPE_CHECKING:
@@ -69,8 +69,8 @@ def installed(module: str) -> bool:
 def backend_to_run(backend: str, *, exported: bool, device: str | torch.device, precision: str,
                    flags: frozenset[str] | None = None) -> str:
     """``backend`` itself, unless it is ``auto``: then :func:`resolve_backend` for ``device``'s
-    type at ``precision`` as :func:`~hsm_ros.precision.resolve_precision` resolves it there, on a
-    CPU with ``flags`` (default this one's: :func:`~hsm_ros.precision.cpu_flags`)."""
+    type at ``precision`` as :func:`~hsm_ros.inference.precision.resolve_precision` resolves it there, on a
+    CPU with ``flags`` (default this one's: :func:`~hsm_ros.inference.precision.cpu_flags`)."""
     if backend != AUTO_BACKEND:
         return backend
     device_type = str(device).partition(":")[0]

@@ -21,10 +21,8 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
-from .anytime.calibration import file_sha256
-from .backends import choose_backend, parse_device
-from .checkpoint import CheckpointError, Weights
-from .choices import (
+from ..anytime.calibration import file_sha256
+from ..choices import (
     DEFAULT_BACKEND,
     DEFAULT_CONFIDENCE_THRESHOLD,
     DEFAULT_DEVICE,
@@ -33,15 +31,17 @@ from .choices import (
     DEFAULT_SCALE,
     ChannelOrder,
 )
-from .export.runtime import ExportedNetwork, ExportedWeights, RuntimeOptions
-from .messages.convert import as_rgb
-from .model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, MatchResult, StageArrays, confidence_from_entropy
+from ..messages.convert import as_rgb
+from ..model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, MatchResult, StageArrays, confidence_from_entropy
+from .backends import choose_backend, parse_device
+from .checkpoint import CheckpointError, Weights
+from .exported import ExportedNetwork, ExportedWeights, RuntimeOptions
 from .precision import resolve_precision
 
 if TYPE_CHECKING:  # torch: only the torch backends pay it; onnxruntime: only the exported ones
     import torch
 
-    from .model import HSMNet
+    from ..model import HSMNet
 
 #: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
 #: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
@@ -127,25 +127,25 @@ def stage_flops(height: int, width: int, *, max_disparity: float, scale: float) 
 class StereoMatcher:
     """Stage-by-stage stereo matching on rectified images.
 
-    Keyword arguments: ``weights`` (a :class:`~hsm_ros.checkpoint.Weights` or a checkpoint path;
+    Keyword arguments: ``weights`` (a :class:`~hsm_ros.inference.checkpoint.Weights` or a checkpoint path;
     None = the shipped default; with ``exported``, None = the weights the stages were exported
     from, and weights given must be those, by checksum) or a ready ``network`` (with its
     checkpoint's ``metadata``, if known); ``device`` ("cpu", "cuda",
     "cuda:1", ...); ``max_disparity`` in input pixels; ``scale`` the input scale (0 < scale <= :data:`MAX_INPUT_SCALE`;
     above 1 the images are upsampled); ``confidence_threshold`` in [0, 1] (pixels
     whose :attr:`MatchResult.confidence` is below it become ``inf``; 0 keeps every pixel);
-    ``precision`` (one of :data:`hsm_ros.precision.PRECISIONS`: "auto" = fp16 on CUDA, bf16 on CPUs with native bf16,
+    ``precision`` (one of :data:`hsm_ros.inference.precision.PRECISIONS`: "auto" = fp16 on CUDA, bf16 on CPUs with native bf16,
     fp32 elsewhere; the network's weights and activations in that type, its softmax, regression
     and entropy in float32; the resolved choice is in ``precision``); ``backend``
     (one of :data:`~hsm_ros.choices.MATCHER_BACKENDS`; the default "fast" gives the eager results
     within float32 rounding; "onnxruntime" or "openvino" with ``exported``, an ``hsm_export``
     directory with a set at the matcher's network range and padded input size, in fp32 on the
     CPU, without torch; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" the fastest of these
-    for what is given, :func:`~hsm_ros.backends.resolve_backend`).
+    for what is given, :func:`~hsm_ros.inference.backends.resolve_backend`).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
     A search range outside the ones the weights were validated at
-    (:attr:`~hsm_ros.checkpoint.Weights.validated_ranges`) is kept in ``range_warning`` and a far
+    (:attr:`~hsm_ros.inference.checkpoint.Weights.validated_ranges`) is kept in ``range_warning`` and a far
     slower backend and precision in ``backend_warning``; with ``warn`` (the default) each also
     raises one :class:`SearchRangeWarning` / :class:`SlowBackendWarning`. A caller that words them
     itself passes ``warn=False`` and reads the two attributes.
@@ -201,8 +201,8 @@ class StereoMatcher:
     def _torch_network(self, network: HSMNet) -> HSMNet:
         """``network`` on the matcher's device and precision, as its backend runs it (a copy
         where that changes it: the caller's network stays as it was)."""
-        from .model import InferenceOptions, optimise_for_inference
-        from .model.inference import DTYPES
+        from ..model import InferenceOptions, optimise_for_inference
+        from ..model.inference import DTYPES
 
         device = parse_device(self.device)
         network = network.to(device).eval()
@@ -318,7 +318,7 @@ class StereoMatcher:
             return
         import torch
 
-        from .model.inference import DTYPES
+        from ..model.inference import DTYPES
 
         left_tensor, right_tensor = (torch.from_numpy(view).to(self.device, DTYPES[self.precision])
                                      for view in (left, right))

@@ -24,7 +24,7 @@ from functools import cache
 from pathlib import Path
 
 from ..anytime.calibration import file_sha256
-from ..precision import cpu_flags, cpu_model
+from .precision import cpu_flags, cpu_model
 
 LOG = logging.getLogger(__name__)
 #: The roots already said to be unusable in this process (one line each).

@@ -3,7 +3,7 @@ onnxruntime``, ``openvino``) or by ONNX Runtime's TensorRT engines on a CUDA GPU
 behind :meth:`HSMNet.stages`' interface, so that the matcher, the deadline rule and the scale
 policy run them unchanged: each stage is computed only when the caller asks for it. What ONNX
 Runtime and OpenVINO make of a graph at the first start is kept for the next
-(:mod:`hsm_ros.export.cache`).
+(:mod:`hsm_ros.inference.startup_cache`).
 :class:`ExportedStages` is one set (one network input size and range), :class:`ExportedNetwork`
 every set of an export directory, run by the one that fits the inputs, and
 :class:`ExportedWeights` what an export says of its weights. Nothing here needs torch: an
@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 
 from ..anytime.calibration import AccuracyTable, AccuracyTableError
-from ..checkpoint import Normalisation, validated_search_ranges
 from ..model.layout import STAGE_SCALES, STAGES, StageArrays
-from . import cache
-from .layout import FORMAT, stage_file, stage_inputs, stage_outputs
+from . import startup_cache as cache
+from .checkpoint import Normalisation, validated_search_ranges
+from .exported_layout import FORMAT, stage_file, stage_inputs, stage_outputs
 
 #: A loaded stage: named input arrays -> named output arrays.
 Runner = Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]]
@@ -75,7 +75,7 @@ def has_tensorrt() -> bool:
 @dataclass(frozen=True)
 class LoadedStage:
     """A stage graph as a runtime loaded it: ``run`` it, and whether the runtime's compiled form
-    came ``from_cache``, the start-up cache (:mod:`hsm_ros.export.cache`; onnxruntime and
+    came ``from_cache``, the start-up cache (:mod:`hsm_ros.inference.startup_cache`; onnxruntime and
     openvino), instead of being made now (tensorrt's engines are cached by ONNX Runtime itself:
     False)."""
 
@@ -189,7 +189,7 @@ class ExportedWeights:
 
     @property
     def validated_ranges(self) -> tuple[int, ...] | None:
-        """As :attr:`hsm_ros.checkpoint.Weights.validated_ranges`."""
+        """As :attr:`hsm_ros.inference.checkpoint.Weights.validated_ranges`."""
         return validated_search_ranges(self.metadata)
 
 
@@ -221,7 +221,7 @@ SHARED_METADATA = ("hsm_ros.max_disparity", "hsm_ros.input_size", "hsm_ros.image
 class ExportedStages:
     """The graphs of an ``hsm_export`` directory, loaded by ``runtime`` (a key of
     :data:`RUNNERS`) with ``options`` (default: the CPU, :func:`default_threads`), onnxruntime and
-    openvino through the start-up cache (:mod:`hsm_ros.export.cache`). The metadata of every graph
+    openvino through the start-up cache (:mod:`hsm_ros.inference.startup_cache`). The metadata of every graph
     is checked first: format, stage, inputs and outputs, and one search range, input size and
     weights for all three (:class:`ExportError` naming the file otherwise)."""
 

@@ -25,19 +25,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .anytime.calibration import AccuracyTable, file_sha256, find_table, table_path
+from ..anytime.calibration import AccuracyTable, file_sha256, find_table, table_path
 
 if TYPE_CHECKING:  # torch is imported where weights are read or built: the module's errors and
     import torch  # Normalisation serve the exported backends of an installation without torch
 
-    from .model import HSMNet
+    from ..model import HSMNet
 
-FORMAT = "hsm_ros.checkpoint"
+FORMAT = "hsm_ros.checkpoint"  # the format's name as every checkpoint file records it (not a module path)
 VERSION = 1
 
 
 #: Where the package keeps its shipped default weights.
-DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "hsm_ros_default.pt"
+DEFAULT_WEIGHTS = Path(__file__).parents[1] / "weights" / "hsm_ros_default.pt"
 
 
 class CheckpointError(ValueError):
@@ -192,7 +192,7 @@ def _expected_shapes() -> dict[str, tuple[int, ...]]:
     memory, no draw from the random number generator)."""
     import torch
 
-    from .model import HSMNet
+    from ..model import HSMNet
 
     with torch.device("meta"):
         return {key: tuple(tensor.shape) for key, tensor in HSMNet().state_dict().items()}
@@ -282,7 +282,7 @@ class Weights:
         number generator is left as it was): exercises a pipeline, its disparities mean nothing."""
         import torch
 
-        from .model import HSMNet
+        from ..model import HSMNet
 
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
@@ -291,7 +291,7 @@ class Weights:
     def network(self, *, device: str | torch.device = "cpu") -> HSMNet:
         """A new :class:`HSMNet` with these weights, in eval mode on ``device``: the caller's to
         move, cast or train."""
-        from .model import HSMNet
+        from ..model import HSMNet
 
         network = HSMNet()
         network.load_state_dict(self.state_dict, strict=True)
