@@ -42,7 +42,7 @@ built = time.perf_counter()
 last = list(matcher.stages(left, right))[-1]
 answered = time.perf_counter()
 print(json.dumps({{"import_s": imported, "construct_s": built - started, "first_answer_s": answered - started,
-                  "stage": last.stage, "from_cache": matcher.network.from_cache}}))
+                  "stage": last.stage, "from_cache": matcher.network.from_cache, "sets": matcher.network.describe()}}))
 """
 MODULES = {"openvino": "openvino", "onnxruntime": "onnxruntime"}
 
@@ -83,12 +83,11 @@ def measure(backends: list[str], exported: Path, size: tuple[int, int], runs: in
     return starts
 
 
-def table(starts: dict[str, dict[str, list[dict]]], *, size: tuple[int, int], exported: Path, runs: int,
-          command: str, load_before: float) -> str:
-    from hsm_ros.inference.exported import ExportedNetwork
+def table(starts: dict[str, dict[str, list[dict]]], *, size: tuple[int, int], runs: int, command: str,
+          load_before: float) -> str:
     from hsm_ros.inference.precision import machine_text
 
-    sets = ExportedNetwork(exported, runtime=next(iter(starts))).describe()
+    sets = next(iter(starts.values()))["cold"][0]["sets"]  # as a start loaded them (no runtime here)
     versions = ", ".join(f"{module} {__import__(module).__version__}" for module in MODULES.values())
     lines = [f"`{command}`", "",
              f"Exported backends' start-up, cold (empty start-up cache) and warm (the cache the cold start "
@@ -134,8 +133,7 @@ def main() -> int:
             subprocess.run([str(BIN / "hsm_export"), "--size", args.size, "--out", str(exported)], check=True,
                            stdout=subprocess.DEVNULL)
         starts = measure(args.backends, exported, (width, height), args.runs)
-        text = table(starts, size=(width, height), exported=exported, runs=args.runs, command=command,
-                     load_before=load_before)
+        text = table(starts, size=(width, height), runs=args.runs, command=command, load_before=load_before)
     print(text, end="")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
