@@ -5,6 +5,7 @@ setup.py installs."""
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 from xml.etree import ElementTree
@@ -273,3 +274,36 @@ def test_the_package_says_it_is_typed(monkeypatch):
     distribution = _distribution(monkeypatch)
     assert (REPO / PACKAGE / "py.typed").is_file()
     assert "py.typed" in distribution.package_data[PACKAGE], distribution.package_data
+
+
+# --- README ------------------------------------------------------------------------------------
+
+README_MAX_LINES = 150
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a Markdown heading: lower case, punctuation dropped, spaces as dashes."""
+    return "".join(character for character in heading.strip().lower().replace(" ", "-")
+                   if character.isalnum() or character in "-_")
+
+
+def test_the_readme_is_short_names_every_tool_and_links_to_what_exists(monkeypatch):
+    """A newcomer's five minutes: at most README_MAX_LINES lines, every console script in its
+    tools table, and every relative link (and #anchor) pointing at a file (and heading) that
+    exists. Bugs caught: a new tool the README never names (hsm_view), a link to a renamed
+    section, the README growing back into a manual."""
+    readme = (REPO / "README.md").read_text()
+    assert len(readme.splitlines()) <= README_MAX_LINES, f"README.md has {len(readme.splitlines())} lines"
+    tools = {entry.split("=")[0].strip() for entry in _distribution(monkeypatch).entry_points["console_scripts"]}
+    unnamed = sorted(tool for tool in tools if f"| `{tool}` |" not in readme)
+    assert not unnamed, f"the README's tools table does not name {unnamed}"
+    broken = []
+    for target in re.findall(r"\]\(((?!https?:)[^)\s]+)\)", readme):
+        path, _, anchor = target.partition("#")
+        document = REPO / path
+        if not document.exists():
+            broken.append(target)
+        elif anchor and anchor not in {_anchor(line.lstrip("#")) for line in document.read_text().splitlines()
+                                       if line.startswith("#")}:
+            broken.append(target)
+    assert not broken, f"README links to what does not exist: {broken}"
