@@ -47,9 +47,11 @@
     # backend: How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, channels-
     #   last on the CPU; same results within float32 rounding), 'eager' (as trained), the stages
     #   hsm_export wrote (the exported parameter) in 'onnxruntime' or 'openvino' (fp32, CPU) or
-    #   'tensorrt' (device cuda[:N], fp16 engines; fp32 with precision fp32), or 'auto': the fastest
-    #   of them for the device and exported (docs/export.md). (one of fast, eager, onnxruntime,
-    #   openvino, tensorrt, auto)
+    #   'tensorrt' (device cuda[:N], fp16 engines; fp32 with precision fp32), or 'auto': on the CPU
+    #   the (backend, precision) measured fastest at warmup_size (else the export's camera size)
+    #   among the ones that run accurately here, measured once per machine and recorded (logged, and
+    #   in /diagnostics' 'backend choice'); on CUDA tensorrt with exported (docs/export.md). (one of
+    #   fast, eager, onnxruntime, openvino, tensorrt, auto)
     backend: "fast"
     # exported: The hsm_export directory backends onnxruntime, openvino, tensorrt and auto run
     #   (exported for the camera's image size, max_disparity and input_scale; hsm_export's default

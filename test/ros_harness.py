@@ -40,6 +40,7 @@ class StubMatcher:
 
     range_warning = None
     backend_warning = None
+    backend_choice = None
     precision = "fp32"
     backend = "stub"
     warm_up_size = None

@@ -26,7 +26,6 @@ from hsm_ros.inference.checkpoint import DEFAULT_WEIGHTS, Weights
 from hsm_ros.inference.exported import ExportedNetwork, ExportedStages, ExportError
 from hsm_ros.inference.exported_layout import METADATA_KEYS, stage_file, stage_inputs, stage_outputs, variant_directory
 from hsm_ros.inference.matcher import StereoMatcher
-from hsm_ros.inference.precision import resolve_precision
 
 #: Motorcycle (741x500) at input scale 0.5 and a synthetic pair of the same size: one export
 #: (384x256 network inputs, a 128 px network range) serves both.
@@ -164,17 +163,19 @@ def test_graphs_that_do_not_fit_the_matcher_are_refused_by_name(exported, tmp_pa
         assert exit_status.value.code == 2, wrong
 
 
-def test_backend_auto_picks_the_backend_measured_fastest_for_what_it_is_given(exported):
-    """With exported stages on the CPU in fp32, OpenVINO (installed with the test extra); the
-    fast backend without them, or where the CPU runs the network in bf16; TensorRT on CUDA where
-    ONNX Runtime has it."""
-    assert StereoMatcher(max_disparity=128, backend="auto", exported=exported, precision="fp32",
-                         warn=False).backend == "openvino"
-    # precision: any (what auto picks on this CPU is under test)
-    default = StereoMatcher(max_disparity=128, backend="auto", exported=exported, warn=False)
-    assert default.backend == ("openvino" if resolve_precision("auto", "cpu") == "fp32" else "fast")
-    # precision: any (without exported stages, auto is the fast backend at every precision)
-    assert StereoMatcher(max_disparity=128, backend="auto", warn=False).backend == "fast"
+def test_backend_auto_runs_a_candidate_it_measured_and_says_so(exported):
+    """On the CPU with exported stages in fp32, one of the three fp32 candidates, measured at the
+    export's camera size and named in backend_choice (which one is this machine's measurement:
+    test_backend_auto checks the pick on injected timings); without them, at most the fast
+    backend's precisions; TensorRT on CUDA where ONNX Runtime has it (the rule: GPUs are not measured)."""
+    auto = StereoMatcher(max_disparity=128, backend="auto", exported=exported, precision="fp32", warn=False)
+    assert (auto.backend, auto.precision) in {("fast", "fp32"), ("onnxruntime", "fp32"), ("openvino", "fp32")}
+    assert auto.backend_choice is not None
+    assert auto.backend_choice.startswith(f"backend auto: {auto.backend} fp32 (measured ")
+    assert f"at {SIZE[0]}x{SIZE[1]}, network range 128 px, vs " in auto.backend_choice
+    alone = StereoMatcher(max_disparity=128, backend="auto", precision="fp32", warn=False)
+    assert alone.backend == "fast" and alone.backend_choice is not None
+    assert alone.backend_choice.startswith("backend auto: fast fp32 (the only candidate; fast bf16: ")
     with_tensorrt = "TensorrtExecutionProvider" in onnxruntime.get_available_providers()
     assert resolve_backend(exported=True, device_type="cuda", precision="fp16") == ("tensorrt" if with_tensorrt
                                                                                    else "fast")

@@ -31,6 +31,7 @@ class Stages:
 
     range_warning = None
     backend_warning = None
+    backend_choice = None
     precision = "fp32"
     backend = "stub"
     warm_up_size = None

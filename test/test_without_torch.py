@@ -78,7 +78,11 @@ def test_without_torch_auto_runs_an_installed_runtime_and_the_torch_backends_say
     # precision: any (only the runtime auto picks is compared)
     auto = _hsm_disparity(*common, "--backend", "auto", "--exported", str(exported_stages))
     assert auto.returncode == 0, auto.stderr
-    assert "backend openvino" in auto.stdout  # installed with the test extra; faster than ONNX Runtime
+    # The two runtimes measured (the faster one runs, test_backend_auto checks the pick); torch refused.
+    picked = "openvino" if "backend openvino" in auto.stdout else "onnxruntime"
+    assert f"backend {picked}" in auto.stdout
+    assert f"hsm_disparity: backend auto: {picked} fp32 (measured" in auto.stderr
+    assert "fast fp32: torch is not installed" in auto.stderr
     default = _hsm_disparity(*common)  # precision: any (an error path)
     assert default.returncode == 1
     assert default.stderr.strip().splitlines() == [

@@ -65,7 +65,9 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default=DEFAULT_BACKEND, choices=MATCHER_BACKENDS,
                         help="fast (batch norm folded, oneDNN, channels-last), eager (as trained), onnxruntime or "
                              "openvino (the CPU) or tensorrt (--device cuda[:N]): the graphs of --exported in that "
-                             "runtime; auto: the fastest of them for the device and --exported (docs/export.md); "
+                             "runtime; auto: on the CPU the (backend, precision) measured fastest at the image's size among "
+                             "the ones that run accurately here and --exported, measured once per machine and recorded "
+                             "(said on stderr; docs/export.md); "
                              f"default {DEFAULT_BACKEND}")
     parser.add_argument("--exported", type=Path, metavar="DIR",
                         help=f"with --backend {', '.join(EXPORTED_BACKENDS)} or auto: the stages hsm_export wrote "

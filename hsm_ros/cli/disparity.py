@@ -93,12 +93,15 @@ def main(argv: list[str] | None = None) -> int:
             print("hsm_disparity: warning: random weights, the disparities are meaningless", file=sys.stderr)
         settings = MatcherSettings(weights=args.weights, device=args.device, max_disparity=args.max_disparity,
                                    scale=args.scale, confidence_threshold=args.confidence_threshold,
-                                   precision=args.precision, backend=args.backend, exported=args.exported)
+                                   precision=args.precision, backend=args.backend, exported=args.exported,
+                                   image_size=left.shape[:2])
         # The warnings are said below, once each, in this tool's words.
         matcher = settings.build(weights=Weights.random() if args.random_weights else None)
         for warning in (matcher.backend_warning, matcher.range_warning):
             if warning is not None:
                 print(f"hsm_disparity: warning: {warning}", file=sys.stderr)
+        if matcher.backend_choice is not None:
+            print(f"hsm_disparity: {matcher.backend_choice}", file=sys.stderr)
         args.out.mkdir(parents=True, exist_ok=True)
         print(f"{left.shape[1]}x{left.shape[0]}, {matcher.describe_search()}, device {matcher.device}, "
               f"precision {matcher.precision}, backend {matcher.backend}")

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..choices import DEFAULT_MAX_DISPARITY, DEFAULT_SCALE
+from ..choices import AUTO_BACKEND, DEFAULT_MAX_DISPARITY, DEFAULT_SCALE
 from ..evaluation.perturb import PERTURBATIONS
 from . import (
     add_backend_arguments,
@@ -82,16 +82,22 @@ def main(argv: list[str] | None = None) -> int:
         if args.recorded:
             return _score_recorded(dataset, args)
         frames = list(dataset.frames(max_frames=args.frames)) if args.perturb else None
+        first = frames[0] if frames else None
+        if first is None and (args.max_disparity is None or args.backend == AUTO_BACKEND):
+            first = next(iter(dataset.frames(max_frames=1)), None)
         max_disparity = args.max_disparity
         if max_disparity is None:
-            first = frames[0] if frames else next(iter(dataset.frames(max_frames=1)), None)
             max_disparity = first.max_disparity if first is not None and first.max_disparity else DEFAULT_MAX_DISPARITY
+        # backend auto measures at the first frame's size.
+        first_size = None if first is None else (int(first.left.shape[0]), int(first.left.shape[1]))
         if args.random_weights:
             print("hsm_eval: warning: random weights, the scores mean nothing", file=sys.stderr)
         weights = Weights.random() if args.random_weights else Weights.load(args.weights)
         matcher = MatcherSettings(device=args.device, max_disparity=max_disparity, scale=args.scale,
                                   precision=args.precision, backend=args.backend,
-                                  exported=args.exported).build(weights=weights, warn=True)
+                                  exported=args.exported, image_size=first_size).build(weights=weights, warn=True)
+        if matcher.backend_choice is not None:
+            print(f"hsm_eval: {matcher.backend_choice}", file=sys.stderr)
         if frames is not None:  # --perturb: its frames were read above
             kinds = list(PERTURBATIONS) if "all" in args.perturb else list(dict.fromkeys(args.perturb))
             report = sweep(frames, matcher=matcher, kinds=kinds, levels=args.levels,

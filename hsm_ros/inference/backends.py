@@ -1,7 +1,8 @@
 """Which backend runs a matcher's network, on what and in which precision: the torch network
 (``fast``, ``eager``) on a torch device, or exported stages in ONNX Runtime, OpenVINO or
-TensorRT; ``auto`` resolved by what was measured fastest (docs/performance.md). No torch is
-imported for the exported backends."""
+TensorRT; ``auto`` is measured on the CPU (:mod:`.backend_auto`, through the matcher) and
+resolved by :func:`resolve_backend`'s rule on CUDA and where nothing can be measured. No torch
+is imported for the exported backends."""
 
 from __future__ import annotations
 
@@ -79,7 +80,9 @@ def backend_to_run(backend: str, *, exported: bool, device: str | torch.device, 
 
 
 def resolve_backend(*, exported: bool, device_type: str, precision: str) -> str:
-    """What ``backend: auto`` runs, by the measurements of docs/performance.md: with ``exported``
+    """What ``backend: auto`` runs where it measures nothing (on CUDA, or where no CPU candidate
+    can run: :func:`~hsm_ros.inference.matcher.auto_pick`), by the measurements of
+    docs/performance.md on one CPU: with ``exported``
     stages, "tensorrt" on CUDA where ONNX Runtime has its TensorRT provider, and on the CPU
     "openvino" where it is installed and the network would run in fp32 (faster than the fast
     backend at every stage; ONNX Runtime is slower, so it is never the pick where torch runs);

@@ -365,3 +365,20 @@ class ExportedNetwork:
                              f"network range (it has {self.describe()}): export them with hsm_export --size (these "
                              "images), --max-disparity and --scale as the matcher runs")
         return variant.stages(left, right, max_disparity=max_disparity, last_stage=last_stage)
+
+
+def export_sets(directory: str | os.PathLike[str]) -> dict[tuple[tuple[int, int], int], tuple[int, int] | None]:
+    """Every set of an export directory, read from its stage-1 graph's metadata without loading a
+    runtime: ``(network input (H, W), network range) -> the camera size (H, W) it was exported for``
+    (None: not recorded). ExportError as :class:`ExportedNetwork` for a directory without sets."""
+    root = Path(directory)
+    sets: dict[tuple[tuple[int, int], int], tuple[int, int] | None] = {}
+    for path in sorted(path.parent for path in root.glob(f"*/{stage_file('', STAGES[1]).name}")):
+        metadata = _checked_metadata(path, STAGES[1])
+        height, width = metadata["hsm_ros.input_size"]
+        image = metadata["hsm_ros.image_size"]
+        sets[(int(height), int(width)), int(metadata["hsm_ros.max_disparity"])] = (
+            None if image is None else (int(image[0]), int(image[1])))
+    if not sets:
+        raise ExportError(f"{root}: no exported stages in it (write them with hsm_export --size WxH --out {root})")
+    return sets

@@ -23,19 +23,34 @@ import numpy as np
 
 from ..anytime.calibration import file_sha256
 from ..choices import (
+    AUTO_BACKEND,
     DEFAULT_BACKEND,
     DEFAULT_CONFIDENCE_THRESHOLD,
     DEFAULT_DEVICE,
     DEFAULT_MAX_DISPARITY,
     DEFAULT_PRECISION,
     DEFAULT_SCALE,
+    EXPORTED_BACKENDS,
     ChannelOrder,
 )
 from ..messages.convert import as_rgb
 from ..model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, MatchResult, StageArrays, confidence_from_entropy
-from .backends import choose_backend, parse_device
-from .checkpoint import CheckpointError, Weights
-from .exported import ExportedNetwork, ExportedWeights, RuntimeOptions
+from .backend_auto import (
+    CPU_RUNTIMES,
+    DEFAULT_MEASURE_SIZE,
+    AutoPick,
+    Candidate,
+    Measure,
+    Run,
+    cpu_candidates,
+    median_time,
+    pick_backend,
+    record_key,
+    synthetic_pair,
+)
+from .backends import choose_backend, installed, parse_device
+from .checkpoint import CheckpointError, Weights, default_weights_path
+from .exported import ExportedNetwork, ExportedWeights, RuntimeOptions, export_sets
 from .precision import resolve_precision
 
 if TYPE_CHECKING:  # torch: only the torch backends pay it; onnxruntime: only the exported ones
@@ -140,8 +155,11 @@ class StereoMatcher:
     (one of :data:`~hsm_ros.choices.MATCHER_BACKENDS`; the default "fast" gives the eager results
     within float32 rounding; "onnxruntime" or "openvino" with ``exported``, an ``hsm_export``
     directory with a set at the matcher's network range and padded input size, in fp32 on the
-    CPU, without torch; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" the fastest of these
-    for what is given, :func:`~hsm_ros.inference.backends.resolve_backend`).
+    CPU, without torch; "tensorrt" with ``exported`` on a ``device`` "cuda[:N]"; "auto" on the CPU
+    the candidate measured fastest for what is given at ``image_size`` (H, W; None: the export's
+    camera size, else :data:`~hsm_ros.inference.backend_auto.DEFAULT_MEASURE_SIZE`), timed by
+    ``measure`` and recorded per machine (:func:`auto_pick`; why, in ``backend_choice``), on CUDA
+    :func:`~hsm_ros.inference.backends.resolve_backend`'s rule).
     The defaults are :mod:`hsm_ros.choices`' ``DEFAULT_*``, which the tools and the node share.
 
     A search range outside the ones the weights were validated at
@@ -171,8 +189,23 @@ class StereoMatcher:
         backend: str = DEFAULT_BACKEND,
         exported: str | os.PathLike[str] | None = None,
         warn: bool = True,
+        image_size: tuple[int, int] | None = None,
+        measure: Measure = median_time,
     ) -> None:
+        #: What ``backend: auto`` picked and why, in one line (None: another backend was asked for).
+        self.backend_choice: str | None = None
+        if backend == AUTO_BACKEND:
+            pick = auto_pick(weights=weights, network=network, metadata=metadata, device=device,
+                             max_disparity=max_disparity, scale=scale, precision=precision, exported=exported,
+                             image_size=image_size, measure=measure)
+            if pick is not None:
+                backend, precision = pick.candidate.backend, pick.candidate.precision
+                exported = exported if backend in EXPORTED_BACKENDS else None
+                self.backend_choice = pick.note
         choice = choose_backend(backend, exported=exported, device=device, precision=precision)
+        if backend == AUTO_BACKEND:
+            self.backend_choice = (f"backend auto: {choice.backend} {choice.precision} (not measured: the rule for "
+                                   f"{choice.device}, docs/performance.md)")
         self.backend, self._runtime = choice.backend, choice.runtime
         #: The device the network runs on ("cpu", "cuda:0", ...).
         self.device = choice.device
@@ -355,6 +388,45 @@ class StereoMatcher:
         return disparity
 
 
+def auto_pick(*, weights: Weights | str | os.PathLike[str] | None, network: HSMNet | None,
+              metadata: Mapping[str, Any] | None, device: str | torch.device, max_disparity: float, scale: float,
+              precision: str, exported: str | os.PathLike[str] | None, image_size: tuple[int, int] | None,
+              measure: Measure) -> AutoPick | None:
+    """What ``backend: auto`` runs on the CPU (:func:`~hsm_ros.inference.backend_auto.pick_backend`
+    among :func:`~hsm_ros.inference.backend_auto.cpu_candidates`), each candidate a matcher of
+    these arguments timed on a synthetic pair of ``image_size`` (H, W; None: the export's camera
+    size, else the default); None off the CPU or where no candidate can run (the rule decides)."""
+    if str(device).partition(":")[0] != "cpu":
+        return None
+    sets = export_sets(exported) if exported is not None else None
+    camera = max((size for size in (sets or {}).values() if size is not None), default=None,
+                 key=lambda size: (size[0] * size[1], size))
+    size = image_size or camera or DEFAULT_MEASURE_SIZE
+    network_range = network_max_disparity(max_disparity, scale)
+    candidates = cpu_candidates(precision=precision, flags=None, has_torch=installed("torch"),
+                                runtimes=frozenset(filter(installed, CPU_RUNTIMES)),
+                                export_sets=None if sets is None else frozenset(sets),
+                                wanted=(network_input_size(*size, scale), network_range))
+    if not candidates.usable:
+        return None
+    weights_sha256 = (None if network is not None else weights.sha256 if isinstance(weights, Weights)
+                      else file_sha256(default_weights_path() if weights is None else weights))
+    torch_runs = any(candidate.backend not in EXPORTED_BACKENDS for candidate in candidates.usable)
+    key = None if torch_runs and weights_sha256 is None else record_key(
+        candidates=candidates, weights_sha256=weights_sha256, exported=exported, image_size=size,
+        max_disparity=max_disparity, scale=scale)
+
+    def build(candidate: Candidate) -> Run:
+        matcher = StereoMatcher(weights=weights, network=network, metadata=metadata, device=device,
+                                max_disparity=max_disparity, scale=scale, precision=candidate.precision,
+                                backend=candidate.backend, warn=False,
+                                exported=exported if candidate.backend in EXPORTED_BACKENDS else None)
+        left, right = synthetic_pair(size)
+        return lambda: [*matcher.stages(left, right)][-1].latency_s
+
+    return pick_backend(candidates, key=key, build=build, measure=measure, size=size, network_range=network_range)
+
+
 @dataclass(frozen=True, kw_only=True)
 class MatcherSettings:
     """What a :class:`StereoMatcher` is built from, as plain values (they travel to worker
@@ -371,6 +443,8 @@ class MatcherSettings:
     precision: str = DEFAULT_PRECISION
     backend: str = DEFAULT_BACKEND
     exported: str | None = None
+    #: The camera size (H, W) ``backend: auto`` measures at (None: the export's, else the default).
+    image_size: tuple[int, int] | None = None
 
     def build(self, *, weights: Weights | None = None, warn: bool = False) -> StereoMatcher:
         """The matcher; ``weights`` already read (or random) stand in for the ``weights`` path.
@@ -378,7 +452,7 @@ class MatcherSettings:
         return StereoMatcher(weights=weights if weights is not None else self.weights, device=self.device,
                              max_disparity=self.max_disparity, scale=self.scale,
                              confidence_threshold=self.confidence_threshold, precision=self.precision,
-                             backend=self.backend, exported=self.exported, warn=warn)
+                             backend=self.backend, exported=self.exported, warn=warn, image_size=self.image_size)
 
 
 def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:

@@ -18,6 +18,7 @@ import multiprocessing
 import os
 import shutil
 import signal
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
@@ -26,6 +27,7 @@ from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
+from ..choices import AUTO_BACKEND, EXPORTED_BACKENDS
 from .bag import BagOutcome, build_matcher, process_bag
 from .manifest import MANIFEST_NAME, Manifest
 from .settings import ProcessSettings
@@ -136,15 +138,15 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
                                           f"{len(outcome.failures)} failed"))
 
     if todo:
-        if ray_address is not None or workers > 1:
-            _check_before_workers(settings)
+        parallel = ray_address is not None or workers > 1
+        run_settings = _check_before_workers(settings) if parallel else settings
         try:
             if ray_address is not None:
-                _run_ray(todo, out, settings, address=ray_address, finished=finished, progress=progress)
+                _run_ray(todo, out, run_settings, address=ray_address, finished=finished, progress=progress)
             elif workers == 1:
                 _run_here(todo, out, settings, finished=finished, progress=progress)
             else:
-                _run_pool(todo, out, settings, workers=workers, finished=finished, progress=progress)
+                _run_pool(todo, out, run_settings, workers=workers, finished=finished, progress=progress)
         except BaseException:
             # Stopped (Ctrl-C, SIGTERM) or failed: the bags in flight were abandoned. What they
             # half-wrote goes, and so does a bag a worker moved into place whose outcome never
@@ -158,15 +160,28 @@ def run(inputs: Sequence[str | os.PathLike[str]], out: str | os.PathLike[str], s
     return summary
 
 
-def _check_before_workers(settings: ProcessSettings) -> None:
+def _check_before_workers(settings: ProcessSettings) -> ProcessSettings:
     """A bad checkpoint or export as one error here, not one per bag in the workers; exported
-    stages loaded here also leave the start-up cache that the workers on this machine load from."""
-    if settings.exported is None:
+    stages loaded here also leave the start-up cache that the workers on this machine load from.
+    Returns what the workers run: ``backend: auto`` resolved here, once (said on stderr), so that
+    workers sharing the cores do not each measure the candidates."""
+    if settings.exported is None and settings.backend != AUTO_BACKEND:
         from ..inference.checkpoint import Weights
 
         Weights.load(settings.weights)
-    else:
-        settings.matcher_settings().build()
+        return settings
+    matcher = settings.matcher_settings().build()
+    _say_backend_choice(matcher)
+    if settings.backend != AUTO_BACKEND:
+        return settings
+    return replace(settings, backend=matcher.backend, precision=matcher.precision,
+                   exported=settings.exported if matcher.backend in EXPORTED_BACKENDS else None)
+
+
+def _say_backend_choice(matcher: StereoMatcher) -> None:
+    """``backend: auto``'s pick and why, one line on stderr (nothing for another backend)."""
+    if matcher.backend_choice is not None:
+        print(f"hsm_process: {matcher.backend_choice}", file=sys.stderr)
 
 
 def _remove_staging(out: Path, jobs: list[Job]) -> None:
@@ -182,6 +197,7 @@ def _run_here(jobs: list[Job], out: Path, settings: ProcessSettings, *,
               finished: Callable[[Job, BagOutcome], None], progress: bool) -> None:
     """One bag after another in this process, one matcher for all, a bar over the frames."""
     matcher = build_matcher(settings)
+    _say_backend_choice(matcher)
     with tqdm(desc="frames", unit="frame", disable=not progress) as bar:
         for job in jobs:
             bar.set_postfix_str(job.name)

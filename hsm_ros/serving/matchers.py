@@ -14,7 +14,7 @@ from typing import Protocol
 import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
-from ..choices import EXPORTED_BACKENDS, ChannelOrder
+from ..choices import AUTO_BACKEND, EXPORTED_BACKENDS, ChannelOrder
 from ..inference.backends import backend_to_run, installed
 from ..inference.checkpoint import Weights
 from ..inference.matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
@@ -32,6 +32,8 @@ class Matcher(Protocol):
     precision: str
     #: What runs the network ("auto" resolved).
     backend: str
+    #: What ``backend: auto`` picked and why, one line (None: another backend was asked for).
+    backend_choice: str | None
     #: The image size (H, W) the network must be warmed up on (exported stages), or None: any.
     warm_up_size: tuple[int, int] | None
 
@@ -74,7 +76,8 @@ def import_backend(settings: NodeSettings) -> None:
     for them, not the worker that builds the matcher. Nothing for the exported backends."""
     backend = backend_to_run(settings.backend, exported=bool(settings.exported), device=settings.device,
                              precision=settings.precision)
-    if backend not in EXPORTED_BACKENDS and installed("torch"):
+    # auto measures the torch backends beside the exported ones.
+    if (settings.backend == AUTO_BACKEND or backend not in EXPORTED_BACKENDS) and installed("torch"):
         importlib.import_module("hsm_ros.model.inference")
 
 

@@ -153,6 +153,8 @@ class StereoServer:
             self.log.warning(matcher.range_warning)
         if matcher.backend_warning is not None:
             self.log.warning(matcher.backend_warning)
+        if matcher.backend_choice is not None:
+            self.log.info(matcher.backend_choice)
         self._note_policy(auto, fixed_because)
 
     def _load(self, settings: NodeSettings) -> tuple[Matcher, NodeAutoScale | None, str | None]:
@@ -248,6 +250,8 @@ class StereoServer:
             if matcher is not None:
                 self.matcher = matcher
                 self.log.info(f"matcher: {matcher.describe_search()}")
+                if matcher.backend_choice is not None:
+                    self.log.info(matcher.backend_choice)
                 if matcher.range_warning is not None:
                     self.log.warning(matcher.range_warning)
             if policy is not None:

@@ -77,8 +77,10 @@ PARAMETERS: tuple[ParameterSpec, ...] = (
                   "How the network runs: 'fast' (batch norm folded, oneDNN 3D convolutions, "
                   "channels-last on the CPU; same results within float32 rounding), 'eager' (as trained), the "
                   "stages hsm_export wrote (the exported parameter) in 'onnxruntime' or 'openvino' (fp32, CPU) or "
-                  "'tensorrt' (device cuda[:N], fp16 engines; fp32 with precision fp32), or 'auto': the fastest of "
-                  "them for the device and exported (docs/export.md).", choices=MATCHER_BACKENDS),
+                  "'tensorrt' (device cuda[:N], fp16 engines; fp32 with precision fp32), or 'auto': on the CPU the "
+                  "(backend, precision) measured fastest at warmup_size (else the export's camera size) among the "
+                  "ones that run accurately here, measured once per machine and recorded (logged, and in "
+                  "/diagnostics' 'backend choice'); on CUDA tensorrt with exported (docs/export.md).", choices=MATCHER_BACKENDS),
     ParameterSpec("exported", "", "The hsm_export directory backends onnxruntime, openvino, tensorrt and auto run "
                   "(exported for the camera's image size, max_disparity and input_scale; hsm_export's default "
                   "scales serve scale_policy auto); unused by fast and eager (so a runtime switch can set it first)."),
@@ -251,7 +253,15 @@ class NodeSettings:
         return MatcherSettings(weights=self.weights or None, device=self.device, max_disparity=self.max_disparity,
                                scale=self.input_scale, confidence_threshold=self.confidence_threshold,
                                precision=self.precision, backend=self.backend,
-                               exported=(self.exported or None) if self.backend in EXPORTED_READERS else None)
+                               exported=(self.exported or None) if self.backend in EXPORTED_READERS else None,
+                               image_size=self.warmup_image_size())
+
+    def warmup_image_size(self) -> tuple[int, int] | None:
+        """``warmup_size`` as (H, W), None where empty: the size ``backend: auto`` measures at."""
+        if not self.warmup_size:
+            return None
+        width, height = parse_size(self.warmup_size, name="warmup_size")
+        return height, width
 
     def differs(self, other: NodeSettings, names: tuple[str, ...]) -> bool:
         """Whether any of the parameters ``names`` differ between the two snapshots."""
