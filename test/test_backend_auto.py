@@ -102,8 +102,8 @@ def test_the_pick_is_the_fastest_candidate_measured_and_one_candidate_is_not_mea
 def test_the_record_is_reused_under_its_key_and_measured_again_when_weights_or_graphs_change(
         exported_stages, tmp_path, monkeypatch):
     """Bugs caught: no record (every start measures), a record read under another key (the
-    weights' or the exported graphs' checksum left out of the key), a record's times not the
-    ones measured."""
+    weights' or the exported graphs' checksum left out of the key), a broken record read (or
+    raising) instead of measured again."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     candidates = Candidates((FAST32, OV))
     times = {"fast fp32": 0.2, "openvino fp32": 0.1}
@@ -122,6 +122,9 @@ def test_the_record_is_reused_under_its_key_and_measured_again_when_weights_or_g
     assert measured == ["fast fp32", "openvino fp32"] and "; recorded in " in note
     note_again, measured = pick("a" * 64, copy)
     assert measured == [] and note_again == note.replace("(measured ", "(measured earlier ")
+    record = Path(note.split("; recorded in ")[1][:-1])
+    record.write_text(record.read_text().replace('"times_s"', '"times"'))  # broken: measured again
+    assert pick("a" * 64, copy)[1] == ["fast fp32", "openvino fp32"]
     assert pick("b" * 64, copy)[1] == ["fast fp32", "openvino fp32"]
     graph = next(copy.glob("*/stage_3.onnx"))
     graph.write_bytes(graph.read_bytes() + b"\0")

@@ -172,13 +172,18 @@ def record_path(key: Mapping[str, Any]) -> Path:
     return cache_root() / "backend_auto" / str(key["machine"]["cpu"]) / f"{digest}.json"
 
 
-def read_record(path: Path, key: Mapping[str, Any]) -> dict[str, Any] | None:
-    """The record at ``path`` if it is one of ``key`` (None: none, unreadable or another key's)."""
+def read_record(path: Path, key: Mapping[str, Any]) -> dict[str, float] | None:
+    """Each candidate's time (s) recorded at ``path`` for ``key``; None where there is no record,
+    or it is unreadable, another key's or without a time for every candidate of ``key``."""
     try:
         record = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return record if isinstance(record, dict) and record.get("key") == key else None
+    times = record.get("times_s") if isinstance(record, dict) and record.get("key") == key else None
+    names = key["candidates"]
+    if not isinstance(times, dict) or not all(isinstance(times.get(name), (int, float)) for name in names):
+        return None
+    return {name: float(times[name]) for name in names}
 
 
 def write_record(path: Path, record: Mapping[str, Any]) -> str | None:
@@ -234,13 +239,12 @@ def pick_backend(candidates: Candidates, *, key: Mapping[str, Any] | None, build
     if len(usable) == 1:
         return AutoPick(usable[0], {}, refused, size, network_range, recorded="not measured")
     path = None if key is None else record_path(key)
-    record = None if path is None or key is None else read_record(path, key)
-    if record is not None:
-        times = {str(name): float(seconds) for name, seconds in record["times_s"].items()}
-        fastest = min(usable, key=lambda candidate: times[candidate.name])
-        return AutoPick(fastest, times, refused, size, network_range, recorded=f"recorded in {path}", reused=True)
+    times = None if path is None or key is None else read_record(path, key)
+    if times is not None:
+        return AutoPick(_fastest(usable, times), times, refused, size, network_range, recorded=f"recorded in {path}",
+                        reused=True)
     times = {candidate.name: measure(candidate, build(candidate)) for candidate in usable}
-    fastest = min(usable, key=lambda candidate: times[candidate.name])
+    fastest = _fastest(usable, times)
     if path is None:
         return AutoPick(fastest, times, refused, size, network_range, recorded="not recorded: weights without a file")
     failure = write_record(path, {"key": key, "pick": fastest.name, "times_s": times, "refused": refused})
@@ -248,3 +252,8 @@ def pick_backend(candidates: Candidates, *, key: Mapping[str, Any] | None, build
         LOG.warning("hsm_ros: backend auto measures again at the next start: %s", failure)
     return AutoPick(fastest, times, refused, size, network_range,
                     recorded=f"recorded in {path}" if failure is None else f"not recorded: {failure}")
+
+
+def _fastest(usable: tuple[Candidate, ...], times: Mapping[str, float]) -> Candidate:
+    """The candidate of ``usable`` with the least time (the first of equal ones)."""
+    return min(usable, key=lambda candidate: times[candidate.name])
