@@ -95,7 +95,7 @@ def soak(frames: int, width: int, height: int, matcher: str, deadline_ms: float)
     slope, _ = np.polyfit([index for index, _ in warm], [rss for _, rss in warm], 1)
     return {"frames": frames, "seconds": seconds, "first_rss_mb": samples[0][1] / 1024,
             "warm_rss_mb": warm[0][1] / 1024, "last_rss_mb": samples[-1][1] / 1024,
-            "slope_kb_per_frame": float(slope)}
+            "slope_kb_per_frame": float(slope), "samples": samples}
 
 
 def main() -> None:
@@ -122,6 +122,9 @@ def main() -> None:
         "|---|---|---|---|---|---|",
         f"| {result['frames']} | {result['frames'] / result['seconds']:.1f} | {result['first_rss_mb']:.1f} | "
         f"{result['warm_rss_mb']:.1f} | {result['last_rss_mb']:.1f} | {result['slope_kb_per_frame']:.4f} |",
+        "",
+        "The resident set every tenth of the run (frame: MB): " + ", ".join(
+            f"{index}: {rss / 1024:.1f}" for index, rss in result["samples"][:: max(1, len(result["samples"]) // 10)]),
     ]
     text = "\n".join(lines) + "\n"
     print(text)
