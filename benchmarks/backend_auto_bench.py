@@ -1,6 +1,6 @@
 """What ``backend: auto`` measures and picks on this machine: each candidate (backend, precision)'s
 median time to stage 3 on a synthetic pair (hsm_ros.inference.backend_auto: 1 warm-up + 3 timed
-frames), the pick, and what a start pays for it (construction measuring, and construction reading
+frames, the candidates taking turns), the pick, and what a start pays for it (construction measuring, and construction reading
 the record a measuring start left).
 
     .venv/bin/python benchmarks/backend_auto_bench.py [--size 640x384] [--max-disparity 128]

@@ -17,7 +17,7 @@ from hsm_ros.inference.backend_auto import (
     Candidate,
     Candidates,
     cpu_candidates,
-    median_time,
+    median_times,
     pick_backend,
     record_key,
 )
@@ -68,9 +68,9 @@ def test_candidates_follow_the_flags_and_what_is_given():
 
 def fake_measure(times: dict[str, float], measured: list[str]):
     """A measure that answers ``times`` and lists what it measured (nothing runs)."""
-    def measure(candidate: Candidate, run) -> float:
-        measured.append(candidate.name)
-        return times[candidate.name]
+    def measure(runs) -> dict[str, float]:
+        measured.extend(runs)
+        return {name: times[name] for name in runs}
     return measure
 
 
@@ -96,7 +96,7 @@ def test_the_pick_is_the_fastest_candidate_measured_and_one_candidate_is_not_mea
     assert (lone.candidate, measured) == (FAST32, [])
     assert lone.note == "backend auto: fast fp32 (the only candidate)"
     assert auto_pick(weights=None, network=None, metadata=None, device="cuda", max_disparity=128, scale=1.0,
-                     precision="auto", exported=None, image_size=None, measure=median_time) is None
+                     precision="auto", exported=None, image_size=None, measure=median_times) is None
 
 
 def test_the_record_is_reused_under_its_key_and_measured_again_when_weights_or_graphs_change(
@@ -171,10 +171,18 @@ def test_an_unwritable_cache_still_picks_and_says_so_once(tmp_path, monkeypatch,
         f"hsm_ros: backend auto measures again at the next start: {pick.note.split('not recorded: ')[1][:-1]}"]
 
 
-def test_median_time_warms_up_then_takes_the_median():
-    """Bugs caught: the warm-up run timed (its first-call set-up counted), the mean taken."""
-    runs = iter([5.0, 0.3, 0.1, 0.11])
-    assert median_time(FAST32, lambda: next(runs)) == pytest.approx(0.11)
+def test_median_times_warm_up_then_take_turns_and_the_median():
+    """Bugs caught: the warm-up run timed (its first-call set-up counted), the mean taken, the
+    candidates timed one after the other (a load change falling on one alone)."""
+    order: list[str] = []
+
+    def run(name: str, latencies):
+        values = iter(latencies)
+        return lambda: order.append(name) or next(values)
+
+    times = median_times({"a": run("a", [5.0, 0.3, 0.1, 0.11]), "b": run("b", [4.0, 0.2, 0.2, 0.5])})
+    assert times == pytest.approx({"a": 0.11, "b": 0.2})
+    assert order == ["a", "b"] * 4
 
 
 def test_the_node_measures_at_warmup_size_and_logs_the_pick():

@@ -122,15 +122,23 @@ def synthetic_pair(size: tuple[int, int], *, shift: int = 16) -> tuple[np.ndarra
 Run = Callable[[], float]
 #: Builds a candidate (its network loaded) and returns its :data:`Run`.
 Build = Callable[[Candidate], Run]
-#: Times a candidate from its :data:`Run`: seconds (tests inject fake timings here).
-Measure = Callable[[Candidate, Run], float]
+#: Times the candidates from their :data:`Run` (candidate name -> run): name -> seconds (tests
+#: inject fake timings here).
+Measure = Callable[[Mapping[str, Run]], dict[str, float]]
 
 
-def median_time(candidate: Candidate, run: Run, *, warm_up: int = 1, frames: int = 3) -> float:
-    """The median latency of ``frames`` runs after ``warm_up`` untimed ones (first-call set-up)."""
+def median_times(runs: Mapping[str, Run], *, warm_up: int = 1, frames: int = 3) -> dict[str, float]:
+    """Each run's median latency over ``frames`` runs after ``warm_up`` untimed ones (first-call
+    set-up), the candidates taking turns frame by frame, so that a change in the machine's load
+    meanwhile falls on all of them alike."""
     for _ in range(warm_up):
-        run()
-    return statistics.median(run() for _ in range(frames))
+        for run in runs.values():
+            run()
+    latencies: dict[str, list[float]] = {name: [] for name in runs}
+    for _ in range(frames):
+        for name, run in runs.items():
+            latencies[name].append(run())
+    return {name: statistics.median(values) for name, values in latencies.items()}
 
 
 def runtime_versions() -> dict[str, str | None]:
@@ -230,7 +238,7 @@ class AutoPick:
 def pick_backend(candidates: Candidates, *, key: Mapping[str, Any] | None, build: Build, measure: Measure,
                  size: tuple[int, int], network_range: int) -> AutoPick:
     """The fastest of ``candidates`` (at least one): the only one unmeasured; else from the record
-    of ``key`` where there is one, else each built and timed by ``measure`` now and recorded
+    of ``key`` where there is one, else all built and timed by ``measure`` now and recorded
     (``key`` None, e.g. weights without a file: measured, not recorded). An unwritable record is
     logged in one line and the pick stands."""
     usable, refused = candidates.usable, dict(candidates.refused)
@@ -243,7 +251,7 @@ def pick_backend(candidates: Candidates, *, key: Mapping[str, Any] | None, build
     if times is not None:
         return AutoPick(_fastest(usable, times), times, refused, size, network_range, recorded=f"recorded in {path}",
                         reused=True)
-    times = {candidate.name: measure(candidate, build(candidate)) for candidate in usable}
+    times = measure({candidate.name: build(candidate) for candidate in usable})
     fastest = _fastest(usable, times)
     if path is None:
         return AutoPick(fastest, times, refused, size, network_range, recorded="not recorded: weights without a file")

@@ -43,7 +43,7 @@ from .backend_auto import (
     Measure,
     Run,
     cpu_candidates,
-    median_time,
+    median_times,
     pick_backend,
     record_key,
     synthetic_pair,
@@ -190,7 +190,7 @@ class StereoMatcher:
         exported: str | os.PathLike[str] | None = None,
         warn: bool = True,
         image_size: tuple[int, int] | None = None,
-        measure: Measure = median_time,
+        measure: Measure = median_times,
     ) -> None:
         #: What ``backend: auto`` picked and why, in one line (None: another backend was asked for).
         self.backend_choice: str | None = None
