@@ -368,6 +368,17 @@ def test_stamp_reference_counts_from_the_header_stamp(session):
     assert node.server.statistics.deadline_misses == 1
 
 
+def test_diagnostics_name_the_backend_its_precision_and_what_backend_auto_picked(session):
+    """Bugs caught: /diagnostics without backend auto's pick and why, or without the backend and
+    precision that run."""
+    node, _ = _start(session, {}, durations_s={})
+    values = node.diagnostics.diagnostic_values()
+    assert (values["backend"], values["precision"], values["backend choice"]) == ("stub", "fp32", "")
+    note = "backend auto: openvino fp32 (measured 256 ms to stage 3 at 640x384, ...)"
+    node.server.matcher.backend_choice = note
+    assert node.diagnostics.diagnostic_values()["backend choice"] == note
+
+
 def test_a_search_range_outside_the_validated_ones_is_reported_on_diagnostics(session):
     # 1024 px is beyond every range the shipped weights were validated at.
     node, client = _start(session, {"max_disparity": 1024})
