@@ -14,10 +14,12 @@ from conftest import EXPORTED_IMAGE_SIZE, REPO, textured_pair
 from rclpy.parameter import Parameter
 from ros_harness import BASELINE, FOCAL, LEFT_CX, RIGHT_CX, StubMatcher, camera_infos
 
+from hsm_ros.allocator import ARENA_LIMIT, release_free_memory
 from hsm_ros.bench.node_driver import NodeProcess, RosSession, StereoClient
 from hsm_ros.inference.matcher import StereoMatcher
 from hsm_ros.messages import disparity_array, point_cloud_array
 from hsm_ros.ros.convert import array_to_image, stamped_header
+from hsm_ros.ros.diagnostics import RELEASE_PERIOD_S
 from hsm_ros.ros.node import HsmNode
 from hsm_ros.serving.settings import SPECS
 
@@ -324,6 +326,8 @@ def test_invalid_parameters_are_refused_with_a_reason(session, reference_dir, tm
 
 
 def test_installed_executable_in_a_namespace(reference_dir):
+    """Bugs caught: -p or a namespace ignored; hsm_node starting its threads before it limits
+    glibc's arenas."""
     session = RosSession()
     node = NodeProcess(session, ["-r", "__ns:=/stereo", "--params-file", str(REPO / "config" / "hsm.yaml"),
                                  "-p", f"weights:={reference_dir / 'random_official.tar'}", "-p", "max_disparity:=128",
@@ -345,6 +349,12 @@ def test_installed_executable_in_a_namespace(reference_dir):
         assert {value.key: value.value for value in info.status[0].values}["stage"] == "1"
         assert (message.image.height, message.image.width) == (480, 640)
         assert client.messages("disparity/stage_2") == [], "max_stage from -p was not applied"
+        # glibc's arenas limited before the node's threads start (the DDS threads, the worker and
+        # torch's would have one each): the resident set stays flat over days.
+        report = client.wait_for("/diagnostics", 1, timeout_s=10)[-1]
+        values = {value.key: value.value for value in report.status[0].values}
+        assert 0 < int(values["malloc arenas"]) <= ARENA_LIMIT, values["malloc arenas"]
+        assert float(values["resident set mb"]) > 100, "the node with torch loaded holds more than 100 MB"
     finally:
         code = node.stop()
         session.close()
@@ -377,6 +387,13 @@ def test_diagnostics_name_the_backend_its_precision_and_what_backend_auto_picked
     note = "backend auto: openvino fp32 (measured 256 ms to stage 3 at 640x384, ...)"
     node.server.matcher.backend_choice = note
     assert node.diagnostics.diagnostic_values()["backend choice"] == note
+
+
+def test_the_node_gives_mallocs_free_pages_back_periodically(session):
+    """Bug caught: the release timer never created (the resident set creeps up in steps)."""
+    node, _ = _start(session, {}, durations_s={})
+    periods = [timer.timer_period_ns for timer in node.timers if timer.callback is release_free_memory]
+    assert periods == [int(RELEASE_PERIOD_S * 1e9)]
 
 
 def test_a_search_range_outside_the_validated_ones_is_reported_on_diagnostics(session):

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sys
 
+from ..allocator import limit_arenas
 from ..serving.settings import PARAMETERS
 from .signals import tool_main
 
@@ -33,7 +34,8 @@ def _own_arguments(args: list[str] | None) -> list[str]:
 def _run(args: list[str] | None, program: str, entry: str) -> int:
     """``program``'s usage for ``--help`` (no rclpy, no torch), an error for anything else before
     ``--ros-args`` (rclpy would ignore ``-p deadline_ms:=50`` there without a word), else
-    ``hsm_ros.ros.node``'s ``entry``."""
+    ``hsm_ros.ros.node``'s ``entry``, with glibc's malloc limited to a few arenas
+    (:mod:`hsm_ros.allocator`)."""
     own = _own_arguments(args)
     if "-h" in own or "--help" in own:
         print(usage(program))
@@ -42,6 +44,8 @@ def _run(args: list[str] | None, program: str, entry: str) -> int:
         print(f"{program}: error: {' '.join(own)}: ROS arguments go after --ros-args "
               f"({program} --ros-args {' '.join(own)}); {program} --help lists the parameters", file=sys.stderr)
         return 2
+    # Before the imports below start threads (torch, DDS): an arena a thread already has stays.
+    limit_arenas()
     from ..ros import node
 
     return getattr(node, entry)(args)

@@ -16,6 +16,7 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 from std_msgs.msg import Header
 
+from ..allocator import arena_count, release_free_memory, resident_mb
 from ..serving import LIMITS, LossReport, Statistics
 from ..serving.server import StereoServer
 from ..serving.settings import NodeSettings
@@ -23,6 +24,9 @@ from ..topics import COMPRESSED_SUFFIX, SIDES, compressed
 from .health import input_problem
 
 THROTTLE_S = 5.0
+#: How often the node gives the free pages inside malloc's heaps back (:mod:`hsm_ros.allocator`):
+#: a release takes 10-30 ms and the next frame touches its working set anew, so not every frame.
+RELEASE_PERIOD_S = 30.0
 #: How often the node checks for missing input: the warning comes this soon after silence_s.
 INPUT_CHECK_S = 0.25
 #: Where the node publishes its health (the ROS convention: one topic for every node).
@@ -33,7 +37,8 @@ _IMAGE_INPUTS = frozenset(name for image, _ in SIDES.values() for name in (image
 
 class NodeDiagnostics:
     """The node's health: ``/diagnostics`` once a second, a warning about missing input every
-    :data:`INPUT_CHECK_S` check and about lost input at most every :data:`THROTTLE_S`, read from
+    :data:`INPUT_CHECK_S` check and about lost input at most every :data:`THROTTLE_S`, malloc's
+    free pages given back every :data:`RELEASE_PERIOD_S`, read from
     the ``server``'s state under its lock. ``subscriptions()`` gives (relative topic name,
     subscription) of each input; :attr:`finalized` is set by a lifecycle shutdown."""
 
@@ -52,6 +57,7 @@ class NodeDiagnostics:
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         node.create_timer(1.0, self.publish, clock=steady)
         node.create_timer(INPUT_CHECK_S, self._check_inputs, clock=steady)
+        node.create_timer(RELEASE_PERIOD_S, release_free_memory, clock=steady)
 
     def input_problems(self) -> list[str]:
         """Why no stereo pairs arrive, topic by topic (empty if each input has a publisher)."""
@@ -105,6 +111,7 @@ class NodeDiagnostics:
     def diagnostic_values(self) -> dict[str, str]:
         """``/diagnostics``' key-value pairs, ``problems`` among them (empty when all is well)."""
         server = self._server
+        resident, arenas = resident_mb(), arena_count()  # empty where the system cannot say
         with server.lock:
             statistics, settings, matcher = server.statistics, server.settings, server.matcher
             miss_share, miss_count = statistics.recent_misses.share()
@@ -140,6 +147,8 @@ class NodeDiagnostics:
                 "last error": statistics.last_error.get(),
                 "recent input losses": statistics.last_loss.get(),
                 "newest inputs given up": "; ".join(record.describe() for record in statistics.given_up),
+                "resident set mb": "" if resident is None else f"{resident:.1f}",
+                "malloc arenas": "" if arenas is None else arenas,
                 **self._latency_values(statistics),
             }
             problems = self._problems(statistics, settings, miss_share, miss_count, rejection_share, rejection_count)
