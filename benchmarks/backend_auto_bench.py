@@ -26,6 +26,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from hsm_ros.bench.report import write_table
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 
@@ -112,10 +114,7 @@ def main() -> int:
             print(f"round {number + 1}/{args.rounds}: {rounds[-1]['note']}", file=sys.stderr)
     text = table(rounds, size=(height, width), max_disparity=args.max_disparity, command=command,
                  load=(load_before, os.getloadavg()[0]), sets=sets)
-    print(text, end="")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print(f"wrote {out}", file=sys.stderr)
+    write_table(text, out)
     return 0
 
 

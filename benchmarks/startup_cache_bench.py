@@ -24,6 +24,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from hsm_ros.bench.report import write_table
+
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
 #: One start, in its own process: argv = backend, export directory, width, height.
@@ -134,10 +136,7 @@ def main() -> int:
                            stdout=subprocess.DEVNULL)
         starts = measure(args.backends, exported, (width, height), args.runs)
         text = table(starts, size=(width, height), runs=args.runs, command=command, load_before=load_before)
-    print(text, end="")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
-    print(f"wrote {out}", file=sys.stderr)
+    write_table(text, out)
     return 0
 
 

@@ -203,12 +203,13 @@ def test_the_node_measures_at_warmup_size_and_logs_the_pick():
 def test_hsm_process_resolves_auto_once_for_its_workers(exported_stages, tmp_path, monkeypatch, capsys):
     """Bugs caught: parallel workers handed 'auto' (each measuring while they share the cores),
     the pick not said on stderr."""
+    from hsm_ros.inference.matcher import MatcherSettings
     from hsm_ros.processing import ProcessSettings
     from hsm_ros.processing.run import _check_before_workers
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-    settings = ProcessSettings(backend="auto", exported=str(exported_stages), precision="fp32")
-    resolved = _check_before_workers(settings)
+    settings = ProcessSettings(matcher=MatcherSettings(backend="auto", exported=str(exported_stages), precision="fp32"))
+    resolved = _check_before_workers(settings).matcher
     assert resolved.backend in ("fast", "onnxruntime", "openvino") and resolved.precision == "fp32"
     assert (resolved.exported is None) == (resolved.backend == "fast")
     assert f"hsm_process: backend auto: {resolved.backend} fp32 (measured " in capsys.readouterr().err

@@ -17,6 +17,7 @@ from conftest import EXPORTED_IMAGE_SIZE, EXPORTED_TOLERANCE_PX
 from hsm_ros.cli.bench import main as hsm_bench
 from hsm_ros.cli.process import main as hsm_process
 from hsm_ros.datasets.synthetic_bag import make_bag
+from hsm_ros.inference.matcher import MatcherSettings
 from hsm_ros.messages import BagReader, disparity_array
 from hsm_ros.processing import MANIFEST_NAME, ProcessSettings, run
 from hsm_ros.topics import stage_disparity
@@ -81,14 +82,15 @@ def test_workers_and_ray_tasks_run_the_export_they_are_given(bags, exported_stag
     means, as on a cluster's other nodes. Bug caught: the export's path handed to the Ray tasks
     as given (every bag failing with no such directory)."""
     ray = pytest.importorskip("ray", reason="Ray is the cluster extra (pip install 'hsm_ros[cluster]')")
-    settings = ProcessSettings(precision="fp32", backend="onnxruntime", exported=str(exported_stages),
-                               stage_topics=True, threads=1)
+    settings = ProcessSettings(matcher=MatcherSettings(precision="fp32", backend="onnxruntime",
+                                                       exported=str(exported_stages)), stage_topics=True, threads=1)
     one_process = run(bags, tmp_path / "one", settings, progress=False)
     assert not one_process.failed_bags
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         monkeypatch.chdir(exported_stages.parent)
-        relative = dataclasses.replace(settings, exported=exported_stages.name)
+        relative = dataclasses.replace(settings, matcher=dataclasses.replace(settings.matcher,
+                                                                             exported=exported_stages.name))
         summaries = {"workers": run(bags, tmp_path / "workers", relative, workers=2, progress=False),
                      "ray": run(bags, tmp_path / "ray", relative, ray_address="local", progress=False)}
     finally:
@@ -124,4 +126,4 @@ def test_a_backend_and_an_export_that_do_not_go_together_are_refused_in_one_line
         assert stopped.value.code == 2 and message in error[-1], (arguments, error)
     assert not out.exists()
     with pytest.raises(ValueError, match="backend openvino runs exported stages: give the hsm_export directory"):
-        ProcessSettings(backend="openvino")
+        ProcessSettings(matcher=MatcherSettings(backend="openvino"))

@@ -25,15 +25,15 @@ from hsm_ros.datasets import open_dataset
 from hsm_ros.datasets.synthetic_bag import make_bag
 from hsm_ros.evaluation.recorded import RecordedStages
 from hsm_ros.evaluation.report import evaluate
-from hsm_ros.inference.matcher import StereoMatcher
+from hsm_ros.inference.matcher import MatcherSettings, StereoMatcher
 from hsm_ros.messages import BagReader, BagWriter, disparity_array, point_cloud_array, rosbags_messages
 from hsm_ros.processing import MANIFEST_NAME, ProcessSettings, build_matcher, run
 from hsm_ros.topics import BAG_TOPICS, DEPTH_BAG_TOPICS, stage_disparity
 
 WIDTH, HEIGHT, RANGE = 192, 128, 64
 #: One thread per worker: the bytes depend on torch's thread count (see hsm_ros.processing.run).
-SETTINGS = ProcessSettings(max_disparity=RANGE, precision="fp32", stage_topics=True, points=True, copy_inputs=True,
-                           threads=1)
+SETTINGS = ProcessSettings(matcher=MatcherSettings(max_disparity=RANGE, precision="fp32"), stage_topics=True,
+                           points=True, copy_inputs=True, threads=1)
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +130,7 @@ def _process(arguments: list[str], **options) -> subprocess.Popen:
 
 def _arguments(bags: list[Path], out: Path, *extra: str) -> list[str]:
     """The command line of hsm_process for :data:`SETTINGS`."""
-    return [*map(str, bags), "--out", str(out), "--max-disparity", str(RANGE), "--precision", SETTINGS.precision,
+    return [*map(str, bags), "--out", str(out), "--max-disparity", str(RANGE), "--precision", SETTINGS.matcher.precision,
             "--stage-topics", "--points", "--copy-inputs", "--threads", "1", *extra]
 
 
@@ -236,10 +236,13 @@ def test_outputs_already_there_are_kept_only_when_asked(bags, one_process, tmp_p
 
 
 def test_bad_settings_and_a_foreign_manifest_are_refused_by_name(bags, tmp_path):
-    for field, value, message in (("stage", 4, "stage must be one of"), ("max_disparity", 0, "max_disparity"),
-                                  ("precision", "int8", "precision must be one of"), ("threads", 0, "threads")):
+    for values, message in (({"stage": 4}, "stage must be one of"),
+                            ({"matcher": MatcherSettings(max_disparity=0)}, "max_disparity"),
+                            ({"matcher": MatcherSettings(scale=-1)}, "scale must be positive"),
+                            ({"matcher": MatcherSettings(precision="int8")}, "precision must be one of"),
+                            ({"threads": 0}, "threads")):
         with pytest.raises(ValueError, match=message):
-            ProcessSettings(**{field: value})
+            ProcessSettings(**values)
     (tmp_path / "out").mkdir()
     (tmp_path / "out" / MANIFEST_NAME).write_text('{"version": 99}')
     with pytest.raises(ValueError, match="is not an hsm_process manifest: version 99"):

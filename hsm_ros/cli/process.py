@@ -79,13 +79,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.workers < 1:
         parser.error(f"--workers must be >= 1, got {args.workers}")
     from ..inference.checkpoint import CheckpointError
+    from ..inference.matcher import MatcherSettings
     from ..processing import ProcessSettings, run
 
     try:
-        settings = ProcessSettings(
+        matcher = MatcherSettings(
             weights=None if args.weights is None else str(args.weights), max_disparity=args.max_disparity,
             scale=args.scale, device=args.device, precision=args.precision, backend=args.backend,
-            exported=None if args.exported is None else str(args.exported), stage=args.stage,
+            exported=None if args.exported is None else str(args.exported))
+        settings = ProcessSettings(
+            matcher=matcher, stage=args.stage,
             stage_topics=args.stage_topics, depth=not args.no_depth, confidence=not args.no_confidence,
             points=args.points, copy_inputs=args.copy_inputs, depth_min_disparity=args.depth_min_disparity,
             threads=args.threads)

@@ -67,7 +67,7 @@ def build_matcher(settings: ProcessSettings) -> StereoMatcher:
 
     if settings.threads is not None:
         torch.set_num_threads(settings.threads)
-    return settings.matcher_settings().build()
+    return settings.matcher.build()
 
 
 def process_bag(source: Path, target: Path, settings: ProcessSettings, *, matcher: StereoMatcher,

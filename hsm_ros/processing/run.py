@@ -165,17 +165,19 @@ def _check_before_workers(settings: ProcessSettings) -> ProcessSettings:
     stages loaded here also leave the start-up cache that the workers on this machine load from.
     Returns what the workers run: ``backend: auto`` resolved here, once (said on stderr), so that
     workers sharing the cores do not each measure the candidates."""
-    if settings.exported is None and settings.backend != AUTO_BACKEND:
+    wanted = settings.matcher
+    if wanted.exported is None and wanted.backend != AUTO_BACKEND:
         from ..inference.checkpoint import Weights
 
-        Weights.load(settings.weights)
+        Weights.load(wanted.weights)
         return settings
-    matcher = settings.matcher_settings().build()
+    matcher = wanted.build()
     _say_backend_choice(matcher)
-    if settings.backend != AUTO_BACKEND:
+    if wanted.backend != AUTO_BACKEND:
         return settings
-    return replace(settings, backend=matcher.backend, precision=matcher.precision,
-                   exported=settings.exported if matcher.backend in EXPORTED_BACKENDS else None)
+    return replace(settings, matcher=replace(wanted, backend=matcher.backend, precision=matcher.precision,
+                                             exported=wanted.exported if matcher.backend in EXPORTED_BACKENDS
+                                             else None))
 
 
 def _say_backend_choice(matcher: StereoMatcher) -> None:
@@ -289,8 +291,8 @@ def _run_ray(jobs: list[Job], out: Path, settings: ProcessSettings, *, address: 
         raise ValueError("Ray is not installed: pip install 'hsm_ros[cluster]'") from error
     threads = settings.threads or 1
     # A task may run on another node, in another working directory: it gets absolute paths.
-    settings = replace(settings, threads=threads, weights=_absolute(settings.weights),
-                       exported=_absolute(settings.exported))
+    settings = replace(settings, threads=threads, matcher=replace(
+        settings.matcher, weights=_absolute(settings.matcher.weights), exported=_absolute(settings.matcher.exported)))
     started_here = not ray.is_initialized()
     if started_here and address == "local":
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False)

@@ -9,7 +9,6 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
-from ..choices import DEFAULT_BACKEND, DEFAULT_DEVICE, DEFAULT_MAX_DISPARITY, DEFAULT_PRECISION, DEFAULT_SCALE
 from ..inference.backends import check_backend
 from ..inference.matcher import MatcherSettings
 from ..inference.precision import PRECISIONS
@@ -17,12 +16,9 @@ from ..inference.precision import PRECISIONS
 
 @dataclass(frozen=True, kw_only=True)
 class ProcessSettings:
-    """The matcher and outputs of a processing run. The network runs ``weights`` (None = the
-    shipped weights, or with ``exported`` the weights the stages were exported from) at
-    ``max_disparity`` input px, ``scale``, on ``device`` in ``precision`` with ``backend`` (the
-    exported backends and ``auto`` read ``exported``, an hsm_export directory, as
-    :class:`~hsm_ros.inference.matcher.MatcherSettings`), up to ``stage`` (no deadline: every stage up to it
-    is computed). Every frame gets ``/disparity``
+    """The matcher and outputs of a processing run. ``matcher`` is the network that runs (its
+    weights, search range, scale, device, precision and backend), up to ``stage`` (no deadline:
+    every stage up to it is computed). Every frame gets ``/disparity``
     (the last stage, DisparityImage as hsm_node publishes it); ``stage_topics`` adds
     ``/disparity/stage_<k>`` for every stage computed, ``depth`` ``/depth`` (32FC1 metres) with
     ``/depth/camera_info``, ``confidence`` ``/confidence`` (32FC1 in [0, 1]), ``points``
@@ -31,13 +27,7 @@ class ProcessSettings:
     the thread count per worker, torch's and the exported runtimes' (None = torch's default for one
     worker; a parallel run shares the cores out)."""
 
-    weights: str | None = None
-    max_disparity: float = DEFAULT_MAX_DISPARITY
-    scale: float = DEFAULT_SCALE
-    device: str = DEFAULT_DEVICE
-    precision: str = DEFAULT_PRECISION
-    backend: str = DEFAULT_BACKEND
-    exported: str | None = None
+    matcher: MatcherSettings = MatcherSettings()
     stage: int = 3
     stage_topics: bool = False
     depth: bool = True
@@ -48,13 +38,15 @@ class ProcessSettings:
     threads: int | None = None
 
     def __post_init__(self) -> None:
-        if not self.max_disparity > 0:
-            raise ValueError(f"max_disparity must be positive (px), got {self.max_disparity}")
-        if not self.scale > 0:
-            raise ValueError(f"scale must be positive, got {self.scale}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        check_backend(self.backend, exported=self.exported)
+        # Checked here, before any worker starts, rather than by each worker's StereoMatcher.
+        matcher = self.matcher
+        if not matcher.max_disparity > 0:
+            raise ValueError(f"max_disparity must be positive (px), got {matcher.max_disparity}")
+        if not matcher.scale > 0:
+            raise ValueError(f"scale must be positive, got {matcher.scale}")
+        if matcher.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {matcher.precision!r}")
+        check_backend(matcher.backend, exported=matcher.exported)
         from ..model import STAGES  # torch: whoever builds settings runs the network
 
         if self.stage not in STAGES[1:]:
@@ -63,11 +55,6 @@ class ProcessSettings:
             raise ValueError(f"depth_min_disparity must be >= 0 (px), got {self.depth_min_disparity}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
-
-    def matcher_settings(self) -> MatcherSettings:
-        """The matcher these settings run."""
-        return MatcherSettings(weights=self.weights, device=self.device, max_disparity=self.max_disparity,
-                               scale=self.scale, precision=self.precision, backend=self.backend, exported=self.exported)
 
     def outputs(self) -> dict[str, Any]:
         """What decides a depth bag's content (everything but ``threads``), for the manifest."""
