@@ -21,7 +21,7 @@ from hsm_ros.inference.backend_auto import (
     pick_backend,
     record_key,
 )
-from hsm_ros.inference.matcher import StereoMatcher, auto_pick
+from hsm_ros.inference.matcher import MatcherSettings, StereoMatcher, auto_pick
 from hsm_ros.serving.server import StereoServer
 from hsm_ros.serving.settings import NodeSettings
 
@@ -150,6 +150,22 @@ def test_stereo_matcher_auto_runs_the_pick_and_reuses_its_record(exported_stages
     second = build()
     assert (second.backend, measured) == ("onnxruntime", [])
     assert StereoMatcher(backend="fast", precision="fp32", warn=False).backend_choice is None
+
+
+@pytest.mark.parametrize(("fastest", "runs_torch"), [("openvino fp32", False), ("fast fp32", True)])
+def test_a_recorded_exported_pick_starts_without_torch(exported_stages, tmp_path, monkeypatch, fastest, runs_torch):
+    """Bug caught: backend auto importing torch at every start although its record names an
+    exported backend (hsm_node's second start 2 s slower than with backend openvino)."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    settings = MatcherSettings(backend="auto", exported=str(exported_stages), precision="fp32",
+                               image_size=EXPORTED_IMAGE_SIZE)
+    assert settings.runs_torch(), "without a record auto measures the torch candidates too"
+    times = {"fast fp32": 0.3, "onnxruntime fp32": 0.2, "openvino fp32": 0.2, fastest: 0.1}
+    StereoMatcher(backend="auto", exported=exported_stages, precision="fp32", warn=False,
+                  image_size=EXPORTED_IMAGE_SIZE, measure=fake_measure(times, []))
+    assert settings.runs_torch() is runs_torch
+    assert MatcherSettings(backend="openvino", exported=str(exported_stages)).runs_torch() is False
+    assert MatcherSettings(backend="fast").runs_torch() is True
 
 
 def test_an_unwritable_cache_still_picks_and_says_so_once(tmp_path, monkeypatch, caplog):

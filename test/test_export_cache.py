@@ -6,7 +6,10 @@ cannot be written is said once and the stages run without it."""
 from __future__ import annotations
 
 import logging
+import os
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -127,3 +130,31 @@ def test_a_cache_that_cannot_be_written_is_said_once_and_the_stages_run_without_
     assert len(lines) == 1 and str(blocker) in lines[0] and "without a start-up cache" in lines[0], lines
     for stages in loaded:
         assert len(_answers(stages)) == 3
+
+
+# A start that reads an export's sets and prints whether it imported onnx to do so.
+READ_SETS = """
+import sys
+from hsm_ros.inference.exported import export_sets
+sets = export_sets(sys.argv[1])
+print(len(sets), "onnx" in sys.modules)
+"""
+
+
+def test_a_second_start_reads_the_graphs_headers_without_onnx(exported_stages, cache_root, tmp_path):
+    """Bug caught: every start importing onnx (1.5 s on 2 cores) to read metadata an earlier one
+    kept. A graph whose bytes change is read again (its header is keyed by the bytes)."""
+    def start(directory: Path) -> str:
+        return subprocess.run([sys.executable, "-c", READ_SETS, str(directory)], check=True, capture_output=True,
+                              text=True, env={**os.environ, "XDG_CACHE_HOME": str(cache_root.parent)}).stdout.split()
+
+    sets = str(len(list(exported_stages.glob("*/stage_1.onnx"))))
+    assert start(exported_stages) == [sets, "True"]
+    assert start(exported_stages) == [sets, "False"]
+    copy = tmp_path / "copy"
+    shutil.copytree(exported_stages, copy)
+    graph = next(copy.glob("*/stage_1.onnx"))
+    model = onnx.load(str(graph))
+    model.doc_string = "changed"
+    onnx.save(model, str(graph))
+    assert start(copy) == [sets, "True"]

@@ -246,11 +246,11 @@ def pick_backend(candidates: Candidates, *, key: Mapping[str, Any] | None, build
         raise ValueError(f"backend auto has no candidate to run: {'; '.join(f'{n}: {w}' for n, w in refused.items())}")
     if len(usable) == 1:
         return AutoPick(usable[0], {}, refused, size, network_range, recorded="not measured")
-    path = None if key is None else record_path(key)
-    times = None if path is None or key is None else read_record(path, key)
-    if times is not None:
-        return AutoPick(_fastest(usable, times), times, refused, size, network_range, recorded=f"recorded in {path}",
+    found = recorded_pick(usable, key=key)
+    if found is not None:
+        return AutoPick(found[0], found[1], refused, size, network_range, recorded=f"recorded in {found[2]}",
                         reused=True)
+    path = None if key is None else record_path(key)
     times = measure({candidate.name: build(candidate) for candidate in usable})
     fastest = _fastest(usable, times)
     if path is None:
@@ -260,6 +260,17 @@ def pick_backend(candidates: Candidates, *, key: Mapping[str, Any] | None, build
         LOG.warning("hsm_ros: backend auto measures again at the next start: %s", failure)
     return AutoPick(fastest, times, refused, size, network_range,
                     recorded=f"recorded in {path}" if failure is None else f"not recorded: {failure}")
+
+
+def recorded_pick(usable: tuple[Candidate, ...], *, key: Mapping[str, Any] | None,
+                  ) -> tuple[Candidate, dict[str, float], Path] | None:
+    """The fastest of ``usable`` by the record of ``key``, the record's times and its file; None
+    where there is no such record (or no ``key``)."""
+    if key is None:
+        return None
+    path = record_path(key)
+    times = read_record(path, key)
+    return None if times is None else (_fastest(usable, times), times, path)
 
 
 def _fastest(usable: tuple[Candidate, ...], times: Mapping[str, float]) -> Candidate:

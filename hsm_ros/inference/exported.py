@@ -11,6 +11,7 @@ installation without it runs the exported stages (``pip install 'hsm_ros[runtime
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import sys
@@ -281,35 +282,72 @@ class ExportedStages:
                               bin_spacing=self.bin_spacing[stage], compute_time_s=time.perf_counter() - started)
 
 
-def _checked_metadata(directory: Path, stage: int) -> dict[str, Any]:
-    """The decoded ``hsm_ros.*`` metadata of stage ``stage``'s graph in ``directory``;
-    ExportError where the file is missing or not an ONNX graph, or where it or the graph's
-    inputs and outputs are not what :func:`~hsm_ros.export.export_stages` writes for that stage."""
+@dataclass(frozen=True)
+class GraphHeader:
+    """What hsm_ros reads of a stage graph before a runtime loads it: its ``hsm_ros.*`` metadata
+    as written (key -> JSON text) and its input and output names."""
+
+    metadata: dict[str, str]
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+
+#: The file a graph's start-up cache entry keeps its :class:`GraphHeader` in.
+HEADER_FILE = "header.json"
+
+
+def graph_header(path: Path) -> GraphHeader:
+    """Graph ``path``'s :class:`GraphHeader`: from its start-up cache entry where an earlier start
+    read it (reading it from the graph needs onnx, whose import takes 1.5 s on a 2-core EPYC),
+    else from the graph, and kept there. ExportError where ``path`` is not an ONNX graph."""
+    entry = cache.entry_directory(path, runtime="header", version=FORMAT)
+    kept = None if entry is None else entry / HEADER_FILE
+    if kept is not None and kept.is_file():
+        try:
+            values = json.loads(kept.read_text())
+            return GraphHeader(dict(values["metadata"]), tuple(values["inputs"]), tuple(values["outputs"]))
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            cache.LOG.warning("hsm_ros: start-up cache entry %s unreadable, made again: %s", kept, error)
     try:
         import onnx
         from google.protobuf.message import DecodeError
     except ImportError as error:
         raise ExportError(f"reading the stage graphs needs onnx ({error}): pip install 'hsm_ros[runtime]'") from error
-    path = stage_file(directory, stage)
-    if not path.is_file():
-        raise ExportError(f"{directory}: no {path.name} (write the stages with hsm_export)")
     try:
         model = onnx.load(str(path), load_external_data=False)
     except (DecodeError, ValueError) as error:
         raise ExportError(f"{path}: not an ONNX graph: {error}") from error
+    header = GraphHeader({entry.key: entry.value for entry in model.metadata_props if entry.key.startswith("hsm_ros.")},
+                         tuple(node.name for node in model.graph.input), tuple(node.name for node in model.graph.output))
+    if kept is not None:
+        staging = cache.staging_path(kept)
+        try:
+            staging.write_text(json.dumps(dataclasses.asdict(header)))
+        except OSError as error:
+            cache.LOG.warning("hsm_ros: not kept in the start-up cache: %s (%s)", kept, error)
+        else:
+            cache.publish(staging, kept)
+    return header
+
+
+def _checked_metadata(directory: Path, stage: int) -> dict[str, Any]:
+    """The decoded ``hsm_ros.*`` metadata of stage ``stage``'s graph in ``directory``;
+    ExportError where the file is missing or not an ONNX graph, or where it or the graph's
+    inputs and outputs are not what :func:`~hsm_ros.export.export_stages` writes for that stage."""
+    path = stage_file(directory, stage)
+    if not path.is_file():
+        raise ExportError(f"{directory}: no {path.name} (write the stages with hsm_export)")
+    header = graph_header(path)
     try:
-        metadata = {entry.key: json.loads(entry.value) for entry in model.metadata_props
-                    if entry.key.startswith("hsm_ros.")}
+        metadata = {key: json.loads(value) for key, value in header.metadata.items()}
     except json.JSONDecodeError as error:
         raise ExportError(f"{path}: unreadable hsm_ros metadata: {error}") from error
     if metadata.get("hsm_ros.format") != FORMAT or metadata.get("hsm_ros.stage") != stage:
         raise ExportError(f"{path}: not hsm_ros stage {stage} ({FORMAT}): format {metadata.get('hsm_ros.format')!r}, "
                           f"stage {metadata.get('hsm_ros.stage')!r}")
-    inputs = tuple(node.name for node in model.graph.input)
-    outputs = tuple(node.name for node in model.graph.output)
-    if inputs != stage_inputs(stage) or outputs != stage_outputs(stage):
-        raise ExportError(f"{path}: inputs {inputs} and outputs {outputs}, expected {stage_inputs(stage)} and "
-                          f"{stage_outputs(stage)}")
+    if header.inputs != stage_inputs(stage) or header.outputs != stage_outputs(stage):
+        raise ExportError(f"{path}: inputs {header.inputs} and outputs {header.outputs}, expected "
+                          f"{stage_inputs(stage)} and {stage_outputs(stage)}")
     return metadata
 
 

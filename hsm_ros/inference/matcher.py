@@ -40,15 +40,17 @@ from .backend_auto import (
     DEFAULT_MEASURE_SIZE,
     AutoPick,
     Candidate,
+    Candidates,
     Measure,
     Run,
     cpu_candidates,
     median_times,
     pick_backend,
     record_key,
+    recorded_pick,
     synthetic_pair,
 )
-from .backends import choose_backend, installed, parse_device
+from .backends import backend_to_run, choose_backend, installed, parse_device
 from .checkpoint import CheckpointError, Weights, default_weights_path
 from .exported import ExportedNetwork, ExportedWeights, RuntimeOptions, export_sets
 from .precision import resolve_precision
@@ -388,14 +390,24 @@ class StereoMatcher:
         return disparity
 
 
-def auto_pick(*, weights: Weights | str | os.PathLike[str] | None, network: HSMNet | None,
-              metadata: Mapping[str, Any] | None, device: str | torch.device, max_disparity: float, scale: float,
-              precision: str, exported: str | os.PathLike[str] | None, image_size: tuple[int, int] | None,
-              measure: Measure) -> AutoPick | None:
-    """What ``backend: auto`` runs on the CPU (:func:`~hsm_ros.inference.backend_auto.pick_backend`
-    among :func:`~hsm_ros.inference.backend_auto.cpu_candidates`), each candidate a matcher of
-    these arguments timed on a synthetic pair of ``image_size`` (H, W; None: the export's camera
-    size, else the default); None off the CPU or where no candidate can run (the rule decides)."""
+@dataclass(frozen=True)
+class AutoPlan:
+    """What ``backend: auto`` chooses among on the CPU: the ``candidates``, the ``key`` of its
+    record (None: not recorded), and the image ``size`` (H, W) and ``network_range`` it measures at."""
+
+    candidates: Candidates
+    key: Mapping[str, Any] | None
+    size: tuple[int, int]
+    network_range: int
+
+
+def auto_plan(*, weights: Weights | str | os.PathLike[str] | None, network: HSMNet | None,
+              device: str | torch.device, max_disparity: float, scale: float, precision: str,
+              exported: str | os.PathLike[str] | None, image_size: tuple[int, int] | None) -> AutoPlan | None:
+    """``backend: auto``'s candidates (:func:`~hsm_ros.inference.backend_auto.cpu_candidates`) for
+    these arguments, measured at ``image_size`` (H, W; None: the export's camera size, else the
+    default); None off the CPU or where no candidate can run (the rule decides). Loads no runtime
+    and no torch."""
     if str(device).partition(":")[0] != "cpu":
         return None
     sets = export_sets(exported) if exported is not None else None
@@ -415,16 +427,31 @@ def auto_pick(*, weights: Weights | str | os.PathLike[str] | None, network: HSMN
     key = None if torch_runs and weights_sha256 is None else record_key(
         candidates=candidates, weights_sha256=weights_sha256, exported=exported, image_size=size,
         max_disparity=max_disparity, scale=scale)
+    return AutoPlan(candidates, key, size, network_range)
+
+
+def auto_pick(*, weights: Weights | str | os.PathLike[str] | None, network: HSMNet | None,
+              metadata: Mapping[str, Any] | None, device: str | torch.device, max_disparity: float, scale: float,
+              precision: str, exported: str | os.PathLike[str] | None, image_size: tuple[int, int] | None,
+              measure: Measure) -> AutoPick | None:
+    """What ``backend: auto`` runs on the CPU (:func:`~hsm_ros.inference.backend_auto.pick_backend`
+    among :func:`auto_plan`'s candidates), each candidate a matcher of these arguments timed on a
+    synthetic pair of the plan's size; None where :func:`auto_plan` is."""
+    plan = auto_plan(weights=weights, network=network, device=device, max_disparity=max_disparity, scale=scale,
+                     precision=precision, exported=exported, image_size=image_size)
+    if plan is None:
+        return None
 
     def build(candidate: Candidate) -> Run:
         matcher = StereoMatcher(weights=weights, network=network, metadata=metadata, device=device,
                                 max_disparity=max_disparity, scale=scale, precision=candidate.precision,
                                 backend=candidate.backend, warn=False,
                                 exported=exported if candidate.backend in EXPORTED_BACKENDS else None)
-        left, right = synthetic_pair(size)
+        left, right = synthetic_pair(plan.size)
         return lambda: [*matcher.stages(left, right)][-1].latency_s
 
-    return pick_backend(candidates, key=key, build=build, measure=measure, size=size, network_range=network_range)
+    return pick_backend(plan.candidates, key=plan.key, build=build, measure=measure, size=plan.size,
+                        network_range=plan.network_range)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -445,6 +472,23 @@ class MatcherSettings:
     exported: str | None = None
     #: The camera size (H, W) ``backend: auto`` measures at (None: the export's, else the default).
     image_size: tuple[int, int] | None = None
+
+    def runs_torch(self) -> bool:
+        """Whether the matcher these settings build may run torch: an exported backend does not,
+        nor does ``backend: auto`` where it takes an exported backend without measuring (the only
+        candidate, or the one its record names, :func:`auto_plan`); else it measures or runs the
+        torch backends."""
+        if self.backend != AUTO_BACKEND:
+            return self.backend not in EXPORTED_BACKENDS
+        plan = auto_plan(weights=self.weights, network=None, device=self.device, max_disparity=self.max_disparity,
+                         scale=self.scale, precision=self.precision, exported=self.exported,
+                         image_size=self.image_size)
+        if plan is None:  # off the CPU: the rule decides
+            return backend_to_run(self.backend, exported=self.exported is not None, device=self.device,
+                                  precision=self.precision) not in EXPORTED_BACKENDS
+        usable = plan.candidates.usable
+        found = (usable[0],) if len(usable) == 1 else recorded_pick(usable, key=plan.key)
+        return found is None or found[0].backend not in EXPORTED_BACKENDS
 
     def build(self, *, weights: Weights | None = None, warn: bool = False) -> StereoMatcher:
         """The matcher; ``weights`` already read (or random) stand in for the ``weights`` path.

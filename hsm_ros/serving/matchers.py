@@ -14,8 +14,8 @@ from typing import Protocol
 import numpy as np
 
 from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, Work, auto_scale
-from ..choices import AUTO_BACKEND, EXPORTED_BACKENDS, ChannelOrder
-from ..inference.backends import backend_to_run, installed
+from ..choices import ChannelOrder
+from ..inference.backends import installed
 from ..inference.checkpoint import Weights
 from ..inference.matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
 from .settings import NodeSettings
@@ -71,13 +71,12 @@ class NetworkMatcherFactory:
 
 
 def import_backend(settings: NodeSettings) -> None:
-    """Import torch's network modules now where ``settings``' backend runs torch, so that the
-    calling thread (the main one, where Ctrl-C interrupts an import; the worker's cannot be) pays
-    for them, not the worker that builds the matcher. Nothing for the exported backends."""
-    backend = backend_to_run(settings.backend, exported=bool(settings.exported), device=settings.device,
-                             precision=settings.precision)
-    # auto measures the torch backends beside the exported ones.
-    if (settings.backend == AUTO_BACKEND or backend not in EXPORTED_BACKENDS) and installed("torch"):
+    """Import torch's network modules now where the matcher ``settings`` build may run torch
+    (:meth:`~hsm_ros.inference.matcher.MatcherSettings.runs_torch`: ``backend: auto`` measuring the
+    torch backends beside the exported ones counts), so that the calling thread (the main one,
+    where Ctrl-C interrupts an import; the worker's cannot be) pays for them, not the worker that
+    builds the matcher. Nothing where the exported stages run alone: their start skips torch."""
+    if installed("torch") and settings.matcher_settings().runs_torch():
         importlib.import_module("hsm_ros.model.inference")
 
 
