@@ -234,7 +234,7 @@ def test_the_prior_arithmetic_is_the_networks_own():
     import torch
 
     from hsm_ros.bench.model import stage_flops as counted_flops
-    from hsm_ros.inference.matcher import network_max_disparity, padded_size, stage_flops
+    from hsm_ros.inference.geometry import network_max_disparity, padded_size, stage_flops
     from hsm_ros.model import HSMNet
 
     height, width, max_disparity, scale = 150, 260, 384, 0.5  # network input 128x192, range 192

@@ -24,7 +24,7 @@ from hsm_ros.choices import DEFAULT_MAX_DISPARITY
 from hsm_ros.inference import startup_cache as cache
 from hsm_ros.inference.exported import OPTIMISED_GRAPH, ExportedStages
 from hsm_ros.inference.exported_layout import stage_file, variant_directory
-from hsm_ros.inference.matcher import network_input_size, network_max_disparity
+from hsm_ros.inference.geometry import network_input_size, network_max_disparity
 
 RUNTIMES = ("onnxruntime", "openvino")
 

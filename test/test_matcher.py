@@ -9,13 +9,8 @@ import torch
 from conftest import requires_bf16, textured_pair
 
 from hsm_ros.inference.checkpoint import IMAGENET, default_weights_path, load_network
-from hsm_ros.inference.matcher import (
-    SlowBackendWarning,
-    StereoMatcher,
-    backend_warning,
-    network_max_disparity,
-    padded_size,
-)
+from hsm_ros.inference.geometry import network_max_disparity, padded_size
+from hsm_ros.inference.matcher import SlowBackendWarning, StereoMatcher, backend_warning
 
 
 @pytest.mark.parametrize(

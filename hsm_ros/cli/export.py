@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..anytime import AccuracyTableError
     from ..export import export_stages
     from ..inference.checkpoint import CheckpointError, Weights
-    from ..inference.matcher import network_input_size, network_max_disparity
+    from ..inference.geometry import network_input_size, network_max_disparity
 
     started = time.perf_counter()
     try:

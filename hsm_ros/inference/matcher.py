@@ -9,7 +9,6 @@ disparities at the input image's resolution and in its pixel units.
 from __future__ import annotations
 
 import copy
-import math
 import os
 import time
 import warnings
@@ -34,7 +33,7 @@ from ..choices import (
     ChannelOrder,
 )
 from ..messages.convert import as_rgb
-from ..model.layout import MIN_SIZE, SIZE_MULTIPLE, STAGES, MatchResult, StageArrays, confidence_from_entropy
+from ..model.layout import STAGES, MatchResult, StageArrays, confidence_from_entropy
 from .backend_auto import (
     CPU_RUNTIMES,
     DEFAULT_MEASURE_SIZE,
@@ -53,27 +52,13 @@ from .backend_auto import (
 from .backends import backend_to_run, choose_backend, installed, parse_device
 from .checkpoint import CheckpointError, Weights, default_weights_path
 from .exported import ExportedNetwork, ExportedWeights, RuntimeOptions, export_sets
+from .geometry import MAX_INPUT_SCALE, network_input_size, network_max_disparity, padded_size, scaled_size
 from .precision import resolve_precision
 
 if TYPE_CHECKING:  # torch: only the torch backends pay it; onnxruntime: only the exported ones
     import torch
 
     from ..model import HSMNet
-
-#: The largest input scale: above 1 the images are upsampled (cubic) before matching, 4 input px
-#: per stage-3 bin at 4x the pixels (the paper ran KITTI at 1.8x, with weights trained for it).
-MAX_INPUT_SCALE = 2.0
-
-
-def network_max_disparity(max_disparity: float, scale: float) -> int:
-    """The network's search range for ``max_disparity`` input pixels at input ``scale``.
-
-    As the published script: scaled, rounded up to a multiple of 64, at least 128.
-    """
-    if not max_disparity > 0:
-        raise ValueError(f"max_disparity must be positive, got {max_disparity}")
-    return max(MIN_SIZE, SIZE_MULTIPLE * math.ceil(max_disparity * scale / SIZE_MULTIPLE))
-
 
 class SearchRangeWarning(UserWarning):
     """The matcher searches a range its weights were not validated at."""
@@ -107,38 +92,6 @@ def search_range_warning(validated: tuple[int, ...] | None, *, max_disparity: fl
             f"{network_range} px, but these weights were validated at {', '.join(map(str, validated))} px only: "
             f"expect poor depth. Keep max_disparity x input_scale at most {largest} "
             f"(e.g. input_scale {tip:g} for max_disparity {max_disparity:g}).")
-
-
-def padded_size(extent: int) -> int:
-    """``extent`` rounded up to a multiple of 64, and at least 128 (what the network needs)."""
-    return max(MIN_SIZE, SIZE_MULTIPLE * math.ceil(extent / SIZE_MULTIPLE))
-
-
-def network_input_size(height: int, width: int, scale: float) -> tuple[int, int]:
-    """The network input (H, W) of ``height x width`` images at input ``scale``: scaled as
-    cv2.resize does, then padded (:func:`padded_size`)."""
-    if not 0 < scale <= MAX_INPUT_SCALE:
-        raise ValueError(f"scale must be in (0, {MAX_INPUT_SCALE:g}], got {scale}")
-    if height < 1 or width < 1:
-        raise ValueError(f"image size must be positive, got {width}x{height}")
-    scaled_height, scaled_width = _scaled_size(height, width, scale)
-    return padded_size(scaled_height), padded_size(scaled_width)
-
-
-#: FLOPs per network-input pixel (padded) of each stage alone, ``a + b x network range`` in px:
-#: the encoder and the 2D layers grow with the pixels, the cost volumes with pixels x bins. Counted
-#: by torch's FlopCounterMode on HSMNet (test_bench checks them at another size and range).
-STAGE_FLOPS_PER_PIXEL = {1: (17_213.875, 25.365234375), 2: (4_640.0, 182.671875), 3: (9_280.0, 651.6875)}
-
-
-def stage_flops(height: int, width: int, *, max_disparity: float, scale: float) -> dict[int, float]:
-    """The arithmetic (FLOPs, multiply-add = 2) of each stage for an ``height`` x ``width`` pair at
-    input ``scale`` and ``max_disparity`` input px: what a stage costs before it is measured."""
-    scaled_height, scaled_width = _scaled_size(height, width, scale)
-    pixels = padded_size(scaled_height) * padded_size(scaled_width)
-    network_range = network_max_disparity(max_disparity, scale)
-    return {stage: pixels * (per_pixel + per_bin * network_range)
-            for stage, (per_pixel, per_bin) in STAGE_FLOPS_PER_PIXEL.items()}
 
 
 class StereoMatcher:
@@ -325,7 +278,7 @@ class StereoMatcher:
             raise ValueError(f"left and right images differ in size: {left.shape} vs {right.shape}")
         height, width = left_rgb.shape[:2]
         left_view, right_view = (self._prepare(image) for image in (left_rgb, right_rgb))
-        scaled_height, scaled_width = _scaled_size(height, width, self.scale)
+        scaled_height, scaled_width = scaled_size(height, width, self.scale)
         top_pad = left_view.shape[-2] - scaled_height
         outputs = self._network_stages(left_view, right_view, last_stage=max_stage)
         while True:
@@ -368,7 +321,7 @@ class StereoMatcher:
         height, width = image.shape[:2]
         scaled: np.ndarray = image.astype(np.float32)
         if self.scale != 1:
-            scaled_height, scaled_width = _scaled_size(height, width, self.scale)
+            scaled_height, scaled_width = scaled_size(height, width, self.scale)
             # Cubic resampling of the float image, as the published test script does.
             scaled = cv2.resize(scaled, (scaled_width, scaled_height), interpolation=cv2.INTER_CUBIC)
         scaled_height, scaled_width = scaled.shape[:2]
@@ -497,11 +450,6 @@ class MatcherSettings:
                              max_disparity=self.max_disparity, scale=self.scale,
                              confidence_threshold=self.confidence_threshold, precision=self.precision,
                              backend=self.backend, exported=self.exported, warn=warn, image_size=self.image_size)
-
-
-def _scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
-    """The size cv2.resize produces for ``fx = fy = scale`` (rounded, at least 1)."""
-    return max(1, round(height * scale)), max(1, round(width * scale))
 
 
 def _resize(image: np.ndarray, size: tuple[int, int], interpolation: int) -> np.ndarray:

@@ -17,7 +17,8 @@ from ..anytime import FINISH, AnytimeController, AutoScale, CalibratedWeights, W
 from ..choices import ChannelOrder
 from ..inference.backends import installed
 from ..inference.checkpoint import Weights
-from ..inference.matcher import MatchResult, StereoMatcher, network_max_disparity, stage_flops
+from ..inference.geometry import network_max_disparity, stage_flops
+from ..inference.matcher import MatchResult, StereoMatcher
 from .settings import NodeSettings
 
 

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..anytime import RegionOutcome, RegionTask, StageCostEstimator, refine_in_time, reserve_s
-from ..inference.matcher import MatchResult, network_max_disparity
+from ..inference.geometry import network_max_disparity
+from ..inference.matcher import MatchResult
 from ..model import STAGES
 from ..regions import RefinedRegion, Region, RegionJob, bounding_box, merge, region_jobs, regions_only
 from .matchers import Matcher, Workload
