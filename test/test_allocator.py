@@ -5,6 +5,7 @@ probe runs in a fresh interpreter (glibc fixes its arena limit once a process ha
 from __future__ import annotations
 
 import json
+import mmap
 import os
 import platform
 import subprocess
@@ -87,7 +88,10 @@ def test_free_pages_inside_the_heap_go_back_to_the_system():
 
 def test_the_resident_set_counts_what_this_process_touches():
     """Bug caught: resident_mb reading the virtual size (statm's first field) or the wrong unit."""
-    before = allocator.resident_mb()
-    block = bytearray(64 * 1024 * 1024)  # zero pages are only mapped; writing makes them resident
-    block[::4096] = b"\x01" * len(block[::4096])
-    assert 60 < allocator.resident_mb() - before < 70
+    size = 64 * 1024 * 1024
+    # A mapping of its own: fresh pages whatever the heap already holds; a page is resident once written.
+    with mmap.mmap(-1, size) as block:
+        before = allocator.resident_mb()
+        for offset in range(0, size, mmap.PAGESIZE):
+            block[offset] = 1
+        assert 60 < allocator.resident_mb() - before < 70
