@@ -1,12 +1,13 @@
 """glibc malloc's settings for a process that runs for days: few arenas, free pages given back.
 
-glibc gives each thread that allocates a heap of its own (an arena), up to 8 per core. hsm_node's threads (the executor, the worker, torch's OpenMP threads,
-the DDS threads) each allocate and free camera-sized buffers at every frame; spread over many
-arenas the freed space fragments, and the resident set climbs in steps of a few MB that it never
-gives back. :func:`limit_arenas` caps the arenas as ``MALLOC_ARENA_MAX`` would (glibc reads that
-variable once, at the first allocation, so a running program must call ``mallopt``), and
+glibc gives each thread that allocates a heap of its own (an arena), up to 8 per core.
+hsm_node's threads (the executor, the worker, torch's OpenMP threads, the DDS threads) each
+allocate and free camera-sized buffers at every frame; spread over many arenas the freed space
+fragments, and the resident set climbs in steps of a few MB that it never gives back.
+:func:`limit_arenas` caps the arenas as ``MALLOC_ARENA_MAX`` would (glibc reads that variable
+once, at the first allocation, so a running program must call ``mallopt``), and
 :func:`release_free_memory` returns the free pages inside the heaps to the system
-(``malloc_trim``), as the node does once a second. ``benchmarks/soak_bench.py`` measures the
+(``malloc_trim``), as the node does every 30 s. ``benchmarks/soak_bench.py`` measures the
 effect (docs/performance.md, "Memory over a long run").
 
 Where the C library is not glibc, each function does nothing and says so by its result.

@@ -15,7 +15,6 @@ import logging
 import os
 import platform
 import statistics
-import tempfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,7 +27,7 @@ from ..model.layout import STAGES
 from .exported import default_threads
 from .exported_layout import stage_file
 from .precision import BF16_CPU_FLAGS, cpu_model, resolve_precision
-from .startup_cache import cache_root, cpu_key
+from .startup_cache import cache_root, cpu_key, keep_text
 
 LOG = logging.getLogger(__name__)
 #: The exported runtimes measured on the CPU (fp32 graphs; they answer as torch fp32, test_export).
@@ -196,14 +195,7 @@ def read_record(path: Path, key: Mapping[str, Any]) -> dict[str, float] | None:
 
 def write_record(path: Path, record: Mapping[str, Any]) -> str | None:
     """Write ``record`` to ``path`` in one step (a reader sees all of it or none); None, or why not."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as file:
-            json.dump(record, file, indent=1, sort_keys=True)
-        os.replace(file.name, path)
-    except OSError as error:
-        return f"cannot write {path}: {error}"
-    return None
+    return keep_text(path, json.dumps(record, indent=1, sort_keys=True))
 
 
 @dataclass(frozen=True)

@@ -125,7 +125,9 @@ def _onnxruntime_runner(path: Path, options: RuntimeOptions) -> LoadedStage:
             cache.LOG.warning("hsm_ros: start-up cache entry %s unreadable, made again: %s", optimised, error)
     staging = cache.staging_path(optimised)
     loaded = session(path, optimise=True, keep=staging)
-    cache.publish(staging, optimised)
+    failure = cache.publish(staging, optimised)
+    if failure is not None:
+        cache.LOG.warning("hsm_ros: start-up cache: %s", failure)
     return LoadedStage(_session_runner(loaded), from_cache=False)
 
 
@@ -319,14 +321,9 @@ def graph_header(path: Path) -> GraphHeader:
         raise ExportError(f"{path}: not an ONNX graph: {error}") from error
     header = GraphHeader({entry.key: entry.value for entry in model.metadata_props if entry.key.startswith("hsm_ros.")},
                          tuple(node.name for node in model.graph.input), tuple(node.name for node in model.graph.output))
-    if kept is not None:
-        staging = cache.staging_path(kept)
-        try:
-            staging.write_text(json.dumps(dataclasses.asdict(header)))
-        except OSError as error:
-            cache.LOG.warning("hsm_ros: not kept in the start-up cache: %s (%s)", kept, error)
-        else:
-            cache.publish(staging, kept)
+    failure = None if kept is None else cache.keep_text(kept, json.dumps(dataclasses.asdict(header)))
+    if failure is not None:
+        cache.LOG.warning("hsm_ros: start-up cache: %s", failure)
     return header
 
 

@@ -13,6 +13,7 @@ written, the stages load without the cache and one line is logged per process an
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
@@ -70,11 +71,27 @@ def staging_path(final: Path) -> Path:
     return final.with_name(f".{final.stem}.{os.getpid()}.{secrets.token_hex(4)}{final.suffix}")
 
 
-def publish(staging: Path, final: Path) -> None:
+def publish(staging: Path, final: Path) -> str | None:
     """Move ``staging`` to ``final`` in one step, so that a reader (another worker starting at
-    the same time) sees the whole file or none; where that fails, log it and remove ``staging``."""
+    the same time) sees the whole file or none; where that fails, remove ``staging`` and say why
+    (None: moved)."""
     try:
         os.replace(staging, final)
     except OSError as error:
-        LOG.warning("hsm_ros: not kept in the start-up cache: %s (%s)", final, error)
         staging.unlink(missing_ok=True)
+        return f"not kept: {final} ({error})"
+    return None
+
+
+def keep_text(final: Path, text: str) -> str | None:
+    """Write ``text`` to ``final`` in one step (through :func:`staging_path` and :func:`publish`),
+    making its folder; None, or why not."""
+    staging = staging_path(final)
+    try:
+        final.parent.mkdir(parents=True, exist_ok=True)
+        staging.write_text(text)
+    except OSError as error:
+        with contextlib.suppress(OSError):  # its folder may be what could not be made
+            staging.unlink(missing_ok=True)
+        return f"cannot write {final}: {error}"
+    return publish(staging, final)

@@ -25,7 +25,8 @@ from .health import input_problem
 
 THROTTLE_S = 5.0
 #: How often the node gives the free pages inside malloc's heaps back (:mod:`hsm_ros.allocator`):
-#: a release takes 10-30 ms and the next frame touches its working set anew, so not every frame.
+#: a release takes 14-23 ms at 640x480 (benchmarks/malloc_release_bench.py) and the next frame
+#: touches its working set anew, so not every frame.
 RELEASE_PERIOD_S = 30.0
 #: How often the node checks for missing input: the warning comes this soon after silence_s.
 INPUT_CHECK_S = 0.25
